@@ -1,0 +1,298 @@
+//! Every message of the pipeline. Frames: {I} world (x, y horizontal, z up), {B} robot body
+//! (origin at the shoulder centre, yaw-aligned, z vertical), {W} wheelchair (origin at the
+//! rear-axle midpoint O, x forward). Arrays `[x, y]` of lean angles are per plane: index 0 is the
+//! lean in the x-z plane (about the y axis, positive moves the CoM towards +x), index 1 the lean in
+//! the y-z plane (positive moves the CoM towards +y). Arm arrays are `[left, right]`.
+
+use crate::fixed_str::FixedStr;
+use crate::header::Header;
+use crate::registry::{FieldInfo, Message, MessageVisitor};
+use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
+
+macro_rules! messages {
+    ($(
+        $(#[doc = $sdoc:literal])*
+        $name:ident = $tname:literal {
+            $( $(#[$fattr:meta])* $field:ident : $ty:ty, $unit:literal, $fdoc:literal; )*
+        }
+    )*) => {
+        $(
+            $(#[doc = $sdoc])*
+            #[repr(C)]
+            #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize)]
+            #[type_name($tname)]
+            pub struct $name {
+                pub header: Header,
+                $( #[doc = $fdoc] $(#[$fattr])* pub $field: $ty, )*
+            }
+
+            impl Default for $name {
+                fn default() -> Self {
+                    // SAFETY: every field is a number, bool, array of those or a FixedStr
+                    // (length + bytes), for all of which the all-zero bit pattern is valid.
+                    unsafe { core::mem::zeroed() }
+                }
+            }
+
+            impl Message for $name {
+                const TYPE_NAME: &'static str = $tname;
+                const DOC: &'static str = concat!($($sdoc, "\n",)* "");
+                const FIELDS: &'static [FieldInfo] = &[
+                    $( FieldInfo {
+                        name: stringify!($field),
+                        ty: stringify!($ty),
+                        unit: $unit,
+                        doc: $fdoc,
+                        offset: core::mem::offset_of!($name, $field),
+                        size: core::mem::size_of::<$ty>(),
+                    }, )*
+                ];
+                fn header(&self) -> &Header { &self.header }
+                fn header_mut(&mut self) -> &mut Header { &mut self.header }
+            }
+        )*
+
+        pub(crate) const REGISTERED: &[&str] = &[$($tname),*];
+
+        pub(crate) fn visit_registered<V: MessageVisitor>(type_name: &str, v: V) -> Option<V::Output> {
+            $( if type_name == $tname { return Some(v.visit::<$name>()); } )*
+            None
+        }
+    };
+}
+
+/// Capacity of a published navigation path.
+pub const NAV_PATH_CAPACITY: usize = 512;
+/// Capacity of the hop benchmark's large payload.
+pub const BENCH_LARGE_BYTES: usize = 1 << 20;
+
+messages! {
+    /// The ballbot as its own sensors measure it (IMU, ball encoders, arm joint encoders), noisy.
+    BallbotState = "ballbot/BallbotState/v1" {
+        lean_rad: [f64; 2], "rad", "Body lean per plane (x-z, y-z) in {I}";
+        lean_rate_radps: [f64; 2], "rad/s", "Body lean rate per plane";
+        ball_pos_m: [f64; 2], "m", "Ball centre position in {I}";
+        ball_vel_mps: [f64; 2], "m/s", "Ball centre velocity in {I}";
+        yaw_rad: f64, "rad", "Body yaw";
+        yaw_rate_radps: f64, "rad/s", "Body yaw rate";
+        arm_com_body_m: [f64; 3], "m", "Combined CoM of both arms in {B} (from joint encoders)";
+        arm_mass_kg: f64, "kg", "Mass of both arms";
+    }
+
+    /// Ground truth of the robot. Evaluation only: no controller or estimator may read it.
+    BallbotTruth = "ballbot/BallbotTruth/v1" {
+        lean_rad: [f64; 2], "rad", "Body lean per plane";
+        lean_rate_radps: [f64; 2], "rad/s", "Body lean rate per plane";
+        com_lean_rad: [f64; 2], "rad", "Whole-robot CoM lean (including arms) per plane";
+        ball_pos_m: [f64; 2], "m", "Ball position in {I}";
+        ball_vel_mps: [f64; 2], "m/s", "Ball velocity in {I}";
+        yaw_rad: f64, "rad", "Body yaw";
+        yaw_rate_radps: f64, "rad/s", "Body yaw rate";
+        ball_torque_nm: [f64; 2], "N m", "Ball torque applied by the motor driver (after the watchdog)";
+        hand_force_n: [[f64; 3]; 2], "N", "Force each hand applies to its handle, in {I}";
+        body_force_n: [f64; 3], "N", "External disturbance force on the body, in {I}";
+    }
+
+    /// Ball drive torque command of the balancing controller.
+    BallTorque = "ballbot/BallTorque/v1" {
+        torque_nm: [f64; 2], "N m", "Ball torque per plane (x-z, y-z) in {I}";
+        yaw_torque_nm: f64, "N m", "Body yaw torque";
+        state_seq: u64, "", "Sequence number of the BallbotState this torque was computed from";
+        state_stamp_ns: i64, "ns", "Stamp of that state";
+        state_recv_wall_ns: u64, "ns", "CLOCK_REALTIME when the balancer received that state";
+    }
+
+    /// Desired whole-robot CoM lean (the balancer tracks it) and yaw.
+    LeanCommand = "ballbot/LeanCommand/v1" {
+        com_lean_body_rad: [f64; 2], "rad", "Desired CoM lean in {B}: [forward, left]";
+        yaw_rad: f64, "rad", "Desired body yaw in {I}";
+        yaw_rate_radps: f64, "rad/s", "Desired body yaw rate (feedforward)";
+        hold_position: u32, "", "1: ignore the lean and hold the ball in place (standing)";
+    }
+
+    /// The arms as their joint encoders and torque sensors measure them, noisy.
+    ArmState = "ballbot/ArmState/v1" {
+        hand_pos_body_m: [[f64; 3]; 2], "m", "Hand positions in {B} [left, right]";
+        hand_vel_body_mps: [[f64; 3]; 2], "m/s", "Hand velocities in {B}";
+        hand_force_body_n: [[f64; 3]; 2], "N", "Force each hand applies to the handle, in {B} (joint torque sensing)";
+        grasping: u32, "", "1 while both hands hold the handles";
+    }
+
+    /// Task-space force commands of the arm impedance controller.
+    ArmCommand = "ballbot/ArmCommand/v1" {
+        force_body_n: [[f64; 3]; 2], "N", "Commanded hand force in {B} [left, right]";
+    }
+
+    /// End-effector targets of the pushing controller.
+    EeTargets = "ballbot/EeTargets/v1" {
+        pos_body_m: [[f64; 3]; 2], "m", "Target hand positions in {B} [left, right]";
+        vel_body_mps: [[f64; 3]; 2], "m/s", "Target hand velocities in {B}";
+    }
+
+    /// Estimated handle wrench, moving-average filtered.
+    HandleWrench = "ballbot/HandleWrench/v1" {
+        hand_force_body_n: [[f64; 3]; 2], "N", "Filtered force per hand in {B}";
+        total_force_body_n: [f64; 3], "N", "Filtered total hand force in {B}";
+        chair_force_n: [f64; 2], "N", "Total force on the chair in {W} [x, y]";
+        chair_torque_o_nm: f64, "N m", "Torque on the chair about O";
+        chair_rel_yaw_rad: f64, "rad", "Chair heading relative to the body, from the hand positions";
+        filter_delay_s: f64, "s", "Group delay of the moving average; consumers align to it";
+    }
+
+    /// Chair odometry as a tracking camera (T265) on the chair measures it, noisy.
+    ChairOdometry = "ballbot/ChairOdometry/v1" {
+        pose: [f64; 3], "m, m, rad", "Rear-axle centre O in {I}: [x, y, heading]";
+        v_mps: f64, "m/s", "Forward velocity in {W}";
+        omega_radps: f64, "rad/s", "Yaw rate";
+        accel_w_mps2: [f64; 2], "m/s^2", "Acceleration of O in {W} [x, y]";
+    }
+
+    /// Ground truth of the chair. Evaluation only.
+    ChairTruth = "ballbot/ChairTruth/v1" {
+        pose: [f64; 3], "m, m, rad", "Rear-axle centre O in {I}: [x, y, heading]";
+        v_mps: f64, "m/s", "Forward velocity";
+        omega_radps: f64, "rad/s", "Yaw rate";
+        accel_w_mps2: [f64; 2], "m/s^2", "Acceleration of O in {W} [x, y]";
+        force_x_n: f64, "N", "Input force along {W} x";
+        torque_o_nm: f64, "N m", "Input torque about O";
+        mass_kg: f64, "kg", "True total mass (chair + load)";
+        com_w_m: [f64; 2], "m", "True CoM in {W}";
+        inertia_kgm2: f64, "kg m^2", "True inertia about the CoM";
+    }
+
+    /// Online EKF estimate of the chair's parameters phi = [m, m p_x, m p_y, I + m p^2, sigma_v].
+    ChairParams = "ballbot/ChairParams/v1" {
+        phi: [f64; 5], "kg, kg m, kg m, kg m^2, N s/m", "Parameter vector";
+        phi_cov: [f64; 25], "", "Covariance of phi, row-major 5x5";
+        mass_kg: f64, "kg", "Estimated mass";
+        com_w_m: [f64; 2], "m", "Estimated CoM in {W}";
+        inertia_kgm2: f64, "kg m^2", "Estimated inertia about the CoM";
+        sigma_v: f64, "N s/m", "Viscous rolling coefficient";
+        excitation: f64, "", "Excitation measure; updates are frozen below the threshold";
+        updating: u32, "", "1 while parameter updates are enabled";
+    }
+
+    /// Desired chair velocity (teleop, planner, or the supervisor's safe stop).
+    VelocityCommand = "ballbot/VelocityCommand/v1" {
+        v_mps: f64, "m/s", "Desired forward velocity of the chair";
+        omega_radps: f64, "rad/s", "Desired yaw rate of the chair";
+        source: u32, "", "0 teleop script, 1 keyboard, 2 gamepad, 3 planner, 4 tap, 5 supervisor";
+    }
+
+    /// What the pushing controller is doing.
+    PusherStatus = "ballbot/PusherStatus/v1" {
+        steering_angle_rad: f64, "rad", "Steering angle beta (body relative to chair)";
+        com_lean_body_rad: [f64; 2], "rad", "Commanded CoM lean in {B}";
+        ref_v_mps: f64, "m/s", "Rate-limited velocity reference";
+        ref_omega_radps: f64, "rad/s", "Rate-limited yaw-rate reference";
+        wrench_des: [f64; 2], "N, N m", "Desired chair wrench [F_x, tau_O]";
+        mode: u32, "", "0 paper, 1 improved";
+        cmd_stale: u32, "", "1 while the velocity command is stale (bringing the chair to rest)";
+    }
+
+    /// A navigation goal for the rear-axle centre O.
+    NavGoal = "ballbot/NavGoal/v1" {
+        pose: [f64; 3], "m, m, rad", "Goal [x, y, heading] in {I}";
+        tolerance_m: f64, "m", "Position tolerance";
+    }
+
+    /// The planner's global path.
+    NavPath = "ballbot/NavPath/v1" {
+        len: u32, "", "Number of valid points";
+        #[serde(with = "serde_big_array::BigArray")]
+        points_m: [[f64; 2]; NAV_PATH_CAPACITY], "m", "Path points in {I}";
+    }
+
+    /// Planner status.
+    NavStatus = "ballbot/NavStatus/v1" {
+        state: u32, "", "0 idle, 1 planning, 2 driving, 3 reached, 4 unreachable, 5 blocked";
+        pose: [f64; 3], "m, m, rad", "Estimated pose of O";
+        goal: [f64; 3], "m, m, rad", "Current goal";
+        dist_to_goal_m: f64, "m", "Remaining path length";
+        clearance_m: f64, "m", "Distance of the footprint to the nearest obstacle";
+        cmd: [f64; 2], "m/s, rad/s", "Commanded [v, omega]";
+    }
+
+    /// External force on the robot body (compliance tests), applied while fresh.
+    BodyDisturbance = "ballbot/BodyDisturbance/v1" {
+        force_n: [f64; 3], "N", "Force in {I}";
+        height_m: f64, "m", "Application height above the floor";
+    }
+
+    /// Supervisor's safety command: bring the chair to rest.
+    SafetyCommand = "ballbot/SafetyCommand/v1" {
+        stop: u32, "", "1: bring the chair to rest and hold";
+        reason: FixedStr<64>, "", "Why";
+    }
+
+    /// Health of one service, published about 10 times a second.
+    Health = "ballbot/Health/v1" {
+        service: FixedStr<32>, "", "Service name";
+        pid: u32, "", "Process id";
+        state: u32, "", "0 starting, 1 running, 2 standby, 3 stopping";
+        loop_count: u64, "", "Completed cycles";
+        overruns: u64, "", "Cycles that missed their period";
+        last_cycle_ns: u64, "ns", "Compute time of the last cycle";
+        max_cycle_ns: u64, "ns", "Largest compute time so far";
+        period_ns: u64, "ns", "Nominal period";
+        rate_hz: f64, "Hz", "Measured cycle rate over the last health interval";
+        stale_inputs: u32, "", "Number of inputs currently stale";
+        latency_p50_ns: u64, "ns", "Service-specific latency median (sim: sensor to torque)";
+        latency_p99_ns: u64, "ns", "Service-specific latency p99";
+        latency_count: u64, "", "Samples behind the latency figures";
+    }
+
+    /// Lockstep clock: tick announced by the clock master.
+    LockstepClock = "ballbot/LockstepClock/v1" {
+        tick: u64, "", "Base tick index";
+        end: u32, "", "1: the run is over, participants exit";
+    }
+
+    /// Lockstep participant message: join, tick done, or leave.
+    LockstepAck = "ballbot/LockstepAck/v1" {
+        participant: FixedStr<32>, "", "Participant (service) name";
+        kind: u32, "", "0 join, 1 done, 2 leave";
+        tick: u64, "", "Tick done (kind 1), or first tick wanted (kind 0)";
+        period_ticks: u64, "", "Participant period in base ticks";
+    }
+
+    /// Hop benchmark payload, small.
+    BenchSmall = "ballbot/BenchSmall/v1" {
+        #[serde(with = "serde_big_array::BigArray")]
+        data: [u8; 224], "", "Filler (256 B message with the header)";
+    }
+
+    /// Hop benchmark payload, 1 MiB.
+    BenchLarge = "ballbot/BenchLarge/v1" {
+        #[serde(with = "serde_big_array::BigArray")]
+        data: [u8; BENCH_LARGE_BYTES - 32], "", "Filler (1 MiB message with the header)";
+    }
+}
+
+/// Values of `LockstepAck::kind`.
+pub mod ack_kind {
+    pub const JOIN: u32 = 0;
+    pub const DONE: u32 = 1;
+    pub const LEAVE: u32 = 2;
+}
+
+/// Values of `Health::state`.
+pub mod health_state {
+    pub const STARTING: u32 = 0;
+    pub const RUNNING: u32 = 1;
+    pub const STANDBY: u32 = 2;
+    pub const STOPPING: u32 = 3;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_payload_sizes() {
+        assert_eq!(std::mem::size_of::<BenchSmall>(), 256);
+        assert_eq!(std::mem::size_of::<BenchLarge>(), BENCH_LARGE_BYTES);
+        assert_eq!(std::mem::size_of::<Header>(), 32);
+    }
+}
