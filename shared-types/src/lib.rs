@@ -18,5 +18,5 @@ pub mod topics;
 pub use fixed_str::FixedStr;
 pub use header::Header;
 pub use messages::*;
-pub use registry::{FieldInfo, Message, MessageVisitor, visit_type};
+pub use registry::{FieldInfo, Message, MessageVisitor, first_non_finite, json_schema, visit_type};
 pub use topics::{Qos, Topic, TopicSpec};

@@ -176,3 +176,42 @@ mod tests {
         assert_eq!(back.points_m[1], [1.5, -2.0]);
     }
 }
+
+/// Name of the first field holding a NaN or infinite `f64`, if any. Inputs use it to reject
+/// corrupt messages before they reach an algorithm.
+pub fn first_non_finite<T: Message>(msg: &T) -> Option<&'static str> {
+    let base = msg as *const T as *const u8;
+    for f in T::FIELDS {
+        if !f.ty.contains("f64") {
+            continue;
+        }
+        let n = f.size / 8;
+        for i in 0..n {
+            // SAFETY: the field is an f64 or a (nested) array of f64, so its bytes are `n`
+            // consecutive f64 starting at `offset` inside `msg`; read_unaligned avoids any
+            // alignment assumption.
+            let v = unsafe { (base.add(f.offset + 8 * i) as *const f64).read_unaligned() };
+            if !v.is_finite() {
+                return Some(f.name);
+            }
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod finite_tests {
+    use super::*;
+    use crate::messages::*;
+
+    #[test]
+    fn finds_nan_in_nested_arrays() {
+        let mut m = ArmCommand::default();
+        assert_eq!(first_non_finite(&m), None);
+        m.force_body_n[1][2] = f64::NAN;
+        assert_eq!(first_non_finite(&m), Some("force_body_n"));
+        let mut v = VelocityCommand::default();
+        v.omega_radps = f64::INFINITY;
+        assert_eq!(first_non_finite(&v), Some("omega_radps"));
+    }
+}

@@ -1,0 +1,483 @@
+//! A service's runtime context and its loop.
+
+use crate::clock::{ClockMode, Tick, monotonic_ns};
+use crate::domain::Domain;
+use crate::error::{Error, Result};
+use crate::health::{self, HealthState, LatencyReport};
+use crate::lockstep::{self, LockstepSettings, Master, ParticipantPort, Wake};
+use crate::pubsub::{Drain, Input, Publisher, Stamping, StaleSlot, Subscriber};
+use crate::signals::ShutdownFlag;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use shared_types::header::FLAG_CLOCK_SOURCE;
+use shared_types::messages::health_state;
+use shared_types::{Health, Message, Qos, Topic};
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::time::Duration;
+
+/// Command-line settings every service binary accepts (flattened into its own clap parser).
+/// Each falls back to the environment the orchestrator sets, then to a default.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RuntimeArgs {
+    /// iceoryx2 domain (prefix) to join [env: BALLBOT_DOMAIN, default: ballbot]
+    #[arg(long)]
+    pub domain: Option<String>,
+    /// Run on the lockstep clock [env: BALLBOT_CLOCK=lockstep]
+    #[arg(long, conflicts_with = "realtime")]
+    pub lockstep: bool,
+    /// Run in real time (default) [env: BALLBOT_CLOCK=realtime]
+    #[arg(long)]
+    pub realtime: bool,
+    /// Instance name (default: the service's own) [env: BALLBOT_SERVICE]
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Generation stamped into every header [env: BALLBOT_GENERATION, default 0]
+    #[arg(long)]
+    pub generation: Option<u32>,
+    /// Noise seed [env: BALLBOT_SEED, default 1]
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+/// How a loop ended. Both mean a clean exit (status 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunOutcome {
+    /// SIGINT/SIGTERM.
+    Shutdown,
+    /// The lockstep run reached its duration.
+    Completed,
+}
+
+/// When a loop's step runs.
+pub struct LoopSpec {
+    rate_hz: f64,
+    trigger: Option<(Rc<dyn Drain>, Rc<Listener<ipc::Service>>)>,
+    watch: Vec<(Rc<dyn Drain>, Rc<Listener<ipc::Service>>)>,
+}
+
+impl LoopSpec {
+    /// A fixed-rate loop.
+    pub fn periodic(rate_hz: f64) -> Self {
+        Self {
+            rate_hz,
+            trigger: None,
+            watch: Vec::new(),
+        }
+    }
+
+    /// Real time: run the step as soon as `input` receives a message (lowest latency), at most
+    /// at `rate_hz`. Lockstep: run at `rate_hz` like a periodic loop. The input must have been
+    /// opened with [`Context::trigger_input`].
+    pub fn trigger_on<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
+        self.trigger = Some(input.wake_handle().ok_or_else(|| {
+            Error::Config(format!("input '{}' was not opened with trigger_input", input.topic()))
+        })?);
+        Ok(self)
+    }
+
+    /// Real time: drain `input` the moment it receives (accurate receive timestamps) without
+    /// running the step. The input must have been opened with [`Context::trigger_input`].
+    pub fn watch<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
+        self.watch.push(input.wake_handle().ok_or_else(|| {
+            Error::Config(format!("input '{}' was not opened with trigger_input", input.topic()))
+        })?);
+        Ok(self)
+    }
+}
+
+/// Everything a service needs from the runtime.
+pub struct Context {
+    service: String,
+    domain: Domain,
+    node: Node<ipc::Service>,
+    mode: ClockMode,
+    generation: u32,
+    seed: u64,
+    base_period_ns: i64,
+    shutdown: ShutdownFlag,
+    lockstep: LockstepSettings,
+    stale: Rc<RefCell<Vec<bool>>>,
+    latency: LatencyReport,
+}
+
+fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
+    match std::env::var(var) {
+        Ok(v) => v
+            .parse()
+            .map(Some)
+            .map_err(|_| Error::Config(format!("{var}='{v}' cannot be parsed"))),
+        Err(_) => Ok(None),
+    }
+}
+
+impl Context {
+    /// Builds the context of service `default_name`: installs the signal handlers, joins the
+    /// domain, reads the clock mode and generation.
+    pub fn new(default_name: &str, args: &RuntimeArgs) -> Result<Self> {
+        let shutdown = ShutdownFlag::install()
+            .map_err(|e| Error::Config(format!("installing signal handlers: {e}")))?;
+        Self::with_shutdown(default_name, args, shutdown)
+    }
+
+    /// As `new`, with a caller-owned shutdown flag (embedding a participant in another process).
+    pub fn with_shutdown(default_name: &str, args: &RuntimeArgs, shutdown: ShutdownFlag) -> Result<Self> {
+        let service = match &args.name {
+            Some(n) => n.clone(),
+            None => std::env::var("BALLBOT_SERVICE").unwrap_or_else(|_| default_name.to_string()),
+        };
+        let domain = Domain::resolve(args.domain.as_deref())?;
+        let mode = if args.lockstep {
+            ClockMode::Lockstep
+        } else if args.realtime {
+            ClockMode::Realtime
+        } else {
+            env_parse::<ClockMode>("BALLBOT_CLOCK")?.unwrap_or(ClockMode::Realtime)
+        };
+        let generation = match args.generation {
+            Some(g) => g,
+            None => env_parse("BALLBOT_GENERATION")?.unwrap_or(0),
+        };
+        let seed = match args.seed {
+            Some(s) => s,
+            None => env_parse("BALLBOT_SEED")?.unwrap_or(1),
+        };
+        let base_rate: f64 = env_parse("BALLBOT_BASE_RATE_HZ")?.unwrap_or(1000.0);
+        if !(base_rate.is_finite() && base_rate > 0.0 && base_rate <= 100_000.0) {
+            return Err(Error::Config(format!("BALLBOT_BASE_RATE_HZ={base_rate} is out of range")));
+        }
+        let base_period_ns = (1e9 / base_rate).round() as i64;
+        let lockstep = lockstep::settings_from_env(base_period_ns)?;
+        let node = domain.node(&service)?;
+        Ok(Self {
+            service,
+            domain,
+            node,
+            mode,
+            generation,
+            seed,
+            base_period_ns,
+            shutdown,
+            lockstep,
+            stale: Rc::new(RefCell::new(Vec::new())),
+            latency: LatencyReport::default(),
+        })
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.service
+    }
+    pub fn domain(&self) -> &Domain {
+        &self.domain
+    }
+    pub fn mode(&self) -> ClockMode {
+        self.mode
+    }
+    pub fn generation(&self) -> u32 {
+        self.generation
+    }
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    pub fn base_period_ns(&self) -> i64 {
+        self.base_period_ns
+    }
+    pub fn shutdown_flag(&self) -> ShutdownFlag {
+        self.shutdown.clone()
+    }
+    /// Lets the service report a latency figure on its health topic.
+    pub fn latency_report(&self) -> LatencyReport {
+        self.latency.clone()
+    }
+
+    fn is_master(&self) -> bool {
+        self.mode == ClockMode::Lockstep && self.lockstep.master
+    }
+
+    fn stamping(&self) -> Stamping {
+        Stamping {
+            generation: self.generation,
+            flags: if self.is_master() { FLAG_CLOCK_SOURCE } else { 0 },
+        }
+    }
+
+    /// A publisher on a catalogue topic.
+    pub fn publisher<T: Message>(&self, topic: &Topic<T>) -> Result<Publisher<T>> {
+        Publisher::new(&self.node, topic.spec.name, &topic.spec.qos, self.stamping())
+    }
+
+    /// A publisher on a topic named at run time (tools).
+    pub fn publisher_named<T: Message>(&self, name: &str, qos: &Qos) -> Result<Publisher<T>> {
+        Publisher::new(&self.node, name, qos, self.stamping())
+    }
+
+    /// A streaming subscriber (every message, zero-copy) with a listener to wait on.
+    pub fn subscriber_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize) -> Result<Subscriber<T>> {
+        Subscriber::new(&self.node, name, qos, buffer, true)
+    }
+
+    pub fn subscriber<T: Message>(&self, topic: &Topic<T>, buffer: usize) -> Result<Subscriber<T>> {
+        self.subscriber_named(topic.spec.name, &topic.spec.qos, buffer)
+    }
+
+    fn make_input<T: Message>(&self, topic: &Topic<T>, max_age: Duration, listen: bool) -> Result<Input<T>> {
+        let sub = Subscriber::new(&self.node, topic.spec.name, &topic.spec.qos, topic.spec.qos.buffer, listen)?;
+        let mut input = Input::new(sub, self.mode, max_age);
+        let mut table = self.stale.borrow_mut();
+        table.push(true);
+        input.set_stale_slot(StaleSlot {
+            table: self.stale.clone(),
+            index: table.len() - 1,
+        });
+        Ok(input)
+    }
+
+    /// The latest value of `topic`, judged against `max_age` of simulated time.
+    pub fn input<T: Message>(&self, topic: &Topic<T>, max_age: Duration) -> Result<Input<T>> {
+        self.make_input(topic, max_age, false)
+    }
+
+    /// An input that can trigger or be watched by the loop (it owns an event listener).
+    pub fn trigger_input<T: Message>(&self, topic: &Topic<T>, max_age: Duration) -> Result<Input<T>> {
+        self.make_input(topic, max_age, true)
+    }
+
+    fn period_ticks(&self, rate_hz: f64) -> Result<u64> {
+        if !(rate_hz.is_finite() && rate_hz > 0.0) {
+            return Err(Error::Config(format!("loop rate {rate_hz} Hz must be positive")));
+        }
+        let p = 1e9 / rate_hz / self.base_period_ns as f64;
+        let r = p.round();
+        if r < 1.0 || (p - r).abs() > 1e-6 {
+            return Err(Error::Config(format!(
+                "loop rate {rate_hz} Hz is not the base rate {} Hz divided by a whole number",
+                1e9 / self.base_period_ns as f64
+            )));
+        }
+        Ok(r as u64)
+    }
+
+    /// Runs `step` until shutdown (or the end of a lockstep run). The same step code runs on
+    /// both clocks; outputs published in a step must be stamped with its tick.
+    pub fn run<F>(&self, spec: LoopSpec, mut step: F) -> Result<RunOutcome>
+    where
+        F: FnMut(&Tick) -> Result<()>,
+    {
+        let period_ticks = self.period_ticks(spec.rate_hz)?;
+        let period_ns = period_ticks as i64 * self.base_period_ns;
+        let (hname, hqos) = shared_types::topics::health_topic(&self.service);
+        let mut health = HealthState {
+            publisher: Publisher::<Health>::new(&self.node, &hname, &hqos, self.stamping())?,
+            msg: health::initial(&self.service, period_ns as u64),
+            last_pub_wall: 0,
+            loops_at_last_pub: 0,
+            stale: self.stale.clone(),
+            latency: self.latency.clone(),
+        };
+        health.maybe_publish(0, true)?;
+        let outcome = match self.mode {
+            ClockMode::Realtime => self.run_realtime(&spec, period_ticks, &mut health, &mut step),
+            ClockMode::Lockstep if self.lockstep.master => {
+                self.run_master(period_ticks, &mut health, &mut step)
+            }
+            ClockMode::Lockstep => self.run_participant(period_ticks, &mut health, &mut step),
+        };
+        health.set_state(health_state::STOPPING);
+        let _ = health.maybe_publish(0, true);
+        outcome
+    }
+
+    fn tick(&self, index: u64, stamp_ns: i64, period_ticks: u64, cycle: u64) -> Tick {
+        Tick {
+            index,
+            stamp_ns,
+            period_ns: period_ticks as i64 * self.base_period_ns,
+            cycle,
+            mode: self.mode,
+        }
+    }
+
+    fn timed_step<F: FnMut(&Tick) -> Result<()>>(
+        &self,
+        tick: &Tick,
+        health: &mut HealthState,
+        step: &mut F,
+    ) -> Result<()> {
+        let t0 = monotonic_ns();
+        step(tick)?;
+        let dt = (monotonic_ns() - t0).max(0) as u64;
+        health.record_cycle(dt);
+        if self.mode == ClockMode::Realtime && dt as i64 > tick.period_ns {
+            health.add_overruns(1);
+        }
+        Ok(())
+    }
+
+    fn run_realtime<F: FnMut(&Tick) -> Result<()>>(
+        &self,
+        spec: &LoopSpec,
+        period_ticks: u64,
+        health: &mut HealthState,
+        step: &mut F,
+    ) -> Result<RunOutcome> {
+        let period = Duration::from_nanos(period_ticks * self.base_period_ns as u64);
+        let ws = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(crate::error::ipc("creating a waitset"))?;
+        let interval = match &spec.trigger {
+            None => Some(ws.attach_interval(period).map_err(crate::error::ipc("attaching the loop interval"))?),
+            Some(_) => None,
+        };
+        let trigger = match &spec.trigger {
+            Some((_, l)) => Some(ws.attach_notification(&**l).map_err(crate::error::ipc("attaching the trigger"))?),
+            None => None,
+        };
+        let mut watch_guards = Vec::new();
+        for (_, l) in &spec.watch {
+            watch_guards.push(ws.attach_notification(&**l).map_err(crate::error::ipc("attaching a watched input"))?);
+        }
+        health.set_state(health_state::RUNNING);
+        let base = self.base_period_ns;
+        let mut last_index: Option<u64> = None;
+        let mut cycle = 0u64;
+        let mut last_trigger_ns = i64::MIN;
+        loop {
+            if self.shutdown.requested() {
+                return Ok(RunOutcome::Shutdown);
+            }
+            let mut due = false;
+            let mut err = None;
+            let r = ws.wait_and_process_once_with_timeout(
+                |id| {
+                    if let Some(g) = &interval {
+                        if id.has_event_from(g) {
+                            due = true;
+                        }
+                    }
+                    if let (Some(g), Some((d, l))) = (&trigger, &spec.trigger) {
+                        if id.has_event_from(g) {
+                            let _ = l.try_wait(|_| {});
+                            match d.drain_now() {
+                                Ok(n) if n > 0 => due = true,
+                                Ok(_) => {}
+                                Err(e) => err = Some(e),
+                            }
+                        }
+                    }
+                    for (g, (d, l)) in watch_guards.iter().zip(&spec.watch) {
+                        if id.has_event_from(g) {
+                            let _ = l.try_wait(|_| {});
+                            if let Err(e) = d.drain_now() {
+                                err = Some(e);
+                            }
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(100),
+            );
+            if let Err(e) = r {
+                return Err(Error::Ipc {
+                    what: "waiting in the loop".into(),
+                    detail: format!("{e:?}"),
+                });
+            }
+            if let Some(e) = err {
+                return Err(e);
+            }
+            if due {
+                let now = monotonic_ns();
+                let tick = if spec.trigger.is_some() {
+                    // Rate limit: a trigger burst faster than the rate runs the step once.
+                    if now - last_trigger_ns < (period_ticks as i64 * base) / 2 {
+                        health.add_overruns(1);
+                        continue;
+                    }
+                    last_trigger_ns = now;
+                    self.tick((now / base) as u64, now, period_ticks, cycle)
+                } else {
+                    let index = (now / base) as u64 / period_ticks * period_ticks;
+                    if last_index == Some(index) {
+                        continue;
+                    }
+                    if let Some(l) = last_index {
+                        let missed = (index - l) / period_ticks;
+                        if missed > 1 {
+                            health.add_overruns(missed - 1);
+                        }
+                    }
+                    last_index = Some(index);
+                    self.tick(index, index as i64 * base, period_ticks, cycle)
+                };
+                self.timed_step(&tick, health, step)?;
+                cycle += 1;
+                health.maybe_publish(tick.stamp_ns, false)?;
+            } else {
+                health.maybe_publish(monotonic_ns(), false)?;
+            }
+        }
+    }
+
+    fn run_master<F: FnMut(&Tick) -> Result<()>>(
+        &self,
+        period_ticks: u64,
+        health: &mut HealthState,
+        step: &mut F,
+    ) -> Result<RunOutcome> {
+        if period_ticks != 1 {
+            return Err(Error::Config(format!(
+                "the lockstep clock master must run at the base rate, not every {period_ticks} ticks"
+            )));
+        }
+        let mut master = Master::new(&self.node, self.lockstep.clone(), self.stamping())?;
+        master.wait_for_joins(&self.node, &self.shutdown)?;
+        health.set_state(health_state::RUNNING);
+        let base = self.base_period_ns;
+        let mut k = 0u64;
+        loop {
+            let stamp = k as i64 * base;
+            if self.shutdown.requested() {
+                master.finish(stamp, k)?;
+                return Ok(RunOutcome::Shutdown);
+            }
+            if master.duration_ticks().is_some_and(|d| k > d) {
+                master.finish(stamp, k)?;
+                return Ok(RunOutcome::Completed);
+            }
+            let tick = self.tick(k, stamp, 1, k);
+            self.timed_step(&tick, health, step)?;
+            master.run_tick(&self.node, k, stamp)?;
+            health.maybe_publish(stamp, false)?;
+            k += 1;
+        }
+    }
+
+    fn run_participant<F: FnMut(&Tick) -> Result<()>>(
+        &self,
+        period_ticks: u64,
+        health: &mut HealthState,
+        step: &mut F,
+    ) -> Result<RunOutcome> {
+        let mut port = ParticipantPort::new(&self.node, &self.service, period_ticks, self.stamping())?;
+        health.set_state(health_state::RUNNING);
+        let mut cycle = 0u64;
+        loop {
+            if self.shutdown.requested() {
+                let _ = port.leave();
+                return Ok(RunOutcome::Shutdown);
+            }
+            match port.wait(Duration::from_millis(100))? {
+                Wake::End => return Ok(RunOutcome::Completed),
+                Wake::Nothing => health.maybe_publish(0, false)?,
+                Wake::Tick(k, stamp) => {
+                    let tick = self.tick(k, stamp, period_ticks, cycle);
+                    self.timed_step(&tick, health, step)?;
+                    cycle += 1;
+                    port.done(k)?;
+                    health.maybe_publish(stamp, false)?;
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,79 @@
+//! Per-service health: loop count, overruns, cycle times, measured rate, stale inputs, and a
+//! service-specific latency figure, published on `health/<service>` about ten times a second
+//! (wall clock, in both clock modes: the supervisor's deadline is a wall-clock one).
+
+use crate::clock::wall_ns;
+use crate::pubsub::Publisher;
+use crate::Result;
+use shared_types::{FixedStr, Health};
+use std::cell::{Cell, RefCell};
+use std::rc::Rc;
+
+pub const HEALTH_INTERVAL_NS: u64 = 100_000_000;
+
+/// Latency figures a service reports itself (the sim: sensor-to-torque).
+#[derive(Clone, Default)]
+pub struct LatencyReport(Rc<Cell<(u64, u64, u64)>>);
+
+impl LatencyReport {
+    pub fn set(&self, p50_ns: u64, p99_ns: u64, count: u64) {
+        self.0.set((p50_ns, p99_ns, count));
+    }
+}
+
+pub(crate) struct HealthState {
+    pub publisher: Publisher<Health>,
+    pub msg: Health,
+    pub last_pub_wall: u64,
+    pub loops_at_last_pub: u64,
+    pub stale: Rc<RefCell<Vec<bool>>>,
+    pub latency: LatencyReport,
+}
+
+impl HealthState {
+    pub fn record_cycle(&mut self, cycle_ns: u64) {
+        self.msg.loop_count += 1;
+        self.msg.last_cycle_ns = cycle_ns;
+        self.msg.max_cycle_ns = self.msg.max_cycle_ns.max(cycle_ns);
+    }
+
+    pub fn add_overruns(&mut self, n: u64) {
+        self.msg.overruns += n;
+    }
+
+    pub fn set_state(&mut self, state: u32) {
+        self.msg.state = state;
+    }
+
+    /// Publishes if the interval has passed (or `force`).
+    pub fn maybe_publish(&mut self, stamp_ns: i64, force: bool) -> Result<()> {
+        let now = wall_ns();
+        let dt = now.saturating_sub(self.last_pub_wall);
+        if !force && dt < HEALTH_INTERVAL_NS {
+            return Ok(());
+        }
+        if self.last_pub_wall != 0 && dt > 0 {
+            self.msg.rate_hz =
+                (self.msg.loop_count - self.loops_at_last_pub) as f64 * 1e9 / dt as f64;
+        }
+        self.last_pub_wall = now;
+        self.loops_at_last_pub = self.msg.loop_count;
+        self.msg.stale_inputs = self.stale.borrow().iter().filter(|s| **s).count() as u32;
+        let (p50, p99, n) = self.latency.0.get();
+        self.msg.latency_p50_ns = p50;
+        self.msg.latency_p99_ns = p99;
+        self.msg.latency_count = n;
+        let msg = self.msg;
+        self.publisher.publish_at(stamp_ns, msg)
+    }
+}
+
+pub(crate) fn initial(service: &str, period_ns: u64) -> Health {
+    Health {
+        service: FixedStr::new(service),
+        pid: std::process::id(),
+        period_ns,
+        ..Default::default()
+    }
+}
+

@@ -1,0 +1,335 @@
+//! The lockstep protocol.
+//!
+//! The clock master (the simulator) runs its own step for tick k, publishes `LockstepClock{k}`
+//! and wakes the participants due at k (those whose period divides k) through their own event
+//! `lockstep/wake/<name>`, so a 20 Hz planner is not woken 1000 times a simulated second. Each
+//! due participant reads its inputs as visible at k (see `Input`), publishes outputs stamped k and
+//! acknowledges on `lockstep/ack`. The master starts tick k+1 once every due participant has
+//! acknowledged k, or after the wall-clock timeout, when it drops the silent participant with a
+//! warning so a dead process cannot freeze the run. Participants (re)join at any time; a
+//! participant that has not seen a tick yet repeats its join, so the start order does not matter.
+
+use crate::clock::wall_ns;
+use crate::error::{Error, Result};
+use crate::pubsub::{Publisher, Stamping, Subscriber, open_event};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use shared_types::messages::ack_kind;
+use shared_types::topics::{LOCKSTEP_ACK, LOCKSTEP_CLOCK, LOCKSTEP_WAKE_PREFIX};
+use shared_types::{FixedStr, LockstepAck, LockstepClock, Qos};
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::{Duration, Instant};
+
+const WAKE_QOS: Qos = Qos {
+    history: 0,
+    max_buffer: 1,
+    buffer: 1,
+    max_publishers: 4,
+    max_subscribers: 4,
+    max_nodes: 8,
+};
+
+/// Settings of the lockstep run (from the orchestrator's environment).
+#[derive(Debug, Clone)]
+pub struct LockstepSettings {
+    pub master: bool,
+    /// Participants the master waits for before tick 0.
+    pub expected: Vec<String>,
+    /// How long the master waits for one participant's acknowledgement.
+    pub ack_timeout: Duration,
+    /// How long the master waits for the expected participants to join.
+    pub join_timeout: Duration,
+    /// Ticks to run (master); None: until stopped.
+    pub duration_ticks: Option<u64>,
+}
+
+struct Participant {
+    period: u64,
+    notifier: Notifier<ipc::Service>,
+    _ev: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+}
+
+pub(crate) struct Master {
+    clock: Publisher<LockstepClock>,
+    acks: Subscriber<LockstepAck>,
+    ack_listener: std::rc::Rc<Listener<ipc::Service>>,
+    parts: BTreeMap<String, Participant>,
+    settings: LockstepSettings,
+}
+
+impl Master {
+    pub fn new(node: &Node<ipc::Service>, settings: LockstepSettings, stamping: Stamping) -> Result<Self> {
+        let clock = Publisher::new(node, LOCKSTEP_CLOCK.name(), &LOCKSTEP_CLOCK.spec.qos, stamping)?;
+        let acks = Subscriber::new(node, LOCKSTEP_ACK.name(), &LOCKSTEP_ACK.spec.qos, LOCKSTEP_ACK.spec.qos.max_buffer, true)?;
+        let ack_listener = acks.listener().expect("created with a listener");
+        Ok(Self {
+            clock,
+            acks,
+            ack_listener,
+            parts: BTreeMap::new(),
+            settings,
+        })
+    }
+
+    fn add(&mut self, node: &Node<ipc::Service>, name: &str, period: u64) -> Result<()> {
+        if self.parts.contains_key(name) {
+            return Ok(());
+        }
+        let ev = open_event(node, &format!("{LOCKSTEP_WAKE_PREFIX}{name}"), &WAKE_QOS)?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(crate::error::ipc(format!("creating the wake notifier of '{name}'")))?;
+        tracing::info!("lockstep: participant '{name}' joined (period {period} ticks)");
+        self.parts.insert(
+            name.to_string(),
+            Participant {
+                period: period.max(1),
+                notifier,
+                _ev: ev,
+            },
+        );
+        Ok(())
+    }
+
+    /// Processes queued acknowledgements; returns the names that completed `tick`.
+    fn drain(&mut self, node: &Node<ipc::Service>, tick: Option<u64>, done: &mut BTreeSet<String>) -> Result<()> {
+        let mut joins = Vec::new();
+        while let Some(s) = self.acks.receive()? {
+            let a = *s.payload();
+            let name = a.participant.as_str().to_string();
+            match a.kind {
+                ack_kind::JOIN => joins.push((name, a.period_ticks)),
+                ack_kind::DONE if Some(a.tick) == tick => {
+                    done.insert(name);
+                }
+                ack_kind::LEAVE => {
+                    if self.parts.remove(&name).is_some() {
+                        tracing::info!("lockstep: participant '{name}' left");
+                    }
+                    done.insert(name);
+                }
+                _ => {}
+            }
+        }
+        for (n, p) in joins {
+            self.add(node, &n, p)?;
+        }
+        Ok(())
+    }
+
+    fn wait_acks(&self, timeout: Duration) {
+        let _ = self.ack_listener.timed_wait(|_| {}, timeout);
+        let _ = self.ack_listener.try_wait(|_| {});
+    }
+
+    /// Waits until the expected participants joined (or the join timeout passed).
+    pub fn wait_for_joins(&mut self, node: &Node<ipc::Service>, shutdown: &crate::signals::ShutdownFlag) -> Result<()> {
+        let start = Instant::now();
+        let mut scratch = BTreeSet::new();
+        loop {
+            self.drain(node, None, &mut scratch)?;
+            let missing: Vec<_> = self
+                .settings
+                .expected
+                .iter()
+                .filter(|e| !self.parts.contains_key(*e))
+                .cloned()
+                .collect();
+            if missing.is_empty() || shutdown.requested() {
+                return Ok(());
+            }
+            if start.elapsed() > self.settings.join_timeout {
+                tracing::warn!(
+                    "lockstep: starting without {missing:?}: not joined within {:?}",
+                    self.settings.join_timeout
+                );
+                return Ok(());
+            }
+            self.wait_acks(Duration::from_millis(20));
+        }
+    }
+
+    pub fn duration_ticks(&self) -> Option<u64> {
+        self.settings.duration_ticks
+    }
+
+    /// Announces `tick` to the due participants and waits for all of them.
+    pub fn run_tick(&mut self, node: &Node<ipc::Service>, tick: u64, stamp_ns: i64) -> Result<()> {
+        let due: BTreeSet<String> = self
+            .parts
+            .iter()
+            .filter(|(_, p)| tick % p.period == 0)
+            .map(|(n, _)| n.clone())
+            .collect();
+        self.clock.publish_at(stamp_ns, LockstepClock { tick, end: 0, ..Default::default() })?;
+        for n in &due {
+            if let Some(p) = self.parts.get(n) {
+                let _ = p.notifier.notify();
+            }
+        }
+        let mut done = BTreeSet::new();
+        let mut last_progress = Instant::now();
+        loop {
+            self.drain(node, Some(tick), &mut done)?;
+            let waiting: Vec<&String> = due.iter().filter(|n| !done.contains(*n) && self.parts.contains_key(*n)).collect();
+            if waiting.is_empty() {
+                return Ok(());
+            }
+            if last_progress.elapsed() > self.settings.ack_timeout {
+                let names: Vec<String> = waiting.iter().map(|s| s.to_string()).collect();
+                for n in &names {
+                    tracing::warn!(
+                        "lockstep: '{n}' did not finish tick {tick} within {:?}; continuing without it",
+                        self.settings.ack_timeout
+                    );
+                    self.parts.remove(n);
+                }
+                return Ok(());
+            }
+            let before = done.len();
+            self.wait_acks(Duration::from_millis(50));
+            if done.len() != before {
+                last_progress = Instant::now();
+            }
+        }
+    }
+
+    /// Tells every participant the run is over.
+    pub fn finish(&mut self, stamp_ns: i64, tick: u64) -> Result<()> {
+        self.clock.publish_at(stamp_ns, LockstepClock { tick, end: 1, ..Default::default() })?;
+        for p in self.parts.values() {
+            let _ = p.notifier.notify();
+        }
+        Ok(())
+    }
+}
+
+pub(crate) struct ParticipantPort {
+    name: String,
+    period: u64,
+    clock: Subscriber<LockstepClock>,
+    wake: Listener<ipc::Service>,
+    _wake_ev: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+    acks: Publisher<LockstepAck>,
+    joined_seen_tick: bool,
+    last_join_wall: u64,
+    last_tick: Option<u64>,
+}
+
+/// What a participant's wait produced.
+pub(crate) enum Wake {
+    Tick(u64, i64),
+    End,
+    Nothing,
+}
+
+impl ParticipantPort {
+    pub fn new(node: &Node<ipc::Service>, name: &str, period: u64, stamping: Stamping) -> Result<Self> {
+        let clock = Subscriber::new(node, LOCKSTEP_CLOCK.name(), &LOCKSTEP_CLOCK.spec.qos, LOCKSTEP_CLOCK.spec.qos.max_buffer, false)?;
+        let wake_ev = open_event(node, &format!("{LOCKSTEP_WAKE_PREFIX}{name}"), &WAKE_QOS)?;
+        let wake = wake_ev
+            .listener_builder()
+            .create()
+            .map_err(crate::error::ipc(format!("creating the lockstep wake listener of '{name}'")))?;
+        let acks = Publisher::new(node, LOCKSTEP_ACK.name(), &LOCKSTEP_ACK.spec.qos, stamping)?;
+        let mut p = Self {
+            name: name.to_string(),
+            period: period.max(1),
+            clock,
+            wake,
+            _wake_ev: wake_ev,
+            acks,
+            joined_seen_tick: false,
+            last_join_wall: 0,
+            last_tick: None,
+        };
+        p.send(ack_kind::JOIN, 0)?;
+        Ok(p)
+    }
+
+    fn send(&mut self, kind: u32, tick: u64) -> Result<()> {
+        let msg = LockstepAck {
+            participant: FixedStr::new(&self.name),
+            kind,
+            tick,
+            period_ticks: self.period,
+            ..Default::default()
+        };
+        if kind == ack_kind::JOIN {
+            self.last_join_wall = wall_ns();
+        }
+        self.acks.publish_at(0, msg)
+    }
+
+    pub fn done(&mut self, tick: u64) -> Result<()> {
+        self.send(ack_kind::DONE, tick)
+    }
+
+    pub fn leave(&mut self) -> Result<()> {
+        self.send(ack_kind::LEAVE, self.last_tick.unwrap_or(0))
+    }
+
+    /// Waits up to `timeout` for the master to announce a tick this participant is due at.
+    pub fn wait(&mut self, timeout: Duration) -> Result<Wake> {
+        // Until the first tick arrives the master may not have subscribed yet: repeat the join.
+        if !self.joined_seen_tick && wall_ns().saturating_sub(self.last_join_wall) > 100_000_000 {
+            self.send(ack_kind::JOIN, 0)?;
+        }
+        let _ = self.wake.timed_wait(|_| {}, timeout);
+        let _ = self.wake.try_wait(|_| {});
+        let mut latest = None;
+        while let Some(s) = self.clock.receive()? {
+            latest = Some((s.payload().tick, s.payload().end, s.payload().header.stamp_ns));
+        }
+        match latest {
+            Some((_, 1, _)) => Ok(Wake::End),
+            Some((tick, _, stamp)) => {
+                self.joined_seen_tick = true;
+                if tick % self.period != 0 || self.last_tick == Some(tick) {
+                    return Ok(Wake::Nothing);
+                }
+                self.last_tick = Some(tick);
+                Ok(Wake::Tick(tick, stamp))
+            }
+            None => Ok(Wake::Nothing),
+        }
+    }
+}
+
+/// Reads the lockstep settings from the orchestrator's environment.
+pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
+    let master = std::env::var("BALLBOT_LOCKSTEP_MASTER").map(|v| v == "1").unwrap_or(false);
+    let expected = std::env::var("BALLBOT_LOCKSTEP_PARTICIPANTS")
+        .map(|v| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect())
+        .unwrap_or_default();
+    let ms = |var: &str, default: u64| -> Result<Duration> {
+        match std::env::var(var) {
+            Ok(v) => v
+                .parse::<u64>()
+                .map(Duration::from_millis)
+                .map_err(|_| Error::Config(format!("{var}='{v}' is not a number of milliseconds"))),
+            Err(_) => Ok(Duration::from_millis(default)),
+        }
+    };
+    let duration_ticks = match std::env::var("BALLBOT_DURATION_S") {
+        Ok(v) => {
+            let s: f64 = v
+                .parse()
+                .map_err(|_| Error::Config(format!("BALLBOT_DURATION_S='{v}' is not a number of seconds")))?;
+            if !(s.is_finite() && s >= 0.0) {
+                return Err(Error::Config(format!("BALLBOT_DURATION_S='{v}' must be >= 0")));
+            }
+            if s == 0.0 { None } else { Some((s * 1e9 / base_period_ns as f64).round() as u64) }
+        }
+        Err(_) => None,
+    };
+    Ok(LockstepSettings {
+        master,
+        expected,
+        ack_timeout: ms("BALLBOT_LOCKSTEP_TIMEOUT_MS", 2000)?,
+        join_timeout: ms("BALLBOT_LOCKSTEP_JOIN_TIMEOUT_MS", 30000)?,
+        duration_ticks,
+    })
+}
