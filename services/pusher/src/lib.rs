@@ -1,0 +1,1089 @@
+//! Pushing pose optimizer and steering controller (pure algorithms, 100 Hz).
+//!
+//! # Conventions (defined once, used everywhere in this crate)
+//!
+//! - Body frame {B}: origin at the shoulder centre, x forward, z up. Chair frame {W}: origin O at the
+//!   rear-axle midpoint, x forward.
+//! - Steering angle `beta`: `R_WB = R_z(beta)`, i.e. {B} is rotated by `beta` about z relative to {W};
+//!   a body-frame vector maps to the chair frame as `v_W = R_z(beta) v_B`. Positive `beta` = the body is
+//!   yawed to the left of the chair's heading.
+//! - Lean: `lean_x_rad > 0` tilts the body towards +x_B and makes each arm push with
+//!   `F_B = k [lean_x, lean_y, 0]`, `k = m_b g L / (2 h_f)` (erratum 4; linearised statics, the paper's
+//!   `2 F r_z = m g l sin(phi)` with `r_z` from the floor). `lean_y_rad > 0` gives +y_B force.
+//!
+//! # Errata of the paper corrected here
+//! 4. `A` carries the factor `1/(2 h_f)` through `k`; the QP is over the lean `Phi` (not `f`); the
+//!    unused third column is dropped and a 2x2 system is solved in closed form.
+//! 5. The steering angle is the dimensionless quasi-static balance
+//!    `beta = -atan(f_omega / (d f_v))`, `f_v = sigma_v v - phi2 omega^2`,
+//!    `f_omega = (phi2 v + sigma_omega) omega`, saturated at +-35 deg, faded to 0 near v = 0.
+//! 6. End-effector targets `r_{L,R} = [D, 0, h_f - h_sh] + R_z(beta)^T [-d, +-l_h/2, 0]` (opposite
+//!    lateral signs, `l_h` not `l_w`).
+
+use nalgebra::{Matrix2, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use wheelchair::{
+    ChairGeometry, ChairVelocity, ChairWrench, GRAVITY_MPS2, ModelError, Phi, ProjectionLimits,
+    controller_friction, coriolis_times_qd, mass_matrix,
+};
+
+/// Errors of the pushing controller.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PusherError {
+    /// An input is NaN or infinite.
+    NonFinite { what: &'static str },
+    /// An input or config value is outside its valid range.
+    OutOfRange {
+        what: &'static str,
+        value: f64,
+        limit: f64,
+    },
+    /// The parameter estimate could not be used (from the wheelchair model).
+    Model(ModelError),
+    /// The optimizer's normal matrix is singular (only with R = 0 and degenerate geometry).
+    SingularOptimizer,
+}
+
+impl fmt::Display for PusherError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            PusherError::NonFinite { what } => write!(f, "pusher: {what} is not finite"),
+            PusherError::OutOfRange { what, value, limit } => {
+                write!(
+                    f,
+                    "pusher: {what} = {value} is out of range (limit {limit})"
+                )
+            }
+            PusherError::Model(e) => write!(f, "pusher: {e}"),
+            PusherError::SingularOptimizer => write!(
+                f,
+                "pusher: lean optimizer normal matrix is singular (set a positive lean regularisation)"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for PusherError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            PusherError::Model(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<ModelError> for PusherError {
+    fn from(e: ModelError) -> Self {
+        PusherError::Model(e)
+    }
+}
+
+fn finite(what: &'static str, values: &[f64]) -> Result<(), PusherError> {
+    if values.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(PusherError::NonFinite { what })
+    }
+}
+
+fn positive(what: &'static str, value: f64) -> Result<(), PusherError> {
+    finite(what, &[value])?;
+    if value > 0.0 {
+        Ok(())
+    } else {
+        Err(PusherError::OutOfRange {
+            what,
+            value,
+            limit: 0.0,
+        })
+    }
+}
+
+fn non_negative(what: &'static str, value: f64) -> Result<(), PusherError> {
+    finite(what, &[value])?;
+    if value >= 0.0 {
+        Ok(())
+    } else {
+        Err(PusherError::OutOfRange {
+            what,
+            value,
+            limit: 0.0,
+        })
+    }
+}
+
+/// Rotation about z by `angle_rad` (2x2).
+pub fn rot_z(angle_rad: f64) -> Matrix2<f64> {
+    let (s, c) = angle_rad.sin_cos();
+    Matrix2::new(c, -s, s, c)
+}
+
+/// Robot statics for the lean-to-force map.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotLeanConfig {
+    /// Mass above the ball m_b: body 64.86 kg + two 12.9 kg arms (model notes).
+    pub body_mass_kg: f64,
+    /// CoM height above the ball centre L, arms lumped (estimate 0.80 m).
+    pub com_height_m: f64,
+    pub gravity_mps2: f64,
+}
+
+impl Default for RobotLeanConfig {
+    fn default() -> Self {
+        Self {
+            body_mass_kg: 64.86 + 2.0 * 12.9,
+            com_height_m: 0.80,
+            gravity_mps2: GRAVITY_MPS2,
+        }
+    }
+}
+
+impl RobotLeanConfig {
+    /// Per-arm force per radian of lean, k = m_b g L / (2 h_f) (erratum 4). About 6.7 N/deg by default.
+    pub fn k_n_per_rad(&self, handle_height_m: f64) -> f64 {
+        self.body_mass_kg * self.gravity_mps2 * self.com_height_m / (2.0 * handle_height_m)
+    }
+}
+
+/// Weights and limits of the lean optimizer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LeanOptimizerConfig {
+    /// Q_11 = 1 / force_scale^2 (notes: 10 N).
+    pub force_scale_n: f64,
+    /// Q_22 = 1 / torque_scale^2 (notes: 2 N m).
+    pub torque_scale_nm: f64,
+    /// R = diag(r, r), 1/rad^2. Small (our choice: 1.0, about 1e-4 of A^T Q A) so that the force error
+    /// dominates; it keeps the solve well posed.
+    pub lean_regularization_per_rad2: f64,
+    /// Limit on the combined lean |[lean_x, lean_y]| (notes: keep within 10 deg; 20 deg is a fall).
+    pub lean_limit_rad: f64,
+}
+
+impl Default for LeanOptimizerConfig {
+    fn default() -> Self {
+        Self {
+            force_scale_n: 10.0,
+            torque_scale_nm: 2.0,
+            lean_regularization_per_rad2: 1.0,
+            lean_limit_rad: 10f64.to_radians(),
+        }
+    }
+}
+
+/// Result of the lean optimizer.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LeanSolution {
+    pub lean_x_rad: f64,
+    pub lean_y_rad: f64,
+    /// True when the unconstrained optimum exceeded the lean limit and was scaled back.
+    pub saturated: bool,
+    /// The wrench A Phi that the (clamped) lean produces on the chair.
+    pub achieved: ChairWrench,
+}
+
+/// A(beta) = 2k [[cos b, -sin b], [-d sin b, -d cos b]]: chair wrench (F_x, tau_O) per lean (x, y),
+/// for equal per-arm body forces k [lean_x, lean_y] at handles d behind O (errata 4).
+pub fn lean_matrix(
+    k_n_per_rad: f64,
+    handle_offset_m: f64,
+    steering_angle_rad: f64,
+) -> Matrix2<f64> {
+    let (s, c) = steering_angle_rad.sin_cos();
+    let d = handle_offset_m;
+    2.0 * k_n_per_rad * Matrix2::new(c, -s, -d * s, -d * c)
+}
+
+/// Closed-form weighted least squares Phi = (A^T Q A + R)^-1 A^T Q f, then the combined lean is clamped
+/// to the limit by scaling (which keeps the F_x : tau_O ratio).
+pub fn optimize_lean(
+    cfg: &LeanOptimizerConfig,
+    k_n_per_rad: f64,
+    handle_offset_m: f64,
+    steering_angle_rad: f64,
+    demanded: ChairWrench,
+) -> Result<LeanSolution, PusherError> {
+    finite(
+        "lean optimizer input",
+        &[
+            k_n_per_rad,
+            handle_offset_m,
+            steering_angle_rad,
+            demanded.force_x_n,
+            demanded.torque_z_nm,
+        ],
+    )?;
+    let a = lean_matrix(k_n_per_rad, handle_offset_m, steering_angle_rad);
+    let q = Matrix2::new(
+        1.0 / (cfg.force_scale_n * cfg.force_scale_n),
+        0.0,
+        0.0,
+        1.0 / (cfg.torque_scale_nm * cfg.torque_scale_nm),
+    );
+    let r = Matrix2::identity() * cfg.lean_regularization_per_rad2;
+    let h = a.transpose() * q * a + r;
+    let g = a.transpose() * q * demanded.to_vector();
+    let det = h.determinant();
+    if det.abs() <= f64::EPSILON * h.norm_squared() {
+        return Err(PusherError::SingularOptimizer);
+    }
+    // Explicit 2x2 inverse: the closed form the paper states.
+    let h_inv = Matrix2::new(h[(1, 1)], -h[(0, 1)], -h[(1, 0)], h[(0, 0)]) / det;
+    let mut lean = h_inv * g;
+    let norm = lean.norm();
+    let saturated = norm > cfg.lean_limit_rad;
+    if saturated {
+        lean *= cfg.lean_limit_rad / norm;
+    }
+    Ok(LeanSolution {
+        lean_x_rad: lean.x,
+        lean_y_rad: lean.y,
+        saturated,
+        achieved: ChairWrench::from_vector(a * lean),
+    })
+}
+
+/// Steering heuristic settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SteeringConfig {
+    /// |beta| limit from the arms' workspace (paper: 35 deg).
+    pub limit_rad: f64,
+    /// Below this |v| the steering fades to 0 (smoothstep), so turning in place uses lean_y.
+    /// Our choice (estimate): 0.05 m/s.
+    pub blend_speed_mps: f64,
+    /// Below this |f_v| the steering fades to 0: the ratio f_omega / f_v is singular where f_v crosses 0
+    /// (a slow turn needs a pull, f_v = sigma v - phi2 omega^2 < 0). Our choice (estimate): 1 N.
+    pub blend_force_n: f64,
+    /// Rate limit on beta applied by [`Pusher`] (the arms track the moving handles). Our choice: 1 rad/s.
+    pub rate_limit_radps: f64,
+}
+
+impl Default for SteeringConfig {
+    fn default() -> Self {
+        Self {
+            limit_rad: 35f64.to_radians(),
+            blend_speed_mps: 0.05,
+            blend_force_n: 1.0,
+            rate_limit_radps: 1.0,
+        }
+    }
+}
+
+/// C^1 smoothstep on [0, 1]: 0 at x <= 0, 1 at x >= 1.
+fn smoothstep(x: f64) -> f64 {
+    let t = x.clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Quasi-static wrench needed to hold the chair at `qd`: f = C_w(qd) qd + N_w(qd).
+pub fn quasi_static_wrench(phi: &Phi, geometry: &ChairGeometry, qd: ChairVelocity) -> ChairWrench {
+    ChairWrench::from_vector(
+        coriolis_times_qd(phi, qd.v_mps, qd.omega_radps)
+            + controller_friction(phi, geometry, qd.v_mps, qd.omega_radps),
+    )
+}
+
+/// Steering angle beta for the velocity `qd` (erratum 5), in the convention R_WB = R_z(beta).
+///
+/// With lean_y = 0 the arms give F_x = 2k cos(beta) lean_x, tau_O = -2k d sin(beta) lean_x, so
+/// tan(beta) = -f_omega / (d f_v). `atan` of the ratio (not `atan2`) keeps |beta| < 90 deg when
+/// f_v < 0 (pulling, lean_x < 0). The result is saturated and then multiplied by
+/// smoothstep(|v|/v_blend) smoothstep(|f_v|/f_blend), so beta is continuous in (v, omega, phi), is
+/// exactly 0 at v = 0 (turn in place: lean_y supplies the torque) and where f_v changes sign.
+pub fn steering_angle_rad(
+    cfg: &SteeringConfig,
+    phi: &Phi,
+    geometry: &ChairGeometry,
+    qd: ChairVelocity,
+) -> f64 {
+    let f = quasi_static_wrench(phi, geometry, qd);
+    let (f_v, f_omega) = (f.force_x_n, f.torque_z_nm);
+    let d = geometry.handle_offset_m;
+    let weight = smoothstep(qd.v_mps.abs() / cfg.blend_speed_mps)
+        * smoothstep(f_v.abs() / cfg.blend_force_n);
+    if weight == 0.0 {
+        return 0.0;
+    }
+    let raw = -(f_omega * f_v.signum()).atan2(d * f_v.abs());
+    weight * raw.clamp(-cfg.limit_rad, cfg.limit_rad)
+}
+
+/// End-effector target placement.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TargetConfig {
+    /// D: shoulder centre to rear-axle centre along x_B (estimate 0.5 m).
+    pub shoulder_to_axle_m: f64,
+    /// h_sh: shoulder height above the floor (1.329 m above the ball centre + r 0.1058 m = 1.435 m).
+    pub shoulder_height_m: f64,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        Self {
+            shoulder_to_axle_m: 0.5,
+            shoulder_height_m: 1.435,
+        }
+    }
+}
+
+/// Hand targets in {B} (relative to the shoulder centre), m.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct HandTargets {
+    pub left_m: [f64; 3],
+    pub right_m: [f64; 3],
+}
+
+/// r_{L,R} = [D, 0, h_f - h_sh] + R_z(beta)^T [-d, +-l_h/2, 0] (erratum 6).
+pub fn hand_targets(
+    cfg: &TargetConfig,
+    geometry: &ChairGeometry,
+    steering_angle_rad: f64,
+) -> HandTargets {
+    let origin = Vector3::new(
+        cfg.shoulder_to_axle_m,
+        0.0,
+        geometry.handle_height_m - cfg.shoulder_height_m,
+    );
+    let r_bw = rot_z(steering_angle_rad).transpose();
+    let place = |handle_w: Vector2<f64>| {
+        let h = r_bw * handle_w;
+        let p = origin + Vector3::new(h.x, h.y, 0.0);
+        [p.x, p.y, p.z]
+    };
+    HandTargets {
+        left_m: place(geometry.left_handle_m()),
+        right_m: place(geometry.right_handle_m()),
+    }
+}
+
+/// Which controller to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PushMode {
+    /// As published: quasi-static, f from the desired velocity only.
+    Paper,
+    /// Inertial feedforward M(phi) qdd_ref on a rate-limited reference plus PI velocity feedback.
+    #[default]
+    Improved,
+}
+
+/// Velocity reference shaping and command safety.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReferenceConfig {
+    /// Improved mode: rate limit of the reference towards a fresh command (estimate 0.25 m/s^2).
+    pub accel_limit_mps2: f64,
+    /// Improved mode: yaw rate limit (estimate 0.4 rad/s^2).
+    pub yaw_accel_limit_radps2: f64,
+    /// Both modes: deceleration of the reference to rest when the command is stale or absent.
+    pub stop_decel_mps2: f64,
+    pub stop_yaw_decel_radps2: f64,
+    /// A command older than this is stale (estimate: 0.25 s, five 20 Hz planner periods).
+    pub command_timeout_s: f64,
+    /// Commands beyond these are rejected as out of range (paper's max: 0.45 m/s, 0.3 rad/s).
+    pub max_speed_mps: f64,
+    pub max_yaw_rate_radps: f64,
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        Self {
+            accel_limit_mps2: 0.25,
+            yaw_accel_limit_radps2: 0.4,
+            stop_decel_mps2: 0.25,
+            stop_yaw_decel_radps2: 0.4,
+            command_timeout_s: 0.25,
+            max_speed_mps: 0.6,
+            max_yaw_rate_radps: 0.6,
+        }
+    }
+}
+
+/// Improved mode: PI on the chair's velocity error, scaled by M(phi) so the gains are bandwidths.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FeedbackConfig {
+    /// [v, omega] proportional gains, 1/s (estimate: 2 rad/s bandwidth).
+    pub kp_per_s: [f64; 2],
+    /// [v, omega] integral gains, 1/s^2.
+    pub ki_per_s2: [f64; 2],
+    /// |integral of the velocity error| limit, [m, rad].
+    pub integral_limit: [f64; 2],
+    /// Time constant with which the integral decays while stopped on a stale command, s.
+    pub stopped_integral_decay_s: f64,
+    /// Extra mass fed forward on qdd_ref along x, kg (e.g. the robot's own m_robot h_c / h_f when the
+    /// plant is a real balancing robot). 0 for the quasi-static robot of the notes' 1-D check.
+    pub extra_forward_mass_kg: f64,
+}
+
+impl Default for FeedbackConfig {
+    fn default() -> Self {
+        Self {
+            kp_per_s: [2.0, 2.0],
+            ki_per_s2: [1.0, 1.0],
+            integral_limit: [0.2, 0.3],
+            stopped_integral_decay_s: 1.0,
+            extra_forward_mass_kg: 0.0,
+        }
+    }
+}
+
+/// All tunables of the pushing controller.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct PusherConfig {
+    pub mode: PushMode,
+    pub geometry: ChairGeometry,
+    pub robot: RobotLeanConfig,
+    pub optimizer: LeanOptimizerConfig,
+    pub steering: SteeringConfig,
+    pub targets: TargetConfig,
+    pub reference: ReferenceConfig,
+    pub feedback: FeedbackConfig,
+    pub projection: ProjectionLimits,
+}
+
+impl PusherConfig {
+    pub fn validate(&self) -> Result<(), PusherError> {
+        self.geometry.validate()?;
+        positive("robot.body_mass_kg", self.robot.body_mass_kg)?;
+        positive("robot.com_height_m", self.robot.com_height_m)?;
+        positive("robot.gravity_mps2", self.robot.gravity_mps2)?;
+        positive("optimizer.force_scale_n", self.optimizer.force_scale_n)?;
+        positive("optimizer.torque_scale_nm", self.optimizer.torque_scale_nm)?;
+        non_negative(
+            "optimizer.lean_regularization_per_rad2",
+            self.optimizer.lean_regularization_per_rad2,
+        )?;
+        positive("optimizer.lean_limit_rad", self.optimizer.lean_limit_rad)?;
+        positive("steering.limit_rad", self.steering.limit_rad)?;
+        if self.steering.limit_rad >= std::f64::consts::FRAC_PI_2 {
+            return Err(PusherError::OutOfRange {
+                what: "steering.limit_rad",
+                value: self.steering.limit_rad,
+                limit: std::f64::consts::FRAC_PI_2,
+            });
+        }
+        positive("steering.blend_speed_mps", self.steering.blend_speed_mps)?;
+        positive("steering.blend_force_n", self.steering.blend_force_n)?;
+        positive("steering.rate_limit_radps", self.steering.rate_limit_radps)?;
+        finite(
+            "targets",
+            &[
+                self.targets.shoulder_to_axle_m,
+                self.targets.shoulder_height_m,
+            ],
+        )?;
+        let r = &self.reference;
+        positive("reference.accel_limit_mps2", r.accel_limit_mps2)?;
+        positive("reference.yaw_accel_limit_radps2", r.yaw_accel_limit_radps2)?;
+        positive("reference.stop_decel_mps2", r.stop_decel_mps2)?;
+        positive("reference.stop_yaw_decel_radps2", r.stop_yaw_decel_radps2)?;
+        positive("reference.command_timeout_s", r.command_timeout_s)?;
+        positive("reference.max_speed_mps", r.max_speed_mps)?;
+        positive("reference.max_yaw_rate_radps", r.max_yaw_rate_radps)?;
+        let fb = &self.feedback;
+        for i in 0..2 {
+            non_negative("feedback.kp_per_s", fb.kp_per_s[i])?;
+            non_negative("feedback.ki_per_s2", fb.ki_per_s2[i])?;
+            non_negative("feedback.integral_limit", fb.integral_limit[i])?;
+        }
+        positive(
+            "feedback.stopped_integral_decay_s",
+            fb.stopped_integral_decay_s,
+        )?;
+        non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
+        Ok(())
+    }
+}
+
+/// Inputs of one controller tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PusherInput {
+    /// Latest velocity command, `None` when none has arrived.
+    pub command: Option<ChairVelocity>,
+    /// Age of that command, s (stale beyond `reference.command_timeout_s`).
+    pub command_age_s: f64,
+    /// Measured chair velocity (odometry); `None` when stale. Used by the improved mode only.
+    pub measured: Option<ChairVelocity>,
+    /// Live parameter estimate (projected onto the physical limits before use).
+    pub phi: Phi,
+    /// Tick period, s (0.01 at 100 Hz).
+    pub dt_s: f64,
+}
+
+/// Outputs of one controller tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct PusherOutput {
+    pub lean_x_rad: f64,
+    pub lean_y_rad: f64,
+    pub steering_angle_rad: f64,
+    pub hand_targets: HandTargets,
+    /// Reference velocity the controller tracks this tick.
+    pub reference: ChairVelocity,
+    /// Reference acceleration [vd, omd] (improved mode feedforward).
+    pub reference_accel: [f64; 2],
+    /// Wrench the controller asked for, and the one the clamped lean produces.
+    pub demanded: ChairWrench,
+    pub achieved: ChairWrench,
+    pub lean_saturated: bool,
+    /// The command was absent or stale: the reference is ramping to rest.
+    pub command_stale: bool,
+}
+
+fn rate_limit(current: f64, target: f64, max_step: f64) -> f64 {
+    current + (target - current).clamp(-max_step, max_step)
+}
+
+/// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Pusher {
+    cfg: PusherConfig,
+    reference: ChairVelocity,
+    steering_angle_rad: f64,
+    /// Integral of the velocity error [m, rad] (improved mode).
+    integral: [f64; 2],
+}
+
+impl Pusher {
+    pub fn new(cfg: PusherConfig) -> Result<Self, PusherError> {
+        cfg.validate()?;
+        Ok(Self {
+            cfg,
+            reference: ChairVelocity::default(),
+            steering_angle_rad: 0.0,
+            integral: [0.0; 2],
+        })
+    }
+
+    pub fn config(&self) -> &PusherConfig {
+        &self.cfg
+    }
+
+    /// Current reference velocity.
+    pub fn reference(&self) -> ChairVelocity {
+        self.reference
+    }
+
+    /// Per-arm force per radian of lean k, N/rad.
+    pub fn k_n_per_rad(&self) -> f64 {
+        self.cfg
+            .robot
+            .k_n_per_rad(self.cfg.geometry.handle_height_m)
+    }
+
+    /// One tick. On error the state is unchanged (the caller keeps its last output or stops).
+    pub fn step(&mut self, input: &PusherInput) -> Result<PusherOutput, PusherError> {
+        let cfg = self.cfg;
+        positive("dt_s", input.dt_s)?;
+        finite("command_age_s", &[input.command_age_s])?;
+        let phi = input.phi.project(&cfg.projection)?;
+        let fresh_command = match input.command {
+            Some(c) if input.command_age_s <= cfg.reference.command_timeout_s => {
+                finite("velocity command", &[c.v_mps, c.omega_radps])?;
+                if c.v_mps.abs() > cfg.reference.max_speed_mps {
+                    return Err(PusherError::OutOfRange {
+                        what: "command v_mps",
+                        value: c.v_mps,
+                        limit: cfg.reference.max_speed_mps,
+                    });
+                }
+                if c.omega_radps.abs() > cfg.reference.max_yaw_rate_radps {
+                    return Err(PusherError::OutOfRange {
+                        what: "command omega_radps",
+                        value: c.omega_radps,
+                        limit: cfg.reference.max_yaw_rate_radps,
+                    });
+                }
+                Some(c)
+            }
+            _ => None,
+        };
+        if let Some(m) = input.measured {
+            finite("measured velocity", &[m.v_mps, m.omega_radps])?;
+        }
+        let dt = input.dt_s;
+
+        // Reference: the paper mode follows a fresh command directly; everything else is rate limited,
+        // and a stale command always ramps to rest (never a jump).
+        let previous = self.reference;
+        let reference = match (fresh_command, cfg.mode) {
+            (Some(c), PushMode::Paper) => c,
+            (Some(c), PushMode::Improved) => ChairVelocity::new(
+                rate_limit(previous.v_mps, c.v_mps, cfg.reference.accel_limit_mps2 * dt),
+                rate_limit(
+                    previous.omega_radps,
+                    c.omega_radps,
+                    cfg.reference.yaw_accel_limit_radps2 * dt,
+                ),
+            ),
+            (None, _) => ChairVelocity::new(
+                rate_limit(previous.v_mps, 0.0, cfg.reference.stop_decel_mps2 * dt),
+                rate_limit(
+                    previous.omega_radps,
+                    0.0,
+                    cfg.reference.stop_yaw_decel_radps2 * dt,
+                ),
+            ),
+        };
+        let reference_accel = [
+            (reference.v_mps - previous.v_mps) / dt,
+            (reference.omega_radps - previous.omega_radps) / dt,
+        ];
+
+        // Steering from the quasi-static wrench at the (smooth) reference, rate limited.
+        let beta_target = steering_angle_rad(&cfg.steering, &phi, &cfg.geometry, reference);
+        let steering = rate_limit(
+            self.steering_angle_rad,
+            beta_target,
+            cfg.steering.rate_limit_radps * dt,
+        );
+
+        let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
+        let mut error = [0.0; 2];
+        if cfg.mode == PushMode::Improved {
+            let m = mass_matrix(&phi);
+            let accel = Vector2::new(reference_accel[0], reference_accel[1]);
+            demanded += m * accel;
+            demanded.x += cfg.feedback.extra_forward_mass_kg * accel.x;
+            if let Some(meas) = input.measured {
+                error = [
+                    reference.v_mps - meas.v_mps,
+                    reference.omega_radps - meas.omega_radps,
+                ];
+            }
+            let fb = &cfg.feedback;
+            let correction = Vector2::new(
+                fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * self.integral[0],
+                fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * self.integral[1],
+            );
+            demanded += m * correction;
+        }
+        let demanded = ChairWrench::from_vector(demanded);
+        let lean = optimize_lean(
+            &cfg.optimizer,
+            self.k_n_per_rad(),
+            cfg.geometry.handle_offset_m,
+            steering,
+            demanded,
+        )?;
+
+        // Commit state only after every fallible step succeeded.
+        if cfg.mode == PushMode::Improved {
+            let fb = &cfg.feedback;
+            let stopped = fresh_command.is_none() && reference == ChairVelocity::default();
+            for (i, e) in error.iter().enumerate() {
+                // Conditional integration (anti-windup): hold the integral while the lean saturates.
+                if !lean.saturated && input.measured.is_some() {
+                    self.integral[i] = (self.integral[i] + e * dt)
+                        .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
+                }
+                if stopped {
+                    self.integral[i] *= (-dt / fb.stopped_integral_decay_s).exp();
+                }
+            }
+        }
+        self.reference = reference;
+        self.steering_angle_rad = steering;
+
+        Ok(PusherOutput {
+            lean_x_rad: lean.lean_x_rad,
+            lean_y_rad: lean.lean_y_rad,
+            steering_angle_rad: steering,
+            hand_targets: hand_targets(&cfg.targets, &cfg.geometry, steering),
+            reference,
+            reference_accel,
+            demanded,
+            achieved: lean.achieved,
+            lean_saturated: lean.saturated,
+            command_stale: fresh_command.is_none(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+    use wheelchair::{ChairState, TruthModel, TruthParams};
+
+    fn loaded_phi() -> Phi {
+        TruthParams::loaded_chair().equivalent_phi(0.2).unwrap()
+    }
+
+    /// The chair wrench that the lean produces through the wheelchair crate's handle-force mapping
+    /// (independent of `lean_matrix`): per-arm F_B = k lean, F_W = R_z(beta) F_B.
+    fn applied_wrench(pusher_cfg: &PusherConfig, lean: &LeanSolution, beta: f64) -> ChairWrench {
+        let k = pusher_cfg
+            .robot
+            .k_n_per_rad(pusher_cfg.geometry.handle_height_m);
+        let f_w = rot_z(beta) * Vector2::new(k * lean.lean_x_rad, k * lean.lean_y_rad);
+        pusher_cfg.geometry.handle_forces_to_wrench(f_w, f_w)
+    }
+
+    #[test]
+    fn closed_form_matches_numeric_least_squares() {
+        let cfg = LeanOptimizerConfig {
+            lean_limit_rad: 10.0, // no clamping in this test
+            lean_regularization_per_rad2: 50.0,
+            ..Default::default()
+        };
+        let k = RobotLeanConfig::default().k_n_per_rad(0.92);
+        for (beta, fx, tau) in [
+            (0.0, 10.0, 0.0),
+            (0.3, 20.0, -3.0),
+            (-0.5, -5.0, 4.0),
+            (0.6, 40.0, 10.0),
+        ] {
+            let sol = optimize_lean(&cfg, k, 0.15, beta, ChairWrench::new(fx, tau)).unwrap();
+            // Stack [Q^1/2 A; R^1/2] x = [Q^1/2 f; 0] and solve by SVD.
+            let a = lean_matrix(k, 0.15, beta);
+            let qs = [1.0 / cfg.force_scale_n, 1.0 / cfg.torque_scale_nm];
+            let rs = cfg.lean_regularization_per_rad2.sqrt();
+            let mut big = DMatrix::zeros(4, 2);
+            let mut rhs = DVector::zeros(4);
+            for i in 0..2 {
+                for j in 0..2 {
+                    big[(i, j)] = qs[i] * a[(i, j)];
+                }
+                big[(2 + i, i)] = rs;
+            }
+            rhs[0] = qs[0] * fx;
+            rhs[1] = qs[1] * tau;
+            let x = big.svd(true, true).solve(&rhs, 1e-14).unwrap();
+            assert!((x[0] - sol.lean_x_rad).abs() < 1e-10, "{x} vs {sol:?}");
+            assert!((x[1] - sol.lean_y_rad).abs() < 1e-10);
+            assert!(!sol.saturated);
+        }
+    }
+
+    #[test]
+    fn lean_matrix_matches_handle_mapping_and_force_scale() {
+        let pcfg = PusherConfig::default();
+        let k = pcfg.robot.k_n_per_rad(pcfg.geometry.handle_height_m);
+        // Notes: 2k is about 13.5 N per degree at h_f = 0.92 m.
+        assert!((2.0 * k * 1f64.to_radians() - 13.5).abs() < 0.2);
+        for beta in [-0.5, 0.0, 0.2] {
+            let lean = LeanSolution {
+                lean_x_rad: 0.03,
+                lean_y_rad: -0.02,
+                ..Default::default()
+            };
+            let a = lean_matrix(k, pcfg.geometry.handle_offset_m, beta) * Vector2::new(0.03, -0.02);
+            let w = applied_wrench(&pcfg, &lean, beta);
+            assert!((a.x - w.force_x_n).abs() < 1e-9 && (a.y - w.torque_z_nm).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn lean_is_clamped_to_limit() {
+        let cfg = LeanOptimizerConfig::default();
+        let sol = optimize_lean(&cfg, 385.0, 0.15, 0.0, ChairWrench::new(1000.0, 50.0)).unwrap();
+        assert!(sol.saturated);
+        let norm = sol.lean_x_rad.hypot(sol.lean_y_rad);
+        assert!((norm - cfg.lean_limit_rad).abs() < 1e-12);
+        assert!(optimize_lean(&cfg, 385.0, 0.15, 0.0, ChairWrench::new(f64::NAN, 0.0)).is_err());
+    }
+
+    #[test]
+    fn steering_sign_turns_chair_positively() {
+        let cfg = PusherConfig::default();
+        let phi = loaded_phi();
+        let k = cfg.robot.k_n_per_rad(cfg.geometry.handle_height_m);
+        for omega in [0.05, 0.15, 0.3] {
+            let qd = ChairVelocity::new(0.3, omega);
+            let beta = steering_angle_rad(&cfg.steering, &phi, &cfg.geometry, qd);
+            // Convention: a left turn needs the body yawed right of the chair (negative beta).
+            assert!(beta < 0.0, "omega {omega}: beta {beta}");
+            let f = quasi_static_wrench(&phi, &cfg.geometry, qd);
+            let lean =
+                optimize_lean(&cfg.optimizer, k, cfg.geometry.handle_offset_m, beta, f).unwrap();
+            let w = applied_wrench(&cfg, &lean, beta);
+            assert!(w.torque_z_nm > 0.0 && w.force_x_n > 0.0);
+            assert!((w.torque_z_nm - f.torque_z_nm).abs() < 0.01 * f.torque_z_nm);
+            // Unsaturated steering makes the lateral lean (nearly) unnecessary.
+            if beta.abs() < cfg.steering.limit_rad - 1e-6 {
+                assert!(lean.lean_y_rad.abs() < 1e-3 * lean.lean_x_rad.abs());
+            }
+        }
+        // Notes' check for p_x about 0: |beta| = atan(omega l_w^2 / (4 v d)).
+        let p0 = Phi([79.4, 0.0, 0.0, 6.0, 40.0]);
+        let (v, w) = (0.3, 0.1);
+        let beta = steering_angle_rad(&cfg.steering, &p0, &cfg.geometry, ChairVelocity::new(v, w));
+        let expect = (w * 0.55 * 0.55 / (4.0 * v * 0.15)).atan();
+        assert!((beta + expect).abs() < 1e-12);
+    }
+
+    #[test]
+    fn steering_saturates_and_is_zero_at_standstill() {
+        let cfg = PusherConfig::default();
+        let phi = loaded_phi();
+        let beta = steering_angle_rad(
+            &cfg.steering,
+            &phi,
+            &cfg.geometry,
+            ChairVelocity::new(0.1, 0.6),
+        );
+        assert!((beta + 35f64.to_radians()).abs() < 1e-12, "beta {beta}");
+        let beta = steering_angle_rad(
+            &cfg.steering,
+            &phi,
+            &cfg.geometry,
+            ChairVelocity::new(0.1, -0.6),
+        );
+        assert!((beta - 35f64.to_radians()).abs() < 1e-12);
+        // Turn in place: beta = 0 and lean_y supplies the torque.
+        let qd = ChairVelocity::new(0.0, 0.3);
+        assert_eq!(
+            steering_angle_rad(&cfg.steering, &phi, &cfg.geometry, qd),
+            0.0
+        );
+        let k = cfg.robot.k_n_per_rad(cfg.geometry.handle_height_m);
+        let f = quasi_static_wrench(&phi, &cfg.geometry, qd);
+        let lean = optimize_lean(&cfg.optimizer, k, cfg.geometry.handle_offset_m, 0.0, f).unwrap();
+        assert!(lean.lean_y_rad < 0.0);
+        let w = applied_wrench(&cfg, &lean, 0.0);
+        assert!((w.torque_z_nm - f.torque_z_nm).abs() < 0.01 * f.torque_z_nm);
+    }
+
+    #[test]
+    fn steering_is_continuous_through_zero_speed() {
+        let cfg = PusherConfig::default();
+        let phi = loaded_phi();
+        // Largest change of beta between neighbouring speeds in [-0.1, 0.3] m/s with spacing h.
+        let max_jump = |omega: f64, h: f64| {
+            let n = (0.4 / h).round() as usize;
+            let beta = |i: usize| {
+                let v = -0.1 + h * i as f64;
+                steering_angle_rad(
+                    &cfg.steering,
+                    &phi,
+                    &cfg.geometry,
+                    ChairVelocity::new(v, omega),
+                )
+            };
+            (0..n)
+                .map(|i| (beta(i + 1) - beta(i)).abs())
+                .fold(0.0, f64::max)
+        };
+        for omega in [0.3, 0.1, -0.2] {
+            let coarse = max_jump(omega, 1e-4);
+            let fine = max_jump(omega, 1e-5);
+            // A jump would stay the same size on the finer grid; a continuous beta shrinks with h.
+            assert!(fine < 0.2 * coarse, "omega {omega}: {coarse} -> {fine}");
+            assert!(coarse < 1f64.to_radians(), "omega {omega}: jump {coarse}");
+        }
+    }
+
+    #[test]
+    fn hand_targets_symmetric_and_rotated() {
+        let cfg = PusherConfig::default();
+        let t = hand_targets(&cfg.targets, &cfg.geometry, 0.0);
+        assert_eq!(t.left_m[0], t.right_m[0]);
+        assert_eq!(t.left_m[1], -t.right_m[1]);
+        assert!((t.left_m[0] - (0.5 - 0.15)).abs() < 1e-12);
+        assert!((t.left_m[1] - 0.225).abs() < 1e-12);
+        assert!((t.left_m[2] - (0.92 - 1.435)).abs() < 1e-12);
+        // beta > 0: body yawed left of the chair, so in {B} the handles appear rotated by -beta about O.
+        let beta = 0.3;
+        let t = hand_targets(&cfg.targets, &cfg.geometry, beta);
+        let mid = [
+            0.5 * (t.left_m[0] + t.right_m[0]),
+            0.5 * (t.left_m[1] + t.right_m[1]),
+        ];
+        assert!((mid[0] - (0.5 - 0.15 * beta.cos())).abs() < 1e-12);
+        assert!((mid[1] - 0.15 * beta.sin()).abs() < 1e-12);
+        // The chair's +y axis (right hand to left hand) seen in {B} is R_z(-beta) y.
+        let dir = [t.left_m[0] - t.right_m[0], t.left_m[1] - t.right_m[1]];
+        assert!((dir[1].atan2(dir[0]) - (std::f64::consts::FRAC_PI_2 - beta)).abs() < 1e-12);
+    }
+
+    fn run_step_response(mode: PushMode, truth: TruthParams, seconds: f64) -> Vec<(f64, f64, f64)> {
+        let cfg = PusherConfig {
+            mode,
+            ..Default::default()
+        };
+        let mut pusher = Pusher::new(cfg).unwrap();
+        let model = TruthModel::new(truth, cfg.geometry).unwrap();
+        let phi = truth.equivalent_phi(0.2).unwrap();
+        let k = pusher.k_n_per_rad();
+        let mut state = ChairState::default();
+        let mut log = Vec::new();
+        let ticks = (seconds * 100.0) as usize;
+        for tick in 0..ticks {
+            let out = pusher
+                .step(&PusherInput {
+                    command: Some(ChairVelocity::new(0.2, 0.0)),
+                    command_age_s: 0.0,
+                    measured: Some(state.velocity()),
+                    phi,
+                    dt_s: 0.01,
+                })
+                .unwrap();
+            // Quasi-static robot: both arms push with k lean each, rotated by beta into {W}.
+            let f_w = rot_z(out.steering_angle_rad)
+                * Vector2::new(k * out.lean_x_rad, k * out.lean_y_rad);
+            let wrench = cfg.geometry.handle_forces_to_wrench(f_w, f_w);
+            for _ in 0..10 {
+                state = model.step_rk4(&state, wrench, 1e-3).unwrap();
+            }
+            log.push(((tick + 1) as f64 * 0.01, state.v_mps, out.lean_x_rad));
+        }
+        log
+    }
+
+    fn t90(log: &[(f64, f64, f64)], target: f64) -> Option<f64> {
+        log.iter().find(|s| s.1 >= 0.9 * target).map(|s| s.0)
+    }
+
+    #[test]
+    fn improved_mode_reaches_step_much_faster_than_paper_mode() {
+        for truth in [TruthParams::loaded_chair(), TruthParams::empty_chair()] {
+            let paper = run_step_response(PushMode::Paper, truth, 20.0);
+            let improved = run_step_response(PushMode::Improved, truth, 20.0);
+            let tp = t90(&paper, 0.2).unwrap_or(f64::INFINITY);
+            let ti = t90(&improved, 0.2).expect("improved mode must reach 90 %");
+            eprintln!(
+                "mass {} kg: t90 paper {tp:.2} s, improved {ti:.2} s",
+                truth.mass_kg
+            );
+            assert!(ti < 1.5, "improved t90 {ti}");
+            assert!(tp > 2.5 * ti, "paper {tp} vs improved {ti}");
+            // Improved mode settles on the command (PI removes the model mismatch) without big overshoot.
+            let peak = improved.iter().map(|s| s.1).fold(0.0, f64::max);
+            assert!(peak < 0.2 * 1.1, "overshoot: peak {peak}");
+            let last = improved.last().unwrap().1;
+            assert!((last - 0.2).abs() < 0.004, "final {last}");
+            let max_lean = improved.iter().map(|s| s.2.abs()).fold(0.0, f64::max);
+            assert!(max_lean <= 10f64.to_radians() + 1e-12);
+        }
+    }
+
+    #[test]
+    fn stale_command_ramps_reference_to_rest() {
+        for mode in [PushMode::Paper, PushMode::Improved] {
+            let cfg = PusherConfig {
+                mode,
+                ..Default::default()
+            };
+            let mut p = Pusher::new(cfg).unwrap();
+            let cmd = ChairVelocity::new(0.3, 0.2);
+            let mut input = PusherInput {
+                command: Some(cmd),
+                command_age_s: 0.0,
+                measured: None,
+                phi: loaded_phi(),
+                dt_s: 0.01,
+            };
+            for _ in 0..300 {
+                p.step(&input).unwrap();
+            }
+            assert!((p.reference().v_mps - 0.3).abs() < 1e-12);
+            // Command goes stale (too old), then disappears.
+            input.command_age_s = 1.0;
+            let mut prev = p.reference();
+            let mut ticks = 0;
+            while p.reference() != ChairVelocity::default() {
+                if ticks == 50 {
+                    input.command = None;
+                }
+                let out = p.step(&input).unwrap();
+                assert!(out.command_stale);
+                let dv = (out.reference.v_mps - prev.v_mps).abs();
+                let dw = (out.reference.omega_radps - prev.omega_radps).abs();
+                assert!(dv <= cfg.reference.stop_decel_mps2 * 0.01 + 1e-12);
+                assert!(dw <= cfg.reference.stop_yaw_decel_radps2 * 0.01 + 1e-12);
+                assert!(out.reference.v_mps <= prev.v_mps);
+                prev = out.reference;
+                ticks += 1;
+                assert!(ticks < 1000);
+            }
+            // 0.3 m/s at 0.25 m/s^2 takes 1.2 s.
+            assert!((115..=125).contains(&ticks), "ticks {ticks}");
+            let out = p.step(&input).unwrap();
+            assert_eq!(out.reference, ChairVelocity::default());
+        }
+    }
+
+    #[test]
+    fn bad_input_is_rejected_without_changing_state() {
+        let mut p = Pusher::new(PusherConfig::default()).unwrap();
+        let good = PusherInput {
+            command: Some(ChairVelocity::new(0.2, 0.1)),
+            command_age_s: 0.0,
+            measured: Some(ChairVelocity::new(0.0, 0.0)),
+            phi: loaded_phi(),
+            dt_s: 0.01,
+        };
+        p.step(&good).unwrap();
+        let before = p.clone();
+        let cases = [
+            PusherInput {
+                command: Some(ChairVelocity::new(f64::NAN, 0.0)),
+                ..good
+            },
+            PusherInput {
+                command: Some(ChairVelocity::new(5.0, 0.0)),
+                ..good
+            },
+            PusherInput {
+                measured: Some(ChairVelocity::new(0.0, f64::INFINITY)),
+                ..good
+            },
+            PusherInput {
+                phi: Phi([f64::NAN, 0.0, 0.0, 1.0, 1.0]),
+                ..good
+            },
+            PusherInput { dt_s: 0.0, ..good },
+        ];
+        for c in cases {
+            let e = p.step(&c).unwrap_err();
+            assert!(!e.to_string().is_empty());
+            assert_eq!(p, before);
+        }
+        // Unphysical (but finite) estimates are projected, not rejected.
+        assert!(
+            p.step(&PusherInput {
+                phi: Phi([-3.0, 5.0, 0.0, 0.0, -1.0]),
+                ..good
+            })
+            .is_ok()
+        );
+    }
+
+    #[test]
+    fn config_and_state_round_trip() {
+        let cfg: PusherConfig = serde_json::from_str(
+            r#"{"mode": "paper", "optimizer": {"lean_limit_rad": 0.1}, "geometry": {"handle_offset_m": 0.2}}"#,
+        )
+        .unwrap();
+        assert_eq!(cfg.mode, PushMode::Paper);
+        assert_eq!(cfg.optimizer.lean_limit_rad, 0.1);
+        assert_eq!(cfg.optimizer.force_scale_n, 10.0);
+        assert!(serde_json::from_str::<PusherConfig>(r#"{"mode": "fast"}"#).is_err());
+        let bad = PusherConfig {
+            steering: SteeringConfig {
+                limit_rad: 2.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        assert!(Pusher::new(bad).is_err());
+        let mut p = Pusher::new(cfg).unwrap();
+        p.step(&PusherInput {
+            command: Some(ChairVelocity::new(0.2, 0.1)),
+            command_age_s: 0.0,
+            measured: None,
+            phi: loaded_phi(),
+            dt_s: 0.01,
+        })
+        .unwrap();
+        let bytes = bincode::serialize(&p).unwrap();
+        let back: Pusher = bincode::deserialize(&bytes).unwrap();
+        assert_eq!(back, p);
+    }
+}

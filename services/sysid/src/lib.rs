@@ -1,0 +1,1105 @@
+//! Online EKF identifying the wheelchair's mass, CoM, inertia and friction (model notes section 3).
+//!
+//! State `x = [v, omega, phi1..phi5]`, prediction at 100 Hz
+//! `x+ = x + dt [M(phi)^-1 (Gamma - C(phi, qd) qd - N(phi, qd)); 0]` with the corrected, linear-in-phi
+//! model of the `wheelchair` crate (errata 1-3); the parameters are a random walk. Measurement
+//! `z = [v, omega]` (chair odometry). Analytic Jacobian (checked against finite differences in tests).
+//!
+//! Safeguards:
+//! - **Aligned filtering**: the filter takes the *raw* wrench Gamma and the *raw* odometry z and applies
+//!   the same moving average to both ([`EkfConfig::filter_window`]). For a (near) linear plant the
+//!   filtered input then drives the filtered output, so the model stays consistent; filtering only Gamma
+//!   delays the input against z and biased a 79.4 kg estimate to 18 kg (model notes). If the caller can
+//!   only supply a pre-filtered Gamma, set the Gamma window to 1 and the z window to the same length as
+//!   the upstream filter (same rate), see [`EkfConfig::gamma_window`].
+//! - **Projection** of phi onto the physical limits after every update.
+//! - **Excitation gating**: parameter rows of the Kalman gain are zeroed (and their random walk paused)
+//!   while excitation is low: the chair must move and be pushed or accelerate; phi2 (m p_x) only while
+//!   turning and moving; phi3, phi4 (yaw terms) only while turning.
+//! - **Input rejection**: NaN/inf or non-positive dt give an error and leave the state untouched.
+//!
+//! The whole filter (config, state, covariance, filter buffers) is serde-serialisable for a hot-swap.
+
+use nalgebra::{Matrix2, SMatrix, SVector, Vector2};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::fmt;
+use wheelchair::{
+    ChairGeometry, ChairVelocity, ChairWrench, GRAVITY_MPS2, ModelError, Phi, PhysicalParams,
+    ProjectionLimits, controller_friction, coriolis_times_qd, mass_matrix, solve_mass_matrix,
+};
+
+/// Number of EKF states: [v, omega, phi1..phi5].
+pub const STATE_DIM: usize = 7;
+pub type StateVector = SVector<f64, STATE_DIM>;
+pub type StateMatrix = SMatrix<f64, STATE_DIM, STATE_DIM>;
+
+/// Errors of the EKF.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SysidError {
+    NonFinite {
+        what: &'static str,
+    },
+    OutOfRange {
+        what: &'static str,
+        value: f64,
+        limit: f64,
+    },
+    Model(ModelError),
+    /// The innovation covariance could not be inverted (should not happen with R > 0).
+    SingularInnovation,
+}
+
+impl fmt::Display for SysidError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SysidError::NonFinite { what } => write!(f, "sysid: {what} is not finite"),
+            SysidError::OutOfRange { what, value, limit } => {
+                write!(f, "sysid: {what} = {value} is out of range (limit {limit})")
+            }
+            SysidError::Model(e) => write!(f, "sysid: {e}"),
+            SysidError::SingularInnovation => write!(f, "sysid: innovation covariance is singular"),
+        }
+    }
+}
+
+impl std::error::Error for SysidError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SysidError::Model(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<ModelError> for SysidError {
+    fn from(e: ModelError) -> Self {
+        SysidError::Model(e)
+    }
+}
+
+fn finite(what: &'static str, values: &[f64]) -> Result<(), SysidError> {
+    if values.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(SysidError::NonFinite { what })
+    }
+}
+
+fn positive(what: &'static str, value: f64) -> Result<(), SysidError> {
+    finite(what, &[value])?;
+    if value > 0.0 {
+        Ok(())
+    } else {
+        Err(SysidError::OutOfRange {
+            what,
+            value,
+            limit: 0.0,
+        })
+    }
+}
+
+/// Thresholds of the excitation gate. Our choices (estimates), tuned on synthetic data.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GatingConfig {
+    /// The chair counts as moving above this |v| (filtered).
+    pub min_speed_mps: f64,
+    /// ... or above this |omega|; also the "turning" threshold for phi2, phi3, phi4.
+    pub min_yaw_rate_radps: f64,
+    /// Excited if |F_x| exceeds this while moving ...
+    pub min_force_n: f64,
+    /// ... or |tau_O| exceeds this ...
+    pub min_torque_nm: f64,
+    /// ... or the filtered acceleration (difference over one window) exceeds this.
+    pub min_accel_mps2: f64,
+}
+
+impl Default for GatingConfig {
+    fn default() -> Self {
+        Self {
+            min_speed_mps: 0.03,
+            min_yaw_rate_radps: 0.05,
+            min_force_n: 2.0,
+            min_torque_nm: 0.5,
+            min_accel_mps2: 0.1,
+        }
+    }
+}
+
+/// EKF tunables. Defaults from the model notes (phi0, P0, R); process noise and windows are our
+/// estimates.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EkfConfig {
+    pub geometry: ChairGeometry,
+    /// Paper: [60, 0, 0, 30, 0.001].
+    pub initial_phi: [f64; 5],
+    /// Notes: (40 kg, 10 kg m, 10 kg m, 30 kg m^2, 50 N s/m).
+    pub initial_phi_std: [f64; 5],
+    pub initial_velocity_std: [f64; 2],
+    /// R = diag(std^2); notes: about 0.01.
+    pub measurement_std: [f64; 2],
+    /// Velocity process noise, [m/s, rad/s] per sqrt(s) (absorbs model error such as Coulomb friction).
+    pub velocity_process_std: [f64; 2],
+    /// Random walk of phi per sqrt(s): lets the estimate follow a passenger change.
+    pub phi_process_std: [f64; 5],
+    /// Moving-average window (samples at the EKF rate) applied to Gamma.
+    pub gamma_window: usize,
+    /// Moving-average window applied to z; keep equal to `gamma_window` (aligned filtering).
+    pub measurement_window: usize,
+    pub gating: GatingConfig,
+    pub projection: ProjectionLimits,
+    /// Optional extension (0 = the paper's viscous-only model): a Coulomb rolling resistance
+    /// C_rr g phi1 tanh(v / eps) added to N_v. It stays linear in phi (normal load = m g), so only C_rr
+    /// must be known (coast-down test, or the sim's config). Without it a Coulomb-dominated chair
+    /// biases the mass (measured +34 % on synthetic data).
+    pub rolling_resistance_coeff: f64,
+    /// eps of the tanh above, m/s.
+    pub rolling_smoothing_mps: f64,
+    /// Optional extension (0 = paper): a known turning scrub torque tau_s tanh(omega / eps) in N_omega.
+    /// Unmodelled, a 2 N m scrub biased the mass by about 11 % on synthetic data.
+    pub scrub_torque_nm: f64,
+    /// eps of that tanh, rad/s.
+    pub scrub_smoothing_radps: f64,
+}
+
+impl Default for EkfConfig {
+    fn default() -> Self {
+        Self {
+            geometry: ChairGeometry::default(),
+            initial_phi: Phi::PAPER_INITIAL.0,
+            initial_phi_std: [40.0, 10.0, 10.0, 30.0, 50.0],
+            initial_velocity_std: [0.05, 0.05],
+            measurement_std: [0.01, 0.01],
+            velocity_process_std: [0.02, 0.02],
+            phi_process_std: [0.05, 0.01, 0.005, 0.02, 0.05],
+            gamma_window: 10,
+            measurement_window: 10,
+            gating: GatingConfig::default(),
+            projection: ProjectionLimits::default(),
+            rolling_resistance_coeff: 0.0,
+            rolling_smoothing_mps: 0.01,
+            scrub_torque_nm: 0.0,
+            scrub_smoothing_radps: 0.02,
+        }
+    }
+}
+
+impl EkfConfig {
+    /// Sets both windows to `n` (the aligned default).
+    pub fn with_filter_window(mut self, n: usize) -> Self {
+        self.gamma_window = n;
+        self.measurement_window = n;
+        self
+    }
+
+    /// Group delay of the moving average over `n` samples, in samples: (n - 1) / 2.
+    pub fn filter_delay_samples(n: usize) -> f64 {
+        (n.max(1) - 1) as f64 / 2.0
+    }
+
+    pub fn validate(&self) -> Result<(), SysidError> {
+        self.geometry.validate()?;
+        finite("initial_phi", &self.initial_phi)?;
+        for s in self
+            .initial_phi_std
+            .iter()
+            .chain(&self.initial_velocity_std)
+            .chain(&self.measurement_std)
+        {
+            positive("initial/measurement std", *s)?;
+        }
+        for s in self
+            .velocity_process_std
+            .iter()
+            .chain(&self.phi_process_std)
+        {
+            finite("process std", &[*s])?;
+            if *s < 0.0 {
+                return Err(SysidError::OutOfRange {
+                    what: "process std",
+                    value: *s,
+                    limit: 0.0,
+                });
+            }
+        }
+        for (what, n) in [
+            ("gamma_window", self.gamma_window),
+            ("measurement_window", self.measurement_window),
+        ] {
+            if n == 0 {
+                return Err(SysidError::OutOfRange {
+                    what,
+                    value: 0.0,
+                    limit: 1.0,
+                });
+            }
+        }
+        finite("rolling_resistance_coeff", &[self.rolling_resistance_coeff])?;
+        if self.rolling_resistance_coeff < 0.0 {
+            return Err(SysidError::OutOfRange {
+                what: "rolling_resistance_coeff",
+                value: self.rolling_resistance_coeff,
+                limit: 0.0,
+            });
+        }
+        positive("rolling_smoothing_mps", self.rolling_smoothing_mps)?;
+        finite("scrub_torque_nm", &[self.scrub_torque_nm])?;
+        if self.scrub_torque_nm < 0.0 {
+            return Err(SysidError::OutOfRange {
+                what: "scrub_torque_nm",
+                value: self.scrub_torque_nm,
+                limit: 0.0,
+            });
+        }
+        positive("scrub_smoothing_radps", self.scrub_smoothing_radps)?;
+        let g = &self.gating;
+        for (what, v) in [
+            ("gating.min_speed_mps", g.min_speed_mps),
+            ("gating.min_yaw_rate_radps", g.min_yaw_rate_radps),
+            ("gating.min_force_n", g.min_force_n),
+            ("gating.min_torque_nm", g.min_torque_nm),
+            ("gating.min_accel_mps2", g.min_accel_mps2),
+        ] {
+            positive(what, v)?;
+        }
+        Ok(())
+    }
+}
+
+/// Moving average over the last `window` 2-vectors (fewer while filling up).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct MovingAverage2 {
+    window: usize,
+    samples: VecDeque<[f64; 2]>,
+    sum: [f64; 2],
+    pushes_since_resum: usize,
+}
+
+impl MovingAverage2 {
+    fn new(window: usize) -> Self {
+        Self {
+            window,
+            samples: VecDeque::with_capacity(window),
+            sum: [0.0; 2],
+            pushes_since_resum: 0,
+        }
+    }
+
+    fn push(&mut self, x: [f64; 2]) -> [f64; 2] {
+        if self.samples.len() == self.window
+            && let Some(old) = self.samples.pop_front()
+        {
+            self.sum[0] -= old[0];
+            self.sum[1] -= old[1];
+        }
+        self.samples.push_back(x);
+        self.sum[0] += x[0];
+        self.sum[1] += x[1];
+        // Re-sum once per window so rounding errors of the running sum cannot accumulate.
+        self.pushes_since_resum += 1;
+        if self.pushes_since_resum >= self.window {
+            self.pushes_since_resum = 0;
+            self.sum = self
+                .samples
+                .iter()
+                .fold([0.0; 2], |s, v| [s[0] + v[0], s[1] + v[1]]);
+        }
+        let n = self.samples.len() as f64;
+        [self.sum[0] / n, self.sum[1] / n]
+    }
+}
+
+/// Which parameters were allowed to update on the last tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct GateState {
+    pub excited: bool,
+    /// Per parameter phi1..phi5.
+    pub phi_updated: [bool; 5],
+}
+
+/// The current estimate with derived physical parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    pub phi: Phi,
+    /// Mass, CoM, inertia about the CoM, sigma_v derived from phi.
+    pub physical: PhysicalParams,
+    /// sigma_omega = sigma_v l_w^2 / 4, N m s/rad.
+    pub sigma_omega_nmsprad: f64,
+    /// Filtered chair velocity estimate.
+    pub velocity: ChairVelocity,
+    /// One-sigma of phi1..phi5 (sqrt of the covariance diagonal).
+    pub phi_std: [f64; 5],
+    /// Full 7x7 covariance of [v, omega, phi1..phi5], row major.
+    pub covariance: [[f64; STATE_DIM]; STATE_DIM],
+    pub gate: GateState,
+    /// Number of accepted ticks.
+    pub ticks: u64,
+}
+
+/// The online EKF.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ekf {
+    cfg: EkfConfig,
+    x: StateVector,
+    p: StateMatrix,
+    gamma_filter: MovingAverage2,
+    z_filter: MovingAverage2,
+    /// Filtered Gamma of the previous tick: it acts over [k-1, k].
+    last_gamma: Option<[f64; 2]>,
+    /// Filtered z history (one window) for the excitation acceleration.
+    z_history: VecDeque<[f64; 2]>,
+    gate: GateState,
+    ticks: u64,
+}
+
+/// Optional known friction terms on top of the paper's viscous model (all zero = paper).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct KnownFriction {
+    /// C_rr g: the Coulomb rolling force is C_rr g phi1 tanh(v / eps_v).
+    pub rolling_coeff_g_mps2: f64,
+    pub rolling_smoothing_mps: f64,
+    /// Scrub torque tau_s tanh(omega / eps_omega).
+    pub scrub_torque_nm: f64,
+    pub scrub_smoothing_radps: f64,
+}
+
+/// Continuous-time dynamics f(x, Gamma) = [M^-1 (Gamma - C qd - N); 0] and its Jacobian df/dx.
+pub fn dynamics_and_jacobian(
+    x: &StateVector,
+    gamma: Vector2<f64>,
+    geometry: &ChairGeometry,
+    known: &KnownFriction,
+) -> Result<(StateVector, StateMatrix), SysidError> {
+    let (v, w) = (x[0], x[1]);
+    let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
+    let s = geometry.track_width_m * geometry.track_width_m / 4.0;
+    let th_v = if known.rolling_coeff_g_mps2 != 0.0 {
+        (v / known.rolling_smoothing_mps).tanh()
+    } else {
+        0.0
+    };
+    let th_w = if known.scrub_torque_nm != 0.0 {
+        (w / known.scrub_smoothing_radps).tanh()
+    } else {
+        0.0
+    };
+    let coulomb = Vector2::new(
+        known.rolling_coeff_g_mps2 * phi.0[0] * th_v,
+        known.scrub_torque_nm * th_w,
+    );
+    let r =
+        gamma - coriolis_times_qd(&phi, v, w) - controller_friction(&phi, geometry, v, w) - coulomb;
+    let a = solve_mass_matrix(&phi, r)?;
+    let m = mass_matrix(&phi);
+    let m_inv = m.try_inverse().ok_or(SysidError::Model(
+        ModelError::MassMatrixNotPositiveDefinite {
+            det: m.determinant(),
+            phi1: phi.0[0],
+        },
+    ))?;
+    let (p2, p5) = (phi.0[1], phi.0[4]);
+    // dr/d[v, omega]
+    let dcoulomb_dv = if known.rolling_coeff_g_mps2 != 0.0 {
+        known.rolling_coeff_g_mps2 * phi.0[0] * (1.0 - th_v * th_v) / known.rolling_smoothing_mps
+    } else {
+        0.0
+    };
+    let dscrub_dw = if known.scrub_torque_nm != 0.0 {
+        known.scrub_torque_nm * (1.0 - th_w * th_w) / known.scrub_smoothing_radps
+    } else {
+        0.0
+    };
+    // dr/d[v, omega]
+    let dr_dqd = Matrix2::new(
+        -p5 - dcoulomb_dv,
+        2.0 * p2 * w,
+        -p2 * w,
+        -p2 * v - s * p5 - dscrub_dw,
+    );
+    // dr/dphi_i and dM/dphi_i
+    let dr_dphi = [
+        Vector2::new(-known.rolling_coeff_g_mps2 * th_v, 0.0),
+        Vector2::new(w * w, -w * v),
+        Vector2::zeros(),
+        Vector2::zeros(),
+        Vector2::new(-v, -s * w),
+    ];
+    let dm_dphi = [
+        Matrix2::new(1.0, 0.0, 0.0, 0.0),
+        Matrix2::zeros(),
+        Matrix2::new(0.0, -1.0, -1.0, 0.0),
+        Matrix2::new(0.0, 0.0, 0.0, 1.0),
+        Matrix2::zeros(),
+    ];
+    let mut f = StateVector::zeros();
+    f[0] = a.x;
+    f[1] = a.y;
+    let mut jac = StateMatrix::zeros();
+    let da_dqd = m_inv * dr_dqd;
+    jac.fixed_view_mut::<2, 2>(0, 0).copy_from(&da_dqd);
+    for i in 0..5 {
+        // d(M^-1 r)/dphi = M^-1 (dr/dphi - dM/dphi M^-1 r)
+        let col = m_inv * (dr_dphi[i] - dm_dphi[i] * a);
+        jac[(0, 2 + i)] = col.x;
+        jac[(1, 2 + i)] = col.y;
+    }
+    Ok((f, jac))
+}
+
+impl Ekf {
+    pub fn new(cfg: EkfConfig) -> Result<Self, SysidError> {
+        cfg.validate()?;
+        let phi = Phi(cfg.initial_phi).project(&cfg.projection)?;
+        let mut x = StateVector::zeros();
+        for i in 0..5 {
+            x[2 + i] = phi.0[i];
+        }
+        let mut p = StateMatrix::zeros();
+        for i in 0..2 {
+            p[(i, i)] = cfg.initial_velocity_std[i].powi(2);
+        }
+        for i in 0..5 {
+            p[(2 + i, 2 + i)] = cfg.initial_phi_std[i].powi(2);
+        }
+        Ok(Self {
+            cfg,
+            x,
+            p,
+            gamma_filter: MovingAverage2::new(cfg.gamma_window),
+            z_filter: MovingAverage2::new(cfg.measurement_window),
+            last_gamma: None,
+            z_history: VecDeque::with_capacity(cfg.measurement_window + 1),
+            gate: GateState::default(),
+            ticks: 0,
+        })
+    }
+
+    pub fn config(&self) -> &EkfConfig {
+        &self.cfg
+    }
+
+    /// Group delay of the EKF's own moving averages, s, for a tick period `dt_s`.
+    pub fn filter_delay_s(&self, dt_s: f64) -> f64 {
+        EkfConfig::filter_delay_samples(self.cfg.measurement_window) * dt_s
+    }
+
+    pub fn phi(&self) -> Phi {
+        Phi([self.x[2], self.x[3], self.x[4], self.x[5], self.x[6]])
+    }
+
+    pub fn state(&self) -> &StateVector {
+        &self.x
+    }
+
+    pub fn covariance(&self) -> &StateMatrix {
+        &self.p
+    }
+
+    /// The known (non-estimated) friction terms of the config.
+    pub fn known_friction(&self) -> KnownFriction {
+        KnownFriction {
+            rolling_coeff_g_mps2: self.cfg.rolling_resistance_coeff * GRAVITY_MPS2,
+            rolling_smoothing_mps: self.cfg.rolling_smoothing_mps,
+            scrub_torque_nm: self.cfg.scrub_torque_nm,
+            scrub_smoothing_radps: self.cfg.scrub_smoothing_radps,
+        }
+    }
+
+    /// The 5x5 parameter block of the covariance.
+    pub fn phi_covariance(&self) -> SMatrix<f64, 5, 5> {
+        self.p.fixed_view::<5, 5>(2, 2).into_owned()
+    }
+
+    /// Estimate with derived physical parameters.
+    pub fn estimate(&self) -> Estimate {
+        let phi = self.phi();
+        // phi is kept projected (phi1 >= 1 kg), so to_physical cannot fail; fall back defensively.
+        let physical = phi.to_physical().unwrap_or(PhysicalParams {
+            mass_kg: phi.0[0],
+            com_x_m: 0.0,
+            com_y_m: 0.0,
+            inertia_com_kgm2: phi.0[3],
+            sigma_v_nspm: phi.0[4],
+        });
+        let mut covariance = [[0.0; STATE_DIM]; STATE_DIM];
+        for (i, row) in covariance.iter_mut().enumerate() {
+            for (j, c) in row.iter_mut().enumerate() {
+                *c = self.p[(i, j)];
+            }
+        }
+        Estimate {
+            phi,
+            physical,
+            sigma_omega_nmsprad: self.cfg.geometry.sigma_omega(phi.0[4]),
+            velocity: ChairVelocity::new(self.x[0], self.x[1]),
+            phi_std: std::array::from_fn(|i| self.p[(2 + i, 2 + i)].max(0.0).sqrt()),
+            covariance,
+            gate: self.gate,
+            ticks: self.ticks,
+        }
+    }
+
+    /// One 100 Hz tick with the raw handle wrench Gamma in {W} and the raw chair odometry z.
+    /// On error the filter is unchanged (a NaN never reaches the state or the filter buffers).
+    pub fn step(
+        &mut self,
+        gamma_raw: ChairWrench,
+        z_raw: ChairVelocity,
+        dt_s: f64,
+    ) -> Result<Estimate, SysidError> {
+        positive("dt_s", dt_s)?;
+        finite("wrench", &[gamma_raw.force_x_n, gamma_raw.torque_z_nm])?;
+        finite("odometry", &[z_raw.v_mps, z_raw.omega_radps])?;
+        let mut next = self.clone();
+        next.step_unchecked(gamma_raw, z_raw, dt_s)?;
+        if next.x.iter().chain(next.p.iter()).any(|v| !v.is_finite()) {
+            return Err(SysidError::NonFinite {
+                what: "updated state",
+            });
+        }
+        *self = next;
+        Ok(self.estimate())
+    }
+
+    fn step_unchecked(
+        &mut self,
+        gamma_raw: ChairWrench,
+        z_raw: ChairVelocity,
+        dt: f64,
+    ) -> Result<(), SysidError> {
+        let gamma_f = self
+            .gamma_filter
+            .push([gamma_raw.force_x_n, gamma_raw.torque_z_nm]);
+        let z_f = self.z_filter.push([z_raw.v_mps, z_raw.omega_radps]);
+        self.z_history.push_back(z_f);
+        if self.z_history.len() > self.cfg.measurement_window + 1 {
+            self.z_history.pop_front();
+        }
+
+        let gate = self.gate_for(z_f, gamma_f, dt);
+        self.gate = gate;
+
+        match self.last_gamma {
+            None => {
+                // First sample: start the velocity states at the measurement.
+                self.x[0] = z_f[0];
+                self.x[1] = z_f[1];
+            }
+            Some(g) => {
+                self.predict(Vector2::new(g[0], g[1]), dt, &gate)?;
+                self.update(Vector2::new(z_f[0], z_f[1]), &gate)?;
+            }
+        }
+        self.last_gamma = Some(gamma_f);
+        self.ticks += 1;
+        Ok(())
+    }
+
+    fn gate_for(&self, z_f: [f64; 2], gamma_f: [f64; 2], dt: f64) -> GateState {
+        let g = &self.cfg.gating;
+        let (v, w) = (z_f[0].abs(), z_f[1].abs());
+        let accel = match (self.z_history.front(), self.z_history.len()) {
+            (Some(old), n) if n > 1 => {
+                let span = (n - 1) as f64 * dt;
+                ((z_f[0] - old[0]) / span).abs()
+            }
+            _ => 0.0,
+        };
+        let moving = v > g.min_speed_mps || w > g.min_yaw_rate_radps;
+        let pushed = gamma_f[0].abs() > g.min_force_n || gamma_f[1].abs() > g.min_torque_nm;
+        let excited = moving && (pushed || accel > g.min_accel_mps2);
+        let turning = w > g.min_yaw_rate_radps;
+        let rolling = v > g.min_speed_mps;
+        GateState {
+            excited,
+            phi_updated: [
+                excited,
+                excited && turning && rolling,
+                excited && turning,
+                excited && turning,
+                excited,
+            ],
+        }
+    }
+
+    fn predict(
+        &mut self,
+        gamma: Vector2<f64>,
+        dt: f64,
+        gate: &GateState,
+    ) -> Result<(), SysidError> {
+        let (f, jac) =
+            dynamics_and_jacobian(&self.x, gamma, &self.cfg.geometry, &self.known_friction())?;
+        let phi_jac = StateMatrix::identity() + jac * dt;
+        self.x += f * dt;
+        let mut q = StateMatrix::zeros();
+        for i in 0..2 {
+            q[(i, i)] = self.cfg.velocity_process_std[i].powi(2) * dt;
+        }
+        for i in 0..5 {
+            // A frozen parameter does not random-walk, so its variance does not grow while unobservable.
+            if gate.phi_updated[i] {
+                q[(2 + i, 2 + i)] = self.cfg.phi_process_std[i].powi(2) * dt;
+            }
+        }
+        self.p = phi_jac * self.p * phi_jac.transpose() + q;
+        Ok(())
+    }
+
+    fn update(&mut self, z: Vector2<f64>, gate: &GateState) -> Result<(), SysidError> {
+        let mut h = SMatrix::<f64, 2, STATE_DIM>::zeros();
+        h[(0, 0)] = 1.0;
+        h[(1, 1)] = 1.0;
+        let r = Matrix2::new(
+            self.cfg.measurement_std[0].powi(2),
+            0.0,
+            0.0,
+            self.cfg.measurement_std[1].powi(2),
+        );
+        let innovation = z - h * self.x;
+        let s = h * self.p * h.transpose() + r;
+        let s_inv = s.try_inverse().ok_or(SysidError::SingularInnovation)?;
+        let mut k = self.p * h.transpose() * s_inv;
+        for i in 0..5 {
+            if !gate.phi_updated[i] {
+                k.row_mut(2 + i).fill(0.0);
+            }
+        }
+        self.x += k * innovation;
+        // Joseph form: valid for the suboptimal (gated) gain and keeps P symmetric PSD.
+        let i_kh = StateMatrix::identity() - k * h;
+        self.p = i_kh * self.p * i_kh.transpose() + k * r * k.transpose();
+        self.p = 0.5 * (self.p + self.p.transpose());
+
+        let phi = self.phi().project(&self.cfg.projection)?;
+        for i in 0..5 {
+            self.x[2 + i] = phi.0[i];
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wheelchair::{TruthModel, TruthParams, forward_dynamics};
+
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 >> 12;
+            self.0 ^= self.0 << 25;
+            self.0 ^= self.0 >> 27;
+            (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        /// Standard normal by Box-Muller.
+        fn normal(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            let u2 = self.uniform();
+            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        }
+    }
+
+    #[test]
+    fn jacobian_matches_finite_differences() {
+        let geom = ChairGeometry::default();
+        let gamma = Vector2::new(25.0, -3.0);
+        // Paper model, and the Coulomb extension (v inside the tanh's steep region, 0.05 m/s).
+        for (v, crr_g, eps) in [(0.3, 0.0, 0.01), (0.05, 0.1, 0.1), (-0.2, 0.2, 0.05)] {
+            let known = KnownFriction {
+                rolling_coeff_g_mps2: crr_g,
+                rolling_smoothing_mps: eps,
+                scrub_torque_nm: 20.0 * crr_g,
+                scrub_smoothing_radps: 2.0 * eps,
+            };
+            let x = StateVector::from_column_slice(&[v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0]);
+            let (_, jac) = dynamics_and_jacobian(&x, gamma, &geom, &known).unwrap();
+            for j in 0..STATE_DIM {
+                let h = 1e-6 * x[j].abs().max(1.0);
+                let mut xp = x;
+                let mut xm = x;
+                xp[j] += h;
+                xm[j] -= h;
+                let fp = dynamics_and_jacobian(&xp, gamma, &geom, &known).unwrap().0;
+                let fm = dynamics_and_jacobian(&xm, gamma, &geom, &known).unwrap().0;
+                let num = (fp - fm) / (2.0 * h);
+                for i in 0..STATE_DIM {
+                    assert!(
+                        (num[i] - jac[(i, j)]).abs() < 1e-6 * (1.0 + jac[(i, j)].abs()),
+                        "d f{i}/d x{j}: numeric {} analytic {}",
+                        num[i],
+                        jac[(i, j)]
+                    );
+                }
+            }
+        }
+        let x = StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0]);
+        let (f0, _) = dynamics_and_jacobian(&x, gamma, &geom, &KnownFriction::default()).unwrap();
+        // f agrees with the wheelchair crate's forward dynamics.
+        let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
+        let a = forward_dynamics(
+            &phi,
+            &geom,
+            ChairVelocity::new(x[0], x[1]),
+            ChairWrench::from_vector(gamma),
+        )
+        .unwrap();
+        assert!((a.x - f0[0]).abs() < 1e-12 && (a.y - f0[1]).abs() < 1e-12);
+    }
+
+    /// Synthetic run: a PI velocity controller on the plant tracks velocity steps with turning;
+    /// returns (time, m_hat) and the final filter.
+    struct Run {
+        times_s: Vec<f64>,
+        mass_kg: Vec<f64>,
+        ekf: Ekf,
+        first_motion_s: f64,
+    }
+
+    enum Plant {
+        Corrected(Phi),
+        Truth(TruthModel),
+    }
+
+    fn synthetic_run(plant: &Plant, cfg: EkfConfig, seconds: f64, seed: u64) -> Run {
+        let geom = cfg.geometry;
+        let mut ekf = Ekf::new(cfg).unwrap();
+        let mut rng = Rng(seed);
+        let mut qd = Vector2::zeros();
+        let mass_true = match plant {
+            Plant::Corrected(p) => p.0[0],
+            Plant::Truth(t) => t.params.mass_kg,
+        };
+        let accel = |qd: Vector2<f64>, g: Vector2<f64>| match plant {
+            Plant::Corrected(phi) => forward_dynamics(
+                phi,
+                &geom,
+                ChairVelocity::from_vector(qd),
+                ChairWrench::from_vector(g),
+            )
+            .unwrap(),
+            Plant::Truth(t) => t
+                .acceleration(ChairVelocity::from_vector(qd), ChairWrench::from_vector(g))
+                .unwrap(),
+        };
+        let mut integ = Vector2::zeros();
+        let mut run = Run {
+            times_s: vec![],
+            mass_kg: vec![],
+            ekf: ekf.clone(),
+            first_motion_s: 1.0,
+        };
+        let ticks = (seconds * 100.0) as usize;
+        for k in 0..ticks {
+            let t = k as f64 * 0.01;
+            // Velocity steps with turning, repeating every 16 s, starting after 1 s at rest.
+            let phase = (t - 1.0).rem_euclid(16.0);
+            let cmd = if t < 1.0 {
+                Vector2::zeros()
+            } else if phase < 4.0 {
+                Vector2::new(0.2, 0.0)
+            } else if phase < 8.0 {
+                Vector2::new(0.3, 0.18)
+            } else if phase < 12.0 {
+                Vector2::new(0.1, -0.15)
+            } else {
+                Vector2::new(0.35, 0.1)
+            };
+            let err = cmd - qd;
+            integ += err * 0.01;
+            // Gains scale with the true mass: a human-like pusher, about 1 s response.
+            let gamma = Vector2::new(
+                mass_true * (3.0 * err.x + 2.0 * integ.x),
+                mass_true * 0.08 * (3.0 * err.y + 2.0 * integ.y),
+            );
+            // Sensor noise: 1 N / 0.3 N m on the wrench, 0.01 on the odometry.
+            let gamma_meas = gamma + Vector2::new(rng.normal(), 0.3 * rng.normal());
+            let z = qd + 0.01 * Vector2::new(rng.normal(), rng.normal());
+            ekf.step(
+                ChairWrench::from_vector(gamma_meas),
+                ChairVelocity::from_vector(z),
+                0.01,
+            )
+            .unwrap();
+            run.times_s.push(t);
+            run.mass_kg.push(ekf.phi().mass_kg());
+            // Plant at 1 kHz with the wrench held (RK4).
+            for _ in 0..10 {
+                let h = 1e-3;
+                let k1 = accel(qd, gamma);
+                let k2 = accel(qd + 0.5 * h * k1, gamma);
+                let k3 = accel(qd + 0.5 * h * k2, gamma);
+                let k4 = accel(qd + h * k3, gamma);
+                qd += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
+            }
+        }
+        run.ekf = ekf;
+        run
+    }
+
+    /// Notes' metrics: convergence = last exit from final +-5 % after the first motion command;
+    /// error = |mean over the final 5 s - m_true|.
+    fn mass_metrics(run: &Run, m_true: f64) -> (f64, f64) {
+        let n = run.mass_kg.len();
+        let tail = &run.mass_kg[n - 500..];
+        let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+        let band = 0.05 * mean;
+        let last_out = run
+            .times_s
+            .iter()
+            .zip(&run.mass_kg)
+            .filter(|(_, m)| (*m - mean).abs() > band)
+            .map(|(t, _)| *t)
+            .fold(run.first_motion_s, f64::max);
+        (last_out - run.first_motion_s, (mean - m_true).abs())
+    }
+
+    #[test]
+    fn converges_on_corrected_model_loaded_and_empty() {
+        // The empty chair has a poor signal-to-noise ratio (1 N wrench noise against m a of about 1 N),
+        // so it converges more slowly, as in the paper (13.4 s, 9.3 %).
+        for (truth, tol, t_max, sigma_tol) in [
+            (TruthParams::loaded_chair(), 0.03, 15.0, 0.05),
+            (TruthParams::empty_chair(), 0.05, 40.0, 0.15),
+        ] {
+            let phi_true = Phi::from_physical(&truth.physical()).unwrap();
+            let run = synthetic_run(&Plant::Corrected(phi_true), EkfConfig::default(), 60.0, 7);
+            let (t_conv, err) = mass_metrics(&run, truth.mass_kg);
+            let est = run.ekf.estimate();
+            eprintln!(
+                "corrected model, m {} kg: mass error {err:.2} kg ({:.1} %), convergence {t_conv:.1} s; \
+                 p_x {:.3} m (true {}), I {:.2} (true {}), sigma_v {:.1} (true {:.1}), std m {:.2}",
+                truth.mass_kg,
+                100.0 * err / truth.mass_kg,
+                est.physical.com_x_m,
+                truth.com_x_m,
+                est.physical.inertia_com_kgm2,
+                truth.inertia_com_kgm2,
+                est.physical.sigma_v_nspm,
+                truth.viscous_nspm,
+                est.phi_std[0],
+            );
+            assert!(err < tol * truth.mass_kg, "mass error {err}");
+            assert!(t_conv < t_max, "convergence {t_conv}");
+            assert!(
+                (est.physical.sigma_v_nspm - truth.viscous_nspm).abs()
+                    < sigma_tol * truth.viscous_nspm
+            );
+            assert!(est.phi.is_physical(&run.ekf.config().projection));
+        }
+    }
+
+    #[test]
+    fn truth_model_with_coulomb_friction_is_reported() {
+        // Model mismatch (Coulomb rolling resistance, scrub torque) with the paper's model: it cannot
+        // represent a speed-independent resistance, and the mass absorbs part of it (measured: about
+        // +34 % on this excitation). This guards the size of that known bias and that phi stays physical;
+        // `coulomb_extension_removes_the_truth_model_bias` shows the fix.
+        let truth = TruthParams::loaded_chair();
+        let model = TruthModel::new(truth, ChairGeometry::default()).unwrap();
+        let run = synthetic_run(&Plant::Truth(model), EkfConfig::default(), 60.0, 11);
+        let (t_conv, err) = mass_metrics(&run, truth.mass_kg);
+        eprintln!(
+            "truth model, m {} kg: mass error {err:.2} kg ({:.1} %), convergence {t_conv:.1} s, est {:?}",
+            truth.mass_kg,
+            100.0 * err / truth.mass_kg,
+            run.ekf.estimate().physical
+        );
+        assert!(err < 0.45 * truth.mass_kg, "mass error {err}");
+        assert!(run.ekf.phi().is_physical(&run.ekf.config().projection));
+    }
+
+    #[test]
+    fn coulomb_extension_removes_the_truth_model_bias() {
+        let truth = TruthParams::loaded_chair();
+        let model = TruthModel::new(truth, ChairGeometry::default()).unwrap();
+        let cfg = EkfConfig {
+            rolling_resistance_coeff: truth.rolling_resistance_coeff,
+            rolling_smoothing_mps: truth.rolling_smoothing_mps,
+            scrub_torque_nm: truth.scrub_torque_nm,
+            scrub_smoothing_radps: truth.scrub_smoothing_radps,
+            ..Default::default()
+        };
+        let run = synthetic_run(&Plant::Truth(model), cfg, 60.0, 11);
+        let (t_conv, err) = mass_metrics(&run, truth.mass_kg);
+        eprintln!(
+            "truth model + Coulomb extension, m {} kg: mass error {err:.2} kg ({:.1} %), \
+             convergence {t_conv:.1} s, sigma_v {:.1} (true {:.1})",
+            truth.mass_kg,
+            100.0 * err / truth.mass_kg,
+            run.ekf.phi().sigma_v_nspm(),
+            truth.viscous_nspm
+        );
+        assert!(err < 0.05 * truth.mass_kg, "mass error {err}");
+    }
+
+    #[test]
+    fn filtering_only_gamma_biases_the_mass() {
+        // Reproduces the notes' failure mode: Gamma filtered, z not. Aligned filtering must do better.
+        let truth = TruthParams::loaded_chair();
+        let phi_true = Phi::from_physical(&truth.physical()).unwrap();
+        let misaligned = EkfConfig {
+            gamma_window: 25,
+            measurement_window: 1,
+            ..Default::default()
+        };
+        let aligned = EkfConfig::default().with_filter_window(25);
+        let bad = synthetic_run(&Plant::Corrected(phi_true), misaligned, 60.0, 3);
+        let good = synthetic_run(&Plant::Corrected(phi_true), aligned, 60.0, 3);
+        let (_, err_bad) = mass_metrics(&bad, truth.mass_kg);
+        let (_, err_good) = mass_metrics(&good, truth.mass_kg);
+        eprintln!("window 25: misaligned error {err_bad:.2} kg, aligned {err_good:.2} kg");
+        assert!(err_good < 0.05 * truth.mass_kg);
+        assert!(err_bad > 2.0 * err_good);
+    }
+
+    #[test]
+    fn projection_keeps_phi_physical() {
+        let cfg = EkfConfig {
+            initial_phi: [-10.0, 5.0, 3.0, 0.0, -2.0],
+            ..Default::default()
+        };
+        let mut ekf = Ekf::new(cfg).unwrap();
+        assert!(ekf.phi().is_physical(&cfg.projection));
+        // Adversarial data: large pushes with no motion response drive the raw update unphysical.
+        let mut rng = Rng(5);
+        for k in 0..2000 {
+            let sign = if (k / 50) % 2 == 0 { 1.0 } else { -1.0 };
+            let est = ekf
+                .step(
+                    ChairWrench::new(sign * 80.0, -sign * 20.0),
+                    ChairVelocity::new(0.2 + 0.05 * rng.normal(), 0.2 * rng.normal()),
+                    0.01,
+                )
+                .unwrap();
+            assert!(
+                est.phi.is_physical(&cfg.projection),
+                "tick {k}: {:?}",
+                est.phi
+            );
+            assert!(est.physical.mass_kg >= 1.0 && est.physical.inertia_com_kgm2 > 0.0);
+        }
+    }
+
+    #[test]
+    fn nan_input_is_rejected_without_corrupting_state() {
+        let mut ekf = Ekf::new(EkfConfig::default()).unwrap();
+        for _ in 0..20 {
+            ekf.step(
+                ChairWrench::new(10.0, 1.0),
+                ChairVelocity::new(0.1, 0.1),
+                0.01,
+            )
+            .unwrap();
+        }
+        let before = ekf.clone();
+        let bad = [
+            (
+                ChairWrench::new(f64::NAN, 0.0),
+                ChairVelocity::new(0.1, 0.1),
+                0.01,
+            ),
+            (
+                ChairWrench::new(1.0, 0.0),
+                ChairVelocity::new(0.1, f64::INFINITY),
+                0.01,
+            ),
+            (
+                ChairWrench::new(1.0, 0.0),
+                ChairVelocity::new(0.1, 0.1),
+                f64::NAN,
+            ),
+            (
+                ChairWrench::new(1.0, 0.0),
+                ChairVelocity::new(0.1, 0.1),
+                0.0,
+            ),
+        ];
+        for (g, z, dt) in bad {
+            let e = ekf.step(g, z, dt).unwrap_err();
+            assert!(!e.to_string().is_empty());
+            assert_eq!(ekf, before);
+        }
+        // Still works afterwards, and the next good step equals the one without the bad inputs.
+        let mut reference = before.clone();
+        let a = ekf
+            .step(
+                ChairWrench::new(10.0, 1.0),
+                ChairVelocity::new(0.1, 0.1),
+                0.01,
+            )
+            .unwrap();
+        let b = reference
+            .step(
+                ChairWrench::new(10.0, 1.0),
+                ChairVelocity::new(0.1, 0.1),
+                0.01,
+            )
+            .unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn parameters_frozen_at_rest() {
+        let mut ekf = Ekf::new(EkfConfig::default()).unwrap();
+        let phi0 = ekf.phi();
+        let p0 = ekf.phi_covariance();
+        let mut rng = Rng(9);
+        // Pushing against static friction: force without motion must not move the parameters.
+        for _ in 0..500 {
+            let est = ekf
+                .step(
+                    ChairWrench::new(15.0, 0.0),
+                    ChairVelocity::new(0.005 * rng.normal(), 0.005 * rng.normal()),
+                    0.01,
+                )
+                .unwrap();
+            assert!(!est.gate.excited);
+        }
+        assert_eq!(ekf.phi(), phi0);
+        assert!((ekf.phi_covariance() - p0).norm() < 1e-9 * p0.norm());
+    }
+
+    #[test]
+    fn state_round_trips_through_bincode_and_continues_identically() {
+        let truth = TruthParams::loaded_chair();
+        let phi_true = Phi::from_physical(&truth.physical()).unwrap();
+        let run = synthetic_run(&Plant::Corrected(phi_true), EkfConfig::default(), 5.0, 1);
+        let mut a = run.ekf;
+        let bytes = bincode::serialize(&a).unwrap();
+        let mut b: Ekf = bincode::deserialize(&bytes).unwrap();
+        assert_eq!(a, b);
+        for _ in 0..10 {
+            let ea = a
+                .step(
+                    ChairWrench::new(20.0, 2.0),
+                    ChairVelocity::new(0.2, 0.1),
+                    0.01,
+                )
+                .unwrap();
+            let eb = b
+                .step(
+                    ChairWrench::new(20.0, 2.0),
+                    ChairVelocity::new(0.2, 0.1),
+                    0.01,
+                )
+                .unwrap();
+            assert_eq!(ea, eb);
+        }
+        let json = serde_json::to_string(&a.estimate()).unwrap();
+        assert!(json.contains("mass_kg"));
+    }
+
+    #[test]
+    fn moving_average_is_exact() {
+        let mut f = MovingAverage2::new(4);
+        assert_eq!(f.push([4.0, 0.0]), [4.0, 0.0]);
+        assert_eq!(f.push([0.0, 4.0]), [2.0, 2.0]);
+        f.push([1.0, 1.0]);
+        assert_eq!(f.push([3.0, 3.0]), [2.0, 2.0]);
+        assert_eq!(f.push([4.0, 0.0]), [2.0, 2.0]);
+        assert_eq!(EkfConfig::filter_delay_samples(10), 4.5);
+    }
+}
