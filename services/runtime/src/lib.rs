@@ -17,6 +17,7 @@
 
 pub mod clock;
 pub mod context;
+pub mod discovery;
 pub mod domain;
 pub mod error;
 pub mod health;

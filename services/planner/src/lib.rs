@@ -1,0 +1,1 @@
+//! Navigation on a known map.
