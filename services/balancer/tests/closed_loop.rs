@@ -1,0 +1,481 @@
+//! Closed-loop checks of the balancer against the sim crate's ballbot (1 kHz RK4 plant, 500 Hz
+//! controller, torque held between controller updates).
+
+use balancer::{
+    Balancer, BalancerCommand, BalancerConfig, BalancerInput, BalancerMode, BalancerState,
+    LeanCommand,
+};
+use nalgebra::DMatrix;
+use sim::ballbot::{body_fixed_to_world, rotate_z};
+use sim::{
+    Ballbot, BallbotInputs, BallbotMeasurement, BallbotParams, BallbotState, SensorNoiseConfig,
+    Sensors,
+};
+
+const DT_SIM: f64 = 0.001;
+const DT_CTRL: f64 = 0.002;
+
+fn to_input(m: &BallbotMeasurement, bot: &Ballbot) -> BalancerInput {
+    // Hand positions in {B}: the body-fixed arm pose tilted by the (true) lean, yaw removed.
+    let lean = bot.state.lean_world_rad();
+    let yaw = bot.state.yaw_rad;
+    let hands = bot.hands_rel_shoulder_body_m.map(|h| {
+        let w = body_fixed_to_world(h, lean, yaw);
+        let [x, y] = rotate_z(-yaw, [w[0], w[1]]);
+        [x, y, w[2]]
+    });
+    BalancerInput {
+        lean_x_rad: m.lean_x_rad,
+        lean_y_rad: m.lean_y_rad,
+        lean_rate_x_radps: m.lean_rate_x_radps,
+        lean_rate_y_radps: m.lean_rate_y_radps,
+        ball_pos_x_m: m.ball_pos_x_m,
+        ball_pos_y_m: m.ball_pos_y_m,
+        ball_vel_x_mps: m.ball_vel_x_mps,
+        ball_vel_y_mps: m.ball_vel_y_mps,
+        yaw_rad: m.yaw_rad,
+        yaw_rate_radps: m.yaw_rate_radps,
+        hand_pos_body_m: Some(hands),
+    }
+}
+
+struct Trace {
+    t: Vec<f64>,
+    com_lean_x: Vec<f64>,
+    com_lean_y: Vec<f64>,
+    lean_x: Vec<f64>,
+    lean_y: Vec<f64>,
+    ball_x: Vec<f64>,
+    ball_y: Vec<f64>,
+    yaw: Vec<f64>,
+    des_x: Vec<f64>,
+    max_torque: f64,
+}
+
+fn run(
+    bot: &mut Ballbot,
+    bal: &mut Balancer,
+    sensors: &mut Sensors,
+    duration_s: f64,
+    mut command: impl FnMut(f64) -> BalancerCommand,
+) -> Trace {
+    let mut tr = Trace {
+        t: vec![],
+        com_lean_x: vec![],
+        com_lean_y: vec![],
+        lean_x: vec![],
+        lean_y: vec![],
+        ball_x: vec![],
+        ball_y: vec![],
+        yaw: vec![],
+        des_x: vec![],
+        max_torque: 0.0,
+    };
+    let steps = (duration_s / DT_SIM).round() as usize;
+    let per_ctrl = (DT_CTRL / DT_SIM).round() as usize;
+    let mut u = BallbotInputs::default();
+    for i in 0..steps {
+        let t = i as f64 * DT_SIM;
+        if i % per_ctrl == 0 {
+            let m = sensors.ballbot(&bot.truth());
+            let out = bal.step(&to_input(&m, bot), &command(t), DT_CTRL).unwrap();
+            u = BallbotInputs {
+                ball_torque_x_nm: out.ball_torque_x_nm,
+                ball_torque_y_nm: out.ball_torque_y_nm,
+                yaw_torque_nm: out.yaw_torque_nm,
+            };
+            tr.max_torque = tr
+                .max_torque
+                .max(out.ball_torque_x_nm.abs())
+                .max(out.ball_torque_y_nm.abs());
+            tr.des_x.push(out.com_lean_des_x_rad);
+        }
+        bot.step(&u, &[], DT_SIM).unwrap();
+        let truth = bot.truth();
+        tr.t.push(t + DT_SIM);
+        tr.com_lean_x.push(truth.com_lean_x_rad);
+        tr.com_lean_y.push(truth.com_lean_y_rad);
+        tr.lean_x.push(truth.lean_x_rad);
+        tr.lean_y.push(truth.lean_y_rad);
+        tr.ball_x.push(truth.ball_pos_x_m);
+        tr.ball_y.push(truth.ball_pos_y_m);
+        tr.yaw.push(truth.yaw_rad);
+    }
+    tr
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+#[test]
+fn closed_loop_linearisation_is_stable() {
+    // Discrete map over one controller period of z = [plant(10), integral(2), velocity filter(2)].
+    for (label, params, cfg) in [
+        (
+            "default plant, matching friction compensation",
+            BallbotParams::default(),
+            BalancerConfig::default(),
+        ),
+        (
+            "frictionless plant, no compensation",
+            BallbotParams {
+                ball_viscous_friction_nms_per_rad: 0.0,
+                ball_coulomb_friction_nm: 0.0,
+                ..Default::default()
+            },
+            BalancerConfig {
+                friction_comp_viscous_nms_per_rad: 0.0,
+                friction_comp_coulomb_nm: 0.0,
+                ..Default::default()
+            },
+        ),
+    ] {
+        check_linear_stability(label, params, cfg);
+    }
+}
+
+fn check_linear_stability(label: &str, params: BallbotParams, cfg: BalancerConfig) {
+    let (poles, radius) = closed_loop_poles(&params, &cfg);
+    println!("{label}: closed-loop poles (continuous equivalent, 1/s): {poles:.3?}");
+    println!("spectral radius {radius}");
+    assert!(radius < 1.0, "unstable: spectral radius {radius}");
+    // Every mode decays at least with 0.2 1/s (no near-marginal drift mode).
+    assert!(poles[0].0 < -0.2, "slowest pole {:?}", poles[0]);
+}
+
+/// Poles (continuous equivalent, sorted by real part, largest first) and spectral radius of the
+/// linearised discrete closed loop.
+pub fn closed_loop_poles(params: &BallbotParams, cfg: &BalancerConfig) -> (Vec<(f64, f64)>, f64) {
+    let n = 14;
+    let map = |z: &[f64]| -> Vec<f64> {
+        let mut bot = Ballbot::new(params.clone()).unwrap();
+        bot.state = BallbotState::from_slice(&z[0..10]);
+        let st = BalancerState {
+            initialized: true,
+            mode: BalancerMode::Standing,
+            integral_world_ms: [z[10], z[11]],
+            ball_vel_filtered_world_mps: [z[12], z[13]],
+            ..Default::default()
+        };
+        let mut bal = Balancer::with_state(cfg.clone(), st).unwrap();
+        let mut sensors = Sensors::new(SensorNoiseConfig::noiseless(0));
+        let m = sensors.ballbot(&bot.truth());
+        let out = bal
+            .step(&to_input(&m, &bot), &BalancerCommand::default(), DT_CTRL)
+            .unwrap();
+        let u = BallbotInputs {
+            ball_torque_x_nm: out.ball_torque_x_nm,
+            ball_torque_y_nm: out.ball_torque_y_nm,
+            yaw_torque_nm: out.yaw_torque_nm,
+        };
+        bot.step(&u, &[], DT_SIM).unwrap();
+        bot.step(&u, &[], DT_SIM).unwrap();
+        let s = bal.state();
+        let mut next = bot.state.to_array().to_vec();
+        next.extend_from_slice(&s.integral_world_ms);
+        next.extend_from_slice(&s.ball_vel_filtered_world_mps);
+        next
+    };
+    let eps = 1e-7;
+    let mut jac = DMatrix::<f64>::zeros(n, n);
+    for j in 0..n {
+        let mut zp = vec![0.0; n];
+        let mut zm = vec![0.0; n];
+        zp[j] = eps;
+        zm[j] = -eps;
+        let (fp, fm) = (map(&zp), map(&zm));
+        for i in 0..n {
+            jac[(i, j)] = (fp[i] - fm[i]) / (2.0 * eps);
+        }
+    }
+    let ev = jac.complex_eigenvalues();
+    let mut poles: Vec<(f64, f64)> = ev
+        .iter()
+        .map(|l| {
+            let s = l.ln() / DT_CTRL;
+            (s.re, s.im)
+        })
+        .collect();
+    poles.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+    let radius = ev.iter().map(|l| l.norm()).fold(0.0, f64::max);
+    (poles, radius)
+}
+
+#[test]
+fn balance_hold_60s_with_noise() {
+    // Unmodelled drive friction: viscous twice what the controller compensates. (Uncompensated
+    // Coulomb friction is the sensitive part: 1.4x gives 0.3 deg / 5 cm, 2x a 0.75 deg / 12 cm limit
+    // cycle, because the residual Coulomb slope acts as negative ball-velocity feedback.)
+    let doubled_friction = BallbotParams {
+        ball_viscous_friction_nms_per_rad: 1.0,
+        ball_coulomb_friction_nm: 0.5,
+        ..Default::default()
+    };
+    for (seed, params) in [
+        (1, BallbotParams::default()),
+        (2, BallbotParams::default()),
+        (3, BallbotParams::default()),
+        (4, doubled_friction),
+    ] {
+        let mut bot = Ballbot::new(params).unwrap();
+        let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+        let mut sensors = Sensors::new(SensorNoiseConfig {
+            seed,
+            ..Default::default()
+        });
+        let tr = run(&mut bot, &mut bal, &mut sensors, 60.0, |_| {
+            BalancerCommand::default()
+        });
+        let max_lean = max_abs(&tr.lean_x).max(max_abs(&tr.lean_y)).to_degrees();
+        let max_ball = tr
+            .ball_x
+            .iter()
+            .zip(&tr.ball_y)
+            .map(|(x, y)| x.hypot(*y))
+            .fold(0.0, f64::max);
+        println!(
+            "seed {seed}{}: 60 s hold, max |lean| {max_lean:.3} deg, max ball excursion {:.2} mm, max torque {:.1} N m",
+            if seed == 4 {
+                " (unmodelled friction)"
+            } else {
+                ""
+            },
+            max_ball * 1e3,
+            tr.max_torque
+        );
+        assert!(max_lean < 0.5, "lean {max_lean} deg");
+        assert!(max_ball < 0.05, "ball {max_ball} m");
+    }
+}
+
+/// (t90 from the edge, overshoot fraction) of `y` for a step of size `step` at `t0`.
+fn step_metrics(t: &[f64], y: &[f64], t0: f64, step: f64) -> (f64, f64) {
+    let mut t90 = f64::NAN;
+    let mut peak: f64 = 0.0;
+    for (ti, yi) in t.iter().zip(y) {
+        if *ti < t0 {
+            continue;
+        }
+        if t90.is_nan() && yi / step >= 0.9 {
+            t90 = ti - t0;
+        }
+        peak = peak.max(yi / step);
+    }
+    (t90, (peak - 1.0).max(0.0))
+}
+
+#[test]
+fn lean_step_3deg_is_tracked() {
+    let step = 3.0_f64.to_radians();
+    for (yaw, plane) in [
+        (0.0, "x"),
+        (std::f64::consts::FRAC_PI_2, "y (body x at yaw 90 deg)"),
+    ] {
+        let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+        bot.state.yaw_rad = yaw;
+        let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+        let mut sensors = Sensors::new(SensorNoiseConfig::default());
+        let tr = run(&mut bot, &mut bal, &mut sensors, 7.0, |t| BalancerCommand {
+            lean: (t >= 1.0).then_some(LeanCommand {
+                com_lean_x_rad: step,
+                com_lean_y_rad: 0.0,
+            }),
+            yaw_setpoint_rad: Some(yaw),
+        });
+        let (y, other) = if yaw == 0.0 {
+            (&tr.com_lean_x, &tr.com_lean_y)
+        } else {
+            (&tr.com_lean_y, &tr.com_lean_x)
+        };
+        let (t90, overshoot) = step_metrics(&tr.t, y, 1.0, step);
+        let n = y.len();
+        // Mean over the last second (5-6 s after the edge).
+        let final_err = (y[n - 1000..].iter().sum::<f64>() / 1000.0 - step)
+            .abs()
+            .to_degrees();
+        println!(
+            "3 deg lean step in {plane}: t90 {t90:.3} s, overshoot {:.1} %, final error {final_err:.3} deg, max torque {:.1} N m",
+            overshoot * 100.0,
+            tr.max_torque
+        );
+        assert!(t90 < 0.8, "t90 {t90}");
+        assert!(overshoot < 0.15, "overshoot {overshoot}");
+        assert!(final_err < 0.1, "final error {final_err} deg");
+        assert!(max_abs(other).to_degrees() < 0.3, "cross-plane lean");
+    }
+}
+
+#[test]
+fn stale_command_returns_upright_smoothly() {
+    let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+    let cfg = BalancerConfig::default();
+    let mut bal = Balancer::new(cfg.clone()).unwrap();
+    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let lean = 2.0_f64.to_radians();
+    let tr = run(&mut bot, &mut bal, &mut sensors, 14.0, |t| {
+        BalancerCommand {
+            lean: (t < 2.0).then_some(LeanCommand {
+                com_lean_x_rad: lean,
+                com_lean_y_rad: 0.0,
+            }),
+            yaw_setpoint_rad: None,
+        }
+    });
+    // The desired lean never jumps: each 2 ms change stays within rate limit + the outer PD's motion.
+    let max_des_step = tr
+        .des_x
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f64::max);
+    let n = tr.t.len();
+    let final_lean = max_abs(&tr.com_lean_x[n - 2000..]).to_degrees();
+    let final_speed = (tr.ball_x[n - 1] - tr.ball_x[n - 1001]).abs() / 1.0;
+    println!(
+        "stale command: max desired-lean step {:.4} deg / 2 ms, final |lean| {final_lean:.3} deg, final speed {final_speed:.4} m/s",
+        max_des_step.to_degrees()
+    );
+    assert!(max_des_step < 1.5 * cfg.lean_command_rate_limit_radps * DT_CTRL);
+    assert!(final_lean < 0.3);
+    assert!(final_speed < 0.02);
+    assert!(max_abs(&tr.lean_x).to_degrees() < 10.0);
+}
+
+#[test]
+fn com_compensation_holds_position_with_arms_forward() {
+    // Hands forward as on the wheelchair handles: the lumped CoM moves forward by about 5 cm.
+    let hands = [[0.35, 0.225, -0.515], [0.35, -0.225, -0.515]];
+    let mut drift = [0.0; 2];
+    let mut lean_end = [0.0; 2];
+    for (i, compensate) in [true, false].into_iter().enumerate() {
+        let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+        bot.hands_rel_shoulder_body_m = hands;
+        let mut bal = Balancer::new(BalancerConfig {
+            compensate_arm_com: compensate,
+            ..Default::default()
+        })
+        .unwrap();
+        let mut sensors = Sensors::new(SensorNoiseConfig::noiseless(0));
+        let tr = run(&mut bot, &mut bal, &mut sensors, 20.0, |_| {
+            BalancerCommand::default()
+        });
+        let n = tr.t.len();
+        drift[i] = tr.ball_x[n - 1] - tr.ball_x[0];
+        lean_end[i] = tr.lean_x[n - 1];
+    }
+    let delta =
+        sim::ComOffset::from_hands(&BallbotParams::default(), &hands).lean_offset_world_rad(0.0)[0];
+    println!(
+        "arms forward (delta {:.2} deg): with compensation drift {:.3} m, body lean {:.2} deg; without drift {:.3} m, body lean {:.2} deg",
+        delta.to_degrees(),
+        drift[0],
+        lean_end[0].to_degrees(),
+        drift[1],
+        lean_end[1].to_degrees()
+    );
+    assert!(drift[0].abs() < 0.02);
+    assert!((lean_end[0] + delta).abs() < 0.1_f64.to_radians());
+    // Without compensation the controller must trade a ball offset for the missing lean-back:
+    // the outer PD needs phi_des = -delta, i.e. a position error delta / Kp.
+    let expected = delta / BalancerConfig::default().pos_kp_rad_per_m;
+    assert!(
+        (drift[1] - expected).abs() < 0.15,
+        "drift {} vs {expected}",
+        drift[1]
+    );
+}
+
+#[test]
+fn yaw_pd_reaches_setpoint() {
+    let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let tr = run(&mut bot, &mut bal, &mut sensors, 5.0, |_| BalancerCommand {
+        lean: None,
+        yaw_setpoint_rad: Some(0.5),
+    });
+    let n = tr.yaw.len();
+    println!("yaw after 5 s: {:.4} rad", tr.yaw[n - 1]);
+    assert!((tr.yaw[n - 1] - 0.5).abs() < 0.01);
+    assert!(max_abs(&tr.yaw) < 0.5 * 1.2);
+}
+
+#[test]
+fn state_handover_continues_exactly() {
+    let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let cmd = |t: f64| BalancerCommand {
+        lean: (t > 0.2).then_some(LeanCommand {
+            com_lean_x_rad: 0.03,
+            com_lean_y_rad: -0.01,
+        }),
+        yaw_setpoint_rad: Some(0.1),
+    };
+    run(&mut bot, &mut bal, &mut sensors, 1.0, cmd);
+    let json = serde_json::to_string(bal.state()).unwrap();
+    let state: BalancerState = serde_json::from_str(&json).unwrap();
+    let mut successor = Balancer::with_state(BalancerConfig::default(), state).unwrap();
+    let m = sensors.ballbot(&bot.truth());
+    let input = to_input(&m, &bot);
+    let a = bal.step(&input, &cmd(1.0), DT_CTRL).unwrap();
+    let b = successor.step(&input, &cmd(1.0), DT_CTRL).unwrap();
+    assert_eq!(a, b);
+    assert!(a.com_lean_des_x_rad != 0.0);
+}
+
+#[test]
+fn bad_input_and_config_rejected_and_torque_limited() {
+    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+    let mut input = BalancerInput {
+        lean_x_rad: f64::NAN,
+        ..Default::default()
+    };
+    let err = bal
+        .step(&input, &BalancerCommand::default(), DT_CTRL)
+        .unwrap_err();
+    assert!(err.to_string().contains("lean_x_rad"));
+    input.lean_x_rad = 0.0;
+    assert!(bal.step(&input, &BalancerCommand::default(), 0.0).is_err());
+    let cmd = BalancerCommand {
+        lean: Some(LeanCommand {
+            com_lean_x_rad: f64::INFINITY,
+            com_lean_y_rad: 0.0,
+        }),
+        yaw_setpoint_rad: None,
+    };
+    assert!(bal.step(&input, &cmd, DT_CTRL).is_err());
+    assert!(
+        Balancer::new(BalancerConfig {
+            torque_limit_nm: -1.0,
+            ..Default::default()
+        })
+        .is_err()
+    );
+    // A 35 deg lean error saturates at the limit.
+    input.lean_x_rad = 35.0_f64.to_radians();
+    input.lean_y_rad = -35.0_f64.to_radians();
+    let out = bal
+        .step(&input, &BalancerCommand::default(), DT_CTRL)
+        .unwrap();
+    assert_eq!(out.ball_torque_x_nm, 100.0);
+    assert_eq!(out.ball_torque_y_nm, -100.0);
+    assert!(out.saturated);
+    // Commands beyond the lean limit are clamped.
+    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+    let big = BalancerCommand {
+        lean: Some(LeanCommand {
+            com_lean_x_rad: 0.5,
+            com_lean_y_rad: 0.0,
+        }),
+        yaw_setpoint_rad: None,
+    };
+    let mut last = 0.0;
+    for _ in 0..1000 {
+        last = bal
+            .step(&BalancerInput::default(), &big, DT_CTRL)
+            .unwrap()
+            .com_lean_des_x_rad;
+    }
+    assert!((last - 10.0_f64.to_radians()).abs() < 1e-12);
+}

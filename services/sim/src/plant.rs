@@ -1,0 +1,501 @@
+//! Coupled plant: ballbot + two rigid hand grasps + wheelchair truth model, one state vector, fixed-step
+//! RK4 (1 kHz nominal).
+//!
+//! Coupling: each hand rigidly grasps its handle (hand position = handle position, which moves with the
+//! chair). The arm exerts its commanded task-space force F_i (from the arm controller, held between
+//! updates, saturated here) on the handle; -F_i acts on the robot body at the hand point. The arms are
+//! massless links: their mass is lumped into the body, whose CoM moves with the hand positions
+//! ([`ComOffset::from_hands`], held over a step). On the chair, the handle forces in {W} map to
+//! (F_x, tau_O) through `wheelchair::ChairGeometry::handle_forces_to_wrench`; the lateral resultant and
+//! the vertical forces are taken by the wheels and the floor.
+//!
+//! State: `[ballbot (10), chair x, y, heading, v, omega]`.
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+use wheelchair::{ChairGeometry, ChairState, TruthModel, TruthParams};
+
+use crate::ballbot::{
+    BALLBOT_STATE_LEN, BallbotInputs, BallbotState, BallbotTruth, ComOffset, ForcePoint,
+    MAX_STEP_S, PlaneState, PointForce, ballbot_derivative, body_fixed_to_world, rk4_step,
+    rotate_z, world_to_body_fixed,
+};
+use crate::error::{SimError, check_finite};
+use crate::params::BallbotParams;
+use crate::sensors::{
+    ArmMeasurement, ArmTruth, BallbotMeasurement, ChairOdometry, SensorNoiseConfig, Sensors,
+};
+use crate::watchdog::{MotorWatchdog, WatchdogConfig};
+
+/// Length of the plant state vector.
+pub const PLANT_STATE_LEN: usize = BALLBOT_STATE_LEN + 5;
+
+/// Initial placement: the robot stands behind the chair with its hands on the handles.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitialPose {
+    /// Rear-axle centre O of the chair in the world.
+    pub chair_x_m: f64,
+    pub chair_y_m: f64,
+    pub chair_heading_rad: f64,
+    /// D: robot shoulder centre behind O along the chair's x axis (model notes erratum 6).
+    pub shoulder_behind_axle_m: f64,
+    /// Start the body at its static equilibrium lean (CoM over the ball, phi = -delta); otherwise
+    /// upright (phi = 0).
+    pub start_at_equilibrium_lean: bool,
+}
+
+impl Default for InitialPose {
+    fn default() -> Self {
+        Self {
+            chair_x_m: 0.0,
+            chair_y_m: 0.0,
+            chair_heading_rad: 0.0,
+            shoulder_behind_axle_m: 0.5,
+            start_at_equilibrium_lean: true,
+        }
+    }
+}
+
+/// Everything that defines a plant run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlantConfig {
+    pub robot: BallbotParams,
+    /// Chair truth parameters including the load (mass, CoM offset, inertia).
+    pub chair: TruthParams,
+    pub geometry: ChairGeometry,
+    pub initial: InitialPose,
+    pub noise: SensorNoiseConfig,
+    pub watchdog: WatchdogConfig,
+    /// Per-axis saturation of the commanded arm force ({B} axes), as the arm drivers would limit it.
+    pub arm_force_limit_n: [f64; 3],
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        Self {
+            robot: BallbotParams::default(),
+            chair: TruthParams::default(),
+            geometry: ChairGeometry::default(),
+            initial: InitialPose::default(),
+            noise: SensorNoiseConfig::default(),
+            watchdog: WatchdogConfig::default(),
+            arm_force_limit_n: [80.0, 80.0, 100.0],
+        }
+    }
+}
+
+/// A force pushing the robot body at a height above the floor (compliance tests).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExternalBodyForce {
+    pub force_world_n: [f64; 3],
+    /// Height of the point of application above the floor (on the body axis).
+    pub height_above_floor_m: f64,
+}
+
+/// A ball/yaw torque command with its stamp (sim time of the producer).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TorqueCommand {
+    pub stamp_s: f64,
+    pub ball_torque_x_nm: f64,
+    pub ball_torque_y_nm: f64,
+    pub yaw_torque_nm: f64,
+}
+
+/// Inputs for one step. `None` keeps the previous command (held).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlantInputs {
+    /// New torque command (goes through the motor-driver watchdog).
+    pub torque: Option<TorqueCommand>,
+    /// New arm force commands in {B}, `[left, right]`, force each hand exerts on its handle.
+    pub arm_force_body_n: Option<[[f64; 3]; 2]>,
+    /// Disturbance on the body during this step.
+    pub external_force: Option<ExternalBodyForce>,
+}
+
+/// Ground truth of the whole plant.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PlantTruth {
+    pub time_s: f64,
+    pub robot: BallbotTruth,
+    pub arms: ArmTruth,
+    pub chair: ChairOdometry,
+    /// Applied (watchdog-filtered) ball/yaw torques.
+    pub applied_torque_nm: [f64; 3],
+}
+
+/// The coupled simulator.
+#[derive(Debug, Clone)]
+pub struct Plant {
+    config: PlantConfig,
+    chair_model: TruthModel,
+    state: [f64; PLANT_STATE_LEN],
+    time_s: f64,
+    watchdog: MotorWatchdog,
+    arm_force_body_n: [[f64; 3]; 2],
+    sensors: Sensors,
+}
+
+fn chair_err(e: wheelchair::ModelError) -> SimError {
+    SimError::Wheelchair(e.to_string())
+}
+
+impl Plant {
+    /// Builds the plant at its initial pose.
+    pub fn new(config: PlantConfig) -> Result<Self, SimError> {
+        config.robot.validate()?;
+        let chair_model = TruthModel::new(config.chair, config.geometry).map_err(chair_err)?;
+        let ip = &config.initial;
+        check_finite(
+            "initial pose",
+            &[
+                ip.chair_x_m,
+                ip.chair_y_m,
+                ip.chair_heading_rad,
+                ip.shoulder_behind_axle_m,
+            ],
+        )?;
+        for v in config.arm_force_limit_n {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(SimError::InvalidParameter {
+                    name: "arm_force_limit_n",
+                    value: v,
+                    reason: "must be finite and >= 0",
+                });
+            }
+        }
+        let watchdog = MotorWatchdog::new(config.watchdog)?;
+        let sensors = Sensors::new(config.noise.clone());
+        let mut plant = Self {
+            chair_model,
+            state: [0.0; PLANT_STATE_LEN],
+            time_s: 0.0,
+            watchdog,
+            arm_force_body_n: [[0.0; 3]; 2],
+            sensors,
+            config,
+        };
+        plant.place_initial()?;
+        Ok(plant)
+    }
+
+    fn place_initial(&mut self) -> Result<(), SimError> {
+        let ip = self.config.initial.clone();
+        let (s, c) = ip.chair_heading_rad.sin_cos();
+        let shoulder = [
+            ip.chair_x_m - ip.shoulder_behind_axle_m * c,
+            ip.chair_y_m - ip.shoulder_behind_axle_m * s,
+        ];
+        let chair = ChairState {
+            x_m: ip.chair_x_m,
+            y_m: ip.chair_y_m,
+            heading_rad: ip.chair_heading_rad,
+            v_mps: 0.0,
+            omega_radps: 0.0,
+        };
+        // Fixed-point iteration: the equilibrium lean depends on the hands, which depend on the lean.
+        let mut lean = [0.0; 2];
+        for _ in 0..20 {
+            let robot = self.robot_at(shoulder, lean, ip.chair_heading_rad);
+            self.set_state(&robot, &chair);
+            if !ip.start_at_equilibrium_lean {
+                break;
+            }
+            let com = self.com_offset(&self.state);
+            let d = com.lean_offset_world_rad(ip.chair_heading_rad);
+            lean = [-d[0], -d[1]];
+        }
+        if self.state.iter().any(|v| !v.is_finite()) {
+            return Err(SimError::Diverged { time_s: 0.0 });
+        }
+        Ok(())
+    }
+
+    /// Robot state at rest with its shoulder centre at `shoulder` (world x, y).
+    fn robot_at(&self, shoulder: [f64; 2], lean: [f64; 2], yaw: f64) -> BallbotState {
+        let p = &self.config.robot;
+        let off = body_fixed_to_world([0.0, 0.0, p.shoulder_height_m], lean, yaw);
+        BallbotState {
+            x: PlaneState::at_rest(shoulder[0] - off[0], lean[0], p.ball_radius_m),
+            y: PlaneState::at_rest(shoulder[1] - off[1], lean[1], p.ball_radius_m),
+            yaw_rad: yaw,
+            yaw_rate_radps: 0.0,
+        }
+    }
+
+    fn set_state(&mut self, robot: &BallbotState, chair: &ChairState) {
+        self.state[..BALLBOT_STATE_LEN].copy_from_slice(&robot.to_array());
+        self.state[BALLBOT_STATE_LEN..].copy_from_slice(&chair.to_array());
+    }
+
+    fn split(x: &[f64; PLANT_STATE_LEN]) -> (BallbotState, ChairState) {
+        let robot = BallbotState::from_slice(&x[..BALLBOT_STATE_LEN]);
+        let mut c = [0.0; 5];
+        c.copy_from_slice(&x[BALLBOT_STATE_LEN..]);
+        (robot, ChairState::from_array(c))
+    }
+
+    /// World positions of the handles `[left, right]`.
+    fn handles_world(&self, chair: &ChairState) -> [[f64; 3]; 2] {
+        let g = &self.config.geometry;
+        let (s, c) = chair.heading_rad.sin_cos();
+        [g.left_handle_m(), g.right_handle_m()].map(|r: Vector2<f64>| {
+            [
+                chair.x_m + c * r.x - s * r.y,
+                chair.y_m + s * r.x + c * r.y,
+                g.handle_height_m,
+            ]
+        })
+    }
+
+    fn shoulder_world(&self, robot: &BallbotState) -> [f64; 3] {
+        let p = &self.config.robot;
+        let c = robot.ball_centre_m(p.ball_radius_m);
+        let d = body_fixed_to_world(
+            [0.0, 0.0, p.shoulder_height_m],
+            robot.lean_world_rad(),
+            robot.yaw_rad,
+        );
+        [c[0] + d[0], c[1] + d[1], c[2] + d[2]]
+    }
+
+    /// Lumped CoM for the hands at the handles.
+    fn com_offset(&self, x: &[f64; PLANT_STATE_LEN]) -> ComOffset {
+        let (robot, chair) = Self::split(x);
+        let sh = self.shoulder_world(&robot);
+        let hands = self.handles_world(&chair).map(|h| {
+            world_to_body_fixed(
+                [h[0] - sh[0], h[1] - sh[1], h[2] - sh[2]],
+                robot.lean_world_rad(),
+                robot.yaw_rad,
+            )
+        });
+        ComOffset::from_hands(&self.config.robot, &hands)
+    }
+
+    fn derivative(
+        &self,
+        x: &[f64; PLANT_STATE_LEN],
+        torque: &BallbotInputs,
+        arm_world: &[[f64; 3]; 2],
+        com: &ComOffset,
+        external: Option<&ExternalBodyForce>,
+    ) -> Result<[f64; PLANT_STATE_LEN], SimError> {
+        let (robot, chair) = Self::split(x);
+        let handles = self.handles_world(&chair);
+        let mut forces = Vec::with_capacity(3);
+        for (h, f) in handles.iter().zip(arm_world) {
+            forces.push(PointForce {
+                point: ForcePoint::World(*h),
+                force_world_n: [-f[0], -f[1], -f[2]],
+            });
+        }
+        if let Some(e) = external {
+            forces.push(PointForce {
+                point: ForcePoint::BodyFixed([
+                    0.0,
+                    0.0,
+                    e.height_above_floor_m - self.config.robot.ball_radius_m,
+                ]),
+                force_world_n: e.force_world_n,
+            });
+        }
+        let rd = ballbot_derivative(&self.config.robot, &robot, torque, com, &forces);
+        // Handle forces into {W}.
+        let (s, c) = chair.heading_rad.sin_cos();
+        let to_chair = |f: &[f64; 3]| Vector2::new(c * f[0] + s * f[1], -s * f[0] + c * f[1]);
+        let wrench = self
+            .config
+            .geometry
+            .handle_forces_to_wrench(to_chair(&arm_world[0]), to_chair(&arm_world[1]));
+        let cd = self
+            .chair_model
+            .state_derivative(&chair, wrench)
+            .map_err(chair_err)?;
+        let mut out = [0.0; PLANT_STATE_LEN];
+        out[..BALLBOT_STATE_LEN].copy_from_slice(&rd);
+        out[BALLBOT_STATE_LEN..].copy_from_slice(&cd);
+        Ok(out)
+    }
+
+    /// Arm forces (held command, saturated) rotated from {B} to world axes.
+    fn arm_forces_world(&self, yaw: f64) -> [[f64; 3]; 2] {
+        let lim = self.config.arm_force_limit_n;
+        self.arm_force_body_n.map(|f| {
+            let fb = [
+                f[0].clamp(-lim[0], lim[0]),
+                f[1].clamp(-lim[1], lim[1]),
+                f[2].clamp(-lim[2], lim[2]),
+            ];
+            let [wx, wy] = rotate_z(yaw, [fb[0], fb[1]]);
+            [wx, wy, fb[2]]
+        })
+    }
+
+    /// Advances by `dt_s` (one RK4 step; commands held over the step).
+    pub fn step(&mut self, inputs: &PlantInputs, dt_s: f64) -> Result<(), SimError> {
+        if !(dt_s > 0.0 && dt_s <= MAX_STEP_S) {
+            return Err(SimError::InvalidStep {
+                dt_s,
+                max_s: MAX_STEP_S,
+            });
+        }
+        if let Some(t) = inputs.torque {
+            self.watchdog.command(
+                t.stamp_s,
+                [t.ball_torque_x_nm, t.ball_torque_y_nm, t.yaw_torque_nm],
+            )?;
+        }
+        if let Some(f) = inputs.arm_force_body_n {
+            check_finite("arm force command", &f.concat())?;
+            self.arm_force_body_n = f;
+        }
+        if let Some(e) = &inputs.external_force {
+            check_finite("external force", &e.force_world_n)?;
+            check_finite("external force height", &[e.height_above_floor_m])?;
+        }
+        let tau = self.watchdog.output(self.time_s);
+        let torque = BallbotInputs {
+            ball_torque_x_nm: tau[0],
+            ball_torque_y_nm: tau[1],
+            yaw_torque_nm: tau[2],
+        };
+        // Arm forces are body-frame commands: use the yaw at the start of the step (held, like the
+        // command itself); the CoM offset is held too.
+        let arm_world = self.arm_forces_world(self.state[8]);
+        let com = self.com_offset(&self.state);
+        let mut err = None;
+        let next = rk4_step(&self.state, dt_s, |x| {
+            match self.derivative(x, &torque, &arm_world, &com, inputs.external_force.as_ref()) {
+                Ok(d) => d,
+                Err(e) => {
+                    err.get_or_insert(e);
+                    [0.0; PLANT_STATE_LEN]
+                }
+            }
+        });
+        if let Some(e) = err {
+            return Err(e);
+        }
+        if next.iter().any(|v| !v.is_finite()) {
+            return Err(SimError::Diverged {
+                time_s: self.time_s,
+            });
+        }
+        self.state = next;
+        self.time_s += dt_s;
+        Ok(())
+    }
+
+    /// Overwrites the robot and chair states (test set-ups, experiment resets).
+    pub fn set_states(&mut self, robot: &BallbotState, chair: &ChairState) -> Result<(), SimError> {
+        check_finite("robot state", &robot.to_array())?;
+        check_finite("chair state", &chair.to_array())?;
+        self.set_state(robot, chair);
+        Ok(())
+    }
+
+    /// Simulated time.
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
+    pub fn config(&self) -> &PlantConfig {
+        &self.config
+    }
+
+    /// The flattened state `[ballbot (10), chair (5)]`.
+    pub fn state(&self) -> &[f64; PLANT_STATE_LEN] {
+        &self.state
+    }
+
+    /// Robot and chair states.
+    pub fn states(&self) -> (BallbotState, ChairState) {
+        Self::split(&self.state)
+    }
+
+    /// Ground truth (for evaluation only; controllers read the `measure_*` outputs).
+    pub fn truth(&self) -> PlantTruth {
+        let (robot, chair) = Self::split(&self.state);
+        let com = self.com_offset(&self.state);
+        PlantTruth {
+            time_s: self.time_s,
+            robot: BallbotTruth::new(&self.config.robot, &robot, &com),
+            arms: self.arm_truth(),
+            chair: ChairOdometry {
+                pos_x_m: chair.x_m,
+                pos_y_m: chair.y_m,
+                heading_rad: chair.heading_rad,
+                v_mps: chair.v_mps,
+                omega_radps: chair.omega_radps,
+            },
+            applied_torque_nm: self.watchdog.output(self.time_s),
+        }
+    }
+
+    fn arm_truth(&self) -> ArmTruth {
+        let (robot, chair) = Self::split(&self.state);
+        let p = &self.config.robot;
+        let yaw = robot.yaw_rad;
+        let sh = self.shoulder_world(&robot);
+        // Shoulder velocity: d/dt of ball centre + tilt of (0, 0, h_sh).
+        let h = p.shoulder_height_m;
+        let (sx, cx) = robot.x.lean_rad.sin_cos();
+        let (sy, cy) = robot.y.lean_rad.sin_cos();
+        let (px, py) = (robot.x.lean_rate_radps, robot.y.lean_rate_radps);
+        let v_sh = [
+            robot.x.ball_vel_mps(p.ball_radius_m) + h * cx * px,
+            robot.y.ball_vel_mps(p.ball_radius_m) + h * cy * py,
+            -h * (sx * cy * px + cx * sy * py),
+        ];
+        let (s, c) = chair.heading_rad.sin_cos();
+        let mut t = ArmTruth::default();
+        for (i, hw) in self.handles_world(&chair).iter().enumerate() {
+            let rel_chair = [hw[0] - chair.x_m, hw[1] - chair.y_m];
+            let v_h = [
+                chair.v_mps * c - chair.omega_radps * rel_chair[1],
+                chair.v_mps * s + chair.omega_radps * rel_chair[0],
+                0.0,
+            ];
+            let w = [hw[0] - sh[0], hw[1] - sh[1], hw[2] - sh[2]];
+            let wd = [v_h[0] - v_sh[0], v_h[1] - v_sh[1], v_h[2] - v_sh[2]];
+            let [bx, by] = rotate_z(-yaw, [w[0], w[1]]);
+            t.hand_pos_body_m[i] = [bx, by, w[2]];
+            // d/dt (R^T w) = R^T w_dot - yaw_rate R^T J w, J w = (-w_y, w_x).
+            let [dx, dy] = rotate_z(-yaw, [wd[0], wd[1]]);
+            let [jx, jy] = rotate_z(-yaw, [-w[1], w[0]]);
+            t.hand_vel_body_mps[i] = [
+                dx - robot.yaw_rate_radps * jx,
+                dy - robot.yaw_rate_radps * jy,
+                wd[2],
+            ];
+            let lim = self.config.arm_force_limit_n;
+            let f = self.arm_force_body_n[i];
+            t.hand_force_body_n[i] = [
+                f[0].clamp(-lim[0], lim[0]),
+                f[1].clamp(-lim[1], lim[1]),
+                f[2].clamp(-lim[2], lim[2]),
+            ];
+        }
+        t
+    }
+
+    /// Noisy IMU/encoder measurement of the robot.
+    pub fn measure_ballbot(&mut self) -> BallbotMeasurement {
+        let t = self.truth().robot;
+        self.sensors.ballbot(&t)
+    }
+
+    /// Noisy hand positions/velocities ({B}) and joint-torque-sensed hand forces.
+    pub fn measure_arms(&mut self) -> ArmMeasurement {
+        let t = self.arm_truth();
+        self.sensors.arms(&t)
+    }
+
+    /// Noisy chair odometry (T265 on the chair).
+    pub fn measure_odometry(&mut self) -> ChairOdometry {
+        let t = self.truth().chair;
+        self.sensors.odometry(&t)
+    }
+}
