@@ -1,1 +1,13 @@
+//! The orchestrator: launches the pipeline from TOML as separate processes, records it, runs the
+//! paper's experiments. Every executable of the project is a bin of this package (the code of
+//! each service lives in its own crate under `services/`).
 
+pub mod cli;
+pub mod config;
+pub mod experiment;
+pub mod launch;
+pub mod metrics;
+pub mod plot;
+pub mod recorder;
+pub mod recording;
+pub mod run;

@@ -100,7 +100,7 @@ messages! {
         yaw_torque_nm: f64, "N m", "Body yaw torque";
         state_seq: u64, "", "Sequence number of the BallbotState this torque was computed from";
         state_stamp_ns: i64, "ns", "Stamp of that state";
-        state_recv_wall_ns: u64, "ns", "CLOCK_REALTIME when the balancer received that state";
+        state_recv_wall_ns: u64, "ns (wall)", "CLOCK_REALTIME when the balancer received that state";
     }
 
     /// Desired whole-robot CoM lean (the balancer tracks it) and yaw.

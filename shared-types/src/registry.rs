@@ -32,6 +32,24 @@ pub trait Message:
     fn header_mut(&mut self) -> &mut Header;
 }
 
+/// Unit string of fields that hold a wall-clock time: they differ run to run, so deterministic
+/// records zero them (like the header's `wall_ns`).
+pub const WALL_CLOCK_UNIT: &str = "ns (wall)";
+
+/// A copy of `msg` with every wall-clock field zeroed, as JSON (deterministic records).
+pub fn deterministic_json<T: Message>(msg: &T) -> serde_json::Value {
+    let mut v = serde_json::to_value(msg).unwrap_or(serde_json::Value::Null);
+    if let Some(o) = v.as_object_mut() {
+        if let Some(h) = o.get_mut("header").and_then(|h| h.as_object_mut()) {
+            h.insert("wall_ns".into(), 0.into());
+        }
+        for f in T::FIELDS.iter().filter(|f| f.unit == WALL_CLOCK_UNIT) {
+            o.insert(f.name.into(), 0.into());
+        }
+    }
+    v
+}
+
 /// Generic code over every registered message type (a type-level callback).
 pub trait MessageVisitor {
     type Output;

@@ -1,1 +1,190 @@
-//! Helpers for the end-to-end tests.
+//! Helpers for the end-to-end tests: locating the binaries, a unique iceoryx2 domain per test,
+//! starting processes and killing exactly those (by pid, never by name), and checking that a
+//! domain leaves nothing behind in /dev/shm or /tmp/iceoryx2.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// The workspace root (tests run with the package directory as working directory).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// A binary of the workspace, built by `cargo test --workspace` (the orchestrator package owns
+/// every executable and has integration tests, which makes cargo build them all) next to this
+/// test executable's `deps/` directory.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps");
+    let p = dir.join(name);
+    assert!(
+        p.is_file(),
+        "binary {} is missing: build the workspace first (cargo build --workspace --bins)",
+        p.display()
+    );
+    p
+}
+
+/// A domain unique to this test and process, cleaned up on drop.
+pub struct TestDomain {
+    pub name: String,
+    children: Vec<Child>,
+}
+
+impl TestDomain {
+    pub fn new(test: &str) -> Self {
+        let mut name = format!("e2e{}_{test}", std::process::id());
+        name.truncate(32);
+        Self { name, children: Vec::new() }
+    }
+
+    pub fn domain(&self) -> runtime::Domain {
+        runtime::Domain::new(&self.name).expect("valid test domain")
+    }
+
+    /// Starts `bin` in this domain; the process is killed by pid when the domain drops.
+    pub fn spawn(&mut self, bin_name: &str, args: &[&str], env: &[(&str, &str)]) -> u32 {
+        let child = Command::new(bin(bin_name))
+            .args(args)
+            .env("BALLBOT_DOMAIN", &self.name)
+            .env("BALLBOT_LOG", "warn")
+            .envs(env.iter().copied())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {bin_name}: {e}"));
+        let pid = child.id();
+        self.children.push(child);
+        pid
+    }
+
+    pub fn child(&mut self, pid: u32) -> &mut Child {
+        self.children.iter_mut().find(|c| c.id() == pid).expect("a child of this test")
+    }
+
+    pub fn signal(&mut self, pid: u32, sig: i32) {
+        let _ = self.child(pid);
+        // SAFETY: kill(2) on a pid this test started and has not reaped.
+        unsafe { libc::kill(pid as i32, sig) };
+    }
+
+    /// Waits for a child to exit (None on timeout).
+    pub fn wait(&mut self, pid: u32, timeout: Duration) -> Option<ExitStatus> {
+        let t0 = Instant::now();
+        let c = self.child(pid);
+        while t0.elapsed() < timeout {
+            if let Ok(Some(s)) = c.try_wait() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
+    /// Stops every child (SIGTERM, then SIGKILL) and removes the domain's resources.
+    pub fn shutdown(&mut self) {
+        for c in self.children.iter_mut() {
+            if let Ok(None) = c.try_wait() {
+                // SAFETY: our own child.
+                unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            }
+        }
+        let t0 = Instant::now();
+        for c in self.children.iter_mut() {
+            loop {
+                match c.try_wait() {
+                    Ok(Some(_)) => break,
+                    _ if t0.elapsed() > Duration::from_secs(3) => {
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                    _ => std::thread::sleep(Duration::from_millis(5)),
+                }
+            }
+        }
+        self.children.clear();
+        let _ = self.domain().remove_all();
+    }
+
+    /// Files of this domain still present in /dev/shm or /tmp/iceoryx2.
+    pub fn leftovers(&self) -> Vec<PathBuf> {
+        let prefix = format!("bb_{}_", self.name);
+        let mut out = Vec::new();
+        let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+        while let Some(dir) = stack.pop() {
+            let Ok(rd) = std::fs::read_dir(&dir) else { continue };
+            for e in rd.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    out.push(p);
+                }
+            }
+        }
+        out
+    }
+}
+
+impl Drop for TestDomain {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// A scratch directory under the target dir, removed on drop.
+pub struct Scratch(pub PathBuf);
+
+impl Scratch {
+    pub fn new(name: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("ballbot-e2e-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).expect("scratch dir");
+        Self(p)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Runs the orchestrator to completion with a timeout; returns (status, stdout, stderr).
+pub fn orchestrator(args: &[&str], timeout: Duration) -> (ExitStatus, String, String) {
+    let mut child = Command::new(bin("orchestrator"))
+        .args(args)
+        .current_dir(workspace_root())
+        .env("BALLBOT_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starting the orchestrator");
+    let t0 = Instant::now();
+    loop {
+        if let Ok(Some(_)) = child.try_wait() {
+            break;
+        }
+        if t0.elapsed() > timeout {
+            // SAFETY: our own child; SIGTERM lets it stop its services in order.
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            let out = child.wait_with_output().expect("orchestrator output");
+            panic!(
+                "orchestrator {args:?} did not finish within {timeout:?}\nstdout:\n{}\nstderr:\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let out = child.wait_with_output().expect("orchestrator output");
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}

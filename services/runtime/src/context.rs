@@ -38,6 +38,9 @@ pub struct RuntimeArgs {
     /// Noise seed [env: BALLBOT_SEED, default 1]
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Base tick rate of the pipeline [env: BALLBOT_BASE_RATE_HZ, default 1000]
+    #[arg(long)]
+    pub base_rate_hz: Option<f64>,
 }
 
 /// How a loop ended. Both mean a clean exit (status 0).
@@ -142,7 +145,10 @@ impl Context {
             Some(s) => s,
             None => env_parse("BALLBOT_SEED")?.unwrap_or(1),
         };
-        let base_rate: f64 = env_parse("BALLBOT_BASE_RATE_HZ")?.unwrap_or(1000.0);
+        let base_rate: f64 = match args.base_rate_hz {
+            Some(r) => r,
+            None => env_parse("BALLBOT_BASE_RATE_HZ")?.unwrap_or(1000.0),
+        };
         if !(base_rate.is_finite() && base_rate > 0.0 && base_rate <= 100_000.0) {
             return Err(Error::Config(format!("BALLBOT_BASE_RATE_HZ={base_rate} is out of range")));
         }
@@ -185,6 +191,11 @@ impl Context {
     pub fn shutdown_flag(&self) -> ShutdownFlag {
         self.shutdown.clone()
     }
+    /// The loop rate the orchestrator configured (`BALLBOT_RATE_HZ`), else `default`.
+    pub fn rate_hz(&self, default: f64) -> Result<f64> {
+        Ok(env_parse("BALLBOT_RATE_HZ")?.unwrap_or(default))
+    }
+
     /// Lets the service report a latency figure on its health topic.
     pub fn latency_report(&self) -> LatencyReport {
         self.latency.clone()
@@ -221,7 +232,16 @@ impl Context {
     }
 
     fn make_input<T: Message>(&self, topic: &Topic<T>, max_age: Duration, listen: bool) -> Result<Input<T>> {
-        let sub = Subscriber::new(&self.node, topic.spec.name, &topic.spec.qos, topic.spec.qos.buffer, listen)?;
+        self.make_input_named(topic.spec.name, &topic.spec.qos, topic.spec.qos.buffer, max_age, listen)
+    }
+
+    /// An input on a topic named at run time with its own queue depth (the recorder).
+    pub fn input_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize, max_age: Duration) -> Result<Input<T>> {
+        self.make_input_named(name, qos, buffer, max_age, false)
+    }
+
+    fn make_input_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize, max_age: Duration, listen: bool) -> Result<Input<T>> {
+        let sub = Subscriber::new(&self.node, name, qos, buffer, listen)?;
         let mut input = Input::new(sub, self.mode, max_age);
         let mut table = self.stale.borrow_mut();
         table.push(true);
@@ -341,7 +361,7 @@ impl Context {
         let base = self.base_period_ns;
         let mut last_index: Option<u64> = None;
         let mut cycle = 0u64;
-        let mut last_trigger_ns = i64::MIN;
+        let mut last_trigger_ns: Option<i64> = None;
         loop {
             if self.shutdown.requested() {
                 return Ok(RunOutcome::Shutdown);
@@ -390,11 +410,10 @@ impl Context {
                 let now = monotonic_ns();
                 let tick = if spec.trigger.is_some() {
                     // Rate limit: a trigger burst faster than the rate runs the step once.
-                    if now - last_trigger_ns < (period_ticks as i64 * base) / 2 {
-                        health.add_overruns(1);
+                    if last_trigger_ns.is_some_and(|l| now - l < (period_ticks as i64 * base) / 2) {
                         continue;
                     }
-                    last_trigger_ns = now;
+                    last_trigger_ns = Some(now);
                     self.tick((now / base) as u64, now, period_ticks, cycle)
                 } else {
                     let index = (now / base) as u64 / period_ticks * period_ticks;

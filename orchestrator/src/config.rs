@@ -1,0 +1,365 @@
+//! Pipeline configuration (TOML). Errors name the file, the line and the key.
+
+use serde::Deserialize;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use toml::Spanned;
+
+/// A configuration error with its location.
+#[derive(Debug)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub line: Option<usize>,
+    pub key: String,
+    pub message: String,
+}
+
+impl std::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some(l) = self.line {
+            write!(f, ":{l}")?;
+        }
+        if !self.key.is_empty() {
+            write!(f, ": {}", self.key)?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+impl std::error::Error for ConfigError {}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    Realtime,
+    Lockstep,
+}
+
+impl Mode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Realtime => "realtime",
+            Mode::Lockstep => "lockstep",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineSection {
+    pub name: String,
+    #[serde(default)]
+    pub domain: Option<Spanned<String>>,
+    #[serde(default = "default_mode")]
+    pub mode: Mode,
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// 0: until stopped.
+    #[serde(default = "default_duration")]
+    pub duration_s: Spanned<f64>,
+    #[serde(default = "default_base_rate")]
+    pub base_rate_hz: Spanned<f64>,
+    /// The service that owns the lockstep clock (the simulator).
+    pub clock_master: Spanned<String>,
+    #[serde(default = "default_timeout")]
+    pub lockstep_timeout_ms: u64,
+    /// Topics the orchestrator records in-process (JSON lines, deterministic in lockstep).
+    #[serde(default)]
+    pub record: Vec<Spanned<String>>,
+}
+
+fn default_mode() -> Mode {
+    Mode::Realtime
+}
+fn default_seed() -> u64 {
+    1
+}
+fn default_duration() -> Spanned<f64> {
+    Spanned::new(0..0, 0.0)
+}
+fn default_base_rate() -> Spanned<f64> {
+    Spanned::new(0..0, 1000.0)
+}
+fn default_timeout() -> u64 {
+    2000
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServiceSection {
+    /// Executable: a name looked up next to the orchestrator, or a path.
+    pub bin: Spanned<String>,
+    #[serde(default)]
+    pub args: Vec<String>,
+    pub rate_hz: Spanned<f64>,
+    /// Services that must be started before this one.
+    #[serde(default)]
+    pub after: Vec<Spanned<String>>,
+    #[serde(default)]
+    pub env: toml::Table,
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPipeline {
+    pipeline: PipelineSection,
+    services: indexmap::IndexMap<String, ServiceSection>,
+}
+
+/// One service, validated.
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    pub name: String,
+    pub bin: String,
+    pub args: Vec<String>,
+    pub rate_hz: f64,
+    pub after: Vec<String>,
+    pub env: Vec<(String, String)>,
+}
+
+/// A validated pipeline, services in start order.
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    pub file: PathBuf,
+    pub name: String,
+    pub domain: Option<String>,
+    pub mode: Mode,
+    pub seed: u64,
+    pub duration_s: f64,
+    pub base_rate_hz: f64,
+    pub clock_master: String,
+    pub lockstep_timeout_ms: u64,
+    pub record: Vec<String>,
+    pub services: Vec<ServiceConfig>,
+}
+
+/// The dotted key at a byte offset: the enclosing `[table]` plus the `key =` of that line.
+fn key_at(src: &str, offset: usize) -> String {
+    let before = &src[..offset.min(src.len())];
+    let line_start = before.rfind('\n').map(|i| i + 1).unwrap_or(0);
+    let line = src[line_start..].lines().next().unwrap_or("");
+    let table = before
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('[') && l.ends_with(']'))
+        .map(|l| l.trim_matches(|c| c == '[' || c == ']').to_string())
+        .unwrap_or_default();
+    let k = line.split('=').next().map(str::trim).unwrap_or("");
+    match (table.is_empty(), k.is_empty() || line.trim_start().starts_with('[')) {
+        (true, _) => k.to_string(),
+        (false, true) => table,
+        (false, false) => format!("{table}.{k}"),
+    }
+}
+
+/// Line (1-based) of a byte offset.
+fn line_of(src: &str, offset: usize) -> usize {
+    src[..offset.min(src.len())].bytes().filter(|b| *b == b'\n').count() + 1
+}
+
+impl PipelineConfig {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let src = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: path.into(),
+            line: None,
+            key: String::new(),
+            message: format!("cannot read: {e}"),
+        })?;
+        Self::parse(path, &src)
+    }
+
+    pub fn parse(path: &Path, src: &str) -> Result<Self, ConfigError> {
+        let err = |span: Option<std::ops::Range<usize>>, key: &str, message: String| ConfigError {
+            file: path.into(),
+            line: span.map(|s| line_of(src, s.start)),
+            key: key.to_string(),
+            message,
+        };
+        let raw: RawPipeline = toml::from_str(src).map_err(|e| {
+            let msg = e.message().to_string();
+            let key = e.span().map(|s| key_at(src, s.start)).unwrap_or_default();
+            err(e.span(), &key, msg)
+        })?;
+        let p = raw.pipeline;
+        let base = *p.base_rate_hz.get_ref();
+        if !(base.is_finite() && base > 0.0 && base <= 100_000.0) {
+            return Err(err(Some(p.base_rate_hz.span()), "pipeline.base_rate_hz", format!("{base} Hz is out of range (0, 100000]")));
+        }
+        let dur = *p.duration_s.get_ref();
+        if !(dur.is_finite() && dur >= 0.0) {
+            return Err(err(Some(p.duration_s.span()), "pipeline.duration_s", format!("{dur} must be a non-negative number of seconds (0: until stopped)")));
+        }
+        if let Some(d) = &p.domain {
+            runtime::Domain::new(d.get_ref()).map_err(|e| err(Some(d.span()), "pipeline.domain", e.to_string()))?;
+        }
+        // Services are parsed one by one so an error can name the service.
+        let mut services = Vec::new();
+        let mut spans = Vec::new();
+        for (name, s) in &raw.services {
+            let key = format!("services.{name}");
+            if !s.enabled {
+                continue;
+            }
+            let header_span = src.find(&format!("[services.{name}]")).map(|o| o..o + 1);
+            let rate = *s.rate_hz.get_ref();
+            let span_or = |sp: std::ops::Range<usize>| if sp.start == sp.end { header_span.clone() } else { Some(sp) };
+            if !(rate.is_finite() && rate > 0.0) {
+                return Err(err(span_or(s.rate_hz.span()), &format!("{key}.rate_hz"), format!("{rate} Hz must be positive")));
+            }
+            let ratio = base / rate;
+            if (ratio - ratio.round()).abs() > 1e-6 || ratio.round() < 1.0 {
+                return Err(err(span_or(s.rate_hz.span()), &format!("{key}.rate_hz"), format!("{rate} Hz does not divide the base rate {base} Hz (lockstep needs a whole number of base ticks per cycle)")));
+            }
+            if s.bin.get_ref().trim().is_empty() {
+                return Err(err(span_or(s.bin.span()), &format!("{key}.bin"), "is empty".into()));
+            }
+            let mut env = Vec::new();
+            for (k, v) in &s.env {
+                let v = match v {
+                    toml::Value::String(s) => s.clone(),
+                    toml::Value::Integer(i) => i.to_string(),
+                    toml::Value::Float(f) => f.to_string(),
+                    toml::Value::Boolean(b) => b.to_string(),
+                    other => return Err(err(header_span.clone(), &format!("{key}.env.{k}"), format!("must be a string, number or bool, not {}", other.type_str()))),
+                };
+                env.push((k.clone(), v));
+            }
+            spans.push(s.after.iter().map(|a| (a.get_ref().clone(), span_or(a.span()))).collect::<Vec<_>>());
+            services.push(ServiceConfig {
+                name: name.clone(),
+                bin: s.bin.get_ref().clone(),
+                args: s.args.clone(),
+                rate_hz: rate,
+                after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
+                env,
+            });
+        }
+        if services.is_empty() {
+            return Err(err(None, "services", "no enabled service".into()));
+        }
+        let names: BTreeSet<_> = services.iter().map(|s| s.name.clone()).collect();
+        for (s, sp) in services.iter().zip(&spans) {
+            for (dep, span) in sp {
+                if !names.contains(dep) {
+                    return Err(err(span.clone(), &format!("services.{}.after", s.name), format!("unknown service '{dep}' (known: {})", names.iter().cloned().collect::<Vec<_>>().join(", "))));
+                }
+            }
+        }
+        let master = p.clock_master.get_ref().clone();
+        if !names.contains(&master) {
+            return Err(err(Some(p.clock_master.span()), "pipeline.clock_master", format!("unknown service '{master}'")));
+        }
+        if let Some(m) = services.iter().find(|s| s.name == master) {
+            if (m.rate_hz - base).abs() > 1e-9 {
+                return Err(err(Some(p.clock_master.span()), "pipeline.clock_master", format!("'{master}' runs at {} Hz but the clock master must run at the base rate {base} Hz", m.rate_hz)));
+            }
+        }
+        for r in &p.record {
+            if shared_types::topics::find(r.get_ref()).is_none() {
+                return Err(err(Some(r.span()), "pipeline.record", format!("unknown topic '{}'", r.get_ref())));
+            }
+        }
+        let services = start_order(services).map_err(|m| err(None, "services", m))?;
+        Ok(Self {
+            file: path.into(),
+            name: p.name,
+            domain: p.domain.map(|d| d.into_inner()),
+            mode: p.mode,
+            seed: p.seed,
+            duration_s: dur,
+            base_rate_hz: base,
+            clock_master: master,
+            lockstep_timeout_ms: p.lockstep_timeout_ms,
+            record: p.record.into_iter().map(|r| r.into_inner()).collect(),
+            services,
+        })
+    }
+
+    pub fn service(&self, name: &str) -> Option<&ServiceConfig> {
+        self.services.iter().find(|s| s.name == name)
+    }
+}
+
+/// Topological order by `after`, ties in declaration order; a cycle is an error.
+fn start_order(mut pending: Vec<ServiceConfig>) -> Result<Vec<ServiceConfig>, String> {
+    let mut out: Vec<ServiceConfig> = Vec::new();
+    while !pending.is_empty() {
+        let pos = pending
+            .iter()
+            .position(|s| s.after.iter().all(|d| out.iter().any(|o| &o.name == d)));
+        match pos {
+            Some(i) => out.push(pending.remove(i)),
+            None => {
+                let names: Vec<_> = pending.iter().map(|s| s.name.as_str()).collect();
+                return Err(format!("dependency cycle among {}", names.join(", ")));
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const OK: &str = r#"
+[pipeline]
+name = "t"
+clock_master = "plant"
+record = ["robot/state"]
+
+[services.ctl]
+bin = "stub-controller"
+rate_hz = 500
+after = ["plant"]
+
+[services.plant]
+bin = "stub-plant"
+rate_hz = 1000
+"#;
+
+    fn parse(s: &str) -> Result<PipelineConfig, ConfigError> {
+        PipelineConfig::parse(Path::new("p.toml"), s)
+    }
+
+    #[test]
+    fn orders_by_dependencies() {
+        let c = parse(OK).unwrap();
+        let names: Vec<_> = c.services.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, ["plant", "ctl"]);
+        assert_eq!(c.mode, Mode::Realtime);
+    }
+
+    #[test]
+    fn errors_name_file_line_and_key() {
+        let bad = OK.replace("rate_hz = 500", "rate_hz = 333");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.starts_with("p.toml:9: services.ctl.rate_hz:"), "{e}");
+        let bad = OK.replace("after = [\"plant\"]", "after = [\"plnt\"]");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains(":10: services.ctl.after: unknown service 'plnt'"), "{e}");
+        let bad = OK.replace("bin = \"stub-plant\"", "bin = \"stub-plant\"\nbogus = 1");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("services.plant") && e.contains("bogus"), "{e}");
+        let bad = OK.replace("name = \"t\"", "name = \"t\"\nmode = \"fast\"");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.starts_with("p.toml:4"), "{e}");
+        let bad = OK.replace("record = [\"robot/state\"]", "record = [\"robot/stat\"]");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains(":5: pipeline.record: unknown topic 'robot/stat'"), "{e}");
+    }
+
+    #[test]
+    fn detects_cycles() {
+        let bad = OK.replace("rate_hz = 1000", "rate_hz = 1000\nafter = [\"ctl\"]");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("dependency cycle"), "{e}");
+    }
+}

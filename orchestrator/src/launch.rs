@@ -1,0 +1,206 @@
+//! Starting, watching and stopping service processes.
+
+use crate::config::{Mode, PipelineConfig, ServiceConfig};
+use std::fs::File;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Where the orchestrator looks for service executables first: its own directory (cargo puts
+/// every bin of the workspace there).
+pub fn bin_dir() -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// Resolves a service's `bin`: a path if it contains '/', else next to the orchestrator, else PATH.
+pub fn resolve_bin(bin: &str) -> Result<PathBuf, String> {
+    if bin.contains('/') {
+        let p = PathBuf::from(bin);
+        return if p.is_file() {
+            Ok(p)
+        } else {
+            Err(format!("executable '{bin}' does not exist"))
+        };
+    }
+    let local = bin_dir().join(bin);
+    if local.is_file() {
+        return Ok(local);
+    }
+    if let Some(path) = std::env::var_os("PATH") {
+        for dir in std::env::split_paths(&path) {
+            let p = dir.join(bin);
+            if p.is_file() {
+                return Ok(p);
+            }
+        }
+    }
+    Err(format!(
+        "executable '{bin}' not found next to {} nor on PATH (build the workspace: cargo build --release)",
+        bin_dir().display()
+    ))
+}
+
+/// Environment for one service process.
+pub fn service_env(cfg: &PipelineConfig, svc: &ServiceConfig, domain: &str, generation: u32, participants: &[String]) -> Vec<(String, String)> {
+    let mut env = vec![
+        ("BALLBOT_DOMAIN".into(), domain.to_string()),
+        ("BALLBOT_SERVICE".into(), svc.name.clone()),
+        ("BALLBOT_CLOCK".into(), cfg.mode.as_str().to_string()),
+        ("BALLBOT_GENERATION".into(), generation.to_string()),
+        ("BALLBOT_SEED".into(), cfg.seed.to_string()),
+        ("BALLBOT_RATE_HZ".into(), svc.rate_hz.to_string()),
+        ("BALLBOT_BASE_RATE_HZ".into(), cfg.base_rate_hz.to_string()),
+        ("BALLBOT_LOCKSTEP_TIMEOUT_MS".into(), cfg.lockstep_timeout_ms.to_string()),
+    ];
+    if cfg.mode == Mode::Lockstep && svc.name == cfg.clock_master {
+        env.push(("BALLBOT_LOCKSTEP_MASTER".into(), "1".into()));
+        env.push(("BALLBOT_LOCKSTEP_PARTICIPANTS".into(), participants.join(",")));
+        env.push(("BALLBOT_DURATION_S".into(), cfg.duration_s.to_string()));
+    }
+    env.extend(svc.env.iter().cloned());
+    env
+}
+
+/// A running service process.
+pub struct Managed {
+    pub name: String,
+    pub child: Child,
+    pub started: Instant,
+    pub generation: u32,
+    pub exit: Option<ExitStatus>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Managed {
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Non-blocking: records and returns the exit status once the process ended.
+    pub fn poll(&mut self) -> Option<ExitStatus> {
+        if self.exit.is_none() {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                self.exit = Some(s);
+            }
+        }
+        self.exit
+    }
+
+    pub fn signal(&self, sig: i32) {
+        if self.exit.is_none() {
+            // SAFETY: kill(2) on the pid of our own un-reaped child.
+            unsafe { libc::kill(self.child.id() as i32, sig) };
+        }
+    }
+
+    /// SIGTERM, then SIGKILL after `grace`; always reaps.
+    pub fn stop(&mut self, grace: Duration) -> ExitStatus {
+        if let Some(s) = self.poll() {
+            return s;
+        }
+        self.signal(libc::SIGTERM);
+        let t0 = Instant::now();
+        while t0.elapsed() < grace {
+            if let Some(s) = self.poll() {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        tracing::warn!("{} did not stop within {grace:?}: killing it", self.name);
+        self.signal(libc::SIGKILL);
+        let s = self.child.wait().expect("waiting for a killed child");
+        self.exit = Some(s);
+        s
+    }
+
+    /// Waits for the log forwarders to finish (after the process ended).
+    pub fn join_logs(&mut self) {
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Where log lines go.
+#[derive(Clone)]
+pub struct LogSink {
+    pub dir: PathBuf,
+    /// Echo every line to the orchestrator's stdout with a `[service]` prefix.
+    pub echo: bool,
+}
+
+fn forward(name: String, stream: impl std::io::Read + Send + 'static, file: Arc<Mutex<File>>, echo: bool) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let mut r = BufReader::new(stream);
+        let mut buf = Vec::new();
+        loop {
+            buf.clear();
+            match r.read_until(b'\n', &mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(_) => {
+                    let line = String::from_utf8_lossy(&buf);
+                    let line = line.trim_end();
+                    if let Ok(mut f) = file.lock() {
+                        let _ = writeln!(f, "{line}");
+                    }
+                    if echo {
+                        println!("[{name}] {line}");
+                    }
+                }
+            }
+        }
+    })
+}
+
+/// Starts one service process in its own process group (so a terminal Ctrl-C reaches only the
+/// orchestrator, which then stops the services in order).
+pub fn spawn(svc: &ServiceConfig, bin: &Path, env: &[(String, String)], logs: &LogSink, generation: u32) -> Result<Managed, String> {
+    std::fs::create_dir_all(&logs.dir).map_err(|e| format!("creating {}: {e}", logs.dir.display()))?;
+    let log_path = logs.dir.join(format!("{}.log", svc.name));
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(|e| format!("opening {}: {e}", log_path.display()))?;
+    let file = Arc::new(Mutex::new(file));
+    let mut cmd = Command::new(bin);
+    cmd.args(&svc.args)
+        .envs(env.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .process_group(0);
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| format!("starting service '{}' ({}): {e}", svc.name, bin.display()))?;
+    let out = child.stdout.take().expect("piped stdout");
+    let err = child.stderr.take().expect("piped stderr");
+    let threads = vec![
+        forward(svc.name.clone(), out, file.clone(), logs.echo),
+        forward(svc.name.clone(), err, file, logs.echo),
+    ];
+    Ok(Managed {
+        name: svc.name.clone(),
+        child,
+        started: Instant::now(),
+        generation,
+        exit: None,
+        threads,
+    })
+}
+
+/// Describes an exit status for people.
+pub fn describe(s: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (s.code(), s.signal()) {
+        (Some(c), _) => format!("exit status {c}"),
+        (None, Some(sig)) => format!("killed by signal {sig}"),
+        _ => "unknown status".into(),
+    }
+}

@@ -1,0 +1,79 @@
+//! Metric sets of the experiments: each turns a run's recording into named figures, the report
+//! rows (our figure beside the paper's, with the definition used) and plots.
+
+use crate::plot::{Panel, Series};
+use crate::recording::Recording;
+use std::collections::BTreeMap;
+
+/// Figures and plots of one run.
+#[derive(Debug, Default)]
+pub struct Evaluated {
+    pub metrics: BTreeMap<String, f64>,
+    pub plots: Vec<(String, Vec<Panel>)>,
+}
+
+impl std::fmt::Debug for Panel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Panel({})", self.title)
+    }
+}
+
+pub struct MetricSet {
+    pub name: &'static str,
+    /// (key, paper's figure, our definition)
+    pub rows: &'static [(&'static str, &'static str, &'static str)],
+    pub notes: &'static str,
+    pub compute: fn(&Recording, f64) -> Result<Evaluated, String>,
+}
+
+const SETS: &[MetricSet] = &[MetricSet {
+    name: "stub_balance",
+    rows: &[
+        ("max_lean_deg", "-", "max |lean| of the stub plant over the run (from robot/state)"),
+        ("rms_lean_deg", "-", "RMS lean over the run"),
+        ("torque_msgs", "-", "number of torque commands recorded (500 Hz expected)"),
+    ],
+    notes: "Exercises the runner with the stub plant and controller; no paper figure.",
+    compute: stub_balance,
+}];
+
+pub fn lookup(name: &str) -> Option<&'static MetricSet> {
+    SETS.iter().find(|s| s.name == name)
+}
+
+pub fn names() -> Vec<&'static str> {
+    SETS.iter().map(|s| s.name).collect()
+}
+
+fn stub_balance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+    let lean = rec.series("robot/state", "/lean_rad/0");
+    if lean.is_empty() {
+        return Err("no robot/state in the recording".into());
+    }
+    let deg: Vec<(f64, f64)> = lean.iter().map(|(t, v)| (*t, v.to_degrees())).collect();
+    let max = deg.iter().map(|(_, v)| v.abs()).fold(0.0, f64::max);
+    let rms = (deg.iter().map(|(_, v)| v * v).sum::<f64>() / deg.len() as f64).sqrt();
+    let torque = rec.series("robot/ball_torque", "/torque_nm/0");
+    let mut ev = Evaluated::default();
+    ev.metrics.insert("max_lean_deg".into(), max);
+    ev.metrics.insert("rms_lean_deg".into(), rms);
+    ev.metrics.insert("torque_msgs".into(), torque.len() as f64);
+    ev.plots.push((
+        "lean".into(),
+        vec![
+            Panel {
+                title: "Stub plant lean".into(),
+                x_label: "time [s]".into(),
+                y_label: "lean [deg]".into(),
+                series: vec![Series { label: "lean".into(), points: deg, reference: false }],
+            },
+            Panel {
+                title: "Torque command".into(),
+                x_label: "time [s]".into(),
+                y_label: "torque [N m]".into(),
+                series: vec![Series { label: "torque".into(), points: torque, reference: false }],
+            },
+        ],
+    ));
+    Ok(ev)
+}

@@ -1,0 +1,162 @@
+//! The in-process recorder: a lockstep participant (or a real-time loop) that writes every
+//! message of the chosen topics as JSON lines. In lockstep the file is deterministic: messages are
+//! taken as visible at each tick (the same rule as every input), sorted by (stamp, topic, seq),
+//! and the wall-clock publish time is zeroed, so the same config and seed give the same bytes.
+
+use runtime::context::RuntimeArgs;
+use runtime::signals::ShutdownFlag;
+use runtime::{ClockMode, Context, Input, LoopSpec, Tick};
+use shared_types::{Message, MessageVisitor, visit_type};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::time::Duration;
+
+/// Rate of the recorder's drain cycle.
+pub const RECORDER_RATE_HZ: f64 = 100.0;
+pub const RECORDER_NAME: &str = "recorder";
+
+trait Stream {
+    fn take(&mut self, tick: &Tick, out: &mut Vec<(i64, usize, u64, String)>) -> runtime::Result<()>;
+}
+
+struct TypedStream<T: Message> {
+    index: usize,
+    topic: String,
+    input: Input<T>,
+}
+
+impl<T: Message> Stream for TypedStream<T> {
+    fn take(&mut self, tick: &Tick, out: &mut Vec<(i64, usize, u64, String)>) -> runtime::Result<()> {
+        for (m, _) in self.input.take_all(tick)? {
+            let h = *m.header();
+            let line = format!(
+                "{{\"t\":{},\"topic\":\"{}\",\"msg\":{}}}",
+                h.stamp_ns,
+                self.topic,
+                shared_types::registry::deterministic_json(&m)
+            );
+            out.push((h.stamp_ns, self.index, h.seq, line));
+        }
+        Ok(())
+    }
+}
+
+struct Opener<'a> {
+    ctx: &'a Context,
+    topic: String,
+    index: usize,
+}
+
+impl MessageVisitor for Opener<'_> {
+    type Output = runtime::Result<Box<dyn Stream>>;
+    fn visit<T: Message>(self) -> Self::Output {
+        let spec = shared_types::topics::find(&self.topic).expect("validated topic");
+        let input = self.ctx.input_named::<T>(&self.topic, &spec.qos, spec.qos.max_buffer, Duration::MAX)?;
+        Ok(Box::new(TypedStream {
+            index: self.index,
+            topic: self.topic,
+            input,
+        }))
+    }
+}
+
+/// Shared progress of a running recorder.
+#[derive(Default)]
+pub struct Progress {
+    /// Simulated time of the last drained tick [ns].
+    pub stamp_ns: AtomicI64,
+    pub messages: AtomicU64,
+    /// CLOCK_REALTIME of the first and the latest drain: the realtime factor is measured
+    /// between them, so process start-up is not counted.
+    pub first_wall_ns: AtomicU64,
+    pub last_wall_ns: AtomicU64,
+}
+
+impl Progress {
+    /// Simulated seconds per wall-clock second between the first and the latest drain.
+    pub fn realtime_factor(&self) -> f64 {
+        let wall = self.last_wall_ns.load(Ordering::Relaxed).saturating_sub(self.first_wall_ns.load(Ordering::Relaxed));
+        let sim = self.stamp_ns.load(Ordering::Relaxed).max(0) as f64;
+        if wall == 0 { 0.0 } else { sim / wall as f64 }
+    }
+}
+
+pub struct RecorderSpec {
+    pub domain: String,
+    pub mode: ClockMode,
+    pub base_rate_hz: f64,
+    pub topics: Vec<String>,
+    pub out: PathBuf,
+}
+
+/// Runs the recorder until the lockstep run ends or `shutdown` is set. Call on its own thread:
+/// iceoryx2 ipc ports are not Send, so everything is created here.
+pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) -> Result<u64, String> {
+    let args = RuntimeArgs {
+        domain: Some(spec.domain.clone()),
+        lockstep: spec.mode == ClockMode::Lockstep,
+        realtime: spec.mode == ClockMode::Realtime,
+        name: Some(RECORDER_NAME.into()),
+        base_rate_hz: Some(spec.base_rate_hz),
+        ..Default::default()
+    };
+    let ctx = Context::with_shutdown(RECORDER_NAME, &args, shutdown).map_err(|e| e.to_string())?;
+    let mut streams = Vec::new();
+    for (i, t) in spec.topics.iter().enumerate() {
+        let type_name = shared_types::topics::find(t).ok_or(format!("unknown topic '{t}'"))?.type_name;
+        let s = visit_type(type_name, Opener { ctx: &ctx, topic: t.clone(), index: i })
+            .ok_or(format!("no decoder for type '{type_name}'"))?
+            .map_err(|e| e.to_string())?;
+        streams.push(s);
+    }
+    let file = std::fs::File::create(&spec.out).map_err(|e| format!("creating {}: {e}", spec.out.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    let mut batch = Vec::new();
+    let mut total = 0u64;
+    let write_batch = |batch: &mut Vec<(i64, usize, u64, String)>, w: &mut std::io::BufWriter<std::fs::File>| -> std::io::Result<u64> {
+        batch.sort_by(|a, b| (a.0, a.1, a.2).cmp(&(b.0, b.1, b.2)));
+        let n = batch.len() as u64;
+        for (_, _, _, line) in batch.drain(..) {
+            w.write_all(line.as_bytes())?;
+            w.write_all(b"\n")?;
+        }
+        Ok(n)
+    };
+    let mut io_err = None;
+    let outcome = ctx.run(LoopSpec::periodic(RECORDER_RATE_HZ), |tick| {
+        for s in streams.iter_mut() {
+            s.take(tick, &mut batch)?;
+        }
+        match write_batch(&mut batch, &mut w) {
+            Ok(n) => total += n,
+            Err(e) => io_err = Some(e),
+        }
+        let now = runtime::clock::wall_ns();
+        let _ = progress.first_wall_ns.compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed);
+        progress.last_wall_ns.store(now, Ordering::Relaxed);
+        progress.stamp_ns.store(tick.stamp_ns, Ordering::Relaxed);
+        progress.messages.store(total, Ordering::Relaxed);
+        Ok(())
+    });
+    // Whatever was published up to the end of the run, including the last tick's outputs.
+    let end = Tick {
+        index: u64::MAX,
+        stamp_ns: i64::MAX,
+        period_ns: 0,
+        cycle: 0,
+        mode: spec.mode,
+    };
+    for s in streams.iter_mut() {
+        s.take(&end, &mut batch).map_err(|e| e.to_string())?;
+    }
+    total += write_batch(&mut batch, &mut w).map_err(|e| e.to_string())?;
+    w.flush().map_err(|e| format!("writing {}: {e}", spec.out.display()))?;
+    if let Some(e) = io_err {
+        return Err(format!("writing {}: {e}", spec.out.display()));
+    }
+    outcome.map_err(|e| e.to_string())?;
+    progress.messages.store(total, Ordering::Relaxed);
+    Ok(total)
+}

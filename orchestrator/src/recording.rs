@@ -1,0 +1,96 @@
+//! Reading a run's recording (the recorder's JSON lines) back for metrics and plots.
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Messages per topic, in recording order: (stamp [s], message as JSON).
+#[derive(Debug, Default)]
+pub struct Recording {
+    pub topics: BTreeMap<String, Vec<(f64, Value)>>,
+}
+
+impl Recording {
+    /// Loads a JSON-lines recording. A damaged line (e.g. the last one of a killed run) ends the
+    /// read with the messages before it, and is reported by line number.
+    pub fn load(path: &Path) -> Result<(Self, Option<String>), String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let mut rec = Recording::default();
+        let mut damage = None;
+        for (i, line) in text.lines().enumerate() {
+            if line.is_empty() {
+                continue;
+            }
+            let v: Value = match serde_json::from_str(line) {
+                Ok(v) => v,
+                Err(e) => {
+                    damage = Some(format!("{}:{}: {e}; read the {} lines before it", path.display(), i + 1, i));
+                    break;
+                }
+            };
+            let (Some(t), Some(topic), Some(msg)) = (v["t"].as_i64(), v["topic"].as_str(), v.get("msg")) else {
+                damage = Some(format!("{}:{}: not a recorder line", path.display(), i + 1));
+                break;
+            };
+            rec.topics.entry(topic.to_string()).or_default().push((t as f64 * 1e-9, msg.clone()));
+        }
+        Ok((rec, damage))
+    }
+
+    pub fn topic(&self, name: &str) -> &[(f64, Value)] {
+        self.topics.get(name).map(Vec::as_slice).unwrap_or(&[])
+    }
+
+    /// A numeric series of `topic` at a JSON pointer (e.g. "/lean_rad/0").
+    pub fn series(&self, topic: &str, pointer: &str) -> Vec<(f64, f64)> {
+        self.topic(topic)
+            .iter()
+            .filter_map(|(t, m)| m.pointer(pointer).and_then(Value::as_f64).map(|v| (*t, v)))
+            .collect()
+    }
+}
+
+/// Median of a slice (NaN-free input).
+pub fn median(v: &[f64]) -> f64 {
+    quantile(v, 0.5)
+}
+
+/// Linear-interpolated quantile.
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s: Vec<f64> = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(quantile(&[0.0, 10.0], 0.25), 2.5);
+        assert!(median(&[]).is_nan());
+    }
+
+    #[test]
+    fn truncated_recording_reads_up_to_damage() {
+        let dir = std::env::temp_dir().join(format!("rec_test_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("r.jsonl");
+        std::fs::write(
+            &p,
+            "{\"t\":1000000,\"topic\":\"a\",\"msg\":{\"x\":[1.5]}}\n{\"t\":2000000,\"topic\":\"a\",\"msg\":{\"x\":[2.5]}}\n{\"t\":3000",
+        )
+        .unwrap();
+        let (r, damage) = Recording::load(&p).unwrap();
+        assert_eq!(r.series("a", "/x/0"), vec![(0.001, 1.5), (0.002, 2.5)]);
+        assert!(damage.unwrap().contains(":3:"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
