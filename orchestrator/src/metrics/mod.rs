@@ -1,5 +1,8 @@
 //! Metric sets of the experiments: each turns a run's recording into named figures, the report
-//! rows (our figure beside the paper's, with the definition used) and plots.
+//! rows (our figure beside the paper's, with the definition used) and plots. One file per family
+//! of experiments; `all()` is the registry the runner looks names up in.
+
+pub mod robot;
 
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
@@ -26,7 +29,7 @@ pub struct MetricSet {
     pub compute: fn(&Recording, f64) -> Result<Evaluated, String>,
 }
 
-const SETS: &[MetricSet] = &[MetricSet {
+const STUB_SETS: &[MetricSet] = &[MetricSet {
     name: "stub_balance",
     rows: &[
         ("max_lean_deg", "-", "max |lean| of the stub plant over the run (from robot/state)"),
@@ -37,12 +40,17 @@ const SETS: &[MetricSet] = &[MetricSet {
     compute: stub_balance,
 }];
 
+/// Every metric set of every family.
+pub fn all() -> impl Iterator<Item = &'static MetricSet> {
+    STUB_SETS.iter().chain(robot::SETS.iter())
+}
+
 pub fn lookup(name: &str) -> Option<&'static MetricSet> {
-    SETS.iter().find(|s| s.name == name)
+    all().find(|s| s.name == name)
 }
 
 pub fn names() -> Vec<&'static str> {
-    SETS.iter().map(|s| s.name).collect()
+    all().map(|s| s.name).collect()
 }
 
 fn stub_balance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {

@@ -1,0 +1,5 @@
+//! Metric sets of the plant and balancing experiments (`balance-hold`, `lean-step`).
+
+use super::MetricSet;
+
+pub const SETS: &[MetricSet] = &[];
