@@ -24,6 +24,7 @@ pub mod health;
 pub mod lockstep;
 pub mod logging;
 pub mod pubsub;
+pub mod raw;
 pub mod signals;
 
 pub use clock::{ClockMode, Tick};

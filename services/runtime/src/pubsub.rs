@@ -293,15 +293,10 @@ impl<T: Message> Subscriber<T> {
             return Ok(false);
         };
         let mut got = false;
-        match l.timed_wait(|_| got = true, timeout) {
-            Ok(_) => {}
-            Err(e) => {
-                // An interrupted wait is a signal: the caller checks its shutdown flag.
-                tracing::trace!("wait on '{}' ended: {e:?}", self.topic);
-            }
-        }
-        if got {
-            let _ = l.try_wait(|_| {});
+        // timed_wait hands over every pending notification, so nothing is left to drain.
+        if let Err(e) = l.timed_wait(|_| got = true, timeout) {
+            // An interrupted wait is a signal: the caller checks its shutdown flag.
+            tracing::trace!("wait on '{}' ended: {e:?}", self.topic);
         }
         Ok(got)
     }
