@@ -2,6 +2,8 @@
 //! rows (our figure beside the paper's, with the definition used) and plots. One file per family
 //! of experiments; `all()` is the registry the runner looks names up in.
 
+pub mod navigation;
+pub mod pushing;
 pub mod robot;
 
 use crate::plot::{Panel, Series};
@@ -42,7 +44,7 @@ const STUB_SETS: &[MetricSet] = &[MetricSet {
 
 /// Every metric set of every family.
 pub fn all() -> impl Iterator<Item = &'static MetricSet> {
-    STUB_SETS.iter().chain(robot::SETS.iter())
+    STUB_SETS.iter().chain(robot::SETS).chain(pushing::SETS).chain(navigation::SETS)
 }
 
 pub fn lookup(name: &str) -> Option<&'static MetricSet> {
