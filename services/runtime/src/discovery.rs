@@ -15,8 +15,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::marker::{CustomHeaderMarker, CustomPayloadMarker};
 use iceoryx2::service::static_config::StaticConfig;
-use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
 use iceoryx2::service::static_config::message_type_details::{MessageTypeDetails, TypeDetail};
+use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
 use std::collections::HashMap;
 use std::time::Duration;
 
@@ -83,12 +83,17 @@ pub struct TopicInfo {
 }
 
 pub(crate) fn service_name(topic: &str) -> Result<ServiceName> {
-    ServiceName::new(topic).map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
+    ServiceName::new(topic)
+        .map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
 }
 
 /// Opens an existing publish-subscribe service whatever its payload type, with the type details
 /// of its own static config (so iceoryx2's name/size/alignment check passes by construction).
-pub(crate) fn open_custom(node: &Node<ipc::Service>, topic: &str, details: &MessageTypeDetails) -> Result<CustomFactory> {
+pub(crate) fn open_custom(
+    node: &Node<ipc::Service>,
+    topic: &str,
+    details: &MessageTypeDetails,
+) -> Result<CustomFactory> {
     let name = service_name(topic)?;
     let mut last = None;
     for _ in 0..20 {
@@ -129,8 +134,12 @@ pub(crate) fn open_custom(node: &Node<ipc::Service>, topic: &str, details: &Mess
 /// The static config of a topic's publish-subscribe service, if it exists.
 pub(crate) fn static_config(domain: &Domain, topic: &str) -> Result<Option<StaticConfig>> {
     let name = service_name(topic)?;
-    let d = ipc::Service::details(&name, domain.iceoryx_config(), MessagingPattern::PublishSubscribe)
-        .map_err(ipc(format!("reading the details of '{topic}'")))?;
+    let d = ipc::Service::details(
+        &name,
+        domain.iceoryx_config(),
+        MessagingPattern::PublishSubscribe,
+    )
+    .map_err(ipc(format!("reading the details of '{topic}'")))?;
     Ok(d.map(|d| d.static_details))
 }
 
@@ -178,7 +187,11 @@ impl Probe {
     /// Every node of the domain except this probe's own.
     pub fn nodes(&self) -> Result<Vec<Participant>> {
         let own = self.node.id().value();
-        let mut v: Vec<(u128, Participant)> = self.node_table()?.into_iter().filter(|(id, _)| *id != own).collect();
+        let mut v: Vec<(u128, Participant)> = self
+            .node_table()?
+            .into_iter()
+            .filter(|(id, _)| *id != own)
+            .collect();
         v.sort_by(|a, b| (&a.1.node, a.1.pid).cmp(&(&b.1.node, b.1.pid)));
         Ok(v.into_iter().map(|(_, p)| p).collect())
     }
@@ -264,7 +277,11 @@ impl Probe {
                     max_nodes: ps.max_nodes(),
                     safe_overflow: ps.has_safe_overflow(),
                 },
-                nodes: nodes.into_iter().filter(|id| *id != own).map(lookup).collect(),
+                nodes: nodes
+                    .into_iter()
+                    .filter(|id| *id != own)
+                    .map(lookup)
+                    .collect(),
                 publishers,
                 subscribers,
                 name,

@@ -19,9 +19,15 @@ use shared_types::{Message, MessageVisitor, Qos, visit_type};
 use std::any::Any;
 use std::time::Duration;
 
-type CustomSubscriber = iceoryx2::port::subscriber::Subscriber<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>;
-type CustomPublisher = iceoryx2::port::publisher::Publisher<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>;
+type CustomSubscriber =
+    iceoryx2::port::subscriber::Subscriber<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>;
+type CustomPublisher =
+    iceoryx2::port::publisher::Publisher<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>;
 type EvFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+/// A generic port factory, the payload type it carries, and what keeps a freshly created
+/// service alive.
+type Opened = (CustomFactory, TypeInfo, Option<Box<dyn Any>>);
 
 /// Creates a catalogue-typed service (open_or_create with its QoS) and keeps the factory alive.
 struct Creator<'a> {
@@ -40,16 +46,14 @@ impl MessageVisitor for Creator<'_> {
 
 /// The QoS a tool creates a missing topic with: the catalogue's, else the control default.
 fn qos_for(topic: &str) -> Qos {
-    shared_types::topics::find(topic).map(|s| s.qos).unwrap_or(Qos::CONTROL)
+    shared_types::topics::find(topic)
+        .map(|s| s.qos)
+        .unwrap_or(Qos::CONTROL)
 }
 
 /// Opens `topic` generically; if it does not exist and `create_as` names a registered type,
 /// creates it with that type first. Returns the factory, the payload type and the keep-alive.
-fn open_or_create_custom(
-    probe: &Probe,
-    topic: &str,
-    create_as: Option<&str>,
-) -> Result<(CustomFactory, TypeInfo, Option<Box<dyn Any>>)> {
+fn open_or_create_custom(probe: &Probe, topic: &str, create_as: Option<&str>) -> Result<Opened> {
     let mut keep = None;
     let sc = match static_config(probe.domain(), topic)? {
         Some(sc) => sc,
@@ -66,7 +70,9 @@ fn open_or_create_custom(
                 qos: qos_for(topic),
             };
             keep = Some(visit_type(type_name, creator).ok_or_else(|| {
-                Error::Config(format!("cannot create topic '{topic}': type '{type_name}' is not registered"))
+                Error::Config(format!(
+                    "cannot create topic '{topic}': type '{type_name}' is not registered"
+                ))
             })??);
             static_config(probe.domain(), topic)?.ok_or_else(|| Error::Ipc {
                 what: format!("creating topic '{topic}'"),
@@ -76,11 +82,15 @@ fn open_or_create_custom(
     };
     let details = *sc.publish_subscribe().message_type_details();
     let f = open_custom(&probe.node, topic, &details)?;
-    Ok((f, TypeInfo {
-        name: details.payload.type_name().to_string(),
-        size: details.payload.size(),
-        alignment: details.payload.alignment(),
-    }, keep))
+    Ok((
+        f,
+        TypeInfo {
+            name: details.payload.type_name().to_string(),
+            size: details.payload.size(),
+            alignment: details.payload.alignment(),
+        },
+        keep,
+    ))
 }
 
 /// The event service paired with a topic: created with the catalogue QoS for catalogue topics,
@@ -94,7 +104,9 @@ fn event_for(probe: &Probe, topic: &str) -> Option<EvFactory> {
 }
 
 /// A received sample, read in place from shared memory.
-pub struct RawSample(iceoryx2::sample::Sample<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>);
+pub struct RawSample(
+    iceoryx2::sample::Sample<ipc::Service, [CustomPayloadMarker], CustomHeaderMarker>,
+);
 
 impl RawSample {
     /// The payload's bytes (exactly the payload type's size).
@@ -122,7 +134,12 @@ impl RawSubscriber {
     /// Subscribes to `topic` with a queue of `buffer` samples (clamped to the topic's maximum).
     /// With `create_as`, a missing topic is created with that registered type (waiting for a
     /// publisher that has not started yet).
-    pub fn open(probe: &Probe, topic: &str, buffer: usize, create_as: Option<&str>) -> Result<Self> {
+    pub fn open(
+        probe: &Probe,
+        topic: &str,
+        buffer: usize,
+        create_as: Option<&str>,
+    ) -> Result<Self> {
         let (f, payload, keep) = open_or_create_custom(probe, topic, create_as)?;
         let max = f.static_config().subscriber_max_buffer_size();
         let port = f
@@ -194,12 +211,18 @@ impl RawPublisher {
     /// type if it is registered, else generically with the given name, size and alignment.
     /// An existing topic of another type is refused.
     pub fn open(probe: &Probe, topic: &str, payload: &TypeInfo) -> Result<Self> {
-        let registered = shared_types::registry::registered_type_names().contains(&payload.name.as_str());
-        let (factory, actual, keep) = if registered || static_config(probe.domain(), topic)?.is_some() {
-            open_or_create_custom(probe, topic, registered.then_some(payload.name.as_str()))?
-        } else {
-            (create_foreign(probe, topic, payload)?, payload.clone(), None)
-        };
+        let registered =
+            shared_types::registry::registered_type_names().contains(&payload.name.as_str());
+        let (factory, actual, keep) =
+            if registered || static_config(probe.domain(), topic)?.is_some() {
+                open_or_create_custom(probe, topic, registered.then_some(payload.name.as_str()))?
+            } else {
+                (
+                    create_foreign(probe, topic, payload)?,
+                    payload.clone(),
+                    None,
+                )
+            };
         if actual.name != payload.name || actual.size != payload.size {
             return Err(Error::TopicMismatch {
                 topic: topic.into(),
@@ -248,7 +271,11 @@ impl RawPublisher {
         if bytes.len() != self.payload.size {
             return Err(Error::TopicMismatch {
                 topic: self.topic.clone(),
-                detail: format!("a sample of {} bytes for a {}-byte payload", bytes.len(), self.payload.size),
+                detail: format!(
+                    "a sample of {} bytes for a {}-byte payload",
+                    bytes.len(),
+                    self.payload.size
+                ),
             });
         }
         // SAFETY: a fixed-size payload is loaned as one element of `payload.size` bytes.
@@ -267,9 +294,12 @@ impl RawPublisher {
         }
         // SAFETY: every byte was written just above.
         let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(ipc(format!("sending on '{}'", self.topic)))?;
+        sample
+            .send()
+            .map_err(ipc(format!("sending on '{}'", self.topic)))?;
         if let Some(n) = &self.notifier {
-            n.notify().map_err(ipc(format!("notifying '{}'", self.topic)))?;
+            n.notify()
+                .map_err(ipc(format!("notifying '{}'", self.topic)))?;
         }
         Ok(())
     }
@@ -278,8 +308,18 @@ impl RawPublisher {
 /// Creates a topic of a type we do not know (replaying a foreign recording).
 fn create_foreign(probe: &Probe, topic: &str, payload: &TypeInfo) -> Result<CustomFactory> {
     let name = service_name(topic)?;
-    let detail = TypeDetail::__internal_new_from_parts(TypeVariant::FixedSize, &payload.name, payload.size, payload.alignment)
-        .map_err(|e| Error::Config(format!("type name '{}' does not fit iceoryx2: {e:?}", payload.name)))?;
+    let detail = TypeDetail::__internal_new_from_parts(
+        TypeVariant::FixedSize,
+        &payload.name,
+        payload.size,
+        payload.alignment,
+    )
+    .map_err(|e| {
+        Error::Config(format!(
+            "type name '{}' does not fit iceoryx2: {e:?}",
+            payload.name
+        ))
+    })?;
     let header = TypeDetail::new::<()>(TypeVariant::FixedSize);
     let qos = Qos::CONTROL;
     // SAFETY: samples are written as byte slices of exactly `payload.size`.
