@@ -1,0 +1,224 @@
+//! Exact Euclidean distance transform of the blocking cells (Felzenszwalb and Huttenlocher 2012).
+//!
+//! `DistanceField` stores, for every cell centre, the distance to the nearest blocking cell centre. Queries
+//! at arbitrary points return a *lower bound* on the distance from the point to the nearest blocking cell
+//! square, so that a clearance computed from it is conservative (obstacles are treated as squares).
+
+use crate::grid::Grid;
+
+/// Distances larger than any map; used where the grid has no blocking cell at all.
+const FAR: f64 = 1.0e9;
+
+#[derive(Debug, Clone)]
+pub struct DistanceField {
+    width: usize,
+    height: usize,
+    resolution_m: f64,
+    /// Distance (m) from each cell centre to the nearest blocking cell centre; 0 on blocking cells.
+    dist_m: Vec<f64>,
+    grid: Grid,
+}
+
+/// 1-D squared-distance transform of `f` (lower envelope of parabolas), written into `d`.
+fn edt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    let mut k = 0usize;
+    v[0] = 0;
+    z[0] = f64::NEG_INFINITY;
+    z[1] = f64::INFINITY;
+    for q in 1..n {
+        loop {
+            let p = v[k];
+            let s =
+                ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * (q as f64 - p as f64));
+            if s <= z[k] && k > 0 {
+                k -= 1;
+            } else {
+                k += 1;
+                v[k] = q;
+                z[k] = s;
+                z[k + 1] = f64::INFINITY;
+                break;
+            }
+        }
+    }
+    k = 0;
+    for (q, dq) in d.iter_mut().enumerate() {
+        while z[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = v[k];
+        let dx = q as f64 - p as f64;
+        *dq = dx * dx + f[p];
+    }
+}
+
+impl DistanceField {
+    pub fn new(grid: &Grid) -> Self {
+        let (w, h) = (grid.width(), grid.height());
+        // A one-cell blocking frame around the map: outside the map counts as an obstacle.
+        let (pw, ph) = (w + 2, h + 2);
+        let big = FAR * FAR;
+        // Squared distances in cells; a huge but finite value where there is no obstacle keeps the
+        // parabola intersections well defined.
+        let mut sq = vec![0.0; pw * ph];
+        for iy in 0..h {
+            for ix in 0..w {
+                if !grid.cells()[iy * w + ix].is_blocking() {
+                    sq[(iy + 1) * pw + ix + 1] = big;
+                }
+            }
+        }
+        let n = pw.max(ph);
+        let (mut f, mut d, mut v, mut z) = (
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0usize; n],
+            vec![0.0; n + 1],
+        );
+        for ix in 0..pw {
+            for iy in 0..ph {
+                f[iy] = sq[iy * pw + ix];
+            }
+            edt_1d(&f[..ph], &mut d[..ph], &mut v, &mut z);
+            for iy in 0..ph {
+                sq[iy * pw + ix] = d[iy];
+            }
+        }
+        for iy in 0..ph {
+            f[..pw].copy_from_slice(&sq[iy * pw..(iy + 1) * pw]);
+            edt_1d(&f[..pw], &mut d[..pw], &mut v, &mut z);
+            sq[iy * pw..(iy + 1) * pw].copy_from_slice(&d[..pw]);
+        }
+        let r = grid.resolution_m();
+        let mut dist_m = vec![0.0; w * h];
+        for iy in 0..h {
+            for ix in 0..w {
+                let s = sq[(iy + 1) * pw + ix + 1];
+                dist_m[iy * w + ix] = if s >= big * 0.5 { FAR } else { s.sqrt() * r };
+            }
+        }
+        Self {
+            width: w,
+            height: h,
+            resolution_m: r,
+            dist_m,
+            grid: grid.clone(),
+        }
+    }
+
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    /// Distance (m) from the centre of cell (ix, iy) to the nearest blocking cell centre; 0 outside the map.
+    pub fn cell_distance_m(&self, ix: i64, iy: i64) -> f64 {
+        if ix < 0 || iy < 0 || ix as usize >= self.width || iy as usize >= self.height {
+            return 0.0;
+        }
+        self.dist_m[iy as usize * self.width + ix as usize]
+    }
+
+    /// Lower bound on the distance (m) from a world point to the nearest blocking cell *square*;
+    /// 0 or negative means the point may touch an obstacle. Points outside the map return a negative value.
+    ///
+    /// For each of the 4 surrounding cell centres c: d(p) >= d(c) - |p - c| (1-Lipschitz), and a square's
+    /// points lie within half a diagonal of its centre.
+    pub fn distance_lower_bound_m(&self, x_m: f64, y_m: f64) -> f64 {
+        let r = self.resolution_m;
+        let [mx, my] = self.grid.world_to_map(x_m, y_m);
+        let (ix, iy) = ((mx / r).floor() as i64, (my / r).floor() as i64);
+        if self.grid.is_blocking(ix, iy) {
+            return -r * 0.5;
+        }
+        let gx = mx / r - 0.5;
+        let gy = my / r - 0.5;
+        let (x0, y0) = (gx.floor() as i64, gy.floor() as i64);
+        let mut best = f64::NEG_INFINITY;
+        for (cx, cy) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
+            let off = ((gx - cx as f64).hypot(gy - cy as f64)) * r;
+            best = best.max(self.cell_distance_m(cx, cy) - off);
+        }
+        best - r * std::f64::consts::FRAC_1_SQRT_2
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::Cell;
+
+    /// Includes the frame of cells just outside the map, which counts as blocking.
+    fn brute_force(grid: &Grid, ix: i64, iy: i64) -> f64 {
+        let mut best = FAR;
+        for jy in -1..=grid.height() as i64 {
+            for jx in -1..=grid.width() as i64 {
+                if grid.is_blocking(jx, jy) {
+                    let d = ((ix - jx) as f64).hypot((iy - jy) as f64) * grid.resolution_m();
+                    best = best.min(d);
+                }
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn matches_brute_force_on_random_grid() {
+        let mut g = Grid::new(23, 17, 0.05, [0.0; 3], Cell::Free).unwrap();
+        let mut s = 99u64;
+        for iy in 0..17 {
+            for ix in 0..23 {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+                if (s >> 60) == 0 {
+                    g.set(ix, iy, Cell::Occupied);
+                }
+            }
+        }
+        let df = DistanceField::new(&g);
+        for iy in 0..17 {
+            for ix in 0..23 {
+                let a = df.cell_distance_m(ix, iy);
+                let b = brute_force(&g, ix, iy);
+                assert!((a - b).abs() < 1e-9, "({ix},{iy}): {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn lower_bound_never_exceeds_true_distance_to_squares() {
+        let mut g = Grid::new(30, 30, 0.1, [0.0; 3], Cell::Free).unwrap();
+        g.set(10, 12, Cell::Occupied);
+        g.set(20, 5, Cell::Unknown);
+        let df = DistanceField::new(&g);
+        let square_dist = |px: f64, py: f64, ix: f64, iy: f64| {
+            let dx = (px - (ix + 0.5) * 0.1).abs() - 0.05;
+            let dy = (py - (iy + 0.5) * 0.1).abs() - 0.05;
+            dx.max(0.0).hypot(dy.max(0.0))
+        };
+        let mut worst_gap: f64 = 0.0;
+        for k in 0..900 {
+            let px = 0.05 + (k % 30) as f64 * 0.0987;
+            let py = 0.07 + (k / 30) as f64 * 0.0951;
+            let edge = px.min(py).min(3.0 - px).min(3.0 - py);
+            let truth = square_dist(px, py, 10.0, 12.0)
+                .min(square_dist(px, py, 20.0, 5.0))
+                .min(edge);
+            let lb = df.distance_lower_bound_m(px, py);
+            assert!(lb <= truth + 1e-9, "({px},{py}) lb {lb} > truth {truth}");
+            worst_gap = worst_gap.max(truth - lb);
+        }
+        // Conservative, but not uselessly so: within about two cells.
+        assert!(worst_gap < 0.2, "gap {worst_gap}");
+    }
+
+    #[test]
+    fn map_edge_counts_as_obstacle() {
+        let g = Grid::new(5, 5, 0.1, [0.0; 3], Cell::Free).unwrap();
+        let df = DistanceField::new(&g);
+        assert!((df.cell_distance_m(2, 2) - 0.3).abs() < 1e-12);
+        assert!(df.distance_lower_bound_m(-1.0, 0.2) < 0.0);
+    }
+}
