@@ -12,7 +12,11 @@ use std::process::ExitCode;
 pub const DEFAULT_PIPELINE: &str = "config/pipeline.toml";
 
 #[derive(Parser, Debug)]
-#[command(name = "orchestrator", version, about = "Launch, supervise and evaluate the ballbot wheelchair-pushing pipeline")]
+#[command(
+    name = "orchestrator",
+    version,
+    about = "Launch, supervise and evaluate the ballbot wheelchair-pushing pipeline"
+)]
 pub struct Cli {
     /// iceoryx2 domain (prefix) of the pipeline [default: the config's, else BALLBOT_DOMAIN, else "ballbot"]
     #[arg(long, global = true)]
@@ -46,6 +50,26 @@ pub enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Status of the running pipeline's services
+    Status {
+        /// Machine-readable: {"services": [{"name", "pid", "state", "restarts", ...}]}
+        #[arg(long)]
+        json: bool,
+    },
+    /// Stop the running pipeline safely (chair to rest, services in reverse order)
+    Stop,
+    /// Hot-swap one service for a new binary or new parameters while the rest runs
+    Swap {
+        service: String,
+        /// Replacement executable (default: the current one)
+        #[arg(long)]
+        bin: Option<String>,
+        /// Parameter override for the new instance, passed as `--key value`
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Clean the iceoryx2 resources a crashed pipeline left in a domain (through the API)
+    Clean,
     /// Run one of the paper's experiments (config/experiments/NAME.toml) in lockstep
     Experiment {
         /// Experiment name
@@ -87,15 +111,169 @@ pub fn main() -> ExitCode {
         out: None,
         quiet: false,
     });
+    let domain = || runtime::Domain::resolve(cli.domain.as_deref());
     match command {
-        Command::Run { config, lockstep, realtime, duration, seed, out, quiet } => {
+        Command::Status { json } => {
+            let d = match domain() {
+                Ok(d) => d,
+                Err(e) => return fail(e),
+            };
+            match runtime::control::request(
+                &d,
+                r#"{"cmd":"status"}"#,
+                std::time::Duration::from_secs(3),
+            ) {
+                Ok(r) => {
+                    let v: serde_json::Value = serde_json::from_str(&r).unwrap_or_default();
+                    let st = &v["status"];
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(st).unwrap_or_default());
+                    } else {
+                        println!(
+                            "pipeline '{}' on domain '{}' ({}), up {:.1} s",
+                            st["pipeline"].as_str().unwrap_or("?"),
+                            st["domain"].as_str().unwrap_or("?"),
+                            st["mode"].as_str().unwrap_or("?"),
+                            st["uptime_s"].as_f64().unwrap_or(0.0)
+                        );
+                        println!(
+                            "{:<16} {:>8} {:<11} {:>8} {:>4} {:>9} {:>9} {:>9}",
+                            "service",
+                            "pid",
+                            "state",
+                            "restarts",
+                            "gen",
+                            "uptime_s",
+                            "rate_hz",
+                            "overruns"
+                        );
+                        for s in st["services"].as_array().cloned().unwrap_or_default() {
+                            println!(
+                                "{:<16} {:>8} {:<11} {:>8} {:>4} {:>9.1} {:>9.1} {:>9}",
+                                s["name"].as_str().unwrap_or("?"),
+                                s["pid"]
+                                    .as_u64()
+                                    .map(|p| p.to_string())
+                                    .unwrap_or("-".into()),
+                                s["state"].as_str().unwrap_or("?"),
+                                s["restarts"].as_u64().unwrap_or(0),
+                                s["generation"].as_u64().unwrap_or(0),
+                                s["uptime_s"].as_f64().unwrap_or(0.0),
+                                s["rate_hz"].as_f64().unwrap_or(0.0),
+                                s["overruns"].as_u64().unwrap_or(0)
+                            );
+                            if let Some(f) = s["failure"].as_str() {
+                                println!("    failed: {f}");
+                            }
+                        }
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail(e),
+            }
+        }
+        Command::Stop => {
+            let d = match domain() {
+                Ok(d) => d,
+                Err(e) => return fail(e),
+            };
+            match runtime::control::request(
+                &d,
+                r#"{"cmd":"stop"}"#,
+                std::time::Duration::from_secs(3),
+            ) {
+                Ok(_) => {
+                    println!("orchestrator: stop requested on domain '{}'", d.name());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail(e),
+            }
+        }
+        Command::Swap { service, bin, set } => {
+            let d = match domain() {
+                Ok(d) => d,
+                Err(e) => return fail(e),
+            };
+            let req =
+                serde_json::json!({"cmd": "swap", "service": service, "bin": bin, "set": set})
+                    .to_string();
+            let r = match runtime::control::request(&d, &req, std::time::Duration::from_secs(3)) {
+                Ok(r) => r,
+                Err(e) => return fail(e),
+            };
+            let v: serde_json::Value = serde_json::from_str(&r).unwrap_or_default();
+            let Some(id) = v["swap_id"].as_u64() else {
+                return fail(format!(
+                    "swap refused: {}",
+                    v["error"].as_str().unwrap_or(&r)
+                ));
+            };
+            let t0 = std::time::Instant::now();
+            loop {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                let q = serde_json::json!({"cmd": "swap_status", "swap_id": id}).to_string();
+                let r = match runtime::control::request(&d, &q, std::time::Duration::from_secs(3)) {
+                    Ok(r) => r,
+                    Err(e) => return fail(format!("lost the orchestrator during the swap: {e}")),
+                };
+                let v: serde_json::Value = serde_json::from_str(&r).unwrap_or_default();
+                if v["done"].as_bool() == Some(true) {
+                    let msg = v["message"].as_str().unwrap_or("");
+                    return if v["swapped"].as_bool() == Some(true) {
+                        println!("orchestrator: {msg}");
+                        ExitCode::SUCCESS
+                    } else {
+                        eprintln!("orchestrator: swap of '{service}' {msg}");
+                        ExitCode::from(1)
+                    };
+                }
+                if t0.elapsed() > std::time::Duration::from_secs(30) {
+                    return fail("the swap did not finish within 30 s");
+                }
+            }
+        }
+        Command::Clean => {
+            let d = match domain() {
+                Ok(d) => d,
+                Err(e) => return fail(e),
+            };
+            match d.cleanup_dead_nodes() {
+                Ok(n) => println!(
+                    "orchestrator: cleaned {n} dead node(s) in domain '{}'",
+                    d.name()
+                ),
+                Err(e) => return fail(e),
+            }
+            match d.remove_all() {
+                Ok(()) => {
+                    println!("orchestrator: domain '{}' is clean", d.name());
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail(e),
+            }
+        }
+        Command::Run {
+            config,
+            lockstep,
+            realtime,
+            duration,
+            seed,
+            out,
+            quiet,
+        } => {
             let mut cfg = match PipelineConfig::load(&config) {
                 Ok(c) => c,
                 Err(e) => return fail(e),
             };
             let ov = Overrides {
                 domain: cli.domain.clone(),
-                mode: if lockstep { Some(Mode::Lockstep) } else if realtime { Some(Mode::Realtime) } else { None },
+                mode: if lockstep {
+                    Some(Mode::Lockstep)
+                } else if realtime {
+                    Some(Mode::Realtime)
+                } else {
+                    None
+                },
                 duration_s: duration,
                 seed,
             };
@@ -103,7 +281,9 @@ pub fn main() -> ExitCode {
                 return fail("--duration must be a non-negative number of seconds");
             }
             ov.apply(&mut cfg);
-            let domain_name = cfg.domain.clone().unwrap_or_else(|| std::env::var("BALLBOT_DOMAIN").unwrap_or_else(|_| "ballbot".into()));
+            let domain_name = cfg.domain.clone().unwrap_or_else(|| {
+                std::env::var("BALLBOT_DOMAIN").unwrap_or_else(|_| "ballbot".into())
+            });
             let out = out.unwrap_or_else(|| PathBuf::from("target/run").join(&domain_name));
             println!(
                 "orchestrator: pipeline '{}' ({} services, {}, domain '{}'); logs in {}",
@@ -113,15 +293,37 @@ pub fn main() -> ExitCode {
                 domain_name,
                 out.join("logs").display()
             );
-            match run::run(&cfg, &shutdown, RunOptions { out_dir: out, echo_logs: !quiet, on_progress: None }) {
+            match run::run(
+                &cfg,
+                &shutdown,
+                RunOptions {
+                    out_dir: out,
+                    echo_logs: !quiet,
+                    on_progress: None,
+                },
+            ) {
                 Ok(r) => {
                     println!(
                         "orchestrator: stopped after {:.1} s wall{}{}",
                         r.wall_s,
-                        if r.sim_s > 0.0 { format!(", {:.1} s simulated (x{:.1})", r.sim_s, r.realtime_factor) } else { String::new() },
-                        r.recording.as_ref().map(|p| format!(", {} messages recorded to {}", r.recorded_messages, p.display())).unwrap_or_default()
+                        if r.sim_s > 0.0 {
+                            format!(", {:.1} s simulated (x{:.1})", r.sim_s, r.realtime_factor)
+                        } else {
+                            String::new()
+                        },
+                        r.recording
+                            .as_ref()
+                            .map(|p| format!(
+                                ", {} messages recorded to {}",
+                                r.recorded_messages,
+                                p.display()
+                            ))
+                            .unwrap_or_default()
                     );
-                    if r.failures.is_empty() {
+                    if let Some(e) = &r.escalation {
+                        eprintln!("orchestrator: safe stop after escalation: {e}");
+                        ExitCode::from(3)
+                    } else if r.failures.is_empty() {
                         ExitCode::SUCCESS
                     } else {
                         for (n, d) in &r.failures {
@@ -133,7 +335,13 @@ pub fn main() -> ExitCode {
                 Err(e) => fail(e),
             }
         }
-        Command::Experiment { name, list, seed, seeds, out } => {
+        Command::Experiment {
+            name,
+            list,
+            seed,
+            seeds,
+            out,
+        } => {
             if list {
                 return match experiment::list() {
                     Ok(l) => {
@@ -149,10 +357,18 @@ pub fn main() -> ExitCode {
             if seeds == 0 {
                 return fail("--seeds must be at least 1");
             }
-            let opts = ExperimentOptions { seed, seeds, out, progress: true };
+            let opts = ExperimentOptions {
+                seed,
+                seeds,
+                out,
+                progress: true,
+            };
             match experiment::run(&name, &opts, &shutdown) {
                 Ok(dir) => {
-                    println!("{}", std::fs::read_to_string(dir.join("report.md")).unwrap_or_default());
+                    println!(
+                        "{}",
+                        std::fs::read_to_string(dir.join("report.md")).unwrap_or_default()
+                    );
                     println!("orchestrator: results in {}", dir.display());
                     ExitCode::SUCCESS
                 }

@@ -99,6 +99,76 @@ pub struct ServiceSection {
     pub env: toml::Table,
     #[serde(default = "default_true")]
     pub enabled: bool,
+    /// Restart policy: "always", "on-failure" (default) or "never".
+    #[serde(default)]
+    pub restart: Restart,
+    /// First restart delay; doubles with each restart inside the window, up to the maximum.
+    #[serde(default = "default_backoff_initial")]
+    pub backoff_initial_ms: u64,
+    #[serde(default = "default_backoff_max")]
+    pub backoff_max_ms: u64,
+    /// Restart intensity: at most this many restarts within `restart_window_s`.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    #[serde(default = "default_window")]
+    pub restart_window_s: f64,
+    /// Past its intensity a critical service brings the pipeline to a safe stop; a
+    /// non-critical one is marked failed and the rest runs on.
+    #[serde(default = "default_true")]
+    pub critical: bool,
+    /// No health message for this long means a hang: kill and restart (0 disables).
+    #[serde(default = "default_health_deadline")]
+    pub health_deadline_ms: u64,
+    /// "one_for_one" (default) or "rest_for_one": restarting this service also restarts the
+    /// services that depend on it (their state derives from it).
+    #[serde(default)]
+    pub group: Group,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    Always,
+    #[default]
+    OnFailure,
+    Never,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Group {
+    #[default]
+    OneForOne,
+    RestForOne,
+}
+
+/// Supervision policy of one service.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    pub restart: Restart,
+    pub backoff_initial_ms: u64,
+    pub backoff_max_ms: u64,
+    pub max_restarts: u32,
+    pub restart_window_s: f64,
+    pub critical: bool,
+    pub health_deadline_ms: u64,
+    pub group: Group,
+}
+
+fn default_backoff_initial() -> u64 {
+    5
+}
+fn default_backoff_max() -> u64 {
+    2000
+}
+fn default_max_restarts() -> u32 {
+    5
+}
+fn default_window() -> f64 {
+    10.0
+}
+fn default_health_deadline() -> u64 {
+    1000
 }
 
 fn default_true() -> bool {
@@ -121,6 +191,7 @@ pub struct ServiceConfig {
     pub rate_hz: f64,
     pub after: Vec<String>,
     pub env: Vec<(String, String)>,
+    pub policy: Policy,
 }
 
 /// A validated pipeline, services in start order.
@@ -152,7 +223,10 @@ fn key_at(src: &str, offset: usize) -> String {
         .map(|l| l.trim_matches(|c| c == '[' || c == ']').to_string())
         .unwrap_or_default();
     let k = line.split('=').next().map(str::trim).unwrap_or("");
-    match (table.is_empty(), k.is_empty() || line.trim_start().starts_with('[')) {
+    match (
+        table.is_empty(),
+        k.is_empty() || line.trim_start().starts_with('['),
+    ) {
         (true, _) => k.to_string(),
         (false, true) => table,
         (false, false) => format!("{table}.{k}"),
@@ -161,7 +235,11 @@ fn key_at(src: &str, offset: usize) -> String {
 
 /// Line (1-based) of a byte offset.
 fn line_of(src: &str, offset: usize) -> usize {
-    src[..offset.min(src.len())].bytes().filter(|b| *b == b'\n').count() + 1
+    src[..offset.min(src.len())]
+        .bytes()
+        .filter(|b| *b == b'\n')
+        .count()
+        + 1
 }
 
 impl PipelineConfig {
@@ -190,14 +268,23 @@ impl PipelineConfig {
         let p = raw.pipeline;
         let base = *p.base_rate_hz.get_ref();
         if !(base.is_finite() && base > 0.0 && base <= 100_000.0) {
-            return Err(err(Some(p.base_rate_hz.span()), "pipeline.base_rate_hz", format!("{base} Hz is out of range (0, 100000]")));
+            return Err(err(
+                Some(p.base_rate_hz.span()),
+                "pipeline.base_rate_hz",
+                format!("{base} Hz is out of range (0, 100000]"),
+            ));
         }
         let dur = *p.duration_s.get_ref();
         if !(dur.is_finite() && dur >= 0.0) {
-            return Err(err(Some(p.duration_s.span()), "pipeline.duration_s", format!("{dur} must be a non-negative number of seconds (0: until stopped)")));
+            return Err(err(
+                Some(p.duration_s.span()),
+                "pipeline.duration_s",
+                format!("{dur} must be a non-negative number of seconds (0: until stopped)"),
+            ));
         }
         if let Some(d) = &p.domain {
-            runtime::Domain::new(d.get_ref()).map_err(|e| err(Some(d.span()), "pipeline.domain", e.to_string()))?;
+            runtime::Domain::new(d.get_ref())
+                .map_err(|e| err(Some(d.span()), "pipeline.domain", e.to_string()))?;
         }
         // Services are parsed one by one so an error can name the service.
         let mut services = Vec::new();
@@ -209,16 +296,46 @@ impl PipelineConfig {
             }
             let header_span = src.find(&format!("[services.{name}]")).map(|o| o..o + 1);
             let rate = *s.rate_hz.get_ref();
-            let span_or = |sp: std::ops::Range<usize>| if sp.start == sp.end { header_span.clone() } else { Some(sp) };
+            let span_or = |sp: std::ops::Range<usize>| {
+                if sp.start == sp.end {
+                    header_span.clone()
+                } else {
+                    Some(sp)
+                }
+            };
             if !(rate.is_finite() && rate > 0.0) {
-                return Err(err(span_or(s.rate_hz.span()), &format!("{key}.rate_hz"), format!("{rate} Hz must be positive")));
+                return Err(err(
+                    span_or(s.rate_hz.span()),
+                    &format!("{key}.rate_hz"),
+                    format!("{rate} Hz must be positive"),
+                ));
             }
             let ratio = base / rate;
             if (ratio - ratio.round()).abs() > 1e-6 || ratio.round() < 1.0 {
-                return Err(err(span_or(s.rate_hz.span()), &format!("{key}.rate_hz"), format!("{rate} Hz does not divide the base rate {base} Hz (lockstep needs a whole number of base ticks per cycle)")));
+                return Err(err(
+                    span_or(s.rate_hz.span()),
+                    &format!("{key}.rate_hz"),
+                    format!(
+                        "{rate} Hz does not divide the base rate {base} Hz (lockstep needs a whole number of base ticks per cycle)"
+                    ),
+                ));
+            }
+            if !(s.restart_window_s.is_finite() && s.restart_window_s > 0.0) {
+                return Err(err(
+                    header_span.clone(),
+                    &format!("{key}.restart_window_s"),
+                    format!(
+                        "{} must be a positive number of seconds",
+                        s.restart_window_s
+                    ),
+                ));
             }
             if s.bin.get_ref().trim().is_empty() {
-                return Err(err(span_or(s.bin.span()), &format!("{key}.bin"), "is empty".into()));
+                return Err(err(
+                    span_or(s.bin.span()),
+                    &format!("{key}.bin"),
+                    "is empty".into(),
+                ));
             }
             let mut env = Vec::new();
             for (k, v) in &s.env {
@@ -227,11 +344,22 @@ impl PipelineConfig {
                     toml::Value::Integer(i) => i.to_string(),
                     toml::Value::Float(f) => f.to_string(),
                     toml::Value::Boolean(b) => b.to_string(),
-                    other => return Err(err(header_span.clone(), &format!("{key}.env.{k}"), format!("must be a string, number or bool, not {}", other.type_str()))),
+                    other => {
+                        return Err(err(
+                            header_span.clone(),
+                            &format!("{key}.env.{k}"),
+                            format!("must be a string, number or bool, not {}", other.type_str()),
+                        ));
+                    }
                 };
                 env.push((k.clone(), v));
             }
-            spans.push(s.after.iter().map(|a| (a.get_ref().clone(), span_or(a.span()))).collect::<Vec<_>>());
+            spans.push(
+                s.after
+                    .iter()
+                    .map(|a| (a.get_ref().clone(), span_or(a.span())))
+                    .collect::<Vec<_>>(),
+            );
             services.push(ServiceConfig {
                 name: name.clone(),
                 bin: s.bin.get_ref().clone(),
@@ -239,6 +367,16 @@ impl PipelineConfig {
                 rate_hz: rate,
                 after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
                 env,
+                policy: Policy {
+                    restart: s.restart,
+                    backoff_initial_ms: s.backoff_initial_ms,
+                    backoff_max_ms: s.backoff_max_ms.max(s.backoff_initial_ms),
+                    max_restarts: s.max_restarts,
+                    restart_window_s: s.restart_window_s,
+                    critical: s.critical,
+                    health_deadline_ms: s.health_deadline_ms,
+                    group: s.group,
+                },
             });
         }
         if services.is_empty() {
@@ -248,22 +386,44 @@ impl PipelineConfig {
         for (s, sp) in services.iter().zip(&spans) {
             for (dep, span) in sp {
                 if !names.contains(dep) {
-                    return Err(err(span.clone(), &format!("services.{}.after", s.name), format!("unknown service '{dep}' (known: {})", names.iter().cloned().collect::<Vec<_>>().join(", "))));
+                    return Err(err(
+                        span.clone(),
+                        &format!("services.{}.after", s.name),
+                        format!(
+                            "unknown service '{dep}' (known: {})",
+                            names.iter().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
                 }
             }
         }
         let master = p.clock_master.get_ref().clone();
         if !names.contains(&master) {
-            return Err(err(Some(p.clock_master.span()), "pipeline.clock_master", format!("unknown service '{master}'")));
+            return Err(err(
+                Some(p.clock_master.span()),
+                "pipeline.clock_master",
+                format!("unknown service '{master}'"),
+            ));
         }
-        if let Some(m) = services.iter().find(|s| s.name == master) {
-            if (m.rate_hz - base).abs() > 1e-9 {
-                return Err(err(Some(p.clock_master.span()), "pipeline.clock_master", format!("'{master}' runs at {} Hz but the clock master must run at the base rate {base} Hz", m.rate_hz)));
-            }
+        if let Some(m) = services.iter().find(|s| s.name == master)
+            && (m.rate_hz - base).abs() > 1e-9
+        {
+            return Err(err(
+                Some(p.clock_master.span()),
+                "pipeline.clock_master",
+                format!(
+                    "'{master}' runs at {} Hz but the clock master must run at the base rate {base} Hz",
+                    m.rate_hz
+                ),
+            ));
         }
         for r in &p.record {
             if shared_types::topics::find(r.get_ref()).is_none() {
-                return Err(err(Some(r.span()), "pipeline.record", format!("unknown topic '{}'", r.get_ref())));
+                return Err(err(
+                    Some(r.span()),
+                    "pipeline.record",
+                    format!("unknown topic '{}'", r.get_ref()),
+                ));
             }
         }
         let services = start_order(services).map_err(|m| err(None, "services", m))?;
@@ -344,7 +504,10 @@ rate_hz = 1000
         assert!(e.starts_with("p.toml:9: services.ctl.rate_hz:"), "{e}");
         let bad = OK.replace("after = [\"plant\"]", "after = [\"plnt\"]");
         let e = parse(&bad).unwrap_err().to_string();
-        assert!(e.contains(":10: services.ctl.after: unknown service 'plnt'"), "{e}");
+        assert!(
+            e.contains(":10: services.ctl.after: unknown service 'plnt'"),
+            "{e}"
+        );
         let bad = OK.replace("bin = \"stub-plant\"", "bin = \"stub-plant\"\nbogus = 1");
         let e = parse(&bad).unwrap_err().to_string();
         assert!(e.contains("services.plant") && e.contains("bogus"), "{e}");
@@ -353,7 +516,10 @@ rate_hz = 1000
         assert!(e.starts_with("p.toml:4"), "{e}");
         let bad = OK.replace("record = [\"robot/state\"]", "record = [\"robot/stat\"]");
         let e = parse(&bad).unwrap_err().to_string();
-        assert!(e.contains(":5: pipeline.record: unknown topic 'robot/stat'"), "{e}");
+        assert!(
+            e.contains(":5: pipeline.record: unknown topic 'robot/stat'"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -61,7 +61,8 @@ pub struct ExperimentFile {
 
 impl ExperimentFile {
     pub fn load(path: &Path) -> Result<Self, String> {
-        let src = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+        let src = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
         let f: ExperimentFile = toml::from_str(&src).map_err(|e| {
             let line = e.span().map(|s| src[..s.start].lines().count().max(1));
             match line {
@@ -70,7 +71,10 @@ impl ExperimentFile {
             }
         })?;
         if !(f.experiment.duration_s.is_finite() && f.experiment.duration_s > 0.0) {
-            return Err(format!("{}: experiment.duration_s must be positive", path.display()));
+            return Err(format!(
+                "{}: experiment.duration_s must be positive",
+                path.display()
+            ));
         }
         if metrics::lookup(&f.experiment.metrics).is_none() {
             return Err(format!(
@@ -91,8 +95,14 @@ pub fn list() -> Result<Vec<(String, String)>, String> {
     for entry in dir.flatten() {
         let p = entry.path();
         if p.extension().is_some_and(|e| e == "toml") {
-            let name = p.file_stem().unwrap_or_default().to_string_lossy().to_string();
-            let desc = ExperimentFile::load(&p).map(|f| f.experiment.description).unwrap_or_else(|e| format!("(invalid: {e})"));
+            let name = p
+                .file_stem()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .to_string();
+            let desc = ExperimentFile::load(&p)
+                .map(|f| f.experiment.description)
+                .unwrap_or_else(|e| format!("(invalid: {e})"));
             out.push((name, desc));
         }
     }
@@ -107,13 +117,22 @@ pub struct ExperimentOptions {
     pub progress: bool,
 }
 
-fn apply(cfg: &mut PipelineConfig, overrides: &IndexMap<String, ServiceOverride>, file: &Path) -> Result<(), String> {
+fn apply(
+    cfg: &mut PipelineConfig,
+    overrides: &IndexMap<String, ServiceOverride>,
+    file: &Path,
+) -> Result<(), String> {
     for (name, o) in overrides {
         let svc = cfg
             .services
             .iter_mut()
             .find(|s| &s.name == name)
-            .ok_or_else(|| format!("{}: services.{name}: the pipeline has no such service", file.display()))?;
+            .ok_or_else(|| {
+                format!(
+                    "{}: services.{name}: the pipeline has no such service",
+                    file.display()
+                )
+            })?;
         if let Some(a) = &o.args {
             svc.args = a.clone();
         }
@@ -126,28 +145,52 @@ fn apply(cfg: &mut PipelineConfig, overrides: &IndexMap<String, ServiceOverride>
 }
 
 /// Runs an experiment; returns the output directory.
-pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Result<PathBuf, String> {
+pub fn run(
+    name: &str,
+    opts: &ExperimentOptions,
+    shutdown: &ShutdownFlag,
+) -> Result<PathBuf, String> {
     let file = PathBuf::from(EXPERIMENT_DIR).join(format!("{name}.toml"));
     if !file.exists() {
-        let known: Vec<String> = list().unwrap_or_default().into_iter().map(|(n, _)| n).collect();
-        return Err(format!("no experiment '{name}' ({} does not exist); known: {}", file.display(), known.join(", ")));
+        let known: Vec<String> = list()
+            .unwrap_or_default()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
+        return Err(format!(
+            "no experiment '{name}' ({} does not exist); known: {}",
+            file.display(),
+            known.join(", ")
+        ));
     }
     let exp = ExperimentFile::load(&file)?;
     let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
-    let out = opts.out.clone().unwrap_or_else(|| PathBuf::from("target/experiments").join(name));
+    let out = opts
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("target/experiments").join(name));
     std::fs::create_dir_all(&out).map_err(|e| format!("creating {}: {e}", out.display()))?;
     let variants: Vec<Variant> = if exp.variant.is_empty() {
-        vec![Variant { name: String::new(), services: IndexMap::new() }]
+        vec![Variant {
+            name: String::new(),
+            services: IndexMap::new(),
+        }]
     } else {
         exp.variant.clone()
     };
-    let seeds: Vec<u64> = (0..opts.seeds.max(1) as u64).map(|i| opts.seed + i).collect();
+    let seeds: Vec<u64> = (0..opts.seeds.max(1) as u64)
+        .map(|i| opts.seed + i)
+        .collect();
     let total_runs = (variants.len() * seeds.len()) as u64;
     let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new((total_runs as f64 * exp.experiment.duration_s * 10.0) as u64);
+        let b = indicatif::ProgressBar::new(
+            (total_runs as f64 * exp.experiment.duration_s * 10.0) as u64,
+        );
         b.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:40}] {percent}% sim, eta {eta}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {msg} [{bar:40}] {percent}% sim, eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         Some(b)
     } else {
@@ -160,7 +203,8 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
             if shutdown.requested() {
                 return Err("interrupted".into());
             }
-            let mut cfg = PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
+            let mut cfg = PipelineConfig::load(Path::new(&exp.experiment.pipeline))
+                .map_err(|e| e.to_string())?;
             cfg.mode = Mode::Lockstep;
             cfg.duration_s = exp.experiment.duration_s;
             cfg.seed = seed;
@@ -170,7 +214,11 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
             }
             apply(&mut cfg, &exp.experiment.services, &file)?;
             apply(&mut cfg, &v.services, &file)?;
-            let label = if v.name.is_empty() { format!("seed{seed}") } else { format!("{}-seed{seed}", v.name) };
+            let label = if v.name.is_empty() {
+                format!("seed{seed}")
+            } else {
+                format!("{}-seed{seed}", v.name)
+            };
             let run_dir = out.join("runs").join(&label);
             let base = run_index as f64 * exp.experiment.duration_s;
             let progress_bar = bar.clone();
@@ -194,19 +242,35 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
                 return Err("interrupted".into());
             }
             if !report.failures.is_empty() {
-                let f: Vec<String> = report.failures.iter().map(|(n, d)| format!("{n}: {d}")).collect();
-                return Err(format!("run {label} failed ({}); logs in {}", f.join("; "), run_dir.join("logs").display()));
+                let f: Vec<String> = report
+                    .failures
+                    .iter()
+                    .map(|(n, d)| format!("{n}: {d}"))
+                    .collect();
+                return Err(format!(
+                    "run {label} failed ({}); logs in {}",
+                    f.join("; "),
+                    run_dir.join("logs").display()
+                ));
             }
-            let rec_path = report.recording.clone().ok_or("the experiment records nothing (no record topics)")?;
+            let rec_path = report
+                .recording
+                .clone()
+                .ok_or("the experiment records nothing (no record topics)")?;
             let (rec, damage) = Recording::load(&rec_path)?;
             if let Some(d) = damage {
                 return Err(format!("recording damaged: {d}"));
             }
             let mut ev = (metric.compute)(&rec, exp.experiment.duration_s)?;
-            ev.metrics.insert("realtime_factor".into(), report.realtime_factor);
+            ev.metrics
+                .insert("realtime_factor".into(), report.realtime_factor);
             if results.get(&v.name).is_none_or(|r| r.is_empty()) {
                 for (stem, panels) in &ev.plots {
-                    let png = if v.name.is_empty() { out.join(format!("{stem}.png")) } else { out.join(format!("{}_{stem}.png", v.name)) };
+                    let png = if v.name.is_empty() {
+                        out.join(format!("{stem}.png"))
+                    } else {
+                        out.join(format!("{}_{stem}.png", v.name))
+                    };
                     if let Err(e) = crate::plot::line_plot(&png, panels) {
                         tracing::warn!("plot {} not written: {e}", png.display());
                     }
@@ -220,8 +284,11 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
         b.finish_and_clear();
     }
     let json = aggregate(&results);
-    std::fs::write(out.join("metrics.json"), serde_json::to_string_pretty(&json).expect("json"))
-        .map_err(|e| format!("writing metrics.json: {e}"))?;
+    std::fs::write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&json).expect("json"),
+    )
+    .map_err(|e| format!("writing metrics.json: {e}"))?;
     let md = report_md(&exp, metric, &json, &seeds);
     std::fs::write(out.join("report.md"), md).map_err(|e| format!("writing report.md: {e}"))?;
     Ok(out)
@@ -237,10 +304,18 @@ fn aggregate(results: &BTreeMap<String, Vec<Evaluated>>) -> Value {
         keys.dedup();
         let mut m = Map::new();
         for k in keys {
-            let vals: Vec<f64> = runs.iter().filter_map(|r| r.metrics.get(k)).copied().filter(|v| v.is_finite()).collect();
+            let vals: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.metrics.get(k))
+                .copied()
+                .filter(|v| v.is_finite())
+                .collect();
             m.insert(k.clone(), json!(median(&vals)));
             if runs.len() > 1 {
-                m.insert(format!("{k}_iqr"), json!(quantile(&vals, 0.75) - quantile(&vals, 0.25)));
+                m.insert(
+                    format!("{k}_iqr"),
+                    json!(quantile(&vals, 0.75) - quantile(&vals, 0.25)),
+                );
             }
             if k == "realtime_factor" {
                 rtf.extend(vals);
@@ -266,16 +341,28 @@ fn fmt(v: Option<&Value>) -> String {
     }
 }
 
-fn report_md(exp: &ExperimentFile, metric: &metrics::MetricSet, json: &Value, seeds: &[u64]) -> String {
+fn report_md(
+    exp: &ExperimentFile,
+    metric: &metrics::MetricSet,
+    json: &Value,
+    seeds: &[u64],
+) -> String {
     let e = &exp.experiment;
     let mut s = format!(
         "# Experiment `{}`\n\n{}\n\nPipeline `{}`, lockstep, {} s simulated, seeds {:?}. Figures are measured from each run's own recording (`runs/*/record.jsonl`); with several seeds the value is the median and `_iqr` the interquartile range.\n\n",
         e.name, e.description, e.pipeline, e.duration_s, seeds
     );
-    let variants: Vec<Option<String>> = if exp.variant.is_empty() { vec![None] } else { exp.variant.iter().map(|v| Some(v.name.clone())).collect() };
+    let variants: Vec<Option<String>> = if exp.variant.is_empty() {
+        vec![None]
+    } else {
+        exp.variant.iter().map(|v| Some(v.name.clone())).collect()
+    };
     s.push_str("| figure | paper |");
     for v in &variants {
-        s.push_str(&format!(" ours{} |", v.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()));
+        s.push_str(&format!(
+            " ours{} |",
+            v.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()
+        ));
     }
     s.push_str(" definition |\n|---|---|");
     for _ in &variants {
@@ -283,7 +370,11 @@ fn report_md(exp: &ExperimentFile, metric: &metrics::MetricSet, json: &Value, se
     }
     s.push_str("---|\n");
     let mut rows: Vec<(&str, &str, &str)> = metric.rows.to_vec();
-    rows.push(("realtime_factor", "-", "simulated seconds per wall-clock second of the whole pipeline"));
+    rows.push((
+        "realtime_factor",
+        "-",
+        "simulated seconds per wall-clock second of the whole pipeline",
+    ));
     for (key, paper, def) in rows {
         s.push_str(&format!("| `{key}` | {paper} |"));
         for v in &variants {

@@ -47,7 +47,13 @@ pub fn resolve_bin(bin: &str) -> Result<PathBuf, String> {
 }
 
 /// Environment for one service process.
-pub fn service_env(cfg: &PipelineConfig, svc: &ServiceConfig, domain: &str, generation: u32, participants: &[String]) -> Vec<(String, String)> {
+pub fn service_env(
+    cfg: &PipelineConfig,
+    svc: &ServiceConfig,
+    domain: &str,
+    generation: u32,
+    participants: &[String],
+) -> Vec<(String, String)> {
     let mut env = vec![
         ("BALLBOT_DOMAIN".into(), domain.to_string()),
         ("BALLBOT_SERVICE".into(), svc.name.clone()),
@@ -56,11 +62,17 @@ pub fn service_env(cfg: &PipelineConfig, svc: &ServiceConfig, domain: &str, gene
         ("BALLBOT_SEED".into(), cfg.seed.to_string()),
         ("BALLBOT_RATE_HZ".into(), svc.rate_hz.to_string()),
         ("BALLBOT_BASE_RATE_HZ".into(), cfg.base_rate_hz.to_string()),
-        ("BALLBOT_LOCKSTEP_TIMEOUT_MS".into(), cfg.lockstep_timeout_ms.to_string()),
+        (
+            "BALLBOT_LOCKSTEP_TIMEOUT_MS".into(),
+            cfg.lockstep_timeout_ms.to_string(),
+        ),
     ];
     if cfg.mode == Mode::Lockstep && svc.name == cfg.clock_master {
         env.push(("BALLBOT_LOCKSTEP_MASTER".into(), "1".into()));
-        env.push(("BALLBOT_LOCKSTEP_PARTICIPANTS".into(), participants.join(",")));
+        env.push((
+            "BALLBOT_LOCKSTEP_PARTICIPANTS".into(),
+            participants.join(","),
+        ));
         env.push(("BALLBOT_DURATION_S".into(), cfg.duration_s.to_string()));
     }
     env.extend(svc.env.iter().cloned());
@@ -84,10 +96,10 @@ impl Managed {
 
     /// Non-blocking: records and returns the exit status once the process ended.
     pub fn poll(&mut self) -> Option<ExitStatus> {
-        if self.exit.is_none() {
-            if let Ok(Some(s)) = self.child.try_wait() {
-                self.exit = Some(s);
-            }
+        if self.exit.is_none()
+            && let Ok(Some(s)) = self.child.try_wait()
+        {
+            self.exit = Some(s);
         }
         self.exit
     }
@@ -135,7 +147,12 @@ pub struct LogSink {
     pub echo: bool,
 }
 
-fn forward(name: String, stream: impl std::io::Read + Send + 'static, file: Arc<Mutex<File>>, echo: bool) -> std::thread::JoinHandle<()> {
+fn forward(
+    name: String,
+    stream: impl std::io::Read + Send + 'static,
+    file: Arc<Mutex<File>>,
+    echo: bool,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let mut r = BufReader::new(stream);
         let mut buf = Vec::new();
@@ -160,8 +177,15 @@ fn forward(name: String, stream: impl std::io::Read + Send + 'static, file: Arc<
 
 /// Starts one service process in its own process group (so a terminal Ctrl-C reaches only the
 /// orchestrator, which then stops the services in order).
-pub fn spawn(svc: &ServiceConfig, bin: &Path, env: &[(String, String)], logs: &LogSink, generation: u32) -> Result<Managed, String> {
-    std::fs::create_dir_all(&logs.dir).map_err(|e| format!("creating {}: {e}", logs.dir.display()))?;
+pub fn spawn(
+    svc: &ServiceConfig,
+    bin: &Path,
+    env: &[(String, String)],
+    logs: &LogSink,
+    generation: u32,
+) -> Result<Managed, String> {
+    std::fs::create_dir_all(&logs.dir)
+        .map_err(|e| format!("creating {}: {e}", logs.dir.display()))?;
     let log_path = logs.dir.join(format!("{}.log", svc.name));
     let file = std::fs::OpenOptions::new()
         .create(true)

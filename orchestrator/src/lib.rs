@@ -11,3 +11,4 @@ pub mod plot;
 pub mod recorder;
 pub mod recording;
 pub mod run;
+pub mod supervisor;

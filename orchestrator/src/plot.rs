@@ -38,7 +38,10 @@ fn ensure_font() -> Result<(), String> {
                     .map_err(|_| format!("cannot load font {p}"));
             }
         }
-        Err(format!("no TTF font found (tried {}); install fonts-dejavu-core", FONT_CANDIDATES.join(", ")))
+        Err(format!(
+            "no TTF font found (tried {}); install fonts-dejavu-core",
+            FONT_CANDIDATES.join(", ")
+        ))
     })
     .clone()
 }
@@ -92,10 +95,15 @@ pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<(), String> {
             let color = COLORS[i % COLORS.len()];
             let width = if s.reference { 1 } else { 2 };
             chart
-                .draw_series(LineSeries::new(s.points.iter().copied(), color.stroke_width(width)))
+                .draw_series(LineSeries::new(
+                    s.points.iter().copied(),
+                    color.stroke_width(width),
+                ))
                 .map_err(|e| e.to_string())?
                 .label(&s.label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
         }
         chart
             .configure_series_labels()

@@ -18,7 +18,11 @@ pub const RECORDER_RATE_HZ: f64 = 100.0;
 pub const RECORDER_NAME: &str = "recorder";
 
 trait Stream {
-    fn take(&mut self, tick: &Tick, out: &mut Vec<(i64, usize, u64, String)>) -> runtime::Result<()>;
+    fn take(
+        &mut self,
+        tick: &Tick,
+        out: &mut Vec<(i64, usize, u64, String)>,
+    ) -> runtime::Result<()>;
 }
 
 struct TypedStream<T: Message> {
@@ -28,7 +32,11 @@ struct TypedStream<T: Message> {
 }
 
 impl<T: Message> Stream for TypedStream<T> {
-    fn take(&mut self, tick: &Tick, out: &mut Vec<(i64, usize, u64, String)>) -> runtime::Result<()> {
+    fn take(
+        &mut self,
+        tick: &Tick,
+        out: &mut Vec<(i64, usize, u64, String)>,
+    ) -> runtime::Result<()> {
         for (m, _) in self.input.take_all(tick)? {
             let h = *m.header();
             let line = format!(
@@ -53,7 +61,12 @@ impl MessageVisitor for Opener<'_> {
     type Output = runtime::Result<Box<dyn Stream>>;
     fn visit<T: Message>(self) -> Self::Output {
         let spec = shared_types::topics::find(&self.topic).expect("validated topic");
-        let input = self.ctx.input_named::<T>(&self.topic, &spec.qos, spec.qos.max_buffer, Duration::MAX)?;
+        let input = self.ctx.input_named::<T>(
+            &self.topic,
+            &spec.qos,
+            spec.qos.max_buffer,
+            Duration::MAX,
+        )?;
         Ok(Box::new(TypedStream {
             index: self.index,
             topic: self.topic,
@@ -72,13 +85,23 @@ pub struct Progress {
     /// between them, so process start-up is not counted.
     pub first_wall_ns: AtomicU64,
     pub last_wall_ns: AtomicU64,
+    /// Stamp of the first drain: real-time stamps are CLOCK_MONOTONIC, not from 0.
+    pub first_stamp_ns: AtomicI64,
 }
 
 impl Progress {
+    /// Simulated time covered so far [ns].
+    pub fn elapsed_sim_ns(&self) -> i64 {
+        self.stamp_ns.load(Ordering::Relaxed) - self.first_stamp_ns.load(Ordering::Relaxed)
+    }
+
     /// Simulated seconds per wall-clock second between the first and the latest drain.
     pub fn realtime_factor(&self) -> f64 {
-        let wall = self.last_wall_ns.load(Ordering::Relaxed).saturating_sub(self.first_wall_ns.load(Ordering::Relaxed));
-        let sim = self.stamp_ns.load(Ordering::Relaxed).max(0) as f64;
+        let wall = self
+            .last_wall_ns
+            .load(Ordering::Relaxed)
+            .saturating_sub(self.first_wall_ns.load(Ordering::Relaxed));
+        let sim = self.elapsed_sim_ns().max(0) as f64;
         if wall == 0 { 0.0 } else { sim / wall as f64 }
     }
 }
@@ -93,7 +116,11 @@ pub struct RecorderSpec {
 
 /// Runs the recorder until the lockstep run ends or `shutdown` is set. Call on its own thread:
 /// iceoryx2 ipc ports are not Send, so everything is created here.
-pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) -> Result<u64, String> {
+pub fn run(
+    spec: RecorderSpec,
+    shutdown: ShutdownFlag,
+    progress: Arc<Progress>,
+) -> Result<u64, String> {
     let args = RuntimeArgs {
         domain: Some(spec.domain.clone()),
         lockstep: spec.mode == ClockMode::Lockstep,
@@ -105,18 +132,30 @@ pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) 
     let ctx = Context::with_shutdown(RECORDER_NAME, &args, shutdown).map_err(|e| e.to_string())?;
     let mut streams = Vec::new();
     for (i, t) in spec.topics.iter().enumerate() {
-        let type_name = shared_types::topics::find(t).ok_or(format!("unknown topic '{t}'"))?.type_name;
-        let s = visit_type(type_name, Opener { ctx: &ctx, topic: t.clone(), index: i })
-            .ok_or(format!("no decoder for type '{type_name}'"))?
-            .map_err(|e| e.to_string())?;
+        let type_name = shared_types::topics::find(t)
+            .ok_or(format!("unknown topic '{t}'"))?
+            .type_name;
+        let s = visit_type(
+            type_name,
+            Opener {
+                ctx: &ctx,
+                topic: t.clone(),
+                index: i,
+            },
+        )
+        .ok_or(format!("no decoder for type '{type_name}'"))?
+        .map_err(|e| e.to_string())?;
         streams.push(s);
     }
-    let file = std::fs::File::create(&spec.out).map_err(|e| format!("creating {}: {e}", spec.out.display()))?;
+    let file = std::fs::File::create(&spec.out)
+        .map_err(|e| format!("creating {}: {e}", spec.out.display()))?;
     let mut w = std::io::BufWriter::new(file);
     let mut batch = Vec::new();
     let mut total = 0u64;
-    let write_batch = |batch: &mut Vec<(i64, usize, u64, String)>, w: &mut std::io::BufWriter<std::fs::File>| -> std::io::Result<u64> {
-        batch.sort_by(|a, b| (a.0, a.1, a.2).cmp(&(b.0, b.1, b.2)));
+    let write_batch = |batch: &mut Vec<(i64, usize, u64, String)>,
+                       w: &mut std::io::BufWriter<std::fs::File>|
+     -> std::io::Result<u64> {
+        batch.sort_by_key(|a| (a.0, a.1, a.2));
         let n = batch.len() as u64;
         for (_, _, _, line) in batch.drain(..) {
             w.write_all(line.as_bytes())?;
@@ -134,7 +173,15 @@ pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) 
             Err(e) => io_err = Some(e),
         }
         let now = runtime::clock::wall_ns();
-        let _ = progress.first_wall_ns.compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed);
+        if progress
+            .first_wall_ns
+            .compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed)
+            .is_ok()
+        {
+            progress
+                .first_stamp_ns
+                .store(tick.stamp_ns, Ordering::Relaxed);
+        }
         progress.last_wall_ns.store(now, Ordering::Relaxed);
         progress.stamp_ns.store(tick.stamp_ns, Ordering::Relaxed);
         progress.messages.store(total, Ordering::Relaxed);
@@ -152,7 +199,8 @@ pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) 
         s.take(&end, &mut batch).map_err(|e| e.to_string())?;
     }
     total += write_batch(&mut batch, &mut w).map_err(|e| e.to_string())?;
-    w.flush().map_err(|e| format!("writing {}: {e}", spec.out.display()))?;
+    w.flush()
+        .map_err(|e| format!("writing {}: {e}", spec.out.display()))?;
     if let Some(e) = io_err {
         return Err(format!("writing {}: {e}", spec.out.display()));
     }

@@ -14,7 +14,8 @@ impl Recording {
     /// Loads a JSON-lines recording. A damaged line (e.g. the last one of a killed run) ends the
     /// read with the messages before it, and is reported by line number.
     pub fn load(path: &Path) -> Result<(Self, Option<String>), String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("reading {}: {e}", path.display()))?;
         let mut rec = Recording::default();
         let mut damage = None;
         for (i, line) in text.lines().enumerate() {
@@ -24,15 +25,25 @@ impl Recording {
             let v: Value = match serde_json::from_str(line) {
                 Ok(v) => v,
                 Err(e) => {
-                    damage = Some(format!("{}:{}: {e}; read the {} lines before it", path.display(), i + 1, i));
+                    damage = Some(format!(
+                        "{}:{}: {e}; read the {} lines before it",
+                        path.display(),
+                        i + 1,
+                        i
+                    ));
                     break;
                 }
             };
-            let (Some(t), Some(topic), Some(msg)) = (v["t"].as_i64(), v["topic"].as_str(), v.get("msg")) else {
+            let (Some(t), Some(topic), Some(msg)) =
+                (v["t"].as_i64(), v["topic"].as_str(), v.get("msg"))
+            else {
                 damage = Some(format!("{}:{}: not a recorder line", path.display(), i + 1));
                 break;
             };
-            rec.topics.entry(topic.to_string()).or_default().push((t as f64 * 1e-9, msg.clone()));
+            rec.topics
+                .entry(topic.to_string())
+                .or_default()
+                .push((t as f64 * 1e-9, msg.clone()));
         }
         Ok((rec, damage))
     }

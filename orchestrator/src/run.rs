@@ -2,8 +2,10 @@
 //! Ctrl-C / SIGTERM or at the end of the duration, reap every child, clean the domain.
 
 use crate::config::{Mode, PipelineConfig};
-use crate::launch::{self, LogSink, Managed};
+use crate::launch::LogSink;
 use crate::recorder::{self, Progress, RecorderSpec};
+use crate::supervisor::{StopReason, Supervisor};
+use runtime::control::ControlServer;
 use runtime::signals::ShutdownFlag;
 use runtime::{ClockMode, Domain};
 use std::path::PathBuf;
@@ -60,6 +62,8 @@ pub struct RunReport {
     pub interrupted: bool,
     /// Simulated seconds per wall-clock second while the pipeline ran (start-up excluded).
     pub realtime_factor: f64,
+    /// A critical service went past its restart intensity: the pipeline was stopped safely.
+    pub escalation: Option<String>,
 }
 
 fn to_clock(m: Mode) -> ClockMode {
@@ -69,15 +73,33 @@ fn to_clock(m: Mode) -> ClockMode {
     }
 }
 
-/// Refuses a domain that live processes already use: two pipelines on one domain would mix
-/// their topics.
+/// Nodes of tools that may watch a domain before and while a pipeline runs.
+const TOOL_NODES: &[&str] = &["tap", "orchestrator-client", "probe"];
+
+/// Refuses a domain that another pipeline uses: two pipelines on one domain would mix their
+/// topics. Tools (tap, status queries) do not count.
 pub fn check_domain_free(domain: &Domain) -> Result<(), String> {
     domain.cleanup_dead_nodes().map_err(|e| e.to_string())?;
-    let alive = domain.alive_nodes().map_err(|e| e.to_string())?;
+    let alive: Vec<(String, i32)> = domain
+        .alive_nodes()
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .filter(|(n, _)| !TOOL_NODES.contains(&n.as_str()))
+        .collect();
+    if let Some((_, pid)) = alive.iter().find(|(n, _)| n.starts_with("orchestrator")) {
+        return Err(format!(
+            "domain '{}' is already in use by another orchestrator (pid {pid}); stop it (orchestrator stop --domain {}) or pick another --domain",
+            domain.name(),
+            domain.name()
+        ));
+    }
     if alive.is_empty() {
         return Ok(());
     }
-    let who: Vec<String> = alive.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
+    let who: Vec<String> = alive
+        .iter()
+        .map(|(n, p)| format!("{n} (pid {p})"))
+        .collect();
     Err(format!(
         "domain '{}' is already in use by {} live process(es): {}; stop that pipeline or pick another --domain",
         domain.name(),
@@ -86,24 +108,34 @@ pub fn check_domain_free(domain: &Domain) -> Result<(), String> {
     ))
 }
 
-pub fn run(cfg: &PipelineConfig, shutdown: &ShutdownFlag, mut opts: RunOptions) -> Result<RunReport, String> {
+pub fn run(
+    cfg: &PipelineConfig,
+    shutdown: &ShutdownFlag,
+    mut opts: RunOptions,
+) -> Result<RunReport, String> {
     let domain = Domain::resolve(cfg.domain.as_deref()).map_err(|e| e.to_string())?;
     check_domain_free(&domain)?;
-    std::fs::create_dir_all(&opts.out_dir).map_err(|e| format!("creating {}: {e}", opts.out_dir.display()))?;
+    std::fs::create_dir_all(&opts.out_dir)
+        .map_err(|e| format!("creating {}: {e}", opts.out_dir.display()))?;
     let logs = LogSink {
         dir: opts.out_dir.join("logs"),
         echo: opts.echo_logs,
     };
-    // Resolve every binary before starting anything, so a typo does not leave half a pipeline.
-    let mut bins = Vec::new();
-    for s in &cfg.services {
-        bins.push(launch::resolve_bin(&s.bin).map_err(|e| format!("service '{}': {e}", s.name))?);
-    }
     let recording = (!cfg.record.is_empty()).then(|| opts.out_dir.join("record.jsonl"));
-    let mut participants: Vec<String> = cfg.services.iter().filter(|s| s.name != cfg.clock_master).map(|s| s.name.clone()).collect();
+    let mut participants: Vec<String> = cfg
+        .services
+        .iter()
+        .filter(|s| s.name != cfg.clock_master)
+        .map(|s| s.name.clone())
+        .collect();
     if recording.is_some() {
         participants.push(recorder::RECORDER_NAME.into());
     }
+    // The control channel doubles as the "one orchestrator per domain" lock.
+    let control =
+        ControlServer::new(&domain).map_err(|e| format!("domain '{}': {e}", domain.name()))?;
+    // Resolves every binary before starting anything, so a typo does not leave half a pipeline.
+    let mut sup = Supervisor::new(cfg, domain.clone(), logs, participants, shutdown)?;
     let t0 = Instant::now();
     let progress = Arc::new(Progress::default());
     let rec_shutdown = ShutdownFlag::manual();
@@ -118,82 +150,68 @@ pub fn run(cfg: &PipelineConfig, shutdown: &ShutdownFlag, mut opts: RunOptions) 
         let (flag, prog) = (rec_shutdown.clone(), progress.clone());
         std::thread::spawn(move || recorder::run(spec, flag, prog))
     });
-    let mut children: Vec<Managed> = Vec::new();
-    let mut failures = Vec::new();
-    let mut start_error = None;
-    for (svc, bin) in cfg.services.iter().zip(&bins) {
-        let env = launch::service_env(cfg, svc, domain.name(), 0, &participants);
-        match launch::spawn(svc, bin, &env, &logs, 0) {
-            Ok(c) => {
-                tracing::info!("started {} (pid {})", svc.name, c.pid());
-                children.push(c);
-            }
-            Err(e) => {
-                start_error = Some(e);
-                break;
-            }
-        }
-    }
-    let mut interrupted = false;
+    let start_error = sup.start_all().err();
+    let mut reason = StopReason::AllExited;
     if start_error.is_none() {
-        let deadline = (cfg.mode == Mode::Realtime && cfg.duration_s > 0.0).then(|| t0 + Duration::from_secs_f64(cfg.duration_s));
+        let deadline = (cfg.mode == Mode::Realtime && cfg.duration_s > 0.0)
+            .then(|| t0 + Duration::from_secs_f64(cfg.duration_s));
         let mut last_progress = Instant::now();
         loop {
             if shutdown.requested() {
-                interrupted = true;
+                reason = StopReason::Signal;
                 break;
             }
             if deadline.is_some_and(|d| Instant::now() >= d) {
+                reason = StopReason::Duration;
                 break;
             }
-            let mut exited_now = Vec::new();
-            for c in children.iter_mut() {
-                let was = c.exit.is_some();
-                if let Some(s) = c.poll() {
-                    if !was {
-                        exited_now.push((c.name.clone(), s));
-                    }
-                }
-            }
-            for (name, s) in &exited_now {
-                if s.success() {
-                    tracing::info!("{name} finished ({})", launch::describe(s));
-                } else {
-                    tracing::error!("{name} failed ({})", launch::describe(s));
-                    failures.push((name.clone(), launch::describe(s)));
-                }
-            }
-            // A finished lockstep run: the master ended it and told everyone.
-            if cfg.mode == Mode::Lockstep && children.iter().any(|c| c.name == cfg.clock_master && c.exit.is_some()) {
+            if let Some(r) = sup.poll() {
+                reason = r;
                 break;
             }
-            if children.iter().all(|c| c.exit.is_some()) {
-                break;
+            if let Err(e) = control.poll(|req| sup.handle_request(req)) {
+                tracing::warn!("control channel: {e}");
             }
-            if let Some(f) = opts.on_progress.as_mut() {
-                if last_progress.elapsed() > Duration::from_millis(100) {
-                    last_progress = Instant::now();
-                    f(progress.stamp_ns.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9);
-                }
+            if let Some(f) = opts.on_progress.as_mut()
+                && last_progress.elapsed() > Duration::from_millis(100)
+            {
+                last_progress = Instant::now();
+                f(progress.elapsed_sim_ns().max(0) as f64 * 1e-9);
             }
+            // Short: the restart latency budget is tens of milliseconds.
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    if reason == StopReason::LockstepEnded {
+        // Participants leave on their own after the master's end-of-run message.
+        let settle = Instant::now();
+        while settle.elapsed() < Duration::from_secs(5)
+            && sup
+                .slots
+                .iter_mut()
+                .any(|s| s.instance.as_mut().is_some_and(|m| m.poll().is_none()))
+        {
             std::thread::sleep(Duration::from_millis(5));
         }
     }
-    // Participants leave on their own after the master's end-of-run message; give them a moment.
-    let settle = Instant::now();
-    while cfg.mode == Mode::Lockstep && !interrupted && settle.elapsed() < Duration::from_secs(5) && children.iter_mut().any(|c| c.poll().is_none()) {
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    // Ordered stop: reverse start order, so consumers go before their producers.
-    for c in children.iter_mut().rev() {
-        let was_running = c.exit.is_none();
-        let s = c.stop(Duration::from_secs(3));
-        if was_running && !s.success() {
-            failures.push((c.name.clone(), launch::describe(&s)));
+    let escalation = match &reason {
+        StopReason::Escalation(m) => {
+            tracing::error!("{m}: bringing the pipeline to a safe stop");
+            eprintln!("orchestrator: {m}: bringing the pipeline to a safe stop");
+            Some(m.clone())
         }
-        c.join_logs();
-    }
+        _ => None,
+    };
+    let reason_text = match &reason {
+        StopReason::Escalation(m) => m.clone(),
+        r => format!("{r:?}"),
+    };
+    // In real time the chair is brought to rest before the services go; a finished lockstep run
+    // has nothing left to move.
+    let wait_for_rest = cfg.mode == Mode::Realtime && !matches!(reason, StopReason::AllExited);
+    sup.safe_stop(&reason_text, wait_for_rest);
     rec_shutdown.request();
+    let mut failures = std::mem::take(&mut sup.failures);
     let mut recorded = 0;
     if let Some(t) = rec_thread {
         match t.join() {
@@ -203,13 +221,15 @@ pub fn run(cfg: &PipelineConfig, shutdown: &ShutdownFlag, mut opts: RunOptions) 
         }
     }
     let wall_s = t0.elapsed().as_secs_f64();
+    drop(sup);
+    drop(control);
     if let Err(e) = domain.remove_all() {
         tracing::warn!("domain '{}' not fully cleaned: {e}", domain.name());
     }
     if let Some(e) = start_error {
         return Err(e);
     }
-    let sim_s = progress.stamp_ns.load(std::sync::atomic::Ordering::Relaxed).max(0) as f64 * 1e-9;
+    let sim_s = progress.elapsed_sim_ns().max(0) as f64 * 1e-9;
     Ok(RunReport {
         domain: domain.name().to_string(),
         wall_s,
@@ -217,7 +237,8 @@ pub fn run(cfg: &PipelineConfig, shutdown: &ShutdownFlag, mut opts: RunOptions) 
         recording,
         recorded_messages: recorded,
         failures,
-        interrupted,
+        interrupted: reason == StopReason::Signal || reason == StopReason::Requested,
         realtime_factor: progress.realtime_factor(),
+        escalation,
     })
 }

@@ -5,7 +5,10 @@ use std::process::Command;
 
 #[test]
 fn help_lists_subcommands() {
-    let out = Command::new(env!("CARGO_BIN_EXE_orchestrator")).arg("--help").output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_orchestrator"))
+        .arg("--help")
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let s = String::from_utf8_lossy(&out.stdout);
     assert!(s.contains("run") && s.contains("experiment"), "{s}");
@@ -13,7 +16,9 @@ fn help_lists_subcommands() {
 
 #[test]
 fn unknown_experiment_names_the_known_ones() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_orchestrator"))
         .args(["experiment", "nope"])
         .current_dir(root)
@@ -21,5 +26,8 @@ fn unknown_experiment_names_the_known_ones() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let s = String::from_utf8_lossy(&out.stderr);
-    assert!(s.contains("no experiment 'nope'") && s.contains("stub-balance"), "{s}");
+    assert!(
+        s.contains("no experiment 'nope'") && s.contains("stub-balance"),
+        "{s}"
+    );
 }

@@ -64,6 +64,10 @@ macro_rules! messages {
 
 /// Capacity of a published navigation path.
 pub const NAV_PATH_CAPACITY: usize = 512;
+/// Capacity of a hot-swap state snapshot.
+pub const HANDOVER_CAPACITY: usize = 64 * 1024;
+/// Capacity of a control-channel message (JSON).
+pub const CONTROL_CAPACITY: usize = 16 * 1024;
 /// Capacity of the hop benchmark's large payload.
 pub const BENCH_LARGE_BYTES: usize = 1 << 20;
 
@@ -257,6 +261,22 @@ messages! {
         period_ticks: u64, "", "Participant period in base ticks";
     }
 
+    /// Snapshot of a service's state handed from the old to the new instance in a hot-swap.
+    HandoverState = "ballbot/HandoverState/v1" {
+        last_tick_stamp_ns: i64, "ns", "Stamp of the last tick the old instance published; the new one publishes from the next";
+        from_generation: u32, "", "Generation of the old instance";
+        to_generation: u32, "", "Generation of the new instance";
+        len: u32, "", "Valid bytes in `state` (bincode)";
+        #[serde(with = "serde_big_array::BigArray")]
+        state: [u8; HANDOVER_CAPACITY], "", "Serialized service state";
+    }
+
+    /// Orchestrator -> service instance control (hot-swap).
+    ServiceControl = "ballbot/ServiceControl/v1" {
+        command: u32, "", "1 hand over to `generation`, 2 resume publishing, 3 stand by";
+        generation: u32, "", "Generation the command is addressed to or names";
+    }
+
     /// Hop benchmark payload, small.
     BenchSmall = "ballbot/BenchSmall/v1" {
         #[serde(with = "serde_big_array::BigArray")]
@@ -268,6 +288,42 @@ messages! {
         #[serde(with = "serde_big_array::BigArray")]
         data: [u8; BENCH_LARGE_BYTES - 32], "", "Filler (1 MiB message with the header)";
     }
+}
+
+/// A control-channel request or response of the orchestrator (JSON text).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("ballbot/ControlText/v1")]
+pub struct ControlText {
+    pub len: u32,
+    pub bytes: [u8; CONTROL_CAPACITY],
+}
+
+impl ControlText {
+    pub fn new(text: &str) -> Result<Self, String> {
+        if text.len() > CONTROL_CAPACITY {
+            return Err(format!(
+                "control message of {} bytes exceeds {CONTROL_CAPACITY}",
+                text.len()
+            ));
+        }
+        let mut bytes = [0u8; CONTROL_CAPACITY];
+        bytes[..text.len()].copy_from_slice(text.as_bytes());
+        Ok(Self {
+            len: text.len() as u32,
+            bytes,
+        })
+    }
+    pub fn text(&self) -> String {
+        let n = (self.len as usize).min(CONTROL_CAPACITY);
+        String::from_utf8_lossy(&self.bytes[..n]).into_owned()
+    }
+}
+
+/// Values of `ServiceControl::command`.
+pub mod control_command {
+    pub const HANDOVER: u32 = 1;
+    pub const RESUME: u32 = 2;
 }
 
 /// Values of `LockstepAck::kind`.

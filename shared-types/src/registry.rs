@@ -186,8 +186,10 @@ mod tests {
 
     #[test]
     fn json_roundtrip_of_big_arrays() {
-        let mut p = NavPath::default();
-        p.len = 2;
+        let mut p = NavPath {
+            len: 2,
+            ..Default::default()
+        };
         p.points_m[1] = [1.5, -2.0];
         let j = serde_json::to_string(&p).unwrap();
         let back: NavPath = serde_json::from_str(&j).unwrap();
@@ -228,8 +230,10 @@ mod finite_tests {
         assert_eq!(first_non_finite(&m), None);
         m.force_body_n[1][2] = f64::NAN;
         assert_eq!(first_non_finite(&m), Some("force_body_n"));
-        let mut v = VelocityCommand::default();
-        v.omega_radps = f64::INFINITY;
+        let v = VelocityCommand {
+            omega_radps: f64::INFINITY,
+            ..Default::default()
+        };
         assert_eq!(first_non_finite(&v), Some("omega_radps"));
     }
 }

@@ -133,6 +133,13 @@ pub const HEALTH_PREFIX: &str = "health/";
 /// Prefix of the per-participant lockstep wake-up events: `lockstep/wake/<service>`.
 pub const LOCKSTEP_WAKE_PREFIX: &str = "lockstep/wake/";
 
+/// Prefix of the per-service hot-swap topics: `handover/<service>` (state snapshots) and
+/// `ctl/<service>` (orchestrator commands).
+pub const HANDOVER_PREFIX: &str = "handover/";
+pub const SERVICE_CONTROL_PREFIX: &str = "ctl/";
+/// The orchestrator's request-response control channel.
+pub const ORCHESTRATOR_CONTROL: &str = "orchestrator/control";
+
 /// The health topic of one service (name built at run time, type and QoS fixed here).
 pub fn health_topic(service: &str) -> (String, Qos) {
     (format!("{HEALTH_PREFIX}{service}"), Qos::CONTROL)
@@ -171,7 +178,11 @@ mod tests {
                 "{}",
                 s.name
             );
-            assert!(s.qos.max_publishers >= 2, "make-before-break needs 2 publishers: {}", s.name);
+            assert!(
+                s.qos.max_publishers >= 2,
+                "make-before-break needs 2 publishers: {}",
+                s.name
+            );
             assert!(s.qos.buffer <= s.qos.max_buffer);
         }
     }

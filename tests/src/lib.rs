@@ -8,7 +8,10 @@ use std::time::{Duration, Instant};
 
 /// The workspace root (tests run with the package directory as working directory).
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_path_buf()
 }
 
 /// A binary of the workspace, built by `cargo test --workspace` (the orchestrator package owns
@@ -16,7 +19,10 @@ pub fn workspace_root() -> PathBuf {
 /// test executable's `deps/` directory.
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps");
     let p = dir.join(name);
     assert!(
         p.is_file(),
@@ -36,7 +42,10 @@ impl TestDomain {
     pub fn new(test: &str) -> Self {
         let mut name = format!("e2e{}_{test}", std::process::id());
         name.truncate(32);
-        Self { name, children: Vec::new() }
+        Self {
+            name,
+            children: Vec::new(),
+        }
     }
 
     pub fn domain(&self) -> runtime::Domain {
@@ -60,8 +69,63 @@ impl TestDomain {
         pid
     }
 
+    /// Starts the orchestrator on this domain in the background (stopped by pid on drop).
+    pub fn spawn_orchestrator(&mut self, args: &[&str], log: &Path) -> u32 {
+        let out = std::fs::File::create(log).expect("orchestrator log file");
+        let err = out.try_clone().expect("log file");
+        let child = Command::new(bin("orchestrator"))
+            .args(args)
+            .args(["--domain", &self.name])
+            .current_dir(workspace_root())
+            .env("BALLBOT_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .expect("starting the orchestrator");
+        let pid = child.id();
+        self.children.push(child);
+        pid
+    }
+
+    /// A control-channel request to this domain's orchestrator, parsed.
+    pub fn control(&self, json: &str) -> serde_json::Value {
+        let r = runtime::control::request(&self.domain(), json, Duration::from_secs(5))
+            .expect("control request");
+        serde_json::from_str(&r).expect("control response is JSON")
+    }
+
+    /// Waits until the orchestrator answers and `pred(status)` holds.
+    pub fn wait_status(
+        &self,
+        timeout: Duration,
+        pred: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let t0 = Instant::now();
+        let mut last = serde_json::Value::Null;
+        while t0.elapsed() < timeout {
+            if let Ok(r) = runtime::control::request(
+                &self.domain(),
+                r#"{"cmd":"status"}"#,
+                Duration::from_secs(2),
+            ) {
+                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&r) {
+                    if pred(&v["status"]) {
+                        return v["status"].clone();
+                    }
+                    last = v["status"].clone();
+                }
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        panic!("status condition not met within {timeout:?}; last status: {last}");
+    }
+
     pub fn child(&mut self, pid: u32) -> &mut Child {
-        self.children.iter_mut().find(|c| c.id() == pid).expect("a child of this test")
+        self.children
+            .iter_mut()
+            .find(|c| c.id() == pid)
+            .expect("a child of this test")
     }
 
     pub fn signal(&mut self, pid: u32, sig: i32) {
@@ -115,7 +179,9 @@ impl TestDomain {
         let mut out = Vec::new();
         let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
         while let Some(dir) = stack.pop() {
-            let Ok(rd) = std::fs::read_dir(&dir) else { continue };
+            let Ok(rd) = std::fs::read_dir(&dir) else {
+                continue;
+            };
             for e in rd.flatten() {
                 let p = e.path();
                 if p.is_dir() {
@@ -149,8 +215,41 @@ impl Scratch {
 
 impl Drop for Scratch {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+        // BALLBOT_KEEP_SCRATCH=1 keeps logs and recordings for a post-mortem.
+        if std::env::var_os("BALLBOT_KEEP_SCRATCH").is_none() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
     }
+}
+
+/// The service entry of a status document.
+pub fn service<'a>(status: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    status["services"]
+        .as_array()
+        .and_then(|a| a.iter().find(|s| s["name"] == name))
+        .unwrap_or(&serde_json::Value::Null)
+}
+
+/// Writes a variant of `config/stub.toml` with `extra` TOML appended to the controller's table.
+pub fn stub_config(dir: &Path, controller_extra: &str, record: bool) -> PathBuf {
+    let mut s = std::fs::read_to_string(workspace_root().join("config/stub.toml"))
+        .expect("config/stub.toml");
+    if !record {
+        s = s.replace(
+            "record = [\"robot/state\", \"robot/ball_torque\"]",
+            "record = []",
+        );
+    }
+    if controller_extra.contains("args =") {
+        s = s.replace("args = [\"--kp\", \"200\", \"--kd\", \"20\"]\n", "");
+    }
+    s = s.replace(
+        "after = [\"stub-plant\"]",
+        &format!("after = [\"stub-plant\"]\n{controller_extra}"),
+    );
+    let p = dir.join("pipeline.toml");
+    std::fs::write(&p, s).expect("writing the test pipeline");
+    p
 }
 
 /// Runs the orchestrator to completion with a timeout; returns (status, stdout, stderr).

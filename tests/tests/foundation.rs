@@ -2,15 +2,26 @@
 //! lockstep participant does not freeze the run, config errors, no leftovers.
 
 use e2e_tests::{Scratch, TestDomain, orchestrator};
+use runtime::Context;
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
-use runtime::Context;
 use shared_types::topics::BALL_TORQUE;
 use std::time::{Duration, Instant};
 
 fn run_lockstep(domain: &str, out: &std::path::Path, extra: &[&str]) -> String {
     let out_s = out.to_string_lossy().to_string();
-    let mut args = vec!["run", "config/stub.toml", "--lockstep", "--duration", "3", "--quiet", "--domain", domain, "--out", &out_s];
+    let mut args = vec![
+        "run",
+        "config/stub.toml",
+        "--lockstep",
+        "--duration",
+        "3",
+        "--quiet",
+        "--domain",
+        domain,
+        "--out",
+        &out_s,
+    ];
     args.extend_from_slice(extra);
     let (status, stdout, stderr) = orchestrator(&args, Duration::from_secs(120));
     assert!(status.success(), "orchestrator failed: {stdout}\n{stderr}");
@@ -25,8 +36,14 @@ fn lockstep_runs_are_byte_identical() {
     let ra = run_lockstep(&d.name, &a.0, &[]);
     let rb = run_lockstep(&d.name, &b.0, &[]);
     // 3 s at 1 kHz state (ticks 0..=3000) and 500 Hz torque.
-    let states = ra.lines().filter(|l| l.contains("\"topic\":\"robot/state\"")).count();
-    let torques = ra.lines().filter(|l| l.contains("\"topic\":\"robot/ball_torque\"")).count();
+    let states = ra
+        .lines()
+        .filter(|l| l.contains("\"topic\":\"robot/state\""))
+        .count();
+    let torques = ra
+        .lines()
+        .filter(|l| l.contains("\"topic\":\"robot/ball_torque\""))
+        .count();
     assert_eq!(states, 3001, "every state recorded");
     assert_eq!(torques, 1501, "every torque recorded");
     assert!(ra == rb, "two lockstep runs with the same seed differ");
@@ -38,7 +55,12 @@ fn lockstep_runs_are_byte_identical() {
 }
 
 /// Waits until `count` torques with generation `gen` arrived on a subscriber of the test.
-fn wait_for_torque(ctx: &Context, sub: &runtime::Subscriber<shared_types::BallTorque>, generation: u32, timeout: Duration) -> bool {
+fn wait_for_torque(
+    ctx: &Context,
+    sub: &runtime::Subscriber<shared_types::BallTorque>,
+    generation: u32,
+    timeout: Duration,
+) -> bool {
     let _ = ctx;
     let t0 = Instant::now();
     while t0.elapsed() < timeout {
@@ -53,7 +75,11 @@ fn wait_for_torque(ctx: &Context, sub: &runtime::Subscriber<shared_types::BallTo
 }
 
 fn test_context(d: &TestDomain) -> Context {
-    let args = RuntimeArgs { domain: Some(d.name.clone()), name: Some("probe".into()), ..Default::default() };
+    let args = RuntimeArgs {
+        domain: Some(d.name.clone()),
+        name: Some("probe".into()),
+        ..Default::default()
+    };
     Context::with_shutdown("probe", &args, ShutdownFlag::manual()).expect("test context")
 }
 
@@ -64,24 +90,36 @@ fn sigterm_exits_cleanly_and_sigkill_restart_reconnects() {
     let ctl = d.spawn("stub-controller", &[], &[]);
     let ctx = test_context(&d);
     let sub = ctx.subscriber(&BALL_TORQUE, 16).expect("subscriber");
-    assert!(wait_for_torque(&ctx, &sub, 0, Duration::from_secs(10)), "no torque from generation 0");
+    assert!(
+        wait_for_torque(&ctx, &sub, 0, Duration::from_secs(10)),
+        "no torque from generation 0"
+    );
 
     // SIGKILL: the resources stay behind until cleaned through the API; a new instance
     // publishes on the same topic and the existing subscriber receives it.
     d.signal(ctl, libc::SIGKILL);
-    let s = d.wait(ctl, Duration::from_secs(5)).expect("killed controller exits");
+    let s = d
+        .wait(ctl, Duration::from_secs(5))
+        .expect("killed controller exits");
     assert!(!s.success());
     let cleaned = d.domain().cleanup_dead_nodes().expect("cleanup");
     assert!(cleaned >= 1, "the killed node was not found dead");
     let ctl2 = d.spawn("stub-controller", &["--generation", "1"], &[]);
-    assert!(wait_for_torque(&ctx, &sub, 1, Duration::from_secs(10)), "existing subscriber got nothing from the new instance");
+    assert!(
+        wait_for_torque(&ctx, &sub, 1, Duration::from_secs(10)),
+        "existing subscriber got nothing from the new instance"
+    );
 
     // SIGTERM: finish the cycle, release everything, exit 0.
     d.signal(ctl2, libc::SIGTERM);
-    let s = d.wait(ctl2, Duration::from_secs(5)).expect("controller stops on SIGTERM");
+    let s = d
+        .wait(ctl2, Duration::from_secs(5))
+        .expect("controller stops on SIGTERM");
     assert!(s.success(), "SIGTERM exit status {s:?}");
     d.signal(plant, libc::SIGTERM);
-    let s = d.wait(plant, Duration::from_secs(5)).expect("plant stops on SIGTERM");
+    let s = d
+        .wait(plant, Duration::from_secs(5))
+        .expect("plant stops on SIGTERM");
     assert!(s.success(), "SIGTERM exit status {s:?}");
     drop(sub);
     drop(ctx);
@@ -109,7 +147,9 @@ fn dead_lockstep_participant_does_not_freeze_the_run() {
     let ctl = d.spawn("stub-controller", &["--lockstep"], &[]);
     std::thread::sleep(Duration::from_millis(300));
     d.signal(ctl, libc::SIGKILL);
-    let s = d.wait(plant, Duration::from_secs(30)).expect("the master finished despite the dead participant");
+    let s = d
+        .wait(plant, Duration::from_secs(30))
+        .expect("the master finished despite the dead participant");
     assert!(s.success(), "master exit {s:?}");
     assert!(t0.elapsed() < Duration::from_secs(30));
     d.shutdown();
@@ -126,10 +166,19 @@ fn config_errors_name_file_line_and_key() {
     std::fs::write(&p, bad).unwrap();
     let (status, _out, err) = orchestrator(&["run", &p.to_string_lossy()], Duration::from_secs(20));
     assert_eq!(status.code(), Some(2));
-    assert!(err.contains("bad.toml:") && err.contains("services.stub-controller.rate_hz"), "{err}");
-    let (status, _out, err) = orchestrator(&["run", "config/does-not-exist.toml"], Duration::from_secs(20));
+    assert!(
+        err.contains("bad.toml:") && err.contains("services.stub-controller.rate_hz"),
+        "{err}"
+    );
+    let (status, _out, err) = orchestrator(
+        &["run", "config/does-not-exist.toml"],
+        Duration::from_secs(20),
+    );
     assert_eq!(status.code(), Some(2));
-    assert!(err.contains("does-not-exist.toml") && err.contains("cannot read"), "{err}");
+    assert!(
+        err.contains("does-not-exist.toml") && err.contains("cannot read"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -137,7 +186,17 @@ fn second_pipeline_on_a_busy_domain_is_refused() {
     let mut d = TestDomain::new("busy");
     let _plant = d.spawn("stub-plant", &[], &[]);
     std::thread::sleep(Duration::from_millis(300));
-    let (status, _out, err) = orchestrator(&["run", "config/stub.toml", "--duration", "1", "--domain", &d.name], Duration::from_secs(20));
+    let (status, _out, err) = orchestrator(
+        &[
+            "run",
+            "config/stub.toml",
+            "--duration",
+            "1",
+            "--domain",
+            &d.name,
+        ],
+        Duration::from_secs(20),
+    );
     assert_eq!(status.code(), Some(2), "{err}");
     assert!(err.contains("already in use"), "{err}");
 }

@@ -34,9 +34,17 @@ pub struct MetricSet {
 const STUB_SETS: &[MetricSet] = &[MetricSet {
     name: "stub_balance",
     rows: &[
-        ("max_lean_deg", "-", "max |lean| of the stub plant over the run (from robot/state)"),
+        (
+            "max_lean_deg",
+            "-",
+            "max |lean| of the stub plant over the run (from robot/state)",
+        ),
         ("rms_lean_deg", "-", "RMS lean over the run"),
-        ("torque_msgs", "-", "number of torque commands recorded (500 Hz expected)"),
+        (
+            "torque_msgs",
+            "-",
+            "number of torque commands recorded (500 Hz expected)",
+        ),
     ],
     notes: "Exercises the runner with the stub plant and controller; no paper figure.",
     compute: stub_balance,
@@ -44,7 +52,11 @@ const STUB_SETS: &[MetricSet] = &[MetricSet {
 
 /// Every metric set of every family.
 pub fn all() -> impl Iterator<Item = &'static MetricSet> {
-    STUB_SETS.iter().chain(robot::SETS).chain(pushing::SETS).chain(navigation::SETS)
+    STUB_SETS
+        .iter()
+        .chain(robot::SETS)
+        .chain(pushing::SETS)
+        .chain(navigation::SETS)
 }
 
 pub fn lookup(name: &str) -> Option<&'static MetricSet> {
@@ -75,13 +87,21 @@ fn stub_balance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> 
                 title: "Stub plant lean".into(),
                 x_label: "time [s]".into(),
                 y_label: "lean [deg]".into(),
-                series: vec![Series { label: "lean".into(), points: deg, reference: false }],
+                series: vec![Series {
+                    label: "lean".into(),
+                    points: deg,
+                    reference: false,
+                }],
             },
             Panel {
                 title: "Torque command".into(),
                 x_label: "time [s]".into(),
                 y_label: "torque [N m]".into(),
-                series: vec![Series { label: "torque".into(), points: torque, reference: false }],
+                series: vec![Series {
+                    label: "torque".into(),
+                    points: torque,
+                    reference: false,
+                }],
             },
         ],
     ));

@@ -5,10 +5,11 @@ use crate::domain::Domain;
 use crate::error::{Error, Result};
 use crate::health::{self, HealthState, LatencyReport};
 use crate::lockstep::{self, LockstepSettings, Master, ParticipantPort, Wake};
-use crate::pubsub::{Drain, Input, Publisher, Stamping, StaleSlot, Subscriber};
+use crate::pubsub::{Input, MuteSwitch, Publisher, StaleSlot, Stamping, Subscriber, WakeHandle};
 use crate::signals::ShutdownFlag;
-use iceoryx2::port::listener::Listener;
+use crate::swap::SwapPort;
 use iceoryx2::prelude::*;
+use serde::{Serialize, de::DeserializeOwned};
 use shared_types::header::FLAG_CLOCK_SOURCE;
 use shared_types::messages::health_state;
 use shared_types::{Health, Message, Qos, Topic};
@@ -55,8 +56,8 @@ pub enum RunOutcome {
 /// When a loop's step runs.
 pub struct LoopSpec {
     rate_hz: f64,
-    trigger: Option<(Rc<dyn Drain>, Rc<Listener<ipc::Service>>)>,
-    watch: Vec<(Rc<dyn Drain>, Rc<Listener<ipc::Service>>)>,
+    trigger: Option<WakeHandle>,
+    watch: Vec<WakeHandle>,
 }
 
 impl LoopSpec {
@@ -74,7 +75,10 @@ impl LoopSpec {
     /// opened with [`Context::trigger_input`].
     pub fn trigger_on<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
         self.trigger = Some(input.wake_handle().ok_or_else(|| {
-            Error::Config(format!("input '{}' was not opened with trigger_input", input.topic()))
+            Error::Config(format!(
+                "input '{}' was not opened with trigger_input",
+                input.topic()
+            ))
         })?);
         Ok(self)
     }
@@ -83,7 +87,10 @@ impl LoopSpec {
     /// running the step. The input must have been opened with [`Context::trigger_input`].
     pub fn watch<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
         self.watch.push(input.wake_handle().ok_or_else(|| {
-            Error::Config(format!("input '{}' was not opened with trigger_input", input.topic()))
+            Error::Config(format!(
+                "input '{}' was not opened with trigger_input",
+                input.topic()
+            ))
         })?);
         Ok(self)
     }
@@ -102,6 +109,9 @@ pub struct Context {
     lockstep: LockstepSettings,
     stale: Rc<RefCell<Vec<bool>>>,
     latency: LatencyReport,
+    /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
+    standby: bool,
+    mute: MuteSwitch,
 }
 
 fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
@@ -124,7 +134,11 @@ impl Context {
     }
 
     /// As `new`, with a caller-owned shutdown flag (embedding a participant in another process).
-    pub fn with_shutdown(default_name: &str, args: &RuntimeArgs, shutdown: ShutdownFlag) -> Result<Self> {
+    pub fn with_shutdown(
+        default_name: &str,
+        args: &RuntimeArgs,
+        shutdown: ShutdownFlag,
+    ) -> Result<Self> {
         let service = match &args.name {
             Some(n) => n.clone(),
             None => std::env::var("BALLBOT_SERVICE").unwrap_or_else(|_| default_name.to_string()),
@@ -150,7 +164,9 @@ impl Context {
             None => env_parse("BALLBOT_BASE_RATE_HZ")?.unwrap_or(1000.0),
         };
         if !(base_rate.is_finite() && base_rate > 0.0 && base_rate <= 100_000.0) {
-            return Err(Error::Config(format!("BALLBOT_BASE_RATE_HZ={base_rate} is out of range")));
+            return Err(Error::Config(format!(
+                "BALLBOT_BASE_RATE_HZ={base_rate} is out of range"
+            )));
         }
         let base_period_ns = (1e9 / base_rate).round() as i64;
         let lockstep = lockstep::settings_from_env(base_period_ns)?;
@@ -167,6 +183,10 @@ impl Context {
             lockstep,
             stale: Rc::new(RefCell::new(Vec::new())),
             latency: LatencyReport::default(),
+            standby: std::env::var("BALLBOT_STANDBY")
+                .map(|v| v == "1")
+                .unwrap_or(false),
+            mute: Rc::new(std::cell::Cell::new(false)),
         })
     }
 
@@ -208,22 +228,31 @@ impl Context {
     fn stamping(&self) -> Stamping {
         Stamping {
             generation: self.generation,
-            flags: if self.is_master() { FLAG_CLOCK_SOURCE } else { 0 },
+            flags: if self.is_master() {
+                FLAG_CLOCK_SOURCE
+            } else {
+                0
+            },
         }
     }
 
     /// A publisher on a catalogue topic.
     pub fn publisher<T: Message>(&self, topic: &Topic<T>) -> Result<Publisher<T>> {
-        Publisher::new(&self.node, topic.spec.name, &topic.spec.qos, self.stamping())
+        self.publisher_named(topic.spec.name, &topic.spec.qos)
     }
 
     /// A publisher on a topic named at run time (tools).
     pub fn publisher_named<T: Message>(&self, name: &str, qos: &Qos) -> Result<Publisher<T>> {
-        Publisher::new(&self.node, name, qos, self.stamping())
+        Ok(Publisher::new(&self.node, name, qos, self.stamping())?.with_switch(self.mute.clone()))
     }
 
     /// A streaming subscriber (every message, zero-copy) with a listener to wait on.
-    pub fn subscriber_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize) -> Result<Subscriber<T>> {
+    pub fn subscriber_named<T: Message>(
+        &self,
+        name: &str,
+        qos: &Qos,
+        buffer: usize,
+    ) -> Result<Subscriber<T>> {
         Subscriber::new(&self.node, name, qos, buffer, true)
     }
 
@@ -231,16 +260,40 @@ impl Context {
         self.subscriber_named(topic.spec.name, &topic.spec.qos, buffer)
     }
 
-    fn make_input<T: Message>(&self, topic: &Topic<T>, max_age: Duration, listen: bool) -> Result<Input<T>> {
-        self.make_input_named(topic.spec.name, &topic.spec.qos, topic.spec.qos.buffer, max_age, listen)
+    fn make_input<T: Message>(
+        &self,
+        topic: &Topic<T>,
+        max_age: Duration,
+        listen: bool,
+    ) -> Result<Input<T>> {
+        self.make_input_named(
+            topic.spec.name,
+            &topic.spec.qos,
+            topic.spec.qos.buffer,
+            max_age,
+            listen,
+        )
     }
 
     /// An input on a topic named at run time with its own queue depth (the recorder).
-    pub fn input_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize, max_age: Duration) -> Result<Input<T>> {
+    pub fn input_named<T: Message>(
+        &self,
+        name: &str,
+        qos: &Qos,
+        buffer: usize,
+        max_age: Duration,
+    ) -> Result<Input<T>> {
         self.make_input_named(name, qos, buffer, max_age, false)
     }
 
-    fn make_input_named<T: Message>(&self, name: &str, qos: &Qos, buffer: usize, max_age: Duration, listen: bool) -> Result<Input<T>> {
+    fn make_input_named<T: Message>(
+        &self,
+        name: &str,
+        qos: &Qos,
+        buffer: usize,
+        max_age: Duration,
+        listen: bool,
+    ) -> Result<Input<T>> {
         let sub = Subscriber::new(&self.node, name, qos, buffer, listen)?;
         let mut input = Input::new(sub, self.mode, max_age);
         let mut table = self.stale.borrow_mut();
@@ -258,13 +311,19 @@ impl Context {
     }
 
     /// An input that can trigger or be watched by the loop (it owns an event listener).
-    pub fn trigger_input<T: Message>(&self, topic: &Topic<T>, max_age: Duration) -> Result<Input<T>> {
+    pub fn trigger_input<T: Message>(
+        &self,
+        topic: &Topic<T>,
+        max_age: Duration,
+    ) -> Result<Input<T>> {
         self.make_input(topic, max_age, true)
     }
 
     fn period_ticks(&self, rate_hz: f64) -> Result<u64> {
         if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            return Err(Error::Config(format!("loop rate {rate_hz} Hz must be positive")));
+            return Err(Error::Config(format!(
+                "loop rate {rate_hz} Hz must be positive"
+            )));
         }
         let p = 1e9 / rate_hz / self.base_period_ns as f64;
         let r = p.round();
@@ -278,32 +337,68 @@ impl Context {
     }
 
     /// Runs `step` until shutdown (or the end of a lockstep run). The same step code runs on
-    /// both clocks; outputs published in a step must be stamped with its tick.
+    /// both clocks; outputs published in a step must be stamped with its tick. A service without
+    /// state to hand over in a hot-swap uses this; one with state uses [`Context::run_stateful`].
     pub fn run<F>(&self, spec: LoopSpec, mut step: F) -> Result<RunOutcome>
     where
         F: FnMut(&Tick) -> Result<()>,
     {
+        let mut unit = ();
+        self.run_stateful(spec, &mut unit, |_, t| step(t))
+    }
+
+    /// Like [`Context::run`], with the service's state kept in `state`: in a hot-swap it is
+    /// serialized by the old instance and restored into the new one at a tick boundary.
+    pub fn run_stateful<S, F>(
+        &self,
+        spec: LoopSpec,
+        state: &mut S,
+        mut step: F,
+    ) -> Result<RunOutcome>
+    where
+        S: Serialize + DeserializeOwned,
+        F: FnMut(&mut S, &Tick) -> Result<()>,
+    {
         let period_ticks = self.period_ticks(spec.rate_hz)?;
         let period_ns = period_ticks as i64 * self.base_period_ns;
         let (hname, hqos) = shared_types::topics::health_topic(&self.service);
-        let mut health = HealthState {
-            publisher: Publisher::<Health>::new(&self.node, &hname, &hqos, self.stamping())?,
-            msg: health::initial(&self.service, period_ns as u64),
-            last_pub_wall: 0,
-            loops_at_last_pub: 0,
-            stale: self.stale.clone(),
-            latency: self.latency.clone(),
+        let mut cycler = Cycler {
+            health: HealthState {
+                publisher: Publisher::<Health>::new(&self.node, &hname, &hqos, self.stamping())?,
+                msg: health::initial(&self.service, period_ns as u64),
+                last_pub_wall: 0,
+                loops_at_last_pub: 0,
+                stale: self.stale.clone(),
+                latency: self.latency.clone(),
+            },
+            swap: SwapPort::new(
+                &self.node,
+                &self.service,
+                self.generation,
+                self.standby,
+                self.mute.clone(),
+            )?,
+            publish_after: None,
+            last_stamp: None,
+            realtime: self.mode == ClockMode::Realtime,
+            pending: Vec::new(),
         };
-        health.maybe_publish(0, true)?;
+        cycler.health.set_state(if self.standby {
+            health_state::STANDBY
+        } else {
+            health_state::STARTING
+        });
+        cycler.health.maybe_publish(0, true)?;
+        let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);
         let outcome = match self.mode {
-            ClockMode::Realtime => self.run_realtime(&spec, period_ticks, &mut health, &mut step),
+            ClockMode::Realtime => self.run_realtime(&spec, period_ticks, &mut cycler, &mut body),
             ClockMode::Lockstep if self.lockstep.master => {
-                self.run_master(period_ticks, &mut health, &mut step)
+                self.run_master(period_ticks, &mut cycler, &mut body)
             }
-            ClockMode::Lockstep => self.run_participant(period_ticks, &mut health, &mut step),
+            ClockMode::Lockstep => self.run_participant(period_ticks, &mut cycler, &mut body),
         };
-        health.set_state(health_state::STOPPING);
-        let _ = health.maybe_publish(0, true);
+        cycler.health.set_state(health_state::STOPPING);
+        let _ = cycler.health.maybe_publish(0, true);
         outcome
     }
 
@@ -317,132 +412,134 @@ impl Context {
         }
     }
 
-    fn timed_step<F: FnMut(&Tick) -> Result<()>>(
-        &self,
-        tick: &Tick,
-        health: &mut HealthState,
-        step: &mut F,
-    ) -> Result<()> {
-        let t0 = monotonic_ns();
-        step(tick)?;
-        let dt = (monotonic_ns() - t0).max(0) as u64;
-        health.record_cycle(dt);
-        if self.mode == ClockMode::Realtime && dt as i64 > tick.period_ns {
-            health.add_overruns(1);
-        }
-        Ok(())
-    }
-
-    fn run_realtime<F: FnMut(&Tick) -> Result<()>>(
+    fn run_realtime(
         &self,
         spec: &LoopSpec,
         period_ticks: u64,
-        health: &mut HealthState,
-        step: &mut F,
+        cyc: &mut Cycler,
+        body: &mut dyn FnMut(&Tick, &mut Cycler) -> Result<()>,
     ) -> Result<RunOutcome> {
-        let period = Duration::from_nanos(period_ticks * self.base_period_ns as u64);
         let ws = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(crate::error::ipc("creating a waitset"))?;
-        let interval = match &spec.trigger {
-            None => Some(ws.attach_interval(period).map_err(crate::error::ipc("attaching the loop interval"))?),
-            Some(_) => None,
-        };
         let trigger = match &spec.trigger {
-            Some((_, l)) => Some(ws.attach_notification(&**l).map_err(crate::error::ipc("attaching the trigger"))?),
+            Some((_, l)) => Some(
+                ws.attach_notification(&**l)
+                    .map_err(crate::error::ipc("attaching the trigger"))?,
+            ),
             None => None,
         };
         let mut watch_guards = Vec::new();
         for (_, l) in &spec.watch {
-            watch_guards.push(ws.attach_notification(&**l).map_err(crate::error::ipc("attaching a watched input"))?);
+            watch_guards.push(
+                ws.attach_notification(&**l)
+                    .map_err(crate::error::ipc("attaching a watched input"))?,
+            );
         }
-        health.set_state(health_state::RUNNING);
+        cyc.running();
         let base = self.base_period_ns;
+        let period_ns = period_ticks as i64 * base;
         let mut last_index: Option<u64> = None;
         let mut cycle = 0u64;
-        let mut last_trigger_ns: Option<i64> = None;
+        let mut last_trigger_stamp: Option<i64> = None;
+        // Periodic loops wake at absolute multiples of their period (an interval timer re-armed
+        // after each wake drifts: 1 ms became about 1.2 ms under load).
+        let mut next_deadline = (monotonic_ns() / period_ns + 1) * period_ns;
         loop {
             if self.shutdown.requested() {
                 return Ok(RunOutcome::Shutdown);
             }
             let mut due = false;
+            let mut trigger_stamp: Option<i64> = None;
             let mut err = None;
-            let r = ws.wait_and_process_once_with_timeout(
-                |id| {
-                    if let Some(g) = &interval {
-                        if id.has_event_from(g) {
-                            due = true;
-                        }
-                    }
-                    if let (Some(g), Some((d, l))) = (&trigger, &spec.trigger) {
-                        if id.has_event_from(g) {
+            let now = monotonic_ns();
+            let timeout = if spec.trigger.is_some() {
+                Duration::from_millis(100)
+            } else {
+                Duration::from_nanos((next_deadline - now).clamp(0, 100_000_000) as u64)
+            };
+            if ws.is_empty() {
+                std::thread::sleep(timeout);
+            } else {
+                let r = ws.wait_and_process_once_with_timeout(
+                    |id| {
+                        if let (Some(g), Some((d, l))) = (&trigger, &spec.trigger)
+                            && id.has_event_from(g)
+                        {
                             let _ = l.try_wait(|_| {});
                             match d.drain_now() {
-                                Ok(n) if n > 0 => due = true,
-                                Ok(_) => {}
+                                Ok(Some(stamp)) => {
+                                    due = true;
+                                    trigger_stamp = Some(stamp);
+                                }
+                                Ok(None) => {}
                                 Err(e) => err = Some(e),
                             }
                         }
-                    }
-                    for (g, (d, l)) in watch_guards.iter().zip(&spec.watch) {
-                        if id.has_event_from(g) {
-                            let _ = l.try_wait(|_| {});
-                            if let Err(e) = d.drain_now() {
-                                err = Some(e);
+                        for (g, (d, l)) in watch_guards.iter().zip(&spec.watch) {
+                            if id.has_event_from(g) {
+                                let _ = l.try_wait(|_| {});
+                                if let Err(e) = d.drain_now() {
+                                    err = Some(e);
+                                }
                             }
                         }
-                    }
-                    CallbackProgression::Continue
-                },
-                Duration::from_millis(100),
-            );
-            if let Err(e) = r {
-                return Err(Error::Ipc {
-                    what: "waiting in the loop".into(),
-                    detail: format!("{e:?}"),
-                });
+                        CallbackProgression::Continue
+                    },
+                    timeout,
+                );
+                if let Err(e) = r {
+                    return Err(Error::Ipc {
+                        what: "waiting in the loop".into(),
+                        detail: format!("{e:?}"),
+                    });
+                }
             }
             if let Some(e) = err {
                 return Err(e);
             }
-            if due {
-                let now = monotonic_ns();
-                let tick = if spec.trigger.is_some() {
-                    // Rate limit: a trigger burst faster than the rate runs the step once.
-                    if last_trigger_ns.is_some_and(|l| now - l < (period_ticks as i64 * base) / 2) {
-                        continue;
-                    }
-                    last_trigger_ns = Some(now);
-                    self.tick((now / base) as u64, now, period_ticks, cycle)
-                } else {
-                    let index = (now / base) as u64 / period_ticks * period_ticks;
-                    if last_index == Some(index) {
-                        continue;
-                    }
-                    if let Some(l) = last_index {
-                        let missed = (index - l) / period_ticks;
-                        if missed > 1 {
-                            health.add_overruns(missed - 1);
-                        }
-                    }
-                    last_index = Some(index);
-                    self.tick(index, index as i64 * base, period_ticks, cycle)
-                };
-                self.timed_step(&tick, health, step)?;
-                cycle += 1;
-                health.maybe_publish(tick.stamp_ns, false)?;
-            } else {
-                health.maybe_publish(monotonic_ns(), false)?;
+            if spec.trigger.is_none() && monotonic_ns() >= next_deadline {
+                due = true;
             }
+            if !due {
+                cyc.idle(monotonic_ns())?;
+                continue;
+            }
+            let tick = if let Some(stamp) = trigger_stamp {
+                // The trigger's stamp names the tick, so a hot-swap's old and new instance agree
+                // on it. Inputs faster than the rate (1 kHz state, 500 Hz loop) run every other one.
+                if last_trigger_stamp.is_some_and(|l| stamp - l < period_ns * 3 / 4) {
+                    continue;
+                }
+                last_trigger_stamp = Some(stamp);
+                self.tick((stamp.max(0) / base) as u64, stamp, period_ticks, cycle)
+            } else {
+                let now = monotonic_ns();
+                let index = (now / base) as u64 / period_ticks * period_ticks;
+                next_deadline = (index as i64 + period_ticks as i64) * base;
+                if last_index == Some(index) {
+                    continue;
+                }
+                if let Some(l) = last_index {
+                    let missed = (index - l) / period_ticks;
+                    if missed > 1 {
+                        cyc.health.add_overruns(missed - 1);
+                    }
+                }
+                last_index = Some(index);
+                self.tick(index, index as i64 * base, period_ticks, cycle)
+            };
+            body(&tick, cyc)?;
+            cycle += 1;
         }
     }
 
-    fn run_master<F: FnMut(&Tick) -> Result<()>>(
+    fn run_master(
         &self,
         period_ticks: u64,
-        health: &mut HealthState,
-        step: &mut F,
+        cyc: &mut Cycler,
+        body: &mut dyn FnMut(&Tick, &mut Cycler) -> Result<()>,
     ) -> Result<RunOutcome> {
         if period_ticks != 1 {
             return Err(Error::Config(format!(
@@ -451,7 +548,7 @@ impl Context {
         }
         let mut master = Master::new(&self.node, self.lockstep.clone(), self.stamping())?;
         master.wait_for_joins(&self.node, &self.shutdown)?;
-        health.set_state(health_state::RUNNING);
+        cyc.running();
         let base = self.base_period_ns;
         let mut k = 0u64;
         loop {
@@ -465,21 +562,27 @@ impl Context {
                 return Ok(RunOutcome::Completed);
             }
             let tick = self.tick(k, stamp, 1, k);
-            self.timed_step(&tick, health, step)?;
+            body(&tick, cyc)?;
             master.run_tick(&self.node, k, stamp)?;
-            health.maybe_publish(stamp, false)?;
             k += 1;
         }
     }
 
-    fn run_participant<F: FnMut(&Tick) -> Result<()>>(
+    fn run_participant(
         &self,
         period_ticks: u64,
-        health: &mut HealthState,
-        step: &mut F,
+        cyc: &mut Cycler,
+        body: &mut dyn FnMut(&Tick, &mut Cycler) -> Result<()>,
     ) -> Result<RunOutcome> {
-        let mut port = ParticipantPort::new(&self.node, &self.service, period_ticks, self.stamping())?;
-        health.set_state(health_state::RUNNING);
+        // A restarted or swapped-in instance joins under its own name, next to the old one.
+        let participant = if self.generation == 0 {
+            self.service.clone()
+        } else {
+            format!("{}@{}", self.service, self.generation)
+        };
+        let mut port =
+            ParticipantPort::new(&self.node, &participant, period_ticks, self.stamping())?;
+        cyc.running();
         let mut cycle = 0u64;
         loop {
             if self.shutdown.requested() {
@@ -488,15 +591,105 @@ impl Context {
             }
             match port.wait(Duration::from_millis(100))? {
                 Wake::End => return Ok(RunOutcome::Completed),
-                Wake::Nothing => health.maybe_publish(0, false)?,
+                Wake::Nothing => cyc.idle(0)?,
                 Wake::Tick(k, stamp) => {
                     let tick = self.tick(k, stamp, period_ticks, cycle);
-                    self.timed_step(&tick, health, step)?;
+                    body(&tick, cyc)?;
                     cycle += 1;
                     port.done(k)?;
-                    health.maybe_publish(stamp, false)?;
                 }
             }
         }
+    }
+}
+
+/// Per-cycle bookkeeping shared by the three loops: hot-swap, timing, health.
+struct Cycler {
+    health: HealthState,
+    swap: SwapPort,
+    /// After a restore: ticks up to this stamp were published by the old instance.
+    publish_after: Option<i64>,
+    last_stamp: Option<i64>,
+    realtime: bool,
+    pending: Vec<crate::swap::Event>,
+}
+
+impl Cycler {
+    fn running(&mut self) {
+        if !self.swap.standby {
+            self.health.set_state(health_state::RUNNING);
+        }
+    }
+
+    fn idle(&mut self, stamp_ns: i64) -> Result<()> {
+        self.commands()?;
+        self.health.maybe_publish(stamp_ns, false)
+    }
+
+    fn commands(&mut self) -> Result<()> {
+        let events = self.swap.poll_commands()?;
+        self.pending.extend(events);
+        Ok(())
+    }
+
+    fn cycle<S, F>(&mut self, tick: &Tick, state: &mut S, step: &mut F) -> Result<()>
+    where
+        S: Serialize + DeserializeOwned,
+        F: FnMut(&mut S, &Tick) -> Result<()>,
+    {
+        // New instance: take over before this tick if the snapshot is here.
+        if self.swap.standby
+            && let Some((last, bytes)) = self.swap.poll_snapshot()?
+        {
+            *state = shared_types::codec::decode(&bytes)
+                .map_err(|e| Error::Step(format!("restoring the handed-over state: {e}")))?;
+            self.swap.standby = false;
+            self.publish_after = Some(last);
+            tracing::info!("hot-swap: state restored, publishing after tick stamp {last}");
+        }
+        if let Some(after) = self.publish_after {
+            if tick.stamp_ns <= after {
+                // The old instance already published this tick.
+                return self.health.maybe_publish(tick.stamp_ns, false);
+            }
+            self.publish_after = None;
+            self.swap.mute.set(false);
+            self.health.set_state(health_state::RUNNING);
+        }
+        let t0 = monotonic_ns();
+        step(state, tick)?;
+        let dt = (monotonic_ns() - t0).max(0) as u64;
+        self.health.record_cycle(dt);
+        if self.realtime && dt as i64 > tick.period_ns {
+            self.health.add_overruns(1);
+        }
+        self.last_stamp = Some(tick.stamp_ns);
+        // Old instance: hand over right after a finished tick, so the new one has the snapshot
+        // well before the next tick.
+        self.commands()?;
+        for e in std::mem::take(&mut self.pending) {
+            match e {
+                crate::swap::Event::Handover(to) => {
+                    let bytes = shared_types::codec::encode(state).map_err(|e| {
+                        Error::Step(format!("serializing the state for a hot-swap: {e}"))
+                    })?;
+                    self.swap.send_snapshot(tick.stamp_ns, to, &bytes)?;
+                    self.swap.mute.set(true);
+                    self.swap.shadow = true;
+                    self.health.set_state(health_state::STANDBY);
+                    tracing::info!(
+                        "hot-swap: handed over to generation {to} after tick stamp {}",
+                        tick.stamp_ns
+                    );
+                }
+                crate::swap::Event::Resume => {
+                    self.swap.mute.set(false);
+                    self.swap.shadow = false;
+                    self.health.set_state(health_state::RUNNING);
+                    tracing::warn!("hot-swap rolled back: publishing again");
+                }
+            }
+        }
+        self.health.maybe_publish(tick.stamp_ns, false)
     }
 }

@@ -107,10 +107,10 @@ impl Domain {
     pub fn alive_nodes(&self) -> Result<Vec<(String, i32)>> {
         let mut out = Vec::new();
         Node::<ipc::Service>::list(&self.config, |state| {
-            if let NodeState::Alive(view) = state {
-                if let Some(d) = view.details().as_ref() {
-                    out.push((d.name().to_string(), d.process_id().value()));
-                }
+            if let NodeState::Alive(view) = state
+                && let Some(d) = view.details().as_ref()
+            {
+                out.push((d.name().to_string(), d.process_id().value()));
             }
             CallbackProgression::Continue
         })

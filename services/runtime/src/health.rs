@@ -2,9 +2,9 @@
 //! service-specific latency figure, published on `health/<service>` about ten times a second
 //! (wall clock, in both clock modes: the supervisor's deadline is a wall-clock one).
 
+use crate::Result;
 use crate::clock::wall_ns;
 use crate::pubsub::Publisher;
-use crate::Result;
 use shared_types::{FixedStr, Health};
 use std::cell::{Cell, RefCell};
 use std::rc::Rc;
@@ -76,4 +76,3 @@ pub(crate) fn initial(service: &str, period_ns: u64) -> Health {
         ..Default::default()
     }
 }
-

@@ -17,6 +17,7 @@
 
 pub mod clock;
 pub mod context;
+pub mod control;
 pub mod discovery;
 pub mod domain;
 pub mod error;
@@ -26,6 +27,7 @@ pub mod logging;
 pub mod pubsub;
 pub mod raw;
 pub mod signals;
+pub mod swap;
 
 pub use clock::{ClockMode, Tick};
 pub use context::{Context, LoopSpec, RunOutcome};

@@ -59,9 +59,24 @@ pub(crate) struct Master {
 }
 
 impl Master {
-    pub fn new(node: &Node<ipc::Service>, settings: LockstepSettings, stamping: Stamping) -> Result<Self> {
-        let clock = Publisher::new(node, LOCKSTEP_CLOCK.name(), &LOCKSTEP_CLOCK.spec.qos, stamping)?;
-        let acks = Subscriber::new(node, LOCKSTEP_ACK.name(), &LOCKSTEP_ACK.spec.qos, LOCKSTEP_ACK.spec.qos.max_buffer, true)?;
+    pub fn new(
+        node: &Node<ipc::Service>,
+        settings: LockstepSettings,
+        stamping: Stamping,
+    ) -> Result<Self> {
+        let clock = Publisher::new(
+            node,
+            LOCKSTEP_CLOCK.name(),
+            &LOCKSTEP_CLOCK.spec.qos,
+            stamping,
+        )?;
+        let acks = Subscriber::new(
+            node,
+            LOCKSTEP_ACK.name(),
+            &LOCKSTEP_ACK.spec.qos,
+            LOCKSTEP_ACK.spec.qos.max_buffer,
+            true,
+        )?;
         let ack_listener = acks.listener().expect("created with a listener");
         Ok(Self {
             clock,
@@ -80,7 +95,9 @@ impl Master {
         let notifier = ev
             .notifier_builder()
             .create()
-            .map_err(crate::error::ipc(format!("creating the wake notifier of '{name}'")))?;
+            .map_err(crate::error::ipc(format!(
+                "creating the wake notifier of '{name}'"
+            )))?;
         tracing::info!("lockstep: participant '{name}' joined (period {period} ticks)");
         self.parts.insert(
             name.to_string(),
@@ -94,7 +111,12 @@ impl Master {
     }
 
     /// Processes queued acknowledgements; returns the names that completed `tick`.
-    fn drain(&mut self, node: &Node<ipc::Service>, tick: Option<u64>, done: &mut BTreeSet<String>) -> Result<()> {
+    fn drain(
+        &mut self,
+        node: &Node<ipc::Service>,
+        tick: Option<u64>,
+        done: &mut BTreeSet<String>,
+    ) -> Result<()> {
         let mut joins = Vec::new();
         while let Some(s) = self.acks.receive()? {
             let a = *s.payload();
@@ -125,7 +147,11 @@ impl Master {
     }
 
     /// Waits until the expected participants joined (or the join timeout passed).
-    pub fn wait_for_joins(&mut self, node: &Node<ipc::Service>, shutdown: &crate::signals::ShutdownFlag) -> Result<()> {
+    pub fn wait_for_joins(
+        &mut self,
+        node: &Node<ipc::Service>,
+        shutdown: &crate::signals::ShutdownFlag,
+    ) -> Result<()> {
         let start = Instant::now();
         let mut scratch = BTreeSet::new();
         loop {
@@ -160,10 +186,17 @@ impl Master {
         let due: BTreeSet<String> = self
             .parts
             .iter()
-            .filter(|(_, p)| tick % p.period == 0)
+            .filter(|(_, p)| tick.is_multiple_of(p.period))
             .map(|(n, _)| n.clone())
             .collect();
-        self.clock.publish_at(stamp_ns, LockstepClock { tick, end: 0, ..Default::default() })?;
+        self.clock.publish_at(
+            stamp_ns,
+            LockstepClock {
+                tick,
+                end: 0,
+                ..Default::default()
+            },
+        )?;
         for n in &due {
             if let Some(p) = self.parts.get(n) {
                 let _ = p.notifier.notify();
@@ -173,7 +206,10 @@ impl Master {
         let mut last_progress = Instant::now();
         loop {
             self.drain(node, Some(tick), &mut done)?;
-            let waiting: Vec<&String> = due.iter().filter(|n| !done.contains(*n) && self.parts.contains_key(*n)).collect();
+            let waiting: Vec<&String> = due
+                .iter()
+                .filter(|n| !done.contains(*n) && self.parts.contains_key(*n))
+                .collect();
             if waiting.is_empty() {
                 return Ok(());
             }
@@ -198,7 +234,14 @@ impl Master {
 
     /// Tells every participant the run is over.
     pub fn finish(&mut self, stamp_ns: i64, tick: u64) -> Result<()> {
-        self.clock.publish_at(stamp_ns, LockstepClock { tick, end: 1, ..Default::default() })?;
+        self.clock.publish_at(
+            stamp_ns,
+            LockstepClock {
+                tick,
+                end: 1,
+                ..Default::default()
+            },
+        )?;
         for p in self.parts.values() {
             let _ = p.notifier.notify();
         }
@@ -226,13 +269,26 @@ pub(crate) enum Wake {
 }
 
 impl ParticipantPort {
-    pub fn new(node: &Node<ipc::Service>, name: &str, period: u64, stamping: Stamping) -> Result<Self> {
-        let clock = Subscriber::new(node, LOCKSTEP_CLOCK.name(), &LOCKSTEP_CLOCK.spec.qos, LOCKSTEP_CLOCK.spec.qos.max_buffer, false)?;
+    pub fn new(
+        node: &Node<ipc::Service>,
+        name: &str,
+        period: u64,
+        stamping: Stamping,
+    ) -> Result<Self> {
+        let clock = Subscriber::new(
+            node,
+            LOCKSTEP_CLOCK.name(),
+            &LOCKSTEP_CLOCK.spec.qos,
+            LOCKSTEP_CLOCK.spec.qos.max_buffer,
+            false,
+        )?;
         let wake_ev = open_event(node, &format!("{LOCKSTEP_WAKE_PREFIX}{name}"), &WAKE_QOS)?;
         let wake = wake_ev
             .listener_builder()
             .create()
-            .map_err(crate::error::ipc(format!("creating the lockstep wake listener of '{name}'")))?;
+            .map_err(crate::error::ipc(format!(
+                "creating the lockstep wake listener of '{name}'"
+            )))?;
         let acks = Publisher::new(node, LOCKSTEP_ACK.name(), &LOCKSTEP_ACK.spec.qos, stamping)?;
         let mut p = Self {
             name: name.to_string(),
@@ -281,7 +337,11 @@ impl ParticipantPort {
         let _ = self.wake.try_wait(|_| {});
         let mut latest = None;
         while let Some(s) = self.clock.receive()? {
-            latest = Some((s.payload().tick, s.payload().end, s.payload().header.stamp_ns));
+            latest = Some((
+                s.payload().tick,
+                s.payload().end,
+                s.payload().header.stamp_ns,
+            ));
         }
         match latest {
             Some((_, 1, _)) => Ok(Wake::End),
@@ -300,9 +360,16 @@ impl ParticipantPort {
 
 /// Reads the lockstep settings from the orchestrator's environment.
 pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
-    let master = std::env::var("BALLBOT_LOCKSTEP_MASTER").map(|v| v == "1").unwrap_or(false);
+    let master = std::env::var("BALLBOT_LOCKSTEP_MASTER")
+        .map(|v| v == "1")
+        .unwrap_or(false);
     let expected = std::env::var("BALLBOT_LOCKSTEP_PARTICIPANTS")
-        .map(|v| v.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect())
+        .map(|v| {
+            v.split(',')
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+                .collect()
+        })
         .unwrap_or_default();
     let ms = |var: &str, default: u64| -> Result<Duration> {
         match std::env::var(var) {
@@ -315,13 +382,21 @@ pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
     };
     let duration_ticks = match std::env::var("BALLBOT_DURATION_S") {
         Ok(v) => {
-            let s: f64 = v
-                .parse()
-                .map_err(|_| Error::Config(format!("BALLBOT_DURATION_S='{v}' is not a number of seconds")))?;
+            let s: f64 = v.parse().map_err(|_| {
+                Error::Config(format!(
+                    "BALLBOT_DURATION_S='{v}' is not a number of seconds"
+                ))
+            })?;
             if !(s.is_finite() && s >= 0.0) {
-                return Err(Error::Config(format!("BALLBOT_DURATION_S='{v}' must be >= 0")));
+                return Err(Error::Config(format!(
+                    "BALLBOT_DURATION_S='{v}' must be >= 0"
+                )));
             }
-            if s == 0.0 { None } else { Some((s * 1e9 / base_period_ns as f64).round() as u64) }
+            if s == 0.0 {
+                None
+            } else {
+                Some((s * 1e9 / base_period_ns as f64).round() as u64)
+            }
         }
         Err(_) => None,
     };

@@ -20,15 +20,21 @@ use std::time::Duration;
 
 type IpcPublisher<T> = iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>;
 type IpcSubscriber<T> = iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>;
-type PsFactory<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type PsFactory<T> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
 type EvFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
 
 fn service_name(topic: &str) -> Result<ServiceName> {
-    ServiceName::new(topic).map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
+    ServiceName::new(topic)
+        .map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
 }
 
 /// Opens (or creates) the publish-subscribe service of a topic with the catalogue's QoS.
-pub(crate) fn open_pubsub<T: Message>(node: &Node<ipc::Service>, topic: &str, qos: &Qos) -> Result<PsFactory<T>> {
+pub(crate) fn open_pubsub<T: Message>(
+    node: &Node<ipc::Service>,
+    topic: &str,
+    qos: &Qos,
+) -> Result<PsFactory<T>> {
     let name = service_name(topic)?;
     let mut last = None;
     // Two processes creating the same service at once can see it "in flux": retry briefly.
@@ -116,6 +122,10 @@ pub(crate) struct Stamping {
     pub flags: u32,
 }
 
+/// Shared "muted" switch of every publisher of a context: a standby or handed-over instance runs
+/// its loop without publishing (hot-swap).
+pub(crate) type MuteSwitch = Rc<std::cell::Cell<bool>>;
+
 /// A typed publisher that stamps the header (sequence, sim time, wall time, generation) and
 /// wakes the topic's listeners.
 pub struct Publisher<T: Message> {
@@ -125,12 +135,18 @@ pub struct Publisher<T: Message> {
     seq: u64,
     stamping: Stamping,
     muted: bool,
+    switch: Option<MuteSwitch>,
     _ps: PsFactory<T>,
     _ev: EvFactory,
 }
 
 impl<T: Message> Publisher<T> {
-    pub(crate) fn new(node: &Node<ipc::Service>, topic: &str, qos: &Qos, stamping: Stamping) -> Result<Self> {
+    pub(crate) fn new(
+        node: &Node<ipc::Service>,
+        topic: &str,
+        qos: &Qos,
+        stamping: Stamping,
+    ) -> Result<Self> {
         let ps = open_pubsub::<T>(node, topic, qos)?;
         let ev = open_event(node, topic, qos)?;
         let port = ps
@@ -149,6 +165,7 @@ impl<T: Message> Publisher<T> {
             seq: 0,
             stamping,
             muted: false,
+            switch: None,
             _ps: ps,
             _ev: ev,
         })
@@ -168,6 +185,15 @@ impl<T: Message> Publisher<T> {
         self.muted = muted;
     }
 
+    pub(crate) fn with_switch(mut self, switch: MuteSwitch) -> Self {
+        self.switch = Some(switch);
+        self
+    }
+
+    fn is_muted(&self) -> bool {
+        self.muted || self.switch.as_ref().is_some_and(|s| s.get())
+    }
+
     fn stamp(&mut self, h: &mut Header, stamp_ns: i64) {
         self.seq += 1;
         h.seq = self.seq;
@@ -185,7 +211,7 @@ impl<T: Message> Publisher<T> {
 
     /// Publishes with an explicit simulated-time stamp (tools, benchmarks).
     pub fn publish_at(&mut self, stamp_ns: i64, mut msg: T) -> Result<()> {
-        if self.muted {
+        if self.is_muted() {
             return Ok(());
         }
         let mut h = *msg.header();
@@ -206,8 +232,12 @@ impl<T: Message> Publisher<T> {
     ///
     /// # Safety
     /// `fill` must initialize every field of `T` except `header`, which is written here.
-    pub unsafe fn publish_in_place(&mut self, stamp_ns: i64, fill: impl FnOnce(&mut MaybeUninit<T>)) -> Result<()> {
-        if self.muted {
+    pub unsafe fn publish_in_place(
+        &mut self,
+        stamp_ns: i64,
+        fill: impl FnOnce(&mut MaybeUninit<T>),
+    ) -> Result<()> {
+        if self.is_muted() {
             return Ok(());
         }
         let mut sample = self
@@ -223,7 +253,9 @@ impl<T: Message> Publisher<T> {
             (sample.payload_mut().as_mut_ptr() as *mut Header).write(h);
             sample.assume_init()
         };
-        sample.send().map_err(ipc(format!("sending on '{}'", self.topic)))?;
+        sample
+            .send()
+            .map_err(ipc(format!("sending on '{}'", self.topic)))?;
         self.notify()
     }
 
@@ -248,7 +280,13 @@ pub struct Subscriber<T: Message> {
 }
 
 impl<T: Message> Subscriber<T> {
-    pub(crate) fn new(node: &Node<ipc::Service>, topic: &str, qos: &Qos, buffer: usize, listen: bool) -> Result<Self> {
+    pub(crate) fn new(
+        node: &Node<ipc::Service>,
+        topic: &str,
+        qos: &Qos,
+        buffer: usize,
+        listen: bool,
+    ) -> Result<Self> {
         let ps = open_pubsub::<T>(node, topic, qos)?;
         let port = ps
             .subscriber_builder()
@@ -441,14 +479,17 @@ impl<T: Message> Input<T> {
                 if age <= self.max_age_ns {
                     Freshness::Fresh(m)
                 } else {
-                    Freshness::Stale { msg: m, age_ns: age }
+                    Freshness::Stale {
+                        msg: m,
+                        age_ns: age,
+                    }
                 }
             }
         };
-        if let Some(slot) = &self.stale {
-            if let Some(f) = slot.table.borrow_mut().get_mut(slot.index) {
-                *f = !r.is_fresh();
-            }
+        if let Some(slot) = &self.stale
+            && let Some(f) = slot.table.borrow_mut().get_mut(slot.index)
+        {
+            *f = !r.is_fresh();
         }
         Ok(r)
     }
@@ -489,7 +530,7 @@ impl<T: Message> Input<T> {
     }
 
     /// Handle for the loop: drain function and listener (None without a listener).
-    pub(crate) fn wake_handle(&self) -> Option<(Rc<dyn Drain>, Rc<Listener<ipc::Service>>)> {
+    pub(crate) fn wake_handle(&self) -> Option<WakeHandle> {
         let l = self.core.borrow().sub.listener()?;
         Some((self.core.clone() as Rc<dyn Drain>, l))
     }
@@ -499,14 +540,24 @@ impl<T: Message> Input<T> {
     }
 }
 
+/// What a loop needs to wake on an input: its drain function and its listener.
+pub(crate) type WakeHandle = (Rc<dyn Drain>, Rc<Listener<ipc::Service>>);
+
 /// Lets the loop drain an input when its listener fires (receive timestamps stay accurate).
 pub(crate) trait Drain {
-    fn drain_now(&self) -> Result<usize>;
+    /// Drains the queue; returns the stamp of the newest message received, if any.
+    fn drain_now(&self) -> Result<Option<i64>>;
 }
 
 impl<T: Message> Drain for RefCell<InputCore<T>> {
-    fn drain_now(&self) -> Result<usize> {
-        self.borrow_mut().drain()
+    fn drain_now(&self) -> Result<Option<i64>> {
+        let mut c = self.borrow_mut();
+        let n = c.drain()?;
+        Ok(if n > 0 {
+            c.pending.back().map(|(m, _)| m.header().stamp_ns)
+        } else {
+            None
+        })
     }
 }
 
@@ -516,4 +567,3 @@ pub(crate) struct StaleSlot {
     pub table: Rc<RefCell<Vec<bool>>>,
     pub index: usize,
 }
-

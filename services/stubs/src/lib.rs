@@ -33,7 +33,10 @@ impl SplitMix {
     }
 }
 
-pub(crate) fn exit_on(r: runtime::Result<runtime::RunOutcome>, what: &str) -> std::process::ExitCode {
+pub(crate) fn exit_on(
+    r: runtime::Result<runtime::RunOutcome>,
+    what: &str,
+) -> std::process::ExitCode {
     match r {
         Ok(o) => {
             tracing::info!("{what} stopped: {o:?}");

@@ -9,7 +9,10 @@ use shared_types::topics::{BALL_TORQUE, ROBOT_STATE};
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
-#[command(name = "stub-plant", about = "Linearised inverted-pendulum plant (test fixture)")]
+#[command(
+    name = "stub-plant",
+    about = "Linearised inverted-pendulum plant (test fixture)"
+)]
 pub struct Args {
     #[command(flatten)]
     pub rt: RuntimeArgs,
@@ -64,10 +67,17 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         ball_pos_m: 0.0,
         ball_vel_mps: 0.0,
     };
-    tracing::info!("stub-plant up in domain '{}' ({})", ctx.domain().name(), ctx.mode());
+    tracing::info!(
+        "stub-plant up in domain '{}' ({})",
+        ctx.domain().name(),
+        ctx.mode()
+    );
     ctx.run(LoopSpec::periodic(1000.0), |tick| {
         // Watchdog as a motor driver would do: a stale command is not applied.
-        let torque = torque_in.fresh(tick)?.map(|t| t.torque_nm[0]).unwrap_or(0.0);
+        let torque = torque_in
+            .fresh(tick)?
+            .map(|t| t.torque_nm[0])
+            .unwrap_or(0.0);
         p.step(torque, tick.dt_s());
         let mut s = BallbotState::default();
         s.lean_rad[0] = p.lean_rad + args.noise_rad * rng.normal();

@@ -26,6 +26,9 @@ const TRANSPORTS: [&str; 3] = ["runtime", "raw_iceoryx2", "uds_bincode"];
 /// Rounds per case: the cases take turns so slow drifts of a shared machine hit them alike.
 const ROUNDS: usize = 3;
 
+/// Publishes one message filled with the given byte.
+type PublishFn = Box<dyn FnMut(u8) -> Result<(), String>>;
+
 struct Opts {
     samples: usize,
     warmup: usize,
@@ -40,7 +43,10 @@ impl Opts {
 }
 
 fn opts() -> Opts {
-    let total = std::env::var("HOP_BENCH_SAMPLES").ok().and_then(|v| v.parse().ok()).unwrap_or(1200usize);
+    let total = std::env::var("HOP_BENCH_SAMPLES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1200usize);
     let samples = (total / ROUNDS).max(10);
     Opts {
         samples,
@@ -97,7 +103,10 @@ fn bench() -> Result<(), String> {
         o.samples * ROUNDS,
         Opts::period(SMALL)
     );
-    let cases: Vec<(&str, usize)> = TRANSPORTS.iter().flat_map(|t| [(*t, SMALL), (*t, LARGE)]).collect();
+    let cases: Vec<(&str, usize)> = TRANSPORTS
+        .iter()
+        .flat_map(|t| [(*t, SMALL), (*t, LARGE)])
+        .collect();
     let mut lats: Vec<Vec<u64>> = vec![Vec::new(); cases.len()];
     for round in 0..ROUNDS {
         for i in 0..cases.len() {
@@ -120,11 +129,20 @@ fn bench() -> Result<(), String> {
         results.insert(t.to_string(), serde_json::Value::Object(per));
     }
     let _ = Domain::new(&domain).and_then(|d| d.remove_all());
-    println!("\n{:<14} {:>9} {:>11} {:>11}", "transport", "payload", "p50 [us]", "p99 [us]");
+    println!(
+        "\n{:<14} {:>9} {:>11} {:>11}",
+        "transport", "payload", "p50 [us]", "p99 [us]"
+    );
     for (t, p, p50, p99) in &table {
-        println!("{t:<14} {p:>9} {:>11.2} {:>11.2}", *p50 as f64 / 1e3, *p99 as f64 / 1e3);
+        println!(
+            "{t:<14} {p:>9} {:>11.2} {:>11.2}",
+            *p50 as f64 / 1e3,
+            *p99 as f64 / 1e3
+        );
     }
-    let get = |t: &str, p: usize, k: &str| results[t][p.to_string()][k].as_u64().unwrap_or(1).max(1) as f64;
+    let get = |t: &str, p: usize, k: &str| {
+        results[t][p.to_string()][k].as_u64().unwrap_or(1).max(1) as f64
+    };
     println!("\nratios (same run):");
     for p in [SMALL, LARGE] {
         for k in ["p50_ns", "p99_ns"] {
@@ -136,12 +154,19 @@ fn bench() -> Result<(), String> {
         }
     }
     for k in ["p50_ns", "p99_ns"] {
-        println!("  runtime 1 MiB / 256 B {k} = {:.3} (target <= 1.2)", get("runtime", LARGE, k) / get("runtime", SMALL, k));
+        println!(
+            "  runtime 1 MiB / 256 B {k} = {:.3} (target <= 1.2)",
+            get("runtime", LARGE, k) / get("runtime", SMALL, k)
+        );
     }
     let dir = std::path::Path::new("target/bench");
     std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
     let path = dir.join("hop.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&serde_json::Value::Object(results)).expect("json")).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&serde_json::Value::Object(results)).expect("json"),
+    )
+    .map_err(|e| format!("writing {}: {e}", path.display()))?;
     println!("\nwrote {}", path.display());
     Ok(())
 }
@@ -152,8 +177,16 @@ fn run_case(transport: &str, payload: usize, domain: &str, o: &Opts) -> Result<V
     let total = o.samples + o.warmup;
     let sock = std::env::temp_dir().join(format!("hop-bench-{}.sock", std::process::id()));
     let _ = std::fs::remove_file(&sock);
-    let endpoint = if transport == "uds_bincode" { sock.to_string_lossy().to_string() } else { domain.to_string() };
-    let listener = if transport == "uds_bincode" { Some(UnixListener::bind(&sock).map_err(|e| format!("binding {}: {e}", sock.display()))?) } else { None };
+    let endpoint = if transport == "uds_bincode" {
+        sock.to_string_lossy().to_string()
+    } else {
+        domain.to_string()
+    };
+    let listener = if transport == "uds_bincode" {
+        Some(UnixListener::bind(&sock).map_err(|e| format!("binding {}: {e}", sock.display()))?)
+    } else {
+        None
+    };
     // The publisher side is created before the subscriber starts so it can connect at once.
     let mut publish: Box<dyn FnMut(u8) -> Result<(), String>> = match transport {
         "runtime" => pub_runtime(domain, payload)?,
@@ -161,7 +194,13 @@ fn run_case(transport: &str, payload: usize, domain: &str, o: &Opts) -> Result<V
         _ => Box::new(|_| Ok(())),
     };
     let child = Command::new(&exe)
-        .args(["--role-sub", transport, &payload.to_string(), &endpoint, &o.samples.to_string()])
+        .args([
+            "--role-sub",
+            transport,
+            &payload.to_string(),
+            &endpoint,
+            &o.samples.to_string(),
+        ])
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -196,7 +235,11 @@ fn run_case(transport: &str, payload: usize, domain: &str, o: &Opts) -> Result<V
         return Err(format!("{transport} {payload} B subscriber failed"));
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    let mut lat: Vec<u64> = text.trim().split(',').filter_map(|v| v.parse().ok()).collect();
+    let mut lat: Vec<u64> = text
+        .trim()
+        .split(',')
+        .filter_map(|v| v.parse().ok())
+        .collect();
     if lat.len() > o.samples {
         lat.drain(..lat.len() - o.samples);
     }
@@ -204,7 +247,11 @@ fn run_case(transport: &str, payload: usize, domain: &str, o: &Opts) -> Result<V
 }
 
 fn bench_ctx(domain: &str, name: &str) -> Result<Context, String> {
-    let args = RuntimeArgs { domain: Some(domain.into()), name: Some(name.into()), ..Default::default() };
+    let args = RuntimeArgs {
+        domain: Some(domain.into()),
+        name: Some(name.into()),
+        ..Default::default()
+    };
     Context::with_shutdown(name, &args, ShutdownFlag::manual()).map_err(|e| e.to_string())
 }
 
@@ -213,31 +260,40 @@ fn fill_bytes(p: *mut u8, len: usize, v: u8) {
     unsafe { std::ptr::write_bytes(p, v, len) };
 }
 
-fn pub_runtime(domain: &str, payload: usize) -> Result<Box<dyn FnMut(u8) -> Result<(), String>>, String> {
+fn pub_runtime(domain: &str, payload: usize) -> Result<PublishFn, String> {
     let ctx = Box::leak(Box::new(bench_ctx(domain, "hop-pub")?));
     if payload == SMALL {
         let mut p = ctx.publisher(&BENCH_SMALL).map_err(|e| e.to_string())?;
         Ok(Box::new(move |v| unsafe {
-            p.publish_in_place(0, |m: &mut MaybeUninit<BenchSmall>| fill_bytes((m.as_mut_ptr() as *mut u8).add(32), SMALL - 32, v))
-                .map_err(|e| e.to_string())
+            p.publish_in_place(0, |m: &mut MaybeUninit<BenchSmall>| {
+                fill_bytes((m.as_mut_ptr() as *mut u8).add(32), SMALL - 32, v)
+            })
+            .map_err(|e| e.to_string())
         }))
     } else {
         let mut p = ctx.publisher(&BENCH_LARGE).map_err(|e| e.to_string())?;
         Ok(Box::new(move |v| unsafe {
-            p.publish_in_place(0, |m: &mut MaybeUninit<BenchLarge>| fill_bytes((m.as_mut_ptr() as *mut u8).add(32), LARGE - 32, v))
-                .map_err(|e| e.to_string())
+            p.publish_in_place(0, |m: &mut MaybeUninit<BenchLarge>| {
+                fill_bytes((m.as_mut_ptr() as *mut u8).add(32), LARGE - 32, v)
+            })
+            .map_err(|e| e.to_string())
         }))
     }
 }
 
 fn sub_runtime(domain: &str, payload: usize, count: usize) -> Result<Vec<u64>, String> {
     let ctx = bench_ctx(domain, "hop-sub")?;
-    fn drive<T: Message>(ctx: &Context, topic: &shared_types::Topic<T>, count: usize) -> Result<Vec<u64>, String> {
+    fn drive<T: Message>(
+        ctx: &Context,
+        topic: &shared_types::Topic<T>,
+        count: usize,
+    ) -> Result<Vec<u64>, String> {
         let sub = ctx.subscriber(topic, 2).map_err(|e| e.to_string())?;
         let mut out = Vec::with_capacity(count);
         let deadline = Instant::now() + Duration::from_secs(60);
         while out.len() < count && Instant::now() < deadline {
-            sub.wait(Duration::from_millis(100)).map_err(|e| e.to_string())?;
+            sub.wait(Duration::from_millis(100))
+                .map_err(|e| e.to_string())?;
             while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
                 let now = wall_ns();
                 let m = s.payload();
@@ -247,7 +303,11 @@ fn sub_runtime(domain: &str, payload: usize, count: usize) -> Result<Vec<u64>, S
         }
         Ok(out)
     }
-    if payload == SMALL { drive(&ctx, &BENCH_SMALL, count) } else { drive(&ctx, &BENCH_LARGE, count) }
+    if payload == SMALL {
+        drive(&ctx, &BENCH_SMALL, count)
+    } else {
+        drive(&ctx, &BENCH_LARGE, count)
+    }
 }
 
 mod raw {
@@ -265,10 +325,21 @@ mod raw {
     }
 
     pub fn names(payload: usize) -> ServiceName {
-        ServiceName::new(if payload == SMALL { "bench/raw/small" } else { "bench/raw/large" }).expect("valid")
+        ServiceName::new(if payload == SMALL {
+            "bench/raw/small"
+        } else {
+            "bench/raw/large"
+        })
+        .expect("valid")
     }
 
-    pub fn qos<T: std::fmt::Debug + ZeroCopySend + 'static>(node: &Node<ipc::Service>, payload: usize) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, String> {
+    pub fn qos<T: std::fmt::Debug + ZeroCopySend + 'static>(
+        node: &Node<ipc::Service>,
+        payload: usize,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+        String,
+    > {
         let q: Qos = shared_types::Qos::BULK;
         node.service_builder(&names(payload))
             .publish_subscribe::<T>()
@@ -281,29 +352,46 @@ mod raw {
             .map_err(|e| format!("{e:?}"))
     }
 
-    pub fn event(node: &Node<ipc::Service>, payload: usize) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, String> {
-        node.service_builder(&names(payload)).event().open_or_create().map_err(|e| format!("{e:?}"))
+    pub fn event(
+        node: &Node<ipc::Service>,
+        payload: usize,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, String> {
+        node.service_builder(&names(payload))
+            .event()
+            .open_or_create()
+            .map_err(|e| format!("{e:?}"))
     }
 }
 
-fn pub_raw(domain: &str, payload: usize) -> Result<Box<dyn FnMut(u8) -> Result<(), String>>, String> {
+fn pub_raw(domain: &str, payload: usize) -> Result<PublishFn, String> {
     let node = Box::leak(Box::new(raw::node(domain)?));
     let ev = Box::leak(Box::new(raw::event(node, payload)?));
-    let notifier = ev.notifier_builder().create().map_err(|e| format!("{e:?}"))?;
+    let notifier = ev
+        .notifier_builder()
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
     fn make<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>(
         node: &'static iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
         payload: usize,
         notifier: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
-    ) -> Result<Box<dyn FnMut(u8) -> Result<(), String>>, String> {
+    ) -> Result<PublishFn, String> {
         let svc = Box::leak(Box::new(raw::qos::<T>(node, payload)?));
-        let publisher = svc.publisher_builder().max_loaned_samples(2).create().map_err(|e| format!("{e:?}"))?;
+        let publisher = svc
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| format!("{e:?}"))?;
         let mut seq = 0u64;
         Ok(Box::new(move |v| {
             let mut s = publisher.loan_uninit().map_err(|e| format!("{e:?}"))?;
             let base = s.payload_mut().as_mut_ptr() as *mut u8;
             fill_bytes(unsafe { base.add(32) }, payload - 32, v);
             seq += 1;
-            let h = Header { seq, wall_ns: wall_ns(), ..Default::default() };
+            let h = Header {
+                seq,
+                wall_ns: wall_ns(),
+                ..Default::default()
+            };
             // SAFETY: the payload starts with a Header (repr(C) first field); the rest was filled.
             let s = unsafe {
                 (base as *mut Header).write(h);
@@ -314,13 +402,20 @@ fn pub_raw(domain: &str, payload: usize) -> Result<Box<dyn FnMut(u8) -> Result<(
             Ok(())
         }))
     }
-    if payload == SMALL { make::<BenchSmall>(node, payload, notifier) } else { make::<BenchLarge>(node, payload, notifier) }
+    if payload == SMALL {
+        make::<BenchSmall>(node, payload, notifier)
+    } else {
+        make::<BenchLarge>(node, payload, notifier)
+    }
 }
 
 fn sub_raw(domain: &str, payload: usize, count: usize) -> Result<Vec<u64>, String> {
     let node = raw::node(domain)?;
     let ev = raw::event(&node, payload)?;
-    let listener = ev.listener_builder().create().map_err(|e| format!("{e:?}"))?;
+    let listener = ev
+        .listener_builder()
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
     fn drive<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>(
         node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
         listener: &iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>,
@@ -328,7 +423,11 @@ fn sub_raw(domain: &str, payload: usize, count: usize) -> Result<Vec<u64>, Strin
         count: usize,
     ) -> Result<Vec<u64>, String> {
         let svc = raw::qos::<T>(node, payload)?;
-        let sub = svc.subscriber_builder().buffer_size(2).create().map_err(|e| format!("{e:?}"))?;
+        let sub = svc
+            .subscriber_builder()
+            .buffer_size(2)
+            .create()
+            .map_err(|e| format!("{e:?}"))?;
         let mut out = Vec::with_capacity(count);
         let deadline = Instant::now() + Duration::from_secs(60);
         while out.len() < count && Instant::now() < deadline {
@@ -342,7 +441,11 @@ fn sub_raw(domain: &str, payload: usize, count: usize) -> Result<Vec<u64>, Strin
         }
         Ok(out)
     }
-    if payload == SMALL { drive::<BenchSmall>(&node, &listener, payload, count) } else { drive::<BenchLarge>(&node, &listener, payload, count) }
+    if payload == SMALL {
+        drive::<BenchSmall>(&node, &listener, payload, count)
+    } else {
+        drive::<BenchLarge>(&node, &listener, payload, count)
+    }
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -355,7 +458,10 @@ struct UdsFrame {
 
 fn pub_uds(s: &mut UnixStream, payload: usize, v: u8) -> std::io::Result<()> {
     // The copy path: build the message, serialize, write; the stamp precedes the serialization.
-    let frame = UdsFrame { wall_ns: wall_ns(), data: vec![v; payload - 8] };
+    let frame = UdsFrame {
+        wall_ns: wall_ns(),
+        data: vec![v; payload - 8],
+    };
     let bytes = shared_types::codec::encode(&frame).map_err(std::io::Error::other)?;
     s.write_all(&(bytes.len() as u64).to_le_bytes())?;
     s.write_all(&bytes)

@@ -1,0 +1,785 @@
+//! The supervisor: watches every service process of a run, restarts on fault with backoff and
+//! intensity limits, detects hangs by missed health deadlines, escalates (critical: safe stop of
+//! the pipeline; non-critical: marked failed, the rest runs on), serves the control channel
+//! (status, stop, swap) and performs hot-swaps, make-before-break.
+
+use crate::config::{Group, Mode, PipelineConfig, Restart, ServiceConfig};
+use crate::launch::{self, LogSink, Managed};
+use runtime::context::RuntimeArgs;
+use runtime::signals::ShutdownFlag;
+use runtime::{Context, Domain};
+use serde_json::{Value, json};
+use shared_types::messages::{control_command, health_state};
+use shared_types::topics::{CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, health_topic};
+use shared_types::{ChairOdometry, FixedStr, Health, Qos, SafetyCommand, ServiceControl};
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+const SWAP_QOS: Qos = Qos {
+    history: 0,
+    max_buffer: 8,
+    buffer: 8,
+    max_publishers: 4,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// How long a swap's new instance may take to come up in standby.
+const SWAP_START_TIMEOUT: Duration = Duration::from_secs(10);
+/// Standby time before the switch: a replacement that crashes here is rolled back untouched.
+const SWAP_WARMUP: Duration = Duration::from_millis(500);
+const SWAP_HANDOVER_TIMEOUT: Duration = Duration::from_secs(2);
+/// After the switch: a replacement that crashes here hands control back to the old instance.
+const SWAP_PROBATION: Duration = Duration::from_millis(500);
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum SlotState {
+    Running,
+    /// Waiting for the backoff to expire.
+    Restarting {
+        at: Instant,
+    },
+    /// Past its restart intensity (non-critical) or exited with restart = never.
+    Failed(String),
+    /// Exited cleanly and is not restarted.
+    Finished,
+    Stopped,
+}
+
+impl SlotState {
+    fn name(&self) -> &'static str {
+        match self {
+            SlotState::Running => "running",
+            SlotState::Restarting { .. } => "restarting",
+            SlotState::Failed(_) => "failed",
+            SlotState::Finished => "finished",
+            SlotState::Stopped => "stopped",
+        }
+    }
+}
+
+/// One supervised service.
+pub struct Slot {
+    pub cfg: ServiceConfig,
+    pub bin: PathBuf,
+    pub instance: Option<Managed>,
+    pub generation: u32,
+    pub state: SlotState,
+    restart_times: VecDeque<Instant>,
+    pub restarts: u32,
+    last_health: Option<(Instant, Health)>,
+    spawned_at: Instant,
+    killed_for_hang: bool,
+    pub last_exit: Option<String>,
+    /// Kill time of the instance being replaced (restart latency).
+    pub kill_time: Option<Instant>,
+}
+
+/// A hot-swap in progress.
+struct Swap {
+    id: u64,
+    slot: usize,
+    new: Managed,
+    generation: u32,
+    started: Instant,
+    phase: SwapPhase,
+    new_cfg: ServiceConfig,
+    new_bin: PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum SwapPhase {
+    Starting,
+    WarmingUp(Instant),
+    HandingOver(Instant),
+    Probation(Instant),
+}
+
+/// Why the supervisor stopped the run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StopReason {
+    Signal,
+    Requested,
+    Duration,
+    LockstepEnded,
+    AllExited,
+    /// A critical service went past its restart intensity.
+    Escalation(String),
+}
+
+pub struct Supervisor<'a> {
+    pub cfg: &'a PipelineConfig,
+    pub domain: Domain,
+    ctx: Context,
+    pub slots: Vec<Slot>,
+    health: Vec<runtime::Subscriber<Health>>,
+    ctl: Vec<runtime::Publisher<ServiceControl>>,
+    safety: runtime::Publisher<SafetyCommand>,
+    odom: runtime::Subscriber<ChairOdometry>,
+    logs: LogSink,
+    participants: Vec<String>,
+    swaps: Vec<Swap>,
+    finished_swaps: Vec<(u64, Result<String, String>)>,
+    next_swap_id: u64,
+    stop_requested: bool,
+    pub failures: Vec<(String, String)>,
+    pub started: Instant,
+}
+
+fn now_stamp(mode: Mode) -> i64 {
+    match mode {
+        Mode::Realtime => runtime::clock::monotonic_ns(),
+        // In lockstep the orchestrator does not know the simulated time; 0 is visible to every
+        // tick, which is what a latched command needs.
+        Mode::Lockstep => 0,
+    }
+}
+
+impl<'a> Supervisor<'a> {
+    pub fn new(
+        cfg: &'a PipelineConfig,
+        domain: Domain,
+        logs: LogSink,
+        participants: Vec<String>,
+        shutdown: &ShutdownFlag,
+    ) -> Result<Self, String> {
+        let args = RuntimeArgs {
+            domain: Some(domain.name().into()),
+            name: Some("orchestrator".into()),
+            ..Default::default()
+        };
+        let ctx = Context::with_shutdown("orchestrator", &args, shutdown.clone())
+            .map_err(|e| e.to_string())?;
+        let mut slots = Vec::new();
+        let mut health = Vec::new();
+        let mut ctl = Vec::new();
+        for s in &cfg.services {
+            let bin =
+                launch::resolve_bin(&s.bin).map_err(|e| format!("service '{}': {e}", s.name))?;
+            let (hname, hqos) = health_topic(&s.name);
+            health.push(
+                ctx.subscriber_named::<Health>(&hname, &hqos, 16)
+                    .map_err(|e| e.to_string())?,
+            );
+            ctl.push(
+                ctx.publisher_named::<ServiceControl>(
+                    &format!("{SERVICE_CONTROL_PREFIX}{}", s.name),
+                    &SWAP_QOS,
+                )
+                .map_err(|e| e.to_string())?,
+            );
+            slots.push(Slot {
+                cfg: s.clone(),
+                bin,
+                instance: None,
+                generation: 0,
+                state: SlotState::Stopped,
+                restart_times: VecDeque::new(),
+                restarts: 0,
+                last_health: None,
+                spawned_at: Instant::now(),
+                killed_for_hang: false,
+                last_exit: None,
+                kill_time: None,
+            });
+        }
+        let safety = ctx.publisher(&SAFETY_COMMAND).map_err(|e| e.to_string())?;
+        let odom = ctx
+            .subscriber(&CHAIR_ODOMETRY, 8)
+            .map_err(|e| e.to_string())?;
+        Ok(Self {
+            cfg,
+            domain,
+            ctx,
+            slots,
+            health,
+            ctl,
+            safety,
+            odom,
+            logs,
+            participants,
+            swaps: Vec::new(),
+            finished_swaps: Vec::new(),
+            next_swap_id: 1,
+            stop_requested: false,
+            failures: Vec::new(),
+            started: Instant::now(),
+        })
+    }
+
+    fn spawn_slot(&mut self, i: usize) -> Result<(), String> {
+        let slot = &mut self.slots[i];
+        let env = launch::service_env(
+            self.cfg,
+            &slot.cfg,
+            self.domain.name(),
+            slot.generation,
+            &self.participants,
+        );
+        let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, slot.generation)?;
+        tracing::info!(
+            "started {} (pid {}, generation {})",
+            slot.cfg.name,
+            m.pid(),
+            slot.generation
+        );
+        slot.instance = Some(m);
+        slot.state = SlotState::Running;
+        slot.spawned_at = Instant::now();
+        slot.last_health = None;
+        slot.killed_for_hang = false;
+        Ok(())
+    }
+
+    /// Starts every service in order.
+    pub fn start_all(&mut self) -> Result<(), String> {
+        for i in 0..self.slots.len() {
+            self.spawn_slot(i)?;
+        }
+        Ok(())
+    }
+
+    fn drain_health(&mut self) {
+        for (i, sub) in self.health.iter().enumerate() {
+            while let Ok(Some(s)) = sub.receive() {
+                let h = *s.payload();
+                let slot = &mut self.slots[i];
+                if h.header.generation == slot.generation {
+                    slot.last_health = Some((Instant::now(), h));
+                }
+                for sw in self
+                    .swaps
+                    .iter_mut()
+                    .filter(|sw| sw.slot == i && sw.generation == h.header.generation)
+                {
+                    if h.state == health_state::STANDBY && sw.phase == SwapPhase::Starting {
+                        sw.phase = SwapPhase::WarmingUp(Instant::now());
+                    }
+                    if h.state == health_state::RUNNING
+                        && let SwapPhase::HandingOver(_) = sw.phase
+                    {
+                        sw.phase = SwapPhase::Probation(Instant::now());
+                    }
+                }
+            }
+        }
+    }
+
+    /// Dependents of slot `i` (transitively), for rest_for_one restarts.
+    fn dependents(&self, i: usize) -> Vec<usize> {
+        let mut out = Vec::new();
+        let mut frontier = vec![self.slots[i].cfg.name.clone()];
+        while let Some(n) = frontier.pop() {
+            for (j, s) in self.slots.iter().enumerate() {
+                if s.cfg.after.contains(&n) && !out.contains(&j) && j != i {
+                    out.push(j);
+                    frontier.push(s.cfg.name.clone());
+                }
+            }
+        }
+        out
+    }
+
+    /// Decides what to do after slot `i`'s instance exited (or was killed).
+    fn on_exit(&mut self, i: usize, status: std::process::ExitStatus) -> Option<StopReason> {
+        let desc = launch::describe(&status);
+        let name = self.slots[i].cfg.name.clone();
+        let hang = self.slots[i].killed_for_hang;
+        let desc = if hang {
+            format!("hung (missed its health deadline), {desc}")
+        } else {
+            desc
+        };
+        self.slots[i].last_exit = Some(desc.clone());
+        if self.cfg.mode == Mode::Lockstep && name == self.cfg.clock_master && status.success() {
+            return Some(StopReason::LockstepEnded);
+        }
+        let policy = self.slots[i].cfg.policy.clone();
+        let failed = !status.success() || hang;
+        let restart = match policy.restart {
+            Restart::Always => true,
+            Restart::OnFailure => failed,
+            Restart::Never => false,
+        };
+        if failed {
+            tracing::error!("{name} failed: {desc}");
+        } else {
+            tracing::info!("{name} exited: {desc}");
+        }
+        if !restart {
+            self.slots[i].state = if failed {
+                SlotState::Failed(desc.clone())
+            } else {
+                SlotState::Finished
+            };
+            if failed {
+                self.failures.push((name.clone(), desc.clone()));
+                if policy.critical {
+                    return Some(StopReason::Escalation(format!(
+                        "critical service '{name}' failed ({desc}) and its policy is restart = never"
+                    )));
+                }
+            }
+            return None;
+        }
+        // Restart intensity: at most max_restarts within the window.
+        let now = Instant::now();
+        let window = Duration::from_secs_f64(policy.restart_window_s);
+        let slot = &mut self.slots[i];
+        while slot
+            .restart_times
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > window)
+        {
+            slot.restart_times.pop_front();
+        }
+        if slot.restart_times.len() as u32 >= policy.max_restarts {
+            let why = format!(
+                "'{name}' exceeded its restart intensity ({} restarts within {:.1} s); last failure: {desc}",
+                policy.max_restarts, policy.restart_window_s
+            );
+            self.failures.push((name.clone(), why.clone()));
+            if policy.critical {
+                slot.state = SlotState::Failed(why.clone());
+                return Some(StopReason::Escalation(format!("critical service {why}")));
+            }
+            tracing::error!("{why}: marked failed, the rest of the pipeline runs on");
+            slot.state = SlotState::Failed(why);
+            return None;
+        }
+        let n = slot.restart_times.len() as u32;
+        let delay_ms = if n == 0 {
+            0
+        } else {
+            (policy.backoff_initial_ms << (n - 1).min(20)).min(policy.backoff_max_ms)
+        };
+        slot.restart_times.push_back(now);
+        slot.state = SlotState::Restarting {
+            at: now + Duration::from_millis(delay_ms),
+        };
+        tracing::warn!(
+            "restarting {name} in {delay_ms} ms (restart {} in the window)",
+            n + 1
+        );
+        if policy.group == Group::RestForOne {
+            for j in self.dependents(i) {
+                let dep = self.slots[j].cfg.name.clone();
+                if let Some(m) = self.slots[j].instance.as_mut() {
+                    tracing::warn!("rest_for_one: restarting {dep} with {name}");
+                    m.stop(Duration::from_secs(2));
+                    m.join_logs();
+                }
+                self.slots[j].instance = None;
+                self.slots[j].state = SlotState::Restarting {
+                    at: now + Duration::from_millis(delay_ms),
+                };
+            }
+        }
+        None
+    }
+
+    /// One supervision step: exits, hangs, restarts, swaps. Returns a reason to stop, if any.
+    pub fn poll(&mut self) -> Option<StopReason> {
+        self.drain_health();
+        let mut stop = None;
+        for i in 0..self.slots.len() {
+            let exited = match self.slots[i].instance.as_mut() {
+                Some(m) => m.poll(),
+                None => None,
+            };
+            if let Some(status) = exited {
+                let mut m = self.slots[i].instance.take().expect("instance");
+                m.join_logs();
+                if let Some(r) = self.on_exit(i, status) {
+                    stop.get_or_insert(r);
+                }
+                continue;
+            }
+            // Hang: no health within the deadline (a grace period covers start-up).
+            let dl = self.slots[i].cfg.policy.health_deadline_ms;
+            if dl > 0 && self.slots[i].state == SlotState::Running && !self.slots[i].killed_for_hang
+            {
+                let slot = &self.slots[i];
+                let deadline = Duration::from_millis(dl);
+                let silent = match &slot.last_health {
+                    Some((t, _)) => t.elapsed() > deadline,
+                    None => slot.spawned_at.elapsed() > deadline * 2 + Duration::from_secs(2),
+                };
+                if silent {
+                    tracing::error!(
+                        "{} missed its health deadline of {dl} ms: killing it",
+                        slot.cfg.name
+                    );
+                    if let Some(m) = self.slots[i].instance.as_ref() {
+                        m.signal(libc::SIGKILL);
+                    }
+                    self.slots[i].killed_for_hang = true;
+                    self.slots[i].kill_time = Some(Instant::now());
+                }
+            }
+            if let SlotState::Restarting { at } = self.slots[i].state
+                && Instant::now() >= at
+            {
+                // Resources of the dead instance are cleaned through the API first.
+                if let Err(e) = self.domain.cleanup_dead_nodes() {
+                    tracing::warn!("cleaning dead nodes: {e}");
+                }
+                self.slots[i].generation += 1;
+                self.slots[i].restarts += 1;
+                if let Err(e) = self.spawn_slot(i) {
+                    let name = self.slots[i].cfg.name.clone();
+                    self.failures.push((name.clone(), e.clone()));
+                    self.slots[i].state = SlotState::Failed(e.clone());
+                    if self.slots[i].cfg.policy.critical {
+                        stop.get_or_insert(StopReason::Escalation(format!(
+                            "critical service '{name}' could not be restarted: {e}"
+                        )));
+                    }
+                }
+            }
+        }
+        self.poll_swaps();
+        if self
+            .slots
+            .iter()
+            .all(|s| s.instance.is_none() && !matches!(s.state, SlotState::Restarting { .. }))
+        {
+            stop.get_or_insert(StopReason::AllExited);
+        }
+        if self.stop_requested {
+            stop.get_or_insert(StopReason::Requested);
+        }
+        stop
+    }
+
+    /// Brings the chair to rest (as long as the pipeline can), then stops every service in
+    /// reverse start order and reaps it.
+    pub fn safe_stop(&mut self, reason: &str, wait_for_rest: bool) {
+        for sw in std::mem::take(&mut self.swaps) {
+            let mut new = sw.new;
+            new.stop(Duration::from_secs(2));
+            new.join_logs();
+        }
+        if wait_for_rest {
+            let t0 = Instant::now();
+            let mut at_rest_since: Option<Instant> = None;
+            let mut saw_odom = false;
+            let mut last_pub = Instant::now() - Duration::from_secs(1);
+            while t0.elapsed() < Duration::from_secs(8) {
+                if last_pub.elapsed() > Duration::from_millis(50) {
+                    last_pub = Instant::now();
+                    let msg = SafetyCommand {
+                        stop: 1,
+                        reason: FixedStr::new(reason),
+                        ..Default::default()
+                    };
+                    let _ = self.safety.publish_at(now_stamp(self.cfg.mode), msg);
+                }
+                while let Ok(Some(s)) = self.odom.receive() {
+                    saw_odom = true;
+                    let o = s.payload();
+                    if o.v_mps.abs() < 0.02 && o.omega_radps.abs() < 0.02 {
+                        at_rest_since.get_or_insert(Instant::now());
+                    } else {
+                        at_rest_since = None;
+                    }
+                }
+                if at_rest_since.is_some_and(|t| t.elapsed() > Duration::from_millis(300)) {
+                    tracing::info!("chair at rest");
+                    break;
+                }
+                // Nothing to bring to rest (no chair in this pipeline, or the sim is gone).
+                if !saw_odom && t0.elapsed() > Duration::from_millis(300) {
+                    break;
+                }
+                if self.slots.iter().all(|s| s.instance.is_none()) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        for slot in self.slots.iter_mut().rev() {
+            if let Some(mut m) = slot.instance.take() {
+                let s = m.stop(Duration::from_secs(3));
+                m.join_logs();
+                if !s.success() {
+                    // SIGTERM is a clean stop; anything else is a failure of the service.
+                    self.failures.push((
+                        slot.cfg.name.clone(),
+                        format!("on stop: {}", launch::describe(&s)),
+                    ));
+                }
+                slot.state = SlotState::Stopped;
+            }
+        }
+    }
+
+    pub fn status_json(&self) -> Value {
+        let services: Vec<Value> = self
+            .slots
+            .iter()
+            .map(|s| {
+                let (rate, overruns, hstate) = s
+                    .last_health
+                    .as_ref()
+                    .map(|(_, h)| (h.rate_hz, h.overruns, h.state))
+                    .unwrap_or((0.0, 0, health_state::STARTING));
+                let state = match (&s.state, hstate) {
+                    (SlotState::Running, health_state::STANDBY) => "standby",
+                    (SlotState::Running, health_state::STARTING) => "starting",
+                    (st, _) => st.name(),
+                };
+                json!({
+                    "name": s.cfg.name,
+                    "pid": s.instance.as_ref().map(|m| m.pid()),
+                    "state": state,
+                    "restarts": s.restarts,
+                    "generation": s.generation,
+                    "uptime_s": s.instance.as_ref().map(|m| m.started.elapsed().as_secs_f64()).unwrap_or(0.0),
+                    "rate_hz": rate,
+                    "overruns": overruns,
+                    "critical": s.cfg.policy.critical,
+                    "last_exit": s.last_exit,
+                    "failure": match &s.state { SlotState::Failed(w) => Some(w.clone()), _ => None },
+                })
+            })
+            .collect();
+        json!({
+            "pipeline": self.cfg.name,
+            "domain": self.domain.name(),
+            "mode": self.cfg.mode.as_str(),
+            "uptime_s": self.started.elapsed().as_secs_f64(),
+            "services": services,
+        })
+    }
+
+    /// Answers one control-channel request.
+    pub fn handle_request(&mut self, text: &str) -> String {
+        let req: Value = match serde_json::from_str(text) {
+            Ok(v) => v,
+            Err(e) => {
+                return json!({"ok": false, "error": format!("bad request: {e}")}).to_string();
+            }
+        };
+        match req["cmd"].as_str() {
+            Some("status") => json!({"ok": true, "status": self.status_json()}).to_string(),
+            Some("stop") => {
+                self.stop_requested = true;
+                json!({"ok": true}).to_string()
+            }
+            Some("swap") => match self.begin_swap(&req) {
+                Ok(id) => json!({"ok": true, "swap_id": id}).to_string(),
+                Err(e) => json!({"ok": false, "error": e}).to_string(),
+            },
+            Some("swap_status") => {
+                let id = req["swap_id"].as_u64().unwrap_or(0);
+                if self.swaps.iter().any(|s| s.id == id) {
+                    return json!({"ok": true, "done": false}).to_string();
+                }
+                match self.finished_swaps.iter().find(|(i, _)| *i == id) {
+                    Some((_, Ok(m))) => json!({"ok": true, "done": true, "swapped": true, "message": m}).to_string(),
+                    Some((_, Err(e))) => json!({"ok": true, "done": true, "swapped": false, "message": e}).to_string(),
+                    None => json!({"ok": false, "error": format!("no swap {id}")}).to_string(),
+                }
+            }
+            other => json!({"ok": false, "error": format!("unknown command {other:?}; expected status, stop, swap, swap_status")}).to_string(),
+        }
+    }
+
+    fn begin_swap(&mut self, req: &Value) -> Result<u64, String> {
+        let name = req["service"].as_str().ok_or("swap needs a service")?;
+        let i = self
+            .slots
+            .iter()
+            .position(|s| s.cfg.name == name)
+            .ok_or_else(|| {
+                format!(
+                    "unknown service '{name}' (known: {})",
+                    self.slots
+                        .iter()
+                        .map(|s| s.cfg.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            })?;
+        if self.swaps.iter().any(|s| s.slot == i) {
+            return Err(format!("a swap of '{name}' is already in progress"));
+        }
+        if self.slots[i].state != SlotState::Running || self.slots[i].instance.is_none() {
+            return Err(format!(
+                "'{name}' is not running ({})",
+                self.slots[i].state.name()
+            ));
+        }
+        let mut new_cfg = self.slots[i].cfg.clone();
+        let new_bin = match req["bin"].as_str() {
+            Some(b) => launch::resolve_bin(b).map_err(|e| format!("replacement binary: {e}"))?,
+            None => self.slots[i].bin.clone(),
+        };
+        if let Some(sets) = req["set"].as_array() {
+            for kv in sets {
+                let kv = kv.as_str().unwrap_or_default();
+                let (k, v) = kv
+                    .split_once('=')
+                    .ok_or_else(|| format!("--set '{kv}' is not key=value"))?;
+                new_cfg.args.push(format!("--{k}"));
+                new_cfg.args.push(v.to_string());
+            }
+        }
+        let generation = self.slots[i].generation + 1;
+        let mut env = launch::service_env(
+            self.cfg,
+            &new_cfg,
+            self.domain.name(),
+            generation,
+            &self.participants,
+        );
+        env.push(("BALLBOT_STANDBY".into(), "1".into()));
+        let new = launch::spawn(&new_cfg, &new_bin, &env, &self.logs, generation)
+            .map_err(|e| format!("replacement failed to start: {e}"))?;
+        let id = self.next_swap_id;
+        self.next_swap_id += 1;
+        tracing::info!(
+            "swap {id}: started {name} generation {generation} (pid {}) in standby",
+            new.pid()
+        );
+        self.swaps.push(Swap {
+            id,
+            slot: i,
+            new,
+            generation,
+            started: Instant::now(),
+            phase: SwapPhase::Starting,
+            new_cfg,
+            new_bin,
+        });
+        Ok(id)
+    }
+
+    fn send_ctl(&mut self, slot: usize, command: u32, generation: u32) {
+        let msg = ServiceControl {
+            command,
+            generation,
+            ..Default::default()
+        };
+        let _ = self.ctl[slot].publish_at(0, msg);
+    }
+
+    fn poll_swaps(&mut self) {
+        let mut i = 0;
+        while i < self.swaps.len() {
+            let (slot, generation, phase) = (
+                self.swaps[i].slot,
+                self.swaps[i].generation,
+                self.swaps[i].phase,
+            );
+            let exited = self.swaps[i].new.poll();
+            let name = self.slots[slot].cfg.name.clone();
+            let log_tail = || {
+                let p = self.logs.dir.join(format!("{name}.log"));
+                std::fs::read_to_string(&p)
+                    .map(|t| {
+                        t.lines()
+                            .rev()
+                            .take(3)
+                            .collect::<Vec<_>>()
+                            .into_iter()
+                            .rev()
+                            .collect::<Vec<_>>()
+                            .join(" | ")
+                    })
+                    .unwrap_or_default()
+            };
+            let mut result: Option<Result<String, String>> = None;
+            match phase {
+                SwapPhase::Starting | SwapPhase::WarmingUp(_) => {
+                    if let Some(s) = exited {
+                        result = Some(Err(format!(
+                            "rolled back: the replacement {} during {} ({}); the old instance keeps running. Log: {}",
+                            if s.success() { "exited" } else { "crashed" },
+                            if phase == SwapPhase::Starting {
+                                "start-up"
+                            } else {
+                                "warm-up"
+                            },
+                            launch::describe(&s),
+                            log_tail()
+                        )));
+                    } else if phase == SwapPhase::Starting
+                        && self.swaps[i].started.elapsed() > SWAP_START_TIMEOUT
+                    {
+                        result = Some(Err(format!(
+                            "rolled back: the replacement did not come up in standby within {SWAP_START_TIMEOUT:?}"
+                        )));
+                    } else if let SwapPhase::WarmingUp(t) = phase
+                        && t.elapsed() > SWAP_WARMUP
+                    {
+                        self.send_ctl(slot, control_command::HANDOVER, generation);
+                        self.swaps[i].phase = SwapPhase::HandingOver(Instant::now());
+                    }
+                }
+                SwapPhase::HandingOver(t) => {
+                    if let Some(s) = exited {
+                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                        result = Some(Err(format!(
+                            "rolled back: the replacement crashed during the handover ({}); the old instance resumed",
+                            launch::describe(&s)
+                        )));
+                    } else if t.elapsed() > SWAP_HANDOVER_TIMEOUT {
+                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                        result = Some(Err("rolled back: the replacement did not take over within the handover timeout; the old instance resumed".into()));
+                    }
+                }
+                SwapPhase::Probation(t) => {
+                    if let Some(s) = exited {
+                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                        result = Some(Err(format!(
+                            "rolled back: the replacement crashed right after the switch ({}); the old instance resumed",
+                            launch::describe(&s)
+                        )));
+                    } else if t.elapsed() > SWAP_PROBATION {
+                        result = Some(Ok(String::new()));
+                    }
+                }
+            }
+            if let Some(r) = result {
+                let sw = self.swaps.remove(i);
+                let id = sw.id;
+                let r = match r {
+                    Ok(_) => {
+                        // Make-before-break done: the old instance goes, the new one is the service.
+                        if let Some(mut old) = self.slots[slot].instance.take() {
+                            old.stop(Duration::from_secs(3));
+                            old.join_logs();
+                        }
+                        let s = &mut self.slots[slot];
+                        s.instance = Some(sw.new);
+                        s.generation = sw.generation;
+                        s.cfg = sw.new_cfg.clone();
+                        s.bin = sw.new_bin.clone();
+                        s.last_health = None;
+                        s.spawned_at = Instant::now();
+                        let m = format!("swapped '{name}' to generation {}", sw.generation);
+                        tracing::info!("swap {}: {m}", sw.id);
+                        Ok(m)
+                    }
+                    Err(e) => {
+                        let mut new = sw.new;
+                        new.stop(Duration::from_secs(2));
+                        new.join_logs();
+                        tracing::warn!("swap {id} of {name}: {e}");
+                        Err(e)
+                    }
+                };
+                self.finished_swaps.push((id, r));
+            } else {
+                i += 1;
+            }
+        }
+    }
+
+    pub fn context(&self) -> &Context {
+        &self.ctx
+    }
+}
