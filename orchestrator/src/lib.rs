@@ -2,6 +2,7 @@
 //! paper's experiments. Every executable of the project is a bin of this package (the code of
 //! each service lives in its own crate under `services/`).
 
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod experiment;

@@ -217,7 +217,9 @@ impl<'a> Supervisor<'a> {
             slot.generation,
             &self.participants,
         );
+        let t0 = Instant::now();
         let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, slot.generation)?;
+        tracing::debug!("spawned {} in {:?}", slot.cfg.name, t0.elapsed());
         tracing::info!(
             "started {} (pid {}, generation {})",
             slot.cfg.name,
@@ -422,8 +424,10 @@ impl<'a> Supervisor<'a> {
                 && Instant::now() >= at
             {
                 // Resources of the dead instance are cleaned through the API first.
-                if let Err(e) = self.domain.cleanup_dead_nodes() {
-                    tracing::warn!("cleaning dead nodes: {e}");
+                let t0 = Instant::now();
+                match self.domain.cleanup_dead_nodes() {
+                    Ok(n) => tracing::debug!("cleaned {n} dead node(s) in {:?}", t0.elapsed()),
+                    Err(e) => tracing::warn!("cleaning dead nodes: {e}"),
                 }
                 self.slots[i].generation += 1;
                 self.slots[i].restarts += 1;

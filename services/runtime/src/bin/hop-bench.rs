@@ -261,10 +261,12 @@ fn fill_bytes(p: *mut u8, len: usize, v: u8) {
 }
 
 fn pub_runtime(domain: &str, payload: usize) -> Result<PublishFn, String> {
-    let ctx = Box::leak(Box::new(bench_ctx(domain, "hop-pub")?));
+    // The closure owns the context, so its node is released when the case ends.
+    let ctx = bench_ctx(domain, "hop-pub")?;
     if payload == SMALL {
         let mut p = ctx.publisher(&BENCH_SMALL).map_err(|e| e.to_string())?;
         Ok(Box::new(move |v| unsafe {
+            let _keep = &ctx;
             p.publish_in_place(0, |m: &mut MaybeUninit<BenchSmall>| {
                 fill_bytes((m.as_mut_ptr() as *mut u8).add(32), SMALL - 32, v)
             })
@@ -273,6 +275,7 @@ fn pub_runtime(domain: &str, payload: usize) -> Result<PublishFn, String> {
     } else {
         let mut p = ctx.publisher(&BENCH_LARGE).map_err(|e| e.to_string())?;
         Ok(Box::new(move |v| unsafe {
+            let _keep = &ctx;
             p.publish_in_place(0, |m: &mut MaybeUninit<BenchLarge>| {
                 fill_bytes((m.as_mut_ptr() as *mut u8).add(32), LARGE - 32, v)
             })
@@ -364,18 +367,21 @@ mod raw {
 }
 
 fn pub_raw(domain: &str, payload: usize) -> Result<PublishFn, String> {
-    let node = Box::leak(Box::new(raw::node(domain)?));
-    let ev = Box::leak(Box::new(raw::event(node, payload)?));
+    type Ipc = iceoryx2::prelude::ipc::Service;
+    let node = raw::node(domain)?;
+    let ev = raw::event(&node, payload)?;
     let notifier = ev
         .notifier_builder()
         .create()
         .map_err(|e| format!("{e:?}"))?;
+    // Everything is moved into the closure, so the node is released when the case ends.
     fn make<T: std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + 'static>(
-        node: &'static iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+        node: iceoryx2::prelude::Node<Ipc>,
+        ev: iceoryx2::service::port_factory::event::PortFactory<Ipc>,
         payload: usize,
-        notifier: iceoryx2::port::notifier::Notifier<iceoryx2::prelude::ipc::Service>,
+        notifier: iceoryx2::port::notifier::Notifier<Ipc>,
     ) -> Result<PublishFn, String> {
-        let svc = Box::leak(Box::new(raw::qos::<T>(node, payload)?));
+        let svc = raw::qos::<T>(&node, payload)?;
         let publisher = svc
             .publisher_builder()
             .max_loaned_samples(2)
@@ -383,6 +389,7 @@ fn pub_raw(domain: &str, payload: usize) -> Result<PublishFn, String> {
             .map_err(|e| format!("{e:?}"))?;
         let mut seq = 0u64;
         Ok(Box::new(move |v| {
+            let _keep = (&node, &ev, &svc);
             let mut s = publisher.loan_uninit().map_err(|e| format!("{e:?}"))?;
             let base = s.payload_mut().as_mut_ptr() as *mut u8;
             fill_bytes(unsafe { base.add(32) }, payload - 32, v);
@@ -403,9 +410,9 @@ fn pub_raw(domain: &str, payload: usize) -> Result<PublishFn, String> {
         }))
     }
     if payload == SMALL {
-        make::<BenchSmall>(node, payload, notifier)
+        make::<BenchSmall>(node, ev, payload, notifier)
     } else {
-        make::<BenchLarge>(node, payload, notifier)
+        make::<BenchLarge>(node, ev, payload, notifier)
     }
 }
 

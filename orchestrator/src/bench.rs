@@ -1,0 +1,245 @@
+//! `restart-bench`: SIGKILL a service 20 times in a running real-time pipeline and measure the
+//! time from the kill to the new instance's first published message; then hot-swap it and measure
+//! the largest gap between consecutive outputs and the missed / duplicated ticks. Writes
+//! `target/bench/restart.json`.
+
+use crate::recording::quantile;
+use runtime::context::RuntimeArgs;
+use runtime::signals::ShutdownFlag;
+use runtime::{Context, Domain};
+use shared_types::BallTorque;
+use shared_types::topics::BALL_TORQUE;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const KILLS: usize = 20;
+/// The swapped service runs on a fixed 500 Hz grid, so a missed tick is a missing 2 ms stamp.
+const PERIOD_NS: i64 = 2_000_000;
+
+fn status(domain: &Domain) -> Result<serde_json::Value, String> {
+    let r = runtime::control::request(domain, r#"{"cmd":"status"}"#, Duration::from_secs(3))
+        .map_err(|e| e.to_string())?;
+    let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
+    Ok(v["status"].clone())
+}
+
+fn controller(st: &serde_json::Value) -> (u64, u64) {
+    let s = st["services"]
+        .as_array()
+        .and_then(|a| a.iter().find(|s| s["name"] == "stub-controller").cloned())
+        .unwrap_or_default();
+    (
+        s["pid"].as_u64().unwrap_or(0),
+        s["generation"].as_u64().unwrap_or(0),
+    )
+}
+
+pub fn restart_main() -> std::process::ExitCode {
+    runtime::logging::init("restart-bench");
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("restart-bench: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<(), String> {
+    let domain_name = format!("rbench{}", std::process::id());
+    let domain = Domain::new(&domain_name).map_err(|e| e.to_string())?;
+    let dir = PathBuf::from("target/bench/restart-run");
+    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    // The stub pipeline with a periodic 500 Hz controller and room for the 20 restarts.
+    let mut cfg = std::fs::read_to_string("config/stub.toml")
+        .map_err(|e| format!("config/stub.toml: {e} (run from the repository root)"))?;
+    cfg = cfg.replace(
+        "record = [\"robot/state\", \"robot/ball_torque\"]",
+        "record = []",
+    );
+    cfg = cfg.replace(
+        "args = [\"--kp\", \"200\", \"--kd\", \"20\"]",
+        "args = [\"--kp\", \"200\", \"--kd\", \"20\", \"--periodic\"]\nmax_restarts = 100\nrestart_window_s = 60.0\nbackoff_initial_ms = 0\nbackoff_max_ms = 0",
+    );
+    let cfg_path = dir.join("pipeline.toml");
+    std::fs::write(&cfg_path, cfg).map_err(|e| e.to_string())?;
+    let exe = crate::launch::bin_dir().join("orchestrator");
+    let log = std::fs::File::create(dir.join("orchestrator.log")).map_err(|e| e.to_string())?;
+    let mut orch = Command::new(&exe)
+        .args([
+            "run",
+            &cfg_path.to_string_lossy(),
+            "--quiet",
+            "--domain",
+            &domain_name,
+            "--out",
+            &dir.to_string_lossy(),
+        ])
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().map_err(|e| e.to_string())?)
+        .stderr(log)
+        .spawn()
+        .map_err(|e| format!("starting {}: {e}", exe.display()))?;
+    let result = measure(&domain);
+    // SAFETY: our own child; SIGTERM stops the pipeline in order.
+    unsafe { libc::kill(orch.id() as i32, libc::SIGTERM) };
+    let _ = orch.wait();
+    let _ = domain.remove_all();
+    let (restarts, gap_ms, missed, duplicated) = result?;
+    let ms: Vec<f64> = restarts.iter().map(|d| d * 1e3).collect();
+    let json = serde_json::json!({
+        "restart_p50_ms": quantile(&ms, 0.5),
+        "restart_p99_ms": quantile(&ms, 0.99),
+        "restart_max_ms": ms.iter().cloned().fold(0.0, f64::max),
+        "restart_samples": ms.len(),
+        "swap_gap_max_ms": gap_ms,
+        "swap_missed_ticks": missed,
+        "swap_duplicated_ticks": duplicated,
+        "nominal_period_ms": PERIOD_NS as f64 * 1e-6,
+    });
+    println!(
+        "restart after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 <= 50 ms)",
+        ms.len(),
+        json["restart_p50_ms"].as_f64().unwrap_or(0.0),
+        json["restart_p99_ms"].as_f64().unwrap_or(0.0),
+        json["restart_max_ms"].as_f64().unwrap_or(0.0)
+    );
+    println!(
+        "hot-swap: largest gap between outputs {gap_ms:.2} ms (nominal {:.1} ms), missed ticks {missed}, duplicated ticks {duplicated} (target 0 / 0)",
+        PERIOD_NS as f64 * 1e-6
+    );
+    let out = PathBuf::from("target/bench/restart.json");
+    std::fs::write(&out, serde_json::to_string_pretty(&json).expect("json"))
+        .map_err(|e| e.to_string())?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+type Measured = (Vec<f64>, f64, u64, u64);
+
+fn measure(domain: &Domain) -> Result<Measured, String> {
+    let args = RuntimeArgs {
+        domain: Some(domain.name().into()),
+        name: Some("probe".into()),
+        ..Default::default()
+    };
+    let t0 = Instant::now();
+    let st = loop {
+        if let Ok(st) = status(domain) {
+            if controller(&st).0 != 0 {
+                break st;
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(20) {
+            return Err("the pipeline did not come up".into());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let ctx = Context::with_shutdown("probe", &args, ShutdownFlag::manual())
+        .map_err(|e| e.to_string())?;
+    let sub = ctx
+        .subscriber(&BALL_TORQUE, 256)
+        .map_err(|e| e.to_string())?;
+    let (hname, hqos) = shared_types::topics::health_topic("stub-controller");
+    let health = ctx
+        .subscriber_named::<shared_types::Health>(&hname, &hqos, 64)
+        .map_err(|e| e.to_string())?;
+    let mut ready = Vec::new();
+    std::thread::sleep(Duration::from_millis(500));
+    let (mut pid, mut generation) = controller(&st);
+    let mut restarts = Vec::new();
+    for _ in 0..KILLS {
+        while sub.receive().map_err(|e| e.to_string())?.is_some() {}
+        let kill_wall = runtime::clock::wall_ns();
+        // SAFETY: a pid the orchestrator reported for its own child.
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let mut first = None;
+        while first.is_none() && Instant::now() < deadline {
+            sub.wait(Duration::from_millis(20))
+                .map_err(|e| e.to_string())?;
+            while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+                let h = s.payload().header;
+                if u64::from(h.generation) > generation && first.is_none() {
+                    first = Some(h.wall_ns);
+                }
+            }
+        }
+        let f = first.ok_or("no message from the restarted instance within 5 s")?;
+        restarts.push(f.saturating_sub(kill_wall) as f64 * 1e-9);
+        // The new instance's first health message marks "process up, ports open".
+        while let Some(h) = health.receive().map_err(|e| e.to_string())? {
+            if u64::from(h.payload().header.generation) > generation {
+                ready.push(h.payload().header.wall_ns.saturating_sub(kill_wall) as f64 * 1e-6);
+                break;
+            }
+        }
+        while health.receive().map_err(|e| e.to_string())?.is_some() {}
+        std::thread::sleep(Duration::from_millis(200));
+        let st = status(domain)?;
+        (pid, generation) = controller(&st);
+    }
+    // Hot-swap while recording every output of the service.
+    while sub.receive().map_err(|e| e.to_string())?.is_some() {}
+    let r = runtime::control::request(
+        domain,
+        r#"{"cmd":"swap","service":"stub-controller"}"#,
+        Duration::from_secs(3),
+    )
+    .map_err(|e| e.to_string())?;
+    let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
+    let id = v["swap_id"].as_u64().ok_or(format!("swap refused: {r}"))?;
+    let mut outputs: Vec<(i64, u64, u32)> = Vec::new();
+    let t0 = Instant::now();
+    let mut done_at = None;
+    while done_at.is_none_or(|t: Instant| t.elapsed() < Duration::from_millis(300)) {
+        sub.wait(Duration::from_millis(10))
+            .map_err(|e| e.to_string())?;
+        while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+            let m: &BallTorque = s.payload();
+            outputs.push((m.header.stamp_ns, m.header.wall_ns, m.header.generation));
+        }
+        if done_at.is_none() {
+            let q = format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#);
+            let r = runtime::control::request(domain, &q, Duration::from_secs(3))
+                .map_err(|e| e.to_string())?;
+            let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
+            if v["done"] == true {
+                if v["swapped"] != true {
+                    return Err(format!("swap failed: {}", v["message"]));
+                }
+                done_at = Some(Instant::now());
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            return Err("swap did not finish".into());
+        }
+    }
+    outputs.sort_by_key(|o| (o.0, o.2));
+    let mut gap_ns = 0u64;
+    let (mut missed, mut duplicated) = (0u64, 0u64);
+    for w in outputs.windows(2) {
+        gap_ns = gap_ns.max(w[1].1.saturating_sub(w[0].1));
+        let d = w[1].0 - w[0].0;
+        if d == 0 {
+            duplicated += 1;
+        } else if d > PERIOD_NS {
+            missed += (d / PERIOD_NS - 1) as u64;
+        }
+    }
+    let gens: std::collections::BTreeSet<u32> = outputs.iter().map(|o| o.2).collect();
+    if gens.len() < 2 {
+        return Err(format!(
+            "the swap's outputs came from generations {gens:?} only"
+        ));
+    }
+    if !ready.is_empty() {
+        println!(
+            "  of which kill -> new instance up with its ports open: p50 {:.1} ms, max {:.1} ms",
+            quantile(&ready, 0.5),
+            ready.iter().cloned().fold(0.0, f64::max)
+        );
+    }
+    Ok((restarts, gap_ns as f64 * 1e-6, missed, duplicated))
+}
