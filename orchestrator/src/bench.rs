@@ -126,10 +126,10 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
     };
     let t0 = Instant::now();
     let st = loop {
-        if let Ok(st) = status(domain) {
-            if controller(&st).0 != 0 {
-                break st;
-            }
+        if let Ok(st) = status(domain)
+            && controller(&st).0 != 0
+        {
+            break st;
         }
         if t0.elapsed() > Duration::from_secs(20) {
             return Err("the pipeline did not come up".into());
