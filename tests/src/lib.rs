@@ -108,13 +108,12 @@ impl TestDomain {
                 &self.domain(),
                 r#"{"cmd":"status"}"#,
                 Duration::from_secs(2),
-            ) {
-                if let Ok(v) = serde_json::from_str::<serde_json::Value>(&r) {
-                    if pred(&v["status"]) {
-                        return v["status"].clone();
-                    }
-                    last = v["status"].clone();
+            ) && let Ok(v) = serde_json::from_str::<serde_json::Value>(&r)
+            {
+                if pred(&v["status"]) {
+                    return v["status"].clone();
                 }
+                last = v["status"].clone();
             }
             std::thread::sleep(Duration::from_millis(50));
         }
