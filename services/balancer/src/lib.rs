@@ -36,6 +36,8 @@
 // iterator chains.
 #![allow(clippy::needless_range_loop)]
 
+pub mod node;
+
 use std::fmt;
 
 use serde::{Deserialize, Serialize};

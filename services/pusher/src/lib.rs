@@ -20,6 +20,9 @@
 //! 6. End-effector targets `r_{L,R} = [D, 0, h_f - h_sh] + R_z(beta)^T [-d, +-l_h/2, 0]` (opposite
 //!    lateral signs, `l_h` not `l_w`).
 
+/// The pipeline node (the only part that touches IPC).
+pub mod node;
+
 use nalgebra::{Matrix2, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 use std::fmt;

@@ -12,6 +12,7 @@
 pub mod ballbot;
 pub mod error;
 pub mod linear;
+pub mod node;
 pub mod params;
 pub mod plant;
 pub mod rng;

@@ -18,7 +18,18 @@
 //!   turning and moving; phi3, phi4 (yaw terms) only while turning.
 //! - **Input rejection**: NaN/inf or non-positive dt give an error and leave the state untouched.
 //!
+//! Optional extension, off by default ([`EkfConfig::estimate_coulomb`]): two more states, the
+//! amplitude of a Coulomb rolling resistance F_c tanh(v / eps_v) and of a turning scrub torque
+//! tau_s tanh(omega / eps_omega), estimated with the other parameters (projected to >= 0 and gated
+//! like phi5 and phi4). Unlike the known-friction extension it needs no coefficient from outside:
+//! a real chair's rolling resistance is not viscous, and the paper's viscous-only model makes the
+//! mass absorb it. Off, both states stay exactly 0 with zero covariance and zero gain, so the filter
+//! is the paper's.
+//!
 //! The whole filter (config, state, covariance, filter buffers) is serde-serialisable for a hot-swap.
+
+/// The pipeline node (the only part that touches IPC).
+pub mod node;
 
 use nalgebra::{Matrix2, SMatrix, SVector, Vector2};
 use serde::{Deserialize, Serialize};
@@ -29,8 +40,13 @@ use wheelchair::{
     ProjectionLimits, controller_friction, coriolis_times_qd, mass_matrix, solve_mass_matrix,
 };
 
-/// Number of EKF states: [v, omega, phi1..phi5].
-pub const STATE_DIM: usize = 7;
+/// Number of EKF states: [v, omega, phi1..phi5, F_c, tau_s] (the last two only with
+/// [`EkfConfig::estimate_coulomb`]; otherwise they stay 0).
+pub const STATE_DIM: usize = 9;
+/// Index of the estimated Coulomb rolling force amplitude F_c, N.
+pub const COULOMB_FORCE: usize = 7;
+/// Index of the estimated scrub torque amplitude tau_s, N m.
+pub const SCRUB_TORQUE: usize = 8;
 pub type StateVector = SVector<f64, STATE_DIM>;
 pub type StateMatrix = SMatrix<f64, STATE_DIM, STATE_DIM>;
 
@@ -162,6 +178,18 @@ pub struct EkfConfig {
     pub scrub_torque_nm: f64,
     /// eps of that tanh, rad/s.
     pub scrub_smoothing_radps: f64,
+    /// Optional extension (false = paper): estimate the Coulomb rolling force F_c and the scrub
+    /// torque tau_s as two more states (no outside coefficient needed).
+    pub estimate_coulomb: bool,
+    /// Initial [F_c, tau_s], [N, N m].
+    pub coulomb_initial: [f64; 2],
+    /// Their initial std, [N, N m]. Our choice: 5 N (C_rr 0.01 at 50 kg), 2 N m (notes: 1-5 N m).
+    pub coulomb_initial_std: [f64; 2],
+    /// Their random walk per sqrt(s).
+    pub coulomb_process_std: [f64; 2],
+    /// Smoothing [eps_v m/s, eps_omega rad/s] of the estimated terms' sign functions. Wider than a
+    /// real wheel's so that the prediction stays well conditioned at rest (our choice).
+    pub coulomb_smoothing: [f64; 2],
 }
 
 impl Default for EkfConfig {
@@ -182,6 +210,11 @@ impl Default for EkfConfig {
             rolling_smoothing_mps: 0.01,
             scrub_torque_nm: 0.0,
             scrub_smoothing_radps: 0.02,
+            estimate_coulomb: false,
+            coulomb_initial: [0.0, 0.0],
+            coulomb_initial_std: [5.0, 2.0],
+            coulomb_process_std: [0.05, 0.01],
+            coulomb_smoothing: [0.03, 0.05],
         }
     }
 }
@@ -254,6 +287,29 @@ impl EkfConfig {
             });
         }
         positive("scrub_smoothing_radps", self.scrub_smoothing_radps)?;
+        finite("coulomb_initial", &self.coulomb_initial)?;
+        for (what, v) in [
+            ("coulomb_initial", self.coulomb_initial[0]),
+            ("coulomb_initial", self.coulomb_initial[1]),
+            ("coulomb_process_std", self.coulomb_process_std[0]),
+            ("coulomb_process_std", self.coulomb_process_std[1]),
+        ] {
+            finite(what, &[v])?;
+            if v < 0.0 {
+                return Err(SysidError::OutOfRange {
+                    what,
+                    value: v,
+                    limit: 0.0,
+                });
+            }
+        }
+        for v in self
+            .coulomb_initial_std
+            .iter()
+            .chain(&self.coulomb_smoothing)
+        {
+            positive("coulomb_initial_std / coulomb_smoothing", *v)?;
+        }
         let g = &self.gating;
         for (what, v) in [
             ("gating.min_speed_mps", g.min_speed_mps),
@@ -317,6 +373,9 @@ pub struct GateState {
     pub excited: bool,
     /// Per parameter phi1..phi5.
     pub phi_updated: [bool; 5],
+    /// [F_c, tau_s] (always false unless `estimate_coulomb`).
+    #[serde(default)]
+    pub coulomb_updated: [bool; 2],
 }
 
 /// The current estimate with derived physical parameters.
@@ -333,6 +392,9 @@ pub struct Estimate {
     pub phi_std: [f64; 5],
     /// Full 7x7 covariance of [v, omega, phi1..phi5], row major.
     pub covariance: [[f64; STATE_DIM]; STATE_DIM],
+    /// Estimated [F_c N, tau_s N m] (0 unless `estimate_coulomb`).
+    pub coulomb: [f64; 2],
+    pub coulomb_std: [f64; 2],
     pub gate: GateState,
     /// Number of accepted ticks.
     pub ticks: u64,
@@ -363,6 +425,9 @@ pub struct KnownFriction {
     /// Scrub torque tau_s tanh(omega / eps_omega).
     pub scrub_torque_nm: f64,
     pub scrub_smoothing_radps: f64,
+    /// Smoothing [eps_v, eps_omega] of the *estimated* Coulomb states x[7], x[8] (their amplitudes
+    /// are states, not known); 0 disables them.
+    pub estimated_smoothing: [f64; 2],
 }
 
 /// Continuous-time dynamics f(x, Gamma) = [M^-1 (Gamma - C qd - N); 0] and its Jacobian df/dx.
@@ -385,9 +450,21 @@ pub fn dynamics_and_jacobian(
     } else {
         0.0
     };
+    let (f_c, tau_s) = (x[COULOMB_FORCE], x[SCRUB_TORQUE]);
+    let [eps_ev, eps_ew] = known.estimated_smoothing;
+    let th_ev = if eps_ev > 0.0 {
+        (v / eps_ev).tanh()
+    } else {
+        0.0
+    };
+    let th_ew = if eps_ew > 0.0 {
+        (w / eps_ew).tanh()
+    } else {
+        0.0
+    };
     let coulomb = Vector2::new(
-        known.rolling_coeff_g_mps2 * phi.0[0] * th_v,
-        known.scrub_torque_nm * th_w,
+        known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev,
+        known.scrub_torque_nm * th_w + tau_s * th_ew,
     );
     let r =
         gamma - coriolis_times_qd(&phi, v, w) - controller_friction(&phi, geometry, v, w) - coulomb;
@@ -411,12 +488,22 @@ pub fn dynamics_and_jacobian(
     } else {
         0.0
     };
+    let dest_dv = if eps_ev > 0.0 {
+        f_c * (1.0 - th_ev * th_ev) / eps_ev
+    } else {
+        0.0
+    };
+    let dest_dw = if eps_ew > 0.0 {
+        tau_s * (1.0 - th_ew * th_ew) / eps_ew
+    } else {
+        0.0
+    };
     // dr/d[v, omega]
     let dr_dqd = Matrix2::new(
-        -p5 - dcoulomb_dv,
+        -p5 - dcoulomb_dv - dest_dv,
         2.0 * p2 * w,
         -p2 * w,
-        -p2 * v - s * p5 - dscrub_dw,
+        -p2 * v - s * p5 - dscrub_dw - dest_dw,
     );
     // dr/dphi_i and dM/dphi_i
     let dr_dphi = [
@@ -445,6 +532,13 @@ pub fn dynamics_and_jacobian(
         jac[(0, 2 + i)] = col.x;
         jac[(1, 2 + i)] = col.y;
     }
+    // d(M^-1 r)/d[F_c, tau_s] = M^-1 dr/d[.], M does not depend on them.
+    let col_fc = m_inv * Vector2::new(-th_ev, 0.0);
+    let col_ts = m_inv * Vector2::new(0.0, -th_ew);
+    jac[(0, COULOMB_FORCE)] = col_fc.x;
+    jac[(1, COULOMB_FORCE)] = col_fc.y;
+    jac[(0, SCRUB_TORQUE)] = col_ts.x;
+    jac[(1, SCRUB_TORQUE)] = col_ts.y;
     Ok((f, jac))
 }
 
@@ -462,6 +556,13 @@ impl Ekf {
         }
         for i in 0..5 {
             p[(2 + i, 2 + i)] = cfg.initial_phi_std[i].powi(2);
+        }
+        if cfg.estimate_coulomb {
+            // Off, these rows stay exactly zero: the filter is the paper's.
+            for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
+                x[idx] = cfg.coulomb_initial[j];
+                p[(idx, idx)] = cfg.coulomb_initial_std[j].powi(2);
+            }
         }
         Ok(Self {
             cfg,
@@ -504,6 +605,11 @@ impl Ekf {
             rolling_smoothing_mps: self.cfg.rolling_smoothing_mps,
             scrub_torque_nm: self.cfg.scrub_torque_nm,
             scrub_smoothing_radps: self.cfg.scrub_smoothing_radps,
+            estimated_smoothing: if self.cfg.estimate_coulomb {
+                self.cfg.coulomb_smoothing
+            } else {
+                [0.0, 0.0]
+            },
         }
     }
 
@@ -536,6 +642,11 @@ impl Ekf {
             velocity: ChairVelocity::new(self.x[0], self.x[1]),
             phi_std: std::array::from_fn(|i| self.p[(2 + i, 2 + i)].max(0.0).sqrt()),
             covariance,
+            coulomb: [self.x[COULOMB_FORCE], self.x[SCRUB_TORQUE]],
+            coulomb_std: [
+                self.p[(COULOMB_FORCE, COULOMB_FORCE)].max(0.0).sqrt(),
+                self.p[(SCRUB_TORQUE, SCRUB_TORQUE)].max(0.0).sqrt(),
+            ],
             gate: self.gate,
             ticks: self.ticks,
         }
@@ -621,6 +732,10 @@ impl Ekf {
                 excited && turning,
                 excited,
             ],
+            coulomb_updated: [
+                self.cfg.estimate_coulomb && excited && rolling,
+                self.cfg.estimate_coulomb && excited && turning,
+            ],
         }
     }
 
@@ -642,6 +757,11 @@ impl Ekf {
             // A frozen parameter does not random-walk, so its variance does not grow while unobservable.
             if gate.phi_updated[i] {
                 q[(2 + i, 2 + i)] = self.cfg.phi_process_std[i].powi(2) * dt;
+            }
+        }
+        for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
+            if gate.coulomb_updated[j] {
+                q[(idx, idx)] = self.cfg.coulomb_process_std[j].powi(2) * dt;
             }
         }
         self.p = phi_jac * self.p * phi_jac.transpose() + q;
@@ -667,6 +787,11 @@ impl Ekf {
                 k.row_mut(2 + i).fill(0.0);
             }
         }
+        for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
+            if !gate.coulomb_updated[j] {
+                k.row_mut(idx).fill(0.0);
+            }
+        }
         self.x += k * innovation;
         // Joseph form: valid for the suboptimal (gated) gain and keeps P symmetric PSD.
         let i_kh = StateMatrix::identity() - k * h;
@@ -677,6 +802,9 @@ impl Ekf {
         for i in 0..5 {
             self.x[2 + i] = phi.0[i];
         }
+        // Resistances cannot push the chair.
+        self.x[COULOMB_FORCE] = self.x[COULOMB_FORCE].max(0.0);
+        self.x[SCRUB_TORQUE] = self.x[SCRUB_TORQUE].max(0.0);
         Ok(())
     }
 }
@@ -713,8 +841,11 @@ mod tests {
                 rolling_smoothing_mps: eps,
                 scrub_torque_nm: 20.0 * crr_g,
                 scrub_smoothing_radps: 2.0 * eps,
+                // Estimated Coulomb states (x[7] = 8 N, x[8] = 1.5 N m) in their steep region too.
+                estimated_smoothing: [1.5 * eps, 3.0 * eps],
             };
-            let x = StateVector::from_column_slice(&[v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0]);
+            let x =
+                StateVector::from_column_slice(&[v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0, 8.0, 1.5]);
             let (_, jac) = dynamics_and_jacobian(&x, gamma, &geom, &known).unwrap();
             for j in 0..STATE_DIM {
                 let h = 1e-6 * x[j].abs().max(1.0);
@@ -735,7 +866,7 @@ mod tests {
                 }
             }
         }
-        let x = StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0]);
+        let x = StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0, 0.0, 0.0]);
         let (f0, _) = dynamics_and_jacobian(&x, gamma, &geom, &KnownFriction::default()).unwrap();
         // f agrees with the wheelchair crate's forward dynamics.
         let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
@@ -933,6 +1064,58 @@ mod tests {
             truth.viscous_nspm
         );
         assert!(err < 0.05 * truth.mass_kg, "mass error {err}");
+    }
+
+    #[test]
+    fn estimated_coulomb_terms_remove_the_truth_model_bias_without_knowing_them() {
+        // Same truth plant and excitation as `truth_model_with_coulomb_friction_is_reported`, but the
+        // filter estimates F_c and tau_s itself: no coefficient of the truth model is given to it.
+        // Loaded chair only: on the empty chair (11.8 kg, 1.2 N rolling force against 2 N m of
+        // scrub and 1 N of wrench noise) the extra states are not separable from the mass on this
+        // excitation and the estimate is worse than the paper model's (measured 136 % vs 18 %), so
+        // the node keeps the paper model as its default.
+        let truth = TruthParams::loaded_chair();
+        let model = TruthModel::new(truth, ChairGeometry::default()).unwrap();
+        let paper = synthetic_run(&Plant::Truth(model), EkfConfig::default(), 60.0, 11);
+        let cfg = EkfConfig {
+            estimate_coulomb: true,
+            ..Default::default()
+        };
+        let run = synthetic_run(&Plant::Truth(model), cfg, 60.0, 11);
+        let (_, err_paper) = mass_metrics(&paper, truth.mass_kg);
+        let (t_conv, err) = mass_metrics(&run, truth.mass_kg);
+        let est = run.ekf.estimate();
+        eprintln!(
+            "truth model, m {} kg: paper model error {:.1} %, estimated Coulomb error {:.1} %, \
+             convergence {t_conv:.1} s, F_c {:.1} N (true {:.1}), tau_s {:.2} N m (true {}), sigma_v {:.1} (true {:.1})",
+            truth.mass_kg,
+            100.0 * err_paper / truth.mass_kg,
+            100.0 * err / truth.mass_kg,
+            est.coulomb[0],
+            truth.rolling_force_n(),
+            est.coulomb[1],
+            truth.scrub_torque_nm,
+            est.physical.sigma_v_nspm,
+            truth.viscous_nspm
+        );
+        assert!(err < 0.25 * err_paper, "{err} vs paper {err_paper}");
+        assert!(err < 0.06 * truth.mass_kg, "mass error {err}");
+        assert!((est.coulomb[0] - truth.rolling_force_n()).abs() < 0.2 * truth.rolling_force_n());
+        assert!((est.coulomb[1] - truth.scrub_torque_nm).abs() < 0.25 * truth.scrub_torque_nm);
+    }
+
+    #[test]
+    fn coulomb_states_stay_zero_when_not_estimated() {
+        let truth = TruthParams::loaded_chair();
+        let model = TruthModel::new(truth, ChairGeometry::default()).unwrap();
+        let run = synthetic_run(&Plant::Truth(model), EkfConfig::default(), 20.0, 3);
+        let est = run.ekf.estimate();
+        assert_eq!(est.coulomb, [0.0, 0.0]);
+        assert_eq!(est.coulomb_std, [0.0, 0.0]);
+        for i in 0..STATE_DIM {
+            assert_eq!(run.ekf.covariance()[(i, COULOMB_FORCE)], 0.0);
+            assert_eq!(run.ekf.covariance()[(SCRUB_TORQUE, i)], 0.0);
+        }
     }
 
     #[test]

@@ -11,6 +11,8 @@ pub mod error;
 pub mod gamepad;
 pub mod keyboard;
 pub mod limits;
+/// The pipeline node (device I/O and publishing).
+pub mod node;
 pub mod profile;
 
 pub use error::TeleopError;

@@ -1,0 +1,246 @@
+//! `arm`: the task-space impedance controller of both arms as a service (500 Hz, real time:
+//! woken by each `robot/arm_state`).
+//!
+//! Reads `robot/arm_state` (max age `arm_state_max_age_s`) and `robot/ee_targets` (max age
+//! `targets_max_age_s`), publishes `robot/arm_cmd`. Targets: fresh end-effector targets are
+//! tracked. Without them (no pusher in the pipeline, or a stale one) the hands hold the
+//! positions measured when the targets were lost, or at start-up, with zero velocity: the robot
+//! keeps holding the chair where it is, and a pusher that dies stops pushing (the arm springs
+//! relax to where the hands are). A target outside the workspace is rejected the same way.
+
+use crate::{ArmError, ArmInput, ArmTarget, ImpedanceConfig, ImpedanceController};
+use clap::Parser;
+use nodekit::{ConfigError, Throttle, check_range};
+use runtime::context::RuntimeArgs;
+use runtime::{Context, LoopSpec};
+use serde::{Deserialize, Serialize};
+use shared_types::ArmCommand;
+use shared_types::topics::{ARM_COMMAND, ARM_STATE, EE_TARGETS};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Tables of the robot file (`config/robot.toml`).
+pub const ROBOT_TABLES: &[&str] = &[
+    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
+];
+
+#[derive(Parser, Debug)]
+#[command(name = "arm", about = "Task-space impedance controller of both arms")]
+pub struct Args {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Robot file; this service reads its [arm] table [default: built-in values]
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// `[arm]` of the robot file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ArmSection {
+    /// Older hand measurements are not acted on (no command: the arm drivers' watchdog in the
+    /// sim releases the force).
+    pub arm_state_max_age_s: f64,
+    /// Older targets are stale: hold the hands where they are.
+    pub targets_max_age_s: f64,
+    /// Gains (`[arm.impedance]`): stiffness per {B} axis, damping ratio, zero rotational stiffness.
+    pub impedance: ImpedanceConfig,
+}
+
+impl Default for ArmSection {
+    fn default() -> Self {
+        Self {
+            arm_state_max_age_s: 0.01,
+            targets_max_age_s: 0.05,
+            impedance: ImpedanceConfig::default(),
+        }
+    }
+}
+
+/// Reads and checks `[arm]`.
+pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
+    let file = nodekit::load_optional(path, ROBOT_TABLES)?;
+    let s: ArmSection = nodekit::section_or_default(file.as_ref(), "arm")?;
+    for (k, v) in [
+        ("arm_state_max_age_s", s.arm_state_max_age_s),
+        ("targets_max_age_s", s.targets_max_age_s),
+    ] {
+        check_range(file.as_ref(), "arm", k, v, 0.0, 10.0)?;
+    }
+    s.impedance.validate().map_err(|e| {
+        let key = match &e {
+            ArmError::InvalidConfig { name, .. } => *name,
+            _ => "",
+        };
+        match &file {
+            Some(f) => f.invalid("arm.impedance", key, &e),
+            None => ConfigError {
+                file: PathBuf::from("(built-in defaults)"),
+                line: None,
+                key: format!("arm.impedance.{key}"),
+                message: e.to_string(),
+            },
+        }
+    })?;
+    Ok(s)
+}
+
+/// Where the hands go: tracked targets, or a held pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TargetMode {
+    Tracking,
+    Holding([[f64; 3]; 2]),
+}
+
+/// The target for this cycle and the new mode: fresh targets are tracked; otherwise the pose
+/// held is latched from the hands' measured positions the first time targets are missing.
+pub fn choose_target(
+    mode: &mut TargetMode,
+    fresh: Option<&shared_types::EeTargets>,
+    hands_m: [[f64; 3]; 2],
+) -> ArmTarget {
+    match fresh {
+        Some(t) => {
+            *mode = TargetMode::Tracking;
+            ArmTarget {
+                pos_body_m: t.pos_body_m,
+                vel_body_mps: Some(t.vel_body_mps),
+            }
+        }
+        None => {
+            let held = match *mode {
+                TargetMode::Holding(p) => p,
+                TargetMode::Tracking => {
+                    *mode = TargetMode::Holding(hands_m);
+                    hands_m
+                }
+            };
+            ArmTarget {
+                pos_body_m: held,
+                vel_body_mps: None,
+            }
+        }
+    }
+}
+
+pub fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    runtime::logging::init("arm");
+    nodekit::exit_on(run(args), "arm")
+}
+
+fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
+    let ctx = Context::new("arm", &args.rt)?;
+    let section = load_section(args.config.as_deref())?;
+    let ctl = ImpedanceController::new(section.impedance.clone())
+        .map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let mut arm_in = ctx.trigger_input(
+        &ARM_STATE,
+        Duration::from_secs_f64(section.arm_state_max_age_s),
+    )?;
+    let mut targets_in = ctx.input(
+        &EE_TARGETS,
+        Duration::from_secs_f64(section.targets_max_age_s),
+    )?;
+    let mut cmd_out = ctx.publisher(&ARM_COMMAND)?;
+    let spec = LoopSpec::periodic(ctx.rate_hz(500.0)?).trigger_on(&arm_in)?;
+    // Start in "holding" with nothing latched yet: the first measurement is latched.
+    let mut mode = TargetMode::Tracking;
+    let mut started = false;
+    let mut warn = Throttle::default();
+    tracing::info!(
+        "arm up in domain '{}' ({})",
+        ctx.domain().name(),
+        ctx.mode()
+    );
+    ctx.run(spec, |tick| {
+        let Some(a) = arm_in.fresh(tick)? else {
+            return Ok(());
+        };
+        let input = ArmInput {
+            hand_pos_body_m: a.hand_pos_body_m,
+            hand_vel_body_mps: a.hand_vel_body_mps,
+        };
+        let fresh = targets_in.fresh(tick)?;
+        let before = mode;
+        let target = choose_target(&mut mode, fresh.as_ref(), a.hand_pos_body_m);
+        if let (TargetMode::Holding(p), TargetMode::Tracking) = (mode, before) {
+            if started {
+                tracing::warn!("end-effector targets stale: holding the hands at {p:?} m");
+            } else {
+                tracing::info!(
+                    "no end-effector targets: holding the hands where they start, {p:?} m"
+                );
+            }
+        }
+        started = true;
+        let out = match ctl.step(&input, &target) {
+            Ok(o) => o,
+            // A bad target (outside the workspace, non-finite): hold where the hands are.
+            Err(
+                e @ (ArmError::OutOfWorkspace {
+                    field: "target position",
+                    ..
+                }
+                | ArmError::NonFinite {
+                    field: "target position" | "target velocity",
+                    ..
+                }),
+            ) => {
+                warn.warn(|| format!("end-effector target rejected ({e}): holding the hands"));
+                let mut hold = TargetMode::Tracking;
+                let t = choose_target(&mut hold, None, a.hand_pos_body_m);
+                match ctl.step(&input, &t) {
+                    Ok(o) => o,
+                    Err(e) => {
+                        warn.warn(|| format!("hand state rejected: {e}"));
+                        return Ok(());
+                    }
+                }
+            }
+            Err(e) => {
+                warn.warn(|| format!("hand state rejected: {e}"));
+                return Ok(());
+            }
+        };
+        cmd_out.publish(
+            tick,
+            ArmCommand {
+                force_body_n: out.force_body_n,
+                ..Default::default()
+            },
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn holds_start_pose_then_tracks_then_relatches() {
+        let start = [[0.35, 0.225, -0.515], [0.35, -0.225, -0.515]];
+        let mut mode = TargetMode::Tracking;
+        let t = choose_target(&mut mode, None, start);
+        assert_eq!(t.pos_body_m, start);
+        // Held pose does not follow the hands while still holding.
+        let moved = [[0.30, 0.225, -0.515], [0.30, -0.225, -0.515]];
+        assert_eq!(choose_target(&mut mode, None, moved).pos_body_m, start);
+        let ee = shared_types::EeTargets {
+            pos_body_m: moved,
+            ..Default::default()
+        };
+        assert_eq!(choose_target(&mut mode, Some(&ee), start).pos_body_m, moved);
+        assert_eq!(mode, TargetMode::Tracking);
+        // Targets lost: latch where the hands are now.
+        let now = [[0.32, 0.2, -0.5], [0.32, -0.2, -0.5]];
+        assert_eq!(choose_target(&mut mode, None, now).pos_body_m, now);
+        assert_eq!(mode, TargetMode::Holding(now));
+    }
+
+    #[test]
+    fn shipped_robot_file_matches_defaults() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/robot.toml");
+        assert_eq!(load_section(Some(&p)).unwrap(), ArmSection::default());
+    }
+}

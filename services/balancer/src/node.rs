@@ -1,0 +1,305 @@
+//! `balancer`: the balancing controller as a service (500 Hz).
+//!
+//! Real time: the step runs the moment a new `robot/state` arrives (a trigger input), so the
+//! sensor-to-torque path is one wake-up plus the controller; lockstep: every 2nd base tick.
+//! Reads `robot/state` (max age `state_max_age_s`), `robot/arm_state` for the CoM compensation
+//! (hand positions; without a fresh one the controller assumes hanging arms) and
+//! `robot/lean_cmd` (max age `lean_command_max_age_s`). A fresh lean command is tracked (or,
+//! with `hold_position = 1`, the ball is held in place); a stale or missing one returns the
+//! robot upright and holds the ball where it is ([`crate::Balancer`]'s standing mode, reached
+//! at `upright_return_rate_radps`). Without a fresh state nothing is published: the motor
+//! driver holds the last torque for 20 ms, then zeroes it.
+//!
+//! Publishes `robot/ball_torque` naming the state it was computed from (`state_seq`,
+//! `state_stamp_ns`, `state_recv_wall_ns`), for the sim's sensor-to-torque latency figure.
+
+use crate::{Balancer, BalancerCommand, BalancerConfig, BalancerError, BalancerInput, LeanCommand};
+use clap::Parser;
+use nodekit::{ConfigError, ConfigFile, Throttle, check_range};
+use runtime::context::RuntimeArgs;
+use runtime::{Context, Freshness, LoopSpec};
+use serde::{Deserialize, Serialize};
+use shared_types::BallTorque;
+use shared_types::topics::{ARM_STATE, BALL_TORQUE, LEAN_COMMAND, ROBOT_STATE};
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Tables of the robot file (`config/robot.toml`).
+pub const ROBOT_TABLES: &[&str] = &[
+    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
+];
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "balancer",
+    about = "Balancing controller: tracks a CoM lean command, upright when it is stale"
+)]
+pub struct Args {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Robot file; this service reads its [balancer] table [default: built-in values]
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// `[balancer]` of the robot file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BalancerSection {
+    /// A state older than this is not balanced on (no torque: the motor watchdog takes over).
+    pub state_max_age_s: f64,
+    /// Hand positions older than this are ignored (CoM compensation assumes hanging arms).
+    pub arm_state_max_age_s: f64,
+    /// A lean command older than this is stale: the robot returns upright.
+    pub lean_command_max_age_s: f64,
+    /// The controller's gains and model (`[balancer.controller]`, `[balancer.controller.com_model]`).
+    pub controller: BalancerConfig,
+}
+
+impl Default for BalancerSection {
+    fn default() -> Self {
+        Self {
+            state_max_age_s: 0.01,
+            arm_state_max_age_s: 0.02,
+            lean_command_max_age_s: 0.05,
+            controller: BalancerConfig::default(),
+        }
+    }
+}
+
+/// Reads and checks `[balancer]`.
+pub fn load_section(path: Option<&std::path::Path>) -> Result<BalancerSection, ConfigError> {
+    let file = nodekit::load_optional(path, ROBOT_TABLES)?;
+    let s: BalancerSection = nodekit::section_or_default(file.as_ref(), "balancer")?;
+    for (k, v) in [
+        ("state_max_age_s", s.state_max_age_s),
+        ("arm_state_max_age_s", s.arm_state_max_age_s),
+        ("lean_command_max_age_s", s.lean_command_max_age_s),
+    ] {
+        check_range(file.as_ref(), "balancer", k, v, 0.0, 10.0)?;
+    }
+    s.controller
+        .validate()
+        .map_err(|e| controller_error(file.as_ref(), &e))?;
+    Ok(s)
+}
+
+fn controller_error(file: Option<&ConfigFile>, e: &BalancerError) -> ConfigError {
+    let key = match e {
+        BalancerError::InvalidConfig { name, .. } => *name,
+        _ => "",
+    };
+    let com_model = [
+        "body_mass_without_arms_kg",
+        "arm_mass_kg",
+        "body_com_height_m",
+        "shoulder_lateral_m",
+        "arm_com_fraction",
+        "arm_nominal_com_below_shoulder_m",
+    ];
+    let table = if com_model.contains(&key) {
+        "balancer.controller.com_model"
+    } else {
+        "balancer.controller"
+    };
+    match file {
+        Some(f) => f.invalid(table, key, e),
+        None => ConfigError {
+            file: PathBuf::from("(built-in defaults)"),
+            line: None,
+            key: format!("{table}.{key}"),
+            message: e.to_string(),
+        },
+    }
+}
+
+/// Translates a lean-command message into the controller's command, or an error naming what
+/// is out of range (the controller also clamps, this makes it visible).
+pub fn command_from(
+    msg: Option<&shared_types::LeanCommand>,
+    limit_rad: f64,
+) -> (BalancerCommand, Option<String>) {
+    let Some(c) = msg else {
+        return (BalancerCommand::default(), None);
+    };
+    let [fwd, left] = c.com_lean_body_rad;
+    let warning = (fwd.abs() > limit_rad || left.abs() > limit_rad).then(|| {
+        format!(
+            "lean command [{:.2}, {:.2}] deg exceeds the limit {:.1} deg: clamped",
+            fwd.to_degrees(),
+            left.to_degrees(),
+            limit_rad.to_degrees()
+        )
+    });
+    let lean = (c.hold_position == 0).then_some(LeanCommand {
+        com_lean_x_rad: fwd,
+        com_lean_y_rad: left,
+    });
+    (
+        BalancerCommand {
+            lean,
+            yaw_setpoint_rad: Some(c.yaw_rad),
+        },
+        warning,
+    )
+}
+
+pub fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    runtime::logging::init("balancer");
+    nodekit::exit_on(run(args), "balancer")
+}
+
+fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
+    let ctx = Context::new("balancer", &args.rt)?;
+    let section = load_section(args.config.as_deref())?;
+    let mut ctl = Balancer::new(section.controller.clone())
+        .map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let mut state_in = ctx.trigger_input(
+        &ROBOT_STATE,
+        Duration::from_secs_f64(section.state_max_age_s),
+    )?;
+    let mut arm_in = ctx.input(
+        &ARM_STATE,
+        Duration::from_secs_f64(section.arm_state_max_age_s),
+    )?;
+    let mut lean_in = ctx.input(
+        &LEAN_COMMAND,
+        Duration::from_secs_f64(section.lean_command_max_age_s),
+    )?;
+    let mut torque_out = ctx.publisher(&BALL_TORQUE)?;
+    let rate = ctx.rate_hz(500.0)?;
+    let spec = LoopSpec::periodic(rate).trigger_on(&state_in)?;
+    let limit = section.controller.command_lean_limit_rad;
+    let max_dt = section.controller.max_dt_s;
+    let mut last_state: Option<(u32, u64, i64)> = None;
+    let mut was_fresh_cmd = false;
+    let mut warn_cmd = Throttle::default();
+    let mut warn_step = Throttle::default();
+    tracing::info!(
+        "balancer up in domain '{}' ({}), generation {}",
+        ctx.domain().name(),
+        ctx.mode(),
+        ctx.generation()
+    );
+    ctx.run(spec, |tick| {
+        let Some(s) = state_in.fresh(tick)? else {
+            return Ok(());
+        };
+        let h = s.header;
+        // Each state is balanced on once: repeating a torque for an old state would keep the
+        // motor watchdog fed while the sensor stream is dead.
+        let dt = match last_state {
+            Some((g, seq, _)) if g == h.generation && seq == h.seq => return Ok(()),
+            Some((g, _, stamp)) if g == h.generation => (h.stamp_ns - stamp) as f64 * 1e-9,
+            _ => tick.dt_s(),
+        };
+        last_state = Some((h.generation, h.seq, h.stamp_ns));
+        if dt <= 0.0 {
+            return Ok(());
+        }
+        let hands = arm_in.fresh(tick)?.map(|a| a.hand_pos_body_m);
+        let lean_msg = lean_in.get(tick)?;
+        let fresh = matches!(lean_msg, Freshness::Fresh(_));
+        if was_fresh_cmd && !fresh {
+            tracing::warn!("lean command stale: returning upright and holding position");
+        }
+        was_fresh_cmd = fresh;
+        let (cmd, warning) = command_from(lean_msg.fresh().as_ref(), limit);
+        if let Some(w) = warning {
+            warn_cmd.warn(|| w);
+        }
+        let input = BalancerInput {
+            lean_x_rad: s.lean_rad[0],
+            lean_y_rad: s.lean_rad[1],
+            lean_rate_x_radps: s.lean_rate_radps[0],
+            lean_rate_y_radps: s.lean_rate_radps[1],
+            ball_pos_x_m: s.ball_pos_m[0],
+            ball_pos_y_m: s.ball_pos_m[1],
+            ball_vel_x_mps: s.ball_vel_mps[0],
+            ball_vel_y_mps: s.ball_vel_mps[1],
+            yaw_rad: s.yaw_rad,
+            yaw_rate_radps: s.yaw_rate_radps,
+            hand_pos_body_m: hands,
+        };
+        // A gap longer than the controller accepts (a stalled sim) integrates as its maximum.
+        let out = match ctl.step(&input, &cmd, dt.min(max_dt)) {
+            Ok(o) => o,
+            Err(e) => {
+                warn_step.warn(|| format!("state {} not balanced on: {e}", h.seq));
+                return Ok(());
+            }
+        };
+        torque_out.publish(
+            tick,
+            BallTorque {
+                torque_nm: [out.ball_torque_x_nm, out.ball_torque_y_nm],
+                yaw_torque_nm: out.yaw_torque_nm,
+                state_seq: h.seq,
+                state_stamp_ns: h.stamp_ns,
+                state_recv_wall_ns: state_in.latest_recv_wall_ns().unwrap_or(0),
+                ..Default::default()
+            },
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn commands_map_and_out_of_range_is_reported() {
+        let (c, w) = command_from(None, 0.17);
+        assert_eq!(c, BalancerCommand::default());
+        assert!(w.is_none());
+        let mut m = shared_types::LeanCommand {
+            com_lean_body_rad: [0.05, -0.01],
+            yaw_rad: 0.3,
+            ..Default::default()
+        };
+        let (c, w) = command_from(Some(&m), 0.17);
+        assert_eq!(
+            c.lean,
+            Some(LeanCommand {
+                com_lean_x_rad: 0.05,
+                com_lean_y_rad: -0.01
+            })
+        );
+        assert_eq!(c.yaw_setpoint_rad, Some(0.3));
+        assert!(w.is_none());
+        m.hold_position = 1;
+        assert_eq!(command_from(Some(&m), 0.17).0.lean, None);
+        m.com_lean_body_rad = [0.5, 0.0];
+        let w = command_from(Some(&m), 0.17).1.unwrap();
+        assert!(w.contains("28.65") && w.contains("limit 9.7"), "{w}");
+    }
+
+    #[test]
+    fn shipped_robot_file_matches_defaults_and_errors_are_located() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/robot.toml");
+        assert_eq!(load_section(Some(&p)).unwrap(), BalancerSection::default());
+        let dir = std::env::temp_dir().join(format!("balancer-node-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("robot.toml");
+        std::fs::write(&f, "[balancer]\nlean_command_max_age_s = 0.05\n\n[balancer.controller]\ncom_kp_nm_per_m = -1.0\n").unwrap();
+        let e = load_section(Some(&f)).unwrap_err().to_string();
+        assert!(
+            e.contains(
+                "robot.toml:5: balancer.controller.com_kp_nm_per_m: invalid balancer config"
+            ),
+            "{e}"
+        );
+        std::fs::write(
+            &f,
+            "[balancer.controller.com_model]\narm_com_fraction = 2.0\n",
+        )
+        .unwrap();
+        let e = load_section(Some(&f)).unwrap_err().to_string();
+        assert!(
+            e.contains(":2: balancer.controller.com_model.arm_com_fraction"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

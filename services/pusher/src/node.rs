@@ -1,0 +1,360 @@
+//! `pusher` node (100 Hz): wires [`crate::Pusher`] to the pipeline.
+//!
+//! Reads the velocity command (teleop or planner), the EKF's live parameter estimate, the chair
+//! odometry and the supervisor's safety command; publishes the CoM lean command (with the body yaw
+//! setpoint), the end-effector targets and a status message. It never reads a truth topic.
+//!
+//! Safety: a missing, stale (older than `reference.command_timeout_s`), out-of-range or NaN command,
+//! and a safety stop, all take the same path: the controller's reference ramps to rest at the
+//! configured deceleration, so the chair is brought to rest smoothly and held there.
+//!
+//! Parameters: the controller uses the EKF's estimate fused, parameter by parameter, with a
+//! configured prior by inverse-variance weighting. Why: the paper's initial estimate has
+//! sigma_v = 0.001 N s/m, and the quasi-static law f = C qd + N then asks for no force at all, so a
+//! chair at rest would never move and the EKF would never be excited. As the EKF's covariance
+//! shrinks its estimate takes over; with a stale or absent estimate the last one (or the prior) is
+//! kept, since the chair's parameters change slowly.
+//!
+//! Conventions (see the crate docs and the sim/balancer docs): R_WB = R_z(beta), so the body yaw in
+//! {I} that makes the steering angle beta is the chair heading + beta; the lean command is the
+//! whole-robot CoM lean in {B} [forward, left].
+
+// Messages are built from their zeroed Default (header included) and filled field by field.
+#![allow(clippy::field_reassign_with_default)]
+
+use crate::{PushMode, Pusher, PusherConfig, PusherInput, PusherOutput};
+use clap::Parser;
+use nodekit::Throttle;
+use runtime::context::RuntimeArgs;
+use runtime::pubsub::Freshness;
+use runtime::{Context, LoopSpec};
+use serde::{Deserialize, Serialize};
+use shared_types::topics::{
+    CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, LEAN_COMMAND, PUSHER_STATUS, SAFETY_COMMAND,
+    VELOCITY_COMMAND,
+};
+use shared_types::{EeTargets, LeanCommand, PusherStatus};
+use std::path::PathBuf;
+use std::time::Duration;
+use wheelchair::{ChairVelocity, Phi};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModeArg {
+    Paper,
+    Improved,
+}
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "pusher",
+    about = "Pushing pose optimizer and steering controller (100 Hz): velocity command -> CoM lean, yaw and hand targets"
+)]
+pub struct Args {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Parameter file with a [pusher] table (the controller's tunables) and an optional
+    /// [pusher_node] table (prior, input ages); missing keys take the defaults
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Controller mode (overrides the file): paper = quasi-static as published, improved =
+    /// inertial feedforward + PI velocity feedback
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
+    /// Loop rate [Hz] (the orchestrator's rate_hz wins)
+    #[arg(long, default_value_t = 100.0)]
+    pub rate_hz: f64,
+}
+
+/// Node-level settings (the `[pusher_node]` table).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NodeConfig {
+    /// Prior phi = [m, m p_x, m p_y, I + m p^2, sigma_v] used until the EKF's covariance is small.
+    /// Our guess for an unknown chair: 60 kg, CoM 0.2 m ahead of the axle, sigma_v of C_rr 0.02 at
+    /// 60 kg over 0.2 m/s (model notes' rule of thumb, halved).
+    pub prior_phi: [f64; 5],
+    /// Standard deviation of that prior (kg, kg m, kg m, kg m^2, N s/m).
+    pub prior_phi_std: [f64; 5],
+    /// Chair odometry older than this is not used for feedback, ms.
+    pub odometry_max_age_ms: u64,
+    /// A parameter estimate older than this is not fused (the last fused value is kept), ms.
+    pub params_max_age_ms: u64,
+}
+
+impl Default for NodeConfig {
+    fn default() -> Self {
+        Self {
+            prior_phi: [60.0, 12.0, 0.0, 6.0, 30.0],
+            prior_phi_std: [30.0, 10.0, 5.0, 10.0, 20.0],
+            odometry_max_age_ms: 50,
+            params_max_age_ms: 500,
+        }
+    }
+}
+
+impl NodeConfig {
+    fn validate(&self) -> Result<(), String> {
+        if !self.prior_phi.iter().all(|v| v.is_finite()) {
+            return Err("pusher_node.prior_phi must be finite".into());
+        }
+        if !self.prior_phi_std.iter().all(|s| s.is_finite() && *s > 0.0) {
+            return Err("pusher_node.prior_phi_std must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Inverse-variance fusion of the prior with the EKF's estimate, per parameter (diagonal).
+pub fn fuse_with_prior(
+    prior: &[f64; 5],
+    prior_std: &[f64; 5],
+    est: &[f64; 5],
+    est_cov: &[f64; 25],
+) -> Phi {
+    Phi(std::array::from_fn(|i| {
+        let var_est = est_cov[i * 5 + i];
+        if !(var_est.is_finite() && var_est >= 0.0) {
+            return prior[i];
+        }
+        let w_prior = 1.0 / (prior_std[i] * prior_std[i]);
+        let w_est = 1.0 / var_est.max(1e-12);
+        (w_prior * prior[i] + w_est * est[i]) / (w_prior + w_est)
+    }))
+}
+
+pub fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    runtime::logging::init("pusher");
+    nodekit::exit_on(run(args), "pusher")
+}
+
+/// Loads `[pusher]` and `[pusher_node]` from the file (or the defaults) and applies `--mode`.
+pub fn load_config(
+    path: Option<&std::path::Path>,
+    mode: Option<ModeArg>,
+) -> runtime::Result<(PusherConfig, NodeConfig)> {
+    let file = nodekit::load_optional(path, &["pusher", "pusher_node"])?;
+    let mut cfg: PusherConfig = nodekit::section_or_default(file.as_ref(), "pusher")?;
+    let node: NodeConfig = nodekit::section_or_default(file.as_ref(), "pusher_node")?;
+    if let Some(m) = mode {
+        cfg.mode = match m {
+            ModeArg::Paper => PushMode::Paper,
+            ModeArg::Improved => PushMode::Improved,
+        };
+    }
+    let name = path
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| "(defaults)".into());
+    cfg.validate()
+        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
+    node.validate()
+        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
+    Ok((cfg, node))
+}
+
+fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
+    let (cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
+    let mut pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let ctx = Context::new("pusher", &args.rt)?;
+    let rate_hz = ctx.rate_hz(args.rate_hz)?;
+    let timeout = Duration::from_secs_f64(cfg.reference.command_timeout_s);
+    let mut cmd_in = ctx.input(&VELOCITY_COMMAND, timeout)?;
+    let mut params_in = ctx.input(
+        &CHAIR_PARAMS,
+        Duration::from_millis(node_cfg.params_max_age_ms),
+    )?;
+    let mut odom_in = ctx.input(
+        &CHAIR_ODOMETRY,
+        Duration::from_millis(node_cfg.odometry_max_age_ms),
+    )?;
+    // The safety command is event-like: its latest value holds whatever its age.
+    let mut safety_in = ctx.input(&SAFETY_COMMAND, Duration::from_secs(3600))?;
+    let mut lean_out = ctx.publisher(&LEAN_COMMAND)?;
+    let mut ee_out = ctx.publisher(&EE_TARGETS)?;
+    let mut status_out = ctx.publisher(&PUSHER_STATUS)?;
+    let mode_code = match cfg.mode {
+        PushMode::Paper => 0,
+        PushMode::Improved => 1,
+    };
+    tracing::info!(
+        "pusher up in domain '{}' ({}), mode {:?}, {rate_hz} Hz",
+        ctx.domain().name(),
+        ctx.mode(),
+        cfg.mode
+    );
+
+    let mut phi = Phi(node_cfg.prior_phi);
+    let mut heading_rad: Option<f64> = None;
+    let mut last_out: Option<PusherOutput> = None;
+    let mut warn_cmd = Throttle::default();
+    let mut warn_step = Throttle::default();
+    let mut was_stale = true;
+
+    ctx.run(LoopSpec::periodic(rate_hz), |tick| {
+        let dt_s = tick.dt_s();
+        let (mut command, command_age_s) = match cmd_in.get(tick)? {
+            Freshness::Fresh(m) => (Some(m), (tick.stamp_ns - m.header.stamp_ns) as f64 * 1e-9),
+            Freshness::Stale { msg, age_ns } => (Some(msg), age_ns as f64 * 1e-9),
+            Freshness::Missing => (None, 0.0),
+        };
+        let safety_stop = safety_in.get(tick)?.any().is_some_and(|s| s.stop != 0);
+        if safety_stop {
+            command = None;
+        }
+        if let Some(p) = params_in.fresh(tick)? {
+            phi = fuse_with_prior(
+                &node_cfg.prior_phi,
+                &node_cfg.prior_phi_std,
+                &p.phi,
+                &p.phi_cov,
+            );
+        }
+        let odom = odom_in.fresh(tick)?;
+        if let Some(o) = odom {
+            heading_rad = Some(o.pose[2]);
+        }
+        let measured = odom.map(|o| ChairVelocity::new(o.v_mps, o.omega_radps));
+        let mut input = PusherInput {
+            command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
+            command_age_s: command_age_s.max(0.0),
+            measured,
+            phi,
+            dt_s,
+        };
+        let out = match pusher.step(&input) {
+            Ok(o) => o,
+            Err(e) => {
+                // A bad command (NaN, beyond the limits) is refused: stop as if it were stale.
+                warn_cmd.warn(|| format!("input refused, bringing the chair to rest: {e}"));
+                input.command = None;
+                match pusher.step(&input) {
+                    Ok(o) => o,
+                    Err(e) => {
+                        // Only a bad estimate or dt gets here: keep the last output.
+                        warn_step.warn(|| {
+                            format!("controller step failed, holding the last output: {e}")
+                        });
+                        match last_out {
+                            Some(o) => o,
+                            None => return Ok(()),
+                        }
+                    }
+                }
+            }
+        };
+        if out.command_stale != was_stale {
+            if out.command_stale {
+                tracing::warn!(
+                    "velocity command {}: bringing the chair to rest",
+                    if safety_stop {
+                        "overridden by a safety stop"
+                    } else {
+                        "stale or missing"
+                    }
+                );
+            } else {
+                tracing::info!("velocity command fresh");
+            }
+            was_stale = out.command_stale;
+        }
+        let beta_rate = last_out
+            .map(|l| (out.steering_angle_rad - l.steering_angle_rad) / dt_s)
+            .unwrap_or(0.0);
+        let mut lean = LeanCommand::default();
+        lean.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
+        // Body yaw = chair heading + beta (R_WB = R_z(beta)); before any odometry, no setpoint
+        // change: heading 0 is the sim's start, and the balancer holds its latched yaw.
+        lean.yaw_rad = heading_rad.unwrap_or(0.0) + out.steering_angle_rad;
+        lean.yaw_rate_radps = out.reference.omega_radps + beta_rate;
+        lean.hold_position = 0;
+        lean_out.publish(tick, lean)?;
+
+        let mut ee = EeTargets::default();
+        ee.pos_body_m = [out.hand_targets.left_m, out.hand_targets.right_m];
+        if let Some(l) = last_out {
+            for (arm, (now, before)) in [
+                (out.hand_targets.left_m, l.hand_targets.left_m),
+                (out.hand_targets.right_m, l.hand_targets.right_m),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                for k in 0..3 {
+                    ee.vel_body_mps[arm][k] = (now[k] - before[k]) / dt_s;
+                }
+            }
+        }
+        ee_out.publish(tick, ee)?;
+
+        let mut st = PusherStatus::default();
+        st.steering_angle_rad = out.steering_angle_rad;
+        st.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
+        st.ref_v_mps = out.reference.v_mps;
+        st.ref_omega_radps = out.reference.omega_radps;
+        st.wrench_des = [out.demanded.force_x_n, out.demanded.torque_z_nm];
+        st.mode = mode_code;
+        st.cmd_stale = out.command_stale as u32;
+        status_out.publish(tick, st)?;
+        last_out = Some(out);
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fusion_moves_from_prior_to_estimate_as_covariance_shrinks() {
+        let prior = [60.0, 12.0, 0.0, 6.0, 30.0];
+        let std = [30.0, 10.0, 5.0, 10.0, 20.0];
+        let est = [80.0, 16.0, 1.0, 9.0, 0.001];
+        let mut cov = [0.0; 25];
+        for (i, s) in [40.0f64, 10.0, 10.0, 30.0, 50.0].iter().enumerate() {
+            cov[i * 5 + i] = s * s;
+        }
+        let wide = fuse_with_prior(&prior, &std, &est, &cov);
+        // The paper's sigma 0.001 with std 50 barely moves the prior's 30.
+        assert!(wide.0[4] > 20.0 && wide.0[4] < 30.0, "{:?}", wide);
+        for (i, s) in [0.5f64, 0.2, 0.2, 0.3, 0.5].iter().enumerate() {
+            cov[i * 5 + i] = s * s;
+        }
+        let tight = fuse_with_prior(&prior, &std, &est, &cov);
+        for i in 0..5 {
+            assert!(
+                (tight.0[i] - est[i]).abs() < 0.01 * (prior[i] - est[i]).abs().max(1.0),
+                "{i}: {:?}",
+                tight
+            );
+        }
+        cov[0] = f64::NAN;
+        assert_eq!(fuse_with_prior(&prior, &std, &est, &cov).0[0], prior[0]);
+    }
+
+    #[test]
+    fn config_file_errors_name_the_key() {
+        let dir = std::env::temp_dir().join(format!("pusher_cfg_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("p.toml");
+        std::fs::write(
+            &p,
+            "[pusher]\nmode = \"paper\"\n[pusher.steering]\nlimit_deg = 3\n",
+        )
+        .unwrap();
+        let e = load_config(Some(&p), None).unwrap_err().to_string();
+        assert!(e.contains("p.toml:4") && e.contains("limit_deg"), "{e}");
+        std::fs::write(&p, "[pusher]\nmode = \"paper\"\n").unwrap();
+        let (c, _) = load_config(Some(&p), None).unwrap();
+        assert_eq!(c.mode, PushMode::Paper);
+        let (c, _) = load_config(Some(&p), Some(ModeArg::Improved)).unwrap();
+        assert_eq!(c.mode, PushMode::Improved);
+        std::fs::write(&p, "[pusher_node]\nprior_phi_std = [1, 1, 1, 1, 0]\n").unwrap();
+        assert!(
+            load_config(Some(&p), None)
+                .unwrap_err()
+                .to_string()
+                .contains("prior_phi_std")
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

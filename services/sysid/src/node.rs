@@ -1,0 +1,290 @@
+//! `sysid` node (100 Hz): the online EKF of the chair's parameters as a service.
+//!
+//! Input Gamma: the *raw* chair wrench, so that the EKF applies one moving average to Gamma and to
+//! z alike (aligned filtering, model notes section 3). The wrench service publishes only the
+//! filtered wrench, so by default this node recomputes the raw chair-frame wrench from the sensed
+//! arm data (`robot/arm_state`, 500 Hz) with the wrench crate's own geometry (a window of one
+//! sample), and averages the samples of each 10 ms tick (a boxcar decimation whose 4 ms delay is
+//! far below the EKF's own window). `--wrench-source handle-wrench` uses the wrench service's
+//! filtered output instead and then filters z with a window of the same group delay.
+//!
+//! Odometry z: `chair/odom` (the chair's tracking camera). No truth topic is read, and of the chair
+//! file only the `[geometry]` table (handle and wheel positions, which a robot would measure); the
+//! simulator's `[friction]` table is never read: the `coulomb` model estimates those terms itself.
+//!
+//! Models (`--model`): `paper` = the paper's five parameters, viscous friction only; `coulomb` =
+//! the same plus an estimated Coulomb rolling force and scrub torque (see the crate docs).
+
+// Messages are built from their zeroed Default (header included) and filled field by field.
+#![allow(clippy::field_reassign_with_default)]
+
+use crate::{Ekf, EkfConfig};
+use clap::Parser;
+use nodekit::Throttle;
+use runtime::context::RuntimeArgs;
+use runtime::{Context, LoopSpec};
+use serde::{Deserialize, Serialize};
+use shared_types::topics::{ARM_STATE, CHAIR_ODOMETRY, CHAIR_PARAMS, HANDLE_WRENCH};
+use shared_types::{ArmState, ChairParams};
+use std::path::PathBuf;
+use std::time::Duration;
+use wheelchair::{ChairVelocity, ChairWrench};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelArg {
+    /// The paper's 5 parameters, viscous friction only.
+    Paper,
+    /// Plus an estimated Coulomb rolling force and scrub torque.
+    Coulomb,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WrenchSource {
+    /// Raw chair wrench recomputed from robot/arm_state (aligned filtering inside the EKF).
+    ArmState,
+    /// The wrench service's filtered chair wrench (z filtered to the same delay).
+    HandleWrench,
+}
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "sysid",
+    about = "Online EKF of the wheelchair's mass, CoM, inertia and friction (100 Hz)"
+)]
+pub struct Args {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Parameter file with an [ekf] table (the filter's tunables) [default: built-in values]
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Robot file; its [wrench] table gives the force-sensing convention [default: built-in]
+    #[arg(long)]
+    pub robot: Option<PathBuf>,
+    /// Chair file; only its [geometry] table is read [default: built-in values]
+    #[arg(long)]
+    pub chair: Option<PathBuf>,
+    /// Friction model of the filter (overrides the file's ekf.estimate_coulomb)
+    #[arg(long, value_enum)]
+    pub model: Option<ModelArg>,
+    /// Where Gamma comes from
+    #[arg(long, value_enum, default_value = "arm-state")]
+    pub wrench_source: WrenchSource,
+    /// Loop rate [Hz] (the orchestrator's rate_hz wins)
+    #[arg(long, default_value_t = 100.0)]
+    pub rate_hz: f64,
+    /// Inputs older than this are not used (the filter skips the tick) [ms]
+    #[arg(long, default_value_t = 50)]
+    pub max_age_ms: u64,
+}
+
+pub fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    runtime::logging::init("sysid");
+    nodekit::exit_on(run(args), "sysid")
+}
+
+/// The EKF config of the file's `[ekf]` table, with `--model` applied.
+pub fn load_config(
+    path: Option<&std::path::Path>,
+    model: Option<ModelArg>,
+) -> runtime::Result<EkfConfig> {
+    let file = nodekit::load_optional(path, &["ekf"])?;
+    let mut cfg: EkfConfig = nodekit::section_or_default(file.as_ref(), "ekf")?;
+    if let Some(m) = model {
+        cfg.estimate_coulomb = m == ModelArg::Coulomb;
+    }
+    let name = path
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| "(defaults)".into());
+    cfg.validate()
+        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
+    Ok(cfg)
+}
+
+/// The arm sample as the wrench estimator takes it.
+fn hand_sample(a: &ArmState) -> wrench::HandSample {
+    wrench::HandSample {
+        left_force_n: a.hand_force_body_n[0],
+        right_force_n: a.hand_force_body_n[1],
+        left_position_m: a.hand_pos_body_m[0],
+        right_position_m: a.hand_pos_body_m[1],
+    }
+}
+
+/// The ChairParams message of an estimate.
+pub fn message(est: &crate::Estimate) -> ChairParams {
+    let mut m = ChairParams::default();
+    m.phi = est.phi.0;
+    for i in 0..5 {
+        for j in 0..5 {
+            m.phi_cov[i * 5 + j] = est.covariance[2 + i][2 + j];
+        }
+    }
+    m.mass_kg = est.physical.mass_kg;
+    m.com_w_m = [est.physical.com_x_m, est.physical.com_y_m];
+    m.inertia_kgm2 = est.physical.inertia_com_kgm2;
+    m.sigma_v = est.physical.sigma_v_nspm;
+    m.excitation = est.gate.phi_updated.iter().filter(|u| **u).count() as f64 / 5.0;
+    m.updating = est.gate.excited as u32;
+    m
+}
+
+fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
+    let mut cfg = load_config(args.config.as_deref(), args.model)?;
+    let (_, mut wcfg) =
+        wrench::node::load_config(args.robot.as_deref(), args.chair.as_deref(), 500.0)?;
+    // Geometry from the chair file (the same the wrench service uses); no other chair table is read.
+    cfg.geometry = wcfg.geometry;
+    let ctx = Context::new("sysid", &args.rt)?;
+    let rate_hz = ctx.rate_hz(args.rate_hz)?;
+    let dt_s = 1.0 / rate_hz;
+    let max_age = Duration::from_millis(args.max_age_ms);
+    let mut odom_in = ctx.input(&CHAIR_ODOMETRY, max_age)?;
+    let mut params_out = ctx.publisher(&CHAIR_PARAMS)?;
+    // Raw path: a window of one sample gives the raw wrench, every 500 Hz sample is used.
+    wcfg.window = 1;
+    let mut raw_wrench =
+        wrench::WrenchEstimator::new(wcfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let (mut arm_in, mut wrench_in) = match args.wrench_source {
+        WrenchSource::ArmState => {
+            // Deep queue: 5 samples arrive per tick; the default depth would drop some.
+            let q = ARM_STATE.spec.qos;
+            (
+                Some(ctx.input_named::<ArmState>(
+                    ARM_STATE.spec.name,
+                    &q,
+                    32.min(q.max_buffer),
+                    max_age,
+                )?),
+                None,
+            )
+        }
+        WrenchSource::HandleWrench => (None, Some(ctx.input(&HANDLE_WRENCH, max_age)?)),
+    };
+    let mut ekf: Option<Ekf> = match args.wrench_source {
+        WrenchSource::ArmState => {
+            Some(Ekf::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?)
+        }
+        // Built at the first message: the z window follows the upstream filter's delay.
+        WrenchSource::HandleWrench => None,
+    };
+    tracing::info!(
+        "sysid up in domain '{}' ({}), {rate_hz} Hz, model {}, Gamma from {:?}",
+        ctx.domain().name(),
+        ctx.mode(),
+        if cfg.estimate_coulomb {
+            "coulomb"
+        } else {
+            "paper"
+        },
+        args.wrench_source
+    );
+    let mut warn = Throttle::default();
+    let mut warn_missing = Throttle::default();
+    ctx.run(LoopSpec::periodic(rate_hz), |tick| {
+        let Some(odom) = odom_in.fresh(tick)? else {
+            warn_missing.warn(|| "no fresh chair odometry: filter paused".into());
+            return Ok(());
+        };
+        let gamma = if let Some(arm) = arm_in.as_mut() {
+            let mut sum = [0.0; 2];
+            let mut n = 0usize;
+            for (a, _) in arm.take_all(tick)? {
+                match raw_wrench.update(&hand_sample(&a)) {
+                    Ok(e) => {
+                        sum[0] += e.chair_raw.force_x_n;
+                        sum[1] += e.chair_raw.torque_o_nm;
+                        n += 1;
+                    }
+                    Err(e) => warn.warn(|| format!("arm sample not used: {e}")),
+                }
+            }
+            if n == 0 {
+                warn_missing.warn(|| "no fresh arm data this tick: filter paused".into());
+                return Ok(());
+            }
+            ChairWrench::new(sum[0] / n as f64, sum[1] / n as f64)
+        } else {
+            let Some(w) = wrench_in
+                .as_mut()
+                .and_then(|w| w.fresh(tick).transpose())
+                .transpose()?
+            else {
+                warn_missing.warn(|| "no fresh handle wrench: filter paused".into());
+                return Ok(());
+            };
+            if ekf.is_none() {
+                // Gamma is already averaged with group delay D: filter z with a window of the same
+                // delay, (n - 1) / 2 dt = D.
+                let n = (2.0 * w.filter_delay_s / dt_s + 1.0).round().max(1.0) as usize;
+                let c = EkfConfig {
+                    gamma_window: 1,
+                    measurement_window: n,
+                    ..cfg
+                };
+                tracing::info!(
+                    "Gamma pre-filtered (delay {:.1} ms): z window {n} samples",
+                    w.filter_delay_s * 1e3
+                );
+                ekf = Some(Ekf::new(c).map_err(|e| runtime::Error::Config(e.to_string()))?);
+            }
+            ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm)
+        };
+        let Some(filter) = ekf.as_mut() else {
+            return Ok(());
+        };
+        match filter.step(
+            gamma,
+            ChairVelocity::new(odom.v_mps, odom.omega_radps),
+            dt_s,
+        ) {
+            Ok(est) => params_out.publish(tick, message(&est)),
+            Err(e) => {
+                warn.warn(|| format!("EKF step refused, estimate unchanged: {e}"));
+                Ok(())
+            }
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn message_carries_the_phi_block_of_the_covariance() {
+        let ekf = Ekf::new(EkfConfig::default()).unwrap();
+        let m = message(&ekf.estimate());
+        assert_eq!(m.phi, [60.0, 0.0, 0.0, 30.0, 0.001]);
+        assert_eq!(m.phi_cov[0], 40.0 * 40.0);
+        assert_eq!(m.phi_cov[24], 50.0 * 50.0);
+        assert_eq!(m.phi_cov[1], 0.0);
+        assert_eq!(m.updating, 0);
+    }
+
+    #[test]
+    fn model_flag_overrides_the_file_and_bad_files_name_the_key() {
+        let dir = std::env::temp_dir().join(format!("sysid_cfg_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("s.toml");
+        std::fs::write(&p, "[ekf]\nestimate_coulomb = true\n").unwrap();
+        assert!(load_config(Some(&p), None).unwrap().estimate_coulomb);
+        assert!(
+            !load_config(Some(&p), Some(ModelArg::Paper))
+                .unwrap()
+                .estimate_coulomb
+        );
+        std::fs::write(&p, "[ekf]\ngamma_window = 0\n").unwrap();
+        assert!(
+            load_config(Some(&p), None)
+                .unwrap_err()
+                .to_string()
+                .contains("gamma_window")
+        );
+        std::fs::write(&p, "[ekf]\nfriction = 1\n").unwrap();
+        let e = load_config(Some(&p), None).unwrap_err().to_string();
+        assert!(e.contains("s.toml:2") && e.contains("friction"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,398 @@
+//! `teleop` node (50 Hz): publishes `cmd/velocity` from one source:
+//!
+//! * `--profile FILE`: a scripted profile (steps, ramps, holds; `config/profiles/*.toml`), timed
+//!   from the node's first tick in simulated time, so a lockstep run is deterministic;
+//! * `--keyboard`: keys in this terminal, like ROS's `teleop_twist_keyboard` (raw mode; without a
+//!   TTY the node says so and exits with an error);
+//! * `--gamepad` (cargo feature `gamepad`, gilrs): left stick, with an enable (dead-man) button.
+//!
+//! Every command is validated and clamped to the configured limits: NaN/inf is refused with an
+//! error naming the field (nothing is published, so the pusher sees the command go stale and brings
+//! the chair to rest), an out-of-range value is clamped and reported. A profile whose targets
+//! exceed the limits is refused at start-up.
+
+// Messages are built from their zeroed Default (header included) and filled field by field.
+#![allow(clippy::field_reassign_with_default)]
+
+use crate::{Command, Limits, Profile, RateLimiter, clamp_command};
+use clap::Parser;
+use runtime::context::RuntimeArgs;
+use runtime::{Context, LoopSpec};
+use serde::{Deserialize, Serialize};
+use shared_types::VelocityCommand;
+use shared_types::topics::VELOCITY_COMMAND;
+use std::path::PathBuf;
+
+/// `VelocityCommand::source` codes.
+pub const SOURCE_SCRIPT: u32 = 0;
+pub const SOURCE_KEYBOARD: u32 = 1;
+pub const SOURCE_GAMEPAD: u32 = 2;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "teleop",
+    about = "Velocity commands from a scripted profile, the keyboard or a gamepad (50 Hz)"
+)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["profile", "keyboard", "gamepad"])))]
+pub struct Args {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Scripted profile (TOML: [[segment]] kind = step | ramp | hold)
+    #[arg(long)]
+    pub profile: Option<PathBuf>,
+    /// Keyboard in this terminal (teleop_twist_keyboard layout)
+    #[arg(long)]
+    pub keyboard: bool,
+    /// Gamepad (needs the `gamepad` cargo feature)
+    #[arg(long)]
+    pub gamepad: bool,
+    /// Parameter file with [limits], [keyboard] and [gamepad] tables [default: built-in values]
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Loop rate [Hz] (the orchestrator's rate_hz wins)
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    /// Profile: after its end keep publishing its final command (default: stop publishing, which
+    /// a consumer sees as a stale command)
+    #[arg(long)]
+    pub hold_at_end: bool,
+}
+
+/// The teleop parameter file.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TeleopFile {
+    pub limits: Limits,
+    pub keyboard: crate::KeyConfig,
+    pub gamepad: crate::GamepadConfig,
+}
+
+pub fn load_config(path: Option<&std::path::Path>) -> runtime::Result<TeleopFile> {
+    let file = nodekit::load_optional(path, &["limits", "keyboard", "gamepad"])?;
+    let f = TeleopFile {
+        limits: nodekit::section_or_default(file.as_ref(), "limits")?,
+        keyboard: nodekit::section_or_default(file.as_ref(), "keyboard")?,
+        gamepad: nodekit::section_or_default(file.as_ref(), "gamepad")?,
+    };
+    let name = path
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|| "(defaults)".into());
+    let bad = |e: crate::TeleopError| runtime::Error::Config(format!("{name}: {e}"));
+    f.limits.validate().map_err(bad)?;
+    f.keyboard.validate().map_err(bad)?;
+    f.gamepad.validate().map_err(bad)?;
+    Ok(f)
+}
+
+pub fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    runtime::logging::init("teleop");
+    nodekit::exit_on(run(args), "teleop")
+}
+
+/// Validates and clamps one raw command; logs what was clamped (throttled).
+pub fn checked(raw: Command, limits: &Limits, warn: &mut nodekit::Throttle) -> Option<Command> {
+    match clamp_command(raw.v_mps, raw.omega_radps, limits) {
+        Ok(c) => {
+            if c.was_clamped() {
+                warn.warn(|| {
+                    format!(
+                        "command (v {:.3} m/s, omega {:.3} rad/s) clamped to the limits (v {}..{} m/s, |omega| <= {} rad/s)",
+                        raw.v_mps, raw.omega_radps, limits.v_min_mps, limits.v_max_mps, limits.omega_max_radps
+                    )
+                });
+            }
+            Some(c.command)
+        }
+        Err(e) => {
+            warn.warn(|| format!("command refused, nothing published: {e}"));
+            None
+        }
+    }
+}
+
+enum Source {
+    Script {
+        profile: Profile,
+        start_ns: Option<i64>,
+        hold_at_end: bool,
+        announced_end: bool,
+    },
+    Keyboard(keyboard_io::Keys),
+    #[cfg(feature = "gamepad")]
+    Gamepad(gamepad_io::Pad),
+}
+
+fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
+    let cfg = load_config(args.config.as_deref())?;
+    let mut source = if let Some(p) = &args.profile {
+        let profile = Profile::load(p).map_err(|e| runtime::Error::Config(e.to_string()))?;
+        profile
+            .check_limits(&cfg.limits, &p.display().to_string())
+            .map_err(|e| runtime::Error::Config(e.to_string()))?;
+        Source::Script {
+            profile,
+            start_ns: None,
+            hold_at_end: args.hold_at_end,
+            announced_end: false,
+        }
+    } else if args.keyboard {
+        Source::Keyboard(keyboard_io::Keys::open(cfg.keyboard, cfg.limits)?)
+    } else {
+        #[cfg(feature = "gamepad")]
+        {
+            Source::Gamepad(gamepad_io::Pad::open(cfg.gamepad)?)
+        }
+        #[cfg(not(feature = "gamepad"))]
+        {
+            return Err(runtime::Error::Config(
+                "--gamepad needs the `gamepad` feature: cargo build -p orchestrator --features gamepad (needs libudev-dev and pkg-config)".into(),
+            ));
+        }
+    };
+    let ctx = Context::new("teleop", &args.rt)?;
+    let rate_hz = ctx.rate_hz(args.rate_hz)?;
+    let mut out = ctx.publisher(&VELOCITY_COMMAND)?;
+    let mut limiter = RateLimiter::new(Command::ZERO);
+    let mut warn = nodekit::Throttle::default();
+    tracing::info!(
+        "teleop up in domain '{}' ({}), {rate_hz} Hz",
+        ctx.domain().name(),
+        ctx.mode()
+    );
+    let outcome = ctx.run(LoopSpec::periodic(rate_hz), |tick| {
+        let (raw, code) = match &mut source {
+            Source::Script {
+                profile,
+                start_ns,
+                hold_at_end,
+                announced_end,
+            } => {
+                let t0 = *start_ns.get_or_insert(tick.stamp_ns);
+                let t = (tick.stamp_ns - t0) as f64 * 1e-9;
+                if profile.is_finished(t) && !*hold_at_end {
+                    if !*announced_end {
+                        tracing::info!("profile finished at {t:.2} s: no more commands");
+                        *announced_end = true;
+                    }
+                    return Ok(());
+                }
+                (profile.command_at(t), SOURCE_SCRIPT)
+            }
+            Source::Keyboard(k) => match k.poll(tick.dt_s())? {
+                keyboard_io::Poll::Command(c) => (c, SOURCE_KEYBOARD),
+                keyboard_io::Poll::Quit => {
+                    ctx.shutdown_flag().request();
+                    return Ok(());
+                }
+            },
+            #[cfg(feature = "gamepad")]
+            Source::Gamepad(g) => (g.poll(&cfg.limits)?, SOURCE_GAMEPAD),
+        };
+        let Some(c) = checked(raw, &cfg.limits, &mut warn) else {
+            return Ok(());
+        };
+        let c = limiter
+            .apply(c, tick.dt_s(), &cfg.limits)
+            .map_err(|e| runtime::Error::Config(e.to_string()))?;
+        let mut m = VelocityCommand::default();
+        m.v_mps = c.v_mps;
+        m.omega_radps = c.omega_radps;
+        m.source = code;
+        out.publish(tick, m)
+    });
+    drop(source);
+    outcome
+}
+
+/// Keyboard input in raw mode (crossterm). Raw mode is undone on drop, also on an error path.
+mod keyboard_io {
+    use crate::{Command, KeyConfig, KeyTeleop, Limits};
+    use crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+    use std::io::IsTerminal;
+    use std::time::Duration;
+
+    pub enum Poll {
+        Command(Command),
+        Quit,
+    }
+
+    pub struct Keys {
+        teleop: KeyTeleop,
+    }
+
+    const HELP: &str = "\r\nteleop keyboard (teleop_twist_keyboard layout)\r\n\
+        \r\n   u    i    o        i / ,  forward / back      q / z  all speeds x1.1 / x0.9\r\n\
+           j    k    l        j / l  turn left / right   w / x  linear only\r\n\
+           m    ,    .        k, space: stop             e / c  angular only\r\n\
+        \r\nCtrl-C: quit\r\n";
+
+    impl Keys {
+        pub fn open(cfg: KeyConfig, limits: Limits) -> runtime::Result<Self> {
+            if !std::io::stdin().is_terminal() {
+                return Err(runtime::Error::Config(
+                    "--keyboard needs a terminal: stdin is not a TTY (run `teleop --keyboard` in its own terminal, not under the orchestrator)".into(),
+                ));
+            }
+            let teleop =
+                KeyTeleop::new(cfg, limits).map_err(|e| runtime::Error::Config(e.to_string()))?;
+            crossterm::terminal::enable_raw_mode().map_err(|e| {
+                runtime::Error::Config(format!("cannot put the terminal in raw mode: {e}"))
+            })?;
+            print!("{HELP}");
+            Ok(Self { teleop })
+        }
+
+        /// Reads every pending key (never blocks), then the command.
+        pub fn poll(&mut self, dt_s: f64) -> runtime::Result<Poll> {
+            let io =
+                |e: std::io::Error| runtime::Error::Config(format!("reading the keyboard: {e}"));
+            while event::poll(Duration::ZERO).map_err(io)? {
+                if let Event::Key(k) = event::read().map_err(io)? {
+                    if k.kind == KeyEventKind::Release {
+                        continue;
+                    }
+                    if k.modifiers.contains(KeyModifiers::CONTROL) && k.code == KeyCode::Char('c') {
+                        return Ok(Poll::Quit);
+                    }
+                    let ch = match k.code {
+                        KeyCode::Char(c) => c,
+                        _ => ' ',
+                    };
+                    let action = self.teleop.on_key(ch);
+                    let c = self.teleop.current_command();
+                    print!(
+                        "\r{action:?}: v {:+.3} m/s, omega {:+.3} rad/s        ",
+                        c.v_mps, c.omega_radps
+                    );
+                }
+            }
+            self.teleop.tick(dt_s);
+            Ok(Poll::Command(self.teleop.current_command()))
+        }
+    }
+
+    impl Drop for Keys {
+        fn drop(&mut self) {
+            let _ = crossterm::terminal::disable_raw_mode();
+            println!();
+        }
+    }
+}
+
+/// Gamepad input (gilrs): left stick y = forward, left stick x = turn (left positive), South
+/// button (A / cross) = enable.
+#[cfg(feature = "gamepad")]
+mod gamepad_io {
+    use crate::{Command, GamepadConfig, Limits, gamepad_command};
+    use gilrs::{Axis, Button, Gilrs};
+
+    pub struct Pad {
+        gilrs: Gilrs,
+        cfg: GamepadConfig,
+        axes: [f64; 2],
+        enable: bool,
+    }
+
+    impl Pad {
+        pub fn open(cfg: GamepadConfig) -> runtime::Result<Self> {
+            let gilrs =
+                Gilrs::new().map_err(|e| runtime::Error::Config(format!("gamepad: {e}")))?;
+            let n = gilrs.gamepads().count();
+            if n == 0 {
+                return Err(runtime::Error::Config(
+                    "gamepad: no gamepad connected".into(),
+                ));
+            }
+            for (_, g) in gilrs.gamepads() {
+                tracing::info!("gamepad: {}", g.name());
+            }
+            Ok(Self {
+                gilrs,
+                cfg,
+                axes: [0.0; 2],
+                enable: false,
+            })
+        }
+
+        pub fn poll(&mut self, limits: &Limits) -> runtime::Result<Command> {
+            while let Some(ev) = self.gilrs.next_event() {
+                let _ = ev;
+            }
+            // Read the state of the first connected pad (events only keep the cache current).
+            let mut connected = false;
+            if let Some((_, g)) = self.gilrs.gamepads().next() {
+                connected = g.is_connected();
+                self.axes = [
+                    g.value(Axis::LeftStickY) as f64,
+                    -(g.value(Axis::LeftStickX) as f64),
+                ];
+                self.enable = g.is_pressed(Button::South);
+            }
+            if !connected {
+                // Lost pad: zero command (the pusher brings the chair to rest).
+                return Ok(Command::ZERO);
+            }
+            gamepad_command(self.axes[0], self.axes[1], self.enable, &self.cfg, limits)
+                .map_err(|e| runtime::Error::Config(e.to_string()))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checked_refuses_nan_and_clamps_out_of_range() {
+        let limits = Limits::default();
+        let mut w = nodekit::Throttle::default();
+        assert_eq!(checked(Command::new(f64::NAN, 0.0), &limits, &mut w), None);
+        assert_eq!(
+            checked(Command::new(0.1, f64::INFINITY), &limits, &mut w),
+            None
+        );
+        let c = checked(Command::new(2.0, -1.0), &limits, &mut w).unwrap();
+        assert_eq!(c, Command::new(limits.v_max_mps, -limits.omega_max_radps));
+        assert_eq!(
+            checked(Command::new(0.2, 0.1), &limits, &mut w),
+            Some(Command::new(0.2, 0.1))
+        );
+    }
+
+    #[test]
+    fn shipped_profiles_load_within_the_default_limits() {
+        // The velocity profiles of the pushing experiments (lean-step.toml is a lean profile of
+        // the `scripted` service, not a teleop one).
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/profiles");
+        let limits = Limits::default();
+        for name in ["step-empty", "step-loaded", "max-speed", "turn-in-place"] {
+            let p = dir.join(format!("{name}.toml"));
+            let prof = Profile::load(&p).unwrap();
+            prof.check_limits(&limits, &p.display().to_string())
+                .unwrap();
+            assert!(prof.duration_s() > 20.0, "{name}");
+        }
+    }
+
+    #[test]
+    fn config_errors_name_the_field() {
+        let dir = std::env::temp_dir().join(format!("teleop_cfg_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("t.toml");
+        std::fs::write(&p, "[limits]\nv_max_mps = -1.0\n").unwrap();
+        assert!(
+            load_config(Some(&p))
+                .unwrap_err()
+                .to_string()
+                .contains("v_max_mps")
+        );
+        std::fs::write(&p, "[limts]\nv_max_mps = 1.0\n").unwrap();
+        assert!(
+            load_config(Some(&p))
+                .unwrap_err()
+                .to_string()
+                .contains("limts")
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
