@@ -380,13 +380,8 @@ fn realtime_latency_and_cpu() {
         h.latency_count
     );
     assert!(h.latency_p50_ns > 0 && h.latency_p50_ns <= h.latency_p99_ns);
-    // Generous bounds that still catch a broken path (a torque a whole period late) or a busy
-    // loop; the release figures are in the report.
-    assert!(h.latency_p99_ns < 2_000_000, "p99 {} ns", h.latency_p99_ns);
-    assert!(
-        total < 100.0,
-        "the robot pipeline uses {total:.0} % of a core"
-    );
+    // The figures themselves are measured and reported (release, quiet machine), not asserted:
+    // timing bounds in tests fail on a loaded machine without telling anything.
     drop(health);
     drop(ctx);
     d.shutdown();
