@@ -41,6 +41,19 @@ pub struct ExperimentSection {
     pub record: Option<Vec<String>>,
     #[serde(default)]
     pub services: IndexMap<String, ServiceOverride>,
+    /// How a figure is combined over seeds: "median" (default), "mean", "sum", "min" or "max".
+    #[serde(default)]
+    pub aggregate: BTreeMap<String, Reducer>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reducer {
+    Median,
+    Mean,
+    Sum,
+    Min,
+    Max,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -257,7 +270,8 @@ pub fn run(
                 .recording
                 .clone()
                 .ok_or("the experiment records nothing (no record topics)")?;
-            let (rec, damage) = Recording::load(&rec_path)?;
+            let (mut rec, damage) = Recording::load(&rec_path)?;
+            rec.seed = Some(seed);
             if let Some(d) = damage {
                 return Err(format!("recording damaged: {d}"));
             }
@@ -283,7 +297,7 @@ pub fn run(
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let json = aggregate(&results);
+    let json = aggregate(&results, &exp.experiment.aggregate);
     std::fs::write(
         out.join("metrics.json"),
         serde_json::to_string_pretty(&json).expect("json"),
@@ -295,7 +309,10 @@ pub fn run(
 }
 
 /// Median over seeds per key, plus `<key>_iqr` when there are several seeds.
-fn aggregate(results: &BTreeMap<String, Vec<Evaluated>>) -> Value {
+fn aggregate(
+    results: &BTreeMap<String, Vec<Evaluated>>,
+    reducers: &BTreeMap<String, Reducer>,
+) -> Value {
     let mut top = Map::new();
     let mut rtf = Vec::new();
     for (variant, runs) in results {
@@ -310,7 +327,14 @@ fn aggregate(results: &BTreeMap<String, Vec<Evaluated>>) -> Value {
                 .copied()
                 .filter(|v| v.is_finite())
                 .collect();
-            m.insert(k.clone(), json!(median(&vals)));
+            let v = match reducers.get(k).copied().unwrap_or(Reducer::Median) {
+                Reducer::Median => median(&vals),
+                Reducer::Mean => vals.iter().sum::<f64>() / vals.len() as f64,
+                Reducer::Sum => vals.iter().sum(),
+                Reducer::Min => vals.iter().copied().fold(f64::NAN, f64::min),
+                Reducer::Max => vals.iter().copied().fold(f64::NAN, f64::max),
+            };
+            m.insert(k.clone(), json!(v));
             if runs.len() > 1 {
                 m.insert(
                     format!("{k}_iqr"),

@@ -12,4 +12,5 @@ pub mod plot;
 pub mod recorder;
 pub mod recording;
 pub mod run;
+pub mod status_line;
 pub mod supervisor;

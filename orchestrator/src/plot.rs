@@ -28,7 +28,7 @@ const FONT_CANDIDATES: &[&str] = &[
 ];
 
 /// Registers a system font once (plotters' ab_glyph backend has none built in).
-fn ensure_font() -> Result<(), String> {
+pub(crate) fn ensure_font() -> Result<(), String> {
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         for p in FONT_CANDIDATES {

@@ -8,6 +8,10 @@ use std::path::Path;
 #[derive(Debug, Default)]
 pub struct Recording {
     pub topics: BTreeMap<String, Vec<(f64, Value)>>,
+    /// The file it was loaded from (metrics write per-run figures beside it).
+    pub path: Option<std::path::PathBuf>,
+    /// The run's seed, when the experiment runner knows it (seeded maps).
+    pub seed: Option<u64>,
 }
 
 impl Recording {
@@ -16,7 +20,10 @@ impl Recording {
     pub fn load(path: &Path) -> Result<(Self, Option<String>), String> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("reading {}: {e}", path.display()))?;
-        let mut rec = Recording::default();
+        let mut rec = Recording {
+            path: Some(path.to_path_buf()),
+            ..Default::default()
+        };
         let mut damage = None;
         for (i, line) in text.lines().enumerate() {
             if line.is_empty() {

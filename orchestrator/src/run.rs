@@ -136,6 +136,9 @@ pub fn run(
         ControlServer::new(&domain).map_err(|e| format!("domain '{}': {e}", domain.name()))?;
     // Resolves every binary before starting anything, so a typo does not leave half a pipeline.
     let mut sup = Supervisor::new(cfg, domain.clone(), logs, participants, shutdown)?;
+    let mut status_line = (cfg.mode == Mode::Realtime)
+        .then(|| crate::status_line::StatusLine::new(sup.context()))
+        .transpose()?;
     let t0 = Instant::now();
     let progress = Arc::new(Progress::default());
     let rec_shutdown = ShutdownFlag::manual();
@@ -178,6 +181,9 @@ pub fn run(
                 last_progress = Instant::now();
                 f(progress.elapsed_sim_ns().max(0) as f64 * 1e-9);
             }
+            if let Some(l) = status_line.as_mut() {
+                l.poll(&sup.slots);
+            }
             // Short: the restart latency budget is tens of milliseconds.
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -193,6 +199,10 @@ pub fn run(
         {
             std::thread::sleep(Duration::from_millis(5));
         }
+    }
+    // Dropped here: its ports must go before the domain is cleaned.
+    if let Some(mut l) = status_line.take() {
+        l.finish();
     }
     let escalation = match &reason {
         StopReason::Escalation(m) => {

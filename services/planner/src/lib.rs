@@ -1,6 +1,6 @@
 //! Navigation on a known map for the ballbot pushing a wheelchair (model notes section 5).
 //!
-//! Pure algorithm code, no IPC: the `planner` service's binary wires [`Navigator::step`] to topics.
+//! Pure algorithm code, no IPC, except [`node`], which wires [`Navigator::step`] to topics.
 //!
 //! - [`grid`], [`mapio`]: occupancy grid with ROS map_server conventions; PGM (P5/P2) + YAML sidecar
 //!   reader and writer.
@@ -13,6 +13,7 @@
 //!   Reached / Unreachable / Blocked.
 //! - [`maps`]: the lab map of the paper's experiment and seeded random maps.
 //! - [`sim`]: closed-loop kinematic check with navigation metrics.
+//! - [`node`]: the `planner` service (20 Hz) on the pipeline's topics.
 
 pub mod distance;
 pub mod error;
@@ -23,6 +24,7 @@ pub mod local;
 pub mod mapio;
 pub mod maps;
 pub mod navigator;
+pub mod node;
 pub mod sim;
 
 pub use distance::DistanceField;

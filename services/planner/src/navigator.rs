@@ -213,6 +213,28 @@ impl Navigator {
         self.last_cmd
     }
 
+    /// Centres the next dynamic window on `cmd`: a restarted or hot-swapped planner continues from the
+    /// command the chair is following instead of jumping to zero. Clamped to v in [0, v_max] and
+    /// |omega| <= omega_max; a non-finite command is ignored.
+    pub fn set_last_command(&mut self, cmd: Twist2) {
+        if !cmd.is_finite() {
+            return;
+        }
+        let l = &self.cfg.local;
+        self.last_cmd = Twist2::new(
+            cmd.v_mps.clamp(0.0, l.v_max_mps),
+            cmd.omega_radps.clamp(-l.omega_max_radps, l.omega_max_radps),
+        );
+    }
+
+    /// A tick without a usable pose (stale odometry): the command ramps to zero within the window,
+    /// so the acceleration limits hold even while the planner is blind.
+    pub fn brake(&mut self) -> Twist2 {
+        let cmd = Window::new(self.last_cmd, &self.cfg.local, f64::INFINITY).clamp(Twist2::ZERO);
+        self.last_cmd = cmd;
+        cmd
+    }
+
     /// Sets a new goal (a goal equal to the current one is ignored, so re-sending it every tick is fine).
     pub fn set_goal(&mut self, goal: Pose2) {
         if self.goal == Some(goal) {
@@ -632,6 +654,29 @@ mod tests {
         // Teleported 1 m off the path -> replan.
         let out = nav.step(Pose2::new(1.2, 6.5, 0.0), Twist2::ZERO);
         assert_eq!(out.replans, 3);
+    }
+
+    #[test]
+    fn brake_ramps_within_the_window_and_last_command_is_clamped() {
+        let cfg = NavConfig::default();
+        let mut nav = Navigator::new(&lab_map(), cfg).unwrap();
+        nav.set_last_command(Twist2::new(9.0, -9.0));
+        assert_eq!(
+            nav.last_command(),
+            Twist2::new(cfg.local.v_max_mps, -cfg.local.omega_max_radps)
+        );
+        nav.set_last_command(Twist2::new(f64::NAN, 0.0));
+        assert_eq!(nav.last_command().v_mps, cfg.local.v_max_mps);
+        let dv = cfg.local.accel_v_mps2 * cfg.local.dt_s();
+        let first = nav.brake();
+        assert!((first.v_mps - (cfg.local.v_max_mps - dv)).abs() < 1e-12);
+        let mut prev = first;
+        for _ in 0..100 {
+            let c = nav.brake();
+            assert!(prev.v_mps - c.v_mps <= dv + 1e-12 && c.v_mps >= 0.0);
+            prev = c;
+        }
+        assert_eq!(prev, Twist2::ZERO);
     }
 
     #[test]
