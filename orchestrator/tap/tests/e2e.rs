@@ -593,7 +593,11 @@ fn record_replay_record_roundtrip() {
     };
     let (na, nb) = (norm(&ma), norm(&mb));
     assert_eq!(na.len(), nb.len(), "message counts differ");
-    assert!(na == nb, "the re-recording differs from the original");
+    if na != nb {
+        // Name the first difference, so a failure says what changed.
+        let first = na.iter().zip(&nb).find(|(x, y)| x != y);
+        panic!("the re-recording differs from the original; first difference: {first:?}");
+    }
     // The summary section is there (finished cleanly) with both channels.
     let buf = std::fs::read(&b).unwrap();
     let sum = mcap::Summary::read(&buf).unwrap().expect("summary");
