@@ -72,8 +72,6 @@ pub struct Slot {
     spawned_at: Instant,
     killed_for_hang: bool,
     pub last_exit: Option<String>,
-    /// Kill time of the instance being replaced (restart latency).
-    pub kill_time: Option<Instant>,
 }
 
 /// A hot-swap in progress.
@@ -181,7 +179,6 @@ impl<'a> Supervisor<'a> {
                 spawned_at: Instant::now(),
                 killed_for_hang: false,
                 last_exit: None,
-                kill_time: None,
             });
         }
         let safety = ctx.publisher(&SAFETY_COMMAND).map_err(|e| e.to_string())?;
@@ -417,7 +414,6 @@ impl<'a> Supervisor<'a> {
                         m.signal(libc::SIGKILL);
                     }
                     self.slots[i].killed_for_hang = true;
-                    self.slots[i].kill_time = Some(Instant::now());
                 }
             }
             if let SlotState::Restarting { at } = self.slots[i].state

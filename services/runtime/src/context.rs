@@ -379,7 +379,6 @@ impl Context {
                 self.mute.clone(),
             )?,
             publish_after: None,
-            last_stamp: None,
             realtime: self.mode == ClockMode::Realtime,
             pending: Vec::new(),
         };
@@ -609,7 +608,6 @@ struct Cycler {
     swap: SwapPort,
     /// After a restore: ticks up to this stamp were published by the old instance.
     publish_after: Option<i64>,
-    last_stamp: Option<i64>,
     realtime: bool,
     pending: Vec<crate::swap::Event>,
 }
@@ -663,7 +661,6 @@ impl Cycler {
         if self.realtime && dt as i64 > tick.period_ns {
             self.health.add_overruns(1);
         }
-        self.last_stamp = Some(tick.stamp_ns);
         // Old instance: hand over right after a finished tick, so the new one has the snapshot
         // well before the next tick.
         self.commands()?;
