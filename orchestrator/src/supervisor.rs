@@ -675,6 +675,10 @@ impl<'a> Supervisor<'a> {
                 self.swaps[i].phase,
             );
             let exited = self.swaps[i].new.poll();
+            if exited.is_some() {
+                // Its last lines (why it failed) must be in the log before the tail is read.
+                self.swaps[i].new.join_logs();
+            }
             let name = self.slots[slot].cfg.name.clone();
             let log_tail = || {
                 let p = self.logs.dir.join(format!("{name}.log"));
