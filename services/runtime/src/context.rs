@@ -436,6 +436,25 @@ impl Context {
                     .map_err(crate::error::ipc("attaching a watched input"))?,
             );
         }
+        // A periodic loop that also waits for inputs wakes on a timerfd at its deadline (the
+        // WaitSet's own timeout has millisecond resolution); a plain periodic loop just sleeps.
+        let deadline_timer = if spec.trigger.is_none() && !ws.is_empty() {
+            Some(crate::timer::DeadlineTimer::new()?)
+        } else {
+            None
+        };
+        let timer_guard = match &deadline_timer {
+            Some(t) => Some(
+                ws.attach_notification(t)
+                    .map_err(crate::error::ipc("attaching the deadline timer"))?,
+            ),
+            None => None,
+        };
+        let mut armed_deadline: Option<i64> = None;
+        // The default 50 us timer slack lets the kernel batch our wake-ups late; a control loop
+        // wants them on time. Failure only costs precision, so it is not an error.
+        // SAFETY: PR_SET_TIMERSLACK takes a plain integer argument.
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
         cyc.running();
         let base = self.base_period_ns;
         let period_ns = period_ticks as i64 * base;
@@ -458,11 +477,27 @@ impl Context {
             } else {
                 Duration::from_nanos((next_deadline - now).clamp(0, 100_000_000) as u64)
             };
+            if let Some(t) = &deadline_timer
+                && armed_deadline != Some(next_deadline)
+            {
+                t.arm_at(next_deadline)?;
+                armed_deadline = Some(next_deadline);
+            }
             if ws.is_empty() {
                 std::thread::sleep(timeout);
             } else {
+                let timeout = if deadline_timer.is_some() {
+                    Duration::from_millis(100)
+                } else {
+                    timeout
+                };
                 let r = ws.wait_and_process_once_with_timeout(
                     |id| {
+                        if let (Some(g), Some(t)) = (&timer_guard, &deadline_timer)
+                            && id.has_event_from(g)
+                        {
+                            t.clear();
+                        }
                         if let (Some(g), Some((d, l))) = (&trigger, &spec.trigger)
                             && id.has_event_from(g)
                         {

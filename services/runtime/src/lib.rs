@@ -28,6 +28,7 @@ pub mod pubsub;
 pub mod raw;
 pub mod signals;
 pub mod swap;
+pub mod timer;
 
 pub use clock::{ClockMode, Tick};
 pub use context::{Context, LoopSpec, RunOutcome};
