@@ -133,3 +133,98 @@ fn unreachable_goal_is_reported_and_the_chair_stays_at_rest() {
     let log = std::fs::read_to_string(run_dir.join("logs/planner.log")).unwrap_or_default();
     assert!(log.contains("unreachable"), "planner log:\n{log}");
 }
+
+/// The main job (`orchestrator` with no arguments: config/pipeline.toml, real time): all seven
+/// services come up, the status line shows the chair moving towards the goal with a mass estimate,
+/// and Ctrl-C brings the chair to rest and exits 0 leaving nothing of the domain behind.
+#[test]
+fn main_job_pushes_the_chair_in_real_time_and_stops_cleanly_on_ctrl_c() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let out = Scratch::new("mainjob");
+    let mut d = e2e_tests::TestDomain::new("mainjob");
+    let log = out.0.join("orchestrator.log");
+    let run_dir = out.0.join("run");
+    // No config argument: the default pipeline, exactly as the README runs it.
+    let pid = d.spawn_orchestrator(&["run", "--out", run_dir.to_str().unwrap()], &log);
+    let status = d.wait_status(Duration::from_secs(60), |s| {
+        let svcs = s["services"].as_array().cloned().unwrap_or_default();
+        svcs.len() == 7 && svcs.iter().all(|v| v["state"] == "running")
+    });
+    let names: Vec<&str> = status["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    for n in [
+        "sim", "balancer", "arm", "wrench", "sysid", "pusher", "planner",
+    ] {
+        assert!(names.contains(&n), "{n} missing from {names:?}");
+    }
+    // The planner starts at the map's start pose (odometry zero) and drives towards the goal.
+    let start = lab_start_pose();
+    let t0 = std::time::Instant::now();
+    let mut moved = None;
+    while t0.elapsed() < Duration::from_secs(40) {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        moved = text
+            .lines()
+            .filter(|l| l.starts_with("status:") && l.contains("services 7/7 up"))
+            .filter(|l| !l.contains("mass -"))
+            .filter_map(status_line_position)
+            .map(|(x, y)| (x - start.0).hypot(y - start.1))
+            .find(|r| *r > 0.5);
+        if moved.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        moved.is_some(),
+        "no status line with the chair 0.5 m from the start, a mass estimate and all services up:\n{text}"
+    );
+    d.signal(pid, libc::SIGINT);
+    let exit = d
+        .wait(pid, Duration::from_secs(20))
+        .expect("stopped on Ctrl-C");
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(exit.success(), "exit {exit:?}\n{text}");
+    assert!(d.leftovers().is_empty(), "left behind: {:?}", d.leftovers());
+    // The last recorded chair velocity: brought to rest before the services stopped.
+    let (rec, damage) = Recording::load(&run_dir.join("record.jsonl")).unwrap();
+    assert!(damage.is_none(), "{damage:?}");
+    let v = rec.series("truth/chair", "/v_mps");
+    let (_, last) = *v.last().expect("chair truth recorded");
+    assert!(
+        last.abs() < 0.05,
+        "chair still rolling at {last} m/s\n{text}"
+    );
+}
+
+/// (x, y) of a status line's "chair (x, y) m" field.
+fn status_line_position(line: &str) -> Option<(f64, f64)> {
+    let rest = line.split("chair (").nth(1)?;
+    let inside = rest.split(')').next()?;
+    let mut it = inside.split(',').map(|s| s.trim().parse::<f64>());
+    Some((it.next()?.ok()?, it.next()?.ok()?))
+}
+
+/// The start (x, y) of config/maps/lab.toml ("start = [x, y, heading]").
+fn lab_start_pose() -> (f64, f64) {
+    let text = std::fs::read_to_string("config/maps/lab.toml").expect("config/maps/lab.toml");
+    let line = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("start"))
+        .expect("a start line in lab.toml");
+    let inside = line
+        .split('[')
+        .nth(1)
+        .and_then(|r| r.split(']').next())
+        .unwrap();
+    let v: Vec<f64> = inside
+        .split(',')
+        .map(|s| s.trim().parse().unwrap())
+        .collect();
+    (v[0], v[1])
+}

@@ -112,6 +112,18 @@ fn hand_sample(a: &ArmState) -> wrench::HandSample {
     }
 }
 
+/// The time between two odometry samples from their stamps; the nominal period for the first
+/// sample or an implausible gap (a restart, a paused sim), so one glitch cannot blow up a step.
+pub fn sample_interval_s(last_stamp_ns: Option<i64>, stamp_ns: i64, nominal_s: f64) -> f64 {
+    match last_stamp_ns {
+        Some(l) if stamp_ns > l => {
+            let dt = (stamp_ns - l) as f64 * 1e-9;
+            if dt <= 5.0 * nominal_s { dt } else { nominal_s }
+        }
+        _ => nominal_s,
+    }
+}
+
 /// The ChairParams message of an estimate.
 pub fn message(est: &crate::Estimate) -> ChairParams {
     let mut m = ChairParams::default();
@@ -140,7 +152,10 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let rate_hz = ctx.rate_hz(args.rate_hz)?;
     let dt_s = 1.0 / rate_hz;
     let max_age = Duration::from_millis(args.max_age_ms);
-    let mut odom_in = ctx.input(&CHAIR_ODOMETRY, max_age)?;
+    // One filter step per odometry sample: in real time a free-running 100 Hz loop beside the
+    // sim's 100 Hz odometry saw some samples twice and skipped others, and that jitter in z (and
+    // in the acceleration it implies) biased the mass estimate towards zero (errors in variables).
+    let mut odom_in = ctx.trigger_input(&CHAIR_ODOMETRY, max_age)?;
     let mut params_out = ctx.publisher(&CHAIR_PARAMS)?;
     // Raw path: a window of one sample gives the raw wrench, every 500 Hz sample is used.
     wcfg.window = 1;
@@ -182,11 +197,20 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     );
     let mut warn = Throttle::default();
     let mut warn_missing = Throttle::default();
-    ctx.run(LoopSpec::periodic(rate_hz), |tick| {
+    let spec = LoopSpec::periodic(rate_hz).trigger_on(&odom_in)?;
+    let mut last_odom_stamp_ns: Option<i64> = None;
+    ctx.run(spec, |tick| {
         let Some(odom) = odom_in.fresh(tick)? else {
             warn_missing.warn(|| "no fresh chair odometry: filter paused".into());
             return Ok(());
         };
+        let stamp = odom.header.stamp_ns;
+        if last_odom_stamp_ns == Some(stamp) {
+            // Already filtered this sample (a tick without new odometry).
+            return Ok(());
+        }
+        let step_dt_s = sample_interval_s(last_odom_stamp_ns, stamp, dt_s);
+        last_odom_stamp_ns = Some(stamp);
         let gamma = if let Some(arm) = arm_in.as_mut() {
             let mut sum = [0.0; 2];
             let mut n = 0usize;
@@ -237,7 +261,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         match filter.step(
             gamma,
             ChairVelocity::new(odom.v_mps, odom.omega_radps),
-            dt_s,
+            step_dt_s,
         ) {
             Ok(est) => params_out.publish(tick, message(&est)),
             Err(e) => {
@@ -251,6 +275,16 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sample_interval_comes_from_the_stamps_within_reason() {
+        assert_eq!(sample_interval_s(None, 10_000_000, 0.01), 0.01);
+        assert!((sample_interval_s(Some(0), 20_000_000, 0.01) - 0.02).abs() < 1e-12);
+        assert_eq!(sample_interval_s(Some(0), 10_000_000, 0.01), 0.01);
+        // A gap of a second is a restart, not a sample interval.
+        assert_eq!(sample_interval_s(Some(0), 1_000_000_000, 0.01), 0.01);
+        assert_eq!(sample_interval_s(Some(5), 5, 0.01), 0.01);
+    }
 
     #[test]
     fn message_carries_the_phi_block_of_the_covariance() {
