@@ -123,6 +123,10 @@ pub struct ServiceSection {
     /// services that depend on it (their state derives from it).
     #[serde(default)]
     pub group: Group,
+    /// Real time only: run the service under SCHED_FIFO at this priority (1-99) so that other
+    /// load on the machine cannot delay its loop; omitted = normal scheduling.
+    #[serde(default)]
+    pub rt_priority: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -192,6 +196,8 @@ pub struct ServiceConfig {
     pub after: Vec<String>,
     pub env: Vec<(String, String)>,
     pub policy: Policy,
+    /// SCHED_FIFO priority in real time (1-99), if any.
+    pub rt_priority: Option<u8>,
 }
 
 /// A validated pipeline, services in start order.
@@ -337,6 +343,20 @@ impl PipelineConfig {
                     "is empty".into(),
                 ));
             }
+            let rt_priority = match &s.rt_priority {
+                None => None,
+                Some(p) => {
+                    let v = *p.get_ref();
+                    if !(1..=99).contains(&v) {
+                        return Err(err(
+                            span_or(p.span()),
+                            &format!("{key}.rt_priority"),
+                            format!("{v} is not a SCHED_FIFO priority (1-99)"),
+                        ));
+                    }
+                    Some(v as u8)
+                }
+            };
             let mut env = Vec::new();
             for (k, v) in &s.env {
                 let v = match v {
@@ -367,6 +387,7 @@ impl PipelineConfig {
                 rate_hz: rate,
                 after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
                 env,
+                rt_priority,
                 policy: Policy {
                     restart: s.restart,
                     backoff_initial_ms: s.backoff_initial_ms,
@@ -520,6 +541,31 @@ rate_hz = 1000
             e.contains(":5: pipeline.record: unknown topic 'robot/stat'"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn rt_priority_is_a_fifo_priority_and_reaches_real_time_services_only() {
+        let c = parse(&OK.replace("rate_hz = 1000", "rate_hz = 1000\nrt_priority = 60")).unwrap();
+        let plant = c.services.iter().find(|s| s.name == "plant").unwrap();
+        assert_eq!(plant.rt_priority, Some(60));
+        let env = crate::launch::service_env(&c, plant, "d", 0, &[]);
+        assert!(env.contains(&("BALLBOT_RT_PRIORITY".into(), "60".into())));
+        let mut lock = c.clone();
+        lock.mode = Mode::Lockstep;
+        let env = crate::launch::service_env(&lock, plant, "d", 0, &[]);
+        assert!(!env.iter().any(|(k, _)| k == "BALLBOT_RT_PRIORITY"));
+        for bad in ["0", "100", "-3"] {
+            let e = parse(&OK.replace(
+                "rate_hz = 1000",
+                &format!("rate_hz = 1000\nrt_priority = {bad}"),
+            ))
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains("p.toml:15: services.plant.rt_priority") && e.contains("1-99"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

@@ -75,6 +75,11 @@ pub fn service_env(
         ));
         env.push(("BALLBOT_DURATION_S".into(), cfg.duration_s.to_string()));
     }
+    if cfg.mode == Mode::Realtime
+        && let Some(p) = svc.rt_priority
+    {
+        env.push(("BALLBOT_RT_PRIORITY".into(), p.to_string()));
+    }
     env.extend(svc.env.iter().cloned());
     env
 }

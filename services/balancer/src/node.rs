@@ -13,11 +13,14 @@
 //! Publishes `robot/ball_torque` naming the state it was computed from (`state_seq`,
 //! `state_stamp_ns`, `state_recv_wall_ns`), for the sim's sensor-to-torque latency figure.
 
-use crate::{Balancer, BalancerCommand, BalancerConfig, BalancerError, BalancerInput, LeanCommand};
+use crate::{
+    Balancer, BalancerCommand, BalancerConfig, BalancerError, BalancerInput, BalancerState,
+    LeanCommand,
+};
 use clap::Parser;
 use nodekit::{ConfigError, ConfigFile, Throttle, check_range};
 use runtime::context::RuntimeArgs;
-use runtime::{Context, Freshness, LoopSpec};
+use runtime::{Context, Freshness, Handover, LoopSpec};
 use serde::{Deserialize, Serialize};
 use shared_types::BallTorque;
 use shared_types::topics::{ARM_STATE, BALL_TORQUE, LEAN_COMMAND, ROBOT_STATE};
@@ -144,6 +147,42 @@ pub fn command_from(
     )
 }
 
+/// What a hot-swap hands over: the controller's integrators, filters and latched hold point, and
+/// which state was balanced on last (so the successor neither repeats nor skips one).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BalancerSnapshot {
+    pub controller: BalancerState,
+    /// (sim generation, seq, stamp) of the last state balanced on.
+    pub last_state: Option<(u32, u64, i64)>,
+    pub was_fresh_cmd: bool,
+}
+
+/// The node's live state; its configuration is its own, not the predecessor's.
+pub struct BalancerNode {
+    pub ctl: Balancer,
+    pub last_state: Option<(u32, u64, i64)>,
+    pub was_fresh_cmd: bool,
+}
+
+impl Handover for BalancerNode {
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        runtime::context::encode_snapshot(&BalancerSnapshot {
+            controller: self.ctl.state().clone(),
+            last_state: self.last_state,
+            was_fresh_cmd: self.was_fresh_cmd,
+        })
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        let s: BalancerSnapshot = runtime::context::decode_snapshot(snapshot)?;
+        self.ctl = Balancer::with_state(self.ctl.config().clone(), s.controller)
+            .map_err(|e| e.to_string())?;
+        self.last_state = s.last_state;
+        self.was_fresh_cmd = s.was_fresh_cmd;
+        Ok(())
+    }
+}
+
 pub fn main() -> std::process::ExitCode {
     let args = Args::parse();
     runtime::logging::init("balancer");
@@ -153,7 +192,7 @@ pub fn main() -> std::process::ExitCode {
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let ctx = Context::new("balancer", &args.rt)?;
     let section = load_section(args.config.as_deref())?;
-    let mut ctl = Balancer::new(section.controller.clone())
+    let ctl = Balancer::new(section.controller.clone())
         .map_err(|e| runtime::Error::Config(e.to_string()))?;
     let mut state_in = ctx.trigger_input(
         &ROBOT_STATE,
@@ -172,8 +211,11 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let spec = LoopSpec::periodic(rate).trigger_on(&state_in)?;
     let limit = section.controller.command_lean_limit_rad;
     let max_dt = section.controller.max_dt_s;
-    let mut last_state: Option<(u32, u64, i64)> = None;
-    let mut was_fresh_cmd = false;
+    let mut node = BalancerNode {
+        ctl,
+        last_state: None,
+        was_fresh_cmd: false,
+    };
     let mut warn_cmd = Throttle::default();
     let mut warn_step = Throttle::default();
     tracing::info!(
@@ -182,29 +224,29 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         ctx.mode(),
         ctx.generation()
     );
-    ctx.run(spec, |tick| {
+    ctx.run_handover(spec, &mut node, |node, tick| {
         let Some(s) = state_in.fresh(tick)? else {
             return Ok(());
         };
         let h = s.header;
         // Each state is balanced on once: repeating a torque for an old state would keep the
         // motor watchdog fed while the sensor stream is dead.
-        let dt = match last_state {
+        let dt = match node.last_state {
             Some((g, seq, _)) if g == h.generation && seq == h.seq => return Ok(()),
             Some((g, _, stamp)) if g == h.generation => (h.stamp_ns - stamp) as f64 * 1e-9,
             _ => tick.dt_s(),
         };
-        last_state = Some((h.generation, h.seq, h.stamp_ns));
+        node.last_state = Some((h.generation, h.seq, h.stamp_ns));
         if dt <= 0.0 {
             return Ok(());
         }
         let hands = arm_in.fresh(tick)?.map(|a| a.hand_pos_body_m);
         let lean_msg = lean_in.get(tick)?;
         let fresh = matches!(lean_msg, Freshness::Fresh(_));
-        if was_fresh_cmd && !fresh {
+        if node.was_fresh_cmd && !fresh {
             tracing::warn!("lean command stale: returning upright and holding position");
         }
-        was_fresh_cmd = fresh;
+        node.was_fresh_cmd = fresh;
         let (cmd, warning) = command_from(lean_msg.fresh().as_ref(), limit);
         if let Some(w) = warning {
             warn_cmd.warn(|| w);
@@ -223,7 +265,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             hand_pos_body_m: hands,
         };
         // A gap longer than the controller accepts (a stalled sim) integrates as its maximum.
-        let out = match ctl.step(&input, &cmd, dt.min(max_dt)) {
+        let out = match node.ctl.step(&input, &cmd, dt.min(max_dt)) {
             Ok(o) => o,
             Err(e) => {
                 warn_step.warn(|| format!("state {} not balanced on: {e}", h.seq));
@@ -247,6 +289,55 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn leaning_input() -> BalancerInput {
+        BalancerInput {
+            lean_x_rad: 0.01,
+            lean_y_rad: -0.005,
+            lean_rate_x_radps: 0.02,
+            lean_rate_y_radps: 0.0,
+            ball_pos_x_m: 0.03,
+            ball_pos_y_m: 0.01,
+            ball_vel_x_mps: 0.05,
+            ball_vel_y_mps: 0.0,
+            yaw_rad: 0.1,
+            yaw_rate_radps: 0.0,
+            hand_pos_body_m: None,
+        }
+    }
+
+    #[test]
+    fn handover_continues_the_controller_under_the_successors_config() {
+        let mut old = BalancerNode {
+            ctl: Balancer::new(BalancerConfig::default()).unwrap(),
+            last_state: Some((0, 41, 82_000_000)),
+            was_fresh_cmd: true,
+        };
+        for _ in 0..50 {
+            old.ctl
+                .step(&leaning_input(), &BalancerCommand::default(), 0.002)
+                .unwrap();
+        }
+        assert_ne!(old.ctl.state(), &BalancerState::default());
+        let new_cfg = BalancerConfig {
+            com_ki_nm_per_ms: 30.0,
+            ..BalancerConfig::default()
+        };
+        let mut new = BalancerNode {
+            ctl: Balancer::new(new_cfg.clone()).unwrap(),
+            last_state: None,
+            was_fresh_cmd: false,
+        };
+        new.restore(&old.snapshot().unwrap()).unwrap();
+        assert_eq!(new.ctl.state(), old.ctl.state());
+        assert_eq!(new.ctl.config(), &new_cfg);
+        assert_eq!(new.last_state, old.last_state);
+        assert!(new.was_fresh_cmd);
+        // A corrupt snapshot is refused and changes nothing.
+        let before = new.ctl.state().clone();
+        assert!(new.restore(&[1, 2, 3]).is_err());
+        assert_eq!(new.ctl.state(), &before);
+    }
 
     #[test]
     fn commands_map_and_out_of_range_is_reported() {

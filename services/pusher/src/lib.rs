@@ -567,6 +567,14 @@ impl Pusher {
         &self.cfg
     }
 
+    /// The same controller state (reference, steering angle, integrators) under new tunables: a
+    /// hot-swapped successor continues its predecessor's state with its own configuration.
+    pub fn reconfigured(mut self, cfg: PusherConfig) -> Result<Self, PusherError> {
+        cfg.validate()?;
+        self.cfg = cfg;
+        Ok(self)
+    }
+
     /// Current reference velocity.
     pub fn reference(&self) -> ChairVelocity {
         self.reference

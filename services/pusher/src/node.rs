@@ -27,7 +27,7 @@ use clap::Parser;
 use nodekit::Throttle;
 use runtime::context::RuntimeArgs;
 use runtime::pubsub::Freshness;
-use runtime::{Context, LoopSpec};
+use runtime::{Context, Handover, LoopSpec};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{
     CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, LEAN_COMMAND, PUSHER_STATUS, SAFETY_COMMAND,
@@ -152,9 +152,37 @@ pub fn load_config(
     Ok((cfg, node))
 }
 
+/// The node's live state, all of it handed over in a hot-swap except the configuration: the
+/// successor continues the controller (reference, steering angle, integrators), the fused
+/// parameter estimate and its last output under its own tunables (`swap pusher --set ...`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PusherNode {
+    pub pusher: Pusher,
+    pub phi: Phi,
+    pub heading_rad: Option<f64>,
+    pub last_out: Option<PusherOutput>,
+    pub was_stale: bool,
+}
+
+impl Handover for PusherNode {
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        runtime::context::encode_snapshot(self)
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        let old: PusherNode = runtime::context::decode_snapshot(snapshot)?;
+        let cfg = *self.pusher.config();
+        *self = PusherNode {
+            pusher: old.pusher.reconfigured(cfg).map_err(|e| e.to_string())?,
+            ..old
+        };
+        Ok(())
+    }
+}
+
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let (cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
-    let mut pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
     let ctx = Context::new("pusher", &args.rt)?;
     let rate_hz = ctx.rate_hz(args.rate_hz)?;
     let timeout = Duration::from_secs_f64(cfg.reference.command_timeout_s);
@@ -183,14 +211,17 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         cfg.mode
     );
 
-    let mut phi = Phi(node_cfg.prior_phi);
-    let mut heading_rad: Option<f64> = None;
-    let mut last_out: Option<PusherOutput> = None;
+    let mut node = PusherNode {
+        pusher,
+        phi: Phi(node_cfg.prior_phi),
+        heading_rad: None,
+        last_out: None,
+        was_stale: true,
+    };
     let mut warn_cmd = Throttle::default();
     let mut warn_step = Throttle::default();
-    let mut was_stale = true;
 
-    ctx.run(LoopSpec::periodic(rate_hz), |tick| {
+    ctx.run_handover(LoopSpec::periodic(rate_hz), &mut node, |node, tick| {
         let dt_s = tick.dt_s();
         let (mut command, command_age_s) = match cmd_in.get(tick)? {
             Freshness::Fresh(m) => (Some(m), (tick.stamp_ns - m.header.stamp_ns) as f64 * 1e-9),
@@ -202,7 +233,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             command = None;
         }
         if let Some(p) = params_in.fresh(tick)? {
-            phi = fuse_with_prior(
+            node.phi = fuse_with_prior(
                 &node_cfg.prior_phi,
                 &node_cfg.prior_phi_std,
                 &p.phi,
@@ -211,30 +242,30 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         }
         let odom = odom_in.fresh(tick)?;
         if let Some(o) = odom {
-            heading_rad = Some(o.pose[2]);
+            node.heading_rad = Some(o.pose[2]);
         }
         let measured = odom.map(|o| ChairVelocity::new(o.v_mps, o.omega_radps));
         let mut input = PusherInput {
             command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
             command_age_s: command_age_s.max(0.0),
             measured,
-            phi,
+            phi: node.phi,
             dt_s,
         };
-        let out = match pusher.step(&input) {
+        let out = match node.pusher.step(&input) {
             Ok(o) => o,
             Err(e) => {
                 // A bad command (NaN, beyond the limits) is refused: stop as if it were stale.
                 warn_cmd.warn(|| format!("input refused, bringing the chair to rest: {e}"));
                 input.command = None;
-                match pusher.step(&input) {
+                match node.pusher.step(&input) {
                     Ok(o) => o,
                     Err(e) => {
                         // Only a bad estimate or dt gets here: keep the last output.
                         warn_step.warn(|| {
                             format!("controller step failed, holding the last output: {e}")
                         });
-                        match last_out {
+                        match node.last_out {
                             Some(o) => o,
                             None => return Ok(()),
                         }
@@ -242,7 +273,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 }
             }
         };
-        if out.command_stale != was_stale {
+        if out.command_stale != node.was_stale {
             if out.command_stale {
                 tracing::warn!(
                     "velocity command {}: bringing the chair to rest",
@@ -255,23 +286,24 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             } else {
                 tracing::info!("velocity command fresh");
             }
-            was_stale = out.command_stale;
+            node.was_stale = out.command_stale;
         }
-        let beta_rate = last_out
+        let beta_rate = node
+            .last_out
             .map(|l| (out.steering_angle_rad - l.steering_angle_rad) / dt_s)
             .unwrap_or(0.0);
         let mut lean = LeanCommand::default();
         lean.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
         // Body yaw = chair heading + beta (R_WB = R_z(beta)); before any odometry, no setpoint
         // change: heading 0 is the sim's start, and the balancer holds its latched yaw.
-        lean.yaw_rad = heading_rad.unwrap_or(0.0) + out.steering_angle_rad;
+        lean.yaw_rad = node.heading_rad.unwrap_or(0.0) + out.steering_angle_rad;
         lean.yaw_rate_radps = out.reference.omega_radps + beta_rate;
         lean.hold_position = 0;
         lean_out.publish(tick, lean)?;
 
         let mut ee = EeTargets::default();
         ee.pos_body_m = [out.hand_targets.left_m, out.hand_targets.right_m];
-        if let Some(l) = last_out {
+        if let Some(l) = node.last_out {
             for (arm, (now, before)) in [
                 (out.hand_targets.left_m, l.hand_targets.left_m),
                 (out.hand_targets.right_m, l.hand_targets.right_m),
@@ -295,7 +327,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         st.mode = mode_code;
         st.cmd_stale = out.command_stale as u32;
         status_out.publish(tick, st)?;
-        last_out = Some(out);
+        node.last_out = Some(out);
         Ok(())
     })
 }
@@ -303,6 +335,58 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn handover_continues_the_controller_under_the_successors_config() {
+        let cfg = PusherConfig {
+            mode: PushMode::Improved,
+            ..PusherConfig::default()
+        };
+        let phi = Phi([70.0, 14.0, 0.0, 12.0, 30.0]);
+        let mut old = PusherNode {
+            pusher: Pusher::new(cfg).unwrap(),
+            phi,
+            heading_rad: Some(0.4),
+            last_out: None,
+            was_stale: false,
+        };
+        for _ in 0..100 {
+            let out = old
+                .pusher
+                .step(&PusherInput {
+                    command: Some(ChairVelocity::new(0.2, 0.1)),
+                    command_age_s: 0.0,
+                    measured: Some(ChairVelocity::new(0.05, 0.0)),
+                    phi,
+                    dt_s: 0.01,
+                })
+                .unwrap();
+            old.last_out = Some(out);
+        }
+        let mut new_cfg = cfg;
+        new_cfg.feedback.kp_per_s[0] = cfg.feedback.kp_per_s[0] * 0.5;
+        let mut new = PusherNode {
+            pusher: Pusher::new(new_cfg).unwrap(),
+            phi: Phi([60.0, 0.0, 0.0, 30.0, 0.001]),
+            heading_rad: None,
+            last_out: None,
+            was_stale: true,
+        };
+        new.restore(&old.snapshot().unwrap()).unwrap();
+        assert_eq!(new.pusher.config(), &new_cfg);
+        assert_eq!(new.pusher.reference(), old.pusher.reference());
+        assert_eq!(
+            new.pusher.clone().reconfigured(cfg).unwrap(),
+            old.pusher,
+            "controller state (reference, steering, integrators) handed over"
+        );
+        assert_eq!(new.phi, phi);
+        assert_eq!(new.heading_rad, Some(0.4));
+        assert_eq!(new.last_out, old.last_out);
+        assert!(!new.was_stale);
+        assert!(new.restore(&[0xff; 4]).is_err());
+        assert_eq!(new.pusher.config(), &new_cfg);
+    }
 
     #[test]
     fn fusion_moves_from_prior_to_estimate_as_covariance_shrinks() {

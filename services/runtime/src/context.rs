@@ -170,6 +170,11 @@ impl Context {
         }
         let base_period_ns = (1e9 / base_rate).round() as i64;
         let lockstep = lockstep::settings_from_env(base_period_ns)?;
+        if mode == ClockMode::Realtime
+            && let Some(p) = env_parse::<i32>("BALLBOT_RT_PRIORITY")?
+        {
+            set_fifo_priority(p)?;
+        }
         let node = domain.node(&service)?;
         Ok(Self {
             service,
@@ -348,7 +353,7 @@ impl Context {
     }
 
     /// Like [`Context::run`], with the service's state kept in `state`: in a hot-swap it is
-    /// serialized by the old instance and restored into the new one at a tick boundary.
+    /// serialized by the old instance and restored, whole, into the new one at a tick boundary.
     pub fn run_stateful<S, F>(
         &self,
         spec: LoopSpec,
@@ -357,6 +362,24 @@ impl Context {
     ) -> Result<RunOutcome>
     where
         S: Serialize + DeserializeOwned,
+        F: FnMut(&mut S, &Tick) -> Result<()>,
+    {
+        let mut whole = Whole(state);
+        self.run_handover(spec, &mut whole, |w, t| step(w.0, t))
+    }
+
+    /// Like [`Context::run_stateful`], for state that is not replaced whole in a hot-swap: the
+    /// old instance sends [`Handover::snapshot`] (e.g. an EKF's estimate and covariance) and the
+    /// new one merges it with what it built itself ([`Handover::restore`]: its own configuration
+    /// wins, so `swap --set` takes effect while the estimate continues).
+    pub fn run_handover<S, F>(
+        &self,
+        spec: LoopSpec,
+        state: &mut S,
+        mut step: F,
+    ) -> Result<RunOutcome>
+    where
+        S: Handover,
         F: FnMut(&mut S, &Tick) -> Result<()>,
     {
         let period_ticks = self.period_ticks(spec.rate_hz)?;
@@ -637,6 +660,60 @@ impl Context {
     }
 }
 
+/// SCHED_FIFO at `priority` for this (single-threaded) service. Without the privilege the
+/// service runs on with normal scheduling and says so: a laptop without CAP_SYS_NICE still runs.
+fn set_fifo_priority(priority: i32) -> Result<()> {
+    if !(1..=99).contains(&priority) {
+        return Err(Error::Config(format!(
+            "BALLBOT_RT_PRIORITY={priority} is not a SCHED_FIFO priority (1-99)"
+        )));
+    }
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: sched_setscheduler reads the param struct only; pid 0 is this thread.
+    let r = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if r != 0 {
+        tracing::warn!(
+            "could not run under SCHED_FIFO priority {priority} ({}): normal scheduling",
+            std::io::Error::last_os_error()
+        );
+    }
+    Ok(())
+}
+
+/// What a hot-swapped service hands its successor, and how the successor takes it.
+pub trait Handover {
+    /// The encoded snapshot the old instance sends right after its last published tick.
+    fn snapshot(&self) -> std::result::Result<Vec<u8>, String>;
+    /// Continue from a predecessor's snapshot. An error leaves `self` as it was; the new
+    /// instance then fails and the swap is rolled back.
+    fn restore(&mut self, snapshot: &[u8]) -> std::result::Result<(), String>;
+}
+
+/// Encodes `value` for a snapshot (the pipeline's one codec).
+pub fn encode_snapshot<T: Serialize>(value: &T) -> std::result::Result<Vec<u8>, String> {
+    shared_types::codec::encode(value).map_err(|e| e.to_string())
+}
+
+/// Decodes a snapshot made by [`encode_snapshot`].
+pub fn decode_snapshot<T: DeserializeOwned>(bytes: &[u8]) -> std::result::Result<T, String> {
+    shared_types::codec::decode(bytes).map_err(|e| e.to_string())
+}
+
+/// State handed over whole (`run_stateful`).
+struct Whole<'a, S>(&'a mut S);
+
+impl<S: Serialize + DeserializeOwned> Handover for Whole<'_, S> {
+    fn snapshot(&self) -> std::result::Result<Vec<u8>, String> {
+        encode_snapshot(&*self.0)
+    }
+    fn restore(&mut self, snapshot: &[u8]) -> std::result::Result<(), String> {
+        *self.0 = decode_snapshot(snapshot)?;
+        Ok(())
+    }
+}
+
 /// Per-cycle bookkeeping shared by the three loops: hot-swap, timing, health.
 struct Cycler {
     health: HealthState,
@@ -667,14 +744,15 @@ impl Cycler {
 
     fn cycle<S, F>(&mut self, tick: &Tick, state: &mut S, step: &mut F) -> Result<()>
     where
-        S: Serialize + DeserializeOwned,
+        S: Handover,
         F: FnMut(&mut S, &Tick) -> Result<()>,
     {
         // New instance: take over before this tick if the snapshot is here.
         if self.swap.standby
             && let Some((last, bytes)) = self.swap.poll_snapshot()?
         {
-            *state = shared_types::codec::decode(&bytes)
+            state
+                .restore(&bytes)
                 .map_err(|e| Error::Step(format!("restoring the handed-over state: {e}")))?;
             self.swap.standby = false;
             self.publish_after = Some(last);
@@ -702,7 +780,7 @@ impl Cycler {
         for e in std::mem::take(&mut self.pending) {
             match e {
                 crate::swap::Event::Handover(to) => {
-                    let bytes = shared_types::codec::encode(state).map_err(|e| {
+                    let bytes = state.snapshot().map_err(|e| {
                         Error::Step(format!("serializing the state for a hot-swap: {e}"))
                     })?;
                     self.swap.send_snapshot(tick.stamp_ns, to, &bytes)?;

@@ -31,7 +31,7 @@ pub mod swap;
 pub mod timer;
 
 pub use clock::{ClockMode, Tick};
-pub use context::{Context, LoopSpec, RunOutcome};
+pub use context::{Context, Handover, LoopSpec, RunOutcome};
 pub use domain::Domain;
 pub use error::{Error, Result};
 pub use pubsub::{Freshness, Input, Publisher, Subscriber};

@@ -581,6 +581,38 @@ impl Ekf {
         &self.cfg
     }
 
+    /// The same estimate (state, covariance) under new tunables: a hot-swapped successor keeps
+    /// its predecessor's estimate and its own configuration. Filters whose window changed restart
+    /// empty (they refill within one window); Coulomb states switched on start at their prior.
+    pub fn reconfigured(mut self, cfg: EkfConfig) -> Result<Self, SysidError> {
+        cfg.validate()?;
+        if cfg.gamma_window != self.cfg.gamma_window {
+            self.gamma_filter = MovingAverage2::new(cfg.gamma_window);
+            self.last_gamma = None;
+        }
+        if cfg.measurement_window != self.cfg.measurement_window {
+            self.z_filter = MovingAverage2::new(cfg.measurement_window);
+            self.z_history.clear();
+            self.last_gamma = None;
+        }
+        if cfg.estimate_coulomb != self.cfg.estimate_coulomb {
+            for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
+                for k in 0..self.p.nrows() {
+                    self.p[(idx, k)] = 0.0;
+                    self.p[(k, idx)] = 0.0;
+                }
+                if cfg.estimate_coulomb {
+                    self.x[idx] = cfg.coulomb_initial[j];
+                    self.p[(idx, idx)] = cfg.coulomb_initial_std[j].powi(2);
+                } else {
+                    self.x[idx] = 0.0;
+                }
+            }
+        }
+        self.cfg = cfg;
+        Ok(self)
+    }
+
     /// Group delay of the EKF's own moving averages, s, for a tick period `dt_s`.
     pub fn filter_delay_s(&self, dt_s: f64) -> f64 {
         EkfConfig::filter_delay_samples(self.cfg.measurement_window) * dt_s

@@ -22,7 +22,7 @@ use crate::{Ekf, EkfConfig};
 use clap::Parser;
 use nodekit::Throttle;
 use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
+use runtime::{Context, Handover, LoopSpec};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{ARM_STATE, CHAIR_ODOMETRY, CHAIR_PARAMS, HANDLE_WRENCH};
 use shared_types::{ArmState, ChairParams};
@@ -112,6 +112,54 @@ fn hand_sample(a: &ArmState) -> wrench::HandSample {
     }
 }
 
+/// What a hot-swap hands over: the filter (estimate, covariance, its moving averages) and the
+/// stamp of the last odometry sample it used.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SysidSnapshot {
+    pub ekf: Option<Ekf>,
+    pub last_odom_stamp_ns: Option<i64>,
+}
+
+/// The node's live state. `cfg` is this instance's own configuration: a successor keeps the
+/// handed-over estimate under its own tunables (`swap sysid --set ...`).
+pub struct SysidNode {
+    pub cfg: EkfConfig,
+    pub ekf: Option<Ekf>,
+    pub last_odom_stamp_ns: Option<i64>,
+}
+
+impl Handover for SysidNode {
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        runtime::context::encode_snapshot(&SysidSnapshot {
+            ekf: self.ekf.clone(),
+            last_odom_stamp_ns: self.last_odom_stamp_ns,
+        })
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        let s: SysidSnapshot = runtime::context::decode_snapshot(snapshot)?;
+        let ekf = match s.ekf {
+            Some(old) => {
+                // The windows of a pre-filtered Gamma path follow the upstream filter, not the file.
+                let cfg = if old.config().gamma_window == 1 && self.cfg.gamma_window != 1 {
+                    EkfConfig {
+                        gamma_window: 1,
+                        measurement_window: old.config().measurement_window,
+                        ..self.cfg
+                    }
+                } else {
+                    self.cfg
+                };
+                Some(old.reconfigured(cfg).map_err(|e| e.to_string())?)
+            }
+            None => None,
+        };
+        self.ekf = ekf;
+        self.last_odom_stamp_ns = s.last_odom_stamp_ns;
+        Ok(())
+    }
+}
+
 /// The time between two odometry samples from their stamps; the nominal period for the first
 /// sample or an implausible gap (a restart, a paused sim), so one glitch cannot blow up a step.
 pub fn sample_interval_s(last_stamp_ns: Option<i64>, stamp_ns: i64, nominal_s: f64) -> f64 {
@@ -177,7 +225,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         }
         WrenchSource::HandleWrench => (None, Some(ctx.input(&HANDLE_WRENCH, max_age)?)),
     };
-    let mut ekf: Option<Ekf> = match args.wrench_source {
+    let ekf: Option<Ekf> = match args.wrench_source {
         WrenchSource::ArmState => {
             Some(Ekf::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?)
         }
@@ -198,19 +246,24 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let mut warn = Throttle::default();
     let mut warn_missing = Throttle::default();
     let spec = LoopSpec::periodic(rate_hz).trigger_on(&odom_in)?;
-    let mut last_odom_stamp_ns: Option<i64> = None;
-    ctx.run(spec, |tick| {
+    let mut node = SysidNode {
+        cfg,
+        ekf,
+        last_odom_stamp_ns: None,
+    };
+    ctx.run_handover(spec, &mut node, |node, tick| {
+        let cfg = node.cfg;
         let Some(odom) = odom_in.fresh(tick)? else {
             warn_missing.warn(|| "no fresh chair odometry: filter paused".into());
             return Ok(());
         };
         let stamp = odom.header.stamp_ns;
-        if last_odom_stamp_ns == Some(stamp) {
+        if node.last_odom_stamp_ns == Some(stamp) {
             // Already filtered this sample (a tick without new odometry).
             return Ok(());
         }
-        let step_dt_s = sample_interval_s(last_odom_stamp_ns, stamp, dt_s);
-        last_odom_stamp_ns = Some(stamp);
+        let step_dt_s = sample_interval_s(node.last_odom_stamp_ns, stamp, dt_s);
+        node.last_odom_stamp_ns = Some(stamp);
         let gamma = if let Some(arm) = arm_in.as_mut() {
             let mut sum = [0.0; 2];
             let mut n = 0usize;
@@ -238,7 +291,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 warn_missing.warn(|| "no fresh handle wrench: filter paused".into());
                 return Ok(());
             };
-            if ekf.is_none() {
+            if node.ekf.is_none() {
                 // Gamma is already averaged with group delay D: filter z with a window of the same
                 // delay, (n - 1) / 2 dt = D.
                 let n = (2.0 * w.filter_delay_s / dt_s + 1.0).round().max(1.0) as usize;
@@ -251,11 +304,11 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                     "Gamma pre-filtered (delay {:.1} ms): z window {n} samples",
                     w.filter_delay_s * 1e3
                 );
-                ekf = Some(Ekf::new(c).map_err(|e| runtime::Error::Config(e.to_string()))?);
+                node.ekf = Some(Ekf::new(c).map_err(|e| runtime::Error::Config(e.to_string()))?);
             }
             ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm)
         };
-        let Some(filter) = ekf.as_mut() else {
+        let Some(filter) = node.ekf.as_mut() else {
             return Ok(());
         };
         match filter.step(
@@ -275,6 +328,46 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn handover_keeps_the_estimate_under_the_successors_config() {
+        let mut old = SysidNode {
+            cfg: EkfConfig::default(),
+            ekf: Some(Ekf::new(EkfConfig::default()).unwrap()),
+            last_odom_stamp_ns: Some(1_230_000_000),
+        };
+        let filter = old.ekf.as_mut().unwrap();
+        for k in 0..300 {
+            let t = k as f64 * 0.01;
+            let v = 0.2 * (1.0 - (-t).exp());
+            filter
+                .step(
+                    ChairWrench::new(20.0 * (-t).exp() + 5.0, 0.5),
+                    ChairVelocity::new(v, 0.1 * v),
+                    0.01,
+                )
+                .unwrap();
+        }
+        let est = old.ekf.as_ref().unwrap().estimate();
+        assert_ne!(est.phi.0, EkfConfig::default().initial_phi);
+        let new_cfg = EkfConfig {
+            phi_process_std: [0.5; 5],
+            ..EkfConfig::default()
+        };
+        let mut new = SysidNode {
+            cfg: new_cfg,
+            ekf: Some(Ekf::new(new_cfg).unwrap()),
+            last_odom_stamp_ns: None,
+        };
+        new.restore(&old.snapshot().unwrap()).unwrap();
+        let got = new.ekf.as_ref().unwrap();
+        assert_eq!(got.estimate().phi.0, est.phi.0);
+        assert_eq!(got.estimate().covariance, est.covariance);
+        assert_eq!(got.config(), &new_cfg);
+        assert_eq!(new.last_odom_stamp_ns, Some(1_230_000_000));
+        assert!(new.restore(b"not a snapshot").is_err());
+        assert_eq!(new.ekf.as_ref().unwrap().estimate().phi.0, est.phi.0);
+    }
 
     #[test]
     fn sample_interval_comes_from_the_stamps_within_reason() {
