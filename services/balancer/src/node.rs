@@ -55,6 +55,10 @@ pub struct BalancerSection {
     pub arm_state_max_age_s: f64,
     /// A lean command older than this is stale: the robot returns upright.
     pub lean_command_max_age_s: f64,
+    /// Real time: poll for the next `robot/state` from this long [us] before it is due (one
+    /// period after the last) instead of sleeping until its event (0: sleep). Saves the event
+    /// wake-up on the sensor-to-torque path for about lead / period of a core.
+    pub state_poll_lead_us: f64,
     /// The controller's gains and model (`[balancer.controller]`, `[balancer.controller.com_model]`).
     pub controller: BalancerConfig,
 }
@@ -65,6 +69,7 @@ impl Default for BalancerSection {
             state_max_age_s: 0.01,
             arm_state_max_age_s: 0.02,
             lean_command_max_age_s: 0.05,
+            state_poll_lead_us: 150.0,
             controller: BalancerConfig::default(),
         }
     }
@@ -81,6 +86,14 @@ pub fn load_section(path: Option<&std::path::Path>) -> Result<BalancerSection, C
     ] {
         check_range(file.as_ref(), "balancer", k, v, 0.0, 10.0)?;
     }
+    check_range(
+        file.as_ref(),
+        "balancer",
+        "state_poll_lead_us",
+        s.state_poll_lead_us,
+        0.0,
+        900.0,
+    )?;
     s.controller
         .validate()
         .map_err(|e| controller_error(file.as_ref(), &e))?;
@@ -208,7 +221,10 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     )?;
     let mut torque_out = ctx.publisher(&BALL_TORQUE)?;
     let rate = ctx.rate_hz(500.0)?;
-    let spec = LoopSpec::periodic(rate).trigger_on(&state_in)?;
+    let mut spec = LoopSpec::periodic(rate).trigger_on(&state_in)?;
+    if section.state_poll_lead_us > 0.0 {
+        spec = spec.spin_before_trigger(Duration::from_secs_f64(section.state_poll_lead_us * 1e-6));
+    }
     let limit = section.controller.command_lean_limit_rad;
     let max_dt = section.controller.max_dt_s;
     let mut node = BalancerNode {

@@ -58,6 +58,7 @@ pub struct LoopSpec {
     rate_hz: f64,
     trigger: Option<WakeHandle>,
     watch: Vec<WakeHandle>,
+    spin_ns: Option<i64>,
 }
 
 impl LoopSpec {
@@ -67,7 +68,17 @@ impl LoopSpec {
             rate_hz,
             trigger: None,
             watch: Vec::new(),
+            spin_ns: None,
         }
+    }
+
+    /// Real time, with a trigger: poll the trigger input instead of sleeping from `lead` before
+    /// its next expected arrival (the last arrival plus one period) until `2 lead` after it, then
+    /// sleep again. An event wake-up costs tens of microseconds on a virtual machine; polling
+    /// sees the message within a microsecond, at the price of about lead / period of a core.
+    pub fn spin_before_trigger(mut self, lead: Duration) -> Self {
+        self.spin_ns = Some(lead.as_nanos().min(i64::MAX as u128) as i64);
+        self
     }
 
     /// Real time: run the step as soon as `input` receives a message (lowest latency), at most
@@ -461,7 +472,8 @@ impl Context {
         }
         // A periodic loop that also waits for inputs wakes on a timerfd at its deadline (the
         // WaitSet's own timeout has millisecond resolution); a plain periodic loop just sleeps.
-        let deadline_timer = if spec.trigger.is_none() && !ws.is_empty() {
+        let spin_ns = spec.spin_ns.filter(|_| spec.trigger.is_some());
+        let deadline_timer = if (spec.trigger.is_none() && !ws.is_empty()) || spin_ns.is_some() {
             Some(crate::timer::DeadlineTimer::new()?)
         } else {
             None
@@ -487,6 +499,8 @@ impl Context {
         // Periodic loops wake at absolute multiples of their period (an interval timer re-armed
         // after each wake drifts: 1 ms became about 1.2 ms under load).
         let mut next_deadline = (monotonic_ns() / period_ns + 1) * period_ns;
+        // Monotonic time the trigger input last delivered a message (for spin_before_trigger).
+        let mut last_arrival: Option<i64> = None;
         loop {
             if self.shutdown.requested() {
                 return Ok(RunOutcome::Shutdown);
@@ -500,13 +514,35 @@ impl Context {
             } else {
                 Duration::from_nanos((next_deadline - now).clamp(0, 100_000_000) as u64)
             };
-            if let Some(t) = &deadline_timer
-                && armed_deadline != Some(next_deadline)
-            {
-                t.arm_at(next_deadline)?;
-                armed_deadline = Some(next_deadline);
+            // Where this pass waits: the periodic deadline, the start of the trigger's spin
+            // window, or (None) only events.
+            let mut wake_at = spec.trigger.is_none().then_some(next_deadline);
+            let mut polled = false;
+            if let (Some(lead), Some(last), Some((d, l))) = (spin_ns, last_arrival, &spec.trigger) {
+                let expected = last + period_ns;
+                if now < expected - lead {
+                    wake_at = Some(expected - lead);
+                } else if now <= expected + 2 * lead {
+                    polled = true;
+                    if let Some(stamp) = d.drain_now()? {
+                        let _ = l.try_wait(|_| {});
+                        due = true;
+                        trigger_stamp = Some(stamp);
+                    } else {
+                        std::hint::spin_loop();
+                    }
+                }
             }
-            if ws.is_empty() {
+            if let (Some(t), Some(at)) = (&deadline_timer, wake_at)
+                && armed_deadline != Some(at)
+                && !polled
+            {
+                t.arm_at(at)?;
+                armed_deadline = Some(at);
+            }
+            if polled {
+                // Spinning: no wait this pass.
+            } else if ws.is_empty() {
                 std::thread::sleep(timeout);
             } else {
                 let timeout = if deadline_timer.is_some() {
@@ -558,6 +594,9 @@ impl Context {
             }
             if spec.trigger.is_none() && monotonic_ns() >= next_deadline {
                 due = true;
+            }
+            if trigger_stamp.is_some() {
+                last_arrival = Some(monotonic_ns());
             }
             if !due {
                 cyc.idle(monotonic_ns())?;

@@ -98,6 +98,10 @@ pub struct SimSection {
     pub disturbance_max_age_s: f64,
     /// Sensor-to-torque latency samples behind the reported p50/p99.
     pub latency_window: usize,
+    /// Real time: after publishing `robot/state`, poll for the balancer's torque this long [us]
+    /// instead of waiting for its event (0: wait). Like a motor driver's servo loop, it sees the
+    /// torque within a microsecond of its publication.
+    pub torque_poll_us: f64,
     /// Where the robot and the chair start.
     pub initial: InitialPose,
 }
@@ -113,6 +117,7 @@ impl Default for SimSection {
             arm_force_limit_n: PlantConfig::default().arm_force_limit_n,
             arm_command_max_age_s: 0.05,
             disturbance_max_age_s: 0.02,
+            torque_poll_us: 300.0,
             latency_window: 4096,
             initial: InitialPose::default(),
         }
@@ -263,6 +268,7 @@ pub fn load_settings(
             0.0,
             10.0,
         ),
+        ("torque_poll_us", sim.torque_poll_us, 0.0, 900.0),
     ] {
         check_range(r, "sim", k, v, lo, hi)?;
     }
@@ -455,6 +461,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         Duration::from_secs_f64(s.disturbance_max_age_s),
     )?;
     let spec = LoopSpec::periodic(rate).watch(&torque_in)?;
+    let torque_poll = Duration::from_secs_f64(s.torque_poll_us * 1e-6);
 
     let latency = ctx.latency_report();
     let realtime = ctx.mode() == ClockMode::Realtime;
@@ -688,6 +695,9 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             let wall = runtime::clock::wall_ns();
             state_out.publish(tick, msg)?;
             published.set(state_out.last_seq(), wall);
+            if realtime && torque_poll > Duration::ZERO {
+                torque_in.spin_until_received(torque_poll)?;
+            }
         }
         if realtime && !stats.samples.is_empty() {
             let now = runtime::clock::wall_ns();
