@@ -60,8 +60,17 @@ fn run() -> Result<(), String> {
     );
     cfg = cfg.replace(
         "args = [\"--kp\", \"200\", \"--kd\", \"20\"]",
-        "args = [\"--kp\", \"200\", \"--kd\", \"20\", \"--periodic\"]\nmax_restarts = 100\nrestart_window_s = 60.0\nbackoff_initial_ms = 0\nbackoff_max_ms = 0",
+        "args = [\"--kp\", \"200\", \"--kd\", \"20\", \"--periodic\"]\nmax_restarts = 100\nrestart_window_s = 60.0\nbackoff_initial_ms = 0\nbackoff_max_ms = 0\nrt_priority = 60",
     );
+    // As the shipped pipelines run their control loops: SCHED_FIFO, so other load on the
+    // machine does not make the swapped service miss ticks for reasons other than the swap.
+    cfg = cfg.replace(
+        "bin = \"stub-plant\"\nrate_hz = 1000.0",
+        "bin = \"stub-plant\"\nrate_hz = 1000.0\nrt_priority = 60",
+    );
+    if !cfg.contains("--periodic") || cfg.matches("rt_priority").count() != 2 {
+        return Err("config/stub.toml changed: update restart-bench's edits of it".into());
+    }
     let cfg_path = dir.join("pipeline.toml");
     std::fs::write(&cfg_path, cfg).map_err(|e| e.to_string())?;
     let exe = crate::launch::bin_dir().join("orchestrator");
@@ -86,7 +95,7 @@ fn run() -> Result<(), String> {
     unsafe { libc::kill(orch.id() as i32, libc::SIGTERM) };
     let _ = orch.wait();
     let _ = domain.remove_all();
-    let (restarts, gap_ms, missed, duplicated) = result?;
+    let (restarts, gap_ms, missed, duplicated, missed_elsewhere) = result?;
     let ms: Vec<f64> = restarts.iter().map(|d| d * 1e3).collect();
     let json = serde_json::json!({
         "restart_p50_ms": quantile(&ms, 0.5),
@@ -96,6 +105,7 @@ fn run() -> Result<(), String> {
         "swap_gap_max_ms": gap_ms,
         "swap_missed_ticks": missed,
         "swap_duplicated_ticks": duplicated,
+        "missed_ticks_elsewhere": missed_elsewhere,
         "nominal_period_ms": PERIOD_NS as f64 * 1e-6,
     });
     println!(
@@ -106,7 +116,7 @@ fn run() -> Result<(), String> {
         json["restart_max_ms"].as_f64().unwrap_or(0.0)
     );
     println!(
-        "hot-swap: largest gap between outputs {gap_ms:.2} ms (nominal {:.1} ms), missed ticks {missed}, duplicated ticks {duplicated} (target 0 / 0)",
+        "hot-swap: largest gap between outputs {gap_ms:.2} ms (nominal {:.1} ms), missed ticks at the switch {missed}, duplicated ticks {duplicated} (target 0 / 0); ticks missed elsewhere in the window (overruns, not the swap) {missed_elsewhere}",
         PERIOD_NS as f64 * 1e-6
     );
     let out = PathBuf::from("target/bench/restart.json");
@@ -116,7 +126,10 @@ fn run() -> Result<(), String> {
     Ok(())
 }
 
-type Measured = (Vec<f64>, f64, u64, u64);
+/// Restart times [s]; the swap's largest output gap [ms], ticks missed and duplicated across the
+/// switch (from the old instance's last output to the new one's first), and ticks missed
+/// elsewhere in the recorded window.
+type Measured = (Vec<f64>, f64, u64, u64, u64);
 
 fn measure(domain: &Domain) -> Result<Measured, String> {
     let args = RuntimeArgs {
@@ -218,14 +231,21 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
     }
     outputs.sort_by_key(|o| (o.0, o.2));
     let mut gap_ns = 0u64;
-    let (mut missed, mut duplicated) = (0u64, 0u64);
+    let (mut missed, mut duplicated, mut missed_elsewhere) = (0u64, 0u64, 0u64);
     for w in outputs.windows(2) {
         gap_ns = gap_ns.max(w[1].1.saturating_sub(w[0].1));
         let d = w[1].0 - w[0].0;
+        let lost = if d > PERIOD_NS {
+            (d / PERIOD_NS - 1) as u64
+        } else {
+            0
+        };
         if d == 0 {
             duplicated += 1;
-        } else if d > PERIOD_NS {
-            missed += (d / PERIOD_NS - 1) as u64;
+        } else if w[1].2 != w[0].2 {
+            missed += lost;
+        } else {
+            missed_elsewhere += lost;
         }
     }
     let gens: std::collections::BTreeSet<u32> = outputs.iter().map(|o| o.2).collect();
@@ -241,5 +261,11 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
             ready.iter().cloned().fold(0.0, f64::max)
         );
     }
-    Ok((restarts, gap_ns as f64 * 1e-6, missed, duplicated))
+    Ok((
+        restarts,
+        gap_ns as f64 * 1e-6,
+        missed,
+        duplicated,
+        missed_elsewhere,
+    ))
 }
