@@ -19,6 +19,14 @@
 //!    `f_omega = (phi2 v + sigma_omega) omega`, saturated at +-35 deg, faded to 0 near v = 0.
 //! 6. End-effector targets `r_{L,R} = [D, 0, h_f - h_sh] + R_z(beta)^T [-d, +-l_h/2, 0]` (opposite
 //!    lateral signs, `l_h` not `l_w`).
+//!
+//! # Improved mode (2-DOF)
+//! Feedforward on the rate-limited reference r: `f = C qd + N + (M(phi) + diag(m_x, I_x)) rd`, where
+//! `m_x`, `I_x` ([`FeedbackConfig::extra_forward_mass_kg`], `extra_yaw_inertia_kgm2`) are what the
+//! lean must accelerate besides the chair (the balancing robot itself). Feedback: PI on
+//! `r_m - qd_measured`, scaled by the same inertia, where `r_m` is r through a first-order reference
+//! model ([`FeedbackConfig::reference_model_time_constant_s`]) of the lean's lag, so that the
+//! integrator only sees model error, not the lag of every ramp.
 
 /// The pipeline node (the only part that touches IPC).
 pub mod node;
@@ -420,7 +428,23 @@ pub struct FeedbackConfig {
     pub stopped_integral_decay_s: f64,
     /// Extra mass fed forward on qdd_ref along x, kg (e.g. the robot's own m_robot h_c / h_f when the
     /// plant is a real balancing robot). 0 for the quasi-static robot of the notes' 1-D check.
+    /// It also scales the v feedback, so that `kp_per_s` stays a bandwidth of chair + robot.
     pub extra_forward_mass_kg: f64,
+    /// Extra yaw inertia about O fed forward on the yaw acceleration, kg m^2. A balancing robot
+    /// D behind O must be accelerated sideways by its own lateral lean while the chair turns, and
+    /// that lean acts on the chair through the handle lever d: about m_robot (h_c / h_f) D d.
+    /// 0 for the quasi-static robot. Scales the omega feedback like `extra_forward_mass_kg`.
+    /// Measured on step-loaded: 7 kg m^2 raised the omega overshoot from 26 % to 76 %, so the
+    /// yaw path is not that simple (the arms also couple the body yaw loop); config leaves it 0.
+    #[serde(default)]
+    pub extra_yaw_inertia_kgm2: f64,
+    /// Time constants [v s, omega s] of the first-order reference model that the feedback
+    /// compares the measurement with (2-DOF): the feedforward acts on the rate-limited reference,
+    /// but the lean reaches the handles only after the balancer's lag, so the chair can at best
+    /// follow the reference through that lag. Comparing with the raw reference winds the
+    /// integrator up during every ramp and overshoots. 0 = compare with the reference itself.
+    #[serde(default)]
+    pub reference_model_time_constant_s: [f64; 2],
 }
 
 impl Default for FeedbackConfig {
@@ -431,6 +455,8 @@ impl Default for FeedbackConfig {
             integral_limit: [0.2, 0.3],
             stopped_integral_decay_s: 1.0,
             extra_forward_mass_kg: 0.0,
+            extra_yaw_inertia_kgm2: 0.0,
+            reference_model_time_constant_s: [0.0, 0.0],
         }
     }
 }
@@ -500,6 +526,10 @@ impl PusherConfig {
             fb.stopped_integral_decay_s,
         )?;
         non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
+        non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
+        for tau in fb.reference_model_time_constant_s {
+            non_negative("feedback.reference_model_time_constant_s", tau)?;
+        }
         Ok(())
     }
 }
@@ -530,6 +560,9 @@ pub struct PusherOutput {
     pub reference: ChairVelocity,
     /// Reference acceleration [vd, omd] (improved mode feedforward).
     pub reference_accel: [f64; 2],
+    /// What the feedback compares the measurement with (improved mode: the reference model's
+    /// output; paper mode: the reference).
+    pub model_reference: ChairVelocity,
     /// Wrench the controller asked for, and the one the clamped lean produces.
     pub demanded: ChairWrench,
     pub achieved: ChairWrench,
@@ -542,6 +575,15 @@ fn rate_limit(current: f64, target: f64, max_step: f64) -> f64 {
     current + (target - current).clamp(-max_step, max_step)
 }
 
+/// One exact step of the first-order lag `tau x' = target - x`; `tau_s = 0` passes the target.
+fn first_order_lag(current: f64, target: f64, tau_s: f64, dt_s: f64) -> f64 {
+    if tau_s > 0.0 {
+        current + (target - current) * (1.0 - (-dt_s / tau_s).exp())
+    } else {
+        target
+    }
+}
+
 /// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pusher {
@@ -550,6 +592,9 @@ pub struct Pusher {
     steering_angle_rad: f64,
     /// Integral of the velocity error [m, rad] (improved mode).
     integral: [f64; 2],
+    /// Output of the reference model (improved mode).
+    #[serde(default)]
+    model_reference: ChairVelocity,
 }
 
 impl Pusher {
@@ -560,6 +605,7 @@ impl Pusher {
             reference: ChairVelocity::default(),
             steering_angle_rad: 0.0,
             integral: [0.0; 2],
+            model_reference: ChairVelocity::default(),
         })
     }
 
@@ -656,18 +702,31 @@ impl Pusher {
 
         let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
         let mut error = [0.0; 2];
+        let mut model_reference = reference;
         if cfg.mode == PushMode::Improved {
-            let m = mass_matrix(&phi);
+            let fb = &cfg.feedback;
+            // Inertia of everything the lean accelerates: the chair and the robot itself.
+            let mut m = mass_matrix(&phi);
+            m[(0, 0)] += fb.extra_forward_mass_kg;
+            m[(1, 1)] += fb.extra_yaw_inertia_kgm2;
             let accel = Vector2::new(reference_accel[0], reference_accel[1]);
             demanded += m * accel;
-            demanded.x += cfg.feedback.extra_forward_mass_kg * accel.x;
+            let tau = fb.reference_model_time_constant_s;
+            model_reference = ChairVelocity::new(
+                first_order_lag(self.model_reference.v_mps, reference.v_mps, tau[0], dt),
+                first_order_lag(
+                    self.model_reference.omega_radps,
+                    reference.omega_radps,
+                    tau[1],
+                    dt,
+                ),
+            );
             if let Some(meas) = input.measured {
                 error = [
-                    reference.v_mps - meas.v_mps,
-                    reference.omega_radps - meas.omega_radps,
+                    model_reference.v_mps - meas.v_mps,
+                    model_reference.omega_radps - meas.omega_radps,
                 ];
             }
-            let fb = &cfg.feedback;
             let correction = Vector2::new(
                 fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * self.integral[0],
                 fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * self.integral[1],
@@ -699,6 +758,7 @@ impl Pusher {
             }
         }
         self.reference = reference;
+        self.model_reference = model_reference;
         self.steering_angle_rad = steering;
 
         Ok(PusherOutput {
@@ -708,6 +768,7 @@ impl Pusher {
             hand_targets: hand_targets(&cfg.targets, &cfg.geometry, steering),
             reference,
             reference_accel,
+            model_reference,
             demanded,
             achieved: lean.achieved,
             lean_saturated: lean.saturated,
@@ -972,6 +1033,68 @@ mod tests {
             let max_lean = improved.iter().map(|s| s.2.abs()).fold(0.0, f64::max);
             assert!(max_lean <= 10f64.to_radians() + 1e-12);
         }
+    }
+
+    #[test]
+    fn reference_model_lags_the_reference_and_feeds_back_only_the_model_error() {
+        let tau = [0.3, 0.4];
+        let cfg = PusherConfig {
+            feedback: FeedbackConfig {
+                extra_forward_mass_kg: 90.0,
+                reference_model_time_constant_s: tau,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let mut p = Pusher::new(cfg).unwrap();
+        let mut no_model_cfg = cfg;
+        no_model_cfg.feedback.reference_model_time_constant_s = [0.0, 0.0];
+        let mut no_model = Pusher::new(no_model_cfg).unwrap();
+        let mut model = ChairVelocity::default();
+        let mut input = PusherInput {
+            command: Some(ChairVelocity::new(0.2, 0.15)),
+            command_age_s: 0.0,
+            measured: Some(ChairVelocity::default()),
+            phi: loaded_phi(),
+            dt_s: 0.01,
+        };
+        for _ in 0..100 {
+            // A chair that follows the model leaves (nearly) no error to integrate.
+            input.measured = Some(model);
+            let out = p.step(&input).unwrap();
+            no_model.step(&input).unwrap();
+            let a = 1.0 - (-0.01 / tau[0]).exp();
+            let expect_v = model.v_mps + (out.reference.v_mps - model.v_mps) * a;
+            assert!((out.model_reference.v_mps - expect_v).abs() < 1e-12);
+            assert!(out.model_reference.v_mps <= out.reference.v_mps);
+            assert!(out.model_reference.omega_radps <= out.reference.omega_radps);
+            model = out.model_reference;
+        }
+        for i in 0..2 {
+            // Only the one-tick lag of the measurement remains.
+            assert!(
+                p.integral[i] < 0.05 * no_model.integral[i],
+                "{:?} vs {:?}",
+                p.integral,
+                no_model.integral
+            );
+        }
+        // The feedforward includes the robot's own mass: 0.25 m/s^2 on (m + 90 kg) while ramping.
+        let mut q = Pusher::new(cfg).unwrap();
+        let out = q
+            .step(&PusherInput {
+                measured: None,
+                command: Some(ChairVelocity::new(0.2, 0.0)),
+                ..input
+            })
+            .unwrap();
+        let qs = quasi_static_wrench(&loaded_phi(), &cfg.geometry, out.reference);
+        let m = loaded_phi().0[0] + 90.0;
+        assert!((out.demanded.force_x_n - qs.force_x_n - m * 0.25).abs() < 1e-9);
+        // Negative time constants are refused.
+        let mut bad = cfg;
+        bad.feedback.reference_model_time_constant_s = [-0.1, 0.0];
+        assert!(Pusher::new(bad).is_err());
     }
 
     #[test]
