@@ -9,7 +9,10 @@
 //!   standing still, an outer PD on ball position/velocity around a latched hold point, limited to
 //!   `standing_lean_limit_rad`. When the command goes stale the desired lean returns smoothly (rate
 //!   limited) from the last command to the standing PD.
-//! - Yaw: PD to a yaw setpoint (or to the yaw latched when no setpoint is given).
+//! - Yaw: PD tracking the commanded yaw and yaw rate, tau_z = kp (yaw_sp - yaw) + kd (yaw_rate_sp - yaw_rate)
+//!   (the rate setpoint is the feedforward, so a constant commanded turn is followed with no rate
+//!   error; damping the absolute yaw rate instead would resist every chair turn through the arms).
+//!   Without a (fresh) setpoint: the yaw latched from the last setpoint is held at zero rate.
 //!
 //! Why the feedforward K_ff: holding a constant lean needs a constant motor torque (the ball accelerates
 //! at about 8.6 m/s^2 per rad, and a = alpha theta_dd needs tau = alpha m_b g L / (alpha + beta) per rad,
@@ -306,8 +309,12 @@ pub struct LeanCommand {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct BalancerCommand {
     pub lean: Option<LeanCommand>,
-    /// Yaw setpoint; `None` holds the yaw latched when the setpoint was last lost.
+    /// Yaw setpoint; `None` holds the yaw latched when the setpoint was last lost (at zero rate).
     pub yaw_setpoint_rad: Option<f64>,
+    /// Yaw-rate setpoint (feedforward of the yaw PD's derivative term); used only together with
+    /// `yaw_setpoint_rad` (ignored, i.e. zero, when that is `None`).
+    #[serde(default)]
+    pub yaw_rate_setpoint_radps: f64,
 }
 
 /// What the desired lean follows.
@@ -591,16 +598,16 @@ impl Balancer {
         }
 
         // Yaw PD.
-        let yaw_sp = match command.yaw_setpoint_rad {
+        let (yaw_sp, yaw_rate_sp) = match command.yaw_setpoint_rad {
             Some(y) => {
                 st.hold_yaw_rad = y;
-                y
+                (y, command.yaw_rate_setpoint_radps)
             }
-            None => st.hold_yaw_rad,
+            None => (st.hold_yaw_rad, 0.0),
         };
-        let yaw_err = wrap_angle(input.yaw_rad - yaw_sp);
-        let yaw_unsat =
-            -cfg.yaw_kp_nm_per_rad * yaw_err - cfg.yaw_kd_nms_per_rad * input.yaw_rate_radps;
+        let yaw_err = wrap_angle(yaw_sp - input.yaw_rad);
+        let yaw_unsat = cfg.yaw_kp_nm_per_rad * yaw_err
+            + cfg.yaw_kd_nms_per_rad * (yaw_rate_sp - input.yaw_rate_radps);
         let yaw_torque = yaw_unsat.clamp(-cfg.yaw_torque_limit_nm, cfg.yaw_torque_limit_nm);
         saturated |= yaw_unsat.abs() > cfg.yaw_torque_limit_nm;
 
@@ -665,6 +672,11 @@ fn validate_input(input: &BalancerInput, command: &BalancerCommand) -> Result<()
     {
         return Err(BalancerError::NonFinite {
             field: "yaw_setpoint_rad",
+        });
+    }
+    if !command.yaw_rate_setpoint_radps.is_finite() {
+        return Err(BalancerError::NonFinite {
+            field: "yaw_rate_setpoint_radps",
         });
     }
     Ok(())

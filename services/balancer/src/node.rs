@@ -142,6 +142,7 @@ pub fn command_from(
         BalancerCommand {
             lean,
             yaw_setpoint_rad: Some(c.yaw_rad),
+            yaw_rate_setpoint_radps: c.yaw_rate_radps,
         },
         warning,
     )
@@ -347,6 +348,7 @@ mod tests {
         let mut m = shared_types::LeanCommand {
             com_lean_body_rad: [0.05, -0.01],
             yaw_rad: 0.3,
+            yaw_rate_radps: -0.12,
             ..Default::default()
         };
         let (c, w) = command_from(Some(&m), 0.17);
@@ -358,6 +360,7 @@ mod tests {
             })
         );
         assert_eq!(c.yaw_setpoint_rad, Some(0.3));
+        assert_eq!(c.yaw_rate_setpoint_radps, -0.12);
         assert!(w.is_none());
         m.hold_position = 1;
         assert_eq!(command_from(Some(&m), 0.17).0.lean, None);

@@ -282,6 +282,7 @@ fn lean_step_3deg_is_tracked() {
                 com_lean_y_rad: 0.0,
             }),
             yaw_setpoint_rad: Some(yaw),
+            ..Default::default()
         });
         let (y, other) = if yaw == 0.0 {
             (&tr.com_lean_x, &tr.com_lean_y)
@@ -320,6 +321,7 @@ fn stale_command_returns_upright_smoothly() {
                 com_lean_y_rad: 0.0,
             }),
             yaw_setpoint_rad: None,
+            ..Default::default()
         }
     });
     // The desired lean never jumps: each 2 ms change stays within rate limit + the outer PD's motion.
@@ -393,11 +395,85 @@ fn yaw_pd_reaches_setpoint() {
     let tr = run(&mut bot, &mut bal, &mut sensors, 5.0, |_| BalancerCommand {
         lean: None,
         yaw_setpoint_rad: Some(0.5),
+        ..Default::default()
     });
     let n = tr.yaw.len();
     println!("yaw after 5 s: {:.4} rad", tr.yaw[n - 1]);
     assert!((tr.yaw[n - 1] - 0.5).abs() < 0.01);
     assert!(max_abs(&tr.yaw) < 0.5 * 1.2);
+}
+
+/// The yaw loop tracks a commanded turn: yaw and yaw rate (the rate is the PD's feedforward).
+/// The old law damped the absolute yaw rate to zero (torque = kp e - kd yaw_rate), so a turn at
+/// w lagged its setpoint by (kd + b) w / kp (0.165 rad at 0.3 rad/s) and, on the robot, resisted
+/// the chair turning through the arms.
+#[test]
+fn yaw_tracks_a_constant_rate_command() {
+    let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
+    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let w = 0.3;
+    let tr = run(&mut bot, &mut bal, &mut sensors, 8.0, |t| BalancerCommand {
+        lean: None,
+        yaw_setpoint_rad: Some(w * t),
+        yaw_rate_setpoint_radps: w,
+    });
+    // Last 2 s: mean rate from the yaw trace, and the tracking error.
+    let n = tr.yaw.len();
+    let k = (2.0 / DT_SIM) as usize;
+    let rate = (tr.yaw[n - 1] - tr.yaw[n - 1 - k]) / (tr.t[n - 1] - tr.t[n - 1 - k]);
+    let lag = (0..k)
+        .map(|i| (w * (tr.t[n - 1 - i] - DT_SIM) - tr.yaw[n - 1 - i]).abs())
+        .fold(0.0, f64::max);
+    println!("yaw rate {rate:.4} rad/s (cmd {w}), max |yaw error| {lag:.4} rad");
+    assert!((rate - w).abs() < 0.003, "rate {rate}");
+    // Only the plant's yaw damping (1 N m s/rad) is left to the proportional term: b w / kp.
+    let yaw_damping = BallbotParams::default().yaw_damping_nms_per_rad;
+    let expected = yaw_damping * w / BalancerConfig::default().yaw_kp_nm_per_rad;
+    assert!(lag < expected + 0.01, "lag {lag} vs {expected}");
+}
+
+/// The yaw torque law itself: PD on the yaw error with the rate setpoint as feedforward; without a
+/// setpoint the latched yaw is held at zero rate.
+#[test]
+fn yaw_torque_is_pd_on_setpoint_and_rate_setpoint() {
+    let cfg = BalancerConfig::default();
+    let (kp, kd) = (cfg.yaw_kp_nm_per_rad, cfg.yaw_kd_nms_per_rad);
+    let mut bal = Balancer::new(cfg).unwrap();
+    let input = BalancerInput {
+        yaw_rad: 0.2,
+        yaw_rate_radps: 0.15,
+        ..Default::default()
+    };
+    // On the setpoint and at the commanded rate: no torque (the old law gave -kd * 0.15).
+    let on = BalancerCommand {
+        lean: None,
+        yaw_setpoint_rad: Some(0.2),
+        yaw_rate_setpoint_radps: 0.15,
+    };
+    let t = bal.step(&input, &on, DT_CTRL).unwrap().yaw_torque_nm;
+    assert!(t.abs() < 1e-12, "{t}");
+    let off = BalancerCommand {
+        yaw_setpoint_rad: Some(0.25),
+        yaw_rate_setpoint_radps: 0.1,
+        ..on
+    };
+    let t = bal.step(&input, &off, DT_CTRL).unwrap().yaw_torque_nm;
+    assert!((t - (kp * 0.05 + kd * (0.1 - 0.15))).abs() < 1e-9, "{t}");
+    // Stale (no setpoint): the rate setpoint is ignored, the latched 0.25 rad is held at zero rate.
+    let stale = BalancerCommand {
+        yaw_setpoint_rad: None,
+        yaw_rate_setpoint_radps: 0.3,
+        ..on
+    };
+    let t = bal.step(&input, &stale, DT_CTRL).unwrap().yaw_torque_nm;
+    assert!((t - (kp * 0.05 - kd * 0.15)).abs() < 1e-9, "{t}");
+    // A non-finite rate setpoint is refused.
+    let bad = BalancerCommand {
+        yaw_rate_setpoint_radps: f64::NAN,
+        ..on
+    };
+    assert!(bal.step(&input, &bad, DT_CTRL).is_err());
 }
 
 #[test]
@@ -411,6 +487,7 @@ fn state_handover_continues_exactly() {
             com_lean_y_rad: -0.01,
         }),
         yaw_setpoint_rad: Some(0.1),
+        ..Default::default()
     };
     run(&mut bot, &mut bal, &mut sensors, 1.0, cmd);
     let json = serde_json::to_string(bal.state()).unwrap();
@@ -443,6 +520,7 @@ fn bad_input_and_config_rejected_and_torque_limited() {
             com_lean_y_rad: 0.0,
         }),
         yaw_setpoint_rad: None,
+        ..Default::default()
     };
     assert!(bal.step(&input, &cmd, DT_CTRL).is_err());
     assert!(
@@ -469,6 +547,7 @@ fn bad_input_and_config_rejected_and_torque_limited() {
             com_lean_y_rad: 0.0,
         }),
         yaw_setpoint_rad: None,
+        ..Default::default()
     };
     let mut last = 0.0;
     for _ in 0..1000 {

@@ -47,6 +47,7 @@ fn leaning_pushes_the_chair() {
                             com_lean_y_rad: 0.0,
                         }),
                         yaw_setpoint_rad: Some(plant.measure_odometry().heading_rad),
+                        ..Default::default()
                     },
                     0.002,
                 )
