@@ -27,6 +27,10 @@
 //! `r_m - qd_measured`, scaled by the same inertia, where `r_m` is r through a first-order reference
 //! model ([`FeedbackConfig::reference_model_time_constant_s`]) of the lean's lag, so that the
 //! integrator only sees model error, not the lag of every ramp.
+//! Steering: the improved mode saturates beta at [`SteeringConfig::improved_limit_rad`]; the shipped
+//! config sets 0, so it does not steer and turns the chair by the lateral lean (the optimizer gets
+//! any (F_x, tau_O) at any beta). Beta changes are yaw motions forced on the chair through the stiff
+//! arms, and the quasi-static beta follows the EKF's phi2, whose sign can be wrong on the empty chair.
 
 /// The pipeline node (the only part that touches IPC).
 pub mod node;
@@ -270,6 +274,15 @@ pub struct SteeringConfig {
     pub blend_force_n: f64,
     /// Rate limit on beta applied by [`Pusher`] (the arms track the moving handles). Our choice: 1 rad/s.
     pub rate_limit_radps: f64,
+    /// Improved mode: |beta| limit, rad (at most `limit_rad`). 0 = the improved mode does not steer
+    /// (beta = 0, body aligned with the chair) and turns the chair by the lateral lean alone, as the
+    /// paper's scheme does when turning in place. Why: the arms hold the handles stiffly, so every
+    /// change of beta is a yaw motion imposed on the chair, and on the empty chair an EKF estimate
+    /// phi2 < -sigma_omega / v flipped beta's sign mid-turn. Measured (3 seeds, yaw fix in place):
+    /// a 10 deg limit gave omega overshoot 55 % (empty) / 44 % (loaded), 0 gave 3 % / 32 %.
+    /// Default: 35 deg (the same as `limit_rad`).
+    #[serde(default = "default_improved_limit_rad")]
+    pub improved_limit_rad: f64,
 }
 
 impl Default for SteeringConfig {
@@ -279,8 +292,13 @@ impl Default for SteeringConfig {
             blend_speed_mps: 0.05,
             blend_force_n: 1.0,
             rate_limit_radps: 1.0,
+            improved_limit_rad: default_improved_limit_rad(),
         }
     }
+}
+
+fn default_improved_limit_rad() -> f64 {
+    35f64.to_radians()
 }
 
 /// C^1 smoothstep on [0, 1]: 0 at x <= 0, 1 at x >= 1.
@@ -500,6 +518,10 @@ impl PusherConfig {
         positive("steering.blend_speed_mps", self.steering.blend_speed_mps)?;
         positive("steering.blend_force_n", self.steering.blend_force_n)?;
         positive("steering.rate_limit_radps", self.steering.rate_limit_radps)?;
+        non_negative(
+            "steering.improved_limit_rad",
+            self.steering.improved_limit_rad,
+        )?;
         finite(
             "targets",
             &[
@@ -692,14 +714,6 @@ impl Pusher {
             (reference.omega_radps - previous.omega_radps) / dt,
         ];
 
-        // Steering from the quasi-static wrench at the (smooth) reference, rate limited.
-        let beta_target = steering_angle_rad(&cfg.steering, &phi, &cfg.geometry, reference);
-        let steering = rate_limit(
-            self.steering_angle_rad,
-            beta_target,
-            cfg.steering.rate_limit_radps * dt,
-        );
-
         let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
         let mut error = [0.0; 2];
         let mut model_reference = reference;
@@ -734,6 +748,23 @@ impl Pusher {
             demanded += m * correction;
         }
         let demanded = ChairWrench::from_vector(demanded);
+
+        // Steering from the quasi-static wrench at the (smooth) reference, rate limited; the improved
+        // mode saturates it at its own limit (0 by the shipped config: no steering).
+        let mut steering_cfg = cfg.steering;
+        if cfg.mode == PushMode::Improved {
+            steering_cfg.limit_rad = steering_cfg.limit_rad.min(steering_cfg.improved_limit_rad);
+        }
+        let beta_target = if steering_cfg.limit_rad > 0.0 {
+            steering_angle_rad(&steering_cfg, &phi, &cfg.geometry, reference)
+        } else {
+            0.0
+        };
+        let steering = rate_limit(
+            self.steering_angle_rad,
+            beta_target,
+            cfg.steering.rate_limit_radps * dt,
+        );
         let lean = optimize_lean(
             &cfg.optimizer,
             self.k_n_per_rad(),
@@ -1095,6 +1126,43 @@ mod tests {
         let mut bad = cfg;
         bad.feedback.reference_model_time_constant_s = [-0.1, 0.0];
         assert!(Pusher::new(bad).is_err());
+    }
+
+    #[test]
+    fn improved_limit_zero_turns_by_lateral_lean_and_leaves_paper_steering() {
+        let phi = loaded_phi();
+        let mut cfg = PusherConfig::default();
+        cfg.steering.improved_limit_rad = 0.0;
+        let run = |mode: PushMode| {
+            let mut p = Pusher::new(PusherConfig { mode, ..cfg }).unwrap();
+            let mut out = PusherOutput::default();
+            for _ in 0..200 {
+                out = p
+                    .step(&PusherInput {
+                        command: Some(ChairVelocity::new(0.2, 0.15)),
+                        command_age_s: 0.0,
+                        measured: Some(ChairVelocity::new(0.2, 0.15)),
+                        phi,
+                        dt_s: 0.01,
+                    })
+                    .unwrap();
+            }
+            out
+        };
+        let improved = run(PushMode::Improved);
+        assert_eq!(improved.steering_angle_rad, 0.0);
+        // The torque about O comes from the lateral lean (tau_O = -2 k d lean_y at beta = 0).
+        assert!(improved.demanded.torque_z_nm > 0.0);
+        assert!(improved.lean_y_rad < 0.0, "{improved:?}");
+        let rel = (improved.achieved.torque_z_nm - improved.demanded.torque_z_nm).abs()
+            / improved.demanded.torque_z_nm;
+        assert!(rel < 0.05, "{improved:?}");
+        // The paper mode keeps the published steering law.
+        let paper = run(PushMode::Paper);
+        assert!(paper.steering_angle_rad < -0.05, "{paper:?}");
+        let mut bad = cfg;
+        bad.steering.improved_limit_rad = -0.1;
+        assert!(bad.validate().is_err());
     }
 
     #[test]
