@@ -63,11 +63,17 @@ pub struct PipelineSection {
     pub clock_master: Spanned<String>,
     #[serde(default = "default_timeout")]
     pub lockstep_timeout_ms: u64,
+    /// How long lockstep processes poll before they block (see runtime::lockstep).
+    #[serde(default = "default_spin")]
+    pub lockstep_spin_us: u64,
     /// Topics the orchestrator records in-process (JSON lines, deterministic in lockstep).
     #[serde(default)]
     pub record: Vec<Spanned<String>>,
 }
 
+fn default_spin() -> u64 {
+    runtime::lockstep::DEFAULT_SPIN_US
+}
 fn default_mode() -> Mode {
     Mode::Realtime
 }
@@ -212,6 +218,7 @@ pub struct PipelineConfig {
     pub base_rate_hz: f64,
     pub clock_master: String,
     pub lockstep_timeout_ms: u64,
+    pub lockstep_spin_us: u64,
     pub record: Vec<String>,
     pub services: Vec<ServiceConfig>,
 }
@@ -458,6 +465,7 @@ impl PipelineConfig {
             base_rate_hz: base,
             clock_master: master,
             lockstep_timeout_ms: p.lockstep_timeout_ms,
+            lockstep_spin_us: p.lockstep_spin_us,
             record: p.record.into_iter().map(|r| r.into_inner()).collect(),
             services,
         })

@@ -66,6 +66,10 @@ pub fn service_env(
             "BALLBOT_LOCKSTEP_TIMEOUT_MS".into(),
             cfg.lockstep_timeout_ms.to_string(),
         ),
+        (
+            "BALLBOT_LOCKSTEP_SPIN_US".into(),
+            cfg.lockstep_spin_us.to_string(),
+        ),
     ];
     if cfg.mode == Mode::Lockstep && svc.name == cfg.clock_master {
         env.push(("BALLBOT_LOCKSTEP_MASTER".into(), "1".into()));

@@ -676,8 +676,13 @@ impl Context {
         } else {
             format!("{}@{}", self.service, self.generation)
         };
-        let mut port =
-            ParticipantPort::new(&self.node, &participant, period_ticks, self.stamping())?;
+        let mut port = ParticipantPort::new(
+            &self.node,
+            &participant,
+            period_ticks,
+            self.lockstep.spin,
+            self.stamping(),
+        )?;
         cyc.running();
         let mut cycle = 0u64;
         loop {

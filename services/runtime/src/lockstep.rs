@@ -42,6 +42,18 @@ pub struct LockstepSettings {
     pub join_timeout: Duration,
     /// Ticks to run (master); None: until stopped.
     pub duration_ticks: Option<u64>,
+    /// How long the master polls for acknowledgements, and a participant for its next tick,
+    /// before blocking. Waking a process on an idle vCPU costs tens of microseconds on a VM,
+    /// and every tick has two such wake-ups in series; polling for a moment avoids most.
+    pub spin: Duration,
+}
+
+/// One pass of a bounded poll: let a runnable process on this core go first (the pipeline has
+/// more processes than cores), then look again.
+fn spin_pause() {
+    std::hint::spin_loop();
+    // SAFETY: sched_yield takes no arguments and only affects scheduling.
+    unsafe { libc::sched_yield() };
 }
 
 struct Participant {
@@ -204,6 +216,7 @@ impl Master {
         }
         let mut done = BTreeSet::new();
         let mut last_progress = Instant::now();
+        let spin_until = last_progress + self.settings.spin;
         loop {
             self.drain(node, Some(tick), &mut done)?;
             let waiting: Vec<&String> = due
@@ -223,6 +236,10 @@ impl Master {
                     self.parts.remove(n);
                 }
                 return Ok(());
+            }
+            if Instant::now() < spin_until {
+                spin_pause();
+                continue;
             }
             let before = done.len();
             self.wait_acks(Duration::from_millis(50));
@@ -259,6 +276,7 @@ pub(crate) struct ParticipantPort {
     joined_seen_tick: bool,
     last_join_wall: u64,
     last_tick: Option<u64>,
+    spin: Duration,
 }
 
 /// What a participant's wait produced.
@@ -273,6 +291,7 @@ impl ParticipantPort {
         node: &Node<ipc::Service>,
         name: &str,
         period: u64,
+        spin: Duration,
         stamping: Stamping,
     ) -> Result<Self> {
         let clock = Subscriber::new(
@@ -300,6 +319,7 @@ impl ParticipantPort {
             joined_seen_tick: false,
             last_join_wall: 0,
             last_tick: None,
+            spin,
         };
         p.send(ack_kind::JOIN, 0)?;
         Ok(p)
@@ -333,8 +353,27 @@ impl ParticipantPort {
         if !self.joined_seen_tick && wall_ns().saturating_sub(self.last_join_wall) > 100_000_000 {
             self.send(ack_kind::JOIN, 0)?;
         }
+        // The master publishes the clock before it notifies: polling the clock for a moment
+        // finds the next tick without a wake-up.
+        let spin_until = Instant::now() + self.spin;
+        loop {
+            match self.poll_clock()? {
+                Wake::Nothing if Instant::now() < spin_until => spin_pause(),
+                Wake::Nothing => break,
+                w => {
+                    let _ = self.wake.try_wait(|_| {});
+                    return Ok(w);
+                }
+            }
+        }
         let _ = self.wake.timed_wait(|_| {}, timeout);
         let _ = self.wake.try_wait(|_| {});
+        self.poll_clock()
+    }
+
+    /// The newest clock message: a tick this participant is due at and has not run, the end of
+    /// the run, or nothing new.
+    fn poll_clock(&mut self) -> Result<Wake> {
         let mut latest = None;
         while let Some(s) = self.clock.receive()? {
             latest = Some((
@@ -357,6 +396,9 @@ impl ParticipantPort {
         }
     }
 }
+
+/// Default of [`LockstepSettings::spin`].
+pub const DEFAULT_SPIN_US: u64 = 200;
 
 /// Reads the lockstep settings from the orchestrator's environment.
 pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
@@ -406,5 +448,13 @@ pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
         ack_timeout: ms("BALLBOT_LOCKSTEP_TIMEOUT_MS", 2000)?,
         join_timeout: ms("BALLBOT_LOCKSTEP_JOIN_TIMEOUT_MS", 30000)?,
         duration_ticks,
+        spin: Duration::from_micros(match std::env::var("BALLBOT_LOCKSTEP_SPIN_US") {
+            Ok(v) => v.parse::<u64>().map_err(|_| {
+                Error::Config(format!(
+                    "BALLBOT_LOCKSTEP_SPIN_US='{v}' is not a number of microseconds"
+                ))
+            })?,
+            Err(_) => DEFAULT_SPIN_US,
+        }),
     })
 }
