@@ -499,8 +499,12 @@ impl Context {
         // Periodic loops wake at absolute multiples of their period (an interval timer re-armed
         // after each wake drifts: 1 ms became about 1.2 ms under load).
         let mut next_deadline = (monotonic_ns() / period_ns + 1) * period_ns;
-        // Monotonic time the trigger input last delivered a message (for spin_before_trigger).
-        let mut last_arrival: Option<i64> = None;
+        // For spin_before_trigger: the stamp of the trigger's last message and how long after
+        // its stamp a message usually arrives (EWMA). The next is expected one period after the
+        // last stamp plus that offset: anchored to the publisher's clock, one late arrival does
+        // not shift the next window past the next message.
+        let mut last_seen_stamp: Option<i64> = None;
+        let mut arrival_offset_ns: Option<i64> = None;
         loop {
             if self.shutdown.requested() {
                 return Ok(RunOutcome::Shutdown);
@@ -518,14 +522,18 @@ impl Context {
             // window, or (None) only events.
             let mut wake_at = spec.trigger.is_none().then_some(next_deadline);
             let mut polled = false;
-            if let (Some(lead), Some(last), Some((d, l))) = (spin_ns, last_arrival, &spec.trigger) {
-                let expected = last + period_ns;
+            // Found by polling: its event is consumed after the step, off the critical path.
+            let mut clear_trigger_event = false;
+            if let (Some(lead), Some(last), Some((d, _))) =
+                (spin_ns, last_seen_stamp, &spec.trigger)
+            {
+                let expected = last + period_ns + arrival_offset_ns.unwrap_or(0);
                 if now < expected - lead {
                     wake_at = Some(expected - lead);
                 } else if now <= expected + 2 * lead {
                     polled = true;
                     if let Some(stamp) = d.drain_now()? {
-                        let _ = l.try_wait(|_| {});
+                        clear_trigger_event = true;
                         due = true;
                         trigger_stamp = Some(stamp);
                     } else {
@@ -595,8 +603,14 @@ impl Context {
             if spec.trigger.is_none() && monotonic_ns() >= next_deadline {
                 due = true;
             }
-            if trigger_stamp.is_some() {
-                last_arrival = Some(monotonic_ns());
+            if let Some(stamp) = trigger_stamp {
+                let offset = (monotonic_ns() - stamp).clamp(0, period_ns);
+                arrival_offset_ns = Some(match arrival_offset_ns {
+                    // Bounded steps: a single late message barely moves the window.
+                    Some(o) => o + ((offset - o) / 8).clamp(-10_000, 10_000),
+                    None => offset,
+                });
+                last_seen_stamp = Some(stamp);
             }
             if !due {
                 cyc.idle(monotonic_ns())?;
@@ -628,6 +642,9 @@ impl Context {
             };
             body(&tick, cyc)?;
             cycle += 1;
+            if clear_trigger_event && let Some((_, l)) = &spec.trigger {
+                let _ = l.try_wait(|_| {});
+            }
         }
     }
 
