@@ -12,7 +12,9 @@
 //!   delays the input against z and biased a 79.4 kg estimate to 18 kg (model notes). If the caller can
 //!   only supply a pre-filtered Gamma, set the Gamma window to 1 and the z window to the same length as
 //!   the upstream filter (same rate), see [`EkfConfig::gamma_window`].
-//! - **Projection** of phi onto the physical limits after every update.
+//! - **Projection** of phi onto the physical limits after every update; optionally
+//!   ([`EkfConfig::weighted_projection`]) the lower bounds by a covariance-weighted projection,
+//!   so that the states correlated with a clamped one move with it.
 //! - **Excitation gating**: parameter rows of the Kalman gain are zeroed (and their random walk paused)
 //!   while excitation is low: the chair must move and be pushed or accelerate; phi2 (m p_x) only while
 //!   turning and moving; phi3, phi4 (yaw terms) only while turning.
@@ -24,7 +26,9 @@
 //! like phi5 and phi4). Unlike the known-friction extension it needs no coefficient from outside:
 //! a real chair's rolling resistance is not viscous, and the paper's viscous-only model makes the
 //! mass absorb it. Off, both states stay exactly 0 with zero covariance and zero gain, so the filter
-//! is the paper's.
+//! is the paper's. With [`EkfConfig::coulomb_yaw_viscous`] the yaw viscous coefficient is a third
+//! extra state instead of sigma_v l_w^2 / 4, so that the yaw channel cannot pull sigma_v (and
+//! through it the mass).
 //!
 //! The whole filter (config, state, covariance, filter buffers) is serde-serialisable for a hot-swap.
 
@@ -40,13 +44,16 @@ use wheelchair::{
     ProjectionLimits, controller_friction, coriolis_times_qd, mass_matrix, solve_mass_matrix,
 };
 
-/// Number of EKF states: [v, omega, phi1..phi5, F_c, tau_s] (the last two only with
-/// [`EkfConfig::estimate_coulomb`]; otherwise they stay 0).
-pub const STATE_DIM: usize = 9;
+/// Number of EKF states: [v, omega, phi1..phi5, F_c, tau_s, sigma_omega] (the last three only with
+/// [`EkfConfig::estimate_coulomb`], sigma_omega only with [`EkfConfig::coulomb_yaw_viscous`];
+/// otherwise they stay 0).
+pub const STATE_DIM: usize = 10;
 /// Index of the estimated Coulomb rolling force amplitude F_c, N.
 pub const COULOMB_FORCE: usize = 7;
 /// Index of the estimated scrub torque amplitude tau_s, N m.
 pub const SCRUB_TORQUE: usize = 8;
+/// Index of the separately estimated yaw viscous coefficient sigma_omega, N m s/rad.
+pub const YAW_VISCOUS: usize = 9;
 pub type StateVector = SVector<f64, STATE_DIM>;
 pub type StateMatrix = SMatrix<f64, STATE_DIM, STATE_DIM>;
 
@@ -190,6 +197,23 @@ pub struct EkfConfig {
     /// Smoothing [eps_v m/s, eps_omega rad/s] of the estimated terms' sign functions. Wider than a
     /// real wheel's so that the prediction stays well conditioned at rest (our choice).
     pub coulomb_smoothing: [f64; 2],
+    /// Bounds (phi1 >= min mass, phi5 >= min sigma_v, F_c, tau_s >= 0) are enforced by a
+    /// covariance-weighted projection of the updated states (the constraint as a perfect
+    /// measurement, covariance kept) instead of clamping the violating state alone. A lone clamp
+    /// leaves the correlated states where the unconstrained update put them; repeated every
+    /// tick it let the empty chair's mass and sigma_v run away together (11 -> 130 kg).
+    pub weighted_projection: bool,
+    /// With `estimate_coulomb`: estimate the yaw viscous coefficient sigma_omega as its own state
+    /// instead of sigma_v l_w^2 / 4 (erratum 3 counts two coefficients). Tied to sigma_v, the yaw
+    /// channel (where phi2 v and sigma_omega are collinear at constant v and omega) pulled sigma_v
+    /// during a turn, and through the x channel's sigma_v / F_c / m correlation the mass: loaded
+    /// step +7 % during the omega hold.
+    pub coulomb_yaw_viscous: bool,
+    /// Initial std of that state, N m s/rad (its mean starts at sigma_v0 l_w^2 / 4). Our choice:
+    /// the notes' sigma_v std 50 N s/m times l_w^2 / 4 is 3.8.
+    pub yaw_viscous_initial_std: f64,
+    /// Its random walk per sqrt(s).
+    pub yaw_viscous_process_std: f64,
 }
 
 impl Default for EkfConfig {
@@ -215,6 +239,10 @@ impl Default for EkfConfig {
             coulomb_initial_std: [5.0, 2.0],
             coulomb_process_std: [0.05, 0.01],
             coulomb_smoothing: [0.03, 0.05],
+            weighted_projection: false,
+            coulomb_yaw_viscous: false,
+            yaw_viscous_initial_std: 4.0,
+            yaw_viscous_process_std: 0.005,
         }
     }
 }
@@ -303,6 +331,15 @@ impl EkfConfig {
                 });
             }
         }
+        positive("yaw_viscous_initial_std", self.yaw_viscous_initial_std)?;
+        finite("yaw_viscous_process_std", &[self.yaw_viscous_process_std])?;
+        if self.yaw_viscous_process_std < 0.0 {
+            return Err(SysidError::OutOfRange {
+                what: "yaw_viscous_process_std",
+                value: self.yaw_viscous_process_std,
+                limit: 0.0,
+            });
+        }
         for v in self
             .coulomb_initial_std
             .iter()
@@ -376,6 +413,9 @@ pub struct GateState {
     /// [F_c, tau_s] (always false unless `estimate_coulomb`).
     #[serde(default)]
     pub coulomb_updated: [bool; 2],
+    /// sigma_omega (always false unless it is estimated on its own).
+    #[serde(default)]
+    pub yaw_viscous_updated: bool,
 }
 
 /// The current estimate with derived physical parameters.
@@ -384,13 +424,13 @@ pub struct Estimate {
     pub phi: Phi,
     /// Mass, CoM, inertia about the CoM, sigma_v derived from phi.
     pub physical: PhysicalParams,
-    /// sigma_omega = sigma_v l_w^2 / 4, N m s/rad.
+    /// sigma_omega, N m s/rad: sigma_v l_w^2 / 4, or its own state with `coulomb_yaw_viscous`.
     pub sigma_omega_nmsprad: f64,
     /// Filtered chair velocity estimate.
     pub velocity: ChairVelocity,
     /// One-sigma of phi1..phi5 (sqrt of the covariance diagonal).
     pub phi_std: [f64; 5],
-    /// Full 7x7 covariance of [v, omega, phi1..phi5], row major.
+    /// Full covariance of the state (see [`STATE_DIM`]), row major.
     pub covariance: [[f64; STATE_DIM]; STATE_DIM],
     /// Estimated [F_c N, tau_s N m] (0 unless `estimate_coulomb`).
     pub coulomb: [f64; 2],
@@ -428,6 +468,9 @@ pub struct KnownFriction {
     /// Smoothing [eps_v, eps_omega] of the *estimated* Coulomb states x[7], x[8] (their amplitudes
     /// are states, not known); 0 disables them.
     pub estimated_smoothing: [f64; 2],
+    /// The yaw viscous term is x[9] omega (a state) instead of sigma_v l_w^2 / 4 omega.
+    #[serde(default)]
+    pub estimated_yaw_viscous: bool,
 }
 
 /// Continuous-time dynamics f(x, Gamma) = [M^-1 (Gamma - C qd - N); 0] and its Jacobian df/dx.
@@ -466,8 +509,17 @@ pub fn dynamics_and_jacobian(
         known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev,
         known.scrub_torque_nm * th_w + tau_s * th_ew,
     );
-    let r =
-        gamma - coriolis_times_qd(&phi, v, w) - controller_friction(&phi, geometry, v, w) - coulomb;
+    let sigma_w = if known.estimated_yaw_viscous {
+        x[YAW_VISCOUS]
+    } else {
+        s * phi.0[4]
+    };
+    let viscous = if known.estimated_yaw_viscous {
+        Vector2::new(phi.0[4] * v, sigma_w * w)
+    } else {
+        controller_friction(&phi, geometry, v, w)
+    };
+    let r = gamma - coriolis_times_qd(&phi, v, w) - viscous - coulomb;
     let a = solve_mass_matrix(&phi, r)?;
     let m = mass_matrix(&phi);
     let m_inv = m.try_inverse().ok_or(SysidError::Model(
@@ -503,7 +555,7 @@ pub fn dynamics_and_jacobian(
         -p5 - dcoulomb_dv - dest_dv,
         2.0 * p2 * w,
         -p2 * w,
-        -p2 * v - s * p5 - dscrub_dw - dest_dw,
+        -p2 * v - sigma_w - dscrub_dw - dest_dw,
     );
     // dr/dphi_i and dM/dphi_i
     let dr_dphi = [
@@ -511,7 +563,11 @@ pub fn dynamics_and_jacobian(
         Vector2::new(w * w, -w * v),
         Vector2::zeros(),
         Vector2::zeros(),
-        Vector2::new(-v, -s * w),
+        if known.estimated_yaw_viscous {
+            Vector2::new(-v, 0.0)
+        } else {
+            Vector2::new(-v, -s * w)
+        },
     ];
     let dm_dphi = [
         Matrix2::new(1.0, 0.0, 0.0, 0.0),
@@ -539,6 +595,11 @@ pub fn dynamics_and_jacobian(
     jac[(1, COULOMB_FORCE)] = col_fc.y;
     jac[(0, SCRUB_TORQUE)] = col_ts.x;
     jac[(1, SCRUB_TORQUE)] = col_ts.y;
+    if known.estimated_yaw_viscous {
+        let col_sw = m_inv * Vector2::new(0.0, -w);
+        jac[(0, YAW_VISCOUS)] = col_sw.x;
+        jac[(1, YAW_VISCOUS)] = col_sw.y;
+    }
     Ok((f, jac))
 }
 
@@ -562,6 +623,10 @@ impl Ekf {
             for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
                 x[idx] = cfg.coulomb_initial[j];
                 p[(idx, idx)] = cfg.coulomb_initial_std[j].powi(2);
+            }
+            if cfg.coulomb_yaw_viscous {
+                x[YAW_VISCOUS] = cfg.geometry.sigma_omega(phi.0[4]);
+                p[(YAW_VISCOUS, YAW_VISCOUS)] = cfg.yaw_viscous_initial_std.powi(2);
             }
         }
         Ok(Self {
@@ -594,6 +659,18 @@ impl Ekf {
             self.z_filter = MovingAverage2::new(cfg.measurement_window);
             self.z_history.clear();
             self.last_gamma = None;
+        }
+        let yaw = |c: &EkfConfig| c.estimate_coulomb && c.coulomb_yaw_viscous;
+        if yaw(&cfg) != yaw(&self.cfg) {
+            for k in 0..self.p.nrows() {
+                self.p[(YAW_VISCOUS, k)] = 0.0;
+                self.p[(k, YAW_VISCOUS)] = 0.0;
+            }
+            self.x[YAW_VISCOUS] = 0.0;
+            if yaw(&cfg) {
+                self.x[YAW_VISCOUS] = cfg.geometry.sigma_omega(self.x[6]);
+                self.p[(YAW_VISCOUS, YAW_VISCOUS)] = cfg.yaw_viscous_initial_std.powi(2);
+            }
         }
         if cfg.estimate_coulomb != self.cfg.estimate_coulomb {
             for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
@@ -642,7 +719,13 @@ impl Ekf {
             } else {
                 [0.0, 0.0]
             },
+            estimated_yaw_viscous: self.yaw_viscous_estimated(),
         }
+    }
+
+    /// True when sigma_omega is its own state.
+    pub fn yaw_viscous_estimated(&self) -> bool {
+        self.cfg.estimate_coulomb && self.cfg.coulomb_yaw_viscous
     }
 
     /// The 5x5 parameter block of the covariance.
@@ -670,7 +753,11 @@ impl Ekf {
         Estimate {
             phi,
             physical,
-            sigma_omega_nmsprad: self.cfg.geometry.sigma_omega(phi.0[4]),
+            sigma_omega_nmsprad: if self.yaw_viscous_estimated() {
+                self.x[YAW_VISCOUS]
+            } else {
+                self.cfg.geometry.sigma_omega(phi.0[4])
+            },
             velocity: ChairVelocity::new(self.x[0], self.x[1]),
             phi_std: std::array::from_fn(|i| self.p[(2 + i, 2 + i)].max(0.0).sqrt()),
             covariance,
@@ -768,6 +855,7 @@ impl Ekf {
                 self.cfg.estimate_coulomb && excited && rolling,
                 self.cfg.estimate_coulomb && excited && turning,
             ],
+            yaw_viscous_updated: self.yaw_viscous_estimated() && excited && turning,
         }
     }
 
@@ -795,6 +883,9 @@ impl Ekf {
             if gate.coulomb_updated[j] {
                 q[(idx, idx)] = self.cfg.coulomb_process_std[j].powi(2) * dt;
             }
+        }
+        if gate.yaw_viscous_updated {
+            q[(YAW_VISCOUS, YAW_VISCOUS)] = self.cfg.yaw_viscous_process_std.powi(2) * dt;
         }
         self.p = phi_jac * self.p * phi_jac.transpose() + q;
         Ok(())
@@ -824,12 +915,18 @@ impl Ekf {
                 k.row_mut(idx).fill(0.0);
             }
         }
+        if !gate.yaw_viscous_updated {
+            k.row_mut(YAW_VISCOUS).fill(0.0);
+        }
         self.x += k * innovation;
         // Joseph form: valid for the suboptimal (gated) gain and keeps P symmetric PSD.
         let i_kh = StateMatrix::identity() - k * h;
         self.p = i_kh * self.p * i_kh.transpose() + k * r * k.transpose();
         self.p = 0.5 * (self.p + self.p.transpose());
 
+        if self.cfg.weighted_projection {
+            self.project_bounds(gate);
+        }
         let phi = self.phi().project(&self.cfg.projection)?;
         for i in 0..5 {
             self.x[2 + i] = phi.0[i];
@@ -837,7 +934,64 @@ impl Ekf {
         // Resistances cannot push the chair.
         self.x[COULOMB_FORCE] = self.x[COULOMB_FORCE].max(0.0);
         self.x[SCRUB_TORQUE] = self.x[SCRUB_TORQUE].max(0.0);
+        self.x[YAW_VISCOUS] = self.x[YAW_VISCOUS].max(0.0);
         Ok(())
+    }
+}
+
+impl Ekf {
+    /// Covariance-weighted projection onto the active lower bounds: x <- x - P_FA P_AA^-1 (x_A - b_A)
+    /// over the states F updated this tick (a frozen parameter is not moved). Active set grown
+    /// until no updated state violates its bound (at most one pass per bound).
+    fn project_bounds(&mut self, gate: &GateState) {
+        let lim = &self.cfg.projection;
+        let mut bounds = vec![(2, lim.min_mass_kg), (6, lim.min_sigma_v_nspm)];
+        if self.cfg.estimate_coulomb {
+            bounds.extend([(COULOMB_FORCE, 0.0), (SCRUB_TORQUE, 0.0)]);
+        }
+        if self.yaw_viscous_estimated() {
+            bounds.push((YAW_VISCOUS, 0.0));
+        }
+        let mut free = vec![0, 1];
+        free.extend((0..5).filter(|&i| gate.phi_updated[i]).map(|i| 2 + i));
+        for (j, idx) in [COULOMB_FORCE, SCRUB_TORQUE].into_iter().enumerate() {
+            if gate.coulomb_updated[j] {
+                free.push(idx);
+            }
+        }
+        if gate.yaw_viscous_updated {
+            free.push(YAW_VISCOUS);
+        }
+        let unconstrained = self.x;
+        let mut active: Vec<(usize, f64)> = vec![];
+        for _ in 0..bounds.len() {
+            let newly: Vec<(usize, f64)> = bounds
+                .iter()
+                .copied()
+                .filter(|(i, b)| {
+                    free.contains(i) && self.x[*i] < *b && !active.iter().any(|(a, _)| a == i)
+                })
+                .collect();
+            if newly.is_empty() {
+                break;
+            }
+            active.extend(newly);
+            let n = active.len();
+            let p_aa = nalgebra::DMatrix::from_fn(n, n, |r, c| self.p[(active[r].0, active[c].0)]);
+            let delta =
+                nalgebra::DVector::from_fn(n, |r, _| unconstrained[active[r].0] - active[r].1);
+            let Some(w) = p_aa.try_inverse().map(|inv| inv * delta) else {
+                break;
+            };
+            self.x = unconstrained;
+            for &i in &free {
+                let corr: f64 = (0..n).map(|r| self.p[(i, active[r].0)] * w[r]).sum();
+                self.x[i] -= corr;
+            }
+            for &(i, b) in &active {
+                self.x[i] = b;
+            }
+        }
     }
 }
 
@@ -875,9 +1029,12 @@ mod tests {
                 scrub_smoothing_radps: 2.0 * eps,
                 // Estimated Coulomb states (x[7] = 8 N, x[8] = 1.5 N m) in their steep region too.
                 estimated_smoothing: [1.5 * eps, 3.0 * eps],
+                // sigma_omega as its own state (x[9] = 2.5) in one case.
+                estimated_yaw_viscous: crr_g > 0.15,
             };
-            let x =
-                StateVector::from_column_slice(&[v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0, 8.0, 1.5]);
+            let x = StateVector::from_column_slice(&[
+                v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0, 8.0, 1.5, 2.5,
+            ]);
             let (_, jac) = dynamics_and_jacobian(&x, gamma, &geom, &known).unwrap();
             for j in 0..STATE_DIM {
                 let h = 1e-6 * x[j].abs().max(1.0);
@@ -898,7 +1055,8 @@ mod tests {
                 }
             }
         }
-        let x = StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0, 0.0, 0.0]);
+        let x =
+            StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0, 0.0, 0.0, 0.0]);
         let (f0, _) = dynamics_and_jacobian(&x, gamma, &geom, &KnownFriction::default()).unwrap();
         // f agrees with the wheelchair crate's forward dynamics.
         let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
@@ -1147,6 +1305,7 @@ mod tests {
         for i in 0..STATE_DIM {
             assert_eq!(run.ekf.covariance()[(i, COULOMB_FORCE)], 0.0);
             assert_eq!(run.ekf.covariance()[(SCRUB_TORQUE, i)], 0.0);
+            assert_eq!(run.ekf.covariance()[(YAW_VISCOUS, i)], 0.0);
         }
     }
 
@@ -1305,6 +1464,41 @@ mod tests {
         }
         let json = serde_json::to_string(&a.estimate()).unwrap();
         assert!(json.contains("mass_kg"));
+    }
+
+    #[test]
+    fn weighted_projection_moves_correlated_states_with_the_bound() {
+        // F_c pushed below 0 by an update while strongly anti-correlated with sigma_v: the weighted
+        // projection puts F_c on its bound and corrects sigma_v by P_sf / P_ff * (0 - F_c); the lone
+        // clamp leaves sigma_v where it was (the runaway on the empty chair).
+        let cfg = EkfConfig {
+            estimate_coulomb: true,
+            weighted_projection: true,
+            ..Default::default()
+        };
+        let mut ekf = Ekf::new(cfg).unwrap();
+        ekf.x[6] = 10.0;
+        ekf.x[COULOMB_FORCE] = -2.0;
+        ekf.p[(6, 6)] = 100.0;
+        ekf.p[(COULOMB_FORCE, COULOMB_FORCE)] = 25.0;
+        ekf.p[(6, COULOMB_FORCE)] = -40.0;
+        ekf.p[(COULOMB_FORCE, 6)] = -40.0;
+        let gate = GateState {
+            excited: true,
+            phi_updated: [true; 5],
+            coulomb_updated: [true, true],
+            yaw_viscous_updated: false,
+        };
+        let mut frozen = ekf.clone();
+        ekf.project_bounds(&gate);
+        assert_eq!(ekf.x[COULOMB_FORCE], 0.0);
+        assert!((ekf.x[6] - (10.0 - (-40.0 / 25.0) * -2.0)).abs() < 1e-12);
+        // A parameter frozen this tick is not moved.
+        let mut g = gate;
+        g.phi_updated[4] = false;
+        frozen.project_bounds(&g);
+        assert_eq!(frozen.x[6], 10.0);
+        assert_eq!(frozen.x[COULOMB_FORCE], 0.0);
     }
 
     #[test]
