@@ -33,6 +33,15 @@ impl std::error::Error for Error {}
 
 pub type Result<T> = std::result::Result<T, Error>;
 
+/// Like [`ipc`] with the description built only on error: hot paths (every publish and receive)
+/// must not format a string per call.
+pub(crate) fn ipc_lazy<E: fmt::Debug>(what: impl FnOnce() -> String) -> impl FnOnce(E) -> Error {
+    move |e| Error::Ipc {
+        what: what(),
+        detail: format!("{e:?}"),
+    }
+}
+
 pub(crate) fn ipc<E: fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> Error {
     let what = what.into();
     move |e| Error::Ipc {

@@ -3,7 +3,7 @@
 //! followed by a `notify`, and waiting consumers sleep on the event's Listener (no busy spinning).
 
 use crate::clock::{ClockMode, Tick, wall_ns};
-use crate::error::{Error, Result, ipc};
+use crate::error::{Error, Result, ipc, ipc_lazy};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -220,11 +220,11 @@ impl<T: Message> Publisher<T> {
         let sample = self
             .port
             .loan_uninit()
-            .map_err(ipc(format!("loaning a sample on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("loaning a sample on '{}'", self.topic)))?;
         sample
             .write_payload(msg)
             .send()
-            .map_err(ipc(format!("sending on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("sending on '{}'", self.topic)))?;
         self.notify()
     }
 
@@ -243,7 +243,7 @@ impl<T: Message> Publisher<T> {
         let mut sample = self
             .port
             .loan_uninit()
-            .map_err(ipc(format!("loaning a sample on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("loaning a sample on '{}'", self.topic)))?;
         fill(sample.payload_mut());
         let mut h = Header::default();
         self.stamp(&mut h, stamp_ns);
@@ -255,7 +255,7 @@ impl<T: Message> Publisher<T> {
         };
         sample
             .send()
-            .map_err(ipc(format!("sending on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("sending on '{}'", self.topic)))?;
         self.notify()
     }
 
@@ -263,7 +263,7 @@ impl<T: Message> Publisher<T> {
         self.notifier
             .notify()
             .map(|_| ())
-            .map_err(ipc(format!("notifying '{}'", self.topic)))
+            .map_err(ipc_lazy(|| format!("notifying '{}'", self.topic)))
     }
 }
 
@@ -320,7 +320,7 @@ impl<T: Message> Subscriber<T> {
     pub fn receive(&self) -> Result<Option<ReceivedSample<T>>> {
         self.port
             .receive()
-            .map_err(ipc(format!("receiving on '{}'", self.topic)))
+            .map_err(ipc_lazy(|| format!("receiving on '{}'", self.topic)))
     }
 
     /// Blocks until a publisher notified or `timeout` passed, then drains the notifications.

@@ -7,7 +7,7 @@
 //! as if a real publisher had created it (same name, size, alignment, QoS).
 
 use crate::discovery::{CustomFactory, Probe, TypeInfo, open_custom, service_name, static_config};
-use crate::error::{Error, Result, ipc};
+use crate::error::{Error, Result, ipc, ipc_lazy};
 use crate::pubsub::{open_event, open_pubsub};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -185,7 +185,7 @@ impl RawSubscriber {
         self.port
             .receive()
             .map(|o| o.map(RawSample))
-            .map_err(ipc(format!("receiving on '{}'", self.topic)))
+            .map_err(ipc_lazy(|| format!("receiving on '{}'", self.topic)))
     }
 
     /// Publishers currently connected to the topic.
@@ -280,7 +280,7 @@ impl RawPublisher {
         }
         // SAFETY: a fixed-size payload is loaned as one element of `payload.size` bytes.
         let mut sample = unsafe { self.port.loan_custom_payload(1) }
-            .map_err(ipc(format!("loaning a sample on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("loaning a sample on '{}'", self.topic)))?;
         let dst = sample.payload_mut();
         if dst.len() != bytes.len() {
             return Err(Error::Ipc {
@@ -296,10 +296,10 @@ impl RawPublisher {
         let sample = unsafe { sample.assume_init() };
         sample
             .send()
-            .map_err(ipc(format!("sending on '{}'", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("sending on '{}'", self.topic)))?;
         if let Some(n) = &self.notifier {
             n.notify()
-                .map_err(ipc(format!("notifying '{}'", self.topic)))?;
+                .map_err(ipc_lazy(|| format!("notifying '{}'", self.topic)))?;
         }
         Ok(())
     }
