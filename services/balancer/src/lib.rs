@@ -13,6 +13,13 @@
 //!   (the rate setpoint is the feedforward, so a constant commanded turn is followed with no rate
 //!   error; damping the absolute yaw rate instead would resist every chair turn through the arms).
 //!   Without a (fresh) setpoint: the yaw latched from the last setpoint is held at zero rate.
+//!   The yaw PD must be stiff against the arms: a lateral handle force F acts (D - d), about 0.35 m,
+//!   ahead of the body axis, and the hands' x forces give a couple of 2 K_x (l_h / 2)^2, about
+//!   40 N m/rad, per radian of body yaw relative to the chair. A PD of stiffness kp lets the body
+//!   yield by (D - d) F / (kp + 40) and that couple adds 40 / (kp + 40) (D - d) F to the chair's
+//!   torque about O, on top of the d F = 0.15 F the pusher's lean model expects: 1.6 times more at
+//!   kp = 20 (measured: the loaded chair got about 5 N m for 2 asked and its omega rang, 34 %
+//!   overshoot), 0.2 times more at kp = 400. Test `tests/coupled.rs`.
 //!
 //! Why the feedforward K_ff: holding a constant lean needs a constant motor torque (the ball accelerates
 //! at about 8.6 m/s^2 per rad, and a = alpha theta_dd needs tau = alpha m_b g L / (alpha + beta) per rad,
@@ -150,6 +157,9 @@ pub struct BalancerConfig {
     pub upright_return_rate_radps: f64,
     /// Ball torque limit per plane.
     pub torque_limit_nm: f64,
+    /// Yaw PD (see the crate docs for why it is stiff): about 10x the arms' yaw couple, so the
+    /// body holds its yaw relative to the chair; kd gives damping ratio about 0.8 on the body's
+    /// 2.2 kg m^2 plus the arms' couple.
     pub yaw_kp_nm_per_rad: f64,
     pub yaw_kd_nms_per_rad: f64,
     pub yaw_torque_limit_nm: f64,
@@ -180,8 +190,8 @@ impl Default for BalancerConfig {
             lean_command_rate_limit_radps: 1.0,
             upright_return_rate_radps: 3.0_f64.to_radians(),
             torque_limit_nm: 100.0,
-            yaw_kp_nm_per_rad: 20.0,
-            yaw_kd_nms_per_rad: 10.0,
+            yaw_kp_nm_per_rad: 400.0,
+            yaw_kd_nms_per_rad: 45.0,
             yaw_torque_limit_nm: 20.0,
             compensate_arm_com: true,
             com_model: ComModelConfig::default(),

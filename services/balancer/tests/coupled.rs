@@ -102,3 +102,122 @@ fn leaning_pushes_the_chair() {
         "{f_mean} vs {f_static}"
     );
 }
+
+/// Means over the last 5 of 15 s while the robot leans (forward 2 deg, lateral `lean_y`) against
+/// the loaded chair with the yaw set to the chair's heading: chair torque about O from the hands'
+/// lateral forces (lever d), from their x-force couple, and the body yaw relative to the chair.
+fn turn_torques(cfg: BalancerConfig, lean_y: f64) -> (f64, f64, f64) {
+    let mut plant = Plant::new(PlantConfig {
+        chair: TruthParams::loaded_chair(),
+        ..Default::default()
+    })
+    .unwrap();
+    let mut bal = Balancer::new(cfg).unwrap();
+    let arm = ImpedanceController::new(ImpedanceConfig::default()).unwrap();
+    let targets = ArmTarget {
+        pos_body_m: plant.truth().arms.hand_pos_body_m,
+        vel_body_mps: None,
+    };
+    let g = plant.config().geometry;
+    let handles = [g.left_handle_m(), g.right_handle_m()];
+    let (mut lever, mut couple, mut rel_yaw, mut n) = (0.0, 0.0, 0.0, 0);
+    for i in 0..15_000 {
+        let t = i as f64 * 0.001;
+        let mut inputs = PlantInputs::default();
+        if i % 2 == 0 {
+            let m = plant.measure_ballbot();
+            let arms = plant.measure_arms();
+            let odom = plant.measure_odometry();
+            let out = bal
+                .step(
+                    &BalancerInput {
+                        lean_x_rad: m.lean_x_rad,
+                        lean_y_rad: m.lean_y_rad,
+                        lean_rate_x_radps: m.lean_rate_x_radps,
+                        lean_rate_y_radps: m.lean_rate_y_radps,
+                        ball_pos_x_m: m.ball_pos_x_m,
+                        ball_pos_y_m: m.ball_pos_y_m,
+                        ball_vel_x_mps: m.ball_vel_x_mps,
+                        ball_vel_y_mps: m.ball_vel_y_mps,
+                        yaw_rad: m.yaw_rad,
+                        yaw_rate_radps: m.yaw_rate_radps,
+                        hand_pos_body_m: Some(arms.hand_pos_body_m),
+                    },
+                    &BalancerCommand {
+                        lean: (t >= 1.0).then_some(LeanCommand {
+                            com_lean_x_rad: 2.0_f64.to_radians(),
+                            com_lean_y_rad: lean_y,
+                        }),
+                        yaw_setpoint_rad: Some(odom.heading_rad),
+                        yaw_rate_setpoint_radps: odom.omega_radps,
+                    },
+                    0.002,
+                )
+                .unwrap();
+            let f = arm
+                .step(
+                    &ArmInput {
+                        hand_pos_body_m: arms.hand_pos_body_m,
+                        hand_vel_body_mps: arms.hand_vel_body_mps,
+                    },
+                    &targets,
+                )
+                .unwrap();
+            inputs.torque = Some(TorqueCommand {
+                stamp_s: t,
+                ball_torque_x_nm: out.ball_torque_x_nm,
+                ball_torque_y_nm: out.ball_torque_y_nm,
+                yaw_torque_nm: out.yaw_torque_nm,
+            });
+            inputs.arm_force_body_n = Some(f.force_body_n);
+        }
+        plant.step(&inputs, 0.001).unwrap();
+        if t > 10.0 {
+            let tr = plant.truth();
+            // Hand forces from {B} into {W}: rotated by the body's yaw relative to the chair.
+            let e = tr.robot.yaw_rad - tr.chair.heading_rad;
+            let (s, c) = e.sin_cos();
+            for (h, fb) in handles.iter().zip(tr.arms.hand_force_body_n) {
+                let (fx, fy) = (c * fb[0] - s * fb[1], s * fb[0] + c * fb[1]);
+                lever += h.x * fy;
+                couple -= h.y * fx;
+            }
+            rel_yaw += e;
+            n += 1;
+        }
+    }
+    let n = n as f64;
+    (lever / n, couple / n, rel_yaw / n)
+}
+
+#[test]
+fn lateral_lean_turns_the_chair_through_the_handle_lever_not_the_body_yaw() {
+    let lean_y = -1.0_f64.to_radians();
+    let (lever, couple, rel_yaw) = turn_torques(BalancerConfig::default(), lean_y);
+    println!(
+        "lateral lean -1 deg, default yaw PD: torque about O {lever:.2} N m from the lateral \
+         forces, {couple:.2} N m from the x-force couple, body yaw - chair heading {:.2} deg",
+        rel_yaw.to_degrees()
+    );
+    // The pusher's lean model: the chair turns by the lateral forces at the handle lever d.
+    assert!(lever > 1.0, "{lever}");
+    assert!(rel_yaw > 0.0, "the body yields towards the turn: {rel_yaw}");
+    // The stiff yaw loop keeps the body within about a degree of the chair, and the couple small.
+    assert!(rel_yaw.to_degrees() < 1.2, "{}", rel_yaw.to_degrees());
+    assert!(
+        couple.abs() < 0.3 * lever,
+        "couple {couple} vs lever {lever}"
+    );
+    // A soft yaw loop (the former kp 20 N m/rad) lets the body yield and the couple dominates.
+    let soft = BalancerConfig {
+        yaw_kp_nm_per_rad: 20.0,
+        yaw_kd_nms_per_rad: 10.0,
+        ..Default::default()
+    };
+    let (lever_s, couple_s, rel_yaw_s) = turn_torques(soft, lean_y);
+    println!(
+        "kp 20: {lever_s:.2} + {couple_s:.2} N m, relative yaw {:.2} deg",
+        rel_yaw_s.to_degrees()
+    );
+    assert!(couple_s > lever_s, "couple {couple_s} vs lever {lever_s}");
+}

@@ -449,11 +449,12 @@ pub struct FeedbackConfig {
     /// It also scales the v feedback, so that `kp_per_s` stays a bandwidth of chair + robot.
     pub extra_forward_mass_kg: f64,
     /// Extra yaw inertia about O fed forward on the yaw acceleration, kg m^2. A balancing robot
-    /// D behind O must be accelerated sideways by its own lateral lean while the chair turns, and
-    /// that lean acts on the chair through the handle lever d: about m_robot (h_c / h_f) D d.
-    /// 0 for the quasi-static robot. Scales the omega feedback like `extra_forward_mass_kg`.
-    /// Measured on step-loaded: 7 kg m^2 raised the omega overshoot from 26 % to 76 %, so the
-    /// yaw path is not that simple (the arms also couple the body yaw loop); config leaves it 0.
+    /// L behind O must be accelerated sideways (L omega_dot) by its own lateral lean while the chair
+    /// turns, and that lean acts on the chair through the handle lever d: about
+    /// m_robot (h_c / h_f) L d, 90 kg x 0.45 m x 0.15 m = 6 kg m^2. 0 for the quasi-static robot.
+    /// Scales the omega feedback like `extra_forward_mass_kg`. This holds only while the body
+    /// holds its yaw relative to the chair (the balancer's stiff yaw PD): with a soft one the arms'
+    /// yaw couple also turned the chair and 7 kg m^2 raised the loaded omega overshoot to 76 %.
     #[serde(default)]
     pub extra_yaw_inertia_kgm2: f64,
     /// Time constants [v s, omega s] of the first-order reference model that the feedback

@@ -122,6 +122,24 @@ pub fn fuse_with_prior(
     }))
 }
 
+/// Body yaw and yaw-rate setpoints for the balancer, (rad, rad/s).
+///
+/// Body yaw = chair heading + beta (R_WB = R_z(beta)); before any odometry, heading 0 (the sim's
+/// start). The rate is what the chair is expected to do, the reference model's omega, not the
+/// rate-limited reference that the chair lags: a rate setpoint ahead of the chair drives the body
+/// ahead of it, and through the arms' yaw couple the chair then gets more torque than the lean
+/// asked for. The paper mode's model reference is its reference.
+pub fn body_yaw_setpoint(
+    heading_rad: Option<f64>,
+    out: &PusherOutput,
+    beta_rate: f64,
+) -> (f64, f64) {
+    (
+        heading_rad.unwrap_or(0.0) + out.steering_angle_rad,
+        out.model_reference.omega_radps + beta_rate,
+    )
+}
+
 pub fn main() -> std::process::ExitCode {
     let args = Args::parse();
     runtime::logging::init("pusher");
@@ -294,10 +312,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             .unwrap_or(0.0);
         let mut lean = LeanCommand::default();
         lean.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
-        // Body yaw = chair heading + beta (R_WB = R_z(beta)); before any odometry, no setpoint
-        // change: heading 0 is the sim's start, and the balancer holds its latched yaw.
-        lean.yaw_rad = node.heading_rad.unwrap_or(0.0) + out.steering_angle_rad;
-        lean.yaw_rate_radps = out.reference.omega_radps + beta_rate;
+        (lean.yaw_rad, lean.yaw_rate_radps) = body_yaw_setpoint(node.heading_rad, &out, beta_rate);
         lean.hold_position = 0;
         lean_out.publish(tick, lean)?;
 
@@ -386,6 +401,36 @@ mod tests {
         assert!(!new.was_stale);
         assert!(new.restore(&[0xff; 4]).is_err());
         assert_eq!(new.pusher.config(), &new_cfg);
+    }
+
+    #[test]
+    fn body_yaw_follows_the_chair_not_the_reference_it_lags() {
+        let mut cfg = PusherConfig {
+            mode: PushMode::Improved,
+            ..PusherConfig::default()
+        };
+        cfg.feedback.reference_model_time_constant_s = [0.4, 0.4];
+        let mut p = Pusher::new(cfg).unwrap();
+        let phi = Phi([70.0, 14.0, 0.0, 12.0, 30.0]);
+        let mut out = PusherOutput::default();
+        for _ in 0..30 {
+            out = p
+                .step(&PusherInput {
+                    command: Some(ChairVelocity::new(0.2, 0.18)),
+                    command_age_s: 0.0,
+                    measured: Some(ChairVelocity::new(0.2, 0.0)),
+                    phi,
+                    dt_s: 0.01,
+                })
+                .unwrap();
+        }
+        // 0.3 s into the turn the reference is at 0.12 rad/s, its model (what the chair can
+        // follow) well behind.
+        assert!(out.model_reference.omega_radps < 0.6 * out.reference.omega_radps);
+        let (yaw, rate) = body_yaw_setpoint(Some(0.4), &out, 0.01);
+        assert_eq!(yaw, 0.4 + out.steering_angle_rad);
+        assert_eq!(rate, out.model_reference.omega_radps + 0.01);
+        assert_eq!(body_yaw_setpoint(None, &out, 0.0).0, out.steering_angle_rad);
     }
 
     #[test]
