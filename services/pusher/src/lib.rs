@@ -279,7 +279,8 @@ pub struct SteeringConfig {
     /// paper's scheme does when turning in place. Why: the arms hold the handles stiffly, so every
     /// change of beta is a yaw motion imposed on the chair, and on the empty chair an EKF estimate
     /// phi2 < -sigma_omega / v flipped beta's sign mid-turn. Measured (3 seeds, yaw fix in place):
-    /// a 10 deg limit gave omega overshoot 55 % (empty) / 49 % (loaded), 0 gave 11 % / 34 %.
+    /// a 10 deg limit gave omega overshoot 55 % (empty) / 49 % (loaded), 0 gave 11 % / 34 %
+    /// (balancer yaw kp 20); with the stiff yaw PD (kp 400) 10 deg gave 61 % / 13 %, 0 gave 4 % / 5 %.
     /// Default: 35 deg (the same as `limit_rad`).
     #[serde(default = "default_improved_limit_rad")]
     pub improved_limit_rad: f64,
