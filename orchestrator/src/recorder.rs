@@ -2,6 +2,8 @@
 //! message of the chosen topics as JSON lines. In lockstep the file is deterministic: messages are
 //! taken as visible at each tick (the same rule as every input), sorted by (stamp, topic, seq),
 //! and the wall-clock publish time is zeroed, so the same config and seed give the same bytes.
+//! The loop only copies the messages out; a writer thread formats and writes them (JSON costs
+//! microseconds per message, and in lockstep every tick waits for the recorder's acknowledgement).
 
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
@@ -17,38 +19,60 @@ use std::time::Duration;
 pub const RECORDER_RATE_HZ: f64 = 100.0;
 pub const RECORDER_NAME: &str = "recorder";
 
+/// A message copied out of shared memory, formatted later by the writer thread.
+type Line = Box<dyn FnOnce() -> String + Send>;
+
+/// Sort key (stamp, topic index, seq) and the deferred line.
+type Entry = (i64, usize, u64, Line);
+
+/// Batches in flight to the writer: bounded, so a slow disk slows the run instead of growing
+/// memory without limit (nothing is dropped).
+const WRITER_QUEUE_BATCHES: usize = 256;
+
 trait Stream {
-    fn take(
-        &mut self,
-        tick: &Tick,
-        out: &mut Vec<(i64, usize, u64, String)>,
-    ) -> runtime::Result<()>;
+    fn take(&mut self, tick: &Tick, out: &mut Vec<Entry>) -> runtime::Result<()>;
 }
 
 struct TypedStream<T: Message> {
     index: usize,
-    topic: String,
+    topic: Arc<str>,
     input: Input<T>,
 }
 
 impl<T: Message> Stream for TypedStream<T> {
-    fn take(
-        &mut self,
-        tick: &Tick,
-        out: &mut Vec<(i64, usize, u64, String)>,
-    ) -> runtime::Result<()> {
+    fn take(&mut self, tick: &Tick, out: &mut Vec<Entry>) -> runtime::Result<()> {
         for (m, _) in self.input.take_all(tick)? {
             let h = *m.header();
-            let line = format!(
-                "{{\"t\":{},\"topic\":\"{}\",\"msg\":{}}}",
-                h.stamp_ns,
-                self.topic,
-                shared_types::registry::deterministic_json(&m)
-            );
+            let topic = self.topic.clone();
+            let line: Line = Box::new(move || {
+                format!(
+                    "{{\"t\":{},\"topic\":\"{}\",\"msg\":{}}}",
+                    h.stamp_ns,
+                    topic,
+                    shared_types::registry::deterministic_json(&m)
+                )
+            });
             out.push((h.stamp_ns, self.index, h.seq, line));
         }
         Ok(())
     }
+}
+
+/// Formats and writes sorted batches until the channel closes; returns the lines written.
+fn write_lines(
+    batches: std::sync::mpsc::Receiver<Vec<Entry>>,
+    mut w: std::io::BufWriter<std::fs::File>,
+) -> std::io::Result<u64> {
+    let mut n = 0;
+    for batch in batches {
+        for (_, _, _, line) in batch {
+            w.write_all(line().as_bytes())?;
+            w.write_all(b"\n")?;
+            n += 1;
+        }
+    }
+    w.flush()?;
+    Ok(n)
 }
 
 struct Opener<'a> {
@@ -69,7 +93,7 @@ impl MessageVisitor for Opener<'_> {
         )?;
         Ok(Box::new(TypedStream {
             index: self.index,
-            topic: self.topic,
+            topic: self.topic.into(),
             input,
         }))
     }
@@ -149,29 +173,29 @@ pub fn run(
     }
     let file = std::fs::File::create(&spec.out)
         .map_err(|e| format!("creating {}: {e}", spec.out.display()))?;
-    let mut w = std::io::BufWriter::new(file);
-    let mut batch = Vec::new();
+    let (to_writer, batches) = std::sync::mpsc::sync_channel::<Vec<Entry>>(WRITER_QUEUE_BATCHES);
+    let writer = std::thread::Builder::new()
+        .name("recorder-writer".into())
+        .spawn(move || write_lines(batches, std::io::BufWriter::new(file)))
+        .map_err(|e| format!("starting the recorder's writer thread: {e}"))?;
+    let mut batch: Vec<Entry> = Vec::new();
     let mut total = 0u64;
-    let write_batch = |batch: &mut Vec<(i64, usize, u64, String)>,
-                       w: &mut std::io::BufWriter<std::fs::File>|
-     -> std::io::Result<u64> {
+    // False once the writer stopped (an I/O error, reported when it is joined).
+    let mut writer_alive = true;
+    let mut send_batch = |batch: &mut Vec<Entry>| -> u64 {
         batch.sort_by_key(|a| (a.0, a.1, a.2));
         let n = batch.len() as u64;
-        for (_, _, _, line) in batch.drain(..) {
-            w.write_all(line.as_bytes())?;
-            w.write_all(b"\n")?;
+        if writer_alive && n > 0 && to_writer.send(std::mem::take(batch)).is_err() {
+            writer_alive = false;
         }
-        Ok(n)
+        batch.clear();
+        n
     };
-    let mut io_err = None;
     let outcome = ctx.run(LoopSpec::periodic(RECORDER_RATE_HZ), |tick| {
         for s in streams.iter_mut() {
             s.take(tick, &mut batch)?;
         }
-        match write_batch(&mut batch, &mut w) {
-            Ok(n) => total += n,
-            Err(e) => io_err = Some(e),
-        }
+        total += send_batch(&mut batch);
         let now = runtime::clock::wall_ns();
         if progress
             .first_wall_ns
@@ -198,13 +222,14 @@ pub fn run(
     for s in streams.iter_mut() {
         s.take(&end, &mut batch).map_err(|e| e.to_string())?;
     }
-    total += write_batch(&mut batch, &mut w).map_err(|e| e.to_string())?;
-    w.flush()
+    total += send_batch(&mut batch);
+    drop(to_writer);
+    let written = writer
+        .join()
+        .map_err(|_| "the recorder's writer thread panicked".to_string())?
         .map_err(|e| format!("writing {}: {e}", spec.out.display()))?;
-    if let Some(e) = io_err {
-        return Err(format!("writing {}: {e}", spec.out.display()));
-    }
+    debug_assert_eq!(written, total);
     outcome.map_err(|e| e.to_string())?;
-    progress.messages.store(total, Ordering::Relaxed);
-    Ok(total)
+    progress.messages.store(written, Ordering::Relaxed);
+    Ok(written)
 }
