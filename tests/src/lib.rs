@@ -95,6 +95,34 @@ impl TestDomain {
         serde_json::from_str(&r).expect("control response is JSON")
     }
 
+    /// Requests a hot-swap of `service` with `--set` overrides (and another binary if given) and
+    /// waits up to `timeout` for it to end; returns the final `swap_status`, or the refusal.
+    pub fn swap(
+        &self,
+        service: &str,
+        set: &[&str],
+        bin: Option<&str>,
+        timeout: Duration,
+    ) -> serde_json::Value {
+        let req = serde_json::json!({"cmd": "swap", "service": service, "set": set, "bin": bin});
+        let r = self.control(&req.to_string());
+        let Some(id) = r["swap_id"].as_u64() else {
+            return r;
+        };
+        let t0 = std::time::Instant::now();
+        loop {
+            let v = self.control(&format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#));
+            if v["done"] == true {
+                return v;
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "swap {id} of {service} did not end within {timeout:?}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     /// Waits until the orchestrator answers and `pred(status)` holds.
     pub fn wait_status(
         &self,

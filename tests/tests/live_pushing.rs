@@ -7,7 +7,7 @@ use e2e_tests::{Scratch, TestDomain, service, workspace_root};
 use orchestrator::metrics::pushing::smooth_zero_phase;
 use orchestrator::recording::Recording;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// config/pipelines/push.toml in real time with the loaded chair and the step-loaded profile
 /// (hold 2 s, v 0.2 m/s from 2 s, omega 0.18 rad/s from 12 s), recording `record`.
@@ -85,19 +85,7 @@ fn hot_swapped_ekf_continues_its_estimate() {
     d.wait_status(Duration::from_secs(30), all_running);
     // 9 s into the run: 7 s of the v step, the estimate has left the 60 kg prior.
     std::thread::sleep(Duration::from_secs(9));
-    let r = d.control(r#"{"cmd":"swap","service":"sysid","set":["max-age-ms=60"]}"#);
-    let id = r["swap_id"]
-        .as_u64()
-        .unwrap_or_else(|| panic!("swap refused: {r}"));
-    let t0 = Instant::now();
-    let done = loop {
-        let v = d.control(&format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#));
-        if v["done"] == true {
-            break v;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(20), "swap did not end");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let done = d.swap("sysid", &["max-age-ms=60"], None, Duration::from_secs(20));
     assert_eq!(done["swapped"], true, "{done}");
     std::thread::sleep(Duration::from_secs(2));
     stop(&mut d, orch, &log);

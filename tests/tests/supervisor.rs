@@ -182,22 +182,12 @@ fn swap_hands_over_state_without_a_missed_or_duplicated_tick() {
     );
     d.wait_status(Duration::from_secs(20), running);
     std::thread::sleep(Duration::from_millis(500));
-    let r = d.control(r#"{"cmd":"swap","service":"stub-controller","set":["ki=0.5"]}"#);
-    let id = r["swap_id"]
-        .as_u64()
-        .unwrap_or_else(|| panic!("swap refused: {r}"));
-    let t0 = Instant::now();
-    let done = loop {
-        let v = d.control(&format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#));
-        if v["done"] == true {
-            break v;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "swap did not finish"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let done = d.swap(
+        "stub-controller",
+        &["ki=0.5"],
+        None,
+        Duration::from_secs(20),
+    );
     assert_eq!(done["swapped"], true, "{done}");
     std::thread::sleep(Duration::from_millis(500));
     d.control(r#"{"cmd":"stop"}"#);
@@ -264,19 +254,8 @@ fn swap_rollbacks_keep_the_old_instance() {
     );
     let st = d.wait_status(Duration::from_secs(20), running);
     let pid = pid_of(&st, "stub-controller");
-    let swap = |set: &str, bin: Option<&str>| -> serde_json::Value {
-        let req = serde_json::json!({"cmd": "swap", "service": "stub-controller", "set": [set], "bin": bin}).to_string();
-        let r = d.control(&req);
-        let Some(id) = r["swap_id"].as_u64() else {
-            return r;
-        };
-        loop {
-            let v = d.control(&format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#));
-            if v["done"] == true {
-                return v;
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
+    let swap = |set: &str, bin: Option<&str>| {
+        d.swap("stub-controller", &[set], bin, Duration::from_secs(30))
     };
     // Bad binary: refused before anything starts.
     let r = swap("kp=200", Some("/nonexistent/stub-controller"));

@@ -14,6 +14,7 @@
 /// A drawn outline: points in metres.
 type Polyline = Vec<(f64, f64)>;
 
+use super::pushing::smooth_zero_phase;
 use super::{Evaluated, MetricSet};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
@@ -203,27 +204,6 @@ pub fn disc_clearance_m(grid: &Grid, center: [f64; 2], radius_m: f64, search_m: 
     best
 }
 
-/// Zero-phase moving average of a uniformly or non-uniformly sampled series.
-fn moving_average(v: &[(f64, f64)], window_s: f64) -> Vec<f64> {
-    let half = window_s / 2.0;
-    let mut prefix = vec![0.0];
-    for (_, x) in v {
-        prefix.push(prefix.last().copied().unwrap_or(0.0) + x);
-    }
-    let (mut lo, mut hi) = (0usize, 0usize);
-    v.iter()
-        .map(|(t, _)| {
-            while lo < v.len() && v[lo].0 < t - half - 1e-9 {
-                lo += 1;
-            }
-            while hi < v.len() && v[hi].0 <= t + half + 1e-9 {
-                hi += 1;
-            }
-            (prefix[hi] - prefix[lo]) / (hi - lo).max(1) as f64
-        })
-        .collect()
-}
-
 fn polyline_m(points: &[[f64; 2]]) -> f64 {
     points
         .windows(2)
@@ -358,7 +338,9 @@ pub fn evaluate(
         .iter()
         .filter_map(|(t, m)| xy_of(m, "/accel_w_mps2").map(|a| (*t, a[0].hypot(a[1]))))
         .collect();
-    let max_accel_mps2 = moving_average(&accel, 0.2).into_iter().fold(0.0, f64::max);
+    let max_accel_mps2 = smooth_zero_phase(&accel, 0.2)
+        .into_iter()
+        .fold(0.0, |m, (_, a)| f64::max(m, a));
 
     let final_pose = compose(&to_map, &truth.last().expect("not empty").1);
     let final_xy_error_m = final_pose.distance_to(&goal);
