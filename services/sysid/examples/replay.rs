@@ -35,6 +35,10 @@ struct Args {
     /// Write t, m, sigma_v, F_c, tau_s, gate flags of each run to `<csv>.<n>.csv`.
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// Diagnostic: feed the simulator's true wrench and velocity (`truth/chair`) instead of the
+    /// sensed ones, to tell filter-structure effects from sensor noise and bias.
+    #[arg(long)]
+    truth_input: bool,
 }
 
 fn ekf_config(args: &Args) -> EkfConfig {
@@ -88,6 +92,7 @@ fn main() {
         let mut recorded = vec![];
         let mut first_motion = None;
         let mut m_true = f64::NAN;
+        let mut truth = vec![];
         for line in text.lines() {
             let Ok(v) = serde_json::from_str::<Value>(line) else {
                 break;
@@ -121,7 +126,17 @@ fn main() {
                         first_motion = Some(t as f64 * 1e-9);
                     }
                 }
-                "truth/chair" if m_true.is_nan() => m_true = msg["mass_kg"].as_f64().unwrap(),
+                "truth/chair" => {
+                    if m_true.is_nan() {
+                        m_true = msg["mass_kg"].as_f64().unwrap();
+                    }
+                    let f = |k: &str| msg[k].as_f64().unwrap();
+                    truth.push((
+                        t,
+                        [f("force_x_n"), f("torque_o_nm")],
+                        [f("v_mps"), f("omega_radps")],
+                    ));
+                }
                 _ => {}
             }
         }
@@ -152,7 +167,15 @@ fn main() {
             if k == 0 {
                 continue;
             }
-            let g = ChairWrench::new(sum[0] / k as f64, sum[1] / k as f64);
+            let mut g = ChairWrench::new(sum[0] / k as f64, sum[1] / k as f64);
+            let (mut v, mut w) = (v, w);
+            if args.truth_input {
+                let Some((_, tg, tz)) = truth.iter().find(|x| x.0 == t) else {
+                    continue;
+                };
+                g = ChairWrench::new(tg[0], tg[1]);
+                (v, w) = (tz[0], tz[1]);
+            }
             let Ok(e) = ekf.step(g, ChairVelocity::new(v, w), dt) else {
                 continue;
             };
