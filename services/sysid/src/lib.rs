@@ -11,7 +11,14 @@
 //!   filtered input then drives the filtered output, so the model stays consistent; filtering only Gamma
 //!   delays the input against z and biased a 79.4 kg estimate to 18 kg (model notes). If the caller can
 //!   only supply a pre-filtered Gamma, set the Gamma window to 1 and the z window to the same length as
-//!   the upstream filter (same rate), see [`EkfConfig::gamma_window`].
+//!   the upstream filter (same rate), see [`EkfConfig::gamma_window`]. Which Gamma sample drives
+//!   the step into tick k (the previous one, or with [`EkfConfig::gamma_interval_mean`] the one
+//!   stamped k) is a config choice: the sim's dynamics follow the force stamped k more closely,
+//!   but on the step experiments that alignment left one loaded seed's mass 6 % low until the
+//!   stop, so the shipped config keeps the previous sample.
+//! - **Longer windows against input noise**: at constant speed the wrench noise is an error in
+//!   the input variable that attenuates the estimated 1/m (the mass drifts up during a hold even
+//!   with the simulator's true wrench as input). The shipped config averages over 0.4 s.
 //! - **Projection** of phi onto the physical limits after every update; optionally
 //!   ([`EkfConfig::weighted_projection`]) the lower bounds by a covariance-weighted projection,
 //!   so that the states correlated with a clamped one move with it.
@@ -214,6 +221,13 @@ pub struct EkfConfig {
     pub yaw_viscous_initial_std: f64,
     /// Its random walk per sqrt(s).
     pub yaw_viscous_process_std: f64,
+    /// The Gamma sample of tick k is the mean over (k-1, k] (the node's arm-state path averages
+    /// the 500 Hz samples up to the odometry stamp), so it drives the prediction into tick k.
+    /// False: the previous tick's Gamma does (an input sampled at the start of the interval).
+    /// Measured on the sim: v[k] - v[k-1] follows the force stamped k (residual 0.43 N rms)
+    /// better than the one stamped k-1 (0.56 N).
+    #[serde(default)]
+    pub gamma_interval_mean: bool,
 }
 
 impl Default for EkfConfig {
@@ -243,6 +257,7 @@ impl Default for EkfConfig {
             coulomb_yaw_viscous: false,
             yaw_viscous_initial_std: 4.0,
             yaw_viscous_process_std: 0.005,
+            gamma_interval_mean: false,
         }
     }
 }
@@ -448,7 +463,8 @@ pub struct Ekf {
     p: StateMatrix,
     gamma_filter: MovingAverage2,
     z_filter: MovingAverage2,
-    /// Filtered Gamma of the previous tick: it acts over [k-1, k].
+    /// Filtered Gamma of the previous tick: it acts over [k-1, k] (unless
+    /// [`EkfConfig::gamma_interval_mean`]).
     last_gamma: Option<[f64; 2]>,
     /// Filtered z history (one window) for the excitation acceleration.
     z_history: VecDeque<[f64; 2]>,
@@ -818,6 +834,11 @@ impl Ekf {
                 self.x[1] = z_f[1];
             }
             Some(g) => {
+                let g = if self.cfg.gamma_interval_mean {
+                    gamma_f
+                } else {
+                    g
+                };
                 self.predict(Vector2::new(g[0], g[1]), dt, &gate)?;
                 self.update(Vector2::new(z_f[0], z_f[1]), &gate)?;
             }
@@ -1499,6 +1520,37 @@ mod tests {
         frozen.project_bounds(&g);
         assert_eq!(frozen.x[6], 10.0);
         assert_eq!(frozen.x[COULOMB_FORCE], 0.0);
+    }
+
+    #[test]
+    fn interval_mean_gamma_drives_the_prediction_into_its_own_tick() {
+        // One tick at rest, then a push: with `gamma_interval_mean` the push already drives the
+        // prediction into its own tick; without, only the next one (sample-and-hold).
+        let run = |interval_mean: bool| {
+            let cfg = EkfConfig {
+                gamma_interval_mean: interval_mean,
+                ..EkfConfig::default().with_filter_window(1)
+            };
+            let mut ekf = Ekf::new(cfg).unwrap();
+            ekf.step(
+                ChairWrench::new(0.0, 0.0),
+                ChairVelocity::new(0.0, 0.0),
+                0.01,
+            )
+            .unwrap();
+            ekf.step(
+                ChairWrench::new(60.0, 0.0),
+                ChairVelocity::new(0.0, 0.0),
+                0.01,
+            )
+            .unwrap()
+            .velocity
+            .v_mps
+        };
+        assert_eq!(run(false), 0.0);
+        // 60 N on the prior's 60 kg for 10 ms predicts 0.01 m/s, pulled back towards z = 0.
+        let v = run(true);
+        assert!(v > 1e-4 && v < 0.01, "{v}");
     }
 
     #[test]
