@@ -370,6 +370,18 @@ mod tests {
     }
 
     #[test]
+    fn shipped_config_loads_with_its_gating_table() {
+        // The shipped [ekf] / [ekf.gating] tables parse (unknown keys are rejected) and keep the
+        // "pushed" threshold below the empty chair's rolling push (2.3 N), where a 2 N gate
+        // selected the hold's samples by their noise.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sysid.toml");
+        let cfg = load_config(Some(&path), Some(ModelArg::Coulomb)).unwrap();
+        assert!(cfg.estimate_coulomb);
+        assert!(cfg.gating.min_force_n < 0.5);
+        assert_eq!(cfg.gamma_window, cfg.measurement_window);
+    }
+
+    #[test]
     fn sample_interval_comes_from_the_stamps_within_reason() {
         assert_eq!(sample_interval_s(None, 10_000_000, 0.01), 0.01);
         assert!((sample_interval_s(Some(0), 20_000_000, 0.01) - 0.02).abs() < 1e-12);
