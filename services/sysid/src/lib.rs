@@ -24,7 +24,8 @@
 //!   so that the states correlated with a clamped one move with it.
 //! - **Excitation gating**: parameter rows of the Kalman gain are zeroed (and their random walk paused)
 //!   while excitation is low: the chair must move and be pushed or accelerate; phi2 (m p_x) only while
-//!   turning and moving; phi3, phi4 (yaw terms) only while turning.
+//!   turning and moving; phi3, phi4 (yaw terms) only while turning; optionally
+//!   ([`EkfConfig::mass_needs_rolling`]) phi1 only while rolling.
 //! - **Input rejection**: NaN/inf or non-positive dt give an error and leave the state untouched.
 //!
 //! Optional extension, off by default ([`EkfConfig::estimate_coulomb`]): two more states, the
@@ -228,6 +229,10 @@ pub struct EkfConfig {
     /// better than the one stamped k-1 (0.56 N).
     #[serde(default)]
     pub gamma_interval_mean: bool,
+    /// phi1 (the mass) updates only while the chair rolls (|v| above the gate's speed), not
+    /// while it only turns in place. False: the paper's gate (any excitation).
+    #[serde(default)]
+    pub mass_needs_rolling: bool,
 }
 
 impl Default for EkfConfig {
@@ -258,6 +263,7 @@ impl Default for EkfConfig {
             yaw_viscous_initial_std: 4.0,
             yaw_viscous_process_std: 0.005,
             gamma_interval_mean: false,
+            mass_needs_rolling: false,
         }
     }
 }
@@ -866,7 +872,10 @@ impl Ekf {
         GateState {
             excited,
             phi_updated: [
-                excited,
+                // m multiplies only vd (the x channel's phi2 omega^2 and phi3 omd are their own
+                // parameters): without rolling it is unobservable, and a turn in place let it
+                // wander (34.6 kg chair: 73-84 kg).
+                excited && (rolling || !self.cfg.mass_needs_rolling),
                 excited && turning && rolling,
                 excited && turning,
                 excited && turning,
@@ -1551,6 +1560,34 @@ mod tests {
         // 60 N on the prior's 60 kg for 10 ms predicts 0.01 m/s, pulled back towards z = 0.
         let v = run(true);
         assert!(v > 1e-4 && v < 0.01, "{v}");
+    }
+
+    #[test]
+    fn mass_needs_rolling_freezes_it_during_a_turn_in_place() {
+        // Turning in place (v = 0) with a varying torque: m multiplies only vd, so it is not
+        // observable; with the flag it stays exactly at its prior, without it moves.
+        let run = |mass_needs_rolling: bool| {
+            let cfg = EkfConfig {
+                mass_needs_rolling,
+                estimate_coulomb: true,
+                coulomb_yaw_viscous: true,
+                ..Default::default()
+            };
+            let mut ekf = Ekf::new(cfg).unwrap();
+            let mut rng = Rng(21);
+            for k in 0..500 {
+                let w = 0.3 + 0.1 * (k as f64 * 0.05).sin();
+                ekf.step(
+                    ChairWrench::new(0.5 * rng.normal(), 4.0 + 2.0 * (k as f64 * 0.05).cos()),
+                    ChairVelocity::new(0.005 * rng.normal(), w + 0.01 * rng.normal()),
+                    0.01,
+                )
+                .unwrap();
+            }
+            ekf.phi().mass_kg()
+        };
+        assert_eq!(run(true), Phi::PAPER_INITIAL.0[0]);
+        assert_ne!(run(false), Phi::PAPER_INITIAL.0[0]);
     }
 
     #[test]
