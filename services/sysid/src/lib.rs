@@ -11,13 +11,21 @@
 //!   filtered input then drives the filtered output, so the model stays consistent; filtering only Gamma
 //!   delays the input against z and biased a 79.4 kg estimate to 18 kg (model notes). If the caller can
 //!   only supply a pre-filtered Gamma, set the Gamma window to 1 and the z window to the same length as
-//!   the upstream filter (same rate), see [`EkfConfig::gamma_window`].
+//!   the upstream filter (same rate), see [`EkfConfig::gamma_window`]. Which Gamma sample drives
+//!   the step into tick k (the previous one, or with [`EkfConfig::gamma_interval_mean`] the one
+//!   stamped k) is a config choice: the sim's dynamics follow the force stamped k more closely,
+//!   but on the step experiments that alignment left one loaded seed's mass 6 % low until the
+//!   stop, so the shipped config keeps the previous sample.
+//! - **Longer windows against input noise**: at constant speed the wrench noise is an error in
+//!   the input variable that attenuates the estimated 1/m (the mass drifts up during a hold even
+//!   with the simulator's true wrench as input). The shipped config averages over 0.4 s.
 //! - **Projection** of phi onto the physical limits after every update; optionally
 //!   ([`EkfConfig::weighted_projection`]) the lower bounds by a covariance-weighted projection,
 //!   so that the states correlated with a clamped one move with it.
 //! - **Excitation gating**: parameter rows of the Kalman gain are zeroed (and their random walk paused)
 //!   while excitation is low: the chair must move and be pushed or accelerate; phi2 (m p_x) only while
-//!   turning and moving; phi3, phi4 (yaw terms) only while turning.
+//!   turning and moving; phi3, phi4 (yaw terms) only while turning; optionally
+//!   ([`EkfConfig::mass_needs_rolling`]) phi1 only while rolling.
 //! - **Input rejection**: NaN/inf or non-positive dt give an error and leave the state untouched.
 //!
 //! Optional extension, off by default ([`EkfConfig::estimate_coulomb`]): two more states, the
@@ -214,6 +222,17 @@ pub struct EkfConfig {
     pub yaw_viscous_initial_std: f64,
     /// Its random walk per sqrt(s).
     pub yaw_viscous_process_std: f64,
+    /// The Gamma sample of tick k is the mean over (k-1, k] (the node's arm-state path averages
+    /// the 500 Hz samples up to the odometry stamp), so it drives the prediction into tick k.
+    /// False: the previous tick's Gamma does (an input sampled at the start of the interval).
+    /// Measured on the sim: v[k] - v[k-1] follows the force stamped k (residual 0.43 N rms)
+    /// better than the one stamped k-1 (0.56 N).
+    #[serde(default)]
+    pub gamma_interval_mean: bool,
+    /// phi1 (the mass) updates only while the chair rolls (|v| above the gate's speed), not
+    /// while it only turns in place. False: the paper's gate (any excitation).
+    #[serde(default)]
+    pub mass_needs_rolling: bool,
 }
 
 impl Default for EkfConfig {
@@ -243,6 +262,8 @@ impl Default for EkfConfig {
             coulomb_yaw_viscous: false,
             yaw_viscous_initial_std: 4.0,
             yaw_viscous_process_std: 0.005,
+            gamma_interval_mean: false,
+            mass_needs_rolling: false,
         }
     }
 }
@@ -448,7 +469,8 @@ pub struct Ekf {
     p: StateMatrix,
     gamma_filter: MovingAverage2,
     z_filter: MovingAverage2,
-    /// Filtered Gamma of the previous tick: it acts over [k-1, k].
+    /// Filtered Gamma of the previous tick: it acts over [k-1, k] (unless
+    /// [`EkfConfig::gamma_interval_mean`]).
     last_gamma: Option<[f64; 2]>,
     /// Filtered z history (one window) for the excitation acceleration.
     z_history: VecDeque<[f64; 2]>,
@@ -818,6 +840,11 @@ impl Ekf {
                 self.x[1] = z_f[1];
             }
             Some(g) => {
+                let g = if self.cfg.gamma_interval_mean {
+                    gamma_f
+                } else {
+                    g
+                };
                 self.predict(Vector2::new(g[0], g[1]), dt, &gate)?;
                 self.update(Vector2::new(z_f[0], z_f[1]), &gate)?;
             }
@@ -845,7 +872,10 @@ impl Ekf {
         GateState {
             excited,
             phi_updated: [
-                excited,
+                // m multiplies only vd (the x channel's phi2 omega^2 and phi3 omd are their own
+                // parameters): without rolling it is unobservable, and a turn in place let it
+                // wander (34.6 kg chair: 73-84 kg).
+                excited && (rolling || !self.cfg.mass_needs_rolling),
                 excited && turning && rolling,
                 excited && turning,
                 excited && turning,
@@ -1499,6 +1529,65 @@ mod tests {
         frozen.project_bounds(&g);
         assert_eq!(frozen.x[6], 10.0);
         assert_eq!(frozen.x[COULOMB_FORCE], 0.0);
+    }
+
+    #[test]
+    fn interval_mean_gamma_drives_the_prediction_into_its_own_tick() {
+        // One tick at rest, then a push: with `gamma_interval_mean` the push already drives the
+        // prediction into its own tick; without, only the next one (sample-and-hold).
+        let run = |interval_mean: bool| {
+            let cfg = EkfConfig {
+                gamma_interval_mean: interval_mean,
+                ..EkfConfig::default().with_filter_window(1)
+            };
+            let mut ekf = Ekf::new(cfg).unwrap();
+            ekf.step(
+                ChairWrench::new(0.0, 0.0),
+                ChairVelocity::new(0.0, 0.0),
+                0.01,
+            )
+            .unwrap();
+            ekf.step(
+                ChairWrench::new(60.0, 0.0),
+                ChairVelocity::new(0.0, 0.0),
+                0.01,
+            )
+            .unwrap()
+            .velocity
+            .v_mps
+        };
+        assert_eq!(run(false), 0.0);
+        // 60 N on the prior's 60 kg for 10 ms predicts 0.01 m/s, pulled back towards z = 0.
+        let v = run(true);
+        assert!(v > 1e-4 && v < 0.01, "{v}");
+    }
+
+    #[test]
+    fn mass_needs_rolling_freezes_it_during_a_turn_in_place() {
+        // Turning in place (v = 0) with a varying torque: m multiplies only vd, so it is not
+        // observable; with the flag it stays exactly at its prior, without it moves.
+        let run = |mass_needs_rolling: bool| {
+            let cfg = EkfConfig {
+                mass_needs_rolling,
+                estimate_coulomb: true,
+                coulomb_yaw_viscous: true,
+                ..Default::default()
+            };
+            let mut ekf = Ekf::new(cfg).unwrap();
+            let mut rng = Rng(21);
+            for k in 0..500 {
+                let w = 0.3 + 0.1 * (k as f64 * 0.05).sin();
+                ekf.step(
+                    ChairWrench::new(0.5 * rng.normal(), 4.0 + 2.0 * (k as f64 * 0.05).cos()),
+                    ChairVelocity::new(0.005 * rng.normal(), w + 0.01 * rng.normal()),
+                    0.01,
+                )
+                .unwrap();
+            }
+            ekf.phi().mass_kg()
+        };
+        assert_eq!(run(true), Phi::PAPER_INITIAL.0[0]);
+        assert_ne!(run(false), Phi::PAPER_INITIAL.0[0]);
     }
 
     #[test]
