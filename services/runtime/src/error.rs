@@ -44,8 +44,5 @@ pub(crate) fn ipc_lazy<E: fmt::Debug>(what: impl FnOnce() -> String) -> impl FnO
 
 pub(crate) fn ipc<E: fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> Error {
     let what = what.into();
-    move |e| Error::Ipc {
-        what,
-        detail: format!("{e:?}"),
-    }
+    ipc_lazy(move || what)
 }

@@ -219,15 +219,13 @@ impl Master {
         let spin_until = last_progress + self.settings.spin;
         loop {
             self.drain(node, Some(tick), &mut done)?;
-            let waiting: Vec<&String> = due
-                .iter()
-                .filter(|n| !done.contains(*n) && self.parts.contains_key(*n))
-                .collect();
-            if waiting.is_empty() {
+            // Checked on every pass of the poll: no allocation here.
+            let waiting = |n: &&String| !done.contains(*n) && self.parts.contains_key(*n);
+            if !due.iter().any(|n| waiting(&n)) {
                 return Ok(());
             }
             if last_progress.elapsed() > self.settings.ack_timeout {
-                let names: Vec<String> = waiting.iter().map(|s| s.to_string()).collect();
+                let names: Vec<String> = due.iter().filter(waiting).cloned().collect();
                 for n in &names {
                     tracing::warn!(
                         "lockstep: '{n}' did not finish tick {tick} within {:?}; continuing without it",

@@ -117,6 +117,19 @@ fn finite(what: &'static str, values: &[f64]) -> Result<(), SysidError> {
     }
 }
 
+fn non_negative(what: &'static str, value: f64) -> Result<(), SysidError> {
+    finite(what, &[value])?;
+    if value >= 0.0 {
+        Ok(())
+    } else {
+        Err(SysidError::OutOfRange {
+            what,
+            value,
+            limit: 0.0,
+        })
+    }
+}
+
 fn positive(what: &'static str, value: f64) -> Result<(), SysidError> {
     finite(what, &[value])?;
     if value > 0.0 {
@@ -297,14 +310,7 @@ impl EkfConfig {
             .iter()
             .chain(&self.phi_process_std)
         {
-            finite("process std", &[*s])?;
-            if *s < 0.0 {
-                return Err(SysidError::OutOfRange {
-                    what: "process std",
-                    value: *s,
-                    limit: 0.0,
-                });
-            }
+            non_negative("process std", *s)?;
         }
         for (what, n) in [
             ("gamma_window", self.gamma_window),
@@ -318,23 +324,9 @@ impl EkfConfig {
                 });
             }
         }
-        finite("rolling_resistance_coeff", &[self.rolling_resistance_coeff])?;
-        if self.rolling_resistance_coeff < 0.0 {
-            return Err(SysidError::OutOfRange {
-                what: "rolling_resistance_coeff",
-                value: self.rolling_resistance_coeff,
-                limit: 0.0,
-            });
-        }
+        non_negative("rolling_resistance_coeff", self.rolling_resistance_coeff)?;
         positive("rolling_smoothing_mps", self.rolling_smoothing_mps)?;
-        finite("scrub_torque_nm", &[self.scrub_torque_nm])?;
-        if self.scrub_torque_nm < 0.0 {
-            return Err(SysidError::OutOfRange {
-                what: "scrub_torque_nm",
-                value: self.scrub_torque_nm,
-                limit: 0.0,
-            });
-        }
+        non_negative("scrub_torque_nm", self.scrub_torque_nm)?;
         positive("scrub_smoothing_radps", self.scrub_smoothing_radps)?;
         finite("coulomb_initial", &self.coulomb_initial)?;
         for (what, v) in [
@@ -343,24 +335,10 @@ impl EkfConfig {
             ("coulomb_process_std", self.coulomb_process_std[0]),
             ("coulomb_process_std", self.coulomb_process_std[1]),
         ] {
-            finite(what, &[v])?;
-            if v < 0.0 {
-                return Err(SysidError::OutOfRange {
-                    what,
-                    value: v,
-                    limit: 0.0,
-                });
-            }
+            non_negative(what, v)?;
         }
         positive("yaw_viscous_initial_std", self.yaw_viscous_initial_std)?;
-        finite("yaw_viscous_process_std", &[self.yaw_viscous_process_std])?;
-        if self.yaw_viscous_process_std < 0.0 {
-            return Err(SysidError::OutOfRange {
-                what: "yaw_viscous_process_std",
-                value: self.yaw_viscous_process_std,
-                limit: 0.0,
-            });
-        }
+        non_negative("yaw_viscous_process_std", self.yaw_viscous_process_std)?;
         for v in self
             .coulomb_initial_std
             .iter()
