@@ -3,30 +3,47 @@
 
 use arm::{ArmInput, ArmTarget, ImpedanceConfig, ImpedanceController};
 use balancer::{Balancer, BalancerCommand, BalancerConfig, BalancerInput, LeanCommand};
-use sim::{Plant, PlantConfig, PlantInputs, TorqueCommand, TruthParams};
+use sim::{ChairOdometry, Plant, PlantConfig, PlantInputs, TorqueCommand, TruthParams};
 
-#[test]
-fn leaning_pushes_the_chair() {
-    let cfg = PlantConfig {
-        chair: TruthParams::loaded_chair(),
-        ..Default::default()
-    };
-    let mut plant = Plant::new(cfg).unwrap();
-    let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-    let arm = ImpedanceController::new(ImpedanceConfig::default()).unwrap();
-    let targets = ArmTarget {
-        pos_body_m: plant.truth().arms.hand_pos_body_m,
-        vel_body_mps: None,
-    };
-    let lean = 2.0_f64.to_radians();
-    let (mut max_lean, mut sum_fx, mut n_fx) = (0.0_f64, 0.0, 0);
-    for i in 0..20_000 {
+/// Robot, arms and loaded chair closed through the balancer (500 Hz) and the arm impedance
+/// controller holding the hands at their initial pose.
+struct Coupled {
+    plant: Plant,
+    bal: Balancer,
+    arm: ImpedanceController,
+    targets: ArmTarget,
+}
+
+impl Coupled {
+    fn new(cfg: BalancerConfig) -> Self {
+        let plant = Plant::new(PlantConfig {
+            chair: TruthParams::loaded_chair(),
+            ..Default::default()
+        })
+        .unwrap();
+        let targets = ArmTarget {
+            pos_body_m: plant.truth().arms.hand_pos_body_m,
+            vel_body_mps: None,
+        };
+        Self {
+            plant,
+            bal: Balancer::new(cfg).unwrap(),
+            arm: ImpedanceController::new(ImpedanceConfig::default()).unwrap(),
+            targets,
+        }
+    }
+
+    /// One 1 ms plant step at base tick `i`; the controllers run on even ticks with the command
+    /// `command(t, odometry)`.
+    fn step(&mut self, i: usize, command: impl Fn(f64, &ChairOdometry) -> BalancerCommand) {
         let t = i as f64 * 0.001;
         let mut inputs = PlantInputs::default();
-        if i % 2 == 0 {
-            let m = plant.measure_ballbot();
-            let arms = plant.measure_arms();
-            let out = bal
+        if i.is_multiple_of(2) {
+            let m = self.plant.measure_ballbot();
+            let arms = self.plant.measure_arms();
+            let odom = self.plant.measure_odometry();
+            let out = self
+                .bal
                 .step(
                     &BalancerInput {
                         lean_x_rad: m.lean_x_rad,
@@ -41,24 +58,18 @@ fn leaning_pushes_the_chair() {
                         yaw_rate_radps: m.yaw_rate_radps,
                         hand_pos_body_m: Some(arms.hand_pos_body_m),
                     },
-                    &BalancerCommand {
-                        lean: (t >= 1.0).then_some(LeanCommand {
-                            com_lean_x_rad: lean,
-                            com_lean_y_rad: 0.0,
-                        }),
-                        yaw_setpoint_rad: Some(plant.measure_odometry().heading_rad),
-                        ..Default::default()
-                    },
+                    &command(t, &odom),
                     0.002,
                 )
                 .unwrap();
-            let f = arm
+            let f = self
+                .arm
                 .step(
                     &ArmInput {
                         hand_pos_body_m: arms.hand_pos_body_m,
                         hand_vel_body_mps: arms.hand_vel_body_mps,
                     },
-                    &targets,
+                    &self.targets,
                 )
                 .unwrap();
             inputs.torque = Some(TorqueCommand {
@@ -69,7 +80,26 @@ fn leaning_pushes_the_chair() {
             });
             inputs.arm_force_body_n = Some(f.force_body_n);
         }
-        plant.step(&inputs, 0.001).unwrap();
+        self.plant.step(&inputs, 0.001).unwrap();
+    }
+}
+
+#[test]
+fn leaning_pushes_the_chair() {
+    let mut c = Coupled::new(BalancerConfig::default());
+    let lean = 2.0_f64.to_radians();
+    let (mut max_lean, mut sum_fx, mut n_fx) = (0.0_f64, 0.0, 0);
+    for i in 0..20_000 {
+        let t = i as f64 * 0.001;
+        c.step(i, |t, odom| BalancerCommand {
+            lean: (t >= 1.0).then_some(LeanCommand {
+                com_lean_x_rad: lean,
+                com_lean_y_rad: 0.0,
+            }),
+            yaw_setpoint_rad: Some(odom.heading_rad),
+            ..Default::default()
+        });
+        let plant = &c.plant;
         let tr = plant.truth();
         max_lean = max_lean
             .max(tr.robot.com_lean_x_rad.abs())
@@ -79,6 +109,7 @@ fn leaning_pushes_the_chair() {
             n_fx += 1;
         }
     }
+    let plant = &c.plant;
     let tr = plant.truth();
     let p = &plant.config().robot;
     let h_f = plant.config().geometry.handle_height_m;
@@ -107,73 +138,22 @@ fn leaning_pushes_the_chair() {
 /// the loaded chair with the yaw set to the chair's heading: chair torque about O from the hands'
 /// lateral forces (lever d), from their x-force couple, and the body yaw relative to the chair.
 fn turn_torques(cfg: BalancerConfig, lean_y: f64) -> (f64, f64, f64) {
-    let mut plant = Plant::new(PlantConfig {
-        chair: TruthParams::loaded_chair(),
-        ..Default::default()
-    })
-    .unwrap();
-    let mut bal = Balancer::new(cfg).unwrap();
-    let arm = ImpedanceController::new(ImpedanceConfig::default()).unwrap();
-    let targets = ArmTarget {
-        pos_body_m: plant.truth().arms.hand_pos_body_m,
-        vel_body_mps: None,
-    };
-    let g = plant.config().geometry;
+    let mut c = Coupled::new(cfg);
+    let g = c.plant.config().geometry;
     let handles = [g.left_handle_m(), g.right_handle_m()];
     let (mut lever, mut couple, mut rel_yaw, mut n) = (0.0, 0.0, 0.0, 0);
     for i in 0..15_000 {
         let t = i as f64 * 0.001;
-        let mut inputs = PlantInputs::default();
-        if i % 2 == 0 {
-            let m = plant.measure_ballbot();
-            let arms = plant.measure_arms();
-            let odom = plant.measure_odometry();
-            let out = bal
-                .step(
-                    &BalancerInput {
-                        lean_x_rad: m.lean_x_rad,
-                        lean_y_rad: m.lean_y_rad,
-                        lean_rate_x_radps: m.lean_rate_x_radps,
-                        lean_rate_y_radps: m.lean_rate_y_radps,
-                        ball_pos_x_m: m.ball_pos_x_m,
-                        ball_pos_y_m: m.ball_pos_y_m,
-                        ball_vel_x_mps: m.ball_vel_x_mps,
-                        ball_vel_y_mps: m.ball_vel_y_mps,
-                        yaw_rad: m.yaw_rad,
-                        yaw_rate_radps: m.yaw_rate_radps,
-                        hand_pos_body_m: Some(arms.hand_pos_body_m),
-                    },
-                    &BalancerCommand {
-                        lean: (t >= 1.0).then_some(LeanCommand {
-                            com_lean_x_rad: 2.0_f64.to_radians(),
-                            com_lean_y_rad: lean_y,
-                        }),
-                        yaw_setpoint_rad: Some(odom.heading_rad),
-                        yaw_rate_setpoint_radps: odom.omega_radps,
-                    },
-                    0.002,
-                )
-                .unwrap();
-            let f = arm
-                .step(
-                    &ArmInput {
-                        hand_pos_body_m: arms.hand_pos_body_m,
-                        hand_vel_body_mps: arms.hand_vel_body_mps,
-                    },
-                    &targets,
-                )
-                .unwrap();
-            inputs.torque = Some(TorqueCommand {
-                stamp_s: t,
-                ball_torque_x_nm: out.ball_torque_x_nm,
-                ball_torque_y_nm: out.ball_torque_y_nm,
-                yaw_torque_nm: out.yaw_torque_nm,
-            });
-            inputs.arm_force_body_n = Some(f.force_body_n);
-        }
-        plant.step(&inputs, 0.001).unwrap();
+        c.step(i, |t, odom| BalancerCommand {
+            lean: (t >= 1.0).then_some(LeanCommand {
+                com_lean_x_rad: 2.0_f64.to_radians(),
+                com_lean_y_rad: lean_y,
+            }),
+            yaw_setpoint_rad: Some(odom.heading_rad),
+            yaw_rate_setpoint_radps: odom.omega_radps,
+        });
         if t > 10.0 {
-            let tr = plant.truth();
+            let tr = c.plant.truth();
             // Hand forces from {B} into {W}: rotated by the body's yaw relative to the chair.
             let e = tr.robot.yaw_rad - tr.chair.heading_rad;
             let (s, c) = e.sin_cos();
