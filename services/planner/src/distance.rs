@@ -16,7 +16,17 @@ pub struct DistanceField {
     resolution_m: f64,
     /// Distance (m) from each cell centre to the nearest blocking cell centre; 0 on blocking cells.
     dist_m: Vec<f64>,
+    /// `dist_m` inside a one-cell frame of zeros (outside the map is blocking): the point query reads
+    /// the neighbours of an in-map cell without a bounds test each.
+    framed_dist_m: Vec<f64>,
     grid: Grid,
+    /// The grid's origin and its rotation, cached: the local planner queries the field about a hundred
+    /// thousand times per tick, and `Grid::world_to_map` recomputes the sin/cos.
+    origin_xy_m: [f64; 2],
+    origin_sin_cos: (f64, f64),
+    /// Per row, the number of blocking cells left of each column (width + 1 entries per row): a row
+    /// interval is checked for blocking cells in O(1).
+    blocking_prefix: Vec<u32>,
 }
 
 /// 1-D squared-distance transform of `f` (lower envelope of parabolas), written into `d`.
@@ -54,6 +64,14 @@ fn edt_1d(f: &[f64], d: &mut [f64], v: &mut [usize], z: &mut [f64]) {
         let dx = q as f64 - p as f64;
         *dq = dx * dx + f[p];
     }
+}
+
+/// `x.floor() as i64` without the libm call (no SSE4.1 `roundsd` in the baseline x86-64 target), for
+/// finite |x| < 2^63; NaN gives 0 as the cast does.
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t - i64::from((t as f64) > x)
 }
 
 impl DistanceField {
@@ -101,12 +119,29 @@ impl DistanceField {
                 dist_m[iy * w + ix] = if s >= big * 0.5 { FAR } else { s.sqrt() * r };
             }
         }
+        let origin = grid.origin();
+        let mut framed_dist_m = vec![0.0; (w + 2) * (h + 2)];
+        for iy in 0..h {
+            framed_dist_m[(iy + 1) * (w + 2) + 1..(iy + 1) * (w + 2) + 1 + w]
+                .copy_from_slice(&dist_m[iy * w..(iy + 1) * w]);
+        }
+        let mut blocking_prefix = vec![0u32; (w + 1) * h];
+        for iy in 0..h {
+            let row = &mut blocking_prefix[iy * (w + 1)..(iy + 1) * (w + 1)];
+            for ix in 0..w {
+                row[ix + 1] = row[ix] + u32::from(grid.cells()[iy * w + ix].is_blocking());
+            }
+        }
         Self {
             width: w,
             height: h,
             resolution_m: r,
             dist_m,
+            framed_dist_m,
             grid: grid.clone(),
+            origin_xy_m: [origin[0], origin[1]],
+            origin_sin_cos: origin[2].sin_cos(),
+            blocking_prefix,
         }
     }
 
@@ -122,6 +157,63 @@ impl DistanceField {
         self.dist_m[iy as usize * self.width + ix as usize]
     }
 
+    /// True if the centre of a blocking cell (cells outside the map count as blocking) lies inside or on
+    /// the convex polygon with the given world-frame corners (in order around it). One row interval per
+    /// map row, checked with the prefix counts, instead of every cell of the bounding box.
+    pub fn blocking_centre_in_convex_polygon(&self, corners: &[[f64; 2]]) -> bool {
+        let r = self.resolution_m;
+        let (s, c) = self.origin_sin_cos;
+        let map: Vec<[f64; 2]> = corners
+            .iter()
+            .map(|p| {
+                let dx = p[0] - self.origin_xy_m[0];
+                let dy = p[1] - self.origin_xy_m[1];
+                [c * dx + s * dy, -s * dx + c * dy]
+            })
+            .collect();
+        let (lo_y, hi_y) = map
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p[1]), hi.max(p[1]))
+            });
+        // Rows whose centre (iy + 0.5) r lies in [lo_y, hi_y].
+        let iy_lo = (lo_y / r - 0.5).ceil() as i64;
+        let iy_hi = (hi_y / r - 0.5).floor() as i64;
+        let n = map.len();
+        for iy in iy_lo..=iy_hi {
+            let y = (iy as f64 + 0.5) * r;
+            let (mut xl, mut xr) = (f64::INFINITY, f64::NEG_INFINITY);
+            for i in 0..n {
+                let (a, b) = (map[i], map[(i + 1) % n]);
+                if (a[1] - y) * (b[1] - y) > 0.0 {
+                    continue; // the edge does not reach this row
+                }
+                if a[1] == b[1] {
+                    xl = xl.min(a[0].min(b[0]));
+                    xr = xr.max(a[0].max(b[0]));
+                } else {
+                    let x = a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]);
+                    xl = xl.min(x);
+                    xr = xr.max(x);
+                }
+            }
+            // Columns whose centre (ix + 0.5) r lies in [xl, xr].
+            let ix_lo = (xl / r - 0.5).ceil() as i64;
+            let ix_hi = (xr / r - 0.5).floor() as i64;
+            if ix_lo > ix_hi {
+                continue;
+            }
+            if iy < 0 || iy as usize >= self.height || ix_lo < 0 || ix_hi as usize >= self.width {
+                return true; // part of the interval is outside the map
+            }
+            let row = &self.blocking_prefix[iy as usize * (self.width + 1)..];
+            if row[ix_hi as usize + 1] > row[ix_lo as usize] {
+                return true;
+            }
+        }
+        false
+    }
+
     /// Lower bound on the distance (m) from a world point to the nearest blocking cell *square*;
     /// 0 or negative means the point may touch an obstacle. Points outside the map return a negative value.
     ///
@@ -129,18 +221,36 @@ impl DistanceField {
     /// points lie within half a diagonal of its centre.
     pub fn distance_lower_bound_m(&self, x_m: f64, y_m: f64) -> f64 {
         let r = self.resolution_m;
-        let [mx, my] = self.grid.world_to_map(x_m, y_m);
-        let (ix, iy) = ((mx / r).floor() as i64, (my / r).floor() as i64);
-        if self.grid.is_blocking(ix, iy) {
+        // Grid::world_to_map, with the rotation cached.
+        let (s, c) = self.origin_sin_cos;
+        let dx = x_m - self.origin_xy_m[0];
+        let dy = y_m - self.origin_xy_m[1];
+        // Divide (not multiply by 1/r) so that points on cell edges fall in the same cell as in Grid.
+        let gx_cell = (c * dx + s * dy) / r;
+        let gy_cell = (-s * dx + c * dy) / r;
+        let (ix, iy) = (floor_i64(gx_cell), floor_i64(gy_cell));
+        // Outside the map counts as blocking.
+        if ix < 0 || iy < 0 || ix as usize >= self.width || iy as usize >= self.height {
             return -r * 0.5;
         }
-        let gx = mx / r - 0.5;
-        let gy = my / r - 0.5;
-        let (x0, y0) = (gx.floor() as i64, gy.floor() as i64);
+        let stride = self.width + 2;
+        let framed =
+            |cx: i64, cy: i64| self.framed_dist_m[(cy + 1) as usize * stride + (cx + 1) as usize];
+        // A cell is blocking exactly where its distance to the nearest blocking centre is 0.
+        if framed(ix, iy) <= 0.0 {
+            return -r * 0.5;
+        }
+        // The four centres around the point are within one cell of (ix, iy): inside the frame.
+        let gx = gx_cell - 0.5;
+        let gy = gy_cell - 0.5;
+        let (x0, y0) = (floor_i64(gx), floor_i64(gy));
         let mut best = f64::NEG_INFINITY;
         for (cx, cy) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
-            let off = ((gx - cx as f64).hypot(gy - cy as f64)) * r;
-            best = best.max(self.cell_distance_m(cx, cy) - off);
+            let (ox, oy) = (gx - cx as f64, gy - cy as f64);
+            // sqrt, not hypot: the offsets are below 2 cells, nothing to overflow, and glibc's hypot was
+            // the planner's largest cost.
+            let off = (ox * ox + oy * oy).sqrt() * r;
+            best = best.max(framed(cx, cy) - off);
         }
         best - r * std::f64::consts::FRAC_1_SQRT_2
     }
@@ -212,6 +322,53 @@ mod tests {
         }
         // Conservative, but not uselessly so: within about two cells.
         assert!(worst_gap < 0.2, "gap {worst_gap}");
+    }
+
+    /// The bound as first written, through `Grid`: the cached rotation and the blocking test by distance
+    /// must give the same values on a rotated, offset map.
+    fn reference_bound(df: &DistanceField, g: &Grid, x_m: f64, y_m: f64) -> f64 {
+        let r = g.resolution_m();
+        let [mx, my] = g.world_to_map(x_m, y_m);
+        let (ix, iy) = ((mx / r).floor() as i64, (my / r).floor() as i64);
+        if g.is_blocking(ix, iy) {
+            return -r * 0.5;
+        }
+        let (gx, gy) = (mx / r - 0.5, my / r - 0.5);
+        let (x0, y0) = (gx.floor() as i64, gy.floor() as i64);
+        let mut best = f64::NEG_INFINITY;
+        for (cx, cy) in [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)] {
+            let off = (gx - cx as f64).hypot(gy - cy as f64) * r;
+            best = best.max(df.cell_distance_m(cx, cy) - off);
+        }
+        best - r * std::f64::consts::FRAC_1_SQRT_2
+    }
+
+    #[test]
+    fn fast_bound_matches_the_grid_based_reference_on_a_rotated_map() {
+        let mut g = Grid::new(40, 25, 0.05, [0.3, -0.2, 0.7], Cell::Free).unwrap();
+        g.set(10, 12, Cell::Occupied);
+        g.set(30, 3, Cell::Unknown);
+        g.set(31, 3, Cell::Occupied);
+        let df = DistanceField::new(&g);
+        let mut blocked = 0;
+        for k in 0..4000 {
+            // Points over the map and a margin around it.
+            let u = -0.3 + 2.6 * ((k * 37) % 4000) as f64 / 4000.0;
+            let w = -0.3 + 1.85 * ((k * 91) % 4000) as f64 / 4000.0;
+            let [x, y] = g.map_to_world(u, w);
+            let (a, b) = (
+                df.distance_lower_bound_m(x, y),
+                reference_bound(&df, &g, x, y),
+            );
+            assert!((a - b).abs() < 1e-12, "({x},{y}): {a} vs {b}");
+            if b < 0.0 {
+                blocked += 1;
+            }
+        }
+        assert!(
+            blocked > 100,
+            "the sample must reach obstacles and the edge ({blocked})"
+        );
     }
 
     #[test]

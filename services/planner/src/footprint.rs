@@ -203,17 +203,22 @@ impl Footprint {
         saturate_m: f64,
     ) -> f64 {
         let c = &self.cfg;
-        let rc = self.robot_center(pose);
+        // Pose2::transform with the heading's sin/cos computed once: this runs ~1400 times per planner
+        // tick with up to ~70 points each.
+        let (sn, cs) = pose.heading_rad.sin_cos();
+        let to_world =
+            |bx: f64, by: f64| [pose.x_m + cs * bx - sn * by, pose.y_m + sn * bx + cs * by];
+        let rc = to_world(-c.robot_offset_m, 0.0);
         let disc = df.distance_lower_bound_m(rc[0], rc[1]) - c.robot_radius_m;
 
         let length = c.chair_front_x_m - c.chair_rear_x_m;
         let hw = c.chair_width_m / 2.0;
         // Cheap bound first: the rectangle is covered by three discs along its axis.
         let third = length / 3.0;
-        let cover_r = (third / 2.0).hypot(hw);
+        let cover_r = ((third / 2.0).powi(2) + hw * hw).sqrt();
         let mut coarse = f64::INFINITY;
         for k in 0..3 {
-            let p = pose.transform(c.chair_rear_x_m + third * (k as f64 + 0.5), 0.0);
+            let p = to_world(c.chair_rear_x_m + third * (k as f64 + 0.5), 0.0);
             coarse = coarse.min(df.distance_lower_bound_m(p[0], p[1]) - cover_r);
         }
         if coarse >= saturate_m {
@@ -230,37 +235,63 @@ impl Footprint {
             (c.chair_front_x_m, hw),
             (c.chair_rear_x_m, hw),
         ];
-        for i in 0..4 {
+        // Edges nearest an obstacle first, so that the running minimum is low early and the skipping
+        // below has most effect.
+        let mut edges = [(0.0, 0usize); 4];
+        for (i, e) in edges.iter_mut().enumerate() {
             let (ax, ay) = corners[i];
             let (bx, by) = corners[(i + 1) % 4];
-            let len = (bx - ax).hypot(by - ay);
+            let m = to_world(0.5 * (ax + bx), 0.5 * (ay + by));
+            *e = (df.distance_lower_bound_m(m[0], m[1]), i);
+        }
+        edges.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        for (mid_bound, i) in edges {
+            let (ax, ay) = corners[i];
+            let (bx, by) = corners[(i + 1) % 4];
+            let len = ((bx - ax).powi(2) + (by - ay).powi(2)).sqrt();
             let n = (len / res).ceil().max(1.0) as usize;
-            spacing = spacing.max(len / n as f64);
+            let step = len / n as f64;
+            spacing = spacing.max(step);
             // An edge whose midpoint is far from everything cannot set the minimum: skip its samples.
-            let m = pose.transform(0.5 * (ax + bx), 0.5 * (ay + by));
-            let edge_bound = df.distance_lower_bound_m(m[0], m[1]) - 0.5 * len;
+            let edge_bound = mid_bound - 0.5 * len;
             if edge_bound >= saturate_m {
                 // Compensates the spacing correction below, so the edge contributes exactly its bound.
-                rect = rect.min(edge_bound + 0.5 * len / n as f64);
+                rect = rect.min(edge_bound + 0.5 * step);
                 continue;
             }
-            for k in 0..n {
+            let mut k = 0;
+            while k < n {
                 let t = k as f64 / n as f64;
-                let p = pose.transform(ax + t * (bx - ax), ay + t * (by - ay));
-                rect = rect.min(df.distance_lower_bound_m(p[0], p[1]));
+                let p = to_world(ax + t * (bx - ax), ay + t * (by - ay));
+                let d = df.distance_lower_bound_m(p[0], p[1]);
+                rect = rect.min(d);
+                // The true distance is 1-Lipschitz, so d - j * step bounds it at the sample j steps on:
+                // the samples whose bound that cannot bring below the running minimum (or the saturation)
+                // are skipped, and the smallest such bound still counts.
+                let skip = ((d - rect.min(saturate_m)) / step).floor();
+                if skip >= 1.0 {
+                    let j = (skip as usize).min(n - 1 - k);
+                    rect = rect.min(d - j as f64 * step);
+                    k += j;
+                }
+                k += 1;
             }
         }
         rect -= spacing / 2.0;
 
         // An obstacle entirely inside the rectangle is within the inradius of its boundary: only then can
         // the boundary samples miss it, so only then look at the cells inside.
-        if rect <= hw.min(length / 2.0) && self.blocking_cell_inside_rect(df.grid(), pose) {
+        if rect <= hw.min(length / 2.0)
+            && df.blocking_centre_in_convex_polygon(&self.chair_corners(pose))
+        {
             return -res;
         }
         rect.min(disc)
     }
 
-    /// True if a blocking cell's centre lies inside the chair rectangle.
+    /// True if a blocking cell's centre lies inside the chair rectangle: the cell-by-cell reference for
+    /// `DistanceField::blocking_centre_in_convex_polygon`.
+    #[cfg(test)]
     fn blocking_cell_inside_rect(&self, grid: &Grid, pose: &Pose2) -> bool {
         let c = &self.cfg;
         let hw = c.chair_width_m / 2.0;
@@ -406,6 +437,38 @@ mod tests {
         assert!(f.exact_clearance_m(&g, &pose, 1.0) < 1e-9);
         let rotated = Pose2::new(2.0, 1.525, std::f64::consts::FRAC_PI_2);
         assert!(f.exact_clearance_m(&g, &rotated, 1.0) > 0.3);
+    }
+
+    #[test]
+    fn row_interval_check_agrees_with_the_cell_by_cell_scan() {
+        // A rotated, offset map with scattered obstacles; poses reach over the map's edge too.
+        let mut g = Grid::new(60, 50, 0.05, [0.2, -0.1, 0.4], Cell::Free).unwrap();
+        let mut s = 11u64;
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..8 {
+            let (ix, iy) = ((next() * 60.0) as usize, (next() * 50.0) as usize);
+            g.set(ix, iy, Cell::Occupied);
+        }
+        let df = DistanceField::new(&g);
+        let f = Footprint::new(FootprintConfig::default()).unwrap();
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..3000 {
+            let [x, y] = g.map_to_world(0.3 + 2.4 * next(), 0.3 + 1.9 * next());
+            let pose = Pose2::new(x, y, 6.3 * next());
+            let fast = df.blocking_centre_in_convex_polygon(&f.chair_corners(&pose));
+            assert_eq!(fast, f.blocking_cell_inside_rect(&g, &pose), "{pose:?}");
+            if fast {
+                hits += 1;
+            } else {
+                misses += 1;
+            }
+        }
+        assert!(hits > 200 && misses > 200, "{hits} hits, {misses} misses");
     }
 
     #[test]

@@ -70,6 +70,9 @@ pub struct DwaConfig {
     pub min_clearance_m: f64,
     /// Carrot distance ahead on the path for the heading cost.
     pub lookahead_m: f64,
+    /// Threads evaluating the window's candidates; the choice does not depend on it. In lockstep the rest
+    /// of the pipeline waits for the planner's tick, so the second core would otherwise idle.
+    pub threads: usize,
 }
 
 impl Default for DwaConfig {
@@ -92,6 +95,7 @@ impl Default for DwaConfig {
             obstacle_range_m: 0.4,
             min_clearance_m: 0.05,
             lookahead_m: 1.0,
+            threads: 2,
         }
     }
 }
@@ -136,6 +140,12 @@ impl DwaConfig {
                     reason: format!("= {v} must be a number >= 0"),
                 });
             }
+        }
+        if self.threads == 0 {
+            return Err(PlanError::BadConfig {
+                field: "local.threads",
+                reason: "= 0: at least one thread evaluates the window".into(),
+            });
         }
         if self.v_samples < 2 || self.omega_samples < 2 {
             return Err(PlanError::BadConfig {
@@ -237,14 +247,15 @@ impl TrackPath {
     pub fn nearest(&self, p: [f64; 2], from: usize, to: usize) -> (usize, f64) {
         let to = to.min(self.points.len());
         let mut best = (from.min(self.points.len().saturating_sub(1)), f64::INFINITY);
+        // Squared distances in the loop (hypot was a hot spot of the 20 Hz tick); one sqrt at the end.
         for i in from..to {
             let q = self.points[i];
-            let d = (p[0] - q[0]).hypot(p[1] - q[1]);
-            if d < best.1 {
-                best = (i, d);
+            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+            if d2 < best.1 {
+                best = (i, d2);
             }
         }
-        best
+        (best.0, best.1.sqrt())
     }
 
     /// Continuous projection of `p` onto the segments starting at indices `[from, to)`:
@@ -272,12 +283,13 @@ impl TrackPath {
                 0.0
             };
             let (fx, fy) = (a[0] + t * abx, a[1] + t * aby);
-            let d = (p[0] - fx).hypot(p[1] - fy);
-            if d < best.1 {
-                best = (self.cum_m[i] + t * len2.sqrt(), d, i);
+            // Squared distance, as in `nearest`; the sqrt once for the result.
+            let d2 = (p[0] - fx).powi(2) + (p[1] - fy).powi(2);
+            if d2 < best.1 {
+                best = (self.cum_m[i] + t * len2.sqrt(), d2, i);
             }
         }
-        best
+        (best.0, best.1.sqrt(), best.2)
     }
 
     /// Point at arc length `s_m` (clamped to the path).
@@ -373,9 +385,29 @@ pub fn rollout_clearance(
     cfg: &DwaConfig,
     reject_below_m: f64,
 ) -> (f64, Pose2) {
+    // No footprint point moves more than |translation| + |rotation| R between two poses, and the true
+    // clearance is 1-Lipschitz in that displacement: `anchor_c - moved_m` bounds the clearance at a pose
+    // after the last evaluated one. Poses where that bound cannot lower the minimum (or reaches the
+    // saturation, where any value >= it is equivalent) are not evaluated; far from obstacles that is
+    // most of a rollout.
+    let r_circ = fp.circumscribed_radius_m();
     let mut min_c = f64::INFINITY;
+    let mut anchor_c = f64::NEG_INFINITY;
+    let mut moved_m = 0.0;
+    let mut prev = pose;
     let end = rollout(pose, measured, cmd, cfg, |p| {
+        let (dx, dy) = (p.x_m - prev.x_m, p.y_m - prev.y_m);
+        moved_m += (dx * dx + dy * dy).sqrt()
+            + wrap_angle(p.heading_rad - prev.heading_rad).abs() * r_circ;
+        prev = *p;
+        let implied = anchor_c - moved_m;
+        if implied >= min_c.min(cfg.obstacle_range_m) {
+            min_c = min_c.min(implied);
+            return implied >= reject_below_m;
+        }
         let c = fp.clearance_lower_bound_m(df, p, cfg.obstacle_range_m);
+        anchor_c = c;
+        moved_m = 0.0;
         min_c = min_c.min(c);
         c >= reject_below_m
     });
@@ -397,6 +429,10 @@ pub struct DwaInput<'a> {
 }
 
 /// Evaluates the window; `None` if no candidate is admissible (caller brakes).
+///
+/// The candidates are evaluated on `cfg.threads` threads (candidate k on thread k mod threads) and the
+/// result is the same for any thread count: the lowest cost wins, ties going to the lowest index, which
+/// is what a serial loop with a strict `<` picks.
 pub fn choose(
     df: &DistanceField,
     fp: &Footprint,
@@ -404,28 +440,108 @@ pub fn choose(
     input: &DwaInput<'_>,
 ) -> Option<DwaChoice> {
     let win = Window::new(input.last_cmd, cfg, input.v_cap_mps);
-    // A robot already inside the margin may move as long as it does not get closer still.
-    let reject_below = cfg.min_clearance_m.min(input.clearance_now_m - 0.01);
     let path = input.path;
-    let search_to = path.index_ahead(input.progress, cfg.v_max_mps * cfg.horizon_s + 1.0) + 1;
-    let search_from = input.progress.saturating_sub(10);
-    let mut best: Option<DwaChoice> = None;
-    let mut admissible = 0;
-    let mut evaluated = 0;
-    for i in 0..cfg.v_samples {
-        let v = win.v_lo + (win.v_hi - win.v_lo) * i as f64 / (cfg.v_samples - 1) as f64;
-        for j in 0..cfg.omega_samples {
+    let eval = Evaluation {
+        df,
+        fp,
+        cfg,
+        input,
+        win,
+        // A robot already inside the margin may move as long as it does not get closer still.
+        reject_below: cfg.min_clearance_m.min(input.clearance_now_m - 0.01),
+        search_to: path.index_ahead(input.progress, cfg.v_max_mps * cfg.horizon_s + 1.0) + 1,
+        search_from: input.progress.saturating_sub(10),
+    };
+    let n = cfg.v_samples * cfg.omega_samples;
+    let threads = cfg.threads.clamp(1, n);
+    let parts: Vec<Partial> = if threads == 1 {
+        vec![eval.best_of(0, 1)]
+    } else {
+        std::thread::scope(|scope| {
+            let eval = &eval;
+            let others: Vec<_> = (1..threads)
+                .map(|t| scope.spawn(move || eval.best_of(t, threads)))
+                .collect();
+            let mut parts = vec![eval.best_of(0, threads)];
+            // A worker can only panic on a bug; re-raise it here rather than pick from a partial window.
+            parts.extend(others.into_iter().map(|h| match h.join() {
+                Ok(p) => p,
+                Err(e) => std::panic::resume_unwind(e),
+            }));
+            parts
+        })
+    };
+    let mut best: Option<(usize, DwaChoice)> = None;
+    let (mut admissible, mut evaluated) = (0, 0);
+    for part in parts {
+        admissible += part.admissible;
+        evaluated += part.evaluated;
+        if let Some((k, c)) = part.best {
+            let better = best
+                .as_ref()
+                .is_none_or(|(bk, b)| c.cost < b.cost || (c.cost == b.cost && k < *bk));
+            if better {
+                best = Some((k, c));
+            }
+        }
+    }
+    best.map(|(_, mut b)| {
+        b.admissible = admissible;
+        b.evaluated = evaluated;
+        b
+    })
+}
+
+/// What one thread found among its candidates.
+struct Partial {
+    best: Option<(usize, DwaChoice)>,
+    admissible: usize,
+    evaluated: usize,
+}
+
+/// One tick's window evaluation, shared read-only by the threads.
+struct Evaluation<'a> {
+    df: &'a DistanceField,
+    fp: &'a Footprint,
+    cfg: &'a DwaConfig,
+    input: &'a DwaInput<'a>,
+    win: Window,
+    reject_below: f64,
+    search_from: usize,
+    search_to: usize,
+}
+
+impl Evaluation<'_> {
+    /// Best of the candidates k = first, first + stride, ...; k = i * omega_samples + j.
+    fn best_of(&self, first: usize, stride: usize) -> Partial {
+        let (cfg, win, input, path) = (self.cfg, &self.win, self.input, self.input.path);
+        let mut out = Partial {
+            best: None,
+            admissible: 0,
+            evaluated: 0,
+        };
+        for k in (first..cfg.v_samples * cfg.omega_samples).step_by(stride) {
+            let (i, j) = (k / cfg.omega_samples, k % cfg.omega_samples);
+            let v = win.v_lo + (win.v_hi - win.v_lo) * i as f64 / (cfg.v_samples - 1) as f64;
             let w = win.omega_lo
                 + (win.omega_hi - win.omega_lo) * j as f64 / (cfg.omega_samples - 1) as f64;
             let cmd = Twist2::new(v, w);
-            evaluated += 1;
-            let (clear, end) =
-                rollout_clearance(df, fp, input.pose, input.measured, cmd, cfg, reject_below);
-            if clear < reject_below {
+            out.evaluated += 1;
+            let (clear, end) = rollout_clearance(
+                self.df,
+                self.fp,
+                input.pose,
+                input.measured,
+                cmd,
+                cfg,
+                self.reject_below,
+            );
+            if clear < self.reject_below {
                 continue;
             }
-            admissible += 1;
-            let (s_end, path_dist, _) = path.project([end.x_m, end.y_m], search_from, search_to);
+            out.admissible += 1;
+            let (s_end, path_dist, _) =
+                path.project([end.x_m, end.y_m], self.search_from, self.search_to);
             let goal_cost = path.length_m() - s_end;
             let carrot = path.point_at(s_end + cfg.lookahead_m);
             let (dx, dy) = (carrot[0] - end.x_m, carrot[1] - end.y_m);
@@ -440,22 +556,21 @@ pub fn choose(
                 + cfg.w_goal * goal_cost
                 + cfg.w_heading * heading_cost
                 + cfg.w_obstacle * obstacle_cost;
-            if best.is_none_or(|b| cost < b.cost) {
-                best = Some(DwaChoice {
-                    cmd,
-                    cost,
-                    rollout_clearance_m: clear,
-                    admissible: 0,
-                    evaluated: 0,
-                });
+            if out.best.as_ref().is_none_or(|(_, b)| cost < b.cost) {
+                out.best = Some((
+                    k,
+                    DwaChoice {
+                        cmd,
+                        cost,
+                        rollout_clearance_m: clear,
+                        admissible: 0,
+                        evaluated: 0,
+                    },
+                ));
             }
         }
+        out
     }
-    best.map(|mut b| {
-        b.admissible = admissible;
-        b.evaluated = evaluated;
-        b
-    })
 }
 
 /// Highest speed from which the chair can still stop within `distance_m`, ramping the command down at
@@ -576,5 +691,103 @@ mod tests {
         let c = choose(&df, &fp, &cfg, &slow).expect("slow approach is admissible");
         assert!(c.admissible > 0 && c.admissible <= c.evaluated);
         assert!(c.rollout_clearance_m >= cfg.min_clearance_m);
+    }
+
+    fn wall_scene() -> (Grid, DistanceField, Footprint, TrackPath) {
+        let mut g = Grid::new(120, 80, 0.05, [0.0; 3], Cell::Free).unwrap();
+        g.add_border(2);
+        g.fill_box_m(3.0, 0.0, 3.4, 2.6, Cell::Occupied);
+        let df = DistanceField::new(&g);
+        let fp = Footprint::new(Default::default()).unwrap();
+        let path = TrackPath::new(crate::global::resample(
+            &[[1.0, 2.0], [2.6, 3.2], [4.5, 3.2]],
+            0.05,
+        ));
+        (g, df, fp, path)
+    }
+
+    #[test]
+    fn the_choice_does_not_depend_on_the_thread_count() {
+        let (_, df, fp, path) = wall_scene();
+        let mut chosen = 0;
+        for (k, pose) in [
+            Pose2::new(1.0, 2.0, 0.3),
+            Pose2::new(2.0, 2.6, 0.6),
+            Pose2::new(2.4, 3.0, 0.1),
+            Pose2::new(1.6, 1.2, -0.4),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let input = DwaInput {
+                pose,
+                measured: Twist2::new(0.05 * k as f64, 0.05),
+                last_cmd: Twist2::new(0.1 + 0.05 * k as f64, 0.0),
+                path: &path,
+                progress: 0,
+                v_cap_mps: 1.0,
+                clearance_now_m: 1.0,
+            };
+            let serial = choose(
+                &df,
+                &fp,
+                &DwaConfig {
+                    threads: 1,
+                    ..Default::default()
+                },
+                &input,
+            );
+            for threads in [2, 3, 7, 100] {
+                let cfg = DwaConfig {
+                    threads,
+                    ..Default::default()
+                };
+                assert_eq!(
+                    choose(&df, &fp, &cfg, &input),
+                    serial,
+                    "{threads} threads at {pose:?}"
+                );
+            }
+            chosen += usize::from(serial.is_some());
+        }
+        assert!(
+            chosen >= 3,
+            "the scenes must have admissible candidates ({chosen})"
+        );
+    }
+
+    #[test]
+    fn skipped_rollout_poses_keep_the_clearance_conservative() {
+        let (g, df, fp, _) = wall_scene();
+        let cfg = DwaConfig::default();
+        let mut near = 0;
+        for k in 0..60 {
+            let pose = Pose2::new(
+                1.0 + 0.03 * k as f64,
+                1.0 + 0.025 * k as f64,
+                -1.0 + 0.04 * k as f64,
+            );
+            let cmd = Twist2::new(
+                0.4 * (k % 5) as f64 / 4.0,
+                -0.3 + 0.6 * (k % 7) as f64 / 6.0,
+            );
+            let (fast, _) = rollout_clearance(&df, &fp, pose, Twist2::ZERO, cmd, &cfg, -1.0);
+            // The exact clearance along the same rollout, every pose.
+            let mut exact = f64::INFINITY;
+            rollout(pose, Twist2::ZERO, cmd, &cfg, |p| {
+                exact = exact.min(fp.exact_clearance_m(&g, p, 2.0));
+                true
+            });
+            assert!(
+                fast.min(cfg.obstacle_range_m) <= exact + 1e-9,
+                "{pose:?} {cmd:?}: bound {fast} above the exact clearance {exact}"
+            );
+            if exact < cfg.obstacle_range_m {
+                near += 1;
+                // Not uselessly loose either: within the distance bound's own conservatism.
+                assert!(exact - fast < 0.15, "{pose:?} {cmd:?}: {fast} vs {exact}");
+            }
+        }
+        assert!(near > 10, "the poses must come near the wall ({near})");
     }
 }

@@ -275,6 +275,10 @@ pub(crate) struct ParticipantPort {
     last_join_wall: u64,
     last_tick: Option<u64>,
     spin: Duration,
+    /// Wall time at which `last_tick` arrived, and the moving average of the wall time per tick:
+    /// together they predict when this participant's next tick comes.
+    last_tick_wall: Option<Instant>,
+    wall_per_tick_s: f64,
 }
 
 /// What a participant's wait produced.
@@ -318,6 +322,8 @@ impl ParticipantPort {
             last_join_wall: 0,
             last_tick: None,
             spin,
+            last_tick_wall: None,
+            wall_per_tick_s: 0.0,
         };
         p.send(ack_kind::JOIN, 0)?;
         Ok(p)
@@ -352,7 +358,23 @@ impl ParticipantPort {
             self.send(ack_kind::JOIN, 0)?;
         }
         // The master publishes the clock before it notifies: polling the clock for a moment
-        // finds the next tick without a wake-up.
+        // finds the next tick without a wake-up. A participant whose next tick is still far off
+        // (a 100 Hz or 20 Hz service between its ticks) first sleeps until shortly before it is
+        // expected: spinning all the while would take the cores from the processes that have work,
+        // and the pipeline has more processes than cores.
+        if let Some(early) = self
+            .time_until_expected()
+            .and_then(|t| t.checked_sub(self.spin))
+        {
+            let _ = self.wake.timed_wait(|_| {}, early);
+            match self.poll_clock()? {
+                Wake::Nothing => {}
+                w => {
+                    let _ = self.wake.try_wait(|_| {});
+                    return Ok(w);
+                }
+            }
+        }
         let spin_until = Instant::now() + self.spin;
         loop {
             match self.poll_clock()? {
@@ -367,6 +389,16 @@ impl ParticipantPort {
         let _ = self.wake.timed_wait(|_| {}, timeout);
         let _ = self.wake.try_wait(|_| {});
         self.poll_clock()
+    }
+
+    /// Wall time left until this participant's next tick is expected (None: no estimate yet).
+    fn time_until_expected(&self) -> Option<Duration> {
+        let last = self.last_tick_wall?;
+        if self.wall_per_tick_s <= 0.0 {
+            return None;
+        }
+        let expected = last + Duration::from_secs_f64(self.period as f64 * self.wall_per_tick_s);
+        expected.checked_duration_since(Instant::now())
     }
 
     /// The newest clock message: a tick this participant is due at and has not run, the end of
@@ -387,7 +419,21 @@ impl ParticipantPort {
                 if tick % self.period != 0 || self.last_tick == Some(tick) {
                     return Ok(Wake::Nothing);
                 }
+                let now = Instant::now();
+                if let (Some(prev), Some(prev_wall)) = (self.last_tick, self.last_tick_wall)
+                    && tick > prev
+                {
+                    // Capped so that a pause (a stopped master, a slow participant) does not make
+                    // the next waits sleep through their ticks for long.
+                    let per = ((now - prev_wall).as_secs_f64() / (tick - prev) as f64).min(1e-3);
+                    self.wall_per_tick_s = if self.wall_per_tick_s > 0.0 {
+                        0.9 * self.wall_per_tick_s + 0.1 * per
+                    } else {
+                        per
+                    };
+                }
                 self.last_tick = Some(tick);
+                self.last_tick_wall = Some(now);
                 Ok(Wake::Tick(tick, stamp))
             }
             None => Ok(Wake::Nothing),
