@@ -32,7 +32,7 @@ fn per_tick_us(cfg: &NavConfig) -> (f64, usize) {
 
 fn main() {
     let parallel = NavConfig::default();
-    let mut serial = parallel.clone();
+    let mut serial = parallel;
     serial.local.threads = 1;
     let (mut best_1, mut best_n) = (f64::INFINITY, f64::INFINITY);
     for round in 1..=3 {
