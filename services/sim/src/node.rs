@@ -23,7 +23,8 @@
 //! published is kept by sequence number; `robot/ball_torque` is drained the moment it arrives
 //! (a watched input) and names the state it was computed from, so the latency is the torque's
 //! receive time minus the publish time of that state. p50/p99 over the last
-//! `sim.latency_window` samples appear on `health/sim`.
+//! `sim.latency_window` samples appear on `health/sim`; the log has them every 10 s, with the
+//! whole run's p50/p99/p99.9/max from a histogram (again when the sim stops).
 
 use crate::ballbot::rotate_z;
 use crate::{
@@ -377,15 +378,29 @@ struct LatencyStats {
     total: u64,
     last_report_ns: u64,
     last_log_ns: u64,
+    /// Every sample since the start: the window shows the recent state, this the run's figure.
+    run: RunHistogram,
 }
 
 impl LatencyStats {
+    fn new(window: usize, last_log_ns: u64) -> Self {
+        Self {
+            window,
+            samples: VecDeque::with_capacity(window),
+            total: 0,
+            last_report_ns: 0,
+            last_log_ns,
+            run: RunHistogram::default(),
+        }
+    }
+
     fn push(&mut self, ns: u64) {
         if self.samples.len() == self.window {
             self.samples.pop_front();
         }
         self.samples.push_back(ns);
         self.total += 1;
+        self.run.push(ns);
     }
 
     /// (p50, p99) of the window.
@@ -394,6 +409,84 @@ impl LatencyStats {
         v.sort_unstable();
         let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
         (at(0.5), at(0.99))
+    }
+}
+
+/// Latency histogram of a whole run without storing the samples: 1 us bins below 1 ms, 10 us bins
+/// below 10 ms, one bin above. Quantiles are the upper edge of their bin.
+struct RunHistogram {
+    bins: Vec<u64>,
+    count: u64,
+    max_ns: u64,
+}
+
+impl Default for RunHistogram {
+    fn default() -> Self {
+        Self {
+            bins: vec![0; Self::BINS],
+            count: 0,
+            max_ns: 0,
+        }
+    }
+}
+
+impl RunHistogram {
+    const BINS: usize = 1000 + 900 + 1;
+
+    fn bin(ns: u64) -> usize {
+        if ns < 1_000_000 {
+            (ns / 1_000) as usize
+        } else if ns < 10_000_000 {
+            1000 + ((ns - 1_000_000) / 10_000) as usize
+        } else {
+            Self::BINS - 1
+        }
+    }
+
+    fn upper_edge_ns(bin: usize) -> u64 {
+        if bin < 1000 {
+            (bin as u64 + 1) * 1_000
+        } else {
+            1_000_000 + (bin as u64 - 999) * 10_000
+        }
+    }
+
+    fn push(&mut self, ns: u64) {
+        self.bins[Self::bin(ns)] += 1;
+        self.count += 1;
+        self.max_ns = self.max_ns.max(ns);
+    }
+
+    /// The q-quantile (upper bin edge; the maximum in the overflow bin); None without samples.
+    fn quantile_ns(&self, q: f64) -> Option<u64> {
+        if self.count == 0 {
+            return None;
+        }
+        let rank = ((self.count as f64 * q).ceil() as u64).clamp(1, self.count);
+        let mut seen = 0;
+        for (b, n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return Some(if b == Self::BINS - 1 {
+                    self.max_ns
+                } else {
+                    Self::upper_edge_ns(b).min(self.max_ns.max(1))
+                });
+            }
+        }
+        Some(self.max_ns)
+    }
+
+    fn summary(&self) -> String {
+        let us = |q: f64| self.quantile_ns(q).map_or(0.0, |n| n as f64 * 1e-3);
+        format!(
+            "p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.1} us over {} samples",
+            us(0.5),
+            us(0.99),
+            us(0.999),
+            self.max_ns as f64 * 1e-3,
+            self.count
+        )
     }
 }
 
@@ -465,20 +558,8 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 
     let latency = ctx.latency_report();
     let realtime = ctx.mode() == ClockMode::Realtime;
-    let mut stats = LatencyStats {
-        window: s.latency_window,
-        samples: VecDeque::with_capacity(s.latency_window),
-        total: 0,
-        last_report_ns: 0,
-        last_log_ns: runtime::clock::wall_ns(),
-    };
-    let mut to_balancer = LatencyStats {
-        window: s.latency_window,
-        samples: VecDeque::with_capacity(s.latency_window),
-        total: 0,
-        last_report_ns: 0,
-        last_log_ns: 0,
-    };
+    let mut stats = LatencyStats::new(s.latency_window, runtime::clock::wall_ns());
+    let mut to_balancer = LatencyStats::new(s.latency_window, 0);
     let mut published = PublishTimes([(0, 0); 256]);
     let base_ns = ctx.base_period_ns();
     let dt_s = base_ns as f64 * 1e-9;
@@ -501,7 +582,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         cfg.watchdog.hold_s
     );
 
-    ctx.run(spec, |tick: &Tick| {
+    let outcome = ctx.run(spec, |tick: &Tick| {
         let t0 = *t0_ns.get_or_insert(tick.stamp_ns);
         let to_plant_s = |stamp_ns: i64| (stamp_ns - t0) as f64 * 1e-9;
         // Base ticks to integrate: one per tick; real time may have skipped some (overrun).
@@ -719,16 +800,44 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                         b50 as f64 * 1e-3,
                         b99 as f64 * 1e-3
                     );
+                    tracing::info!("sensor-to-torque latency, whole run: {}", stats.run.summary());
                 }
             }
         }
         Ok(())
-    })
+    });
+    if realtime && stats.run.count > 0 {
+        tracing::info!(
+            "sensor-to-torque latency, whole run: {}; state -> balancer {}",
+            stats.run.summary(),
+            to_balancer.run.summary()
+        );
+    }
+    outcome
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn run_histogram_quantiles_are_bin_edges_and_the_overflow_is_the_maximum() {
+        let mut h = RunHistogram::default();
+        assert_eq!(h.quantile_ns(0.99), None);
+        for i in 0..990 {
+            h.push(20_000 + i); // 20.0-20.99 us: bin 20, upper edge 21 us
+        }
+        for _ in 0..9 {
+            h.push(2_345_000); // 2.345 ms: the 10 us bin up to 2.35 ms
+        }
+        h.push(25_000_000); // above 10 ms
+        assert_eq!(h.quantile_ns(0.5), Some(21_000));
+        assert_eq!(h.quantile_ns(0.99), Some(21_000));
+        assert_eq!(h.quantile_ns(0.995), Some(2_350_000));
+        assert_eq!(h.quantile_ns(1.0), Some(25_000_000));
+        assert_eq!(h.max_ns, 25_000_000);
+        assert!(h.summary().contains("p99 21 us"), "{}", h.summary());
+    }
 
     fn ws(p: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
@@ -817,18 +926,16 @@ mod tests {
 
     #[test]
     fn latency_percentiles_over_the_window() {
-        let mut s = LatencyStats {
-            window: 100,
-            samples: VecDeque::new(),
-            total: 0,
-            last_report_ns: 0,
-            last_log_ns: 0,
-        };
+        let mut s = LatencyStats::new(100, 0);
         for i in 0..1000u64 {
             s.push(i);
         }
         assert_eq!(s.samples.len(), 100);
         assert_eq!(s.total, 1000);
+        assert_eq!(
+            s.run.count, 1000,
+            "the whole-run histogram keeps every sample"
+        );
         assert_eq!(s.percentiles(), (950, 998));
         let mut p = PublishTimes([(0, 0); 256]);
         p.set(5, 123);
