@@ -160,17 +160,18 @@ impl DistanceField {
     /// True if the centre of a blocking cell (cells outside the map count as blocking) lies inside or on
     /// the convex polygon with the given world-frame corners (in order around it). One row interval per
     /// map row, checked with the prefix counts, instead of every cell of the bounding box.
-    pub fn blocking_centre_in_convex_polygon(&self, corners: &[[f64; 2]]) -> bool {
+    pub fn blocking_centre_in_convex_polygon<const N: usize>(
+        &self,
+        corners: &[[f64; 2]; N],
+    ) -> bool {
         let r = self.resolution_m;
         let (s, c) = self.origin_sin_cos;
-        let map: Vec<[f64; 2]> = corners
-            .iter()
-            .map(|p| {
-                let dx = p[0] - self.origin_xy_m[0];
-                let dy = p[1] - self.origin_xy_m[1];
-                [c * dx + s * dy, -s * dx + c * dy]
-            })
-            .collect();
+        // On the stack: this runs inside the local planner's rollouts.
+        let map: [[f64; 2]; N] = corners.map(|p| {
+            let dx = p[0] - self.origin_xy_m[0];
+            let dy = p[1] - self.origin_xy_m[1];
+            [c * dx + s * dy, -s * dx + c * dy]
+        });
         let (lo_y, hi_y) = map
             .iter()
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
@@ -179,12 +180,11 @@ impl DistanceField {
         // Rows whose centre (iy + 0.5) r lies in [lo_y, hi_y].
         let iy_lo = (lo_y / r - 0.5).ceil() as i64;
         let iy_hi = (hi_y / r - 0.5).floor() as i64;
-        let n = map.len();
         for iy in iy_lo..=iy_hi {
             let y = (iy as f64 + 0.5) * r;
             let (mut xl, mut xr) = (f64::INFINITY, f64::NEG_INFINITY);
-            for i in 0..n {
-                let (a, b) = (map[i], map[(i + 1) % n]);
+            for i in 0..N {
+                let (a, b) = (map[i], map[(i + 1) % N]);
                 if (a[1] - y) * (b[1] - y) > 0.0 {
                     continue; // the edge does not reach this row
                 }
