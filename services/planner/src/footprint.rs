@@ -439,17 +439,22 @@ mod tests {
         assert!(f.exact_clearance_m(&g, &rotated, 1.0) > 0.3);
     }
 
-    #[test]
-    fn row_interval_check_agrees_with_the_cell_by_cell_scan() {
-        // A rotated, offset map with scattered obstacles; poses reach over the map's edge too.
-        let mut g = Grid::new(60, 50, 0.05, [0.2, -0.1, 0.4], Cell::Free).unwrap();
-        let mut s = 11u64;
-        let mut next = || {
+    /// Deterministic uniform numbers in [0, 1) (an LCG: the tests need no statistical quality).
+    fn uniform(seed: u64) -> impl FnMut() -> f64 {
+        let mut s = seed;
+        move || {
             s = s
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        }
+    }
+
+    #[test]
+    fn row_interval_check_agrees_with_the_cell_by_cell_scan() {
+        // A rotated, offset map with scattered obstacles; poses reach over the map's edge too.
+        let mut g = Grid::new(60, 50, 0.05, [0.2, -0.1, 0.4], Cell::Free).unwrap();
+        let mut next = uniform(11);
         for _ in 0..8 {
             let (ix, iy) = ((next() * 60.0) as usize, (next() * 50.0) as usize);
             g.set(ix, iy, Cell::Occupied);
@@ -478,13 +483,7 @@ mod tests {
         g.set(60, 12, Cell::Unknown);
         let df = DistanceField::new(&g);
         let f = Footprint::new(FootprintConfig::default()).unwrap();
-        let mut s = 7u64;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = uniform(7);
         let mut max_gap: f64 = 0.0;
         for _ in 0..400 {
             let pose = Pose2::new(0.2 + 3.6 * next(), 0.2 + 2.6 * next(), 6.3 * next());
