@@ -81,9 +81,10 @@ pub enum Command {
         /// First noise seed
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Number of seeds (seed, seed+1, ...): figures are medians with IQR
-        #[arg(long, default_value_t = 1)]
-        seeds: u32,
+        /// Number of seeds (seed, seed+1, ...): figures are medians with IQR [default: the
+        /// experiment file's `seeds`, else 1]
+        #[arg(long)]
+        seeds: Option<u32>,
         /// Output directory [default: target/experiments/NAME]
         #[arg(long)]
         out: Option<PathBuf>,
@@ -354,7 +355,7 @@ pub fn main() -> ExitCode {
                 };
             }
             let name = name.expect("required unless --list");
-            if seeds == 0 {
+            if seeds == Some(0) {
                 return fail("--seeds must be at least 1");
             }
             let opts = ExperimentOptions {

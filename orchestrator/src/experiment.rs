@@ -44,6 +44,10 @@ pub struct ExperimentSection {
     /// How a figure is combined over seeds: "median" (default), "mean", "sum", "min" or "max".
     #[serde(default)]
     pub aggregate: BTreeMap<String, Reducer>,
+    /// Seeds the figures are taken over when the command line gives no `--seeds` (default 1): the
+    /// file states the spread its figures are meant to average, so that the plain command
+    /// reproduces them.
+    pub seeds: Option<u32>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -89,6 +93,12 @@ impl ExperimentFile {
                 path.display()
             ));
         }
+        if f.experiment.seeds == Some(0) {
+            return Err(format!(
+                "{}: experiment.seeds = 0: an experiment needs at least one seed",
+                path.display()
+            ));
+        }
         if metrics::lookup(&f.experiment.metrics).is_none() {
             return Err(format!(
                 "{}: experiment.metrics: unknown metric set '{}' (known: {})",
@@ -125,7 +135,8 @@ pub fn list() -> Result<Vec<(String, String)>, String> {
 
 pub struct ExperimentOptions {
     pub seed: u64,
-    pub seeds: u32,
+    /// None: the experiment file's `seeds`, else 1.
+    pub seeds: Option<u32>,
     pub out: Option<PathBuf>,
     pub progress: bool,
 }
@@ -191,9 +202,8 @@ pub fn run(
     } else {
         exp.variant.clone()
     };
-    let seeds: Vec<u64> = (0..opts.seeds.max(1) as u64)
-        .map(|i| opts.seed + i)
-        .collect();
+    let n_seeds = opts.seeds.or(exp.experiment.seeds).unwrap_or(1).max(1);
+    let seeds: Vec<u64> = (0..n_seeds as u64).map(|i| opts.seed + i).collect();
     let total_runs = (variants.len() * seeds.len()) as u64;
     let bar = if opts.progress {
         let b = indicatif::ProgressBar::new(
@@ -412,4 +422,54 @@ fn report_md(
     }
     s.push_str(&format!("\n{}\n", metric.notes));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file_with(tag: &str, extra: &str) -> (PathBuf, Result<ExperimentFile, String>) {
+        let dir = std::env::temp_dir().join(format!("exp-seeds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(format!("{tag}.toml"));
+        let src = format!(
+            "[experiment]\nname = \"x\"\ndescription = \"d\"\npipeline = \"p.toml\"\n\
+             duration_s = 1.0\nmetrics = \"{}\"\n{extra}\n",
+            metrics::names()[0]
+        );
+        std::fs::write(&p, src).unwrap();
+        let r = ExperimentFile::load(&p);
+        (p, r)
+    }
+
+    #[test]
+    fn the_file_states_its_default_seed_count_and_zero_is_refused() {
+        let (_, r) = file_with("none", "");
+        assert_eq!(r.unwrap().experiment.seeds, None);
+        let (_, r) = file_with("three", "seeds = 3");
+        assert_eq!(r.unwrap().experiment.seeds, Some(3));
+        let (p, r) = file_with("zero", "seeds = 0");
+        let Err(e) = r else {
+            panic!("seeds = 0 must be an error")
+        };
+        assert!(
+            e.contains(&p.display().to_string()) && e.contains("seeds"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(p.parent().unwrap());
+    }
+
+    #[test]
+    fn the_shipped_pushing_experiments_take_their_figures_over_three_seeds() {
+        // The figures the reports and the README quote are medians over seeds 1-3.
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        for name in ["step-empty", "step-loaded", "max-speed", "turn-in-place"] {
+            let p = root.join(EXPERIMENT_DIR).join(format!("{name}.toml"));
+            assert_eq!(
+                ExperimentFile::load(&p).unwrap().experiment.seeds,
+                Some(3),
+                "{name}"
+            );
+        }
+    }
 }
