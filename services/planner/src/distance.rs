@@ -14,10 +14,9 @@ pub struct DistanceField {
     width: usize,
     height: usize,
     resolution_m: f64,
-    /// Distance (m) from each cell centre to the nearest blocking cell centre; 0 on blocking cells.
-    dist_m: Vec<f64>,
-    /// `dist_m` inside a one-cell frame of zeros (outside the map is blocking): the point query reads
-    /// the neighbours of an in-map cell without a bounds test each.
+    /// Distance (m) from each cell centre to the nearest blocking cell centre, 0 on blocking cells, in
+    /// a one-cell frame of zeros (outside the map is blocking), (width + 2) x (height + 2): the point
+    /// query reads the neighbours of an in-map cell without a bounds test each.
     framed_dist_m: Vec<f64>,
     grid: Grid,
     /// The grid's origin and its rotation, cached: the local planner queries the field about a hundred
@@ -112,19 +111,12 @@ impl DistanceField {
             sq[iy * pw..(iy + 1) * pw].copy_from_slice(&d[..pw]);
         }
         let r = grid.resolution_m();
-        let mut dist_m = vec![0.0; w * h];
-        for iy in 0..h {
-            for ix in 0..w {
-                let s = sq[(iy + 1) * pw + ix + 1];
-                dist_m[iy * w + ix] = if s >= big * 0.5 { FAR } else { s.sqrt() * r };
-            }
-        }
+        // `sq` has the blocking frame already (squared distance 0 there).
+        let framed_dist_m = sq
+            .iter()
+            .map(|&s| if s >= big * 0.5 { FAR } else { s.sqrt() * r })
+            .collect();
         let origin = grid.origin();
-        let mut framed_dist_m = vec![0.0; (w + 2) * (h + 2)];
-        for iy in 0..h {
-            framed_dist_m[(iy + 1) * (w + 2) + 1..(iy + 1) * (w + 2) + 1 + w]
-                .copy_from_slice(&dist_m[iy * w..(iy + 1) * w]);
-        }
         let mut blocking_prefix = vec![0u32; (w + 1) * h];
         for iy in 0..h {
             let row = &mut blocking_prefix[iy * (w + 1)..(iy + 1) * (w + 1)];
@@ -136,7 +128,6 @@ impl DistanceField {
             width: w,
             height: h,
             resolution_m: r,
-            dist_m,
             framed_dist_m,
             grid: grid.clone(),
             origin_xy_m: [origin[0], origin[1]],
@@ -154,7 +145,7 @@ impl DistanceField {
         if ix < 0 || iy < 0 || ix as usize >= self.width || iy as usize >= self.height {
             return 0.0;
         }
-        self.dist_m[iy as usize * self.width + ix as usize]
+        self.framed_dist_m[(iy as usize + 1) * (self.width + 2) + ix as usize + 1]
     }
 
     /// True if the centre of a blocking cell (cells outside the map count as blocking) lies inside or on

@@ -439,15 +439,10 @@ mod tests {
         assert!(f.exact_clearance_m(&g, &rotated, 1.0) > 0.3);
     }
 
-    /// Deterministic uniform numbers in [0, 1) (an LCG: the tests need no statistical quality).
+    /// Seeded uniform numbers in [0, 1), from the crate's generator.
     fn uniform(seed: u64) -> impl FnMut() -> f64 {
-        let mut s = seed;
-        move || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        }
+        let mut rng = crate::maps::SplitMix64::new(seed);
+        move || rng.uniform(0.0, 1.0)
     }
 
     #[test]
