@@ -375,7 +375,6 @@ pub fn main() -> std::process::ExitCode {
 struct LatencyStats {
     window: usize,
     samples: VecDeque<u64>,
-    total: u64,
     last_report_ns: u64,
     last_log_ns: u64,
     /// Every sample since the start: the window shows the recent state, this the run's figure.
@@ -387,7 +386,6 @@ impl LatencyStats {
         Self {
             window,
             samples: VecDeque::with_capacity(window),
-            total: 0,
             last_report_ns: 0,
             last_log_ns,
             run: RunHistogram::default(),
@@ -399,7 +397,6 @@ impl LatencyStats {
             self.samples.pop_front();
         }
         self.samples.push_back(ns);
-        self.total += 1;
         self.run.push(ns);
     }
 
@@ -785,7 +782,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             if now.saturating_sub(stats.last_report_ns) > 100_000_000 {
                 stats.last_report_ns = now;
                 let (p50, p99) = stats.percentiles();
-                latency.set(p50, p99, stats.total);
+                latency.set(p50, p99, stats.run.count);
                 // Also in the log every 10 s, for runs without a health reader.
                 if now.saturating_sub(stats.last_log_ns) >= 10_000_000_000 {
                     stats.last_log_ns = now;
@@ -796,7 +793,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                         p50 as f64 * 1e-3,
                         p99 as f64 * 1e-3,
                         stats.samples.len(),
-                        stats.total,
+                        stats.run.count,
                         b50 as f64 * 1e-3,
                         b99 as f64 * 1e-3
                     );
@@ -931,10 +928,9 @@ mod tests {
             s.push(i);
         }
         assert_eq!(s.samples.len(), 100);
-        assert_eq!(s.total, 1000);
         assert_eq!(
             s.run.count, 1000,
-            "the whole-run histogram keeps every sample"
+            "every sample is counted, not only the window"
         );
         assert_eq!(s.percentiles(), (950, 998));
         let mut p = PublishTimes([(0, 0); 256]);
