@@ -117,9 +117,10 @@ fn finite(what: &'static str, values: &[f64]) -> Result<(), SysidError> {
     }
 }
 
-fn non_negative(what: &'static str, value: f64) -> Result<(), SysidError> {
+/// A finite value above 0, or at 0 too when `zero_ok`.
+fn above_zero(what: &'static str, value: f64, zero_ok: bool) -> Result<(), SysidError> {
     finite(what, &[value])?;
-    if value >= 0.0 {
+    if value > 0.0 || (zero_ok && value == 0.0) {
         Ok(())
     } else {
         Err(SysidError::OutOfRange {
@@ -130,17 +131,12 @@ fn non_negative(what: &'static str, value: f64) -> Result<(), SysidError> {
     }
 }
 
+fn non_negative(what: &'static str, value: f64) -> Result<(), SysidError> {
+    above_zero(what, value, true)
+}
+
 fn positive(what: &'static str, value: f64) -> Result<(), SysidError> {
-    finite(what, &[value])?;
-    if value > 0.0 {
-        Ok(())
-    } else {
-        Err(SysidError::OutOfRange {
-            what,
-            value,
-            limit: 0.0,
-        })
-    }
+    above_zero(what, value, false)
 }
 
 /// Thresholds of the excitation gate. Our choices (estimates), tuned on synthetic data.
@@ -282,6 +278,11 @@ impl Default for EkfConfig {
 }
 
 impl EkfConfig {
+    /// True when sigma_omega is its own state (it needs the Coulomb model).
+    pub fn yaw_viscous_estimated(&self) -> bool {
+        self.estimate_coulomb && self.coulomb_yaw_viscous
+    }
+
     /// Sets both windows to `n` (the aligned default).
     pub fn with_filter_window(mut self, n: usize) -> Self {
         self.gamma_window = n;
@@ -509,15 +510,13 @@ pub fn dynamics_and_jacobian(
         known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev,
         known.scrub_torque_nm * th_w + tau_s * th_ew,
     );
-    let sigma_w = if known.estimated_yaw_viscous {
-        x[YAW_VISCOUS]
+    let (sigma_w, viscous) = if known.estimated_yaw_viscous {
+        (
+            x[YAW_VISCOUS],
+            Vector2::new(phi.0[4] * v, x[YAW_VISCOUS] * w),
+        )
     } else {
-        s * phi.0[4]
-    };
-    let viscous = if known.estimated_yaw_viscous {
-        Vector2::new(phi.0[4] * v, sigma_w * w)
-    } else {
-        controller_friction(&phi, geometry, v, w)
+        (s * phi.0[4], controller_friction(&phi, geometry, v, w))
     };
     let r = gamma - coriolis_times_qd(&phi, v, w) - viscous - coulomb;
     let a = solve_mass_matrix(&phi, r)?;
@@ -660,14 +659,13 @@ impl Ekf {
             self.z_history.clear();
             self.last_gamma = None;
         }
-        let yaw = |c: &EkfConfig| c.estimate_coulomb && c.coulomb_yaw_viscous;
-        if yaw(&cfg) != yaw(&self.cfg) {
+        if cfg.yaw_viscous_estimated() != self.cfg.yaw_viscous_estimated() {
             for k in 0..self.p.nrows() {
                 self.p[(YAW_VISCOUS, k)] = 0.0;
                 self.p[(k, YAW_VISCOUS)] = 0.0;
             }
             self.x[YAW_VISCOUS] = 0.0;
-            if yaw(&cfg) {
+            if cfg.yaw_viscous_estimated() {
                 self.x[YAW_VISCOUS] = cfg.geometry.sigma_omega(self.x[6]);
                 self.p[(YAW_VISCOUS, YAW_VISCOUS)] = cfg.yaw_viscous_initial_std.powi(2);
             }
@@ -725,7 +723,7 @@ impl Ekf {
 
     /// True when sigma_omega is its own state.
     pub fn yaw_viscous_estimated(&self) -> bool {
-        self.cfg.estimate_coulomb && self.cfg.coulomb_yaw_viscous
+        self.cfg.yaw_viscous_estimated()
     }
 
     /// The 5x5 parameter block of the covariance.
