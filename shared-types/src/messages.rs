@@ -73,15 +73,14 @@ pub const BENCH_LARGE_BYTES: usize = 1 << 20;
 
 messages! {
     /// The ballbot as its own sensors measure it (IMU, ball encoders, arm joint encoders), noisy.
-    BallbotState = "ballbot/BallbotState/v1" {
+    /// (v2: the arms' CoM and mass are the controllers' business, from their nominal model.)
+    BallbotState = "ballbot/BallbotState/v2" {
         lean_rad: [f64; 2], "rad", "Body lean per plane (x-z, y-z) in {I}";
         lean_rate_radps: [f64; 2], "rad/s", "Body lean rate per plane";
         ball_pos_m: [f64; 2], "m", "Ball centre position in {I}";
         ball_vel_mps: [f64; 2], "m/s", "Ball centre velocity in {I}";
         yaw_rad: f64, "rad", "Body yaw";
         yaw_rate_radps: f64, "rad/s", "Body yaw rate";
-        arm_com_body_m: [f64; 3], "m", "Combined CoM of both arms in {B} (from joint encoders)";
-        arm_mass_kg: f64, "kg", "Mass of both arms";
     }
 
     /// Ground truth of the robot. Evaluation only: no controller or estimator may read it.
@@ -144,12 +143,14 @@ messages! {
         filter_delay_s: f64, "s", "Group delay of the moving average; consumers align to it";
     }
 
-    /// Chair odometry as a tracking camera (T265) on the chair measures it, noisy.
-    ChairOdometry = "ballbot/ChairOdometry/v1" {
+    /// Chair odometry as a tracking camera (T265) on the chair measures it: noisy, drifting with
+    /// distance, and some milliseconds old (v2: the sample's own time).
+    ChairOdometry = "ballbot/ChairOdometry/v2" {
         pose: [f64; 3], "m, m, rad", "Rear-axle centre O in {I}: [x, y, heading]";
         v_mps: f64, "m/s", "Forward velocity in {W}";
         omega_radps: f64, "rad/s", "Yaw rate";
         accel_w_mps2: [f64; 2], "m/s^2", "Acceleration of O in {W} [x, y]";
+        sample_stamp_ns: i64, "ns", "When the camera took this sample (its device timestamp, in the pipeline's clock); the header stamp is when it was published";
     }
 
     /// Ground truth of the chair. Evaluation only.
@@ -165,8 +166,9 @@ messages! {
         inertia_kgm2: f64, "kg m^2", "True inertia about the CoM";
     }
 
-    /// Online EKF estimate of the chair's parameters phi = [m, m p_x, m p_y, I + m p^2, sigma_v].
-    ChairParams = "ballbot/ChairParams/v1" {
+    /// Online EKF estimate of the chair's parameters phi = [m, m p_x, m p_y, I + m p^2, sigma_v]
+    /// (v2: with the improved model's friction terms beyond the viscous one).
+    ChairParams = "ballbot/ChairParams/v2" {
         phi: [f64; 5], "kg, kg m, kg m, kg m^2, N s/m", "Parameter vector";
         phi_cov: [f64; 25], "", "Covariance of phi, row-major 5x5";
         mass_kg: f64, "kg", "Estimated mass";
@@ -175,6 +177,10 @@ messages! {
         sigma_v: f64, "N s/m", "Viscous rolling coefficient";
         excitation: f64, "", "Excitation measure; updates are frozen below the threshold";
         updating: u32, "", "1 while parameter updates are enabled";
+        coulomb: [f64; 2], "N, N m", "Estimated Coulomb rolling force F_c and scrub torque tau_s (0 for the paper's model)";
+        coulomb_std: [f64; 2], "N, N m", "One-sigma of those";
+        coulomb_smoothing: [f64; 2], "m/s, rad/s", "The model's tanh smoothing [eps_v, eps_omega] of those terms (0: not estimated)";
+        sigma_omega: f64, "N m s/rad", "Yaw viscous coefficient the filter uses";
     }
 
     /// Desired chair velocity (teleop, planner, or the supervisor's safe stop).
@@ -248,9 +254,11 @@ messages! {
     }
 
     /// Lockstep clock: tick announced by the clock master.
-    LockstepClock = "ballbot/LockstepClock/v1" {
+    /// (v2: the count of dropped participants, so that a run that lost one is known.)
+    LockstepClock = "ballbot/LockstepClock/v2" {
         tick: u64, "", "Base tick index";
         end: u32, "", "1: the run is over, participants exit";
+        dropped: u32, "", "Participants the master dropped so far (silent past the timeout)";
     }
 
     /// Lockstep participant message: join, tick done, or leave.

@@ -146,6 +146,10 @@ fn start_robot(d: &mut TestDomain) -> BTreeMap<&'static str, u32> {
         cfg("config/chair.toml"),
         cfg("config/loads/empty.toml"),
     );
+    let (truth_robot, truth_chair) = (
+        cfg("config/truth/robot.toml"),
+        cfg("config/truth/chair.toml"),
+    );
     let mut pids = BTreeMap::new();
     pids.insert(
         "sim",
@@ -154,9 +158,9 @@ fn start_robot(d: &mut TestDomain) -> BTreeMap<&'static str, u32> {
             &[
                 "--realtime",
                 "--config",
-                &robot,
+                &truth_robot,
                 "--chair",
-                &chair,
+                &truth_chair,
                 "--load",
                 &load,
             ],

@@ -193,11 +193,21 @@ fn dead_teleop_brings_the_chair_to_rest_in_real_time() {
         cfg("config/chair.toml"),
         cfg("config/loads/empty.toml"),
     );
+    let (truth_robot, truth_chair) = (
+        cfg("config/truth/robot.toml"),
+        cfg("config/truth/chair.toml"),
+    );
     let rt = "--realtime";
     d.spawn(
         "sim",
         &[
-            rt, "--config", &robot_f, "--chair", &chair_f, "--load", &load,
+            rt,
+            "--config",
+            &truth_robot,
+            "--chair",
+            &truth_chair,
+            "--load",
+            &load,
         ],
         &[],
     );
@@ -213,7 +223,19 @@ fn dead_teleop_brings_the_chair_to_rest_in_real_time() {
         &[rt, "--robot", &robot_f, "--chair", &chair_f],
         &[],
     );
-    d.spawn("pusher", &[rt, "--config", &cfg("config/pusher.toml")], &[]);
+    d.spawn(
+        "pusher",
+        &[
+            rt,
+            "--config",
+            &cfg("config/pusher.toml"),
+            "--robot",
+            &robot_f,
+            "--chair",
+            &chair_f,
+        ],
+        &[],
+    );
     let teleop = d.spawn(
         "teleop",
         &[rt, "--profile", &profile.to_string_lossy(), "--hold-at-end"],

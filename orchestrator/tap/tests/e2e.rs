@@ -299,7 +299,7 @@ fn list_and_info_describe_the_running_topics() {
     // TOPIC TYPE SIZE PUB SUB RATE Hz
     assert_eq!(
         &st[1..5],
-        ["ballbot/BallbotState/v1", "144", "1", "1"],
+        ["ballbot/BallbotState/v2", "112", "1", "1"],
         "{s}"
     );
     let rate: f64 = st[5].parse().unwrap();

@@ -19,10 +19,8 @@ use shared_types::topics::{ARM_COMMAND, ARM_STATE, EE_TARGETS};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Tables of the robot file (`config/robot.toml`).
-pub const ROBOT_TABLES: &[&str] = &[
-    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
-];
+/// Tables of the nominal robot file (`config/robot.toml`).
+pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 
 #[derive(Parser, Debug)]
 #[command(name = "arm", about = "Task-space impedance controller of both arms")]

@@ -134,6 +134,8 @@ pub struct BalancerConfig {
     /// Torque per rad of desired lean that holds that lean in steady state (0 = pure PID).
     pub lean_feedforward_nm_per_rad: f64,
     /// Ball radius, to get the motor rate theta_dot = v_ball / r - phi_dot for friction compensation.
+    /// From the nominal `[robot]` table, not a key of this one.
+    #[serde(skip)]
     pub ball_radius_m: f64,
     /// Compensated viscous drive friction (*estimate*, the controller's model of the drive).
     pub friction_comp_viscous_nms_per_rad: f64,
@@ -165,6 +167,8 @@ pub struct BalancerConfig {
     pub yaw_torque_limit_nm: f64,
     /// Balance on the whole-robot CoM lean (true) or on the body lean (false).
     pub compensate_arm_com: bool,
+    /// From the nominal `[robot]` table (the one description every service reads).
+    #[serde(skip)]
     pub com_model: ComModelConfig,
     /// Largest accepted time step (guards against a stalled clock).
     pub max_dt_s: f64,

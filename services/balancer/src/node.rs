@@ -27,10 +27,8 @@ use shared_types::topics::{ARM_STATE, BALL_TORQUE, LEAN_COMMAND, ROBOT_STATE};
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// Tables of the robot file (`config/robot.toml`).
-pub const ROBOT_TABLES: &[&str] = &[
-    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
-];
+/// Tables of the nominal robot file (`config/robot.toml`).
+pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -40,7 +38,7 @@ pub const ROBOT_TABLES: &[&str] = &[
 pub struct Args {
     #[command(flatten)]
     pub rt: RuntimeArgs,
-    /// Robot file; this service reads its [balancer] table [default: built-in values]
+    /// Nominal robot file; this service reads its [robot] and [balancer] tables [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
 }
@@ -59,7 +57,8 @@ pub struct BalancerSection {
     /// period after the last) instead of sleeping until its event (0: sleep). Saves the event
     /// wake-up on the sensor-to-torque path for about lead / period of a core.
     pub state_poll_lead_us: f64,
-    /// The controller's gains and model (`[balancer.controller]`, `[balancer.controller.com_model]`).
+    /// The controller's gains (`[balancer.controller]`); its CoM model and ball radius come from the
+    /// nominal `[robot]` table.
     pub controller: BalancerConfig,
 }
 
@@ -75,10 +74,24 @@ impl Default for BalancerSection {
     }
 }
 
-/// Reads and checks `[balancer]`.
+/// The controller's CoM model from the robot's nominal description.
+pub fn com_model_of(r: &nodekit::nominal::NominalRobot) -> crate::ComModelConfig {
+    crate::ComModelConfig {
+        body_mass_without_arms_kg: r.body_mass_without_arms_kg,
+        arm_mass_kg: r.arm_mass_kg,
+        body_com_height_m: r.body_com_height_m,
+        shoulder_lateral_m: r.shoulder_lateral_m,
+        arm_com_fraction: r.arm_com_fraction,
+        arm_nominal_com_below_shoulder_m: r.arm_nominal_com_below_shoulder_m,
+    }
+}
+
+/// Reads and checks `[balancer]`, with the CoM model and ball radius of `[robot]`.
 pub fn load_section(path: Option<&std::path::Path>) -> Result<BalancerSection, ConfigError> {
-    let file = nodekit::load_optional(path, ROBOT_TABLES)?;
-    let s: BalancerSection = nodekit::section_or_default(file.as_ref(), "balancer")?;
+    let (file, robot) = nodekit::nominal::load_robot(path)?;
+    let mut s: BalancerSection = nodekit::section_or_default(file.as_ref(), "balancer")?;
+    s.controller.com_model = com_model_of(&robot);
+    s.controller.ball_radius_m = robot.ball_radius_m;
     for (k, v) in [
         ("state_max_age_s", s.state_max_age_s),
         ("arm_state_max_age_s", s.arm_state_max_age_s),
@@ -113,8 +126,8 @@ fn controller_error(file: Option<&ConfigFile>, e: &BalancerError) -> ConfigError
         "arm_com_fraction",
         "arm_nominal_com_below_shoulder_m",
     ];
-    let table = if com_model.contains(&key) {
-        "balancer.controller.com_model"
+    let table = if com_model.contains(&key) || key == "ball_radius_m" {
+        "robot"
     } else {
         "balancer.controller"
     };
@@ -400,15 +413,20 @@ mod tests {
             ),
             "{e}"
         );
-        std::fs::write(
-            &f,
-            "[balancer.controller.com_model]\narm_com_fraction = 2.0\n",
-        )
-        .unwrap();
+        std::fs::write(&f, "[robot]\narm_com_fraction = 2.0\n").unwrap();
         let e = load_section(Some(&f)).unwrap_err().to_string();
-        assert!(
-            e.contains(":2: balancer.controller.com_model.arm_com_fraction"),
-            "{e}"
+        assert!(e.contains(":2: robot.arm_com_fraction"), "{e}");
+        // The CoM model is the nominal [robot] table's, not a table of the balancer's own.
+        std::fs::write(&f, "[balancer.controller.com_model]\narm_mass_kg = 12.0\n").unwrap();
+        assert!(load_section(Some(&f)).is_err());
+        std::fs::write(&f, "[robot]\narm_mass_kg = 11.0\n").unwrap();
+        assert_eq!(
+            load_section(Some(&f))
+                .unwrap()
+                .controller
+                .com_model
+                .arm_mass_kg,
+            11.0
         );
         std::fs::remove_dir_all(&dir).unwrap();
     }

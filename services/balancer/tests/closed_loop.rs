@@ -15,6 +15,20 @@ use sim::{
 const DT_SIM: f64 = 0.001;
 const DT_CTRL: f64 = 0.002;
 
+/// The shipped sensor noise without the IMU's per-run biases: these tests judge the balancer's
+/// own tracking, and a tilt bias is an error no balancer can see (0.1 deg of lean or 2 cm of ball
+/// drift from the outer PD); the pusher's force loop removes its effect on the chair, and the
+/// experiments run with it.
+fn white_noise(seed: u64) -> SensorNoiseConfig {
+    SensorNoiseConfig {
+        seed,
+        lean_bias_std_rad: 0.0,
+        lean_rate_bias_std_radps: 0.0,
+        yaw_rate_bias_std_radps: 0.0,
+        ..Default::default()
+    }
+}
+
 fn to_input(m: &BallbotMeasurement, bot: &Ballbot) -> BalancerInput {
     // Hand positions in {B}: the body-fixed arm pose tilted by the (true) lean, yaw removed.
     let lean = bot.state.lean_world_rad();
@@ -220,10 +234,7 @@ fn balance_hold_60s_with_noise() {
     ] {
         let mut bot = Ballbot::new(params).unwrap();
         let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-        let mut sensors = Sensors::new(SensorNoiseConfig {
-            seed,
-            ..Default::default()
-        });
+        let mut sensors = Sensors::new(white_noise(seed));
         let tr = run(&mut bot, &mut bal, &mut sensors, 60.0, |_| {
             BalancerCommand::default()
         });
@@ -275,7 +286,7 @@ fn lean_step_3deg_is_tracked() {
         let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
         bot.state.yaw_rad = yaw;
         let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-        let mut sensors = Sensors::new(SensorNoiseConfig::default());
+        let mut sensors = Sensors::new(white_noise(1));
         let tr = run(&mut bot, &mut bal, &mut sensors, 7.0, |t| BalancerCommand {
             lean: (t >= 1.0).then_some(LeanCommand {
                 com_lean_x_rad: step,
@@ -312,7 +323,7 @@ fn stale_command_returns_upright_smoothly() {
     let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
     let cfg = BalancerConfig::default();
     let mut bal = Balancer::new(cfg.clone()).unwrap();
-    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let mut sensors = Sensors::new(white_noise(1));
     let lean = 2.0_f64.to_radians();
     let tr = run(&mut bot, &mut bal, &mut sensors, 14.0, |t| {
         BalancerCommand {
@@ -391,7 +402,7 @@ fn com_compensation_holds_position_with_arms_forward() {
 fn yaw_pd_reaches_setpoint() {
     let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
     let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let mut sensors = Sensors::new(white_noise(1));
     let tr = run(&mut bot, &mut bal, &mut sensors, 5.0, |_| BalancerCommand {
         lean: None,
         yaw_setpoint_rad: Some(0.5),
@@ -411,7 +422,7 @@ fn yaw_pd_reaches_setpoint() {
 fn yaw_tracks_a_constant_rate_command() {
     let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
     let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let mut sensors = Sensors::new(white_noise(1));
     let w = 0.3;
     let tr = run(&mut bot, &mut bal, &mut sensors, 8.0, |t| BalancerCommand {
         lean: None,
@@ -480,7 +491,7 @@ fn yaw_torque_is_pd_on_setpoint_and_rate_setpoint() {
 fn state_handover_continues_exactly() {
     let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
     let mut bal = Balancer::new(BalancerConfig::default()).unwrap();
-    let mut sensors = Sensors::new(SensorNoiseConfig::default());
+    let mut sensors = Sensors::new(white_noise(1));
     let cmd = |t: f64| BalancerCommand {
         lean: (t > 0.2).then_some(LeanCommand {
             com_lean_x_rad: 0.03,

@@ -3,7 +3,9 @@
 
 use arm::{ArmInput, ArmTarget, ImpedanceConfig, ImpedanceController};
 use balancer::{Balancer, BalancerCommand, BalancerConfig, BalancerInput, LeanCommand};
-use sim::{ChairOdometry, Plant, PlantConfig, PlantInputs, TorqueCommand, TruthParams};
+use sim::{
+    ChairOdometry, Plant, PlantConfig, PlantInputs, SensorNoiseConfig, TorqueCommand, TruthParams,
+};
 
 /// Robot, arms and loaded chair closed through the balancer (500 Hz) and the arm impedance
 /// controller holding the hands at their initial pose.
@@ -16,8 +18,20 @@ struct Coupled {
 
 impl Coupled {
     fn new(cfg: BalancerConfig) -> Self {
+        // White sensor noise only: these tests check the force-lean statics and the yaw coupling;
+        // the IMU's tilt bias and the camera's heading drift would each move the figures by about
+        // a degree and are the experiments' business (the pusher's force loop takes them).
+        let noise = SensorNoiseConfig {
+            lean_bias_std_rad: 0.0,
+            lean_rate_bias_std_radps: 0.0,
+            yaw_rate_bias_std_radps: 0.0,
+            odom_heading_drift_rad_per_sqrt_m: 0.0,
+            odom_scale_std: 0.0,
+            ..Default::default()
+        };
         let plant = Plant::new(PlantConfig {
             chair: TruthParams::loaded_chair(),
+            noise,
             ..Default::default()
         })
         .unwrap();
@@ -41,7 +55,7 @@ impl Coupled {
         if i.is_multiple_of(2) {
             let m = self.plant.measure_ballbot();
             let arms = self.plant.measure_arms();
-            let odom = self.plant.measure_odometry();
+            let odom = self.plant.measure_odometry().unwrap_or_default();
             let out = self
                 .bal
                 .step(

@@ -8,7 +8,14 @@
 //! * [`Throttle`]: a warning that repeats at most once a second (a 500 Hz loop must not flood
 //!   the log with the same bad input).
 //! * [`exit_on`]: the exit code of a node's run.
+//! * [`overlay`]: values of an overlay file's table replace a loaded table key by key (the
+//!   experiment runner's drawn plant, `--plant`).
+//! * [`nominal`]: the robot's nominal description (`[robot]`, the chair's `[geometry]`), one source
+//!   for every service.
 
+pub mod nominal;
+
+use serde::Serialize;
 use serde::de::{DeserializeOwned, DeserializeSeed, IgnoredAny, MapAccess, Visitor};
 use std::fmt;
 use std::marker::PhantomData;
@@ -248,6 +255,52 @@ impl ConfigFile {
     }
 }
 
+/// Merges `over` into `base`, recursively for sub-tables.
+fn merge_table(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_table(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// `base` with the keys of `[table]` of the overlay file replaced (None, or no such table: `base`
+/// unchanged). A key that `T` does not have, or a value of the wrong type, is an error naming the
+/// overlay file and the key.
+pub fn overlay<T: Serialize + DeserializeOwned>(
+    base: T,
+    over: Option<&ConfigFile>,
+    table: &str,
+) -> Result<T, ConfigError> {
+    let Some(f) = over else {
+        return Ok(base);
+    };
+    let Ok(root) = toml::from_str::<toml::Table>(&f.src) else {
+        return Err(f.invalid(table, "", "not a TOML file"));
+    };
+    let mut cur = &root;
+    for part in table.split('.') {
+        match cur.get(part).and_then(|v| v.as_table()) {
+            Some(t) => cur = t,
+            None => return Ok(base),
+        }
+    }
+    let mut merged = match toml::Table::try_from(&base) {
+        Ok(t) => t,
+        Err(e) => return Err(f.invalid(table, "", format!("cannot overlay: {e}"))),
+    };
+    merge_table(&mut merged, cur);
+    T::deserialize(toml::Value::Table(merged)).map_err(|e| {
+        let msg = e.message().to_string();
+        // serde names the offending field in backquotes.
+        let key = msg.split('`').nth(1).unwrap_or("");
+        f.invalid(table, key, msg.clone())
+    })
+}
+
 /// Reads `[name]` from an optional file: defaults without a file.
 pub fn section_or_default<T: DeserializeOwned + Default>(
     file: Option<&ConfigFile>,
@@ -337,7 +390,7 @@ mod tests {
     use super::*;
     use serde::Deserialize;
 
-    #[derive(Debug, Default, Deserialize, PartialEq)]
+    #[derive(Debug, Default, serde::Serialize, Deserialize, PartialEq)]
     #[serde(default, deny_unknown_fields)]
     struct Inner {
         gain_n_per_m: f64,
@@ -354,6 +407,44 @@ mod tests {
 
     fn file(src: &str) -> Result<ConfigFile, ConfigError> {
         ConfigFile::parse(Path::new("f.toml"), src.to_string(), &["other", "outer"])
+    }
+
+    #[derive(Debug, Default, serde::Serialize, Deserialize, PartialEq)]
+    #[serde(default, deny_unknown_fields)]
+    struct Plant {
+        mass_kg: f64,
+        com_x_m: f64,
+        inner: Inner,
+    }
+
+    #[test]
+    fn an_overlay_replaces_only_its_keys_and_names_unknown_ones() {
+        let base = Plant {
+            mass_kg: 79.4,
+            com_x_m: 0.2,
+            inner: Inner { gain_n_per_m: 1.0 },
+        };
+        let over = |src: &str| {
+            ConfigFile::parse(Path::new("plant.toml"), src.to_string(), &["load", "other"]).unwrap()
+        };
+        let o = over("[load]\nmass_kg = 55.0\n[load.inner]\ngain_n_per_m = 2.0\n");
+        let got = overlay(base, Some(&o), "load").unwrap();
+        assert_eq!(
+            got,
+            Plant {
+                mass_kg: 55.0,
+                com_x_m: 0.2,
+                inner: Inner { gain_n_per_m: 2.0 }
+            }
+        );
+        // A table the overlay does not have leaves the value as it was.
+        let same = overlay(Plant::default(), Some(&o), "other").unwrap();
+        assert_eq!(same, Plant::default());
+        let bad = over("[load]\nmas_kg = 55.0\n");
+        let e = overlay(Plant::default(), Some(&bad), "load").unwrap_err();
+        assert_eq!((e.line, e.key.as_str()), (Some(2), "load.mas_kg"), "{e}");
+        let bad = over("[load]\nmass_kg = \"heavy\"\n");
+        assert!(overlay(Plant::default(), Some(&bad), "load").is_err());
     }
 
     #[test]

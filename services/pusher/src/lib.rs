@@ -347,7 +347,9 @@ pub fn steering_angle_rad(
 pub struct TargetConfig {
     /// D: shoulder centre to rear-axle centre along x_B (estimate 0.5 m).
     pub shoulder_to_axle_m: f64,
-    /// h_sh: shoulder height above the floor (1.329 m above the ball centre + r 0.1058 m = 1.435 m).
+    /// h_sh: shoulder height above the floor (1.329 m above the ball centre + r 0.1058 m = 1.435 m);
+    /// from the nominal robot description, not a key of `[pusher.targets]`.
+    #[serde(skip)]
     pub shoulder_height_m: f64,
 }
 
@@ -465,6 +467,43 @@ pub struct FeedbackConfig {
     /// integrator up during every ramp and overshoots. 0 = compare with the reference itself.
     #[serde(default)]
     pub reference_model_time_constant_s: [f64; 2],
+    /// Natural frequencies [v, omega] of a second-order reference model, rad/s (0: the first-order
+    /// model above). The lean reaches the handles through the balancer's closed loop, a
+    /// second-order lag (lean poles about -3.4 +- 2.7j: 4.3 rad/s, damping 0.78): a first-order
+    /// model of the same mean delay leads the chair during the first tenths of a second of every
+    /// ramp, the integrator winds up on that phantom error, and the chair overshoots.
+    #[serde(default)]
+    pub reference_model_natural_freq_radps: [f64; 2],
+    /// Damping ratios of the second-order reference model.
+    #[serde(default = "default_reference_model_damping")]
+    pub reference_model_damping: [f64; 2],
+    /// Inner force loop: time constants [F_x s, tau_O s] with which the lean is corrected until
+    /// the measured handle wrench (the arms' torque sensing) equals the wrench meant for the chair
+    /// (0: off). The lean-to-force constant k, the balancer's CoM model and the IMU's tilt bias
+    /// are the robot's estimates; the handle force is measured. Without the loop a 1 deg CoM
+    /// error pulled a held chair back at 3 cm/s, and a 10 % error of k overshot every step by 10 %.
+    #[serde(default)]
+    pub force_loop_time_constant_s: [f64; 2],
+    /// |correction| limit of the force loop [N, N m].
+    #[serde(default = "default_force_loop_limit")]
+    pub force_loop_limit: [f64; 2],
+    /// The force loop compares the measurement with the demand passed through the lean's own lag
+    /// (the balancer's closed loop, second order: natural frequency rad/s, damping), so that it
+    /// integrates model error only, not the lag of every transient (0: compare with the demand).
+    #[serde(default = "default_force_loop_lag")]
+    pub force_loop_lag: [f64; 2],
+}
+
+fn default_force_loop_lag() -> [f64; 2] {
+    [4.3, 0.8]
+}
+
+fn default_force_loop_limit() -> [f64; 2] {
+    [40.0, 10.0]
+}
+
+fn default_reference_model_damping() -> [f64; 2] {
+    [0.8, 0.8]
 }
 
 impl Default for FeedbackConfig {
@@ -477,6 +516,11 @@ impl Default for FeedbackConfig {
             extra_forward_mass_kg: 0.0,
             extra_yaw_inertia_kgm2: 0.0,
             reference_model_time_constant_s: [0.0, 0.0],
+            reference_model_natural_freq_radps: [0.0, 0.0],
+            reference_model_damping: default_reference_model_damping(),
+            force_loop_time_constant_s: [0.0, 0.0],
+            force_loop_limit: default_force_loop_limit(),
+            force_loop_lag: default_force_loop_lag(),
         }
     }
 }
@@ -486,7 +530,11 @@ impl Default for FeedbackConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct PusherConfig {
     pub mode: PushMode,
+    /// The chair as measured (the nominal chair file's `[geometry]`), not a key of `[pusher]`.
+    #[serde(skip)]
     pub geometry: ChairGeometry,
+    /// From the nominal robot description (`[robot]`), not a key of `[pusher]`.
+    #[serde(skip)]
     pub robot: RobotLeanConfig,
     pub optimizer: LeanOptimizerConfig,
     pub steering: SteeringConfig,
@@ -551,10 +599,53 @@ impl PusherConfig {
         )?;
         non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
         non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
+        for i in 0..2 {
+            non_negative(
+                "feedback.force_loop_time_constant_s",
+                fb.force_loop_time_constant_s[i],
+            )?;
+            non_negative("feedback.force_loop_limit", fb.force_loop_limit[i])?;
+        }
+        for w in fb.reference_model_natural_freq_radps {
+            non_negative("feedback.reference_model_natural_freq_radps", w)?;
+        }
+        for z in fb.reference_model_damping {
+            positive("feedback.reference_model_damping", z)?;
+        }
         for tau in fb.reference_model_time_constant_s {
             non_negative("feedback.reference_model_time_constant_s", tau)?;
         }
         Ok(())
+    }
+}
+
+/// Friction beyond the paper's viscous model, as the improved EKF estimates it (zero: the paper's
+/// model): a Coulomb rolling force and a scrub torque with the EKF's own smoothing, and its own
+/// yaw viscous coefficient.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ExtraFriction {
+    /// F_c tanh(v / eps_v), N.
+    pub coulomb_force_n: f64,
+    /// tau_s tanh(omega / eps_omega), N m.
+    pub scrub_torque_nm: f64,
+    /// [eps_v m/s, eps_omega rad/s]; 0 disables the term.
+    pub smoothing: [f64; 2],
+    /// sigma_omega, N m s/rad; None: sigma_v l_w^2 / 4.
+    pub sigma_omega_nmsprad: Option<f64>,
+}
+
+impl ExtraFriction {
+    /// The extra terms at `qd`: [N_v, N_omega] on top of the viscous model (which it replaces in yaw
+    /// when sigma_omega is given).
+    fn at(&self, phi: &Phi, geometry: &ChairGeometry, qd: ChairVelocity) -> Vector2<f64> {
+        let sign = |x: f64, eps: f64| if eps > 0.0 { (x / eps).tanh() } else { 0.0 };
+        let yaw_viscous = self.sigma_omega_nmsprad.map_or(0.0, |s| {
+            (s - geometry.sigma_omega(phi.0[4])) * qd.omega_radps
+        });
+        Vector2::new(
+            self.coulomb_force_n * sign(qd.v_mps, self.smoothing[0]),
+            self.scrub_torque_nm * sign(qd.omega_radps, self.smoothing[1]) + yaw_viscous,
+        )
     }
 }
 
@@ -571,6 +662,30 @@ pub struct PusherInput {
     pub phi: Phi,
     /// Tick period, s (0.01 at 100 Hz).
     pub dt_s: f64,
+    /// Improved mode: friction terms beyond the viscous model (the improved EKF's).
+    pub friction: ExtraFriction,
+    /// Improved mode: the inertial parameters the feedforward accelerates (a cautious estimate
+    /// while the chair is still unknown); None: `phi`.
+    pub feedforward_phi: Option<Phi>,
+    /// Improved mode, force loop: the measured chair wrench (the wrench estimator's filtered
+    /// output, in {W}) and the delay of its filter, s. None: the loop holds its correction.
+    pub measured_wrench: Option<(ChairWrench, f64)>,
+}
+
+impl Default for PusherInput {
+    /// No command, no measurement, a 60 kg guess of the chair, 100 Hz.
+    fn default() -> Self {
+        Self {
+            command: None,
+            command_age_s: 0.0,
+            measured: None,
+            phi: Phi([60.0, 12.0, 0.0, 6.0, 30.0]),
+            dt_s: 0.01,
+            friction: ExtraFriction::default(),
+            feedforward_phi: None,
+            measured_wrench: None,
+        }
+    }
 }
 
 /// Outputs of one controller tick.
@@ -608,6 +723,13 @@ fn first_order_lag(current: f64, target: f64, tau_s: f64, dt_s: f64) -> f64 {
     }
 }
 
+/// One step of the second-order model `x'' = w^2 (target - x) - 2 z w x'` (semi-implicit Euler,
+/// stable for w dt << 1: 0.05 at 5 rad/s and 100 Hz). Returns (x, x').
+fn second_order_lag(x: f64, rate: f64, target: f64, w: f64, z: f64, dt: f64) -> (f64, f64) {
+    let rate = rate + dt * (w * w * (target - x) - 2.0 * z * w * rate);
+    (x + dt * rate, rate)
+}
+
 /// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Pusher {
@@ -619,6 +741,22 @@ pub struct Pusher {
     /// Output of the reference model (improved mode).
     #[serde(default)]
     model_reference: ChairVelocity,
+    /// Its rate, for the second-order model [m/s^2, rad/s^2].
+    #[serde(default)]
+    model_reference_rate: [f64; 2],
+    /// The chair model of the last tick (improved mode), for the integrator's bumpless handover.
+    #[serde(default)]
+    last_model: Option<(Phi, ExtraFriction)>,
+    /// The force loop's correction of the wrench [N, N m].
+    #[serde(default)]
+    force_correction: [f64; 2],
+    /// The wrench meant for the chair through the lean's lag, over the last ticks (newest last),
+    /// to compare with the measurement's delayed view of it.
+    #[serde(default)]
+    chair_demand_history: std::collections::VecDeque<[f64; 2]>,
+    /// State of that lag: [value, rate] per channel.
+    #[serde(default)]
+    expected_wrench: [[f64; 2]; 2],
 }
 
 impl Pusher {
@@ -630,6 +768,11 @@ impl Pusher {
             steering_angle_rad: 0.0,
             integral: [0.0; 2],
             model_reference: ChairVelocity::default(),
+            model_reference_rate: [0.0; 2],
+            last_model: None,
+            force_correction: [0.0; 2],
+            chair_demand_history: std::collections::VecDeque::new(),
+            expected_wrench: [[0.0; 2]; 2],
         })
     }
 
@@ -655,6 +798,51 @@ impl Pusher {
         self.cfg
             .robot
             .k_n_per_rad(self.cfg.geometry.handle_height_m)
+    }
+
+    /// The force loop: integrate (wrench meant for the chair, as it was when the measurement's
+    /// filter saw it) - measured wrench. Held while the lean saturates or nothing is measured.
+    fn update_force_loop(&mut self, chair_demand: [f64; 2], input: &PusherInput, saturated: bool) {
+        let fb = self.cfg.feedback;
+        let [w, z] = fb.force_loop_lag;
+        let expected = std::array::from_fn(|i| {
+            if w > 0.0 {
+                let [x, rate] = self.expected_wrench[i];
+                let (x, rate) = second_order_lag(x, rate, chair_demand[i], w, z, input.dt_s);
+                self.expected_wrench[i] = [x, rate];
+                x
+            } else {
+                chair_demand[i]
+            }
+        });
+        self.chair_demand_history.push_back(expected);
+        while self.chair_demand_history.len() > 64 {
+            self.chair_demand_history.pop_front();
+        }
+        let Some((w, delay_s)) = input.measured_wrench else {
+            return;
+        };
+        let meas = [w.force_x_n, w.torque_z_nm];
+        if saturated || !meas.iter().all(|x| x.is_finite()) || !delay_s.is_finite() {
+            return;
+        }
+        let back = ((delay_s.max(0.0) / input.dt_s).round() as usize)
+            .min(self.chair_demand_history.len() - 1);
+        let seen = self.chair_demand_history[self.chair_demand_history.len() - 1 - back];
+        for i in 0..2 {
+            let tau = fb.force_loop_time_constant_s[i];
+            if tau > 0.0 {
+                let lim = fb.force_loop_limit[i];
+                self.force_correction[i] = (self.force_correction[i]
+                    + (seen[i] - meas[i]) * input.dt_s / tau)
+                    .clamp(-lim, lim);
+            }
+        }
+    }
+
+    /// The force loop's present correction of the wrench [N, N m].
+    pub fn force_correction(&self) -> [f64; 2] {
+        self.force_correction
     }
 
     /// One tick. On error the state is unchanged (the caller keeps its last output or stops).
@@ -717,37 +905,82 @@ impl Pusher {
         ];
 
         let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
+        if cfg.mode == PushMode::Improved {
+            finite(
+                "friction estimate",
+                &[
+                    input.friction.coulomb_force_n,
+                    input.friction.scrub_torque_nm,
+                ],
+            )?;
+            demanded += input.friction.at(&phi, &cfg.geometry, reference);
+        }
         let mut error = [0.0; 2];
         let mut model_reference = reference;
+        let mut model_rate = [0.0; 2];
+        let mut integral = self.integral;
+        let mut chair_demand: Option<Vector2<f64>> = None;
         if cfg.mode == PushMode::Improved {
             let fb = &cfg.feedback;
             // Inertia of everything the lean accelerates: the chair and the robot itself.
-            let mut m = mass_matrix(&phi);
+            let ff_phi = match input.feedforward_phi {
+                Some(p) => p.project(&cfg.projection)?,
+                None => phi,
+            };
+            let m_chair = mass_matrix(&ff_phi);
+            let mut m = m_chair;
             m[(0, 0)] += fb.extra_forward_mass_kg;
             m[(1, 1)] += fb.extra_yaw_inertia_kgm2;
             let accel = Vector2::new(reference_accel[0], reference_accel[1]);
             demanded += m * accel;
             let tau = fb.reference_model_time_constant_s;
-            model_reference = ChairVelocity::new(
-                first_order_lag(self.model_reference.v_mps, reference.v_mps, tau[0], dt),
-                first_order_lag(
-                    self.model_reference.omega_radps,
-                    reference.omega_radps,
-                    tau[1],
-                    dt,
-                ),
-            );
+            let prev = [self.model_reference.v_mps, self.model_reference.omega_radps];
+            let target = [reference.v_mps, reference.omega_radps];
+            let mut next = [0.0; 2];
+            for i in 0..2 {
+                let w = fb.reference_model_natural_freq_radps[i];
+                (next[i], model_rate[i]) = if w > 0.0 {
+                    let z = fb.reference_model_damping[i];
+                    second_order_lag(prev[i], self.model_reference_rate[i], target[i], w, z, dt)
+                } else {
+                    (first_order_lag(prev[i], target[i], tau[i], dt), 0.0)
+                };
+            }
+            model_reference = ChairVelocity::new(next[0], next[1]);
             if let Some(meas) = input.measured {
                 error = [
                     model_reference.v_mps - meas.v_mps,
                     model_reference.omega_radps - meas.omega_radps,
                 ];
             }
+            // The integrator holds the force the model lacks. When the model's estimate of the
+            // force at the reference changes (the EKF learns the friction), the integrator hands
+            // the same amount over (bumpless): otherwise both supply it until the integrator
+            // unwinds, and the chair overshoots.
+            let model_force = |p: &Phi, f: &ExtraFriction| {
+                quasi_static_wrench(p, &cfg.geometry, reference).to_vector()
+                    + f.at(p, &cfg.geometry, reference)
+            };
+            if let Some((p_old, f_old)) = &self.last_model
+                && let Some(m_inv) = m.try_inverse()
+            {
+                let handed =
+                    m_inv * (model_force(&phi, &input.friction) - model_force(p_old, f_old));
+                for i in 0..2 {
+                    if fb.ki_per_s2[i] > 0.0 {
+                        integral[i] = (integral[i] - handed[i] / fb.ki_per_s2[i])
+                            .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
+                    }
+                }
+            }
             let correction = Vector2::new(
-                fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * self.integral[0],
-                fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * self.integral[1],
+                fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0],
+                fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * integral[1],
             );
             demanded += m * correction;
+            // What the chair itself should receive: the demand without the robot's own share.
+            chair_demand = Some(demanded - (m - m_chair) * (accel + correction));
+            demanded += Vector2::new(self.force_correction[0], self.force_correction[1]);
         }
         let demanded = ChairWrench::from_vector(demanded);
 
@@ -781,6 +1014,7 @@ impl Pusher {
             let stopped = fresh_command.is_none() && reference == ChairVelocity::default();
             for (i, e) in error.iter().enumerate() {
                 // Conditional integration (anti-windup): hold the integral while the lean saturates.
+                self.integral[i] = integral[i];
                 if !lean.saturated && input.measured.is_some() {
                     self.integral[i] = (self.integral[i] + e * dt)
                         .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
@@ -792,6 +1026,13 @@ impl Pusher {
         }
         self.reference = reference;
         self.model_reference = model_reference;
+        self.model_reference_rate = model_rate;
+        if cfg.mode == PushMode::Improved {
+            self.last_model = Some((phi, input.friction));
+            if let Some(d) = chair_demand {
+                self.update_force_loop([d.x, d.y], input, lean.saturated);
+            }
+        }
         self.steering_angle_rad = steering;
 
         Ok(PusherOutput {
@@ -1027,6 +1268,7 @@ mod tests {
                     measured: Some(state.velocity()),
                     phi,
                     dt_s: 0.01,
+                    ..Default::default()
                 })
                 .unwrap();
             // Quasi-static robot: both arms push with k lean each, rotated by beta into {W}.
@@ -1090,6 +1332,7 @@ mod tests {
             measured: Some(ChairVelocity::default()),
             phi: loaded_phi(),
             dt_s: 0.01,
+            ..Default::default()
         };
         for _ in 0..100 {
             // A chair that follows the model leaves (nearly) no error to integrate.
@@ -1146,6 +1389,7 @@ mod tests {
                         measured: Some(ChairVelocity::new(0.2, 0.15)),
                         phi,
                         dt_s: 0.01,
+                        ..Default::default()
                     })
                     .unwrap();
             }
@@ -1182,6 +1426,7 @@ mod tests {
                 measured: None,
                 phi: loaded_phi(),
                 dt_s: 0.01,
+                ..Default::default()
             };
             for _ in 0..300 {
                 p.step(&input).unwrap();
@@ -1222,6 +1467,7 @@ mod tests {
             measured: Some(ChairVelocity::new(0.0, 0.0)),
             phi: loaded_phi(),
             dt_s: 0.01,
+            ..Default::default()
         };
         p.step(&good).unwrap();
         let before = p.clone();
@@ -1261,10 +1507,14 @@ mod tests {
 
     #[test]
     fn config_and_state_round_trip() {
-        let cfg: PusherConfig = serde_json::from_str(
-            r#"{"mode": "paper", "optimizer": {"lean_limit_rad": 0.1}, "geometry": {"handle_offset_m": 0.2}}"#,
-        )
-        .unwrap();
+        let cfg: PusherConfig =
+            serde_json::from_str(r#"{"mode": "paper", "optimizer": {"lean_limit_rad": 0.1}}"#)
+                .unwrap();
+        // The geometry is the measured chair's (the nominal chair file), not a pusher setting.
+        assert!(
+            serde_json::from_str::<PusherConfig>(r#"{"geometry": {"handle_offset_m": 0.2}}"#)
+                .is_err()
+        );
         assert_eq!(cfg.mode, PushMode::Paper);
         assert_eq!(cfg.optimizer.lean_limit_rad, 0.1);
         assert_eq!(cfg.optimizer.force_scale_n, 10.0);
@@ -1284,6 +1534,7 @@ mod tests {
             measured: None,
             phi: loaded_phi(),
             dt_s: 0.01,
+            ..Default::default()
         })
         .unwrap();
         let bytes = bincode::serialize(&p).unwrap();

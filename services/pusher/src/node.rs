@@ -30,8 +30,8 @@ use runtime::pubsub::Freshness;
 use runtime::{Context, Handover, LoopSpec};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{
-    CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, LEAN_COMMAND, PUSHER_STATUS, SAFETY_COMMAND,
-    VELOCITY_COMMAND,
+    CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, HANDLE_WRENCH, LEAN_COMMAND, PUSHER_STATUS,
+    SAFETY_COMMAND, VELOCITY_COMMAND,
 };
 use shared_types::{EeTargets, LeanCommand, PusherStatus};
 use std::path::PathBuf;
@@ -56,6 +56,12 @@ pub struct Args {
     /// [pusher_node] table (prior, input ages); missing keys take the defaults
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Nominal robot file: its [robot] table (mass, CoM height, shoulder height) [default: built-in]
+    #[arg(long)]
+    pub robot: Option<PathBuf>,
+    /// Nominal chair file (the chair as measured): its [geometry] table [default: built-in]
+    #[arg(long)]
+    pub chair: Option<PathBuf>,
     /// Controller mode (overrides the file): paper = quasi-static as published, improved =
     /// inertial feedforward + PI velocity feedback
     #[arg(long, value_enum)]
@@ -79,6 +85,15 @@ pub struct NodeConfig {
     pub odometry_max_age_ms: u64,
     /// A parameter estimate older than this is not fused (the last fused value is kept), ms.
     pub params_max_age_ms: u64,
+    /// Improved mode: the feedforward accelerates the chair's mass and yaw inertia this many
+    /// standard deviations below their fused estimate (not below 20 % of it): an unknown chair is
+    /// never pushed as if it were heavy. Before the EKF has seen the chair accelerate, the prior
+    /// (60 +- 30 kg) would push an empty 12 kg chair with 50 % too much force during the first
+    /// ramp; a heavy chair pushed too gently only lags until the estimate converges.
+    pub feedforward_inertia_sigmas: f64,
+    /// Improved mode: feed forward the improved EKF's Coulomb rolling force and scrub torque
+    /// (false: the integrator alone supplies what the viscous model lacks).
+    pub coulomb_feedforward: bool,
 }
 
 impl Default for NodeConfig {
@@ -88,6 +103,8 @@ impl Default for NodeConfig {
             prior_phi_std: [30.0, 10.0, 5.0, 10.0, 20.0],
             odometry_max_age_ms: 50,
             params_max_age_ms: 500,
+            feedforward_inertia_sigmas: 0.0,
+            coulomb_feedforward: true,
         }
     }
 }
@@ -100,6 +117,11 @@ impl NodeConfig {
         if !self.prior_phi_std.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err("pusher_node.prior_phi_std must be positive".into());
         }
+        if !(self.feedforward_inertia_sigmas.is_finite()
+            && (0.0..=5.0).contains(&self.feedforward_inertia_sigmas))
+        {
+            return Err("pusher_node.feedforward_inertia_sigmas must be within [0, 5]".into());
+        }
         Ok(())
     }
 }
@@ -111,15 +133,53 @@ pub fn fuse_with_prior(
     est: &[f64; 5],
     est_cov: &[f64; 25],
 ) -> Phi {
-    Phi(std::array::from_fn(|i| {
+    fuse_with_prior_std(prior, prior_std, est, est_cov).0
+}
+
+/// As [`fuse_with_prior`], with the fused standard deviations.
+pub fn fuse_with_prior_std(
+    prior: &[f64; 5],
+    prior_std: &[f64; 5],
+    est: &[f64; 5],
+    est_cov: &[f64; 25],
+) -> (Phi, [f64; 5]) {
+    let mut std = *prior_std;
+    let phi = Phi(std::array::from_fn(|i| {
         let var_est = est_cov[i * 5 + i];
         if !(var_est.is_finite() && var_est >= 0.0) {
             return prior[i];
         }
         let w_prior = 1.0 / (prior_std[i] * prior_std[i]);
         let w_est = 1.0 / var_est.max(1e-12);
+        std[i] = (1.0 / (w_prior + w_est)).sqrt();
         (w_prior * prior[i] + w_est * est[i]) / (w_prior + w_est)
-    }))
+    }));
+    (phi, std)
+}
+
+/// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` standard
+/// deviations below the estimate, but not below 20 % of it.
+pub fn cautious_inertia(phi: &Phi, std: &[f64; 5], sigmas: f64) -> Phi {
+    let mut p = *phi;
+    for i in [0, 3] {
+        p.0[i] = (phi.0[i] - sigmas * std[i]).max(0.2 * phi.0[i]);
+    }
+    p
+}
+
+/// The improved EKF's friction terms of a parameter message.
+pub fn extra_friction(p: &shared_types::ChairParams) -> crate::ExtraFriction {
+    let ok = |x: f64| x.is_finite();
+    if !(ok(p.coulomb[0]) && ok(p.coulomb[1]) && ok(p.sigma_omega)) {
+        return crate::ExtraFriction::default();
+    }
+    crate::ExtraFriction {
+        coulomb_force_n: p.coulomb[0].max(0.0),
+        scrub_torque_nm: p.coulomb[1].max(0.0),
+        smoothing: p.coulomb_smoothing,
+        sigma_omega_nmsprad: (p.coulomb_smoothing[0] > 0.0 && p.sigma_omega > 0.0)
+            .then_some(p.sigma_omega),
+    }
 }
 
 /// Body yaw and yaw-rate setpoints for the balancer, (rad, rad/s).
@@ -146,13 +206,29 @@ pub fn main() -> std::process::ExitCode {
     nodekit::exit_on(run(args), "pusher")
 }
 
-/// Loads `[pusher]` and `[pusher_node]` from the file (or the defaults) and applies `--mode`.
+/// The pusher's robot model from the nominal description.
+pub fn robot_of(r: &nodekit::nominal::NominalRobot) -> crate::RobotLeanConfig {
+    crate::RobotLeanConfig {
+        body_mass_kg: r.body_mass_kg(),
+        com_height_m: r.body_com_height_m,
+        gravity_mps2: r.gravity_mps2,
+    }
+}
+
+/// Loads `[pusher]` and `[pusher_node]` from the file (or the defaults), the robot's nominal
+/// description and the measured chair geometry, and applies `--mode`.
 pub fn load_config(
     path: Option<&std::path::Path>,
     mode: Option<ModeArg>,
+    robot: Option<&std::path::Path>,
+    chair: Option<&std::path::Path>,
 ) -> runtime::Result<(PusherConfig, NodeConfig)> {
     let file = nodekit::load_optional(path, &["pusher", "pusher_node"])?;
     let mut cfg: PusherConfig = nodekit::section_or_default(file.as_ref(), "pusher")?;
+    let (_, nominal) = nodekit::nominal::load_robot(robot)?;
+    cfg.robot = robot_of(&nominal);
+    cfg.targets.shoulder_height_m = nominal.shoulder_height_above_floor_m();
+    cfg.geometry = nodekit::nominal::load_chair_geometry(chair)?;
     let node: NodeConfig = nodekit::section_or_default(file.as_ref(), "pusher_node")?;
     if let Some(m) = mode {
         cfg.mode = match m {
@@ -177,6 +253,12 @@ pub fn load_config(
 pub struct PusherNode {
     pub pusher: Pusher,
     pub phi: Phi,
+    /// Standard deviations of the fused `phi`.
+    #[serde(default)]
+    pub phi_std: [f64; 5],
+    /// The improved EKF's friction terms beyond the viscous model.
+    #[serde(default)]
+    pub friction: crate::ExtraFriction,
     pub heading_rad: Option<f64>,
     pub last_out: Option<PusherOutput>,
     pub was_stale: bool,
@@ -199,7 +281,12 @@ impl Handover for PusherNode {
 }
 
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let (cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
+    let (cfg, node_cfg) = load_config(
+        args.config.as_deref(),
+        args.mode,
+        args.robot.as_deref(),
+        args.chair.as_deref(),
+    )?;
     let pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
     let ctx = Context::new("pusher", &args.rt)?;
     let rate_hz = ctx.rate_hz(args.rate_hz)?;
@@ -215,6 +302,11 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     )?;
     // The safety command is event-like: its latest value holds whatever its age.
     let mut safety_in = ctx.input(&SAFETY_COMMAND, Duration::from_secs(3600))?;
+    // The force loop closes on the measured handle wrench (the arms' torque sensing).
+    let mut wrench_in = ctx.input(
+        &HANDLE_WRENCH,
+        Duration::from_millis(node_cfg.odometry_max_age_ms),
+    )?;
     let mut lean_out = ctx.publisher(&LEAN_COMMAND)?;
     let mut ee_out = ctx.publisher(&EE_TARGETS)?;
     let mut status_out = ctx.publisher(&PUSHER_STATUS)?;
@@ -232,6 +324,8 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let mut node = PusherNode {
         pusher,
         phi: Phi(node_cfg.prior_phi),
+        phi_std: node_cfg.prior_phi_std,
+        friction: Default::default(),
         heading_rad: None,
         last_out: None,
         was_stale: true,
@@ -251,12 +345,17 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             command = None;
         }
         if let Some(p) = params_in.fresh(tick)? {
-            node.phi = fuse_with_prior(
+            (node.phi, node.phi_std) = fuse_with_prior_std(
                 &node_cfg.prior_phi,
                 &node_cfg.prior_phi_std,
                 &p.phi,
                 &p.phi_cov,
             );
+            node.friction = if node_cfg.coulomb_feedforward {
+                extra_friction(&p)
+            } else {
+                Default::default()
+            };
         }
         let odom = odom_in.fresh(tick)?;
         if let Some(o) = odom {
@@ -269,6 +368,18 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             measured,
             phi: node.phi,
             dt_s,
+            friction: node.friction,
+            feedforward_phi: Some(cautious_inertia(
+                &node.phi,
+                &node.phi_std,
+                node_cfg.feedforward_inertia_sigmas,
+            )),
+            measured_wrench: wrench_in.fresh(tick)?.map(|w| {
+                (
+                    wheelchair::ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm),
+                    w.filter_delay_s,
+                )
+            }),
         };
         let out = match node.pusher.step(&input) {
             Ok(o) => o,
@@ -361,6 +472,8 @@ mod tests {
         let mut old = PusherNode {
             pusher: Pusher::new(cfg).unwrap(),
             phi,
+            phi_std: [1.0; 5],
+            friction: Default::default(),
             heading_rad: Some(0.4),
             last_out: None,
             was_stale: false,
@@ -374,6 +487,7 @@ mod tests {
                     measured: Some(ChairVelocity::new(0.05, 0.0)),
                     phi,
                     dt_s: 0.01,
+                    ..Default::default()
                 })
                 .unwrap();
             old.last_out = Some(out);
@@ -383,6 +497,8 @@ mod tests {
         let mut new = PusherNode {
             pusher: Pusher::new(new_cfg).unwrap(),
             phi: Phi([60.0, 0.0, 0.0, 30.0, 0.001]),
+            phi_std: [1.0; 5],
+            friction: Default::default(),
             heading_rad: None,
             last_out: None,
             was_stale: true,
@@ -421,6 +537,7 @@ mod tests {
                     measured: Some(ChairVelocity::new(0.2, 0.0)),
                     phi,
                     dt_s: 0.01,
+                    ..Default::default()
                 })
                 .unwrap();
         }
@@ -470,16 +587,18 @@ mod tests {
             "[pusher]\nmode = \"paper\"\n[pusher.steering]\nlimit_deg = 3\n",
         )
         .unwrap();
-        let e = load_config(Some(&p), None).unwrap_err().to_string();
+        let e = load_config(Some(&p), None, None, None)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("p.toml:4") && e.contains("limit_deg"), "{e}");
         std::fs::write(&p, "[pusher]\nmode = \"paper\"\n").unwrap();
-        let (c, _) = load_config(Some(&p), None).unwrap();
+        let (c, _) = load_config(Some(&p), None, None, None).unwrap();
         assert_eq!(c.mode, PushMode::Paper);
-        let (c, _) = load_config(Some(&p), Some(ModeArg::Improved)).unwrap();
+        let (c, _) = load_config(Some(&p), Some(ModeArg::Improved), None, None).unwrap();
         assert_eq!(c.mode, PushMode::Improved);
         std::fs::write(&p, "[pusher_node]\nprior_phi_std = [1, 1, 1, 1, 0]\n").unwrap();
         assert!(
-            load_config(Some(&p), None)
+            load_config(Some(&p), None, None, None)
                 .unwrap_err()
                 .to_string()
                 .contains("prior_phi_std")

@@ -123,6 +123,8 @@ pub struct Context {
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
     mute: MuteSwitch,
+    /// Lockstep: the master's count of dropped participants, as last announced.
+    lockstep_dropped: std::cell::Cell<u32>,
 }
 
 fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
@@ -203,6 +205,7 @@ impl Context {
                 .map(|v| v == "1")
                 .unwrap_or(false),
             mute: Rc::new(std::cell::Cell::new(false)),
+            lockstep_dropped: std::cell::Cell::new(0),
         })
     }
 
@@ -433,6 +436,12 @@ impl Context {
         cycler.health.set_state(health_state::STOPPING);
         let _ = cycler.health.maybe_publish(0, true);
         outcome
+    }
+
+    /// Lockstep participants: how many participants the clock master has dropped so far (a run
+    /// that lost one is not a result). 0 in real time and for the master itself.
+    pub fn lockstep_dropped(&self) -> u32 {
+        self.lockstep_dropped.get()
     }
 
     fn tick(&self, index: u64, stamp_ns: i64, period_ticks: u64, cycle: u64) -> Tick {
@@ -707,7 +716,9 @@ impl Context {
                 let _ = port.leave();
                 return Ok(RunOutcome::Shutdown);
             }
-            match port.wait(Duration::from_millis(100))? {
+            let wake = port.wait(Duration::from_millis(100))?;
+            self.lockstep_dropped.set(port.master_dropped());
+            match wake {
                 Wake::End => return Ok(RunOutcome::Completed),
                 Wake::Nothing => cyc.idle(0)?,
                 Wake::Tick(k, stamp) => {

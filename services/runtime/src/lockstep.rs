@@ -68,6 +68,8 @@ pub(crate) struct Master {
     ack_listener: std::rc::Rc<Listener<ipc::Service>>,
     parts: BTreeMap<String, Participant>,
     settings: LockstepSettings,
+    /// Participants dropped so far (announced with every tick).
+    dropped: u32,
 }
 
 impl Master {
@@ -96,6 +98,7 @@ impl Master {
             ack_listener,
             parts: BTreeMap::new(),
             settings,
+            dropped: 0,
         })
     }
 
@@ -206,6 +209,7 @@ impl Master {
             LockstepClock {
                 tick,
                 end: 0,
+                dropped: self.dropped,
                 ..Default::default()
             },
         )?;
@@ -232,6 +236,7 @@ impl Master {
                         self.settings.ack_timeout
                     );
                     self.parts.remove(n);
+                    self.dropped += 1;
                 }
                 return Ok(());
             }
@@ -254,6 +259,7 @@ impl Master {
             LockstepClock {
                 tick,
                 end: 1,
+                dropped: self.dropped,
                 ..Default::default()
             },
         )?;
@@ -279,6 +285,8 @@ pub(crate) struct ParticipantPort {
     /// together they predict when this participant's next tick comes.
     last_tick_wall: Option<Instant>,
     wall_per_tick_s: f64,
+    /// The master's count of dropped participants, as last announced.
+    master_dropped: u32,
 }
 
 /// What a participant's wait produced.
@@ -324,6 +332,7 @@ impl ParticipantPort {
             spin,
             last_tick_wall: None,
             wall_per_tick_s: 0.0,
+            master_dropped: 0,
         };
         p.send(ack_kind::JOIN, 0)?;
         Ok(p)
@@ -341,6 +350,11 @@ impl ParticipantPort {
             self.last_join_wall = wall_ns();
         }
         self.acks.publish_at(0, msg)
+    }
+
+    /// How many participants the master has dropped so far (0 in a healthy run).
+    pub fn master_dropped(&self) -> u32 {
+        self.master_dropped
     }
 
     pub fn done(&mut self, tick: u64) -> Result<()> {
@@ -406,6 +420,7 @@ impl ParticipantPort {
     fn poll_clock(&mut self) -> Result<Wake> {
         let mut latest = None;
         while let Some(s) = self.clock.receive()? {
+            self.master_dropped = self.master_dropped.max(s.payload().dropped);
             latest = Some((
                 s.payload().tick,
                 s.payload().end,

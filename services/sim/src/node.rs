@@ -33,7 +33,9 @@ use crate::{
 };
 use clap::Parser;
 use nalgebra::Vector2;
-use nodekit::{ConfigError, ConfigFile, Throttle, check_range, load_optional, section_or_default};
+use nodekit::{
+    ConfigError, ConfigFile, Throttle, check_range, load_optional, overlay, section_or_default,
+};
 use runtime::context::RuntimeArgs;
 use runtime::{ClockMode, Context, LoopSpec, Tick};
 use serde::{Deserialize, Serialize};
@@ -46,14 +48,16 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Tables of the robot file (`config/robot.toml`); each service reads its own.
-pub const ROBOT_TABLES: &[&str] = &[
-    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
-];
-/// Tables of the chair file (`config/chair.toml`) and of a floor file (`config/floors/*.toml`).
+/// Tables of the truth robot file (`config/truth/robot.toml`). The robot's nominal file
+/// (`config/robot.toml`) is refused: the world is not what the robot thinks it is.
+pub const ROBOT_TABLES: &[&str] = &["ballbot", "noise", "watchdog", "sim"];
+/// Tables of the truth chair file (`config/truth/chair.toml`) and of a floor file
+/// (`config/floors/*.toml`).
 pub const CHAIR_TABLES: &[&str] = &["geometry", "friction"];
 /// Tables of a load file (`config/loads/*.toml`).
 pub const LOAD_TABLES: &[&str] = &["load"];
+/// Tables of a plant overlay (`--plant`, written per seed by the experiment runner).
+pub const PLANT_OVERLAY_TABLES: &[&str] = &["ballbot", "noise", "geometry", "friction", "load"];
 
 #[derive(Parser, Debug, Clone)]
 #[command(
@@ -63,10 +67,10 @@ pub const LOAD_TABLES: &[&str] = &["load"];
 pub struct Args {
     #[command(flatten)]
     pub rt: RuntimeArgs,
-    /// Robot file: tables [ballbot], [noise], [watchdog], [sim] [default: built-in values]
+    /// Truth robot file: tables [ballbot], [noise], [watchdog], [sim] [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Chair file: tables [geometry], [friction] [default: built-in values]
+    /// Truth chair file: tables [geometry], [friction] [default: built-in values]
     #[arg(long)]
     pub chair: Option<PathBuf>,
     /// Floor file: a [friction] table replacing the chair file's
@@ -75,6 +79,13 @@ pub struct Args {
     /// Load file: table [load] (mass, CoM, inertia of chair + occupant) [default: 79.4 kg]
     #[arg(long)]
     pub load: Option<PathBuf>,
+    /// Plant overlay: any of [ballbot], [noise], [geometry], [friction], [load], whose keys replace
+    /// those of the files above (the experiment runner's randomized plant)
+    #[arg(long)]
+    pub plant: Option<PathBuf>,
+    /// Write the resolved plant (every truth value the run used) to this JSON file
+    #[arg(long)]
+    pub settings_out: Option<PathBuf>,
 }
 
 /// `[sim]`: the service's own settings.
@@ -137,6 +148,10 @@ pub struct FrictionSection {
     /// Yaw viscous friction; absent: sigma_v l_w^2 / 4 like the controllers' model.
     pub yaw_viscous_nmsprad: Option<f64>,
     pub rolling_smoothing_mps: f64,
+    /// Static breakaway force over the rolling force at standstill (>= 1; 1: none).
+    pub breakaway_ratio: f64,
+    /// Speed over which the breakaway excess decays (Stribeck), m/s.
+    pub stribeck_speed_mps: f64,
     /// Coulomb-like turning scrub torque (model notes: 1-5 N m).
     pub scrub_torque_nm: f64,
     pub scrub_smoothing_radps: f64,
@@ -150,6 +165,8 @@ impl Default for FrictionSection {
             viscous_per_weight_s_per_m: t.viscous_nspm / (t.mass_kg * t.gravity_mps2),
             yaw_viscous_nmsprad: t.yaw_viscous_nmsprad,
             rolling_smoothing_mps: t.rolling_smoothing_mps,
+            breakaway_ratio: t.breakaway_ratio,
+            stribeck_speed_mps: t.stribeck_speed_mps,
             scrub_torque_nm: t.scrub_torque_nm,
             scrub_smoothing_radps: t.scrub_smoothing_radps,
         }
@@ -205,49 +222,72 @@ fn sim_error(file: Option<&ConfigFile>, table: &str, e: &crate::SimError) -> Con
     }
 }
 
-/// Reads the robot, chair, floor and load files (each optional) into the plant's configuration;
-/// `seed` replaces the noise seed (the run's seed is the only one).
-pub fn load_settings(
-    robot: Option<&Path>,
-    chair: Option<&Path>,
-    floor: Option<&Path>,
-    load: Option<&Path>,
-    seed: u64,
-) -> Result<SimSettings, ConfigError> {
-    let robot_f = load_optional(robot, ROBOT_TABLES)?;
-    let chair_f = load_optional(chair, CHAIR_TABLES)?;
-    let floor_f = load_optional(floor, &["friction"])?;
-    let load_f = load_optional(load, LOAD_TABLES)?;
+/// The truth files a sim run reads (each optional).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TruthFiles<'a> {
+    pub robot: Option<&'a Path>,
+    pub chair: Option<&'a Path>,
+    pub floor: Option<&'a Path>,
+    pub load: Option<&'a Path>,
+    /// Keys that replace those of the files (a randomized plant).
+    pub plant: Option<&'a Path>,
+}
+
+impl<'a> TruthFiles<'a> {
+    /// The same files with a plant overlay.
+    pub fn with_plant(self, plant: &'a Path) -> Self {
+        Self {
+            plant: Some(plant),
+            ..self
+        }
+    }
+
+    /// The files named by the sim's command line.
+    pub fn of(args: &'a Args) -> Self {
+        Self {
+            robot: args.config.as_deref(),
+            chair: args.chair.as_deref(),
+            floor: args.floor.as_deref(),
+            load: args.load.as_deref(),
+            plant: args.plant.as_deref(),
+        }
+    }
+}
+
+/// Reads the truth files into the plant's configuration; `seed` replaces the noise seed (the run's
+/// seed is the only one).
+pub fn load_settings(files: TruthFiles<'_>, seed: u64) -> Result<SimSettings, ConfigError> {
+    let robot_f = load_optional(files.robot, ROBOT_TABLES)?;
+    let chair_f = load_optional(files.chair, CHAIR_TABLES)?;
+    let floor_f = load_optional(files.floor, &["friction"])?;
+    let load_f = load_optional(files.load, LOAD_TABLES)?;
+    let over = load_optional(files.plant, PLANT_OVERLAY_TABLES)?;
+    let over = over.as_ref();
     if let Some(f) = &robot_f
         && f.has_key("noise", "seed")
     {
         return Err(f.invalid("noise", "seed", "the noise seed is the run's seed (pipeline `seed`, --seed or BALLBOT_SEED), not a file value"));
     }
+    if let Some(f) = over
+        && f.has_key("noise", "seed")
+    {
+        return Err(f.invalid(
+            "noise",
+            "seed",
+            "the noise seed is the run's seed, not a file value",
+        ));
+    }
     let r = robot_f.as_ref();
-    let ballbot: crate::BallbotParams = section_or_default(r, "ballbot")?;
+    let ballbot: crate::BallbotParams =
+        overlay(section_or_default(r, "ballbot")?, over, "ballbot")?;
     ballbot
         .validate()
-        .map_err(|e| sim_error(r, "ballbot", &e))?;
-    let mut noise: SensorNoiseConfig = section_or_default(r, "noise")?;
+        .map_err(|e| sim_error(over.filter(|f| f.has_table("ballbot")).or(r), "ballbot", &e))?;
+    let mut noise: SensorNoiseConfig = overlay(section_or_default(r, "noise")?, over, "noise")?;
     noise.seed = seed;
-    for (k, v) in [
-        ("lean_std_rad", noise.lean_std_rad),
-        ("lean_rate_std_radps", noise.lean_rate_std_radps),
-        ("ball_pos_std_m", noise.ball_pos_std_m),
-        ("ball_vel_std_mps", noise.ball_vel_std_mps),
-        ("yaw_std_rad", noise.yaw_std_rad),
-        ("yaw_rate_std_radps", noise.yaw_rate_std_radps),
-        ("hand_pos_std_m", noise.hand_pos_std_m),
-        ("hand_vel_std_mps", noise.hand_vel_std_mps),
-        ("hand_force_std_n", noise.hand_force_std_n),
-        ("hand_force_bias_std_n", noise.hand_force_bias_std_n),
-        ("odom_pos_std_m", noise.odom_pos_std_m),
-        ("odom_heading_std_rad", noise.odom_heading_std_rad),
-        ("odom_v_std_mps", noise.odom_v_std_mps),
-        ("odom_omega_std_radps", noise.odom_omega_std_radps),
-    ] {
-        check_range(r, "noise", k, v, 0.0, 1e3)?;
-    }
+    noise
+        .validate()
+        .map_err(|(k, m)| nodekit_invalid(r, "noise", k, m))?;
     let watchdog: WatchdogConfig = section_or_default(r, "watchdog")?;
     check_range(r, "watchdog", "hold_s", watchdog.hold_s, 0.0, 1.0)?;
     let sim: SimSection = section_or_default(r, "sim")?;
@@ -276,7 +316,11 @@ pub fn load_settings(
     if sim.latency_window == 0 {
         return Err(nodekit_invalid(r, "sim", "latency_window", "must be >= 1"));
     }
-    let geometry: wheelchair::ChairGeometry = section_or_default(chair_f.as_ref(), "geometry")?;
+    let geometry: wheelchair::ChairGeometry = overlay(
+        section_or_default(chair_f.as_ref(), "geometry")?,
+        over,
+        "geometry",
+    )?;
     geometry
         .validate()
         .map_err(|e| nodekit_invalid(chair_f.as_ref(), "geometry", "", e))?;
@@ -287,7 +331,8 @@ pub fn load_settings(
             section_or_default(chair_f.as_ref(), "friction")?,
         ),
     };
-    let l: LoadSection = section_or_default(load_f.as_ref(), "load")?;
+    let friction = overlay(friction, over, "friction")?;
+    let l: LoadSection = overlay(section_or_default(load_f.as_ref(), "load")?, over, "load")?;
     let g = ballbot.gravity_mps2;
     let chair_truth = TruthParams {
         mass_kg: l.mass_kg,
@@ -298,6 +343,8 @@ pub fn load_settings(
         yaw_viscous_nmsprad: friction.yaw_viscous_nmsprad,
         rolling_resistance_coeff: friction.rolling_resistance_coeff,
         rolling_smoothing_mps: friction.rolling_smoothing_mps,
+        breakaway_ratio: friction.breakaway_ratio,
+        stribeck_speed_mps: friction.stribeck_speed_mps,
         scrub_torque_nm: friction.scrub_torque_nm,
         scrub_smoothing_radps: friction.scrub_smoothing_radps,
         gravity_mps2: g,
@@ -328,6 +375,37 @@ pub fn load_settings(
         other => sim_error(r, "sim", &other),
     })?;
     Ok(SimSettings { plant, sim })
+}
+
+/// The resolved truth of a run as JSON (the metrics read the plant from it, never from command
+/// lines).
+pub fn write_settings(path: &Path, s: &SimSettings) -> std::io::Result<()> {
+    let json = serde_json::json!({
+        "plant": s.plant,
+        "sim": s.sim,
+    });
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(
+        path,
+        serde_json::to_string_pretty(&json).unwrap_or_default(),
+    )
+}
+
+/// Reads what [`write_settings`] wrote.
+pub fn read_settings(path: &Path) -> Result<SimSettings, String> {
+    #[derive(Deserialize)]
+    struct Stored {
+        plant: PlantConfig,
+        sim: SimSection,
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let s: Stored = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(SimSettings {
+        plant: s.plant,
+        sim: s.sim,
+    })
 }
 
 fn nodekit_invalid(
@@ -513,13 +591,11 @@ fn ticks_per(ctx: &Context, rate_hz: f64, what: &str) -> runtime::Result<u64> {
 
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let ctx = Context::new("sim", &args.rt)?;
-    let settings = load_settings(
-        args.config.as_deref(),
-        args.chair.as_deref(),
-        args.floor.as_deref(),
-        args.load.as_deref(),
-        ctx.seed(),
-    )?;
+    let settings = load_settings(TruthFiles::of(&args), ctx.seed())?;
+    if let Some(p) = &args.settings_out {
+        write_settings(p, &settings)
+            .map_err(|e| runtime::Error::Config(format!("{}: {e}", p.display())))?;
+    }
     let s = settings.sim.clone();
     let rate = ctx.rate_hz(1e9 / ctx.base_period_ns() as f64)?;
     if (rate * ctx.base_period_ns() as f64 - 1e9).abs() > 1e-3 {
@@ -562,14 +638,11 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let dt_s = base_ns as f64 * 1e-9;
     let mut t0_ns: Option<i64> = None;
     let mut last_stamp_ns: Option<i64> = None;
-    let mut last_chair_vel = (0.0, 0.0);
-    let mut accel_w = [0.0; 2];
     let mut warn_torque = Throttle::default();
     let mut warn_dist = Throttle::default();
     let mut warn_gap = Throttle::default();
     let mut arm_was_fresh = false;
     let mut carry = PlantInputs::default();
-    let mut last_hands = plant.measure_arms().hand_pos_body_m;
     tracing::info!(
         "sim up in domain '{}' ({}): load {} kg, ball torque limit {} N m, watchdog hold {} s",
         ctx.domain().name(),
@@ -664,23 +737,21 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 
         let k = tick.index;
         let truth = plant.truth();
-        let (chair_v, chair_w) = (truth.chair.v_mps, truth.chair.omega_radps);
-        if steps > 0 {
-            let dt = steps as f64 * dt_s;
-            accel_w = [(chair_v - last_chair_vel.0) / dt, chair_v * chair_w];
-        }
-        last_chair_vel = (chair_v, chair_w);
+        let accel_w = truth.chair.accel_w_mps2;
 
-        if k.is_multiple_of(every_odom) {
-            let o = plant.measure_odometry();
+        if k.is_multiple_of(every_odom)
+            && let Some(o) = plant.measure_odometry()
+        {
+            // The camera's sample describes the chair `age` ago; its stamp says when.
+            let age_ns = ((plant.time_s() - o.sample_time_s) * 1e9).round() as i64;
             odom_out.publish(
                 tick,
                 ChairOdometry {
                     pose: [o.pos_x_m, o.pos_y_m, o.heading_rad],
                     v_mps: o.v_mps,
                     omega_radps: o.omega_radps,
-                    // From the chair's motion (the T265's IMU; its noise is not modelled).
-                    accel_w_mps2: accel_w,
+                    accel_w_mps2: o.accel_w_mps2,
+                    sample_stamp_ns: tick.stamp_ns - age_ns.max(0),
                     ..Default::default()
                 },
             )?;
@@ -733,7 +804,6 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         // the balancer's sensor-to-torque path free of contention on a 2-core machine.
         if (k + every_state / 2).is_multiple_of(every_state) {
             let arms = plant.measure_arms();
-            last_hands = arms.hand_pos_body_m;
             arm_out.publish(
                 tick,
                 ArmState {
@@ -749,16 +819,6 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         // The robot state last: nothing of this tick delays the balancer's wake-up after it.
         if k.is_multiple_of(every_state) {
             let m = plant.measure_ballbot();
-            let p = &cfg.robot;
-            // Combined CoM of both arms in {B}, each at arm_com_fraction along shoulder -> hand.
-            let mut arm_com = [0.0; 3];
-            for (i, h) in last_hands.iter().enumerate() {
-                let sy = if i == 0 { p.shoulder_lateral_m } else { -p.shoulder_lateral_m };
-                let c = [p.arm_com_fraction * h[0], sy + p.arm_com_fraction * (h[1] - sy), p.arm_com_fraction * h[2]];
-                for a in 0..3 {
-                    arm_com[a] += 0.5 * c[a];
-                }
-            }
             let msg = BallbotState {
                 lean_rad: [m.lean_x_rad, m.lean_y_rad],
                 lean_rate_radps: [m.lean_rate_x_radps, m.lean_rate_y_radps],
@@ -766,8 +826,6 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 ball_vel_mps: [m.ball_vel_x_mps, m.ball_vel_y_mps],
                 yaw_rad: m.yaw_rad,
                 yaw_rate_radps: m.yaw_rate_radps,
-                arm_com_body_m: arm_com,
-                arm_mass_kg: 2.0 * p.arm_mass_kg,
                 ..Default::default()
             };
             let wall = runtime::clock::wall_ns();
@@ -840,19 +898,32 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)
     }
 
+    fn files<'a>(
+        robot: Option<&'a Path>,
+        chair: Option<&'a Path>,
+        load: Option<&'a Path>,
+    ) -> TruthFiles<'a> {
+        TruthFiles {
+            robot,
+            chair,
+            load,
+            ..Default::default()
+        }
+    }
+
     #[test]
-    fn shipped_files_load_and_match_the_library_defaults() {
+    fn shipped_truth_files_load_and_differ_from_the_nominal_robot() {
+        let (robot, chair) = (ws("config/truth/robot.toml"), ws("config/truth/chair.toml"));
         let s = load_settings(
-            Some(&ws("config/robot.toml")),
-            Some(&ws("config/chair.toml")),
-            None,
-            Some(&ws("config/loads/loaded.toml")),
+            files(
+                Some(&robot),
+                Some(&chair),
+                Some(&ws("config/loads/loaded.toml")),
+            ),
             7,
         )
         .unwrap();
         let d = PlantConfig::default();
-        assert_eq!(s.plant.robot, d.robot);
-        assert_eq!(s.plant.geometry, d.geometry);
         assert_eq!(
             s.plant.noise,
             SensorNoiseConfig {
@@ -861,29 +932,83 @@ mod tests {
             }
         );
         assert_eq!(s.plant.chair.mass_kg, 79.4);
-        assert!((s.plant.chair.viscous_nspm - d.chair.viscous_nspm).abs() < 1e-9);
+        assert!(s.plant.chair.breakaway_ratio > 1.0);
+        // The rule: where the robot's own model is an estimate, the truth differs from it
+        // by a plausible error (5-20 %).
+        let nominal = nodekit::nominal::NominalRobot::default();
+        let t = &s.plant.robot;
+        for (what, truth, nom) in [
+            (
+                "body mass",
+                t.body_mass_without_arms_kg,
+                nominal.body_mass_without_arms_kg,
+            ),
+            ("arm mass", t.arm_mass_kg, nominal.arm_mass_kg),
+            ("CoM height", t.body_com_height_m, nominal.body_com_height_m),
+        ] {
+            let rel = (truth / nom - 1.0).abs();
+            assert!(
+                (0.04..=0.2).contains(&rel),
+                "{what}: truth {truth} vs nominal {nom}"
+            );
+        }
         for (load, kg) in [("empty", 11.8), ("mid", 34.6)] {
-            let s = load_settings(
-                None,
-                None,
-                None,
-                Some(&ws(&format!("config/loads/{load}.toml"))),
-                1,
-            )
-            .unwrap();
+            let p = ws(&format!("config/loads/{load}.toml"));
+            let s = load_settings(files(None, None, Some(&p)), 1).unwrap();
             assert_eq!(s.plant.chair.mass_kg, kg);
         }
         let carpet = load_settings(
-            None,
-            Some(&ws("config/chair.toml")),
-            Some(&ws("config/floors/carpet.toml")),
-            None,
+            TruthFiles {
+                chair: Some(&chair),
+                floor: Some(&ws("config/floors/carpet.toml")),
+                ..Default::default()
+            },
             1,
         )
         .unwrap();
         assert!(
             carpet.plant.chair.rolling_resistance_coeff > s.plant.chair.rolling_resistance_coeff
         );
+        // The robot's nominal file is not a truth file.
+        let e = load_settings(files(Some(&ws("config/robot.toml")), None, None), 1).unwrap_err();
+        assert!(e.to_string().contains("unknown table"), "{e}");
+    }
+
+    #[test]
+    fn a_plant_overlay_replaces_its_keys_and_the_settings_round_trip() {
+        let dir = std::env::temp_dir().join(format!("sim-overlay-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let over = dir.join("plant.toml");
+        std::fs::write(
+            &over,
+            "[load]\nmass_kg = 42.5\n[geometry]\nhandle_spacing_m = 0.5\n[friction]\nbreakaway_ratio = 1.8\n[ballbot]\nbody_com_height_m = 0.9\n[noise]\nodom_latency_s = 0.02\n",
+        )
+        .unwrap();
+        let load = ws("config/loads/loaded.toml");
+        let s = load_settings(
+            TruthFiles {
+                robot: Some(&ws("config/truth/robot.toml")),
+                chair: Some(&ws("config/truth/chair.toml")),
+                load: Some(&load),
+                plant: Some(&over),
+                ..Default::default()
+            },
+            3,
+        )
+        .unwrap();
+        assert_eq!(s.plant.chair.mass_kg, 42.5);
+        assert_eq!(s.plant.chair.com_x_m, 0.2, "keys the overlay lacks stay");
+        assert_eq!(s.plant.geometry.handle_spacing_m, 0.5);
+        assert_eq!(s.plant.chair.breakaway_ratio, 1.8);
+        assert_eq!(s.plant.robot.body_com_height_m, 0.9);
+        assert_eq!(s.plant.noise.odom_latency_s, 0.02);
+        let out = dir.join("settings/sim.json");
+        write_settings(&out, &s).unwrap();
+        assert_eq!(read_settings(&out).unwrap(), s);
+        std::fs::write(&over, "[load]\nmass_kgs = 1.0\n").unwrap();
+        let e = load_settings(files(None, None, None).with_plant(&over), 1).unwrap_err();
+        assert!(e.to_string().contains("plant.toml:2: load.mass_kgs"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -892,12 +1017,12 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("robot.toml");
         std::fs::write(&p, "[ballbot]\nball_radius_m = 0.1\nball_mass_kg = -2.0\n").unwrap();
-        let e = load_settings(Some(&p), None, None, None, 1)
+        let e = load_settings(files(Some(&p), None, None), 1)
             .unwrap_err()
             .to_string();
         assert!(e.ends_with("robot.toml:3: ballbot.ball_mass_kg: invalid parameter ball_mass_kg = -2: must be finite and > 0"), "{e}");
         std::fs::write(&p, "[noise]\nseed = 3\n").unwrap();
-        let e = load_settings(Some(&p), None, None, None, 1)
+        let e = load_settings(files(Some(&p), None, None), 1)
             .unwrap_err()
             .to_string();
         assert!(
@@ -905,16 +1030,21 @@ mod tests {
             "{e}"
         );
         std::fs::write(&p, "[sim]\nstate_rate_hz = nan\n").unwrap();
-        let e = load_settings(Some(&p), None, None, None, 1)
+        let e = load_settings(files(Some(&p), None, None), 1)
             .unwrap_err()
             .to_string();
         assert!(
             e.contains(":2: sim.state_rate_hz: NaN is out of range"),
             "{e}"
         );
+        std::fs::write(&p, "[noise]\nodom_latency_s = -0.01\n").unwrap();
+        let e = load_settings(files(Some(&p), None, None), 1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(":2: noise.odom_latency_s"), "{e}");
         let l = dir.join("load.toml");
         std::fs::write(&l, "[load]\nmass_kg = 50.0\ninertia_com_kgm2 = -1.0\n").unwrap();
-        let e = load_settings(None, None, None, Some(&l), 1)
+        let e = load_settings(files(None, None, Some(&l)), 1)
             .unwrap_err()
             .to_string();
         assert!(e.contains("load.toml") && e.contains("inertia"), "{e}");

@@ -135,6 +135,8 @@ pub struct Plant {
     watchdog: MotorWatchdog,
     arm_force_body_n: [[f64; 3]; 2],
     sensors: Sensors,
+    /// Acceleration of O in {W} over the last step [forward, lateral (v omega)].
+    chair_accel_w_mps2: [f64; 2],
 }
 
 fn chair_err(e: wheelchair::ModelError) -> SimError {
@@ -174,9 +176,11 @@ impl Plant {
             watchdog,
             arm_force_body_n: [[0.0; 3]; 2],
             sensors,
+            chair_accel_w_mps2: [0.0; 2],
             config,
         };
         plant.place_initial()?;
+        plant.advance_sensors();
         Ok(plant)
     }
 
@@ -383,9 +387,24 @@ impl Plant {
                 time_s: self.time_s,
             });
         }
+        let v0 = self.state[BALLBOT_STATE_LEN + 3];
         self.state = next;
         self.time_s += dt_s;
+        let (v, w) = (
+            self.state[BALLBOT_STATE_LEN + 3],
+            self.state[BALLBOT_STATE_LEN + 4],
+        );
+        self.chair_accel_w_mps2 = [(v - v0) / dt_s, v * w];
+        self.advance_sensors();
         Ok(())
+    }
+
+    /// The sensors' own dynamics (drift, lag, camera samples) follow the plant's time.
+    fn advance_sensors(&mut self) {
+        let arms = self.arm_truth();
+        let chair = self.truth().chair;
+        self.sensors
+            .advance(self.time_s, &arms.hand_force_body_n, &chair);
     }
 
     /// Overwrites the robot and chair states (test set-ups, experiment resets).
@@ -429,6 +448,8 @@ impl Plant {
                 heading_rad: chair.heading_rad,
                 v_mps: chair.v_mps,
                 omega_radps: chair.omega_radps,
+                accel_w_mps2: self.chair_accel_w_mps2,
+                sample_time_s: self.time_s,
             },
             applied_torque_nm: self.watchdog.output(self.time_s),
         }
@@ -493,9 +514,14 @@ impl Plant {
         self.sensors.arms(&t)
     }
 
-    /// Noisy chair odometry (T265 on the chair).
-    pub fn measure_odometry(&mut self) -> ChairOdometry {
-        let t = self.truth().chair;
-        self.sensors.odometry(&t)
+    /// The newest chair odometry sample that has reached the robot (a T265 on the chair: it
+    /// describes the chair at its `sample_time_s`, some milliseconds ago); None before the first.
+    pub fn measure_odometry(&self) -> Option<ChairOdometry> {
+        self.sensors.odometry()
+    }
+
+    /// The sensors' per-run errors and state.
+    pub fn sensors(&self) -> &Sensors {
+        &self.sensors
     }
 }

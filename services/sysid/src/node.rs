@@ -8,9 +8,12 @@
 //! far below the EKF's own window). `--wrench-source handle-wrench` uses the wrench service's
 //! filtered output instead and then filters z with a window of the same group delay.
 //!
-//! Odometry z: `chair/odom` (the chair's tracking camera). No truth topic is read, and of the chair
-//! file only the `[geometry]` table (handle and wheel positions, which a robot would measure); the
-//! simulator's `[friction]` table is never read: the `coulomb` model estimates those terms itself.
+//! Odometry z: `chair/odom` (the chair's tracking camera). Its samples arrive some milliseconds
+//! after they were taken; each carries the camera's own timestamp (`sample_stamp_ns`), and Gamma is
+//! the average of the arm samples stamped within that sample's interval (previous sample, this
+//! sample], so the two describe the same moments whatever the camera's latency and jitter. No truth
+//! topic is read; the chair file is the nominal one (its measured `[geometry]`); friction is
+//! estimated (the `coulomb` model), never read.
 //!
 //! Models (`--model`): `paper` = the paper's five parameters, viscous friction only; `coulomb` =
 //! the same plus an estimated Coulomb rolling force and scrub torque (see the crate docs).
@@ -113,7 +116,7 @@ fn hand_sample(a: &ArmState) -> wrench::HandSample {
 }
 
 /// What a hot-swap hands over: the filter (estimate, covariance, its moving averages) and the
-/// stamp of the last odometry sample it used.
+/// camera timestamp of the last odometry sample it used.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SysidSnapshot {
     pub ekf: Option<Ekf>,
@@ -160,6 +163,51 @@ impl Handover for SysidNode {
     }
 }
 
+/// The sample time of an odometry message: the camera's timestamp, or the header stamp where the
+/// producer gives none (older recordings).
+pub fn odom_sample_stamp_ns(o: &shared_types::ChairOdometry) -> i64 {
+    if o.sample_stamp_ns != 0 {
+        o.sample_stamp_ns
+    } else {
+        o.header.stamp_ns
+    }
+}
+
+/// Raw chair-wrench samples by stamp, averaged over each odometry sample's interval.
+#[derive(Debug, Default)]
+pub struct WrenchAligner {
+    samples: std::collections::VecDeque<(i64, [f64; 2])>,
+}
+
+impl WrenchAligner {
+    pub fn push(&mut self, stamp_ns: i64, force_x_n: f64, torque_o_nm: f64) {
+        self.samples.push_back((stamp_ns, [force_x_n, torque_o_nm]));
+        // A second of samples at most: a stalled camera must not grow the queue.
+        while self.samples.len() > 1000 {
+            self.samples.pop_front();
+        }
+    }
+
+    /// The mean of the samples stamped in (from, to], which are then dropped with every older one;
+    /// None when there is none.
+    pub fn take(&mut self, from_ns: i64, to_ns: i64) -> Option<ChairWrench> {
+        let mut sum = [0.0; 2];
+        let mut n = 0usize;
+        while let Some(&(t, w)) = self.samples.front() {
+            if t > to_ns {
+                break;
+            }
+            self.samples.pop_front();
+            if t > from_ns {
+                sum[0] += w[0];
+                sum[1] += w[1];
+                n += 1;
+            }
+        }
+        (n > 0).then(|| ChairWrench::new(sum[0] / n as f64, sum[1] / n as f64))
+    }
+}
+
 /// The time between two odometry samples from their stamps; the nominal period for the first
 /// sample or an implausible gap (a restart, a paused sim), so one glitch cannot blow up a step.
 pub fn sample_interval_s(last_stamp_ns: Option<i64>, stamp_ns: i64, nominal_s: f64) -> f64 {
@@ -187,6 +235,9 @@ pub fn message(est: &crate::Estimate) -> ChairParams {
     m.sigma_v = est.physical.sigma_v_nspm;
     m.excitation = est.gate.phi_updated.iter().filter(|u| **u).count() as f64 / 5.0;
     m.updating = est.gate.excited as u32;
+    m.coulomb = est.coulomb;
+    m.coulomb_std = est.coulomb_std;
+    m.sigma_omega = est.sigma_omega_nmsprad;
     m
 }
 
@@ -245,6 +296,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     );
     let mut warn = Throttle::default();
     let mut warn_missing = Throttle::default();
+    let mut aligner = WrenchAligner::default();
     let spec = LoopSpec::periodic(rate_hz).trigger_on(&odom_in)?;
     let mut node = SysidNode {
         cfg,
@@ -257,31 +309,36 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             warn_missing.warn(|| "no fresh chair odometry: filter paused".into());
             return Ok(());
         };
-        let stamp = odom.header.stamp_ns;
-        if node.last_odom_stamp_ns == Some(stamp) {
-            // Already filtered this sample (a tick without new odometry).
+        let stamp = odom_sample_stamp_ns(&odom);
+        if node.last_odom_stamp_ns.is_some_and(|l| stamp <= l) {
+            // Already filtered this sample (no new camera sample since).
             return Ok(());
         }
         let step_dt_s = sample_interval_s(node.last_odom_stamp_ns, stamp, dt_s);
+        let from = node
+            .last_odom_stamp_ns
+            .unwrap_or(stamp - (dt_s * 1e9) as i64);
         node.last_odom_stamp_ns = Some(stamp);
         let gamma = if let Some(arm) = arm_in.as_mut() {
-            let mut sum = [0.0; 2];
-            let mut n = 0usize;
             for (a, _) in arm.take_all(tick)? {
                 match raw_wrench.update(&hand_sample(&a)) {
-                    Ok(e) => {
-                        sum[0] += e.chair_raw.force_x_n;
-                        sum[1] += e.chair_raw.torque_o_nm;
-                        n += 1;
-                    }
+                    Ok(e) => aligner.push(
+                        a.header.stamp_ns,
+                        e.chair_raw.force_x_n,
+                        e.chair_raw.torque_o_nm,
+                    ),
                     Err(e) => warn.warn(|| format!("arm sample not used: {e}")),
                 }
             }
-            if n == 0 {
-                warn_missing.warn(|| "no fresh arm data this tick: filter paused".into());
-                return Ok(());
+            match aligner.take(from, stamp) {
+                Some(g) => g,
+                None => {
+                    warn_missing.warn(|| {
+                        "no arm data within the odometry sample's interval: filter paused".into()
+                    });
+                    return Ok(());
+                }
             }
-            ChairWrench::new(sum[0] / n as f64, sum[1] / n as f64)
         } else {
             let Some(w) = wrench_in
                 .as_mut()
@@ -316,7 +373,13 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             ChairVelocity::new(odom.v_mps, odom.omega_radps),
             step_dt_s,
         ) {
-            Ok(est) => params_out.publish(tick, message(&est)),
+            Ok(est) => {
+                let mut m = message(&est);
+                if cfg.estimate_coulomb {
+                    m.coulomb_smoothing = cfg.coulomb_smoothing;
+                }
+                params_out.publish(tick, m)
+            }
             Err(e) => {
                 warn.warn(|| format!("EKF step refused, estimate unchanged: {e}"));
                 Ok(())
@@ -379,6 +442,27 @@ mod tests {
         assert!(cfg.estimate_coulomb);
         assert!(cfg.gating.min_force_n < 0.5);
         assert_eq!(cfg.gamma_window, cfg.measurement_window);
+    }
+
+    #[test]
+    fn the_wrench_is_averaged_over_the_odometry_samples_own_interval() {
+        let mut a = WrenchAligner::default();
+        // Arm samples every 2 ms, stamped 0..40 ms, force = the stamp in ms.
+        for k in 0..=20 {
+            a.push(k * 2_000_000, (2 * k) as f64, 0.0);
+        }
+        // The camera's sample of 20 ms (arriving later) covers (10, 20] ms: 12..20 ms.
+        let g = a.take(10_000_000, 20_000_000).unwrap();
+        assert!((g.force_x_n - 16.0).abs() < 1e-12, "{}", g.force_x_n);
+        // Those and older ones are gone; the next interval starts after them.
+        let g = a.take(20_000_000, 30_000_000).unwrap();
+        assert!((g.force_x_n - 26.0).abs() < 1e-12);
+        assert!(a.take(30_000_000, 30_000_000).is_none());
+        let mut o = shared_types::ChairOdometry::default();
+        o.header.stamp_ns = 50;
+        assert_eq!(odom_sample_stamp_ns(&o), 50);
+        o.sample_stamp_ns = 40;
+        assert_eq!(odom_sample_stamp_ns(&o), 40);
     }
 
     #[test]

@@ -477,6 +477,11 @@ pub struct TruthParams {
     pub rolling_resistance_coeff: f64,
     /// Velocity scale of the tanh smoothing of sign(v), m/s.
     pub rolling_smoothing_mps: f64,
+    /// Static breakaway force over the rolling force at standstill (>= 1; 1: no breakaway). The
+    /// excess decays with speed (Stribeck): casters that must swivel, tyre flat spots. Estimate.
+    pub breakaway_ratio: f64,
+    /// Speed scale of that decay, m/s.
+    pub stribeck_speed_mps: f64,
     /// Coulomb-like turning scrub torque (casters and tyre scrub), N m (notes: 1-5). Estimate.
     pub scrub_torque_nm: f64,
     /// Yaw-rate scale of the tanh smoothing of sign(omega), rad/s.
@@ -505,6 +510,8 @@ impl TruthParams {
             yaw_viscous_nmsprad: None,
             rolling_resistance_coeff,
             rolling_smoothing_mps: 0.01,
+            breakaway_ratio: 1.0,
+            stribeck_speed_mps: 0.05,
             scrub_torque_nm: 2.0,
             scrub_smoothing_radps: 0.02,
             gravity_mps2: GRAVITY_MPS2,
@@ -584,8 +591,16 @@ impl TruthModel {
                 });
             }
         }
+        if !(params.breakaway_ratio.is_finite() && params.breakaway_ratio >= 1.0) {
+            return Err(ModelError::OutOfRange {
+                what: "breakaway_ratio",
+                value: params.breakaway_ratio,
+                limit: ">= 1 (the breakaway force is at least the rolling force)",
+            });
+        }
         for (what, value) in [
             ("rolling_smoothing_mps", params.rolling_smoothing_mps),
+            ("stribeck_speed_mps", params.stribeck_speed_mps),
             ("scrub_smoothing_radps", params.scrub_smoothing_radps),
             ("gravity_mps2", params.gravity_mps2),
         ] {
@@ -619,13 +634,16 @@ impl TruthModel {
             .unwrap_or_else(|| self.geometry.sigma_omega(self.params.viscous_nspm))
     }
 
-    /// Truth friction [N_v, N_omega]: viscous + C_rr m g tanh(v/eps_v) and
+    /// Truth friction [N_v, N_omega]: viscous + C_rr m g (1 + (b - 1) exp(-(v/v_s)^2)) tanh(v/eps_v)
+    /// (rolling resistance with a breakaway peak b at standstill) and
     /// sigma_omega omega + tau_scrub tanh(omega/eps_omega).
     pub fn friction(&self, v_mps: f64, omega_radps: f64) -> Vector2<f64> {
         let p = &self.params;
+        let breakaway =
+            1.0 + (p.breakaway_ratio - 1.0) * (-(v_mps / p.stribeck_speed_mps).powi(2)).exp();
         Vector2::new(
             p.viscous_nspm * v_mps
-                + self.rolling_force_n() * (v_mps / p.rolling_smoothing_mps).tanh(),
+                + breakaway * self.rolling_force_n() * (v_mps / p.rolling_smoothing_mps).tanh(),
             self.yaw_viscous_nmsprad() * omega_radps
                 + p.scrub_torque_nm * (omega_radps / p.scrub_smoothing_radps).tanh(),
         )
@@ -864,6 +882,42 @@ mod tests {
         assert!(((e1 - e0) / e0).abs() < 1e-6, "drift {}", (e1 - e0) / e0);
         // The motion is non-trivial: energy moved between v and omega.
         assert!((q - Vector2::new(0.4, 0.6)).norm() > 1e-3);
+    }
+
+    #[test]
+    fn a_breakaway_peak_holds_a_push_between_the_rolling_and_the_breakaway_force() {
+        let params = TruthParams {
+            viscous_nspm: 5.0,
+            breakaway_ratio: 1.5,
+            ..TruthParams::loaded_chair()
+        };
+        let push = ChairWrench::new(1.2 * params.rolling_force_n(), 0.0);
+        let settle = |p: TruthParams| {
+            let model = TruthModel::new(p, ChairGeometry::default()).unwrap();
+            let mut s = ChairState::default();
+            for _ in 0..3_000 {
+                s = model.step_rk4(&s, push, 1e-2).unwrap();
+            }
+            s.v_mps
+        };
+        // Below the peak the chair only creeps (the smoothed law has no true stiction).
+        let held = settle(params);
+        assert!(held < 0.015, "creep {held} m/s");
+        let rolling = settle(TruthParams {
+            breakaway_ratio: 1.0,
+            ..params
+        });
+        assert!(rolling > 0.1, "without breakaway it rolls: {rolling} m/s");
+        assert!(
+            TruthModel::new(
+                TruthParams {
+                    breakaway_ratio: 0.9,
+                    ..params
+                },
+                ChairGeometry::default()
+            )
+            .is_err()
+        );
     }
 
     #[test]

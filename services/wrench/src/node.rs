@@ -25,12 +25,8 @@ use shared_types::topics::{ARM_STATE, HANDLE_WRENCH};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// Tables of the robot file (`config/robot.toml`).
-pub const ROBOT_TABLES: &[&str] = &[
-    "ballbot", "noise", "watchdog", "sim", "balancer", "arm", "wrench",
-];
-/// Tables of the chair file (`config/chair.toml`).
-pub const CHAIR_TABLES: &[&str] = &["geometry", "friction"];
+/// Tables of the nominal robot file (`config/robot.toml`).
+pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -43,7 +39,7 @@ pub struct Args {
     /// Robot file; this service reads its [wrench] table [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Chair file; this service reads its [geometry] table [default: built-in values]
+    /// Nominal chair file (the chair as measured): its [geometry] table [default: built-in values]
     #[arg(long)]
     pub chair: Option<PathBuf>,
 }
@@ -83,7 +79,6 @@ pub fn load_config(
     rate_hz: f64,
 ) -> Result<(WrenchSection, WrenchConfig), ConfigError> {
     let rf = nodekit::load_optional(robot, ROBOT_TABLES)?;
-    let cf = nodekit::load_optional(chair, CHAIR_TABLES)?;
     let s: WrenchSection = nodekit::section_or_default(rf.as_ref(), "wrench")?;
     check_range(
         rf.as_ref(),
@@ -109,16 +104,8 @@ pub fn load_config(
         1e-6,
         1.0,
     )?;
-    let geometry: wheelchair::ChairGeometry = nodekit::section_or_default(cf.as_ref(), "geometry")?;
-    geometry.validate().map_err(|e| match &cf {
-        Some(f) => f.invalid("geometry", "", e),
-        None => ConfigError {
-            file: PathBuf::from("(built-in defaults)"),
-            line: None,
-            key: "geometry".into(),
-            message: e.to_string(),
-        },
-    })?;
+    // The chair as measured (the nominal chair file), the same geometry the EKF and pusher use.
+    let geometry = nodekit::nominal::load_chair_geometry(chair)?;
     let cfg = WrenchConfig {
         geometry,
         window: s.window_samples,
