@@ -73,18 +73,26 @@ pub enum Command {
     /// Run one of the paper's experiments (config/experiments/NAME.toml) in lockstep
     Experiment {
         /// Experiment name
-        #[arg(required_unless_present = "list")]
+        #[arg(required_unless_present_any = ["list", "file"])]
         name: Option<String>,
         /// List the experiments
         #[arg(long)]
         list: bool,
-        /// First noise seed
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Number of seeds (seed, seed+1, ...): figures are medians with IQR [default: the
-        /// experiment file's `seeds`, else 1]
+        /// First seed [default: the evaluation seeds, 1001 on (the file's `first_seed`); with
+        /// --tuning, 1]
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Number of seeds (seed, seed+1, ...): figures are medians with p90, worst and failures
+        /// [default: the experiment file's `seeds`, else 1]
         #[arg(long)]
         seeds: Option<u32>,
+        /// Run on the tuning seeds (from 1), the ones config values are chosen on, instead of the
+        /// evaluation seeds the reported figures come from
+        #[arg(long)]
+        tuning: bool,
+        /// An experiment file of your own instead of config/experiments/NAME.toml
+        #[arg(long)]
+        file: Option<PathBuf>,
         /// Output directory [default: target/experiments/NAME]
         #[arg(long)]
         out: Option<PathBuf>,
@@ -341,6 +349,8 @@ pub fn main() -> ExitCode {
             list,
             seed,
             seeds,
+            tuning,
+            file,
             out,
         } => {
             if list {
@@ -354,23 +364,41 @@ pub fn main() -> ExitCode {
                     Err(e) => fail(e),
                 };
             }
-            let name = name.expect("required unless --list");
+            let name = name.unwrap_or_default();
             if seeds == Some(0) {
                 return fail("--seeds must be at least 1");
+            }
+            if seed == Some(0) {
+                return fail("--seed must be at least 1");
             }
             let opts = ExperimentOptions {
                 seed,
                 seeds,
+                tuning,
                 out,
                 progress: true,
+                file,
             };
             match experiment::run(&name, &opts, &shutdown) {
-                Ok(dir) => {
+                Ok(o) => {
                     println!(
                         "{}",
-                        std::fs::read_to_string(dir.join("report.md")).unwrap_or_default()
+                        std::fs::read_to_string(o.dir.join("report.md")).unwrap_or_default()
                     );
-                    println!("orchestrator: results in {}", dir.display());
+                    println!("orchestrator: results in {}", o.dir.display());
+                    if o.n_failed > 0 {
+                        eprintln!(
+                            "orchestrator: {} seed run(s) failed; their reasons are in report.md and metrics.json",
+                            o.n_failed
+                        );
+                    }
+                    if o.failed() {
+                        return fail(format!(
+                            "{} run(s) are not results, so the experiment failed: {}",
+                            o.invalid.len(),
+                            o.invalid.join("; ")
+                        ));
+                    }
                     ExitCode::SUCCESS
                 }
                 Err(e) => fail(e),

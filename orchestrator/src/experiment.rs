@@ -1,11 +1,24 @@
 //! `orchestrator experiment NAME`: run `config/experiments/NAME.toml` in lockstep (one run per
 //! variant and seed), compute the experiment's metrics from the run's own recording, and write
 //! `metrics.json`, `report.md`, PNG plots and the runs' logs and recordings.
+//!
+//! Seeds: every config value was tuned on tuning seeds (1..=999, `--tuning`); the figures an
+//! experiment reports come from evaluation seeds (from [`FIRST_EVALUATION_SEED`], the default),
+//! which nothing was tuned on. A seed draws the run's sensor errors and, with a `[randomize]`
+//! table (see [`crate::randomize`]), its plant.
+//!
+//! Honest aggregation: per seed figures, and over seeds the median, p90 and worst of each figure
+//! with `n_failed` and every failure's reason. A seed whose figure cannot be computed (never
+//! reached 90 %, never converged, never arrived) is a failure and counts as the worst value in the
+//! median, never dropped from it. A run in which a service restarted or a lockstep participant
+//! was dropped is not a result: it is marked invalid, counts as failed, and fails the experiment
+//! (non-zero exit) unless the file says `faults = true`.
 
 use crate::config::{Mode, PipelineConfig};
-use crate::metrics::{self, Evaluated};
+use crate::metrics::{self, Evaluated, MetricSet, Sense};
+use crate::randomize::{Draws, RandomizeSpec};
 use crate::recording::{Recording, median, quantile};
-use crate::run::{self, RunOptions};
+use crate::run::{self, RunOptions, RunReport};
 use indexmap::IndexMap;
 use runtime::signals::ShutdownFlag;
 use serde::Deserialize;
@@ -14,6 +27,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub const EXPERIMENT_DIR: &str = "config/experiments";
+/// Seeds from here on are evaluation seeds: no config value was tuned on them.
+pub const FIRST_EVALUATION_SEED: u64 = 1001;
+/// Tuning seeds start here (`--tuning`).
+pub const FIRST_TUNING_SEED: u64 = 1;
 
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -48,6 +65,12 @@ pub struct ExperimentSection {
     /// file states the spread its figures are meant to average, so that the plain command
     /// reproduces them.
     pub seeds: Option<u32>,
+    /// First seed of the figures [default: FIRST_EVALUATION_SEED]; `--tuning` starts at 1.
+    pub first_seed: Option<u64>,
+    /// The experiment is about faults: restarts and dropped participants are its subject, not
+    /// invalid runs.
+    #[serde(default)]
+    pub faults: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -74,6 +97,8 @@ pub struct ExperimentFile {
     pub experiment: ExperimentSection,
     #[serde(default)]
     pub variant: Vec<Variant>,
+    /// A randomized plant per seed.
+    pub randomize: Option<RandomizeSpec>,
 }
 
 impl ExperimentFile {
@@ -96,6 +121,16 @@ impl ExperimentFile {
         if f.experiment.seeds == Some(0) {
             return Err(format!(
                 "{}: experiment.seeds = 0: an experiment needs at least one seed",
+                path.display()
+            ));
+        }
+        if let Some(r) = &f.randomize {
+            r.validate()
+                .map_err(|e| format!("{}: {e}", path.display()))?;
+        }
+        if f.experiment.first_seed == Some(0) {
+            return Err(format!(
+                "{}: experiment.first_seed must be at least 1",
                 path.display()
             ));
         }
@@ -134,11 +169,49 @@ pub fn list() -> Result<Vec<(String, String)>, String> {
 }
 
 pub struct ExperimentOptions {
-    pub seed: u64,
+    /// First seed; None: the file's `first_seed`, else [`FIRST_EVALUATION_SEED`] (or
+    /// [`FIRST_TUNING_SEED`] with `tuning`).
+    pub seed: Option<u64>,
     /// None: the experiment file's `seeds`, else 1.
     pub seeds: Option<u32>,
+    /// Run on tuning seeds (from 1) instead of evaluation seeds.
+    pub tuning: bool,
     pub out: Option<PathBuf>,
     pub progress: bool,
+    /// An experiment file of the user's (instead of config/experiments/NAME.toml).
+    pub file: Option<PathBuf>,
+}
+
+impl ExperimentOptions {
+    /// The seeds of a run of `exp`.
+    pub fn seeds_of(&self, exp: &ExperimentSection) -> Vec<u64> {
+        let first = self.seed.unwrap_or(if self.tuning {
+            FIRST_TUNING_SEED
+        } else {
+            exp.first_seed.unwrap_or(FIRST_EVALUATION_SEED)
+        });
+        let n = self.seeds.or(exp.seeds).unwrap_or(1).max(1);
+        (0..n as u64).map(|i| first + i).collect()
+    }
+}
+
+/// What an experiment produced.
+#[derive(Debug)]
+pub struct Outcome {
+    pub dir: PathBuf,
+    /// Runs that are not results (a service restarted, a participant was dropped): "label: why".
+    pub invalid: Vec<String>,
+    /// Seeds (over all variants) with a failure of any kind.
+    pub n_failed: usize,
+    /// The file says the experiment is about faults (invalid runs do not fail it).
+    pub faults: bool,
+}
+
+impl Outcome {
+    /// Whether the experiment failed as a whole (the CLI's non-zero exit).
+    pub fn failed(&self) -> bool {
+        !self.faults && !self.invalid.is_empty()
+    }
 }
 
 fn apply(
@@ -168,31 +241,63 @@ fn apply(
     Ok(())
 }
 
-/// Runs an experiment; returns the output directory.
+/// One seed's run of one variant.
+#[derive(Debug, Clone, Default)]
+pub struct SeedRun {
+    pub seed: u64,
+    /// The drawn plant (randomized experiments).
+    pub plant: Option<Draws>,
+    pub figures: BTreeMap<String, f64>,
+    /// Why figures of this seed are missing (metric errors, NaN figures).
+    pub failures: Vec<String>,
+    /// Why the run is not a result (service restarts, dropped participants), if so.
+    pub invalid: Option<String>,
+}
+
+impl SeedRun {
+    pub fn failed(&self) -> bool {
+        self.invalid.is_some() || !self.failures.is_empty()
+    }
+}
+
+/// The experiment file of `name` (or the user's `file`).
+fn resolve(name: &str, file: Option<&Path>) -> Result<PathBuf, String> {
+    if let Some(f) = file {
+        return if f.exists() {
+            Ok(f.to_path_buf())
+        } else {
+            Err(format!("experiment file {} does not exist", f.display()))
+        };
+    }
+    let file = PathBuf::from(EXPERIMENT_DIR).join(format!("{name}.toml"));
+    if file.exists() {
+        return Ok(file);
+    }
+    let known: Vec<String> = list()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    Err(format!(
+        "no experiment '{name}' ({} does not exist); known: {}",
+        file.display(),
+        known.join(", ")
+    ))
+}
+
+/// Runs an experiment; its outputs are written even when runs failed.
 pub fn run(
     name: &str,
     opts: &ExperimentOptions,
     shutdown: &ShutdownFlag,
-) -> Result<PathBuf, String> {
-    let file = PathBuf::from(EXPERIMENT_DIR).join(format!("{name}.toml"));
-    if !file.exists() {
-        let known: Vec<String> = list()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|(n, _)| n)
-            .collect();
-        return Err(format!(
-            "no experiment '{name}' ({} does not exist); known: {}",
-            file.display(),
-            known.join(", ")
-        ));
-    }
+) -> Result<Outcome, String> {
+    let file = resolve(name, opts.file.as_deref())?;
     let exp = ExperimentFile::load(&file)?;
     let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
     let out = opts
         .out
         .clone()
-        .unwrap_or_else(|| PathBuf::from("target/experiments").join(name));
+        .unwrap_or_else(|| PathBuf::from("target/experiments").join(&exp.experiment.name));
     std::fs::create_dir_all(&out).map_err(|e| format!("creating {}: {e}", out.display()))?;
     let variants: Vec<Variant> = if exp.variant.is_empty() {
         vec![Variant {
@@ -202,159 +307,409 @@ pub fn run(
     } else {
         exp.variant.clone()
     };
-    let n_seeds = opts.seeds.or(exp.experiment.seeds).unwrap_or(1).max(1);
-    let seeds: Vec<u64> = (0..n_seeds as u64).map(|i| opts.seed + i).collect();
-    let total_runs = (variants.len() * seeds.len()) as u64;
-    let bar = if opts.progress {
-        let b = indicatif::ProgressBar::new(
-            (total_runs as f64 * exp.experiment.duration_s * 10.0) as u64,
-        );
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} {msg} [{bar:40}] {percent}% sim, eta {eta}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        Some(b)
-    } else {
-        None
-    };
-    let mut results: BTreeMap<String, Vec<Evaluated>> = BTreeMap::new();
+    let seeds = opts.seeds_of(&exp.experiment);
+    let bar = opts
+        .progress
+        .then(|| progress_bar(variants.len() * seeds.len(), exp.experiment.duration_s));
+    let mut results: BTreeMap<String, Vec<SeedRun>> = BTreeMap::new();
+    let mut invalid = Vec::new();
     let mut run_index = 0u64;
     for v in &variants {
         for &seed in &seeds {
             if shutdown.requested() {
                 return Err("interrupted".into());
             }
-            let mut cfg = PipelineConfig::load(Path::new(&exp.experiment.pipeline))
-                .map_err(|e| e.to_string())?;
-            cfg.mode = Mode::Lockstep;
-            cfg.duration_s = exp.experiment.duration_s;
-            cfg.seed = seed;
-            cfg.domain = Some(format!("exp{}-{run_index}", std::process::id()));
-            if let Some(r) = &exp.experiment.record {
-                cfg.record = r.clone();
-            }
-            apply(&mut cfg, &exp.experiment.services, &file)?;
-            apply(&mut cfg, &v.services, &file)?;
             let label = if v.name.is_empty() {
                 format!("seed{seed}")
             } else {
                 format!("{}-seed{seed}", v.name)
             };
-            let run_dir = out.join("runs").join(&label);
-            let base = run_index as f64 * exp.experiment.duration_s;
-            let progress_bar = bar.clone();
             if let Some(b) = &bar {
-                b.set_message(format!("{name} {label}"));
+                b.set_message(format!("{} {label}", exp.experiment.name));
             }
-            let report = run::run(
-                &cfg,
+            let base = run_index as f64 * exp.experiment.duration_s;
+            let (r, ev) = run_seed(
+                &exp,
+                &file,
+                v,
+                seed,
+                run_index,
+                &out.join("runs").join(&label),
                 shutdown,
-                RunOptions {
-                    out_dir: run_dir.clone(),
-                    echo_logs: false,
-                    on_progress: Some(Box::new(move |sim_s| {
-                        if let Some(b) = &progress_bar {
-                            b.set_position(((base + sim_s) * 10.0) as u64);
-                        }
-                    })),
-                },
+                bar.clone(),
+                base,
             )?;
-            if report.interrupted {
-                return Err("interrupted".into());
+            if let Some(why) = &r.invalid {
+                invalid.push(format!("{label}: {why}"));
+                tracing::warn!("run {label} is not a result: {why}");
             }
-            if !report.failures.is_empty() {
-                let f: Vec<String> = report
-                    .failures
-                    .iter()
-                    .map(|(n, d)| format!("{n}: {d}"))
-                    .collect();
-                return Err(format!(
-                    "run {label} failed ({}); logs in {}",
-                    f.join("; "),
-                    run_dir.join("logs").display()
-                ));
+            let first_of_variant = results.get(&v.name).is_none_or(|r| r.is_empty());
+            if first_of_variant && let Some(ev) = ev {
+                write_run_plots(&out, &v.name, &ev);
             }
-            let rec_path = report
-                .recording
-                .clone()
-                .ok_or("the experiment records nothing (no record topics)")?;
-            let (mut rec, damage) = Recording::load(&rec_path)?;
-            rec.seed = Some(seed);
-            if let Some(d) = damage {
-                return Err(format!("recording damaged: {d}"));
-            }
-            let mut ev = (metric.compute)(&rec, exp.experiment.duration_s)?;
-            ev.metrics
-                .insert("realtime_factor".into(), report.realtime_factor);
-            if results.get(&v.name).is_none_or(|r| r.is_empty()) {
-                for (stem, panels) in &ev.plots {
-                    let png = if v.name.is_empty() {
-                        out.join(format!("{stem}.png"))
-                    } else {
-                        out.join(format!("{}_{stem}.png", v.name))
-                    };
-                    if let Err(e) = crate::plot::line_plot(&png, panels) {
-                        tracing::warn!("plot {} not written: {e}", png.display());
-                    }
-                }
-            }
-            results.entry(v.name.clone()).or_default().push(ev);
+            results.entry(v.name.clone()).or_default().push(r);
             run_index += 1;
         }
     }
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let json = aggregate(&results, &exp.experiment.aggregate);
+    let json = aggregate(&results, metric, &exp.experiment.aggregate);
     std::fs::write(
         out.join("metrics.json"),
         serde_json::to_string_pretty(&json).expect("json"),
     )
     .map_err(|e| format!("writing metrics.json: {e}"))?;
-    let md = report_md(&exp, metric, &json, &seeds);
+    if seeds.len() >= 5 || exp.randomize.is_some() {
+        write_distribution_plot(&out, metric, &results);
+    }
+    let md = report_md(&exp, metric, &json, &seeds, &results);
     std::fs::write(out.join("report.md"), md).map_err(|e| format!("writing report.md: {e}"))?;
-    Ok(out)
+    let n_failed = results.values().flatten().filter(|r| r.failed()).count();
+    Ok(Outcome {
+        dir: out,
+        invalid,
+        n_failed,
+        faults: exp.experiment.faults,
+    })
 }
 
-/// Median over seeds per key, plus `<key>_iqr` when there are several seeds.
+fn progress_bar(runs: usize, duration_s: f64) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new((runs as f64 * duration_s * 10.0) as u64);
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:40}] {percent}% sim, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    b
+}
+
+fn write_run_plots(out: &Path, variant: &str, ev: &Evaluated) {
+    for (stem, panels) in &ev.plots {
+        let png = if variant.is_empty() {
+            out.join(format!("{stem}.png"))
+        } else {
+            out.join(format!("{variant}_{stem}.png"))
+        };
+        if let Err(e) = crate::plot::line_plot(&png, panels) {
+            tracing::warn!("plot {} not written: {e}", png.display());
+        }
+    }
+}
+
+/// The pipeline of one run: the file's and the variant's overrides, the seed, and the run's own
+/// plant (the sim writes its resolved truth into the run folder; a randomized plant is drawn).
+fn run_config(
+    exp: &ExperimentFile,
+    file: &Path,
+    v: &Variant,
+    seed: u64,
+    run_index: u64,
+    run_dir: &Path,
+) -> Result<(PipelineConfig, Option<Draws>), String> {
+    let mut cfg =
+        PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
+    cfg.mode = Mode::Lockstep;
+    cfg.duration_s = exp.experiment.duration_s;
+    cfg.seed = seed;
+    cfg.domain = Some(format!("exp{}-{run_index}", std::process::id()));
+    if let Some(r) = &exp.experiment.record {
+        cfg.record = r.clone();
+    }
+    apply(&mut cfg, &exp.experiment.services, file)?;
+    apply(&mut cfg, &v.services, file)?;
+    // A stale file of an earlier run of this label must not pass for this run's.
+    let _ = std::fs::remove_file(run_dir.join(crate::recording::SIM_SETTINGS_FILE));
+    let draws = exp.randomize.as_ref().map(|r| r.draw(seed));
+    let mut measured = None;
+    if let (Some(spec), Some(d)) = (&exp.randomize, &draws) {
+        let nominal = cfg
+            .services
+            .iter()
+            .filter(|s| s.bin != "sim")
+            .find_map(|s| arg_value(&s.args, "--chair"))
+            .map(PathBuf::from);
+        let (plant, m) =
+            crate::randomize::write_run_files(spec, seed, d, nominal.as_deref(), run_dir)?;
+        measured = m;
+        if let Some(sim) = cfg.services.iter_mut().find(|s| s.bin == "sim") {
+            sim.args.push("--plant".into());
+            sim.args.push(plant.display().to_string());
+        }
+    }
+    for s in cfg.services.iter_mut() {
+        if s.bin == "sim" {
+            s.args.push("--settings-out".into());
+            s.args.push(
+                run_dir
+                    .join(crate::recording::SIM_SETTINGS_FILE)
+                    .display()
+                    .to_string(),
+            );
+        } else if let Some(m) = &measured {
+            // The robot's services read the chair as measured, not the nominal default.
+            set_arg_value(&mut s.args, "--chair", &m.display().to_string());
+        }
+    }
+    Ok((cfg, draws))
+}
+
+fn arg_value(args: &[String], flag: &str) -> Option<String> {
+    args.iter()
+        .position(|a| a == flag)
+        .and_then(|i| args.get(i + 1).cloned())
+}
+
+fn set_arg_value(args: &mut [String], flag: &str, value: &str) {
+    if let Some(i) = args.iter().position(|a| a == flag)
+        && i + 1 < args.len()
+    {
+        args[i + 1] = value.to_string();
+    }
+}
+
+/// Why a finished run is not a result, if it is not.
+pub fn invalid_reason(report: &RunReport) -> Option<String> {
+    let mut why = Vec::new();
+    for (name, n) in &report.restarts {
+        why.push(format!("'{name}' restarted {n} time(s)"));
+    }
+    for (name, d) in &report.failures {
+        why.push(format!("'{name}' failed: {d}"));
+    }
+    if report.lockstep_dropped > 0 {
+        why.push(format!(
+            "the clock master dropped {} silent participant(s)",
+            report.lockstep_dropped
+        ));
+    }
+    if let Some(e) = &report.escalation {
+        why.push(format!("safe stop: {e}"));
+    }
+    (!why.is_empty()).then(|| why.join("; "))
+}
+
+/// Runs one seed of one variant and evaluates it. Errors are the experiment's (it cannot go on);
+/// a failing run is a [`SeedRun`] with its reasons.
+#[allow(clippy::too_many_arguments)]
+fn run_seed(
+    exp: &ExperimentFile,
+    file: &Path,
+    v: &Variant,
+    seed: u64,
+    run_index: u64,
+    run_dir: &Path,
+    shutdown: &ShutdownFlag,
+    bar: Option<indicatif::ProgressBar>,
+    base_s: f64,
+) -> Result<(SeedRun, Option<Evaluated>), String> {
+    let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
+    let (cfg, plant) = run_config(exp, file, v, seed, run_index, run_dir)?;
+    let report = run::run(
+        &cfg,
+        shutdown,
+        RunOptions {
+            out_dir: run_dir.to_path_buf(),
+            echo_logs: false,
+            on_progress: Some(Box::new(move |sim_s| {
+                if let Some(b) = &bar {
+                    b.set_position(((base_s + sim_s) * 10.0) as u64);
+                }
+            })),
+        },
+    )?;
+    if report.interrupted {
+        return Err("interrupted".into());
+    }
+    let mut r = SeedRun {
+        seed,
+        plant,
+        invalid: invalid_reason(&report),
+        ..Default::default()
+    };
+    r.figures
+        .insert("realtime_factor".into(), report.realtime_factor);
+    if r.invalid.is_some() {
+        return Ok((r, None));
+    }
+    let evaluated = report
+        .recording
+        .clone()
+        .ok_or("the experiment records nothing (no record topics)".to_string())
+        .and_then(|p| Recording::load(&p))
+        .and_then(|(mut rec, damage)| match damage {
+            Some(d) => Err(format!("recording damaged: {d}")),
+            None => {
+                rec.seed = Some(seed);
+                (metric.compute)(&rec, exp.experiment.duration_s)
+            }
+        });
+    match evaluated {
+        Ok(ev) => {
+            for (k, v) in &ev.metrics {
+                if !v.is_finite() && metric.sense(k) != Sense::Descriptive {
+                    r.failures.push(metric.why_nan(k));
+                }
+                r.figures.insert(k.clone(), *v);
+            }
+            Ok((r, Some(ev)))
+        }
+        Err(e) => {
+            r.failures.push(format!("metrics: {e}"));
+            Ok((r, None))
+        }
+    }
+}
+
+/// The q-quantile where failed seeds are infinitely bad (+inf or -inf): it is itself a failure
+/// (infinite) when it lands on one.
+fn quantile_with_failures(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    let f = pos - lo as f64;
+    if f == 0.0 || s[lo] == s[hi] {
+        s[lo]
+    } else if s[lo].is_infinite() || s[hi].is_infinite() {
+        if f < 0.5 { s[lo] } else { s[hi] }
+    } else {
+        s[lo] + (s[hi] - s[lo]) * f
+    }
+}
+
+fn num(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { Value::Null }
+}
+
+/// The figures of one variant over its seeds (see the module docs for the rules).
+pub fn aggregate_variant(
+    runs: &[SeedRun],
+    metric: &MetricSet,
+    reducers: &BTreeMap<String, Reducer>,
+) -> Map<String, Value> {
+    let mut keys: Vec<String> = metric.rows.iter().map(|r| r.0.to_string()).collect();
+    keys.extend(runs.iter().flat_map(|r| r.figures.keys().cloned()));
+    keys.sort();
+    keys.dedup();
+    let mut m = Map::new();
+    for k in &keys {
+        let sense = metric.sense(k);
+        let valid: Vec<f64> = runs
+            .iter()
+            .filter(|r| r.invalid.is_none() || k == "realtime_factor")
+            .filter_map(|r| r.figures.get(k))
+            .copied()
+            .filter(|v| v.is_finite())
+            .collect();
+        // Every seed counts: a missing figure is the worst possible value.
+        let worst_value = match sense {
+            Sense::HigherBetter => f64::NEG_INFINITY,
+            _ => f64::INFINITY,
+        };
+        let all: Vec<f64> = runs
+            .iter()
+            .map(|r| match r.figures.get(k) {
+                Some(v) if v.is_finite() && (r.invalid.is_none() || k == "realtime_factor") => *v,
+                _ => worst_value,
+            })
+            .collect();
+        let center = match reducers.get(k).copied().unwrap_or(Reducer::Median) {
+            Reducer::Median if sense == Sense::Descriptive => median(&valid),
+            Reducer::Median => quantile_with_failures(&all, 0.5),
+            Reducer::Mean => valid.iter().sum::<f64>() / valid.len() as f64,
+            Reducer::Sum => valid.iter().sum(),
+            Reducer::Min => valid.iter().copied().fold(f64::NAN, f64::min),
+            Reducer::Max => valid.iter().copied().fold(f64::NAN, f64::max),
+        };
+        m.insert(k.clone(), num(center));
+        if runs.len() > 1 {
+            m.insert(
+                format!("{k}_iqr"),
+                num(quantile(&valid, 0.75) - quantile(&valid, 0.25)),
+            );
+            match sense {
+                Sense::LowerBetter => {
+                    m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.9)));
+                    m.insert(
+                        format!("{k}_worst"),
+                        num(all.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
+                    );
+                }
+                Sense::HigherBetter => {
+                    m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.1)));
+                    m.insert(
+                        format!("{k}_worst"),
+                        num(all.iter().copied().fold(f64::INFINITY, f64::min)),
+                    );
+                }
+                Sense::Descriptive => {}
+            }
+        }
+    }
+    let mut failures = Vec::new();
+    for r in runs {
+        if let Some(why) = &r.invalid {
+            failures.push(json!({"seed": r.seed, "reason": format!("invalid run: {why}")}));
+        }
+        for why in &r.failures {
+            failures.push(json!({"seed": r.seed, "reason": why}));
+        }
+    }
+    m.insert("n_seeds".into(), json!(runs.len()));
+    m.insert(
+        "n_failed".into(),
+        json!(runs.iter().filter(|r| r.failed()).count()),
+    );
+    m.insert("failures".into(), Value::Array(failures));
+    m.insert(
+        "n_invalid".into(),
+        json!(runs.iter().filter(|r| r.invalid.is_some()).count()),
+    );
+    let per_seed: Vec<Value> = runs
+        .iter()
+        .map(|r| {
+            let figures: Map<String, Value> = r
+                .figures
+                .iter()
+                .map(|(k, v)| (k.clone(), num(*v)))
+                .collect();
+            let mut e = json!({
+                "seed": r.seed,
+                "figures": figures,
+                "failures": r.failures,
+                "invalid": r.invalid,
+            });
+            if let Some(p) = &r.plant {
+                e["plant"] = json!(p);
+            }
+            e
+        })
+        .collect();
+    m.insert("per_seed".into(), Value::Array(per_seed));
+    m
+}
+
+/// Every variant's figures; with variants, each under its name plus the overall realtime factor.
 fn aggregate(
-    results: &BTreeMap<String, Vec<Evaluated>>,
+    results: &BTreeMap<String, Vec<SeedRun>>,
+    metric: &MetricSet,
     reducers: &BTreeMap<String, Reducer>,
 ) -> Value {
     let mut top = Map::new();
-    let mut rtf = Vec::new();
+    let rtf: Vec<f64> = results
+        .values()
+        .flatten()
+        .filter_map(|r| r.figures.get("realtime_factor"))
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
     for (variant, runs) in results {
-        let mut keys: Vec<&String> = runs.iter().flat_map(|r| r.metrics.keys()).collect();
-        keys.sort();
-        keys.dedup();
-        let mut m = Map::new();
-        for k in keys {
-            let vals: Vec<f64> = runs
-                .iter()
-                .filter_map(|r| r.metrics.get(k))
-                .copied()
-                .filter(|v| v.is_finite())
-                .collect();
-            let v = match reducers.get(k).copied().unwrap_or(Reducer::Median) {
-                Reducer::Median => median(&vals),
-                Reducer::Mean => vals.iter().sum::<f64>() / vals.len() as f64,
-                Reducer::Sum => vals.iter().sum(),
-                Reducer::Min => vals.iter().copied().fold(f64::NAN, f64::min),
-                Reducer::Max => vals.iter().copied().fold(f64::NAN, f64::max),
-            };
-            m.insert(k.clone(), json!(v));
-            if runs.len() > 1 {
-                m.insert(
-                    format!("{k}_iqr"),
-                    json!(quantile(&vals, 0.75) - quantile(&vals, 0.25)),
-                );
-            }
-            if k == "realtime_factor" {
-                rtf.extend(vals);
-            }
-        }
+        let m = aggregate_variant(runs, metric, reducers);
         if variant.is_empty() {
             top.extend(m);
         } else {
@@ -362,15 +717,74 @@ fn aggregate(
         }
     }
     if results.len() > 1 || results.keys().any(|k| !k.is_empty()) {
-        top.insert("realtime_factor".into(), json!(median(&rtf)));
+        top.insert("realtime_factor".into(), num(median(&rtf)));
     }
     Value::Object(top)
 }
 
+/// One PNG with the distribution over seeds of every graded figure, per variant.
+fn write_distribution_plot(
+    out: &Path,
+    metric: &MetricSet,
+    results: &BTreeMap<String, Vec<SeedRun>>,
+) {
+    let mut panels = Vec::new();
+    for (key, paper, _) in metric.rows {
+        if metric.sense(key) == Sense::Descriptive {
+            continue;
+        }
+        let groups = results
+            .iter()
+            .map(|(variant, runs)| {
+                let values: Vec<f64> = runs
+                    .iter()
+                    .filter(|r| r.invalid.is_none())
+                    .filter_map(|r| r.figures.get(*key).copied())
+                    .filter(|v| v.is_finite())
+                    .collect();
+                let failed = runs.len() - values.len();
+                let name = if variant.is_empty() {
+                    "runs"
+                } else {
+                    variant.as_str()
+                };
+                crate::plot::Group {
+                    label: if failed > 0 {
+                        format!("{name} ({failed} failed)")
+                    } else {
+                        name.to_string()
+                    },
+                    values,
+                }
+            })
+            .collect();
+        let reference = paper
+            .trim_start_matches("<= ")
+            .split_whitespace()
+            .next()
+            .and_then(|x| x.parse::<f64>().ok())
+            .map(|x| (x, format!("paper: {paper}")));
+        panels.push(crate::plot::StripPanel {
+            title: key.to_string(),
+            y_label: key.rsplit('_').next().unwrap_or("").to_string(),
+            groups,
+            reference,
+        });
+    }
+    let png = out.join("distributions.png");
+    if let Err(e) = crate::plot::strip_plot(&png, &panels) {
+        tracing::warn!("plot {} not written: {e}", png.display());
+    }
+}
+
 fn fmt(v: Option<&Value>) -> String {
-    match v.and_then(Value::as_f64) {
-        Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
-        Some(x) => format!("{x:.3}"),
+    match v {
+        Some(Value::Null) => "failed".into(),
+        Some(x) => match x.as_f64() {
+            Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
+            Some(x) => format!("{x:.3}"),
+            None => "n/a".into(),
+        },
         None => "n/a".into(),
     }
 }
@@ -380,11 +794,26 @@ fn report_md(
     metric: &metrics::MetricSet,
     json: &Value,
     seeds: &[u64],
+    results: &BTreeMap<String, Vec<SeedRun>>,
 ) -> String {
     let e = &exp.experiment;
+    let kind = if seeds.first().is_some_and(|s| *s >= FIRST_EVALUATION_SEED) {
+        "evaluation seeds (no config value was tuned on them)"
+    } else {
+        "tuning seeds"
+    };
     let mut s = format!(
-        "# Experiment `{}`\n\n{}\n\nPipeline `{}`, lockstep, {} s simulated, seeds {:?}. Figures are measured from each run's own recording (`runs/*/record.jsonl`); with several seeds the value is the median and `_iqr` the interquartile range.\n\n",
-        e.name, e.description, e.pipeline, e.duration_s, seeds
+        "# Experiment `{}`\n\n{}\n\nPipeline `{}`, lockstep, {} s simulated, {kind} {:?}{}. Figures are measured from each run's own recording (`runs/*/record.jsonl`); with several seeds a cell reads `median [p90, worst]` over the seeds, where a seed whose figure could not be computed counts as the worst value (`failed` where the statistic lands on one).\n\n",
+        e.name,
+        e.description,
+        e.pipeline,
+        e.duration_s,
+        seeds,
+        if exp.randomize.is_some() {
+            ", each seed on its own randomized plant (`[randomize]`; drawn values in `runs/*/plant.toml` and `metrics.json`)"
+        } else {
+            ""
+        }
     );
     let variants: Vec<Option<String>> = if exp.variant.is_empty() {
         vec![None]
@@ -409,18 +838,80 @@ fn report_md(
         "-",
         "simulated seconds per wall-clock second of the whole pipeline",
     ));
+    let obj_of = |v: &Option<String>| match v {
+        Some(n) => json.get(n),
+        None => Some(json),
+    };
     for (key, paper, def) in rows {
         s.push_str(&format!("| `{key}` | {paper} |"));
         for v in &variants {
-            let obj = match v {
-                Some(n) => json.get(n),
-                None => Some(json),
-            };
-            s.push_str(&format!(" {} |", fmt(obj.and_then(|o| o.get(key)))));
+            let obj = obj_of(v);
+            let mut cell = fmt(obj.and_then(|o| o.get(key)));
+            if seeds.len() > 1
+                && metric.sense(key) != Sense::Descriptive
+                && key != "realtime_factor"
+            {
+                cell.push_str(&format!(
+                    " [{}, {}]",
+                    fmt(obj.and_then(|o| o.get(format!("{key}_p90")))),
+                    fmt(obj.and_then(|o| o.get(format!("{key}_worst"))))
+                ));
+            }
+            s.push_str(&format!(" {cell} |"));
         }
         s.push_str(&format!(" {def} |\n"));
     }
+    s.push_str("| `n_failed` / `n_seeds` | - |");
+    for v in &variants {
+        let obj = obj_of(v);
+        s.push_str(&format!(
+            " {} / {} |",
+            fmt(obj.and_then(|o| o.get("n_failed"))),
+            fmt(obj.and_then(|o| o.get("n_seeds")))
+        ));
+    }
+    s.push_str(" seeds with a figure that could not be computed, or an invalid run |\n");
     s.push_str(&format!("\n{}\n", metric.notes));
+    let mut failures = String::new();
+    for (variant, runs) in results {
+        for r in runs {
+            let tag = if variant.is_empty() {
+                format!("seed {}", r.seed)
+            } else {
+                format!("{variant} seed {}", r.seed)
+            };
+            if let Some(why) = &r.invalid {
+                failures.push_str(&format!("- {tag}: **invalid run** (not a result): {why}\n"));
+            }
+            for why in &r.failures {
+                failures.push_str(&format!("- {tag}: {why}\n"));
+            }
+        }
+    }
+    if !failures.is_empty() {
+        s.push_str("\n## Failures\n\n");
+        s.push_str(&failures);
+    }
+    if let Some(spec) = &exp.randomize {
+        s.push_str("\n## Plants\n\nEach seed draws its plant:\n\n");
+        for (k, d) in &spec.draw {
+            let dist = match (d.uniform, d.normal) {
+                (Some([lo, hi]), _) => format!("uniform [{lo}, {hi}]"),
+                (_, Some([m, sd])) => format!("normal ({m}, {sd})"),
+                _ => String::new(),
+            };
+            let times = d
+                .times
+                .as_ref()
+                .map(|t| format!(" x `{t}`"))
+                .unwrap_or_default();
+            s.push_str(&format!("- `{k}`: {dist}{times}\n"));
+        }
+        s.push_str(&format!(
+            "\nThe robot's services read the nominal files; a drawn chair geometry reaches them as measured (std {} m).\n",
+            spec.measurement_std_m
+        ));
+    }
     s
 }
 

@@ -9,6 +9,7 @@ pub mod experiment;
 pub mod launch;
 pub mod metrics;
 pub mod plot;
+pub mod randomize;
 pub mod recorder;
 pub mod recording;
 pub mod run;

@@ -111,6 +111,8 @@ pub struct Progress {
     pub last_wall_ns: AtomicU64,
     /// Stamp of the first drain: real-time stamps are CLOCK_MONOTONIC, not from 0.
     pub first_stamp_ns: AtomicI64,
+    /// Lockstep: participants the clock master dropped, as it last announced.
+    pub lockstep_dropped: std::sync::atomic::AtomicU32,
 }
 
 impl Progress {
@@ -209,8 +211,15 @@ pub fn run(
         progress.last_wall_ns.store(now, Ordering::Relaxed);
         progress.stamp_ns.store(tick.stamp_ns, Ordering::Relaxed);
         progress.messages.store(total, Ordering::Relaxed);
+        progress
+            .lockstep_dropped
+            .store(ctx.lockstep_dropped(), Ordering::Relaxed);
         Ok(())
     });
+    // The end-of-run message carries the final count.
+    progress
+        .lockstep_dropped
+        .store(ctx.lockstep_dropped(), Ordering::Relaxed);
     // Whatever was published up to the end of the run, including the last tick's outputs.
     let end = Tick {
         index: u64::MAX,

@@ -14,7 +14,18 @@ pub struct Recording {
     pub seed: Option<u64>,
 }
 
+/// Where the experiment runner has the sim write its resolved plant, relative to the run folder.
+pub const SIM_SETTINGS_FILE: &str = "settings/sim.json";
+
 impl Recording {
+    /// The resolved plant of the run this recording belongs to (the file the sim wrote into the
+    /// run folder), if there is one.
+    pub fn sim_settings(&self) -> Option<Result<sim::node::SimSettings, String>> {
+        let dir = self.path.as_ref()?.parent()?;
+        let p = dir.join(SIM_SETTINGS_FILE);
+        p.exists().then(|| sim::node::read_settings(&p))
+    }
+
     /// Loads a JSON-lines recording. A damaged line (e.g. the last one of a killed run) ends the
     /// read with the messages before it, and is reported by line number.
     pub fn load(path: &Path) -> Result<(Self, Option<String>), String> {

@@ -64,6 +64,10 @@ pub struct RunReport {
     pub realtime_factor: f64,
     /// A critical service went past its restart intensity: the pipeline was stopped safely.
     pub escalation: Option<String>,
+    /// Services the supervisor restarted, with how often.
+    pub restarts: Vec<(String, u32)>,
+    /// Lockstep: participants the clock master dropped (silent past the timeout).
+    pub lockstep_dropped: u32,
 }
 
 fn to_clock(m: Mode) -> ClockMode {
@@ -222,6 +226,12 @@ pub fn run(
     sup.safe_stop(&reason_text, wait_for_rest);
     rec_shutdown.request();
     let mut failures = std::mem::take(&mut sup.failures);
+    let restarts: Vec<(String, u32)> = sup
+        .slots
+        .iter()
+        .filter(|s| s.restarts > 0)
+        .map(|s| (s.cfg.name.clone(), s.restarts))
+        .collect();
     let mut recorded = 0;
     if let Some(t) = rec_thread {
         match t.join() {
@@ -250,5 +260,9 @@ pub fn run(
         interrupted: reason == StopReason::Signal || reason == StopReason::Requested,
         realtime_factor: progress.realtime_factor(),
         escalation,
+        restarts,
+        lockstep_dropped: progress
+            .lockstep_dropped
+            .load(std::sync::atomic::Ordering::Relaxed),
     })
 }

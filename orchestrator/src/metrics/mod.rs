@@ -23,11 +23,27 @@ impl std::fmt::Debug for Panel {
     }
 }
 
+/// How a figure is judged over seeds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sense {
+    /// Smaller is better (errors, times, overshoots, leans): the worst seed is the largest.
+    LowerBetter,
+    /// Larger is better (success rates, clearances): the worst seed is the smallest.
+    HigherBetter,
+    /// Describes the run rather than grading it (a true mass, an estimate's value): no worst, and
+    /// a missing value is not a failure.
+    Descriptive,
+}
+
 pub struct MetricSet {
     pub name: &'static str,
     /// (key, paper's figure, our definition)
     pub rows: &'static [(&'static str, &'static str, &'static str)],
     pub notes: &'static str,
+    /// Figures that are not [`Sense::LowerBetter`].
+    pub senses: &'static [(&'static str, Sense)],
+    /// Why a figure can come out NaN: the failure reason reported for that seed.
+    pub why_nan: &'static [(&'static str, &'static str)],
     pub compute: fn(&Recording, f64) -> Result<Evaluated, String>,
 }
 
@@ -47,6 +63,8 @@ const STUB_SETS: &[MetricSet] = &[MetricSet {
         ),
     ],
     notes: "Exercises the runner with the stub plant and controller; no paper figure.",
+    senses: &[("torque_msgs", Sense::Descriptive)],
+    why_nan: &[],
     compute: stub_balance,
 }];
 
@@ -57,6 +75,26 @@ pub fn all() -> impl Iterator<Item = &'static MetricSet> {
         .chain(robot::SETS)
         .chain(pushing::SETS)
         .chain(navigation::SETS)
+}
+
+impl MetricSet {
+    pub fn sense(&self, key: &str) -> Sense {
+        if key == "realtime_factor" {
+            return Sense::Descriptive;
+        }
+        self.senses
+            .iter()
+            .find(|(k, _)| *k == key)
+            .map_or(Sense::LowerBetter, |(_, s)| *s)
+    }
+
+    /// The failure reason of a NaN figure.
+    pub fn why_nan(&self, key: &str) -> String {
+        match self.why_nan.iter().find(|(k, _)| *k == key) {
+            Some((_, why)) => format!("{key}: {why}"),
+            None => format!("{key}: could not be computed"),
+        }
+    }
 }
 
 pub fn lookup(name: &str) -> Option<&'static MetricSet> {

@@ -15,7 +15,7 @@
 type Polyline = Vec<(f64, f64)>;
 
 use super::pushing::smooth_zero_phase;
-use super::{Evaluated, MetricSet};
+use super::{Evaluated, MetricSet, Sense};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 use planner::node::nav_state;
@@ -87,17 +87,34 @@ const ROWS: &[(&str, &str, &str)] = &[
     ),
 ];
 
+const NAV_SENSES: &[(&str, Sense)] = &[
+    ("success_rate", Sense::HigherBetter),
+    ("min_clearance_m", Sense::HigherBetter),
+    ("min_robot_clearance_m", Sense::HigherBetter),
+    ("replans", Sense::Descriptive),
+];
+
+const NAV_WHY_NAN: &[(&str, &str)] = &[
+    ("time_to_goal_s", "never arrived"),
+    ("arrival_xy_error_m", "never arrived"),
+    ("arrival_yaw_error_rad", "never arrived"),
+];
+
 pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "navigation",
         rows: ROWS,
         notes: "Map: the lab (config/maps/lab.yaml = planner::lab_map()), start and goal of config/maps/lab.toml. Chair load 34.6 kg. The paper states no figure beyond reaching the goal without collision; the definitions are the model notes' (section 4). Per-run figures and failure reasons: `runs/*/navigation.json`; map with planned (blue) and driven (red) paths: `map_*.png`.",
+        senses: NAV_SENSES,
+        why_nan: NAV_WHY_NAN,
         compute: lab,
     },
     MetricSet {
         name: "navigation_random",
         rows: ROWS,
         notes: "Maps: planner::random_map(seed), one per seed (the lab's room with 4-7 random boxes, start near the left wall, goal near the right wall). Over the maps `success_rate` is the mean, `collisions` the sum, `min_clearance_m` the minimum and `max_accel_mps2` the maximum ([experiment.aggregate]); the rest are medians. Per-map figures and failure reasons: `runs/*/navigation.json`; maps with paths: `map_*.png`.",
+        senses: NAV_SENSES,
+        why_nan: NAV_WHY_NAN,
         compute: random,
     },
 ];

@@ -10,7 +10,7 @@
 //! - lean: the whole-robot CoM lean of `truth/robot`, |[x, y]|; steering: body yaw - chair heading
 //!   (truth), wrapped.
 
-use super::{Evaluated, MetricSet};
+use super::{Evaluated, MetricSet, Sense};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 
@@ -65,17 +65,36 @@ const STEP_ROWS_LOADED: &[(&str, &str, &str)] = &[
 
 const STEP_NOTES: &str = "Paper mode: the published quasi-static optimizer (f = C_w qd + N_w at the commanded velocity, no feedback), fed by the paper's 5-parameter EKF. Improved mode: the same optimizer plus inertial feedforward M(phi) qdd_ref on a rate-limited reference and PI velocity feedback. The quasi-static law has no inertia and no feedback: the chair's velocity approaches the command with the time constant (m_chair + m_robot h_c / h_f) / sigma of the plant (model notes section 2), and it settles where the *estimated* friction balances the *true* one, so its t90 and steady-state error follow the EKF's friction estimate rather than the controller. The simulator's friction includes Coulomb rolling resistance and scrub torque, which the paper's viscous model cannot represent.";
 
+const STEP_SENSES: &[(&str, Sense)] = &[
+    ("mass_true_kg", Sense::Descriptive),
+    ("mass_est_kg", Sense::Descriptive),
+];
+
+const STEP_WHY_NAN: &[(&str, &str)] = &[
+    ("t90_v_s", "never reached 90 % of the v step"),
+    ("t90_w_s", "never reached 90 % of the omega step"),
+    (
+        "mass_conv_s",
+        "the mass estimate never settled: it still left its final value's +-5 % band in the run's last 2.5 s",
+    ),
+    ("mass_err_pct", "no mass estimate in the final 5 s"),
+];
+
 pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "push_step_empty",
         rows: STEP_ROWS_EMPTY,
         notes: STEP_NOTES,
+        senses: STEP_SENSES,
+        why_nan: STEP_WHY_NAN,
         compute: step,
     },
     MetricSet {
         name: "push_step_loaded",
         rows: STEP_ROWS_LOADED,
         notes: STEP_NOTES,
+        senses: STEP_SENSES,
+        why_nan: STEP_WHY_NAN,
         compute: step,
     },
     MetricSet {
@@ -101,6 +120,8 @@ pub const SETS: &[MetricSet] = &[
             ),
         ],
         notes: "34.6 kg load. Passes if both steady-state errors are <= 10 %, lean <= 10 deg, steering within 35 deg and torque <= 100 N m (model notes section 4).",
+        senses: &[],
+        why_nan: &[],
         compute: max_speed,
     },
     MetricSet {
@@ -129,6 +150,11 @@ pub const SETS: &[MetricSet] = &[
             ("max_lean_deg", "<= 10 deg", LEAN),
         ],
         notes: "34.6 kg load, v = 0, omega = 0.3 rad/s for one commanded full turn (20.9 s). At v = 0 the steering angle is 0 (the ratio of erratum 5 is singular): the torque about O comes from the lateral lean alone. Paper mode: the quasi-static optimizer asks for the torque of the estimated viscous yaw friction at the commanded rate only (sigma_omega omega, well under 1 N m); the chair's scrub torque (about 2 N m in the simulator) is not in that model and there is no feedback, so the chair barely turns. With a soft balancer yaw loop it turned further, because the body's yaw lead forced a turning couple on the chair through the arms; the body now holds its yaw against the handle forces.",
+        senses: &[
+            ("turn_deg", Sense::HigherBetter),
+            ("yaw_rate_mean", Sense::Descriptive),
+        ],
+        why_nan: &[],
         compute: turn_in_place,
     },
 ];
@@ -323,10 +349,16 @@ fn mass_figures(rec: &Recording, first_motion_s: f64, end_s: f64) -> Result<Mass
         .map(|(t, _)| *t)
         .fold(first_motion_s, f64::max);
     let truth_line = vec![(m_hat[0].0, m_true), (end_s, m_true)];
+    // Still leaving the band at the end: it never settled (a failure, not a late convergence).
+    let conv = if last_exit > end_s - 2.5 {
+        f64::NAN
+    } else {
+        last_exit - first_motion_s
+    };
     Ok((
         m_true,
         final_mean,
-        last_exit - first_motion_s,
+        conv,
         (final_mean - m_true).abs(),
         m_hat,
         truth_line,

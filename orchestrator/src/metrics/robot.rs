@@ -5,7 +5,7 @@
 //! names the pipeline, whose `sim` and `scripted` arguments name the robot, chair, floor, load
 //! and profile files; those are read with the services' own loaders.
 
-use super::{Evaluated, MetricSet};
+use super::{Evaluated, MetricSet, Sense};
 use crate::config::PipelineConfig;
 use crate::experiment::{EXPERIMENT_DIR, ExperimentFile};
 use crate::plot::{Panel, Series};
@@ -41,6 +41,8 @@ pub const SETS: &[MetricSet] = &[
             ),
         ],
         notes: "Standing still with sensor noise (seeded), no lean command: the balancer's outer PD holds the ball, the arms hold the hands on the handles where they start. The paper reports no standing figure.",
+        senses: &[],
+        why_nan: &[],
         compute: balance_hold,
     },
     MetricSet {
@@ -84,6 +86,17 @@ pub const SETS: &[MetricSet] = &[
             ("hand_force_predicted_n", "-", "the statics force F above"),
         ],
         notes: "Stand 2 s holding the empty chair, then a 3 deg forward CoM lean command held to the end (config/profiles/lean-step.toml), on a high-resistance floor (config/floors/carpet.toml). At constant speed the CoM lean holds the handle force, F h_f = m_b g L' sin(phi); the chair rolls where its truth friction C_rr m g tanh(v / eps) + sigma_v v equals F. The approach to that speed has a time constant of about (m_chair + m_robot h_c / h_f) / sigma_v.",
+        // Signed errors and the model's predictions describe the run; their size is judged in the
+        // report, not ranked.
+        senses: &[
+            ("lean_ss_error_deg", Sense::Descriptive),
+            ("chair_speed_mps", Sense::Descriptive),
+            ("chair_speed_predicted_mps", Sense::Descriptive),
+            ("chair_speed_error_pct", Sense::Descriptive),
+            ("hand_force_n", Sense::Descriptive),
+            ("hand_force_predicted_n", Sense::Descriptive),
+        ],
+        why_nan: &[("t90_lean_s", "never reached 90 % of the lean step")],
         compute: lean_step,
     },
 ];
@@ -262,14 +275,8 @@ pub fn lean_step_setup(name: &str) -> Result<LeanStepSetup, String> {
         PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
     let a = sim::node::Args::try_parse_from(service_args(&exp, &cfg, "sim")?)
         .map_err(|e| format!("sim args of {}: {e}", cfg.file.display()))?;
-    let settings = sim::node::load_settings(
-        a.config.as_deref(),
-        a.chair.as_deref(),
-        a.floor.as_deref(),
-        a.load.as_deref(),
-        1,
-    )
-    .map_err(|e| e.to_string())?;
+    let settings =
+        sim::node::load_settings(sim::node::TruthFiles::of(&a), 1).map_err(|e| e.to_string())?;
     let s = scripted::node::Args::try_parse_from(service_args(&exp, &cfg, "scripted")?)
         .map_err(|e| format!("scripted args of {}: {e}", cfg.file.display()))?;
     let profile = scripted::node::load_profile(&s.profile).map_err(|e| e.to_string())?;
@@ -290,7 +297,11 @@ pub fn lean_step_setup(name: &str) -> Result<LeanStepSetup, String> {
 }
 
 fn lean_step(rec: &Recording, duration_s: f64) -> Result<Evaluated, String> {
-    let setup = lean_step_setup("lean-step")?;
+    let mut setup = lean_step_setup("lean-step")?;
+    // The plant the run actually had (a randomized one differs from the files).
+    if let Some(s) = rec.sim_settings() {
+        setup.plant = s?.plant;
+    }
     evaluate_lean_step(rec, duration_s, &setup)
 }
 
