@@ -264,6 +264,10 @@ pub fn optimize_lean(
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SteeringConfig {
+    /// false: no steering controller in either mode (beta = 0, the body stays aligned with the
+    /// chair and the lateral lean supplies the torque about O): the paper's Fig. 7 ablation.
+    /// Default true; the node's `--no-steering` sets it false.
+    pub enabled: bool,
     /// |beta| limit from the arms' workspace (paper: 35 deg).
     pub limit_rad: f64,
     /// Below this |v| the steering fades to 0 (smoothstep), so turning in place uses lean_y.
@@ -289,6 +293,7 @@ pub struct SteeringConfig {
 impl Default for SteeringConfig {
     fn default() -> Self {
         Self {
+            enabled: true,
             limit_rad: 35f64.to_radians(),
             blend_speed_mps: 0.05,
             blend_force_n: 1.0,
@@ -757,7 +762,7 @@ impl Pusher {
         if cfg.mode == PushMode::Improved {
             steering_cfg.limit_rad = steering_cfg.limit_rad.min(steering_cfg.improved_limit_rad);
         }
-        let beta_target = if steering_cfg.limit_rad > 0.0 {
+        let beta_target = if steering_cfg.enabled && steering_cfg.limit_rad > 0.0 {
             steering_angle_rad(&steering_cfg, &phi, &cfg.geometry, reference)
         } else {
             0.0
@@ -1165,6 +1170,48 @@ mod tests {
         let mut bad = cfg;
         bad.steering.improved_limit_rad = -0.1;
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn steering_switch_off_keeps_beta_zero_in_both_modes() {
+        let phi = loaded_phi();
+        assert!(SteeringConfig::default().enabled);
+        let run = |mode: PushMode, enabled: bool| {
+            let mut cfg = PusherConfig {
+                mode,
+                ..Default::default()
+            };
+            // The library default lets the improved mode steer too, so both modes show the switch.
+            cfg.steering.enabled = enabled;
+            let mut p = Pusher::new(cfg).unwrap();
+            let mut out = PusherOutput::default();
+            for _ in 0..200 {
+                out = p
+                    .step(&PusherInput {
+                        command: Some(ChairVelocity::new(0.2, 0.15)),
+                        command_age_s: 0.0,
+                        measured: Some(ChairVelocity::new(0.2, 0.15)),
+                        phi,
+                        dt_s: 0.01,
+                    })
+                    .unwrap();
+            }
+            out
+        };
+        for mode in [PushMode::Paper, PushMode::Improved] {
+            let on = run(mode, true);
+            let off = run(mode, false);
+            assert!(on.steering_angle_rad < -0.05, "{mode:?}: {on:?}");
+            assert_eq!(off.steering_angle_rad, 0.0, "{mode:?}");
+            // Without steering the lateral lean turns the chair, and it must lean further sideways.
+            assert!(off.lean_y_rad < 0.0, "{mode:?}: {off:?}");
+            assert!(
+                off.lean_y_rad.abs() > on.lean_y_rad.abs(),
+                "{mode:?}: {off:?} vs {on:?}"
+            );
+        }
+        let cfg: PusherConfig = toml::from_str("[steering]\nenabled = false\n").unwrap();
+        assert!(!cfg.steering.enabled);
     }
 
     #[test]

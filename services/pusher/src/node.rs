@@ -60,6 +60,10 @@ pub struct Args {
     /// inertial feedforward + PI velocity feedback
     #[arg(long, value_enum)]
     pub mode: Option<ModeArg>,
+    /// Turn the steering controller off (beta = 0; overrides the file's `steering.enabled`): the
+    /// steering ablation of the paper's Fig. 7
+    #[arg(long)]
+    pub no_steering: bool,
     /// Loop rate [Hz] (the orchestrator's rate_hz wins)
     #[arg(long, default_value_t = 100.0)]
     pub rate_hz: f64,
@@ -199,7 +203,10 @@ impl Handover for PusherNode {
 }
 
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let (cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
+    let (mut cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
+    if args.no_steering {
+        cfg.steering.enabled = false;
+    }
     let pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
     let ctx = Context::new("pusher", &args.rt)?;
     let rate_hz = ctx.rate_hz(args.rate_hz)?;
@@ -223,10 +230,11 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         PushMode::Improved => 1,
     };
     tracing::info!(
-        "pusher up in domain '{}' ({}), mode {:?}, {rate_hz} Hz",
+        "pusher up in domain '{}' ({}), mode {:?}, steering {}, {rate_hz} Hz",
         ctx.domain().name(),
         ctx.mode(),
-        cfg.mode
+        cfg.mode,
+        if cfg.steering.enabled { "on" } else { "off" }
     );
 
     let mut node = PusherNode {
