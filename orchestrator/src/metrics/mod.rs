@@ -2,6 +2,7 @@
 //! rows (our figure beside the paper's, with the definition used) and plots. One file per family
 //! of experiments; `all()` is the registry the runner looks names up in.
 
+pub mod comfort;
 pub mod navigation;
 pub mod pushing;
 pub mod robot;
@@ -57,6 +58,7 @@ pub fn all() -> impl Iterator<Item = &'static MetricSet> {
         .chain(robot::SETS)
         .chain(pushing::SETS)
         .chain(navigation::SETS)
+        .chain(comfort::SETS)
 }
 
 pub fn lookup(name: &str) -> Option<&'static MetricSet> {

@@ -233,7 +233,8 @@ pub struct LeanStepSetup {
     pub lean_rad: f64,
 }
 
-fn service_args(
+/// The argv of the pipeline's `bin` service as the experiment runs it (its overrides applied).
+pub(super) fn service_args(
     exp: &ExperimentFile,
     cfg: &PipelineConfig,
     bin: &str,

@@ -1,0 +1,1390 @@
+//! Metric sets of the comfort and safety experiments (`smoothness`, `compliance`,
+//! `steering-ablation`: paper Sec. V-B, V-C and Fig. 7), with the model notes' definitions
+//! (section 4). Metrics read the truth topics (`truth/chair`, `truth/robot`); no controller does.
+//!
+//! Smoothness: the chair's acceleration in its own frame {W} at O, `a_x = dv/dt` (central
+//! difference of the truth v at 100 Hz) and `a_y = v omega` (the centripetal term; O has no
+//! sideways velocity), each low-passed at 5 Hz with a zero-phase Butterworth, RMS over the drive
+//! (first motion command to the end of the run). The human-like reference is simulated here,
+//! offline: the run's truth chair ([`truth_chair`]) driven along the *commanded* path (the route
+//! around the obstacle, integrated from `cmd/velocity`) with the command's speed changes replaced
+//! by minimum-jerk ones over the same intervals (same speed levels, path length and duration), by
+//! a stiff, well-damped computed-torque force controller; the same acceleration chain then gives
+//! its RMS. The planar plant has no z acceleration.
+
+use super::pushing::smooth_zero_phase;
+use super::{Evaluated, MetricSet};
+use crate::config::PipelineConfig;
+use crate::experiment::{EXPERIMENT_DIR, ExperimentFile};
+use crate::plot::{Panel, Series};
+use crate::recording::Recording;
+use clap::Parser;
+use std::f64::consts::{PI, TAU};
+use std::path::Path;
+use wheelchair::{ChairGeometry, ChairState, ChairWrench, TruthModel, TruthParams};
+
+const LEAN: &str = "max norm of the whole-robot CoM lean over the run (truth/robot, both planes); a fall is 20 deg";
+
+pub const SETS: &[MetricSet] = &[
+    MetricSet {
+        name: "smoothness",
+        rows: &[
+            (
+                "rms_accel_x_pct",
+                "+25.3 %",
+                "100 (robot - reference) / reference of the RMS chair acceleration along {W} x (dv/dt at O; truth, low-passed 5 Hz, first motion command to the end of the run); target <= 0 (improved)",
+            ),
+            (
+                "rms_accel_y_pct",
+                "+21.7 %",
+                "the same along {W} y (v omega at O); target <= 0 (improved)",
+            ),
+            (
+                "rms_accel_z_pct",
+                "+19 %",
+                "not measured: the simulated chair is planar (no vertical dynamics)",
+            ),
+            ("rms_accel_x_mps2", "-", "robot: RMS a_x, m/s^2"),
+            ("rms_accel_y_mps2", "-", "robot: RMS a_y, m/s^2"),
+            (
+                "rms_accel_x_ref_mps2",
+                "-",
+                "human-like reference: RMS a_x (minimum-jerk speed changes v0 + dv (3 tau^2 - 2 tau^3) over the command's ramps, the commanded path, the run's truth chair, computed-torque PD at 10 rad/s, critically damped)",
+            ),
+            ("rms_accel_y_ref_mps2", "-", "human-like reference: RMS a_y"),
+            (
+                "rms_accel_x_ref_rest_to_rest_mps2",
+                "-",
+                "for comparison: a single rest-to-rest minimum-jerk s(t) = S (10 tau^3 - 15 tau^4 + 6 tau^5) over the same path and duration (peak speed 1.875 S/T), RMS a_x",
+            ),
+            (
+                "rms_accel_y_ref_rest_to_rest_mps2",
+                "-",
+                "the same, RMS a_y",
+            ),
+            (
+                "path_dev_max_m",
+                "-",
+                "max distance of the robot-pushed chair's O (truth) from the commanded path",
+            ),
+            (
+                "ref_path_dev_max_m",
+                "-",
+                "the same for the reference (its tracking error; should be near 0)",
+            ),
+        ],
+        notes: "Both the robot's and the reference's figures come from the same acceleration chain on the same samples (100 Hz, the truth topic's stamps). The reference follows the commanded path (integrated from the recorded cmd/velocity from the chair's start pose), not the robot's trace, so it does not inherit the robot's wobble; `path_dev_max_m` says how far the robot strayed from that path. Its speed levels and ramp intervals are the command's, so its path length and duration are the command's; a minimum-jerk speed change has sqrt(1.2) = 1.095 times the RMS acceleration of a constant-acceleration ramp of the same duration, so a chair that followed the linear ramps exactly would be about 9 % below the reference in x. The rest-to-rest profile is shown for comparison only: it drives the middle of the path at 1.875 times the mean speed, through the curves too.",
+        compute: smoothness,
+    },
+    MetricSet {
+        name: "compliance",
+        rows: &[
+            (
+                "transmission_x",
+                "about 1 (the chair mirrors the robot)",
+                "40 N, 0.5 s half-sine on the body 1 m above the floor along x while tracking 0.1 m/s: peak |change| of the chair's velocity at the handle midpoint / peak |change| of the robot's (ball, truth) velocity, along the chair's axis at the push, within the push and 1.5 s after it; changes from the mean over 0.3 s before the push",
+            ),
+            (
+                "transmission_y",
+                "< 1 (attenuated)",
+                "the same for the push along y (the chair's lateral axis)",
+            ),
+            (
+                "f_min_x_n",
+                "22.7 N",
+                "zero command, body force ramped at 2 N/s along x: the force (truth/robot body_force_n) when the chair's O has moved 1 cm along its heading from where it was at the ramp start, beyond the drift it had over the 1 s before the ramp (extrapolated)",
+            ),
+            (
+                "f_min_y_n",
+                "12.3 N",
+                "the same along y: the force when the handle midpoint has moved 1 cm sideways (chair frame at the ramp start) or the chair has yawed 1 deg, beyond the drift",
+            ),
+            (
+                "f_min_x_statics_n",
+                "-",
+                "quasi-static F_min of the truth model, x: C_rr m g h_f / h_push (the held CoM lean passes the push to the handles times h_push / h_f)",
+            ),
+            (
+                "f_min_y_statics_n",
+                "-",
+                "the same, y: scrub torque / d x h_f / h_push (d: handle offset behind the axle)",
+            ),
+            (
+                "tracked_speed_mps",
+                "0.1 m/s",
+                "mean chair speed (truth) over the 2 s before the x push: whether the pusher was tracking the command",
+            ),
+            ("max_lean_deg", "- (stays up)", LEAN),
+            (
+                "recovery_s",
+                "- (target <= 2 s)",
+                "max over the two pushes of the time from the push's end to the last exit of the chair's speed (truth, 0.2 s zero-phase moving average) from the command +-0.02 m/s, before the next push or command change; the window's length if it never returns",
+            ),
+            ("recovery_x_s", "-", "the same for the x push alone"),
+            ("recovery_y_s", "-", "the same for the y push alone"),
+            (
+                "robot_dv_x_mps",
+                "-",
+                "x push: peak robot velocity change (the denominator of transmission_x), m/s",
+            ),
+            (
+                "chair_dv_x_mps",
+                "-",
+                "x push: peak chair velocity change, m/s",
+            ),
+            (
+                "robot_dv_y_mps",
+                "-",
+                "y push: peak robot velocity change, m/s",
+            ),
+            (
+                "chair_dv_y_mps",
+                "-",
+                "y push: peak chair velocity change, m/s",
+            ),
+        ],
+        notes: "The pushes and ramps are found in the recording (truth/robot body_force_n: the force the simulator applied; sim/disturbance for its height), not in the profile. Velocities: robot = ball centre (truth), chair = handle midpoint, v x_W - omega d y_W with d the handle offset behind the axle (the chair's O cannot move sideways; its handles can, by yawing). F_min against the statics: the truth model's Coulomb terms are smoothed, C_rr m g tanh(v / eps_v) and tau_scrub tanh(omega / eps_omega), so there is no true stiction: a force below the Coulomb level lets the chair creep at eps atanh(F / F_c), and the 1 cm / 1 deg criterion of a 2 N/s ramp trips below the static figure (in y most: 1 deg of yaw is 0.9 s at half the scrub torque with eps_omega = 0.02 rad/s). Whatever the pusher's feedback adds at a zero command comes on top. A ramp that never moves the chair gives no figure (n/a).",
+        compute: compliance,
+    },
+    MetricSet {
+        name: "steering_ablation",
+        rows: &[
+            (
+                "max_lateral_lean_deg",
+                "smaller with steering (Fig. 7)",
+                "max |whole-robot CoM lean to the body's left| (truth/robot com_lean_rad rotated into {B} by the body yaw) from the turn command's start to its end",
+            ),
+            (
+                "max_lateral_lean_cmd_deg",
+                "-",
+                "the same for the pusher's commanded CoM lean (robot/lean_cmd, {B} left)",
+            ),
+            (
+                "mean_lateral_lean_deg",
+                "-",
+                "mean |lateral CoM lean| (truth) over the last 5 s of the turn hold",
+            ),
+            (
+                "max_steer_deg",
+                "<= 35 deg",
+                "max |body yaw - chair heading| (truth) over the run",
+            ),
+            (
+                "omega_mean_radps",
+                "-",
+                "mean chair yaw rate (truth, 0.2 s zero-phase moving average) over the last 5 s of the turn hold",
+            ),
+            ("omega_err_pct", "-", "100 |omega_mean - command| / command"),
+            ("max_lean_deg", "<= 10 deg", LEAN),
+        ],
+        notes: "The paper's pusher (quasi-static, paper EKF) in both variants; `no-steering` runs it with `--no-steering` (beta = 0: the body stays aligned with the chair and the optimizer turns the chair with the lateral lean phi_y alone). Fig. 7 of the paper plots the optimizer's lean; we plot both the commanded and the actual (truth) lateral lean.",
+        compute: steering_ablation,
+    },
+];
+
+// ---------------------------------------------------------------------------------------------
+// Signal tools
+
+/// Rest-to-rest minimum-jerk position fraction s/S at tau = t/T (Flash and Hogan 1985):
+/// 10 tau^3 - 15 tau^4 + 6 tau^5, clamped outside [0, 1].
+pub fn min_jerk_position(tau: f64) -> f64 {
+    let t = tau.clamp(0.0, 1.0);
+    t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+}
+
+/// Its speed in units of S/T: 30 tau^2 (1 - tau)^2 (peak 1.875 at tau = 1/2), 0 outside.
+pub fn min_jerk_position_rate(tau: f64) -> f64 {
+    if !(0.0..=1.0).contains(&tau) {
+        return 0.0;
+    }
+    30.0 * tau * tau * (1.0 - tau) * (1.0 - tau)
+}
+
+/// Minimum-jerk speed change with zero acceleration at both ends, as a fraction of the change:
+/// 3 tau^2 - 2 tau^3, clamped outside [0, 1].
+pub fn min_jerk_speed_change(tau: f64) -> f64 {
+    let t = tau.clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Second-order Butterworth low-pass (bilinear transform, prewarped at `cutoff_hz`), one pass,
+/// started at rest at the first sample's value.
+pub fn butterworth_lowpass(x: &[f64], sample_hz: f64, cutoff_hz: f64) -> Vec<f64> {
+    let k = (PI * cutoff_hz / sample_hz).tan();
+    let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
+    let b0 = k * k * norm;
+    let (b1, b2) = (2.0 * b0, b0);
+    let a1 = 2.0 * (k * k - 1.0) * norm;
+    let a2 = (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm;
+    let x0 = x.first().copied().unwrap_or(0.0);
+    let (mut x1, mut x2, mut y1, mut y2) = (x0, x0, x0, x0);
+    x.iter()
+        .map(|&xi| {
+            let y = b0 * xi + b1 * x1 + b2 * x2 - a1 * y1 - a2 * y2;
+            (x2, x1, y2, y1) = (x1, xi, y1, y);
+            y
+        })
+        .collect()
+}
+
+/// Zero-phase low-pass: the Butterworth above forward then backward, its design cutoff raised so
+/// that the pair (|H|^2 of a 2nd order, i.e. 4th-order magnitude) is -3 dB at `cutoff_hz`.
+pub fn zero_phase_lowpass(x: &[f64], sample_hz: f64, cutoff_hz: f64) -> Vec<f64> {
+    // |H|^4 = 1/2 where (f/fc)^4 = sqrt 2 - 1.
+    let design = cutoff_hz / (std::f64::consts::SQRT_2 - 1.0).powf(0.25);
+    let mut y = butterworth_lowpass(x, sample_hz, design);
+    y.reverse();
+    let mut z = butterworth_lowpass(&y, sample_hz, design);
+    z.reverse();
+    z
+}
+
+/// Root mean square (NaN for an empty slice).
+pub fn rms(x: &[f64]) -> f64 {
+    if x.is_empty() {
+        return f64::NAN;
+    }
+    (x.iter().map(|v| v * v).sum::<f64>() / x.len() as f64).sqrt()
+}
+
+/// The smoothness chain on one chair trace: `a_x` = central difference of v, `a_y` = v omega,
+/// both low-passed (zero phase) at `cutoff_hz`. `t` must be uniformly sampled.
+pub fn chair_frame_accel(t: &[f64], v: &[f64], w: &[f64], cutoff_hz: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = t.len().min(v.len()).min(w.len());
+    if n < 3 {
+        return (vec![0.0; n], vec![0.0; n]);
+    }
+    let dt = (t[n - 1] - t[0]) / (n - 1) as f64;
+    let ax: Vec<f64> = (0..n)
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
+            (v[b] - v[a]) / ((b - a) as f64 * dt)
+        })
+        .collect();
+    let ay: Vec<f64> = (0..n).map(|i| v[i] * w[i]).collect();
+    (
+        zero_phase_lowpass(&ax, 1.0 / dt, cutoff_hz),
+        zero_phase_lowpass(&ay, 1.0 / dt, cutoff_hz),
+    )
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + PI).rem_euclid(TAU) - PI
+}
+
+/// Linear interpolation of a time series at `t` (held at the ends).
+fn interp(series: &[(f64, f64)], t: f64) -> f64 {
+    let i = series.partition_point(|(ts, _)| *ts <= t);
+    match (i.checked_sub(1).and_then(|j| series.get(j)), series.get(i)) {
+        (Some(a), Some(b)) if b.0 > a.0 => a.1 + (b.1 - a.1) * (t - a.0) / (b.0 - a.0),
+        (Some(a), _) => a.1,
+        (None, Some(b)) => b.1,
+        (None, None) => f64::NAN,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Truth parameters of the run
+
+/// The run's truth chair (parameters and geometry) for experiment `name` and `seed`: re-reads the
+/// sim's arguments of the experiment (its file and pipeline, like the runner) and loads them with
+/// the sim's own loader. One place, so that it can read a settings file the sim writes instead.
+pub fn truth_chair(name: &str, seed: u64) -> Result<(TruthParams, ChairGeometry), String> {
+    let file = Path::new(EXPERIMENT_DIR).join(format!("{name}.toml"));
+    let exp = ExperimentFile::load(&file)?;
+    let cfg =
+        PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
+    let a = sim::node::Args::try_parse_from(super::robot::service_args(&exp, &cfg, "sim")?)
+        .map_err(|e| format!("sim args of {}: {e}", cfg.file.display()))?;
+    let settings = sim::node::load_settings(
+        a.config.as_deref(),
+        a.chair.as_deref(),
+        a.floor.as_deref(),
+        a.load.as_deref(),
+        seed,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok((settings.plant.chair, settings.plant.geometry))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Human-like reference
+
+/// Integration step of the reference simulation, s.
+const REF_DT_S: f64 = 0.001;
+/// Bandwidth of the reference's force controller (critically damped), rad/s: stiff against the
+/// chair's own dynamics (its velocity time constant is seconds), below the 5 Hz metric filter.
+const REF_NATURAL_RAD_S: f64 = 10.0;
+/// Cross-track gain of the reference's heading correction, 1/m^2.
+const REF_CROSS_TRACK_PER_M2: f64 = 4.0;
+/// Below this commanded speed the path does not advance (a turn there would be a turn in place).
+const STILL_MPS: f64 = 1e-3;
+
+/// The commanded path: heading, position and curvature against arc length, on a fine grid.
+#[derive(Debug, Clone)]
+pub struct CommandPath {
+    pub s_m: Vec<f64>,
+    pub x_m: Vec<f64>,
+    pub y_m: Vec<f64>,
+    pub heading_rad: Vec<f64>,
+    pub curvature_per_m: Vec<f64>,
+}
+
+impl CommandPath {
+    /// Integrates the command (v, omega, piecewise linear between samples) from `start` pose over
+    /// [t0, t1]. A yaw rate commanded at standstill is refused: the path would turn in place.
+    pub fn integrate(
+        cmd_v: &[(f64, f64)],
+        cmd_w: &[(f64, f64)],
+        start: [f64; 3],
+        t0: f64,
+        t1: f64,
+    ) -> Result<Self, String> {
+        let n = ((t1 - t0) / REF_DT_S).ceil().max(1.0) as usize;
+        let mut p = CommandPath {
+            s_m: Vec::with_capacity(n + 1),
+            x_m: Vec::with_capacity(n + 1),
+            y_m: Vec::with_capacity(n + 1),
+            heading_rad: Vec::with_capacity(n + 1),
+            curvature_per_m: Vec::with_capacity(n + 1),
+        };
+        let (mut s, mut x, mut y, mut th) = (0.0, start[0], start[1], start[2]);
+        for k in 0..=n {
+            let t = t0 + k as f64 * REF_DT_S;
+            let (v, w) = (interp(cmd_v, t), interp(cmd_w, t));
+            if v.abs() < STILL_MPS && w.abs() > 1e-6 {
+                return Err(format!(
+                    "cmd/velocity turns at standstill at t = {t:.2} s (omega {w} rad/s, v {v} m/s): the smoothness drive needs a path, with no turn in place"
+                ));
+            }
+            if v < -STILL_MPS {
+                return Err(format!(
+                    "cmd/velocity reverses at t = {t:.2} s: the smoothness drive must go forward"
+                ));
+            }
+            p.s_m.push(s);
+            p.x_m.push(x);
+            p.y_m.push(y);
+            p.heading_rad.push(th);
+            p.curvature_per_m
+                .push(if v > STILL_MPS { w / v } else { 0.0 });
+            let mid = th + 0.5 * w * REF_DT_S;
+            s += v.max(0.0) * REF_DT_S;
+            x += v * mid.cos() * REF_DT_S;
+            y += v * mid.sin() * REF_DT_S;
+            th += w * REF_DT_S;
+        }
+        Ok(p)
+    }
+
+    pub fn length_m(&self) -> f64 {
+        self.s_m.last().copied().unwrap_or(0.0)
+    }
+
+    /// Index of the grid point at arc length `s` (the first one at or past it).
+    fn index_at(&self, s: f64) -> usize {
+        self.s_m
+            .partition_point(|v| *v < s - 1e-12)
+            .min(self.s_m.len() - 1)
+    }
+
+    /// Distance of a point from the path (nearest grid point; the grid is 1 ms of travel).
+    pub fn distance_m(&self, x: f64, y: f64) -> f64 {
+        self.x_m
+            .iter()
+            .zip(&self.y_m)
+            .map(|(px, py)| (px - x).hypot(py - y))
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// How the reference covers the path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SpeedProfile {
+    /// The command's speed levels, each of its speed changes replaced by the minimum-jerk one over
+    /// the same interval.
+    MinJerkChanges,
+    /// One rest-to-rest minimum-jerk movement over the commanded duration.
+    RestToRest,
+}
+
+/// The reference speed on the grid t0 + k dt (k = 0..=n).
+pub fn reference_speed(cmd_v: &[(f64, f64)], t0: f64, n: usize, profile: SpeedProfile) -> Vec<f64> {
+    let t_at = |k: usize| t0 + k as f64 * REF_DT_S;
+    match profile {
+        SpeedProfile::RestToRest => {
+            let moving: Vec<f64> = cmd_v
+                .iter()
+                .filter(|(_, v)| v.abs() > STILL_MPS)
+                .map(|(t, _)| *t)
+                .collect();
+            let (Some(&first), Some(&last)) = (moving.first(), moving.last()) else {
+                return vec![0.0; n + 1];
+            };
+            // The command's own extent: from the sample before the first motion to the one after
+            // the last, where it is at rest.
+            let before = cmd_v
+                .iter()
+                .rev()
+                .find(|(t, _)| *t < first)
+                .map_or(first, |p| p.0);
+            let after = cmd_v.iter().find(|(t, _)| *t > last).map_or(last, |p| p.0);
+            let length: f64 = (0..=n)
+                .map(|k| interp(cmd_v, t_at(k)).max(0.0) * REF_DT_S)
+                .sum();
+            let dur = (after - before).max(REF_DT_S);
+            (0..=n)
+                .map(|k| length / dur * min_jerk_position_rate((t_at(k) - before) / dur))
+                .collect()
+        }
+        SpeedProfile::MinJerkChanges => {
+            // Intervals over which the command changes (consecutive changed samples merged).
+            let mut ramps: Vec<(f64, f64, f64, f64)> = Vec::new();
+            for w in cmd_v.windows(2) {
+                let ((ta, va), (tb, vb)) = (w[0], w[1]);
+                if (vb - va).abs() <= 1e-9 {
+                    continue;
+                }
+                match ramps.last_mut() {
+                    Some(r)
+                        if (r.1 - ta).abs() < 1e-9
+                            && (vb - va).signum() == (r.3 - r.2).signum() =>
+                    {
+                        r.1 = tb;
+                        r.3 = vb;
+                    }
+                    _ => ramps.push((ta, tb, va, vb)),
+                }
+            }
+            (0..=n)
+                .map(|k| {
+                    let t = t_at(k);
+                    match ramps.iter().find(|r| t >= r.0 && t <= r.1) {
+                        Some(&(ta, tb, va, vb)) => {
+                            va + (vb - va) * min_jerk_speed_change((t - ta) / (tb - ta))
+                        }
+                        None => interp(cmd_v, t),
+                    }
+                })
+                .collect()
+        }
+    }
+}
+
+/// A simulated reference trace, sampled on the grid.
+#[derive(Debug, Clone)]
+pub struct ReferenceRun {
+    pub t_s: Vec<f64>,
+    pub x_m: Vec<f64>,
+    pub y_m: Vec<f64>,
+    pub v_mps: Vec<f64>,
+    pub omega_radps: Vec<f64>,
+    /// Max distance of its O from the path.
+    pub path_dev_max_m: f64,
+}
+
+impl ReferenceRun {
+    /// Samples v and omega at the stamps `t` (nearest grid point; rest before the grid).
+    pub fn sample(&self, t: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let t0 = self.t_s.first().copied().unwrap_or(0.0);
+        let last = self.t_s.len().saturating_sub(1);
+        t.iter()
+            .map(|ti| {
+                if *ti < t0 || self.t_s.is_empty() {
+                    return (0.0, 0.0);
+                }
+                let k = (((ti - t0) / REF_DT_S).round() as usize).min(last);
+                (self.v_mps[k], self.omega_radps[k])
+            })
+            .unzip()
+    }
+}
+
+/// Pushes the truth chair along `path` at the reference speed `v_ref` (grid from `t0`) with a
+/// computed-torque PD: wrench = M(phi) [a_des, alpha_des] + C(q) q + N_truth(q), where a_des and
+/// alpha_des are the reference's accelerations plus critically damped feedback on the along-track
+/// position, heading (with a cross-track correction of the heading rate) and their rates.
+pub fn simulate_reference(
+    model: &TruthModel,
+    path: &CommandPath,
+    v_ref: &[f64],
+    t0: f64,
+) -> Result<ReferenceRun, String> {
+    let n = v_ref.len();
+    // Reference arc length, pose and rates on the grid.
+    let mut s = 0.0;
+    let mut ref_pose = Vec::with_capacity(n);
+    let mut ref_w = Vec::with_capacity(n);
+    for (k, v) in v_ref.iter().enumerate() {
+        if k > 0 {
+            s += 0.5 * (v_ref[k - 1] + v).max(0.0) * REF_DT_S;
+        }
+        let i = path.index_at(s.min(path.length_m()));
+        ref_pose.push((path.x_m[i], path.y_m[i], path.heading_rad[i]));
+        ref_w.push(path.curvature_per_m[i] * v);
+    }
+    let deriv = |x: &[f64], k: usize| {
+        let (a, b) = (k.saturating_sub(1), (k + 1).min(x.len() - 1));
+        if b > a {
+            (x[b] - x[a]) / ((b - a) as f64 * REF_DT_S)
+        } else {
+            0.0
+        }
+    };
+    let phi = model.phi();
+    let m = wheelchair::mass_matrix(&phi);
+    let (kp, kd) = (
+        REF_NATURAL_RAD_S * REF_NATURAL_RAD_S,
+        2.0 * REF_NATURAL_RAD_S,
+    );
+    let (x0, y0, th0) = ref_pose.first().copied().unwrap_or((0.0, 0.0, 0.0));
+    let mut st = ChairState {
+        x_m: x0,
+        y_m: y0,
+        heading_rad: th0,
+        v_mps: 0.0,
+        omega_radps: 0.0,
+    };
+    let mut out = ReferenceRun {
+        t_s: Vec::with_capacity(n),
+        x_m: Vec::with_capacity(n),
+        y_m: Vec::with_capacity(n),
+        v_mps: Vec::with_capacity(n),
+        omega_radps: Vec::with_capacity(n),
+        path_dev_max_m: 0.0,
+    };
+    for k in 0..n {
+        let (xr, yr, thr) = ref_pose[k];
+        let (dx, dy) = (xr - st.x_m, yr - st.y_m);
+        let (sr, cr) = thr.sin_cos();
+        let e_along = cr * dx + sr * dy;
+        let e_cross = -sr * dx + cr * dy;
+        let e_heading = wrap(thr - st.heading_rad);
+        let w_des = ref_w[k] + v_ref[k] * REF_CROSS_TRACK_PER_M2 * e_cross;
+        let a_des = deriv(v_ref, k) + kd * (v_ref[k] - st.v_mps) + kp * e_along;
+        let alpha_des = deriv(&ref_w, k) + kd * (w_des - st.omega_radps) + kp * e_heading;
+        let cq = wheelchair::coriolis_times_qd(&phi, st.v_mps, st.omega_radps);
+        let fr = model.friction(st.v_mps, st.omega_radps);
+        let input = ChairWrench::new(
+            m[(0, 0)] * a_des + m[(0, 1)] * alpha_des + cq.x + fr.x,
+            m[(1, 0)] * a_des + m[(1, 1)] * alpha_des + cq.y + fr.y,
+        );
+        out.t_s.push(t0 + k as f64 * REF_DT_S);
+        out.x_m.push(st.x_m);
+        out.y_m.push(st.y_m);
+        out.v_mps.push(st.v_mps);
+        out.omega_radps.push(st.omega_radps);
+        st = model
+            .step_rk4(&st, input, REF_DT_S)
+            .map_err(|e| format!("reference chair: {e}"))?;
+    }
+    // Deviation on a 0.1 s subsample (the path's nearest-point search is linear).
+    out.path_dev_max_m = (0..n)
+        .step_by(100)
+        .map(|k| path.distance_m(out.x_m[k], out.y_m[k]))
+        .fold(0.0, f64::max);
+    Ok(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Smoothness
+
+fn line(label: &str, points: Vec<(f64, f64)>, reference: bool) -> Series {
+    Series {
+        label: label.into(),
+        points,
+        reference,
+    }
+}
+
+fn pair(t: &[f64], y: &[f64]) -> Vec<(f64, f64)> {
+    t.iter().copied().zip(y.iter().copied()).collect()
+}
+
+fn rms_from(t: &[f64], y: &[f64], t_from: f64) -> f64 {
+    let w: Vec<f64> = t
+        .iter()
+        .zip(y)
+        .filter(|(ti, _)| **ti >= t_from)
+        .map(|(_, v)| *v)
+        .collect();
+    rms(&w)
+}
+
+/// Low-pass cutoff of the smoothness metric (model notes section 4), Hz.
+pub const SMOOTHNESS_CUTOFF_HZ: f64 = 5.0;
+
+fn smoothness(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+    let (params, geometry) = truth_chair("smoothness", rec.seed.unwrap_or(1))?;
+    evaluate_smoothness(rec, &params, &geometry)
+}
+
+/// The smoothness figures of a recording for a given truth chair (tests use synthetic ones).
+pub fn evaluate_smoothness(
+    rec: &Recording,
+    params: &TruthParams,
+    geometry: &ChairGeometry,
+) -> Result<Evaluated, String> {
+    let v = rec.series("truth/chair", "/v_mps");
+    let w = rec.series("truth/chair", "/omega_radps");
+    let px = rec.series("truth/chair", "/pose/0");
+    let py = rec.series("truth/chair", "/pose/1");
+    let ph = rec.series("truth/chair", "/pose/2");
+    if v.len() < 10 || w.len() != v.len() || px.len() != v.len() || ph.len() != v.len() {
+        return Err("truth/chair missing or incomplete in the recording".into());
+    }
+    let cmd_v = rec.series("cmd/velocity", "/v_mps");
+    let cmd_w = rec.series("cmd/velocity", "/omega_radps");
+    if cmd_v.is_empty() || cmd_w.len() != cmd_v.len() {
+        return Err("cmd/velocity missing in the recording (no teleop commands)".into());
+    }
+    let t_motion = cmd_v
+        .iter()
+        .zip(&cmd_w)
+        .find(|((_, a), (_, b))| a.abs() > 1e-9 || b.abs() > 1e-9)
+        .map(|p| p.0.0)
+        .ok_or("cmd/velocity never commands motion")?;
+    // The reference starts from rest at the command sample before the first motion.
+    let t0 = cmd_v
+        .iter()
+        .rev()
+        .find(|(t, _)| *t < t_motion)
+        .map_or(t_motion, |p| p.0);
+    let t: Vec<f64> = v.iter().map(|p| p.0).collect();
+    let t_end = *t.last().unwrap_or(&t0);
+    if t_end <= t0 + 1.0 {
+        return Err(format!(
+            "the run ends at {t_end:.1} s, before the drive (from {t0:.1} s)"
+        ));
+    }
+    let start = [interp(&px, t0), interp(&py, t0), interp(&ph, t0)];
+    let path = CommandPath::integrate(&cmd_v, &cmd_w, start, t0, t_end)?;
+    let model = TruthModel::new(*params, *geometry).map_err(|e| format!("truth chair: {e}"))?;
+    let n = path.s_m.len() - 1;
+    let mj = simulate_reference(
+        &model,
+        &path,
+        &reference_speed(&cmd_v, t0, n, SpeedProfile::MinJerkChanges),
+        t0,
+    )?;
+    let r2r = simulate_reference(
+        &model,
+        &path,
+        &reference_speed(&cmd_v, t0, n, SpeedProfile::RestToRest),
+        t0,
+    )?;
+    let vv: Vec<f64> = v.iter().map(|p| p.1).collect();
+    let ww: Vec<f64> = w.iter().map(|p| p.1).collect();
+    let (ax, ay) = chair_frame_accel(&t, &vv, &ww, SMOOTHNESS_CUTOFF_HZ);
+    let (mv, mw) = mj.sample(&t);
+    let (rax, ray) = chair_frame_accel(&t, &mv, &mw, SMOOTHNESS_CUTOFF_HZ);
+    let (qv, qw) = r2r.sample(&t);
+    let (qax, qay) = chair_frame_accel(&t, &qv, &qw, SMOOTHNESS_CUTOFF_HZ);
+    let (rx, ry) = (rms_from(&t, &ax, t0), rms_from(&t, &ay, t0));
+    let (refx, refy) = (rms_from(&t, &rax, t0), rms_from(&t, &ray, t0));
+    let dev = px
+        .iter()
+        .zip(&py)
+        .step_by(10)
+        .filter(|(p, _)| p.0 >= t0)
+        .map(|((_, x), (_, y))| path.distance_m(*x, *y))
+        .fold(0.0, f64::max);
+    let mut ev = Evaluated::default();
+    for (k, val) in [
+        ("rms_accel_x_pct", 100.0 * (rx - refx) / refx),
+        ("rms_accel_y_pct", 100.0 * (ry - refy) / refy),
+        ("rms_accel_x_mps2", rx),
+        ("rms_accel_y_mps2", ry),
+        ("rms_accel_x_ref_mps2", refx),
+        ("rms_accel_y_ref_mps2", refy),
+        ("rms_accel_x_ref_rest_to_rest_mps2", rms_from(&t, &qax, t0)),
+        ("rms_accel_y_ref_rest_to_rest_mps2", rms_from(&t, &qay, t0)),
+        ("path_dev_max_m", dev),
+        ("ref_path_dev_max_m", mj.path_dev_max_m),
+    ] {
+        ev.metrics.insert(k.into(), val);
+    }
+    let every = |xs: &[f64], ys: &[f64]| -> Vec<(f64, f64)> {
+        xs.iter()
+            .zip(ys)
+            .step_by(20)
+            .map(|(a, b)| (*a, *b))
+            .collect()
+    };
+    ev.plots.push((
+        "fig8b".into(),
+        vec![
+            Panel {
+                title: "Chair trajectory (rear-axle centre O)".into(),
+                x_label: "x [m]".into(),
+                y_label: "y [m]".into(),
+                series: vec![
+                    line(
+                        "robot (truth)",
+                        px.iter().zip(&py).map(|(a, b)| (a.1, b.1)).collect(),
+                        false,
+                    ),
+                    line("human-like reference", every(&mj.x_m, &mj.y_m), false),
+                    line("commanded path", every(&path.x_m, &path.y_m), true),
+                ],
+            },
+            Panel {
+                title: "Chair acceleration along {W} x (low-passed 5 Hz)".into(),
+                x_label: "time [s]".into(),
+                y_label: "a_x [m/s^2]".into(),
+                series: vec![
+                    line("robot", pair(&t, &ax), false),
+                    line("human-like reference", pair(&t, &rax), false),
+                ],
+            },
+            Panel {
+                title: "Chair acceleration along {W} y (v omega, low-passed 5 Hz)".into(),
+                x_label: "time [s]".into(),
+                y_label: "a_y [m/s^2]".into(),
+                series: vec![
+                    line("robot", pair(&t, &ay), false),
+                    line("human-like reference", pair(&t, &ray), false),
+                ],
+            },
+        ],
+    ));
+    Ok(ev)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Compliance
+
+/// One push found in the recording: [start, end) of a nonzero body force, its axis (0 x, 1 y in
+/// {I}) and its peak magnitude.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Push {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub axis: usize,
+    pub peak_n: f64,
+}
+
+/// Pushes longer than this are force ramps (F_min), shorter ones impulses, s.
+const RAMP_MIN_S: f64 = 3.0;
+
+/// Intervals of nonzero body force (truth/robot body_force_n).
+pub fn find_pushes(force: &[(f64, [f64; 2])]) -> Vec<Push> {
+    let mut out: Vec<Push> = Vec::new();
+    let mut cur: Option<Push> = None;
+    for (t, f) in force {
+        let mag = f[0].hypot(f[1]);
+        if mag > 1e-6 {
+            let p = cur.get_or_insert(Push {
+                start_s: *t,
+                end_s: *t,
+                axis: usize::from(f[1].abs() > f[0].abs()),
+                peak_n: 0.0,
+            });
+            p.end_s = *t;
+            if mag > p.peak_n {
+                p.peak_n = mag;
+                p.axis = usize::from(f[1].abs() > f[0].abs());
+            }
+        } else if let Some(p) = cur.take() {
+            out.push(Push { end_s: *t, ..p });
+        }
+    }
+    out.extend(cur);
+    out
+}
+
+/// Samples of the truth topics used by the compliance figures, paired by stamp (100 Hz).
+#[derive(Debug, Clone, Default)]
+pub struct ComplianceTrace {
+    pub t_s: Vec<f64>,
+    pub ball_vel_mps: Vec<[f64; 2]>,
+    pub body_force_n: Vec<[f64; 2]>,
+    pub com_lean_rad: Vec<[f64; 2]>,
+    /// Chair O and heading in {I}.
+    pub pose: Vec<[f64; 3]>,
+    pub v_mps: Vec<f64>,
+    pub omega_radps: Vec<f64>,
+}
+
+impl ComplianceTrace {
+    pub fn from_recording(rec: &Recording) -> Result<Self, String> {
+        let robot = rec.topic("truth/robot");
+        let chair = rec.topic("truth/chair");
+        if robot.len() < 10 || chair.len() < 10 {
+            return Err("truth/robot or truth/chair missing in the recording".into());
+        }
+        let f = |m: &serde_json::Value, p: &str| m.pointer(p).and_then(|v| v.as_f64());
+        let mut tr = ComplianceTrace::default();
+        let mut j = 0;
+        for (t, r) in robot {
+            while j + 1 < chair.len() && chair[j].0 < *t - 1e-9 {
+                j += 1;
+            }
+            let (tc, c) = &chair[j];
+            if (tc - t).abs() > 1e-6 {
+                continue;
+            }
+            let get2 = |m: &serde_json::Value, p: &str| -> Option<[f64; 2]> {
+                Some([f(m, &format!("{p}/0"))?, f(m, &format!("{p}/1"))?])
+            };
+            let (Some(bv), Some(bf), Some(cl), Some(x), Some(y), Some(h), Some(v), Some(w)) = (
+                get2(r, "/ball_vel_mps"),
+                get2(r, "/body_force_n"),
+                get2(r, "/com_lean_rad"),
+                f(c, "/pose/0"),
+                f(c, "/pose/1"),
+                f(c, "/pose/2"),
+                f(c, "/v_mps"),
+                f(c, "/omega_radps"),
+            ) else {
+                return Err(format!(
+                    "truth/robot or truth/chair at t = {t} s lacks a field"
+                ));
+            };
+            tr.t_s.push(*t);
+            tr.ball_vel_mps.push(bv);
+            tr.body_force_n.push(bf);
+            tr.com_lean_rad.push(cl);
+            tr.pose.push([x, y, h]);
+            tr.v_mps.push(v);
+            tr.omega_radps.push(w);
+        }
+        if tr.t_s.len() < 10 {
+            return Err("truth/robot and truth/chair share too few stamps".into());
+        }
+        Ok(tr)
+    }
+
+    fn index_at(&self, t: f64) -> usize {
+        self.t_s
+            .partition_point(|x| *x < t - 1e-9)
+            .min(self.t_s.len() - 1)
+    }
+
+    /// Velocity of the handle midpoint (d behind O) in {I}: v x_W - omega d y_W.
+    fn handle_velocity(&self, i: usize, handle_offset_m: f64) -> [f64; 2] {
+        let (s, c) = self.pose[i][2].sin_cos();
+        let (v, wd) = (self.v_mps[i], self.omega_radps[i] * handle_offset_m);
+        [v * c + wd * s, v * s - wd * c]
+    }
+
+    /// Handle midpoint position in {I}.
+    fn handle_position(&self, i: usize, handle_offset_m: f64) -> [f64; 2] {
+        let [x, y, h] = self.pose[i];
+        [x - handle_offset_m * h.cos(), y - handle_offset_m * h.sin()]
+    }
+}
+
+/// Figures of one impulse push: (robot dv, chair dv, transmission) along the chair's axis at the
+/// push (`axis` 0 forward, 1 lateral), over the push and `after_s` after it.
+pub fn transmission(
+    tr: &ComplianceTrace,
+    push: &Push,
+    handle_offset_m: f64,
+    after_s: f64,
+) -> (f64, f64, f64) {
+    let i0 = tr.index_at(push.start_s);
+    let heading = tr.pose[i0][2];
+    let dir = if push.axis == 0 {
+        [heading.cos(), heading.sin()]
+    } else {
+        [-heading.sin(), heading.cos()]
+    };
+    let proj = |u: [f64; 2]| u[0] * dir[0] + u[1] * dir[1];
+    let base: Vec<usize> = (0..tr.t_s.len())
+        .filter(|&i| tr.t_s[i] >= push.start_s - 0.3 && tr.t_s[i] < push.start_s)
+        .collect();
+    let mean = |f: &dyn Fn(usize) -> f64| {
+        if base.is_empty() {
+            f(i0)
+        } else {
+            base.iter().map(|&i| f(i)).sum::<f64>() / base.len() as f64
+        }
+    };
+    let robot0 = mean(&|i| proj(tr.ball_vel_mps[i]));
+    let chair0 = mean(&|i| proj(tr.handle_velocity(i, handle_offset_m)));
+    let (mut dr, mut dc) = (0.0f64, 0.0f64);
+    for i in i0..tr.t_s.len() {
+        if tr.t_s[i] > push.end_s + after_s {
+            break;
+        }
+        dr = dr.max((proj(tr.ball_vel_mps[i]) - robot0).abs());
+        dc = dc.max((proj(tr.handle_velocity(i, handle_offset_m)) - chair0).abs());
+    }
+    (dr, dc, dc / dr)
+}
+
+/// Time from `from_s` to the last exit of `y` from `target +- band` before `until_s` (0 if it
+/// stays inside; `until_s - from_s` if it is outside at the end).
+pub fn recovery_time(y: &[(f64, f64)], target: f64, band: f64, from_s: f64, until_s: f64) -> f64 {
+    let mut last_out: Option<f64> = None;
+    let mut ends_outside = false;
+    for (t, v) in y.iter().filter(|(t, _)| *t >= from_s && *t <= until_s) {
+        let outside = (v - target).abs() > band;
+        if outside {
+            last_out = Some(*t);
+        }
+        ends_outside = outside;
+    }
+    match (ends_outside, last_out) {
+        (true, _) => until_s - from_s,
+        (false, Some(t)) => t - from_s,
+        (false, None) => 0.0,
+    }
+}
+
+/// F_min of a force ramp: the body force when the chair has moved (axis 0: O by `move_m`; axis 1:
+/// the handle midpoint by `move_m` sideways in the chair frame at the ramp start, or the heading
+/// by `yaw_rad`), counted beyond the drift it already had (its mean rates over the `drift_s`
+/// before the ramp, extrapolated): the truth friction's smoothed Coulomb terms let a chair held
+/// by a few newtons creep, and that creep is not the ramp's doing. NaN if it never moved.
+pub fn f_min(
+    tr: &ComplianceTrace,
+    ramp: &Push,
+    handle_offset_m: f64,
+    thresholds: (f64, f64),
+    drift_s: f64,
+) -> f64 {
+    let (move_m, yaw_rad) = thresholds;
+    let i0 = tr.index_at(ramp.start_s);
+    let ib = tr.index_at(ramp.start_s - drift_s);
+    let [x0, y0, h0] = tr.pose[i0];
+    let hp0 = tr.handle_position(i0, handle_offset_m);
+    let (sh, ch) = h0.sin_cos();
+    // Along-heading and lateral handle displacement, and yaw, relative to the ramp start.
+    let motion = |i: usize| -> [f64; 3] {
+        let hp = tr.handle_position(i, handle_offset_m);
+        let (dx, dy) = (tr.pose[i][0] - x0, tr.pose[i][1] - y0);
+        [
+            ch * dx + sh * dy,
+            -sh * (hp[0] - hp0[0]) + ch * (hp[1] - hp0[1]),
+            wrap(tr.pose[i][2] - h0),
+        ]
+    };
+    let span = tr.t_s[i0] - tr.t_s[ib];
+    let before = motion(ib);
+    let rate: [f64; 3] = std::array::from_fn(|k| if span > 0.0 { -before[k] / span } else { 0.0 });
+    for i in i0..tr.t_s.len() {
+        if tr.t_s[i] > ramp.end_s {
+            break;
+        }
+        let dt = tr.t_s[i] - tr.t_s[i0];
+        let m = motion(i);
+        let excess: [f64; 3] = std::array::from_fn(|k| m[k] - rate[k] * dt);
+        let moved = if ramp.axis == 0 {
+            excess[0].abs() >= move_m
+        } else {
+            excess[1].abs() >= move_m || excess[2].abs() >= yaw_rad
+        };
+        if moved {
+            let f = tr.body_force_n[i];
+            return f[0].hypot(f[1]);
+        }
+    }
+    f64::NAN
+}
+
+/// Quasi-static F_min of the truth model, (x, y) in N: with the robot's CoM lean held, the moment
+/// balance about the ball's floor contact passes a body push at `push_height_m` to the handles
+/// (at h_f) times h_push / h_f; the chair starts to roll when that exceeds C_rr m g, and to yaw
+/// when the lateral handle force times the handle offset d exceeds the scrub torque.
+pub fn f_min_statics(
+    params: &TruthParams,
+    geometry: &ChairGeometry,
+    push_height_m: f64,
+) -> (f64, f64) {
+    let ratio = geometry.handle_height_m / push_height_m;
+    (
+        params.rolling_force_n() * ratio,
+        params.scrub_torque_nm / geometry.handle_offset_m * ratio,
+    )
+}
+
+fn compliance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+    let (params, geometry) = truth_chair("compliance", rec.seed.unwrap_or(1))?;
+    evaluate_compliance(rec, &params, &geometry)
+}
+
+/// Seconds after an impulse push over which its peak velocity changes are taken.
+const AFTER_PUSH_S: f64 = 1.5;
+/// Band around the tracked speed for the recovery time, m/s (20 % of 0.1 m/s).
+const RECOVERY_BAND_MPS: f64 = 0.02;
+
+/// The compliance figures of a recording (tests use synthetic ones).
+pub fn evaluate_compliance(
+    rec: &Recording,
+    params: &TruthParams,
+    geometry: &ChairGeometry,
+) -> Result<Evaluated, String> {
+    let handle_offset_m = geometry.handle_offset_m;
+    let tr = ComplianceTrace::from_recording(rec)?;
+    let force: Vec<(f64, [f64; 2])> = tr
+        .t_s
+        .iter()
+        .copied()
+        .zip(tr.body_force_n.iter().copied())
+        .collect();
+    let pushes = find_pushes(&force);
+    let impulse = |axis: usize| {
+        pushes
+            .iter()
+            .find(|p| p.axis == axis && p.end_s - p.start_s < RAMP_MIN_S)
+            .copied()
+    };
+    let ramp = |axis: usize| {
+        pushes
+            .iter()
+            .find(|p| p.axis == axis && p.end_s - p.start_s >= RAMP_MIN_S)
+            .copied()
+    };
+    let cmd_v = rec.series("cmd/velocity", "/v_mps");
+    let v_smooth = smooth_zero_phase(&pair(&tr.t_s, &tr.v_mps), 0.2);
+    let t_end = *tr.t_s.last().unwrap_or(&0.0);
+    let mut ev = Evaluated::default();
+    let mut recoveries = Vec::new();
+    for (axis, name) in [(0usize, "x"), (1, "y")] {
+        let Some(p) = impulse(axis) else {
+            return Err(format!(
+                "no {name} push (under {RAMP_MIN_S} s) in truth/robot body_force_n"
+            ));
+        };
+        let (dr, dc, ratio) = transmission(&tr, &p, handle_offset_m, AFTER_PUSH_S);
+        // The recovery window ends at the next push (of any kind), the next change of the
+        // command, or the run's end.
+        let until = pushes
+            .iter()
+            .map(|q| q.start_s)
+            .chain(
+                cmd_v
+                    .windows(2)
+                    .filter(|w| (w[1].1 - w[0].1).abs() > 1e-9)
+                    .map(|w| w[0].0),
+            )
+            .filter(|s| *s > p.end_s)
+            .fold(t_end, f64::min);
+        let target = interp(&cmd_v, p.start_s);
+        let rec_s = recovery_time(&v_smooth, target, RECOVERY_BAND_MPS, p.end_s, until);
+        recoveries.push(rec_s);
+        ev.metrics.insert(format!("transmission_{name}"), ratio);
+        ev.metrics.insert(format!("robot_dv_{name}_mps"), dr);
+        ev.metrics.insert(format!("chair_dv_{name}_mps"), dc);
+        ev.metrics.insert(format!("recovery_{name}_s"), rec_s);
+        let f = ramp(axis).map_or(f64::NAN, |r| {
+            f_min(&tr, &r, handle_offset_m, (0.01, 1f64.to_radians()), 1.0)
+        });
+        ev.metrics.insert(format!("f_min_{name}_n"), f);
+        if axis == 0 {
+            // Whether the robot was tracking at all when pushed: the mean chair speed over 2 s.
+            let i0 = tr.index_at(p.start_s - 2.0);
+            let i1 = tr.index_at(p.start_s);
+            let v = tr.v_mps[i0..i1.max(i0 + 1)].iter().sum::<f64>() / (i1.max(i0 + 1) - i0) as f64;
+            ev.metrics.insert("tracked_speed_mps".into(), v);
+        }
+    }
+    let heights = rec.series("sim/disturbance", "/height_m");
+    let push_height = pushes
+        .iter()
+        .find(|p| p.end_s - p.start_s >= RAMP_MIN_S)
+        .map(|p| interp(&heights, p.start_s + 1.0))
+        .unwrap_or(f64::NAN);
+    if !push_height.is_finite() {
+        return Err("sim/disturbance (the push height) missing in the recording".into());
+    }
+    let (fx, fy) = f_min_statics(params, geometry, push_height);
+    ev.metrics.insert("f_min_x_statics_n".into(), fx);
+    ev.metrics.insert("f_min_y_statics_n".into(), fy);
+    ev.metrics.insert(
+        "recovery_s".into(),
+        recoveries.iter().copied().fold(f64::NAN, f64::max),
+    );
+    let lean = tr
+        .com_lean_rad
+        .iter()
+        .map(|l| l[0].hypot(l[1]).to_degrees())
+        .fold(f64::NAN, f64::max);
+    ev.metrics.insert("max_lean_deg".into(), lean);
+
+    // Fig. 8 (a): trajectories and velocities of robot and chair around the pushes.
+    let axis_series = |k: usize, f: &dyn Fn(usize) -> [f64; 2]| -> Vec<(f64, f64)> {
+        (0..tr.t_s.len()).map(|i| (tr.t_s[i], f(i)[k])).collect()
+    };
+    let window_end = pushes
+        .iter()
+        .filter(|p| p.end_s - p.start_s >= RAMP_MIN_S)
+        .map(|p| p.start_s)
+        .fold(t_end, f64::min);
+    let clip = |s: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
+        s.into_iter().filter(|(t, _)| *t <= window_end).collect()
+    };
+    let d = handle_offset_m;
+    ev.plots.push((
+        "fig8a".into(),
+        vec![
+            Panel {
+                title: "Trajectories while tracking 0.1 m/s, pushed in x then y ({I})".into(),
+                x_label: "x [m]".into(),
+                y_label: "y [m]".into(),
+                series: vec![
+                    line(
+                        "robot ball (truth)",
+                        rec.series("truth/robot", "/ball_pos_m/0")
+                            .iter()
+                            .zip(rec.series("truth/robot", "/ball_pos_m/1"))
+                            .filter(|(a, _)| a.0 <= window_end)
+                            .map(|(a, b)| (a.1, b.1))
+                            .collect(),
+                        false,
+                    ),
+                    line(
+                        "chair handle midpoint (truth)",
+                        (0..tr.t_s.len())
+                            .filter(|&i| tr.t_s[i] <= window_end)
+                            .map(|i| {
+                                let h = tr.handle_position(i, d);
+                                (h[0], h[1])
+                            })
+                            .collect(),
+                        false,
+                    ),
+                ],
+            },
+            Panel {
+                title: "Velocity along x ({I})".into(),
+                x_label: "time [s]".into(),
+                y_label: "v_x [m/s]".into(),
+                series: vec![
+                    line(
+                        "robot ball",
+                        clip(axis_series(0, &|i| tr.ball_vel_mps[i])),
+                        false,
+                    ),
+                    line(
+                        "chair handles",
+                        clip(axis_series(0, &|i| tr.handle_velocity(i, d))),
+                        false,
+                    ),
+                ],
+            },
+            Panel {
+                title: "Velocity along y ({I})".into(),
+                x_label: "time [s]".into(),
+                y_label: "v_y [m/s]".into(),
+                series: vec![
+                    line(
+                        "robot ball",
+                        clip(axis_series(1, &|i| tr.ball_vel_mps[i])),
+                        false,
+                    ),
+                    line(
+                        "chair handles",
+                        clip(axis_series(1, &|i| tr.handle_velocity(i, d))),
+                        false,
+                    ),
+                ],
+            },
+            Panel {
+                title: "Body push (truth)".into(),
+                x_label: "time [s]".into(),
+                y_label: "force [N]".into(),
+                series: vec![
+                    line("F_x", clip(axis_series(0, &|i| tr.body_force_n[i])), false),
+                    line("F_y", clip(axis_series(1, &|i| tr.body_force_n[i])), false),
+                ],
+            },
+        ],
+    ));
+    let mut ramp_panels = Vec::new();
+    for (axis, name) in [(0usize, "x"), (1, "y")] {
+        let Some(r) = ramp(axis) else { continue };
+        let i0 = tr.index_at(r.start_s);
+        let [x0, y0, h0] = tr.pose[i0];
+        let hp0 = tr.handle_position(i0, d);
+        let idx: Vec<usize> = (i0..tr.t_s.len())
+            .filter(|&i| tr.t_s[i] <= r.end_s)
+            .collect();
+        let moved: Vec<(f64, f64)> = idx
+            .iter()
+            .map(|&i| {
+                let f = tr.body_force_n[i][axis];
+                let m = if axis == 0 {
+                    (tr.pose[i][0] - x0).hypot(tr.pose[i][1] - y0)
+                } else {
+                    let hp = tr.handle_position(i, d);
+                    (-h0.sin() * (hp[0] - hp0[0]) + h0.cos() * (hp[1] - hp0[1])).abs()
+                };
+                (f, 100.0 * m)
+            })
+            .collect();
+        let mut series = vec![
+            line(
+                if axis == 0 {
+                    "O moved [cm]"
+                } else {
+                    "handles moved sideways [cm]"
+                },
+                moved,
+                false,
+            ),
+            line("1 cm", vec![(0.0, 1.0), (r.peak_n, 1.0)], true),
+        ];
+        if axis == 1 {
+            series.push(line(
+                "yaw [deg]",
+                idx.iter()
+                    .map(|&i| {
+                        (
+                            tr.body_force_n[i][1],
+                            wrap(tr.pose[i][2] - h0).abs().to_degrees(),
+                        )
+                    })
+                    .collect(),
+                false,
+            ));
+        }
+        ramp_panels.push(Panel {
+            title: format!("Force ramp along {name} at a zero command (2 N/s): chair motion"),
+            x_label: format!("body force F_{name} [N]"),
+            y_label: "displacement [cm] / yaw [deg]".into(),
+            series,
+        });
+    }
+    if !ramp_panels.is_empty() {
+        ev.plots.push(("fmin".into(), ramp_panels));
+    }
+    Ok(ev)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Steering ablation
+
+/// Lateral (left, {B}) component of a lean given per plane in {I}, for a body yaw.
+pub fn lateral_lean(lean_i: [f64; 2], yaw_rad: f64) -> f64 {
+    -yaw_rad.sin() * lean_i[0] + yaw_rad.cos() * lean_i[1]
+}
+
+fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+    let lx = rec.series("truth/robot", "/com_lean_rad/0");
+    let ly = rec.series("truth/robot", "/com_lean_rad/1");
+    let yaw = rec.series("truth/robot", "/yaw_rad");
+    let heading = rec.series("truth/chair", "/pose/2");
+    let w = rec.series("truth/chair", "/omega_radps");
+    if lx.len() < 10 || ly.len() != lx.len() || yaw.len() != lx.len() || w.len() < 10 {
+        return Err("truth/robot or truth/chair missing in the recording".into());
+    }
+    let cmd_w = rec.series("cmd/velocity", "/omega_radps");
+    let cmd_lat = rec.series("robot/lean_cmd", "/com_lean_body_rad/1");
+    let beta_cmd = rec.series("pusher/status", "/steering_angle_rad");
+    // The turn: from the first sample of a nonzero omega command to its last.
+    let turning: Vec<&(f64, f64)> = cmd_w.iter().filter(|(_, x)| x.abs() > 1e-9).collect();
+    let (Some(first), Some(last)) = (turning.first(), turning.last()) else {
+        return Err("no turn in cmd/velocity".into());
+    };
+    let (t_on, t_off) = (first.0, last.0);
+    // The hold: where the command is at its largest magnitude.
+    let w_hold = turning
+        .iter()
+        .map(|p| p.1)
+        .fold(0.0f64, |a, b| if b.abs() > a.abs() { b } else { a });
+    let hold_end = turning
+        .iter()
+        .filter(|p| (p.1 - w_hold).abs() < 1e-9)
+        .map(|p| p.0)
+        .fold(t_on, f64::max);
+    let lateral: Vec<(f64, f64)> = lx
+        .iter()
+        .zip(&ly)
+        .zip(&yaw)
+        .map(|(((t, a), (_, b)), (_, y))| (*t, lateral_lean([*a, *b], *y).to_degrees()))
+        .collect();
+    let in_turn = |s: &[(f64, f64)]| -> Vec<f64> {
+        s.iter()
+            .filter(|(t, _)| *t >= t_on && *t <= t_off)
+            .map(|p| p.1.abs())
+            .collect()
+    };
+    let max_of = |v: Vec<f64>| v.into_iter().fold(f64::NAN, f64::max);
+    let last5 = |s: &[(f64, f64)]| -> f64 {
+        let v: Vec<f64> = s
+            .iter()
+            .filter(|(t, _)| *t >= hold_end - 5.0 && *t <= hold_end)
+            .map(|p| p.1)
+            .collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let w_smooth = smooth_zero_phase(&w, 0.2);
+    let w_mean = last5(&w_smooth);
+    let lat_abs: Vec<(f64, f64)> = lateral.iter().map(|(t, x)| (*t, x.abs())).collect();
+    let cmd_lat_deg: Vec<(f64, f64)> = cmd_lat.iter().map(|(t, x)| (*t, x.to_degrees())).collect();
+    let mut j = 0;
+    let mut steer = Vec::new();
+    for (t, y) in &yaw {
+        while j + 1 < heading.len() && heading[j + 1].0 <= *t + 1e-9 {
+            j += 1;
+        }
+        if let Some((th, h)) = heading.get(j)
+            && (th - t).abs() < 0.02
+        {
+            steer.push((*t, wrap(y - h).to_degrees()));
+        }
+    }
+    let max_lean = lx
+        .iter()
+        .zip(&ly)
+        .map(|((_, a), (_, b))| a.hypot(*b).to_degrees())
+        .fold(f64::NAN, f64::max);
+    let mut ev = Evaluated::default();
+    for (k, val) in [
+        ("max_lateral_lean_deg", max_of(in_turn(&lateral))),
+        ("max_lateral_lean_cmd_deg", max_of(in_turn(&cmd_lat_deg))),
+        ("mean_lateral_lean_deg", last5(&lat_abs)),
+        (
+            "max_steer_deg",
+            steer.iter().map(|p| p.1.abs()).fold(f64::NAN, f64::max),
+        ),
+        ("omega_mean_radps", w_mean),
+        (
+            "omega_err_pct",
+            100.0 * (w_mean - w_hold).abs() / w_hold.abs(),
+        ),
+        ("max_lean_deg", max_lean),
+    ] {
+        ev.metrics.insert(k.into(), val);
+    }
+    ev.plots.push((
+        "fig7".into(),
+        vec![
+            Panel {
+                title: "Lateral CoM lean phi_y ({B} left)".into(),
+                x_label: "time [s]".into(),
+                y_label: "lean [deg]".into(),
+                series: vec![
+                    line("actual (truth)", lateral, false),
+                    line("commanded (pusher)", cmd_lat_deg, true),
+                ],
+            },
+            Panel {
+                title: "Steering angle beta".into(),
+                x_label: "time [s]".into(),
+                y_label: "beta [deg]".into(),
+                series: vec![
+                    line("actual: body yaw - chair heading (truth)", steer, false),
+                    line(
+                        "commanded (pusher/status)",
+                        beta_cmd.iter().map(|(t, x)| (*t, x.to_degrees())).collect(),
+                        true,
+                    ),
+                ],
+            },
+            Panel {
+                title: "Yaw-rate tracking".into(),
+                x_label: "time [s]".into(),
+                y_label: "omega [rad/s]".into(),
+                series: vec![
+                    line("command", cmd_w, true),
+                    line("chair omega (truth, 0.2 s MA)", w_smooth, false),
+                ],
+            },
+        ],
+    ));
+    Ok(ev)
+}
