@@ -1050,7 +1050,8 @@ pub fn evaluate_compliance(
         };
         let (dr, dc, ratio) = transmission(&tr, &p, handle_offset_m, AFTER_PUSH_S);
         // The recovery window ends at the next push (of any kind), the next change of the
-        // command, or the run's end.
+        // command, or the run's end; before the first two by the moving average's half width,
+        // which sees them early.
         let until = pushes
             .iter()
             .map(|q| q.start_s)
@@ -1061,6 +1062,7 @@ pub fn evaluate_compliance(
                     .map(|w| w[0].0),
             )
             .filter(|s| *s > p.end_s)
+            .map(|s| s - 0.1)
             .fold(t_end, f64::min);
         let target = interp(&cmd_v, p.start_s);
         let rec_s = recovery_time(&v_smooth, target, RECOVERY_BAND_MPS, p.end_s, until);
@@ -1387,4 +1389,437 @@ fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated, Str
         ],
     ));
     Ok(ev)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn grid(t1: f64, hz: f64) -> Vec<f64> {
+        (0..=(t1 * hz).round() as usize)
+            .map(|i| i as f64 / hz)
+            .collect()
+    }
+
+    #[test]
+    fn min_jerk_profiles_have_their_known_shapes() {
+        assert_eq!(min_jerk_position(0.0), 0.0);
+        assert_eq!(min_jerk_position(1.0), 1.0);
+        assert!((min_jerk_position(0.5) - 0.5).abs() < 1e-12);
+        // Peak speed 1.875 S/T at mid-movement, and the rate integrates to the whole path.
+        let n = 10_000;
+        let rates: Vec<f64> = (0..=n)
+            .map(|i| min_jerk_position_rate(i as f64 / n as f64))
+            .collect();
+        let peak = rates.iter().copied().fold(0.0, f64::max);
+        assert!((peak - 1.875).abs() < 1e-6, "{peak}");
+        assert!((min_jerk_position_rate(0.5) - 1.875).abs() < 1e-12);
+        let integral: f64 = rates.windows(2).map(|w| 0.5 * (w[0] + w[1])).sum::<f64>() / n as f64;
+        assert!((integral - 1.0).abs() < 1e-6, "{integral}");
+        // Speed change: ends at rest acceleration, covers the change, mean value one half.
+        assert_eq!(min_jerk_speed_change(0.0), 0.0);
+        assert_eq!(min_jerk_speed_change(1.0), 1.0);
+        assert!((min_jerk_speed_change(0.5) - 0.5).abs() < 1e-12);
+        let h = 1e-6;
+        assert!(min_jerk_speed_change(h) / h < 1e-5);
+        assert!((1.0 - min_jerk_speed_change(1.0 - h)) / h < 1e-5);
+    }
+
+    #[test]
+    fn rms_of_a_sine_and_the_low_pass_gain() {
+        let fs = 100.0;
+        let t = grid(60.0, fs);
+        let sine = |f: f64| -> Vec<f64> { t.iter().map(|x| 2.0 * (TAU * f * x).sin()).collect() };
+        // RMS of A sin is A / sqrt 2.
+        assert!((rms(&sine(1.3)) - 2.0 / 2f64.sqrt()).abs() < 1e-3);
+        assert!(rms(&[]).is_nan());
+        // Amplitude gain in steady state (the middle of the record, away from the ends).
+        let gain = |f: f64, zero_phase: bool| {
+            let x = sine(f);
+            let y = if zero_phase {
+                zero_phase_lowpass(&x, fs, 5.0)
+            } else {
+                butterworth_lowpass(&x, fs, 5.0)
+            };
+            rms(&y[1000..5000]) / rms(&x[1000..5000])
+        };
+        assert!((gain(0.5, true) - 1.0).abs() < 0.01, "{}", gain(0.5, true));
+        assert!(
+            (gain(5.0, true) - 0.5f64.sqrt()).abs() < 0.02,
+            "{}",
+            gain(5.0, true)
+        );
+        assert!(
+            (gain(5.0, false) - 0.5f64.sqrt()).abs() < 0.02,
+            "{}",
+            gain(5.0, false)
+        );
+        assert!(gain(25.0, true) < 0.01, "{}", gain(25.0, true));
+        // Zero phase: a 1 Hz sine comes out in phase (scaled by the gain only).
+        let x = sine(1.0);
+        let y = zero_phase_lowpass(&x, fs, 5.0);
+        for i in (1000..5000).step_by(37) {
+            assert!((y[i] - x[i]).abs() < 0.01, "{i}: {} vs {}", y[i], x[i]);
+        }
+        // DC passes unchanged, from the first sample on.
+        assert!(
+            zero_phase_lowpass(&[3.0; 200], fs, 5.0)
+                .iter()
+                .all(|v| (v - 3.0).abs() < 1e-9)
+        );
+    }
+
+    #[test]
+    fn chair_frame_acceleration_of_a_ramp_and_a_turn() {
+        let t = grid(10.0, 100.0);
+        let v: Vec<f64> = t.iter().map(|x| 0.1 * x).collect();
+        let w = vec![0.2; t.len()];
+        let (ax, ay) = chair_frame_accel(&t, &v, &w, 5.0);
+        for i in 100..900 {
+            assert!((ax[i] - 0.1).abs() < 1e-6, "{i}: {}", ax[i]);
+            assert!((ay[i] - 0.2 * v[i]).abs() < 1e-3, "{i}: {}", ay[i]);
+        }
+    }
+
+    /// A command at 50 Hz: ramp v 0 -> 0.3 over [2, 5] s, hold, then a left turn at constant speed
+    /// (omega ramps 0 -> 0.2 over [8, 9], held to 11, back to 0 by 12), hold, ramp down over
+    /// [15, 18], rest to `t1`.
+    fn command(turn: bool, t1: f64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+        let ramp = |t: f64, a: f64, b: f64| ((t - a) / (b - a)).clamp(0.0, 1.0);
+        let t = grid(t1, 50.0);
+        let v = t
+            .iter()
+            .map(|&x| (x, 0.3 * (ramp(x, 2.0, 5.0) - ramp(x, 15.0, 18.0))))
+            .collect();
+        let w = t
+            .iter()
+            .map(|&x| {
+                let w = 0.2 * (ramp(x, 8.0, 9.0) - ramp(x, 11.0, 12.0));
+                (x, if turn { w } else { 0.0 })
+            })
+            .collect();
+        (v, w)
+    }
+
+    fn loaded() -> TruthModel {
+        TruthModel::new(TruthParams::loaded_chair(), ChairGeometry::default()).unwrap()
+    }
+
+    #[test]
+    fn reference_speed_keeps_path_length_and_duration() {
+        let (cmd_v, cmd_w) = command(false, 20.0);
+        let path = CommandPath::integrate(&cmd_v, &cmd_w, [0.0; 3], 0.0, 20.0).unwrap();
+        // 0.3 m/s for 10 s plus two 3 s ramps at half speed.
+        assert!((path.length_m() - 3.9).abs() < 1e-3, "{}", path.length_m());
+        let n = path.s_m.len() - 1;
+        for profile in [SpeedProfile::MinJerkChanges, SpeedProfile::RestToRest] {
+            let v = reference_speed(&cmd_v, 0.0, n, profile);
+            let s: f64 = v.iter().sum::<f64>() * REF_DT_S;
+            assert!((s - 3.9).abs() < 2e-3, "{profile:?}: {s}");
+            assert!(v[0].abs() < 1e-9 && v[n].abs() < 1e-9, "{profile:?}");
+        }
+        // Min-jerk changes: the cruise speed is the command's, the peak acceleration 1.5 dv / T.
+        let v = reference_speed(&cmd_v, 0.0, n, SpeedProfile::MinJerkChanges);
+        assert!((v[10_000] - 0.3).abs() < 1e-12);
+        let peak_a = v
+            .windows(2)
+            .map(|w| (w[1] - w[0]) / REF_DT_S)
+            .fold(0.0, f64::max);
+        assert!((peak_a - 1.5 * 0.3 / 3.0).abs() < 1e-3, "{peak_a}");
+        // Rest to rest: one bell over the commanded extent [2, 18] s, peak 1.875 S / T.
+        let v = reference_speed(&cmd_v, 0.0, n, SpeedProfile::RestToRest);
+        let peak = v.iter().copied().fold(0.0, f64::max);
+        assert!((peak - 1.875 * 3.9 / 16.0).abs() < 1e-3, "{peak}");
+        assert!((v[10_000] - peak).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_reference_chair_follows_its_path() {
+        let (cmd_v, cmd_w) = command(true, 20.0);
+        let path = CommandPath::integrate(&cmd_v, &cmd_w, [1.0, 2.0, 0.5], 0.0, 20.0).unwrap();
+        let n = path.s_m.len() - 1;
+        let v_ref = reference_speed(&cmd_v, 0.0, n, SpeedProfile::MinJerkChanges);
+        let run = simulate_reference(&loaded(), &path, &v_ref, 0.0).unwrap();
+        assert!(run.path_dev_max_m < 0.002, "{}", run.path_dev_max_m);
+        for k in (0..=n).step_by(50) {
+            assert!(
+                (run.v_mps[k] - v_ref[k]).abs() < 2e-3,
+                "{k}: {} vs {}",
+                run.v_mps[k],
+                v_ref[k]
+            );
+        }
+        // In the turn's hold: omega = 0.2, so a_y = v omega = 0.06 m/s^2.
+        let (v, w) = run.sample(&[10.0]);
+        assert!(
+            (w[0] - 0.2).abs() < 2e-3 && (v[0] * w[0] - 0.06).abs() < 1e-3,
+            "{v:?} {w:?}"
+        );
+        // It ends where the commanded path ends.
+        let (xe, ye) = (*run.x_m.last().unwrap(), *run.y_m.last().unwrap());
+        assert!((xe - path.x_m[n]).hypot(ye - path.y_m[n]) < 0.005);
+        // A turn at standstill has no path to follow.
+        let still = vec![(0.0, 0.0), (10.0, 0.0)];
+        let turn = vec![(0.0, 0.0), (1.0, 0.3), (10.0, 0.3)];
+        let e = CommandPath::integrate(&still, &turn, [0.0; 3], 0.0, 10.0).unwrap_err();
+        assert!(e.contains("turn in place"), "{e}");
+    }
+
+    /// A recording with the given chair trace at 100 Hz and the command at 50 Hz.
+    fn chair_recording(
+        cmd: &(Vec<(f64, f64)>, Vec<(f64, f64)>),
+        t: &[f64],
+        v: &[f64],
+        w: &[f64],
+    ) -> Recording {
+        let mut rec = Recording::default();
+        let (mut x, mut y, mut h) = (0.0f64, 0.0f64, 0.0f64);
+        let mut chair = Vec::new();
+        for i in 0..t.len() {
+            if i > 0 {
+                let dt = t[i] - t[i - 1];
+                x += v[i - 1] * h.cos() * dt;
+                y += v[i - 1] * h.sin() * dt;
+                h += w[i - 1] * dt;
+            }
+            chair.push((
+                t[i],
+                json!({"pose": [x, y, h], "v_mps": v[i], "omega_radps": w[i]}),
+            ));
+        }
+        rec.topics.insert("truth/chair".into(), chair);
+        rec.topics.insert(
+            "cmd/velocity".into(),
+            cmd.0
+                .iter()
+                .zip(&cmd.1)
+                .map(|((t, v), (_, w))| (*t, json!({"v_mps": v, "omega_radps": w})))
+                .collect(),
+        );
+        rec
+    }
+
+    #[test]
+    fn smoothness_of_the_reference_itself_and_of_the_exact_command() {
+        let cmd = command(true, 22.0);
+        let t = grid(22.0, 100.0);
+        let (p, g) = (TruthParams::loaded_chair(), ChairGeometry::default());
+        // The first command sample before motion is t = 1.98 s: the reference starts there.
+        let path = CommandPath::integrate(&cmd.0, &cmd.1, [0.0; 3], 1.98, 22.0).unwrap();
+        let n = path.s_m.len() - 1;
+        let v_ref = reference_speed(&cmd.0, 1.98, n, SpeedProfile::MinJerkChanges);
+        let run = simulate_reference(&loaded(), &path, &v_ref, 1.98).unwrap();
+        let (rv, rw) = run.sample(&t);
+        let ev = evaluate_smoothness(&chair_recording(&cmd, &t, &rv, &rw), &p, &g).unwrap();
+        let m = &ev.metrics;
+        assert!(m["rms_accel_x_pct"].abs() < 1.0, "{m:?}");
+        assert!(m["rms_accel_y_pct"].abs() < 1.0, "{m:?}");
+        assert!(m["path_dev_max_m"] < 0.01, "{m:?}");
+        // A chair that follows the linear ramps exactly: sqrt(1 / 1.2) - 1 = -8.7 % in x (the
+        // min-jerk change has sqrt(1.2) times a ramp's RMS), the same a_y.
+        let cv: Vec<f64> = t.iter().map(|x| interp(&cmd.0, *x)).collect();
+        let cw: Vec<f64> = t.iter().map(|x| interp(&cmd.1, *x)).collect();
+        let ev = evaluate_smoothness(&chair_recording(&cmd, &t, &cv, &cw), &p, &g).unwrap();
+        let m = &ev.metrics;
+        let expected = 100.0 * ((1.0f64 / 1.2).sqrt() - 1.0);
+        assert!((m["rms_accel_x_pct"] - expected).abs() < 1.5, "{m:?}");
+        assert!(m["rms_accel_y_pct"].abs() < 2.0, "{m:?}");
+        // A wobble on top of it (2 Hz, 0.01 m/s) raises the x figure above the reference.
+        let wv: Vec<f64> = cv
+            .iter()
+            .zip(&t)
+            .map(|(v, x)| {
+                v + if *v > 0.0 {
+                    0.01 * (TAU * 2.0 * x).sin()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let ev = evaluate_smoothness(&chair_recording(&cmd, &t, &wv, &cw), &p, &g).unwrap();
+        assert!(ev.metrics["rms_accel_x_pct"] > 50.0, "{:?}", ev.metrics);
+        assert!(ev.plots.iter().any(|(n, _)| n == "fig8b"));
+    }
+
+    /// A synthetic compliance run at 100 Hz: tracking 0.1 m/s with an x push at 10 s (robot
+    /// +0.2 m/s, chair +0.1 m/s over 1 s) and a y push at 16 s (robot 0.1 m/s sideways, the
+    /// handles 0.02 m/s, the chair stopped until 17.5 s), command 0 from 22 s; an x ramp from 27 s (the chair, creeping at
+    /// -2 mm/s before it, starts at 0.01 m/s once the force passes 20 N) and a y ramp from 55 s
+    /// (the chair yaws at 1 deg/s once the force passes 12 N).
+    fn compliance_recording() -> Recording {
+        let t = grid(80.0, 100.0);
+        let d = ChairGeometry::default().handle_offset_m;
+        let bump = |x: f64, t0: f64| {
+            if (t0..t0 + 1.0).contains(&x) {
+                (PI * (x - t0)).sin()
+            } else {
+                0.0
+            }
+        };
+        let half_sine = |x: f64, t0: f64| {
+            if (t0..t0 + 0.5).contains(&x) {
+                40.0 * (2.0 * PI * (x - t0)).sin()
+            } else {
+                0.0
+            }
+        };
+        let ramp = |x: f64, t0: f64| {
+            if (t0..t0 + 20.0).contains(&x) {
+                2.0 * (x - t0)
+            } else {
+                0.0
+            }
+        };
+        let (mut rec, mut robot, mut chair, mut dist) =
+            (Recording::default(), Vec::new(), Vec::new(), Vec::new());
+        let (mut x, mut y, mut h) = (0.0f64, 0.0f64, 0.0f64);
+        for &ti in &t {
+            let track = if ti < 22.0 { 0.1 } else { 0.0 };
+            let f = [
+                half_sine(ti, 10.0) + ramp(ti, 27.0),
+                half_sine(ti, 16.0) + ramp(ti, 55.0),
+            ];
+            let mut v = track + 0.1 * bump(ti, 10.0);
+            if (16.0..17.5).contains(&ti) {
+                v = 0.0;
+            }
+            if (23.0..47.0).contains(&ti) {
+                v = if f[0] > 20.0 { 0.01 } else { -0.002 };
+            }
+            let w = -0.02 / d * bump(ti, 16.0) + if f[1] > 12.0 { 1f64.to_radians() } else { 0.0 };
+            let ball = [track + 0.2 * bump(ti, 10.0), 0.1 * bump(ti, 16.0)];
+            robot.push((
+                ti,
+                json!({"ball_vel_mps": ball, "body_force_n": [f[0], f[1], 0.0],
+                       "com_lean_rad": [0.01, -0.02], "ball_pos_m": [x, y]}),
+            ));
+            chair.push((ti, json!({"pose": [x, y, h], "v_mps": v, "omega_radps": w})));
+            dist.push((ti, json!({"height_m": 1.0})));
+            x += v * h.cos() * 0.01;
+            y += v * h.sin() * 0.01;
+            h += w * 0.01;
+        }
+        rec.topics.insert("truth/robot".into(), robot);
+        rec.topics.insert("truth/chair".into(), chair);
+        rec.topics.insert("sim/disturbance".into(), dist);
+        rec.topics.insert(
+            "cmd/velocity".into(),
+            grid(80.0, 50.0)
+                .into_iter()
+                .map(|ti| (ti, json!({"v_mps": if ti < 22.0 { 0.1 } else { 0.0 }})))
+                .collect(),
+        );
+        rec
+    }
+
+    #[test]
+    fn compliance_figures_of_a_synthetic_run() {
+        let rec = compliance_recording();
+        let (p, g) = (TruthParams::loaded_chair(), ChairGeometry::default());
+        let ev = evaluate_compliance(&rec, &p, &g).unwrap();
+        let m = &ev.metrics;
+        assert!((m["transmission_x"] - 0.5).abs() < 0.01, "{m:?}");
+        assert!((m["robot_dv_x_mps"] - 0.2).abs() < 0.002, "{m:?}");
+        assert!((m["transmission_y"] - 0.2).abs() < 0.01, "{m:?}");
+        // The chair's speed is outside 0.1 +- 0.02 while the bump exceeds 0.2, i.e. until
+        // 10 + 1 - asin(0.2) / pi = 10.936 s: 0.436 s after the push's end (the 0.2 s moving
+        // average shifts it a little).
+        assert!((m["recovery_x_s"] - 0.436).abs() < 0.05, "{m:?}");
+        // Stopped until 17.5 s: back within 0.02 m/s of 0.1 about 0.06 s later (moving average).
+        assert!((m["recovery_y_s"] - 1.06).abs() < 0.05, "{m:?}");
+        assert_eq!(m["recovery_s"], m["recovery_y_s"]);
+        // 20 N, then 1 cm at 0.01 m/s plus the 2 mm/s creep it no longer has: 0.833 s at 2 N/s.
+        assert!((m["f_min_x_n"] - (20.0 + 2.0 / 1.2)).abs() < 0.1, "{m:?}");
+        // 12 N, then 1 deg at 1 deg/s: 2 N more.
+        assert!((m["f_min_y_n"] - 14.0).abs() < 0.1, "{m:?}");
+        assert!((m["max_lean_deg"] - 0.01f64.hypot(0.02).to_degrees()).abs() < 1e-9);
+        assert!((m["tracked_speed_mps"] - 0.1).abs() < 1e-9, "{m:?}");
+        let (fx, fy) = f_min_statics(&p, &g, 1.0);
+        assert_eq!(m["f_min_x_statics_n"], fx);
+        assert_eq!(m["f_min_y_statics_n"], fy);
+        assert!(ev.plots.iter().any(|(n, _)| n == "fig8a"));
+        // Without a push there is nothing to measure, and the error says so.
+        let mut quiet = compliance_recording();
+        for (_, m) in quiet.topics.get_mut("truth/robot").unwrap() {
+            m["body_force_n"] = json!([0.0, 0.0, 0.0]);
+        }
+        let e = evaluate_compliance(&quiet, &p, &g).unwrap_err();
+        assert!(e.contains("no x push"), "{e}");
+    }
+
+    #[test]
+    fn statics_of_f_min() {
+        // Loaded chair: C_rr m g = 0.01 x 79.4 x 9.81 = 7.79 N at the handles, 7.17 N at 1 m;
+        // scrub 2 N m over d = 0.15 m = 13.3 N at the handles, 12.3 N at 1 m.
+        let (fx, fy) = f_min_statics(&TruthParams::loaded_chair(), &ChairGeometry::default(), 1.0);
+        assert!(
+            (fx - 0.01 * 79.4 * wheelchair::GRAVITY_MPS2 * 0.92).abs() < 1e-9,
+            "{fx}"
+        );
+        assert!((fy - 2.0 / 0.15 * 0.92).abs() < 1e-9, "{fy}");
+    }
+
+    #[test]
+    fn pushes_are_found_with_their_axes() {
+        let f: Vec<(f64, [f64; 2])> = grid(10.0, 100.0)
+            .into_iter()
+            .map(|t| {
+                let f = if (1.0..1.5).contains(&t) {
+                    [30.0, 1.0]
+                } else if (4.0..8.0).contains(&t) {
+                    [0.0, -(t - 4.0)]
+                } else {
+                    [0.0, 0.0]
+                };
+                (t, f)
+            })
+            .collect();
+        let p = find_pushes(&f);
+        assert_eq!(p.len(), 2, "{p:?}");
+        assert_eq!((p[0].axis, p[1].axis), (0, 1));
+        assert!((p[0].start_s - 1.0).abs() < 1e-9 && (p[0].end_s - 1.5).abs() < 1e-9);
+        assert!((p[1].start_s - 4.01).abs() < 1e-9 && (p[1].peak_n - 3.99).abs() < 1e-9);
+    }
+
+    #[test]
+    fn lateral_lean_is_the_body_frame_left_component() {
+        assert!((lateral_lean([0.0, 0.1], 0.0) - 0.1).abs() < 1e-12);
+        // Body facing +y: a lean towards +x in {I} is to the body's right.
+        assert!((lateral_lean([0.1, 0.0], PI / 2.0) + 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn recovery_time_cases() {
+        let y: Vec<(f64, f64)> = grid(5.0, 100.0)
+            .into_iter()
+            .map(|t| (t, if t < 2.0 { 0.2 } else { 0.1 }))
+            .collect();
+        assert!((recovery_time(&y, 0.1, 0.02, 1.0, 5.0) - 0.99).abs() < 1e-9);
+        assert_eq!(recovery_time(&y, 0.1, 0.02, 3.0, 5.0), 0.0);
+        assert_eq!(recovery_time(&y, 0.3, 0.02, 1.0, 5.0), 4.0);
+    }
+
+    #[test]
+    fn the_shipped_files_load_and_take_three_seeds() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        for name in ["smoothness", "compliance", "steering-ablation"] {
+            let p = root.join(EXPERIMENT_DIR).join(format!("{name}.toml"));
+            let f = ExperimentFile::load(&p).unwrap();
+            assert_eq!(f.experiment.seeds, Some(3), "{name}");
+            assert!(
+                SETS.iter().any(|s| s.name == f.experiment.metrics),
+                "{name}"
+            );
+        }
+        for name in ["smoothness", "compliance", "steering-ablation"] {
+            let p = root.join(format!("config/profiles/{name}.toml"));
+            teleop::profile::Profile::load(&p).unwrap();
+        }
+        let pushes =
+            scripted::node::load_profile(&root.join("config/profiles/compliance-pushes.toml"))
+                .unwrap();
+        assert!(pushes.lean.is_none(), "the pusher owns robot/lean_cmd");
+        assert_eq!(pushes.disturbance.unwrap().pulse.len(), 4);
+    }
 }
