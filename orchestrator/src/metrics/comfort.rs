@@ -1396,6 +1396,9 @@ mod tests {
     use super::*;
     use serde_json::json;
 
+    /// A recorded command: (v, omega) series.
+    type CommandSeries = (Vec<(f64, f64)>, Vec<(f64, f64)>);
+
     fn grid(t1: f64, hz: f64) -> Vec<f64> {
         (0..=(t1 * hz).round() as usize)
             .map(|i| i as f64 / hz)
@@ -1485,7 +1488,7 @@ mod tests {
     /// A command at 50 Hz: ramp v 0 -> 0.3 over [2, 5] s, hold, then a left turn at constant speed
     /// (omega ramps 0 -> 0.2 over [8, 9], held to 11, back to 0 by 12), hold, ramp down over
     /// [15, 18], rest to `t1`.
-    fn command(turn: bool, t1: f64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    fn command(turn: bool, t1: f64) -> CommandSeries {
         let ramp = |t: f64, a: f64, b: f64| ((t - a) / (b - a)).clamp(0.0, 1.0);
         let t = grid(t1, 50.0);
         let v = t
@@ -1567,12 +1570,7 @@ mod tests {
     }
 
     /// A recording with the given chair trace at 100 Hz and the command at 50 Hz.
-    fn chair_recording(
-        cmd: &(Vec<(f64, f64)>, Vec<(f64, f64)>),
-        t: &[f64],
-        v: &[f64],
-        w: &[f64],
-    ) -> Recording {
+    fn chair_recording(cmd: &CommandSeries, t: &[f64], v: &[f64], w: &[f64]) -> Recording {
         let mut rec = Recording::default();
         let (mut x, mut y, mut h) = (0.0f64, 0.0f64, 0.0f64);
         let mut chair = Vec::new();
