@@ -177,7 +177,7 @@ pub const SETS: &[MetricSet] = &[
             ("omega_err_pct", "-", "100 |omega_mean - command| / command"),
             ("max_lean_deg", "<= 10 deg", LEAN),
         ],
-        notes: "The paper's pusher (quasi-static, paper EKF) in both variants; `no-steering` runs it with `--no-steering` (beta = 0: the body stays aligned with the chair and the optimizer turns the chair with the lateral lean phi_y alone). Fig. 7 of the paper plots the optimizer's lean; we plot both the commanded and the actual (truth) lateral lean.",
+        notes: "`steering` / `no-steering`: the paper's pusher (quasi-static, paper EKF) with its steering law / with `--steering off` (beta = 0: the body stays aligned with the chair and the optimizer turns the chair with the lateral lean phi_y alone). The quasi-static optimizer asks only for the viscous yaw torque of its model at the commanded rate; the chair's scrub torque (about 2 N m in the simulator) is not in that model and there is no feedback, so the paper mode hardly turns the chair and both of its leans stay small. `improved-*`: the same ablation on the improved mode, which turns the chair (`--steering on` raises its shipped steering limit of 0 to the paper's 35 deg). Fig. 7 of the paper plots the optimizer's lean; we plot both the commanded and the actual (truth) lateral lean.",
         compute: steering_ablation,
     },
 ];

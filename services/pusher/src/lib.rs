@@ -266,7 +266,7 @@ pub fn optimize_lean(
 pub struct SteeringConfig {
     /// false: no steering controller in either mode (beta = 0, the body stays aligned with the
     /// chair and the lateral lean supplies the torque about O): the paper's Fig. 7 ablation.
-    /// Default true; the node's `--no-steering` sets it false.
+    /// Default true; the node's `--steering off|on` overrides it.
     pub enabled: bool,
     /// |beta| limit from the arms' workspace (paper: 35 deg).
     pub limit_rad: f64,

@@ -44,6 +44,24 @@ pub enum ModeArg {
     Improved,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SteeringArg {
+    On,
+    Off,
+}
+
+/// Applies `--steering` to the loaded configuration.
+pub fn apply_steering(cfg: &mut PusherConfig, arg: Option<SteeringArg>) {
+    match arg {
+        Some(SteeringArg::Off) => cfg.steering.enabled = false,
+        Some(SteeringArg::On) => {
+            cfg.steering.enabled = true;
+            cfg.steering.improved_limit_rad = cfg.steering.limit_rad;
+        }
+        None => {}
+    }
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "pusher",
@@ -60,10 +78,11 @@ pub struct Args {
     /// inertial feedforward + PI velocity feedback
     #[arg(long, value_enum)]
     pub mode: Option<ModeArg>,
-    /// Turn the steering controller off (beta = 0; overrides the file's `steering.enabled`): the
-    /// steering ablation of the paper's Fig. 7
-    #[arg(long)]
-    pub no_steering: bool,
+    /// Steering controller (overrides the file), for the paper's Fig. 7 ablation: off = beta 0 in
+    /// either mode; on = the steering law in either mode (the improved mode's limit raised to
+    /// `steering.limit_rad`)
+    #[arg(long, value_enum)]
+    pub steering: Option<SteeringArg>,
     /// Loop rate [Hz] (the orchestrator's rate_hz wins)
     #[arg(long, default_value_t = 100.0)]
     pub rate_hz: f64,
@@ -204,9 +223,7 @@ impl Handover for PusherNode {
 
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let (mut cfg, node_cfg) = load_config(args.config.as_deref(), args.mode)?;
-    if args.no_steering {
-        cfg.steering.enabled = false;
-    }
+    apply_steering(&mut cfg, args.steering);
     let pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
     let ctx = Context::new("pusher", &args.rt)?;
     let rate_hz = ctx.rate_hz(args.rate_hz)?;
@@ -466,6 +483,29 @@ mod tests {
         }
         cov[0] = f64::NAN;
         assert_eq!(fuse_with_prior(&prior, &std, &est, &cov).0[0], prior[0]);
+    }
+
+    #[test]
+    fn steering_flag_overrides_the_file_in_both_directions() {
+        let shipped = PusherConfig {
+            steering: crate::SteeringConfig {
+                improved_limit_rad: 0.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let mut cfg = shipped;
+        apply_steering(&mut cfg, None);
+        assert_eq!(cfg, shipped);
+        apply_steering(&mut cfg, Some(SteeringArg::Off));
+        assert!(!cfg.steering.enabled);
+        apply_steering(&mut cfg, Some(SteeringArg::On));
+        assert!(cfg.steering.enabled);
+        assert_eq!(cfg.steering.improved_limit_rad, cfg.steering.limit_rad);
+        assert!(cfg.validate().is_ok());
+        let a = Args::try_parse_from(["pusher", "--steering", "off"]).unwrap();
+        assert_eq!(a.steering, Some(SteeringArg::Off));
+        assert!(Args::try_parse_from(["pusher", "--steering", "maybe"]).is_err());
     }
 
     #[test]
