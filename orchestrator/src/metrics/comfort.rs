@@ -933,25 +933,22 @@ pub fn recovery_time(y: &[(f64, f64)], target: f64, band: f64, from_s: f64, unti
     }
 }
 
-/// F_min of a force ramp: the body force when the chair has moved (axis 0: O by `move_m`; axis 1:
-/// the handle midpoint by `move_m` sideways in the chair frame at the ramp start, or the heading
-/// by `yaw_rad`), counted beyond the drift it already had (its mean rates over the `drift_s`
-/// before the ramp, extrapolated): the truth friction's smoothed Coulomb terms let a chair held
-/// by a few newtons creep, and that creep is not the ramp's doing. NaN if it never moved.
-pub fn f_min(
+/// Motion of the chair during a force ramp, per sample: (body force magnitude, [O's displacement
+/// along the heading at the ramp start, the handle midpoint's sideways displacement in that frame,
+/// yaw]) relative to the ramp start and beyond the drift it already had (its mean rates over the
+/// `drift_s` before the ramp, extrapolated): the truth friction's smoothed Coulomb terms let a
+/// chair held by a few newtons creep, and that creep is not the ramp's doing.
+pub fn ramp_motion(
     tr: &ComplianceTrace,
     ramp: &Push,
     handle_offset_m: f64,
-    thresholds: (f64, f64),
     drift_s: f64,
-) -> f64 {
-    let (move_m, yaw_rad) = thresholds;
+) -> Vec<(f64, [f64; 3])> {
     let i0 = tr.index_at(ramp.start_s);
     let ib = tr.index_at(ramp.start_s - drift_s);
     let [x0, y0, h0] = tr.pose[i0];
     let hp0 = tr.handle_position(i0, handle_offset_m);
     let (sh, ch) = h0.sin_cos();
-    // Along-heading and lateral handle displacement, and yaw, relative to the ramp start.
     let motion = |i: usize| -> [f64; 3] {
         let hp = tr.handle_position(i, handle_offset_m);
         let (dx, dy) = (tr.pose[i][0] - x0, tr.pose[i][1] - y0);
@@ -964,24 +961,42 @@ pub fn f_min(
     let span = tr.t_s[i0] - tr.t_s[ib];
     let before = motion(ib);
     let rate: [f64; 3] = std::array::from_fn(|k| if span > 0.0 { -before[k] / span } else { 0.0 });
-    for i in i0..tr.t_s.len() {
-        if tr.t_s[i] > ramp.end_s {
-            break;
-        }
-        let dt = tr.t_s[i] - tr.t_s[i0];
-        let m = motion(i);
-        let excess: [f64; 3] = std::array::from_fn(|k| m[k] - rate[k] * dt);
-        let moved = if ramp.axis == 0 {
-            excess[0].abs() >= move_m
-        } else {
-            excess[1].abs() >= move_m || excess[2].abs() >= yaw_rad
-        };
-        if moved {
+    // The ramp's own samples: its end is the first sample without force.
+    (i0..tr.t_s.len())
+        .take_while(|&i| tr.t_s[i] < ramp.end_s)
+        .map(|i| {
+            let dt = tr.t_s[i] - tr.t_s[i0];
+            let m = motion(i);
             let f = tr.body_force_n[i];
-            return f[0].hypot(f[1]);
-        }
-    }
-    f64::NAN
+            (
+                f[0].hypot(f[1]),
+                std::array::from_fn(|k| m[k] - rate[k] * dt),
+            )
+        })
+        .collect()
+}
+
+/// F_min of a force ramp: the body force when the chair has moved beyond its drift
+/// ([`ramp_motion`]): axis 0, O by `move_m`; axis 1, the handle midpoint by `move_m` sideways or
+/// the heading by `yaw_rad`. NaN if it never did during the ramp.
+pub fn f_min(
+    tr: &ComplianceTrace,
+    ramp: &Push,
+    handle_offset_m: f64,
+    thresholds: (f64, f64),
+    drift_s: f64,
+) -> f64 {
+    let (move_m, yaw_rad) = thresholds;
+    ramp_motion(tr, ramp, handle_offset_m, drift_s)
+        .into_iter()
+        .find(|(_, m)| {
+            if ramp.axis == 0 {
+                m[0].abs() >= move_m
+            } else {
+                m[1].abs() >= move_m || m[2].abs() >= yaw_rad
+            }
+        })
+        .map_or(f64::NAN, |(f, _)| f)
 }
 
 /// Quasi-static F_min of the truth model, (x, y) in N: with the robot's CoM lean held, the moment
@@ -1007,6 +1022,8 @@ fn compliance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
 
 /// Seconds after an impulse push over which its peak velocity changes are taken.
 const AFTER_PUSH_S: f64 = 1.5;
+/// Window before a force ramp over which the chair's drift is measured, s.
+const F_MIN_DRIFT_S: f64 = 1.0;
 /// Band around the tracked speed for the recovery time, m/s (20 % of 0.1 m/s).
 const RECOVERY_BAND_MPS: f64 = 0.02;
 
@@ -1072,7 +1089,13 @@ pub fn evaluate_compliance(
         ev.metrics.insert(format!("chair_dv_{name}_mps"), dc);
         ev.metrics.insert(format!("recovery_{name}_s"), rec_s);
         let f = ramp(axis).map_or(f64::NAN, |r| {
-            f_min(&tr, &r, handle_offset_m, (0.01, 1f64.to_radians()), 1.0)
+            f_min(
+                &tr,
+                &r,
+                handle_offset_m,
+                (0.01, 1f64.to_radians()),
+                F_MIN_DRIFT_S,
+            )
         });
         ev.metrics.insert(format!("f_min_{name}_n"), f);
         if axis == 0 {
@@ -1198,53 +1221,30 @@ pub fn evaluate_compliance(
     let mut ramp_panels = Vec::new();
     for (axis, name) in [(0usize, "x"), (1, "y")] {
         let Some(r) = ramp(axis) else { continue };
-        let i0 = tr.index_at(r.start_s);
-        let [x0, y0, h0] = tr.pose[i0];
-        let hp0 = tr.handle_position(i0, d);
-        let idx: Vec<usize> = (i0..tr.t_s.len())
-            .filter(|&i| tr.t_s[i] <= r.end_s)
-            .collect();
-        let moved: Vec<(f64, f64)> = idx
-            .iter()
-            .map(|&i| {
-                let f = tr.body_force_n[i][axis];
-                let m = if axis == 0 {
-                    (tr.pose[i][0] - x0).hypot(tr.pose[i][1] - y0)
-                } else {
-                    let hp = tr.handle_position(i, d);
-                    (-h0.sin() * (hp[0] - hp0[0]) + h0.cos() * (hp[1] - hp0[1])).abs()
-                };
-                (f, 100.0 * m)
-            })
-            .collect();
-        let mut series = vec![
-            line(
-                if axis == 0 {
-                    "O moved [cm]"
-                } else {
-                    "handles moved sideways [cm]"
-                },
-                moved,
-                false,
-            ),
-            line("1 cm", vec![(0.0, 1.0), (r.peak_n, 1.0)], true),
-        ];
-        if axis == 1 {
-            series.push(line(
-                "yaw [deg]",
-                idx.iter()
-                    .map(|&i| {
-                        (
-                            tr.body_force_n[i][1],
-                            wrap(tr.pose[i][2] - h0).abs().to_degrees(),
-                        )
-                    })
-                    .collect(),
-                false,
-            ));
-        }
+        let motion = ramp_motion(&tr, &r, d, F_MIN_DRIFT_S);
+        let of = |k: usize, scale: f64| -> Vec<(f64, f64)> {
+            motion
+                .iter()
+                .map(|(f, m)| (*f, scale * m[k].abs()))
+                .collect()
+        };
+        let mut series = if axis == 0 {
+            vec![line("O moved along x_W [cm]", of(0, 100.0), false)]
+        } else {
+            vec![
+                line("handles moved sideways [cm]", of(1, 100.0), false),
+                line("yaw [deg]", of(2, 180.0 / PI), false),
+            ]
+        };
+        series.push(line(
+            "1 cm / 1 deg",
+            vec![(0.0, 1.0), (r.peak_n, 1.0)],
+            true,
+        ));
         ramp_panels.push(Panel {
-            title: format!("Force ramp along {name} at a zero command (2 N/s): chair motion"),
+            title: format!(
+                "Force ramp along {name} at a zero command (2 N/s): chair motion beyond its drift"
+            ),
             x_label: format!("body force F_{name} [N]"),
             y_label: "displacement [cm] / yaw [deg]".into(),
             series,
