@@ -62,6 +62,32 @@ pub fn run(cli: Cli) -> R {
             looping,
             topics,
         } => tap.replay(&file, speed, looping, &topics),
+        Cmd::Serve {
+            topics,
+            all: _,
+            port,
+            bind,
+            map,
+            odom_origin,
+            scene_hz,
+            backlog_kib,
+            duration,
+            wait,
+        } => crate::serve::run(
+            &tap.probe,
+            &tap.shutdown,
+            &crate::serve::ServeOptions {
+                port,
+                bind,
+                topics,
+                map,
+                odom_origin,
+                scene_hz,
+                backlog_kib,
+                duration,
+                wait,
+            },
+        ),
     }
 }
 
@@ -529,9 +555,7 @@ impl Tap {
                 decode::field_names(&*codec).join(", ")
             )
         })?;
-        let template = codec
-            .parse_json(&v)
-            .map_err(|e| format!("bad message for '{topic}': {e}"))?;
+        let template = crate::validate::message(topic, &*codec, &v)?;
         let rate = if once {
             None
         } else {

@@ -15,6 +15,10 @@ pub trait Codec {
     fn doc(&self) -> &'static str;
     /// The message as JSON (serde form), or `{"type_name", "hex"}` for unknown types.
     fn to_json(&self, bytes: &[u8]) -> Result<Value, String>;
+    /// `to_json` as text, without the intermediate `Value` (the bridge's hot path).
+    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, String> {
+        serde_json::to_vec(&self.to_json(bytes)?).map_err(|e| e.to_string())
+    }
     /// Builds a sample from JSON. Registered types accept a partial object (the rest is the
     /// default message); unknown types need the `hex` form.
     fn parse_json(&self, v: &Value) -> Result<Vec<u8>, String>;
@@ -158,6 +162,10 @@ impl<T: Message> Codec for Typed<T> {
         let m = self.decode(bytes)?;
         serde_json::to_value(m).map_err(|e| format!("encoding {} as JSON: {e}", T::TYPE_NAME))
     }
+    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, String> {
+        let m = self.decode(bytes)?;
+        serde_json::to_vec(&m).map_err(|e| format!("encoding {} as JSON: {e}", T::TYPE_NAME))
+    }
     fn parse_json(&self, v: &Value) -> Result<Vec<u8>, String> {
         let hint = || {
             format!(
@@ -184,6 +192,11 @@ impl<T: Message> Codec for Typed<T> {
     fn has_header(&self) -> bool {
         true
     }
+}
+
+/// A sample as its registered type `T` (the bridge's scene reads typed messages).
+pub fn decode_as<T: Message>(bytes: &[u8]) -> Result<T, String> {
+    Typed::<T>(std::marker::PhantomData).decode(bytes)
 }
 
 /// A payload type we have no Rust type for.

@@ -11,7 +11,11 @@ pub mod commands;
 pub mod decode;
 pub mod mcapio;
 pub mod resolve;
+pub mod scene;
+pub mod serve;
 pub mod stats;
+pub mod validate;
+pub mod ws;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -98,6 +102,40 @@ pub enum Cmd {
         #[arg(long)]
         wait: bool,
     },
+    /// Serve the topics live to Foxglove / Lichtblick (foxglove.websocket.v1), with a 3D scene
+    /// (viz/scene, viz/tf); viewers may publish nav/goal and cmd/velocity
+    Serve {
+        /// Topics to serve [default: every topic of the domain, including ones that appear later]
+        #[arg(conflicts_with = "all")]
+        topics: Vec<String>,
+        /// Every topic of the domain (the default when no topic is named)
+        #[arg(long)]
+        all: bool,
+        /// TCP port (0: any free port, printed at start)
+        #[arg(long, default_value_t = 8765)]
+        port: u16,
+        /// Address to listen on; 0.0.0.0 makes the bridge reachable from other machines
+        #[arg(long, default_value = "127.0.0.1")]
+        bind: String,
+        /// Map of the scene (map_server YAML) [default: the running planner's map]
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Map pose x,y,heading of the odometry frame [default: the map scenario's start, as the planner]
+        #[arg(long, value_parser = parse_pose, allow_hyphen_values = true, requires = "map")]
+        odom_origin: Option<[f64; 3]>,
+        /// Rate of the 3D scene [Hz]
+        #[arg(long, default_value_t = 20.0)]
+        scene_hz: f64,
+        /// Data a client may fall behind by before its oldest messages are dropped [KiB]
+        #[arg(long, default_value_t = 4096)]
+        backlog_kib: usize,
+        /// Stop after this many seconds
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Wait for catalogue topics even if no pipeline runs yet
+        #[arg(long)]
+        wait: bool,
+    },
     /// Republish a recording with its original timing
     Replay {
         file: PathBuf,
@@ -132,6 +170,25 @@ pub struct StatArgs {
     /// Wait for catalogue topics even if no pipeline runs yet
     #[arg(long)]
     pub wait: bool,
+}
+
+/// `x,y,heading` in m, m, rad.
+pub fn parse_pose(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 3 {
+        return Err(format!(
+            "'{s}': expected x,y,heading (m, m, rad), e.g. 1.2,4.0,0"
+        ));
+    }
+    let mut out = [0.0; 3];
+    for (o, (p, what)) in out.iter_mut().zip(parts.iter().zip(["x", "y", "heading"])) {
+        *o = p
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("'{s}': {what} '{p}' is not a finite number"))?;
+    }
+    Ok(out)
 }
 
 pub fn main() -> ExitCode {
