@@ -69,6 +69,36 @@ impl TestDomain {
         pid
     }
 
+    /// Starts `bin` in this domain with its stderr lines sent to the returned channel (for tools
+    /// that print what they do there); killed by pid when the domain drops.
+    pub fn spawn_watched(
+        &mut self,
+        bin_name: &str,
+        args: &[&str],
+    ) -> (u32, std::sync::mpsc::Receiver<String>) {
+        use std::io::BufRead;
+        let mut child = Command::new(bin(bin_name))
+            .args(args)
+            .env("BALLBOT_DOMAIN", &self.name)
+            .env("BALLBOT_LOG", "warn")
+            .current_dir(workspace_root())
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {bin_name}: {e}"));
+        let err = child.stderr.take().expect("piped stderr");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+                let _ = tx.send(l);
+            }
+        });
+        let pid = child.id();
+        self.children.push(child);
+        (pid, rx)
+    }
+
     /// Starts the orchestrator on this domain in the background (stopped by pid on drop).
     pub fn spawn_orchestrator(&mut self, args: &[&str], log: &Path) -> u32 {
         let out = std::fs::File::create(log).expect("orchestrator log file");

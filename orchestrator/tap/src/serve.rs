@@ -43,6 +43,9 @@ const POLL: Duration = Duration::from_millis(10);
 /// A client thread's longest wait for a request before it looks at its outbox again.
 const CLIENT_WAIT: Duration = Duration::from_millis(5);
 const REPORT_EVERY: Duration = Duration::from_secs(5);
+/// Kernel send buffer per client: without a bound, autotuning lets the kernel queue megabytes
+/// (seconds of stale data) for a slow viewer before the outbox can drop anything.
+const SOCKET_SEND_BUFFER: libc::c_int = 256 * 1024;
 /// Topics the scene is drawn from.
 const SCENE_SOURCES: &[&str] = &[
     "chair/odom",
@@ -783,6 +786,25 @@ fn serve_client(
 ) -> R {
     stream.set_nonblocking(false).map_err(|e| e.to_string())?;
     let _ = stream.set_nodelay(true);
+    {
+        use std::os::fd::AsRawFd;
+        // SAFETY: setsockopt on the fd of a socket we own, with a c_int option value.
+        let r = unsafe {
+            libc::setsockopt(
+                stream.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_SNDBUF,
+                &SOCKET_SEND_BUFFER as *const libc::c_int as *const libc::c_void,
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if r != 0 {
+            eprintln!(
+                "tap: client {addr}: cannot bound the send buffer: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
     let mut sock = handshake(stream)?;
     sock.get_ref()
         .set_read_timeout(Some(CLIENT_WAIT))
