@@ -88,6 +88,15 @@ pub enum Command {
         /// Output directory [default: target/experiments/NAME]
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Navigation experiments: run on this map_server map (YAML beside its PGM) instead
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// With --map: start pose x,y,heading of O [default: the map's scenario TOML]
+        #[arg(long, requires = "map", allow_hyphen_values = true)]
+        start: Option<String>,
+        /// With --map: goal pose x,y,heading of O [default: the map's scenario TOML]
+        #[arg(long, requires = "map", allow_hyphen_values = true)]
+        goal: Option<String>,
     },
 }
 
@@ -342,6 +351,9 @@ pub fn main() -> ExitCode {
             seed,
             seeds,
             out,
+            map,
+            start,
+            goal,
         } => {
             if list {
                 return match experiment::list() {
@@ -358,11 +370,23 @@ pub fn main() -> ExitCode {
             if seeds == Some(0) {
                 return fail("--seeds must be at least 1");
             }
+            let hook = match &map {
+                Some(m) => match crate::metrics::navigation::user_map_hook(
+                    m,
+                    start.as_deref(),
+                    goal.as_deref(),
+                ) {
+                    Ok(h) => Some(h),
+                    Err(e) => return fail(e),
+                },
+                None => None,
+            };
             let opts = ExperimentOptions {
                 seed,
                 seeds,
                 out,
                 progress: true,
+                hook,
             };
             match experiment::run(&name, &opts, &shutdown) {
                 Ok(dir) => {

@@ -139,6 +139,19 @@ pub struct ExperimentOptions {
     pub seeds: Option<u32>,
     pub out: Option<PathBuf>,
     pub progress: bool,
+    pub hook: Option<RunHook>,
+}
+
+/// A command-line change to every run (`experiment navigate --map`), kept outside the runner:
+/// it rewrites services' args and swaps the metric set, handing the metrics a context.
+pub struct RunHook {
+    /// The metric sets of the experiments it applies to (others are refused).
+    pub applies_to: &'static [&'static str],
+    /// (service name, its args) -> the args to run it with.
+    pub rewrite_args: Box<dyn Fn(&str, &[String]) -> Vec<String>>,
+    pub metrics: &'static str,
+    /// Put into each run's `Recording::context`.
+    pub context: Value,
 }
 
 fn apply(
@@ -188,7 +201,17 @@ pub fn run(
         ));
     }
     let exp = ExperimentFile::load(&file)?;
-    let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
+    let mut metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
+    if let Some(h) = &opts.hook {
+        if !h.applies_to.contains(&exp.experiment.metrics.as_str()) {
+            return Err(format!(
+                "that option applies to experiments with metrics {}; '{name}' has '{}'",
+                h.applies_to.join(" or "),
+                exp.experiment.metrics
+            ));
+        }
+        metric = metrics::lookup(h.metrics).ok_or("the hook's metric set is unknown")?;
+    }
     let out = opts
         .out
         .clone()
@@ -237,6 +260,11 @@ pub fn run(
             }
             apply(&mut cfg, &exp.experiment.services, &file)?;
             apply(&mut cfg, &v.services, &file)?;
+            if let Some(h) = &opts.hook {
+                for svc in &mut cfg.services {
+                    svc.args = (h.rewrite_args)(&svc.name, &svc.args);
+                }
+            }
             let label = if v.name.is_empty() {
                 format!("seed{seed}")
             } else {
@@ -282,6 +310,7 @@ pub fn run(
                 .ok_or("the experiment records nothing (no record topics)")?;
             let (mut rec, damage) = Recording::load(&rec_path)?;
             rec.seed = Some(seed);
+            rec.context = opts.hook.as_ref().map(|h| h.context.clone());
             if let Some(d) = damage {
                 return Err(format!("recording damaged: {d}"));
             }

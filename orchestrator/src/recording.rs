@@ -12,6 +12,8 @@ pub struct Recording {
     pub path: Option<std::path::PathBuf>,
     /// The run's seed, when the experiment runner knows it (seeded maps).
     pub seed: Option<u64>,
+    /// What the command line told the metrics (`experiment navigate --map`: the user's map).
+    pub context: Option<Value>,
 }
 
 impl Recording {

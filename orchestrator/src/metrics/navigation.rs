@@ -100,7 +100,166 @@ pub const SETS: &[MetricSet] = &[
         notes: "Maps: planner::random_map(seed), one per seed (the lab's room with 4-7 random boxes, start near the left wall, goal near the right wall). Over the maps `success_rate` is the mean, `collisions` the sum, `min_clearance_m` the minimum and `max_accel_mps2` the maximum ([experiment.aggregate]); the rest are medians. Per-map figures and failure reasons: `runs/*/navigation.json`; maps with paths: `map_*.png`.",
         compute: random,
     },
+    MetricSet {
+        name: "navigation_map",
+        rows: ROWS,
+        notes: "Map: the user's map given with `--map` (map_server YAML + PGM), start and goal from `--start` / `--goal` or the scenario TOML beside the map; the planner ran on that map with its odometry origin on the start pose. Per-run figures and failure reasons: `runs/*/navigation.json`; the map with planned (blue) and driven (red) paths: `map_*.png`.",
+        compute: user_map,
+    },
 ];
+
+/// Metric sets `--map` replaces.
+const MAP_EXPERIMENTS: &[&str] = &["navigation", "navigation_random"];
+
+fn user_map(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+    let c = rec
+        .context
+        .as_ref()
+        .ok_or("navigation_map needs the map from the command line (experiment NAME --map FILE)")?;
+    let path = PathBuf::from(c["map"].as_str().ok_or("context without a map")?);
+    let pose = |k: &str| pose_of(c, &format!("/{k}")).ok_or(format!("context without {k}"));
+    let grid = planner::load_map(&path).map_err(|e| e.to_string())?;
+    let label = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string());
+    evaluate_and_report(
+        rec,
+        &grid,
+        pose("start")?,
+        pose("goal")?,
+        &format!("map {label}"),
+    )
+}
+
+fn parse_pose_arg(s: &str, what: &str) -> Result<Pose2, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("--{what} '{s}': expected x,y,heading (m, m, rad), e.g. 1.2,4.0,0"))?;
+    match v[..] {
+        [x, y, h] if v.iter().all(|c| c.is_finite()) => Ok(Pose2::new(x, y, h)),
+        _ => Err(format!(
+            "--{what} '{s}': expected three finite numbers x,y,heading"
+        )),
+    }
+}
+
+/// The planner's args on the user's map: its own map, scenario, goal and odometry origin dropped
+/// (a flag given twice is a usage error), the user's appended.
+pub fn planner_args_on_map(
+    args: &[String],
+    map: &Path,
+    start: &Pose2,
+    goal: &Pose2,
+) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < args.len() {
+        let a = args[i].as_str();
+        let flag = a.split('=').next().unwrap_or(a);
+        match flag {
+            "--map" | "--scenario" | "--goal" | "--odom-origin" => {
+                i += if a.contains('=') { 1 } else { 2 };
+            }
+            "--random-map" => {
+                // Its seed is optional.
+                let has_value =
+                    !a.contains('=') && args.get(i + 1).is_some_and(|n| n.parse::<u64>().is_ok());
+                i += if has_value { 2 } else { 1 };
+            }
+            "--no-goal" => i += 1,
+            _ => {
+                out.push(args[i].clone());
+                i += 1;
+            }
+        }
+    }
+    let p = |p: &Pose2| format!("{},{},{}", p.x_m, p.y_m, p.heading_rad);
+    out.extend([
+        "--map".to_string(),
+        map.display().to_string(),
+        "--odom-origin".to_string(),
+        p(start),
+        "--goal".to_string(),
+        p(goal),
+    ]);
+    out
+}
+
+/// `experiment navigate --map FILE [--start x,y,th --goal x,y,th]`: the planner runs on the
+/// user's map and the metrics evaluate against it. Checked before any run: the map loads, the
+/// start and the goal are given (or in the scenario beside the map), the footprint is clear at
+/// both, and the planner finds a path between them.
+pub fn user_map_hook(
+    map: &Path,
+    start: Option<&str>,
+    goal: Option<&str>,
+) -> Result<crate::experiment::RunHook, String> {
+    let map = std::fs::canonicalize(map).map_err(|e| format!("--map {}: {e}", map.display()))?;
+    let grid = planner::load_map(&map).map_err(|e| e.to_string())?;
+    let beside = map.with_extension("toml");
+    let scenario = if beside.is_file() {
+        Some(planner::Scenario::load(&beside).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let pick = |arg: Option<&str>, what: &str, from: Option<Pose2>| -> Result<Pose2, String> {
+        match (arg, from) {
+            (Some(s), _) => parse_pose_arg(s, what),
+            (None, Some(p)) => Ok(p),
+            (None, None) => Err(format!(
+                "--map {}: give --{what} x,y,heading (no scenario {} beside the map)",
+                map.display(),
+                beside.display()
+            )),
+        }
+    };
+    let start = pick(start, "start", scenario.map(|s| s.start_pose()))?;
+    let goal = pick(goal, "goal", scenario.map(|s| s.goal_pose()))?;
+    let fp = Footprint::new(FootprintConfig::default()).map_err(|e| e.to_string())?;
+    for (what, p) in [("start", &start), ("goal", &goal)] {
+        let c = fp.exact_clearance_m(&grid, p, 1.0);
+        if c <= 0.0 {
+            return Err(format!(
+                "--map {}: the footprint (chair + robot) at the {what} ({:.2}, {:.2}, {:.2}) touches an obstacle or leaves the map",
+                map.display(),
+                p.x_m,
+                p.y_m,
+                p.heading_rad
+            ));
+        }
+    }
+    let cfg = match Path::new("config/planner.toml") {
+        p if p.is_file() => planner::node::PlannerFile::load(p)?.navigation,
+        _ => planner::NavConfig::default(),
+    };
+    let nav = planner::Navigator::new(&grid, cfg).map_err(|e| e.to_string())?;
+    nav.planner().plan(&start, &goal).map_err(|e| {
+        format!(
+            "--map {}: no path from the start to the goal: {e}",
+            map.display()
+        )
+    })?;
+    let context = json!({
+        "map": map.display().to_string(),
+        "start": [start.x_m, start.y_m, start.heading_rad],
+        "goal": [goal.x_m, goal.y_m, goal.heading_rad],
+    });
+    Ok(crate::experiment::RunHook {
+        applies_to: MAP_EXPERIMENTS,
+        rewrite_args: Box::new(move |svc, args| {
+            if svc == "planner" {
+                planner_args_on_map(args, &map, &start, &goal)
+            } else {
+                args.to_vec()
+            }
+        }),
+        metrics: "navigation_map",
+        context,
+    })
+}
 
 fn lab(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
     let s = planner::lab_scenario();
@@ -707,6 +866,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::metrics::lookup;
     use serde_json::json;
 
     /// A recording of a chair driving `path` (truth in a world frame offset from the map), with a
@@ -836,5 +996,86 @@ mod tests {
         assert!((c - 0.3).abs() < 1e-9, "{c}");
         assert_eq!(disc_clearance_m(&g, [4.85, 5.25], 0.2, 1.0), 0.0);
         assert_eq!(disc_clearance_m(&g, [2.0, 2.0], 0.2, 0.5), 0.5);
+    }
+
+    #[test]
+    fn the_planner_runs_on_the_users_map_with_its_start_and_goal() {
+        let args: Vec<String> = [
+            "--config",
+            "config/planner.toml",
+            "--map",
+            "config/maps/lab.yaml",
+            "--random-map",
+            "7",
+            "--goal=1,2,3",
+            "--no-goal",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        let out = planner_args_on_map(
+            &args,
+            Path::new("/m/room.yaml"),
+            &Pose2::new(1.0, 2.0, 0.5),
+            &Pose2::new(6.0, 3.0, -1.0),
+        );
+        assert_eq!(
+            out,
+            [
+                "--config",
+                "config/planner.toml",
+                "--map",
+                "/m/room.yaml",
+                "--odom-origin",
+                "1,2,0.5",
+                "--goal",
+                "6,3,-1"
+            ]
+        );
+        // A bare --random-map keeps the next flag.
+        let out = planner_args_on_map(
+            &["--random-map".into(), "--config".into(), "c.toml".into()],
+            Path::new("m.yaml"),
+            &Pose2::new(0.0, 0.0, 0.0),
+            &Pose2::new(1.0, 0.0, 0.0),
+        );
+        assert_eq!(&out[..2], ["--config", "c.toml"]);
+    }
+
+    #[test]
+    fn a_user_map_is_checked_before_any_run() {
+        let dir = std::env::temp_dir().join(format!("nav-user-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut g = Grid::new(120, 80, 0.05, [0.0, 0.0, 0.0], planner::Cell::Free).unwrap();
+        g.add_border(2);
+        g.fill_box_m(2.8, 0.0, 3.2, 2.4, planner::Cell::Occupied);
+        let yaml = planner::save_map(&g, &dir, "room").unwrap();
+        // No scenario beside it: start and goal must be given.
+        let e = user_map_hook(&yaml, None, None).err().unwrap();
+        assert!(e.contains("--start") && e.contains("room.toml"), "{e}");
+        let e = user_map_hook(&yaml, Some("1,2"), Some("5,3,0"))
+            .err()
+            .unwrap();
+        assert!(e.contains("--start '1,2'"), "{e}");
+        let e = user_map_hook(&yaml, Some("3.0,1.0,0"), Some("5,3,0"))
+            .err()
+            .unwrap();
+        assert!(e.contains("at the start") && e.contains("touches"), "{e}");
+        let h = user_map_hook(&yaml, Some("1.2,2.0,0"), Some("4.8,2.0,0")).unwrap();
+        assert_eq!(h.metrics, "navigation_map");
+        assert!(lookup(h.metrics).is_some());
+        assert_eq!(h.context["start"], json!([1.2, 2.0, 0.0]));
+        let planner_args = (h.rewrite_args)("planner", &["--map".into(), "x.yaml".into()]);
+        assert_eq!(planner_args[1], h.context["map"].as_str().unwrap());
+        assert_eq!((h.rewrite_args)("sim", &["--a".into()]), ["--a"]);
+        // The wall closes the room: no path.
+        let mut closed = g.clone();
+        closed.fill_box_m(2.8, 0.0, 3.2, 4.0, planner::Cell::Occupied);
+        let yaml2 = planner::save_map(&closed, &dir, "closed").unwrap();
+        let e = user_map_hook(&yaml2, Some("1.2,2.0,0"), Some("4.8,2.0,0"))
+            .err()
+            .unwrap();
+        assert!(e.contains("no path"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1073,4 +1073,59 @@ mod tests {
             .unwrap();
         assert!(e.contains("/nonexistent/map.yaml"), "{e}");
     }
+
+    #[test]
+    fn the_shipped_layout_shows_what_the_bridge_serves() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let text = std::fs::read_to_string(root.join("config/foxglove-layout.json")).unwrap();
+        let l: Value = serde_json::from_str(&text).unwrap();
+        let cfg = &l["configById"];
+        // Every panel of the layout tree is configured.
+        fn leaves<'a>(v: &'a Value, out: &mut Vec<&'a str>) {
+            match v {
+                Value::String(s) => out.push(s),
+                Value::Object(m) => {
+                    for k in ["first", "second"] {
+                        if let Some(x) = m.get(k) {
+                            leaves(x, out);
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        let mut panels = Vec::new();
+        leaves(&l["layout"], &mut panels);
+        assert!(panels.len() >= 5, "{panels:?}");
+        for p in &panels {
+            assert!(cfg.get(*p).is_some(), "panel {p} has no config");
+        }
+        let three_d = &cfg["3D!scene"];
+        assert_eq!(three_d["followTf"], "map");
+        for t in [scene::SCENE_TOPIC, scene::TF_TOPIC] {
+            assert_eq!(three_d["topics"][t]["visible"], true, "{t}");
+        }
+        assert!(CLIENT_TOPICS.contains(&three_d["publish"]["poseTopic"].as_str().unwrap()));
+        assert!(CLIENT_TOPICS.contains(&cfg["Teleop!drive"]["topic"].as_str().unwrap()));
+        // Plot paths name catalogue topics and fields of their types.
+        let mut plotted = Vec::new();
+        for p in panels.iter().filter(|p| p.starts_with("Plot!")) {
+            for path in cfg[*p]["paths"].as_array().unwrap() {
+                let v = path["value"].as_str().unwrap();
+                let rest = v.strip_prefix('"').unwrap();
+                let (topic, field) = rest.split_once("\".").unwrap();
+                let field = field.split('[').next().unwrap();
+                let spec = shared_types::topics::find(topic).unwrap_or_else(|| panic!("{v}"));
+                let codec = registered(spec.type_name).unwrap();
+                assert!(
+                    codec.fields().iter().any(|f| f.name == field),
+                    "{v}: no field {field}"
+                );
+                plotted.push(field.to_string());
+            }
+        }
+        for f in ["v_mps", "lean_rad", "mass_kg"] {
+            assert!(plotted.iter().any(|p| p == f), "{f} not plotted");
+        }
+    }
 }

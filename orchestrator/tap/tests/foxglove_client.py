@@ -33,6 +33,7 @@ def main():
     ap.add_argument("--goal", default=None)
     ap.add_argument("--bad", action="store_true")
     ap.add_argument("--stall", type=float, default=0.0)
+    ap.add_argument("--count-only", action="store_true", help="count messages, do not decode (benchmark)")
     a = ap.parse_args()
 
     # A stuck viewer also keeps a small receive buffer, so that the bridge's socket fills soon.
@@ -78,8 +79,10 @@ def main():
         if op != 1:
             return
         topic = subs.get(sub_id)
-        payload = json.loads(b[13:].decode("utf-8"))
         out["counts"][topic] = out["counts"].get(topic, 0) + 1
+        if a.count_only:
+            return
+        payload = json.loads(b[13:].decode("utf-8"))
         out["first_ts"].setdefault(topic, ts)
         out["last"][topic] = payload
         if topic == "viz/scene":

@@ -202,6 +202,30 @@ impl KeyTeleop {
         false
     }
 
+    /// The keyboard screen's status line: the command being sent, in words and numbers, and the
+    /// speeds the movement keys use. `note` says why it changed when that is not obvious (a
+    /// timeout, an unbound key).
+    pub fn screen_line(&self, note: Option<&str>) -> String {
+        let c = self.current_command();
+        let mut s = format!(
+            "{:<30} v {:+.2} m/s  turn {:+.2} rad/s | keys: {:.2} m/s, {:.2} rad/s",
+            describe(c),
+            c.v_mps,
+            c.omega_radps,
+            self.speed_mps,
+            self.turn_radps
+        );
+        if let Some(n) = note {
+            s.push_str(&format!(" ({n})"));
+        }
+        s
+    }
+
+    /// Why the command stopped after `tick` returned true.
+    pub fn timeout_note(&self) -> String {
+        format!("no key for {} s", self.cfg.key_timeout_s)
+    }
+
     /// Command for the current direction and speeds, within the limits (reverse is clamped by
     /// `v_min_mps`).
     pub fn current_command(&self) -> Command {
@@ -209,6 +233,25 @@ impl KeyTeleop {
         let w = f64::from(self.turn) * self.turn_radps;
         // Inputs are finite by construction, so clamping cannot fail; fall back to a stop regardless.
         clamp_command(v, w, &self.limits).map_or(Command::ZERO, |c| c.command)
+    }
+}
+
+/// A command in words, as a driver would say it.
+pub fn describe(c: Command) -> String {
+    let turn = if c.omega_radps > 0.0 {
+        Some("left")
+    } else if c.omega_radps < 0.0 {
+        Some("right")
+    } else {
+        None
+    };
+    match (c.v_mps.partial_cmp(&0.0), turn) {
+        (Some(std::cmp::Ordering::Greater), None) => "driving forward".into(),
+        (Some(std::cmp::Ordering::Greater), Some(t)) => format!("forward, turning {t}"),
+        (Some(std::cmp::Ordering::Less), None) => "backing up".into(),
+        (Some(std::cmp::Ordering::Less), Some(t)) => format!("backing up, turning {t}"),
+        (_, Some(t)) => format!("turning {t} on the spot"),
+        (_, None) => "stopped".into(),
     }
 }
 
@@ -309,6 +352,43 @@ mod tests {
         assert_eq!(k.current_command().v_mps, 0.2);
         assert!(k.tick(f64::NAN));
         assert_eq!(k.current_command(), Command::ZERO);
+    }
+
+    #[test]
+    fn the_screen_says_what_is_sent_in_words() {
+        let mut k = kt();
+        assert!(
+            k.screen_line(None).starts_with("stopped "),
+            "{}",
+            k.screen_line(None)
+        );
+        k.on_key('u');
+        let l = k.screen_line(None);
+        assert!(
+            l.starts_with("forward, turning left")
+                && l.contains("v +0.20 m/s")
+                && l.contains("turn +0.15 rad/s"),
+            "{l}"
+        );
+        k.on_key('l');
+        assert!(k.screen_line(None).starts_with("turning right on the spot"));
+        k.on_key('m');
+        assert!(k.screen_line(None).starts_with("backing up, turning right"));
+        k.on_key('q');
+        let l = k.screen_line(None);
+        assert!(l.contains("keys: 0.22 m/s, 0.17 rad/s"), "{l}");
+        assert!(k.tick(1.0));
+        let l = k.screen_line(Some(&k.timeout_note()));
+        assert!(
+            l.starts_with("stopped") && l.ends_with("(no key for 0.6 s)"),
+            "{l}"
+        );
+        assert!(
+            !l.contains("Move") && !l.contains('{'),
+            "no debug structs: {l}"
+        );
+        assert_eq!(describe(Command::new(-0.1, 0.0)), "backing up");
+        assert_eq!(describe(Command::new(0.3, 0.0)), "driving forward");
     }
 
     #[test]

@@ -206,9 +206,10 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
 
 /// Keyboard input in raw mode (crossterm). Raw mode is undone on drop, also on an error path.
 mod keyboard_io {
-    use crate::{Command, KeyConfig, KeyTeleop, Limits};
+    use crate::{Command, KeyAction, KeyConfig, KeyTeleop, Limits};
     use crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
     use std::io::IsTerminal;
+    use std::io::Write;
     use std::time::Duration;
 
     pub enum Poll {
@@ -218,13 +219,16 @@ mod keyboard_io {
 
     pub struct Keys {
         teleop: KeyTeleop,
+        /// Why the command last changed, when the keys do not say it.
+        note: Option<String>,
+        /// The status line on screen.
+        shown: String,
     }
 
     const HELP: &str = "\r\nteleop keyboard (teleop_twist_keyboard layout)\r\n\
         \r\n   u    i    o        i / ,  forward / back      q / z  all speeds x1.1 / x0.9\r\n\
            j    k    l        j / l  turn left / right   w / x  linear only\r\n\
-           m    ,    .        k, space: stop             e / c  angular only\r\n\
-        \r\nCtrl-C: quit\r\n";
+           m    ,    .        k, space: stop             e / c  angular only\r\n";
 
     impl Keys {
         pub fn open(cfg: KeyConfig, limits: Limits) -> runtime::Result<Self> {
@@ -239,10 +243,19 @@ mod keyboard_io {
                 runtime::Error::Config(format!("cannot put the terminal in raw mode: {e}"))
             })?;
             print!("{HELP}");
-            Ok(Self { teleop })
+            print!(
+                "\r\nHold a key to keep driving: the robot stops {} s after the last key. Ctrl-C: quit\r\n\r\n",
+                cfg.key_timeout_s
+            );
+            Ok(Self {
+                teleop,
+                note: None,
+                shown: String::new(),
+            })
         }
 
-        /// Reads every pending key (never blocks), then the command.
+        /// Reads every pending key (never blocks), then the command; redraws the status line
+        /// when what it says changed.
         pub fn poll(&mut self, dt_s: f64) -> runtime::Result<Poll> {
             let io =
                 |e: std::io::Error| runtime::Error::Config(format!("reading the keyboard: {e}"));
@@ -258,16 +271,29 @@ mod keyboard_io {
                         KeyCode::Char(c) => c,
                         _ => ' ',
                     };
-                    let action = self.teleop.on_key(ch);
-                    let c = self.teleop.current_command();
-                    print!(
-                        "\r{action:?}: v {:+.3} m/s, omega {:+.3} rad/s        ",
-                        c.v_mps, c.omega_radps
-                    );
+                    self.note = match self.teleop.on_key(ch) {
+                        KeyAction::Unknown(c) => Some(format!("key '{c}' is not bound: stop")),
+                        _ => None,
+                    };
                 }
             }
-            self.teleop.tick(dt_s);
+            if self.teleop.tick(dt_s) {
+                self.note = Some(self.teleop.timeout_note());
+            }
+            self.draw()?;
             Ok(Poll::Command(self.teleop.current_command()))
+        }
+
+        fn draw(&mut self) -> runtime::Result<()> {
+            let line = self.teleop.screen_line(self.note.as_deref());
+            if line != self.shown {
+                // Clear the line and rewrite it in place (raw mode: no newline translation).
+                let mut o = std::io::stdout().lock();
+                let _ = write!(o, "\r\x1b[2K{line}");
+                let _ = o.flush();
+                self.shown = line;
+            }
+            Ok(())
         }
     }
 
