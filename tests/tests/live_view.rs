@@ -300,3 +300,78 @@ fn a_viewer_that_stops_reading_never_slows_the_publisher() {
         "{lines:?}"
     );
 }
+
+/// The chair's measured speed, averaged over `n` odometry samples (one `tap echo`).
+fn chair_speed(d: &TestDomain, n: usize) -> f64 {
+    let out = Command::new(bin("tap"))
+        .args([
+            "echo",
+            "chair/odom",
+            "-n",
+            &n.to_string(),
+            "--field",
+            "v_mps",
+        ])
+        .env("BALLBOT_DOMAIN", &d.name)
+        .stdin(Stdio::null())
+        .output()
+        .expect("tap echo");
+    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.trim().parse().ok())
+        .collect();
+    assert_eq!(
+        v.len(),
+        n,
+        "tap echo: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    v.iter().sum::<f64>() / n as f64
+}
+
+#[test]
+fn the_drive_pipeline_holds_the_chair_until_commands_arrive() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut d = TestDomain::new("drive");
+    let log = std::env::temp_dir().join(format!("{}-orch.log", d.name));
+    d.spawn_orchestrator(&["run", "config/pipelines/drive.toml"], &log);
+    let st = d.wait_status(Duration::from_secs(60), |s| {
+        s["services"]
+            .as_array()
+            .is_some_and(|a| a.len() == 6 && a.iter().all(|x| x["state"] == "running"))
+    });
+    assert_eq!(st["mode"], "realtime", "{st}");
+    // No command source: the robot holds the chair.
+    std::thread::sleep(Duration::from_secs(2));
+    let rest = chair_speed(&d, 50);
+    assert!(
+        rest.abs() < 0.05,
+        "chair drifts at {rest} m/s without commands"
+    );
+    // Commands as a keyboard teleop sends them (50 Hz, source 1) for 4 s.
+    let mut drive = Command::new(bin("tap"))
+        .args([
+            "pub",
+            "cmd/velocity",
+            r#"{"v_mps": 0.3, "source": 1}"#,
+            "--rate",
+            "50",
+            "-n",
+            "200",
+        ])
+        .env("BALLBOT_DOMAIN", &d.name)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("tap pub");
+    std::thread::sleep(Duration::from_millis(2500));
+    let moving = chair_speed(&d, 50);
+    let _ = drive.wait();
+    let _ = std::fs::remove_file(&log);
+    eprintln!("chair at rest {rest:+.3} m/s, driven {moving:+.3} m/s");
+    assert!(
+        moving > 0.1,
+        "the chair did not follow the command: {moving} m/s"
+    );
+}

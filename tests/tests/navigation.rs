@@ -228,3 +228,108 @@ fn lab_start_pose() -> (f64, f64) {
         .collect();
     (v[0], v[1])
 }
+
+/// Writes a map_server map by hand (P5 PGM + YAML, independent of the planner's writer): a 7 x 5 m
+/// room at 0.05 m with 0.1 m walls and a box standing off the lower wall in the middle.
+fn write_room_map(dir: &std::path::Path) -> std::path::PathBuf {
+    let (w, h, res) = (140usize, 100usize, 0.05);
+    let mut px = vec![254u8; w * h];
+    for row in 0..h {
+        // Image rows run top to bottom; y grows upwards.
+        let y = (h - 1 - row) as f64 * res + res / 2.0;
+        for col in 0..w {
+            let x = col as f64 * res + res / 2.0;
+            let wall = col < 2 || col >= w - 2 || row < 2 || row >= h - 2;
+            let obstacle = (3.0..3.5).contains(&x) && y < 1.5;
+            if wall || obstacle {
+                px[row * w + col] = 0;
+            }
+        }
+    }
+    let mut pgm = format!("P5\n{w} {h}\n255\n").into_bytes();
+    pgm.extend_from_slice(&px);
+    std::fs::write(dir.join("room.pgm"), pgm).unwrap();
+    let yaml = dir.join("room.yaml");
+    std::fs::write(
+        &yaml,
+        "image: room.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+    )
+    .unwrap();
+    yaml
+}
+
+#[test]
+fn navigate_runs_and_is_evaluated_on_a_map_the_user_brings() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let out = Scratch::new("navigate-map");
+    let yaml = write_room_map(&out.0);
+    let dir = out.0.join("exp");
+    // A start inside the box is refused before anything runs, naming the problem.
+    let (status, _, stderr) = orchestrator(
+        &[
+            "experiment",
+            "navigate",
+            "--map",
+            yaml.to_str().unwrap(),
+            "--start",
+            "3.2,0.5,0",
+            "--goal",
+            "5.8,2.5,0",
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+        Duration::from_secs(60),
+    );
+    assert!(
+        !status.success() && stderr.contains("at the start") && stderr.contains("room.yaml"),
+        "{stderr}"
+    );
+    let (status, stdout, stderr) = orchestrator(
+        &[
+            "experiment",
+            "navigate",
+            "--map",
+            yaml.to_str().unwrap(),
+            "--start",
+            "1.2,2.5,0",
+            "--goal",
+            "5.8,2.5,0",
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+        Duration::from_secs(600),
+    );
+    assert!(
+        status.success(),
+        "navigate --map failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    let run: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("runs/seed1/navigation.json")).unwrap(),
+    )
+    .unwrap();
+    println!("{}", serde_json::to_string_pretty(&m).unwrap());
+    let f = |k: &str| {
+        m[k].as_f64()
+            .unwrap_or_else(|| panic!("{k} missing in {m}"))
+    };
+    // Evaluated against the user's map, with its start and goal (not the lab's).
+    assert_eq!(run["map"], "map room.yaml", "{run}");
+    assert_eq!(run["goal"], serde_json::json!([5.8, 2.5, 0.0]), "{run}");
+    assert_eq!(f("success_rate"), 1.0, "{}", run["failure"]);
+    assert_eq!(f("collisions"), 0.0);
+    let c = f("min_clearance_m");
+    // The box stands 1.0 m below the straight line; the chair is 0.64 m wide.
+    assert!(c > 0.0 && c < 1.0, "min clearance {c} m");
+    let t = f("time_to_goal_s");
+    assert!(t > 5.0 && t < 50.0, "time to goal {t} s");
+    let ratio = f("path_ratio");
+    assert!(ratio > 0.8 && ratio < 1.3, "path ratio {ratio}");
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(report.contains("--map"), "{report}");
+    let png = std::fs::metadata(dir.join("map_seed1.png"))
+        .map(|m| m.len())
+        .unwrap_or(0);
+    assert!(png > 5_000, "map_seed1.png: {png} bytes");
+}
