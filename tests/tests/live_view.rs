@@ -63,6 +63,17 @@ fn serve_url(rx: &Receiver<String>) -> String {
     panic!("tap serve did not start");
 }
 
+/// Stops a real-time pipeline as a user does (Ctrl-C: the chair is brought to rest, then every
+/// service stops), so that no service outlives the test.
+fn stop_pipeline(d: &mut TestDomain, orch: u32) {
+    d.signal(orch, libc::SIGINT);
+    let st = d.wait(orch, Duration::from_secs(30));
+    assert!(
+        st.is_some(),
+        "the orchestrator did not stop within 30 s of Ctrl-C"
+    );
+}
+
 fn drain(rx: &Receiver<String>) -> Vec<String> {
     let lines: Vec<String> = rx.try_iter().collect();
     for l in &lines {
@@ -110,6 +121,7 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
         "--bad",
     ]);
     let lines = drain(&rx);
+    stop_pipeline(&mut d, orch);
     let _ = std::fs::remove_file(&log);
 
     assert_eq!(v["subprotocol"], "foxglove.websocket.v1");
@@ -334,7 +346,7 @@ fn the_drive_pipeline_holds_the_chair_until_commands_arrive() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let mut d = TestDomain::new("drive");
     let log = std::env::temp_dir().join(format!("{}-orch.log", d.name));
-    d.spawn_orchestrator(&["run", "config/pipelines/drive.toml"], &log);
+    let orch = d.spawn_orchestrator(&["run", "config/pipelines/drive.toml"], &log);
     let st = d.wait_status(Duration::from_secs(60), |s| {
         s["services"]
             .as_array()
@@ -368,6 +380,7 @@ fn the_drive_pipeline_holds_the_chair_until_commands_arrive() {
     std::thread::sleep(Duration::from_millis(2500));
     let moving = chair_speed(&d, 50);
     let _ = drive.wait();
+    stop_pipeline(&mut d, orch);
     let _ = std::fs::remove_file(&log);
     eprintln!("chair at rest {rest:+.3} m/s, driven {moving:+.3} m/s");
     assert!(

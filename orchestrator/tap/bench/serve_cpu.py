@@ -109,12 +109,13 @@ def main():
         for name, p, br, vw in results:
             f = lambda x: f"{x:8.1f}" if x is not None else f"{'-':>8}"
             print(f"{name:<34} {p:9.1f} {f(br)} {f(vw)}")
-        added = (with_b - base) + bridge
+        # Conservative: a pipeline change below the baseline is noise, not a saving.
+        added = max(0.0, with_b - base) + bridge
         print(f"client received {sum(counts.values())} messages on {len(counts)} channels "
               f"({sum(counts.values()) / (a.phase_s + 8):.0f}/s)")
         print(f"bridge process {bridge:.1f} %, pipeline change {with_b - base:+.1f} % "
               f"(baseline mean {base:.1f} %, spread {abs(base1 - base2):.1f} %)")
-        print(f"added by the bridge: {added:.1f} % of one core (target <= 5 %); "
+        print(f"added by the bridge (bridge + any pipeline increase): {added:.1f} % of one core (target <= 5 %); "
               f"ratio pipeline+bridge / baseline = {(with_b + bridge) / base:.3f}")
     finally:
         for p in reversed(procs):

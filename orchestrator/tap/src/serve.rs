@@ -38,11 +38,15 @@ use tungstenite::{Message, WebSocket};
 type R<T = ()> = Result<T, String>;
 
 /// How often the shared-memory side collects what arrived (batches the work: one wake-up per
-/// period instead of one per sample).
-const POLL: Duration = Duration::from_millis(10);
+/// period instead of one per sample; 50 Hz is smooth in a viewer, and 10 samples of a 500 Hz
+/// topic fit any subscriber queue).
+const POLL: Duration = Duration::from_millis(20);
 /// A client thread's longest wait for a request before it looks at its outbox again.
-const CLIENT_WAIT: Duration = Duration::from_millis(5);
+const CLIENT_WAIT: Duration = Duration::from_millis(10);
 const REPORT_EVERY: Duration = Duration::from_secs(5);
+/// Looking for new topics lists the domain's services and parses their configs (about 1 % of a
+/// core at 0.5 Hz on the main job): every 10 s, as services start at launch.
+const DISCOVERY_EVERY: Duration = Duration::from_secs(10);
 /// Kernel send buffer per client: without a bound, autotuning lets the kernel queue megabytes
 /// (seconds of stale data) for a slow viewer before the outbox can drop anything.
 const SOCKET_SEND_BUFFER: libc::c_int = 256 * 1024;
@@ -219,6 +223,15 @@ fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
     }))
 }
 
+fn running_topics(probe: &Probe) -> R<Vec<String>> {
+    Ok(probe
+        .topics()
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .map(|t| t.name)
+        .collect())
+}
+
 /// Subscriptions of the shared-memory thread: topics, with their channel if advertised.
 struct Source {
     sub: Sub,
@@ -293,7 +306,7 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
         &scene::scene_schema(),
     );
     bridge.tf_channel = bridge.add_channel(scene::TF_TOPIC, scene::TF_SCHEMA, &scene::tf_schema());
-    bridge.add_scene_sources()?;
+    bridge.add_scene_sources(&running_topics(probe)?)?;
 
     let (pub_tx, pub_rx) = mpsc::channel::<Publish>();
     let accept = {
@@ -327,7 +340,7 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
     let geo = SceneGeometry::default();
     let scene_period = Duration::from_secs_f64(1.0 / o.scene_hz);
     let mut next_scene = Instant::now();
-    let mut next_discovery = Instant::now() + Duration::from_secs(1);
+    let mut next_discovery = Instant::now() + DISCOVERY_EVERY;
     let mut next_report = Instant::now() + REPORT_EVERY;
     let mut planner_map_failed = false;
     let mut next_tick = Instant::now();
@@ -348,12 +361,24 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
             bridge.scene(&routes, scene_map.as_ref(), &geo);
         }
         if now >= next_discovery {
-            next_discovery = now + Duration::from_secs(1);
-            if all && let Err(e) = bridge.discover() {
-                eprintln!("tap: discovering new topics: {e}");
-            }
-            if let Err(e) = bridge.add_scene_sources() {
-                eprintln!("tap: scene topics: {e}");
+            next_discovery = now + DISCOVERY_EVERY;
+            let scene_complete = SCENE_SOURCES
+                .iter()
+                .all(|t| bridge.sources.iter().any(|s| s.sub.topic() == *t));
+            match if all || !scene_complete {
+                running_topics(probe)
+            } else {
+                Ok(Vec::new())
+            } {
+                Ok(running) => {
+                    if all && let Err(e) = bridge.discover(&running) {
+                        eprintln!("tap: discovering new topics: {e}");
+                    }
+                    if let Err(e) = bridge.add_scene_sources(&running) {
+                        eprintln!("tap: scene topics: {e}");
+                    }
+                }
+                Err(e) => eprintln!("tap: listing topics: {e}"),
             }
             if scene_map.is_none() && o.map.is_none() && !planner_map_failed {
                 match map_from_planner(probe) {
@@ -456,14 +481,7 @@ impl Bridge<'_> {
     }
 
     /// Scene sources that run but are not read yet (not advertised unless they were asked for).
-    fn add_scene_sources(&mut self) -> R {
-        let running: Vec<String> = self
-            .probe
-            .topics()
-            .map_err(|e| e.to_string())?
-            .into_iter()
-            .map(|t| t.name)
-            .collect();
+    fn add_scene_sources(&mut self, running: &[String]) -> R {
         let missing: Vec<String> = SCENE_SOURCES
             .iter()
             .filter(|s| running.iter().any(|r| r == *s))
@@ -477,13 +495,10 @@ impl Bridge<'_> {
     }
 
     /// `--all`: topics that appeared since (a service started late).
-    fn discover(&mut self) -> R {
-        let new: Vec<String> = self
-            .probe
-            .topics()
-            .map_err(|e| e.to_string())?
-            .into_iter()
-            .map(|t| t.name)
+    fn discover(&mut self, running: &[String]) -> R {
+        let new: Vec<String> = running
+            .iter()
+            .cloned()
             .filter(|n| {
                 !self
                     .sources

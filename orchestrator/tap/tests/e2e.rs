@@ -366,6 +366,13 @@ fn bad_input_is_named() {
         "{}",
         stderr(&o)
     );
+    // The same check as `tap serve` applies to a viewer's command.
+    let o = env.tap(&["pub", "cmd/velocity", "{\"v_mps\": 3.0}", "--once"]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("outside the teleop limits"),
+        "{}",
+        stderr(&o)
+    );
     let o = env.tap(&["pub", "cmd/velocity", "{v_mps: 1}", "--once"]);
     assert!(
         stderr(&o).contains("bad JSON") && stderr(&o).contains("omega_radps"),

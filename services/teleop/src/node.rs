@@ -225,10 +225,13 @@ mod keyboard_io {
         shown: String,
     }
 
-    const HELP: &str = "\r\nteleop keyboard (teleop_twist_keyboard layout)\r\n\
-        \r\n   u    i    o        i / ,  forward / back      q / z  all speeds x1.1 / x0.9\r\n\
-           j    k    l        j / l  turn left / right   w / x  linear only\r\n\
-           m    ,    .        k, space: stop             e / c  angular only\r\n";
+    // One literal per line: a `\` continuation would strip the layout's leading spaces.
+    const HELP: &str = concat!(
+        "\r\nteleop keyboard (teleop_twist_keyboard layout)\r\n\r\n",
+        "   u    i    o        i / ,  forward / back      q / z  all speeds x1.1 / x0.9\r\n",
+        "   j    k    l        j / l  turn left / right   w / x  linear only\r\n",
+        "   m    ,    .        k, space: stop             e / c  angular only\r\n",
+    );
 
     impl Keys {
         pub fn open(cfg: KeyConfig, limits: Limits) -> runtime::Result<Self> {
@@ -300,7 +303,8 @@ mod keyboard_io {
     impl Drop for Keys {
         fn drop(&mut self) {
             let _ = crossterm::terminal::disable_raw_mode();
-            println!();
+            // The last line on screen may say "driving": say that it ended.
+            println!("\r\nteleop stopped: no more commands (the chair is brought to rest)");
         }
     }
 }
