@@ -142,13 +142,15 @@ pub struct ExperimentOptions {
     pub hook: Option<RunHook>,
 }
 
+/// (service name, its args) -> the args to run it with.
+pub type ArgRewrite = Box<dyn Fn(&str, &[String]) -> Vec<String>>;
+
 /// A command-line change to every run (`experiment navigate --map`), kept outside the runner:
 /// it rewrites services' args and swaps the metric set, handing the metrics a context.
 pub struct RunHook {
     /// The metric sets of the experiments it applies to (others are refused).
     pub applies_to: &'static [&'static str],
-    /// (service name, its args) -> the args to run it with.
-    pub rewrite_args: Box<dyn Fn(&str, &[String]) -> Vec<String>>,
+    pub rewrite_args: ArgRewrite,
     pub metrics: &'static str,
     /// Put into each run's `Recording::context`.
     pub context: Value,

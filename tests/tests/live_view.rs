@@ -87,7 +87,7 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let mut d = TestDomain::new("fox");
     let log = std::env::temp_dir().join(format!("{}-orch.log", d.name));
-    d.spawn_orchestrator(
+    let orch = d.spawn_orchestrator(
         &[
             "run",
             "config/pipelines/navigate.toml",

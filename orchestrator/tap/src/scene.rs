@@ -635,6 +635,8 @@ pub fn tf_schema() -> Value {
 }
 
 #[cfg(test)]
+// Messages are built from their zeroed Default (header included) and filled field by field.
+#[allow(clippy::field_reassign_with_default)]
 mod tests {
     use super::*;
 

@@ -498,13 +498,13 @@ impl Bridge<'_> {
     fn discover(&mut self, running: &[String]) -> R {
         let new: Vec<String> = running
             .iter()
-            .cloned()
             .filter(|n| {
                 !self
                     .sources
                     .iter()
-                    .any(|s| s.sub.topic() == n && s.channel.is_some())
+                    .any(|s| s.sub.topic() == n.as_str() && s.channel.is_some())
             })
+            .cloned()
             .collect();
         if new.is_empty() {
             return Ok(());
