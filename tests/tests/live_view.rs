@@ -126,7 +126,7 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
 
     assert_eq!(v["subprotocol"], "foxglove.websocket.v1");
     let info = &v["server_info"];
-    assert_eq!(info["op"], "serverInfo", "{v}");
+    assert_eq!(info["op"], "serverInfo", "{}", v["status"]);
     assert!(
         info["capabilities"]
             .as_array()
@@ -171,7 +171,11 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
     assert!(v["first_ts"]["robot/state"].as_u64().unwrap() > 1_600_000_000_000_000_000);
 
     // The scene: the lab map (from the running planner), the chair, the robot, the path.
-    assert!(v["scene_map_cubes"].as_u64().unwrap() > 0, "{v}");
+    assert!(
+        v["scene_map_cubes"].as_u64().unwrap() > 0,
+        "no map in the scene: entities {}",
+        v["scene_entities"]
+    );
     let ents: Vec<&str> = v["scene_entities"]
         .as_array()
         .unwrap()
@@ -200,7 +204,12 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
     assert_eq!(chair["frame_id"], "chair");
 
     // The goal: the planner took it (its status reports it), in place of the scenario's.
-    assert_eq!(v["goal_sent"], serde_json::json!([8.6, 2.0, 0.5]), "{v}");
+    assert_eq!(
+        v["goal_sent"],
+        serde_json::json!([8.6, 2.0, 0.5]),
+        "no nav/status arrived: {}",
+        v["counts"]
+    );
     let after = v["statuses_after_goal"].as_array().unwrap();
     let g = after.last().expect("nav/status after the goal");
     assert!(
@@ -297,7 +306,11 @@ fn a_viewer_that_stops_reading_never_slows_the_publisher() {
         "publisher slowed from {before:.0} to {during:.0} Hz"
     );
     // The client got something, then fell behind: the bridge dropped and counted for it.
-    assert!(v["counts"]["robot/state"].as_u64().unwrap_or(0) > 0, "{v}");
+    assert!(
+        v["counts"]["robot/state"].as_u64().unwrap_or(0) > 0,
+        "{}",
+        v["counts"]
+    );
     let dropped: u64 = lines
         .iter()
         .find(|l| l.contains("disconnected"))

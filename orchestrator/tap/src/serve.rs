@@ -343,6 +343,8 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
     let mut next_discovery = Instant::now() + DISCOVERY_EVERY;
     let mut next_report = Instant::now() + REPORT_EVERY;
     let mut planner_map_failed = false;
+    let mut next_map_try = Instant::now();
+    let mut map_try_every = Duration::from_secs(1);
     let mut next_tick = Instant::now();
     let result = loop {
         if shutdown.requested() || until.is_some_and(|u| Instant::now() >= u) {
@@ -380,26 +382,30 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
                 }
                 Err(e) => eprintln!("tap: listing topics: {e}"),
             }
-            if scene_map.is_none() && o.map.is_none() && !planner_map_failed {
-                match map_from_planner(probe) {
-                    Ok(Some(m)) => {
-                        eprintln!(
-                            "tap: scene map {} ({} x {} cells), from the running planner",
-                            m.label,
-                            m.grid.width(),
-                            m.grid.height()
-                        );
-                        scene_map = Some(m);
-                        for c in &lock_hub(&hub).clients {
-                            c.lock().map_due = true;
-                        }
+        }
+        // The scene's map, as soon as a planner runs: looked up after 1 s, 2 s, 4 s, then every
+        // 10 s (a lookup lists the domain's services, and a pipeline may have no planner).
+        if scene_map.is_none() && o.map.is_none() && !planner_map_failed && now >= next_map_try {
+            next_map_try = now + map_try_every;
+            map_try_every = (map_try_every * 2).min(DISCOVERY_EVERY);
+            match map_from_planner(probe) {
+                Ok(Some(m)) => {
+                    eprintln!(
+                        "tap: scene map {} ({} x {} cells), from the running planner",
+                        m.label,
+                        m.grid.width(),
+                        m.grid.height()
+                    );
+                    scene_map = Some(m);
+                    for c in &lock_hub(&hub).clients {
+                        c.lock().map_due = true;
                     }
-                    Ok(None) => {}
-                    Err(e) => {
-                        eprintln!("tap: no scene map: {e} (pass --map FILE.yaml)");
-                        // Asked once: a map the planner cannot give will not appear later.
-                        planner_map_failed = true;
-                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    eprintln!("tap: no scene map: {e} (pass --map FILE.yaml)");
+                    // Asked once: a map the planner cannot give will not appear later.
+                    planner_map_failed = true;
                 }
             }
         }
