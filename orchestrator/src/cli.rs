@@ -96,6 +96,15 @@ pub enum Command {
         /// Output directory [default: target/experiments/NAME]
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Navigation experiments: run on this map_server map (YAML beside its PGM) instead
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// With --map: start pose x,y,heading of O [default: the map's scenario TOML]
+        #[arg(long, requires = "map", allow_hyphen_values = true)]
+        start: Option<String>,
+        /// With --map: goal pose x,y,heading of O [default: the map's scenario TOML]
+        #[arg(long, requires = "map", allow_hyphen_values = true)]
+        goal: Option<String>,
     },
 }
 
@@ -352,6 +361,9 @@ pub fn main() -> ExitCode {
             tuning,
             file,
             out,
+            map,
+            start,
+            goal,
         } => {
             if list {
                 return match experiment::list() {
@@ -371,6 +383,17 @@ pub fn main() -> ExitCode {
             if seed == Some(0) {
                 return fail("--seed must be at least 1");
             }
+            let hook = match &map {
+                Some(m) => match crate::metrics::navigation::user_map_hook(
+                    m,
+                    start.as_deref(),
+                    goal.as_deref(),
+                ) {
+                    Ok(h) => Some(h),
+                    Err(e) => return fail(e),
+                },
+                None => None,
+            };
             let opts = ExperimentOptions {
                 seed,
                 seeds,
@@ -378,6 +401,7 @@ pub fn main() -> ExitCode {
                 out,
                 progress: true,
                 file,
+                hook,
             };
             match experiment::run(&name, &opts, &shutdown) {
                 Ok(o) => {

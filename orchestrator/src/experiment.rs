@@ -180,6 +180,7 @@ pub struct ExperimentOptions {
     pub progress: bool,
     /// An experiment file of the user's (instead of config/experiments/NAME.toml).
     pub file: Option<PathBuf>,
+    pub hook: Option<RunHook>,
 }
 
 impl ExperimentOptions {
@@ -212,6 +213,20 @@ impl Outcome {
     pub fn failed(&self) -> bool {
         !self.faults && !self.invalid.is_empty()
     }
+}
+
+/// (service name, its args) -> the args to run it with.
+pub type ArgRewrite = Box<dyn Fn(&str, &[String]) -> Vec<String>>;
+
+/// A command-line change to every run (`experiment navigate --map`), kept outside the runner:
+/// it rewrites services' args and swaps the metric set, handing the metrics a context.
+pub struct RunHook {
+    /// The metric sets of the experiments it applies to (others are refused).
+    pub applies_to: &'static [&'static str],
+    pub rewrite_args: ArgRewrite,
+    pub metrics: &'static str,
+    /// Put into each run's `Recording::context`.
+    pub context: Value,
 }
 
 fn apply(
@@ -293,7 +308,17 @@ pub fn run(
 ) -> Result<Outcome, String> {
     let file = resolve(name, opts.file.as_deref())?;
     let exp = ExperimentFile::load(&file)?;
-    let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
+    let mut metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
+    if let Some(h) = &opts.hook {
+        if !h.applies_to.contains(&exp.experiment.metrics.as_str()) {
+            return Err(format!(
+                "that option applies to experiments with metrics {}; '{name}' has '{}'",
+                h.applies_to.join(" or "),
+                exp.experiment.metrics
+            ));
+        }
+        metric = metrics::lookup(h.metrics).ok_or("the hook's metric set is unknown")?;
+    }
     let out = opts
         .out
         .clone()
@@ -328,9 +353,14 @@ pub fn run(
                 b.set_message(format!("{} {label}", exp.experiment.name));
             }
             let base = run_index as f64 * exp.experiment.duration_s;
+            let place = RunPlace {
+                exp: &exp,
+                file: &file,
+                metric,
+                hook: opts.hook.as_ref(),
+            };
             let (r, ev) = run_seed(
-                &exp,
-                &file,
+                &place,
                 v,
                 seed,
                 run_index,
@@ -401,13 +431,13 @@ fn write_run_plots(out: &Path, variant: &str, ev: &Evaluated) {
 /// The pipeline of one run: the file's and the variant's overrides, the seed, and the run's own
 /// plant (the sim writes its resolved truth into the run folder; a randomized plant is drawn).
 fn run_config(
-    exp: &ExperimentFile,
-    file: &Path,
+    place: &RunPlace<'_>,
     v: &Variant,
     seed: u64,
     run_index: u64,
     run_dir: &Path,
 ) -> Result<(PipelineConfig, Option<Draws>), String> {
+    let (exp, file) = (place.exp, place.file);
     let mut cfg =
         PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
     cfg.mode = Mode::Lockstep;
@@ -419,6 +449,11 @@ fn run_config(
     }
     apply(&mut cfg, &exp.experiment.services, file)?;
     apply(&mut cfg, &v.services, file)?;
+    if let Some(h) = place.hook {
+        for svc in &mut cfg.services {
+            svc.args = (h.rewrite_args)(&svc.name, &svc.args);
+        }
+    }
     // A stale file of an earlier run of this label must not pass for this run's.
     let _ = std::fs::remove_file(run_dir.join(crate::recording::SIM_SETTINGS_FILE));
     let draws = exp.randomize.as_ref().map(|r| r.draw(seed));
@@ -490,12 +525,19 @@ pub fn invalid_reason(report: &RunReport) -> Option<String> {
     (!why.is_empty()).then(|| why.join("; "))
 }
 
+/// What every run of an experiment shares.
+struct RunPlace<'a> {
+    exp: &'a ExperimentFile,
+    file: &'a Path,
+    metric: &'static MetricSet,
+    hook: Option<&'a RunHook>,
+}
+
 /// Runs one seed of one variant and evaluates it. Errors are the experiment's (it cannot go on);
 /// a failing run is a [`SeedRun`] with its reasons.
 #[allow(clippy::too_many_arguments)]
 fn run_seed(
-    exp: &ExperimentFile,
-    file: &Path,
+    place: &RunPlace<'_>,
     v: &Variant,
     seed: u64,
     run_index: u64,
@@ -504,8 +546,8 @@ fn run_seed(
     bar: Option<indicatif::ProgressBar>,
     base_s: f64,
 ) -> Result<(SeedRun, Option<Evaluated>), String> {
-    let metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
-    let (cfg, plant) = run_config(exp, file, v, seed, run_index, run_dir)?;
+    let (exp, metric) = (place.exp, place.metric);
+    let (cfg, plant) = run_config(place, v, seed, run_index, run_dir)?;
     let report = run::run(
         &cfg,
         shutdown,
@@ -542,6 +584,7 @@ fn run_seed(
             Some(d) => Err(format!("recording damaged: {d}")),
             None => {
                 rec.seed = Some(seed);
+                rec.context = place.hook.map(|h| h.context.clone());
                 (metric.compute)(&rec, exp.experiment.duration_s)
             }
         });
