@@ -424,6 +424,13 @@ pub struct ReferenceConfig {
     /// Commands beyond these are rejected as out of range (paper's max: 0.45 m/s, 0.3 rad/s).
     pub max_speed_mps: f64,
     pub max_yaw_rate_radps: f64,
+    /// Improved mode: natural frequencies [v, omega] of a critically damped second-order filter on
+    /// the rate-limited reference, rad/s (0: none). The lean reaches the handles through the
+    /// balancer's lag (about 0.36 s): a ramp shorter than that is delivered after it ends, the robot
+    /// is still leaning forward when the chair should stop accelerating, and the chair overshoots.
+    /// The smooth reference has a continuous acceleration that the lean can follow.
+    #[serde(default)]
+    pub smoothing_natural_freq_radps: [f64; 2],
 }
 
 impl Default for ReferenceConfig {
@@ -436,6 +443,7 @@ impl Default for ReferenceConfig {
             command_timeout_s: 0.25,
             max_speed_mps: 0.6,
             max_yaw_rate_radps: 0.6,
+            smoothing_natural_freq_radps: [0.0, 0.0],
         }
     }
 }
@@ -489,6 +497,11 @@ pub struct FeedbackConfig {
     /// error pulled a held chair back at 3 cm/s, and a 10 % error of k overshot every step by 10 %.
     #[serde(default)]
     pub force_loop_time_constant_s: [f64; 2],
+    /// Lead [v s, omega s] of the feedforward over the smooth reference: the inertial force is fed
+    /// forward at accel + lead x jerk, a first-order inverse of the lean's lag (2 zeta / w_n of the
+    /// balancer's closed loop, about 0.36 s), so that the lean arrives when the chair needs it.
+    #[serde(default)]
+    pub feedforward_lead_s: [f64; 2],
     /// |correction| limit of the force loop [N, N m].
     #[serde(default = "default_force_loop_limit")]
     pub force_loop_limit: [f64; 2],
@@ -524,6 +537,7 @@ impl Default for FeedbackConfig {
             reference_model_natural_freq_radps: [0.0, 0.0],
             reference_model_damping: default_reference_model_damping(),
             force_loop_time_constant_s: [0.0, 0.0],
+            feedforward_lead_s: [0.0, 0.0],
             force_loop_limit: default_force_loop_limit(),
             force_loop_lag: default_force_loop_lag(),
         }
@@ -592,6 +606,9 @@ impl PusherConfig {
         positive("reference.command_timeout_s", r.command_timeout_s)?;
         positive("reference.max_speed_mps", r.max_speed_mps)?;
         positive("reference.max_yaw_rate_radps", r.max_yaw_rate_radps)?;
+        for w in r.smoothing_natural_freq_radps {
+            non_negative("reference.smoothing_natural_freq_radps", w)?;
+        }
         let fb = &self.feedback;
         for i in 0..2 {
             non_negative("feedback.kp_per_s", fb.kp_per_s[i])?;
@@ -605,6 +622,7 @@ impl PusherConfig {
         non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
         non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
         for i in 0..2 {
+            non_negative("feedback.feedforward_lead_s", fb.feedforward_lead_s[i])?;
             non_negative(
                 "feedback.force_loop_time_constant_s",
                 fb.force_loop_time_constant_s[i],
@@ -762,6 +780,9 @@ pub struct Pusher {
     /// State of that lag: [value, rate] per channel.
     #[serde(default)]
     expected_wrench: [[f64; 2]; 2],
+    /// The smooth reference: [velocity, acceleration] per channel.
+    #[serde(default)]
+    smooth_reference: [[f64; 2]; 2],
 }
 
 impl Pusher {
@@ -778,6 +799,7 @@ impl Pusher {
             force_correction: [0.0; 2],
             chair_demand_history: std::collections::VecDeque::new(),
             expected_wrench: [[0.0; 2]; 2],
+            smooth_reference: [[0.0; 2]; 2],
         })
     }
 
@@ -885,7 +907,7 @@ impl Pusher {
         // Reference: the paper mode follows a fresh command directly; everything else is rate limited,
         // and a stale command always ramps to rest (never a jump).
         let previous = self.reference;
-        let reference = match (fresh_command, cfg.mode) {
+        let mut reference = match (fresh_command, cfg.mode) {
             (Some(c), PushMode::Paper) => c,
             (Some(c), PushMode::Improved) => ChairVelocity::new(
                 rate_limit(previous.v_mps, c.v_mps, cfg.reference.accel_limit_mps2 * dt),
@@ -904,10 +926,31 @@ impl Pusher {
                 ),
             ),
         };
-        let reference_accel = [
+        let raw_reference = reference;
+        let mut reference_accel = [
             (reference.v_mps - previous.v_mps) / dt,
             (reference.omega_radps - previous.omega_radps) / dt,
         ];
+        let mut reference_jerk = [0.0; 2];
+        let mut smooth = self.smooth_reference;
+        if cfg.mode == PushMode::Improved {
+            let raw = [reference.v_mps, reference.omega_radps];
+            let mut out = raw;
+            for i in 0..2 {
+                let w = cfg.reference.smoothing_natural_freq_radps[i];
+                if w > 0.0 {
+                    let [x, xd] = smooth[i];
+                    let (x, xd_new) = second_order_lag(x, xd, raw[i], w, 1.0, dt);
+                    reference_jerk[i] = (xd_new - xd) / dt;
+                    smooth[i] = [x, xd_new];
+                    out[i] = x;
+                    reference_accel[i] = xd_new;
+                } else {
+                    smooth[i] = [raw[i], reference_accel[i]];
+                }
+            }
+            reference = ChairVelocity::new(out[0], out[1]);
+        }
 
         let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
         if cfg.mode == PushMode::Improved {
@@ -937,7 +980,9 @@ impl Pusher {
             m[(0, 0)] += fb.extra_forward_mass_kg;
             m[(1, 1)] += fb.extra_yaw_inertia_kgm2;
             let accel = Vector2::new(reference_accel[0], reference_accel[1]);
-            demanded += m * accel;
+            let lead = fb.feedforward_lead_s;
+            demanded += m
+                * (accel + Vector2::new(lead[0] * reference_jerk[0], lead[1] * reference_jerk[1]));
             let tau = fb.reference_model_time_constant_s;
             let prev = [self.model_reference.v_mps, self.model_reference.omega_radps];
             let target = [reference.v_mps, reference.omega_radps];
@@ -1016,7 +1061,7 @@ impl Pusher {
         // Commit state only after every fallible step succeeded.
         if cfg.mode == PushMode::Improved {
             let fb = &cfg.feedback;
-            let stopped = fresh_command.is_none() && reference == ChairVelocity::default();
+            let stopped = fresh_command.is_none() && raw_reference == ChairVelocity::default();
             for (i, e) in error.iter().enumerate() {
                 // Conditional integration (anti-windup): hold the integral while the lean saturates.
                 self.integral[i] = integral[i];
@@ -1029,7 +1074,8 @@ impl Pusher {
                 }
             }
         }
-        self.reference = reference;
+        self.reference = raw_reference;
+        self.smooth_reference = smooth;
         self.model_reference = model_reference;
         self.model_reference_rate = model_rate;
         if cfg.mode == PushMode::Improved {

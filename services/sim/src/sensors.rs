@@ -69,7 +69,8 @@ pub struct SensorNoiseConfig {
     /// 0.5 N over 10 min, the order of strain-gauge thermal drift (estimate).
     pub hand_force_bias_drift_n_per_sqrt_s: f64,
     /// Per-run scale error of each hand force component (torque-sensor calibration and the arm
-    /// model's Jacobian): 3 % (estimate).
+    /// model's Jacobian): 2 % (estimate; calibrated strain-gauge sensors are within 1-2 %). It
+    /// scales the estimated chair mass one to one: it bounds how well any estimator can do.
     pub hand_force_scale_std: f64,
     /// First-order lag of the sensed force (the torque sensors' filtering), s (estimate).
     pub hand_force_lag_s: f64,
@@ -116,7 +117,7 @@ impl Default for SensorNoiseConfig {
             hand_force_std_n: 0.5,
             hand_force_bias_std_n: 0.3,
             hand_force_bias_drift_n_per_sqrt_s: 0.02,
-            hand_force_scale_std: 0.03,
+            hand_force_scale_std: 0.02,
             hand_force_lag_s: 0.005,
             odom_pos_std_m: 0.002,
             odom_heading_std_rad: 0.002,
