@@ -201,15 +201,18 @@ pub(crate) fn mirror_y() -> Matrix3<f64> {
 
 /// Left-arm names from right-arm names (the URDF's JRA*/RArm*/toolR; anything else gets `L_`).
 pub(crate) fn mirror_name(name: &str) -> String {
-    for (r, l) in [("JRA", "JLA"), ("RArm", "LArm"), ("toolR", "toolL")] {
-        if name.contains(r) {
-            return name.replace(r, l);
-        }
-    }
     if name == "base_link" {
         return name.to_string();
     }
-    format!("L_{name}")
+    let mut out = name.to_string();
+    for (r, l) in [("JRA", "JLA"), ("RArm", "LArm"), ("toolR", "toolL")] {
+        out = out.replace(r, l);
+    }
+    if out == name {
+        format!("L_{name}")
+    } else {
+        out
+    }
 }
 
 fn finite3(v: &[f64; 3]) -> bool {
