@@ -39,15 +39,21 @@
 // Per-joint / per-axis index loops mirror the equations more clearly than iterator chains.
 #![allow(clippy::needless_range_loop)]
 
+pub mod control;
 pub mod description;
 pub mod dynamics;
 pub mod model;
+pub mod wrench;
 
+pub use control::{
+    ControlError, ImpedanceInput, ImpedanceLaw, ImpedanceLawConfig, ImpedanceOutput,
+};
 pub use description::{
     ArmDescription, ArmPair, ArmsFile, DescriptionError, Invalid, Location, Mount, load_arms,
 };
 pub use dynamics::{BaseMotion, DynamicsError, ForwardDynamics, InverseDynamics, Wrench};
 pub use model::{ArmModel, JointFriction, JointLimits, Kinematics, LimitViolation, RigidBody};
+pub use wrench::{WrenchEstimate, WrenchEstimator, WrenchEstimatorConfig};
 
 use nalgebra::{SMatrix, SVector};
 

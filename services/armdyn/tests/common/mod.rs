@@ -95,3 +95,79 @@ pub fn rk4_step(
         qd: qd + (k1a + k2a * 2.0 + k3a * 2.0 + k4a) * (dt / 6.0),
     }
 }
+
+/// The controller's nominal model in these tests: the paper's 12.9 kg arm (the file's masses
+/// scaled down by 4.4 %), a forearm CoM 5 mm off, and a friction model that underestimates the
+/// file's (0.5 instead of 0.7 N m s/rad, 0.35 instead of 0.5 N m, smoothed over 0.1 rad/s).
+pub fn nominal_of(truth: &ArmModel) -> ArmModel {
+    let mut m = truth.clone();
+    m.scale_mass(12.9 / truth.total_mass_kg());
+    m.shift_com(3, nalgebra::Vector3::new(0.005, 0.0, 0.0));
+    m.friction = armdyn::JointFriction {
+        viscous_nms_per_rad: JointVector::from_element(0.5),
+        coulomb_nm: JointVector::from_element(0.35),
+        smoothing_radps: 0.1,
+    };
+    m
+}
+
+/// K and zeta of `config/robot.toml` [arm.impedance] (what the arm service is configured with).
+pub fn configured_impedance() -> ([f64; 3], f64) {
+    let src = std::fs::read_to_string(workspace_file("config/robot.toml")).unwrap();
+    let t: toml::Table = toml::from_str(&src).unwrap();
+    let imp = t["arm"]["impedance"].as_table().unwrap();
+    let k: Vec<f64> = imp["stiffness_n_per_m"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_float().unwrap())
+        .collect();
+    ([k[0], k[1], k[2]], imp["damping_ratio"].as_float().unwrap())
+}
+
+/// Unit step response of a second-order system.
+pub fn second_order_step(zeta: f64, wn: f64, t: f64) -> f64 {
+    if t <= 0.0 {
+        return 0.0;
+    }
+    if (zeta - 1.0).abs() < 1e-9 {
+        1.0 - (-wn * t).exp() * (1.0 + wn * t)
+    } else if zeta < 1.0 {
+        let wd = wn * (1.0 - zeta * zeta).sqrt();
+        1.0 - (-zeta * wn * t).exp()
+            * ((wd * t).cos() + zeta / (1.0 - zeta * zeta).sqrt() * (wd * t).sin())
+    } else {
+        let r = (zeta * zeta - 1.0).sqrt();
+        let (s1, s2) = (-wn * (zeta - r), -wn * (zeta + r));
+        1.0 + (s2 * (s1 * t).exp() - s1 * (s2 * t).exp()) / (s1 - s2)
+    }
+}
+
+/// Least-squares (zeta, wn) of a step response `y` (samples at `t`, normalised by its final value):
+/// a grid, then a finer grid around the best point.
+pub fn fit_second_order(t: &[f64], y: &[f64]) -> (f64, f64, f64) {
+    let sse = |z: f64, w: f64| -> f64 {
+        t.iter()
+            .zip(y)
+            .map(|(t, y)| (y - second_order_step(z, w, *t)).powi(2))
+            .sum()
+    };
+    let (mut best, mut bz, mut bw) = (f64::INFINITY, 0.0, 0.0);
+    let mut search = |z0: f64, z1: f64, nz: usize, w0: f64, w1: f64, nw: usize| {
+        for i in 0..=nz {
+            let z = z0 + (z1 - z0) * i as f64 / nz as f64;
+            for k in 0..=nw {
+                let w = w0 + (w1 - w0) * k as f64 / nw as f64;
+                let e = sse(z, w);
+                if e < best {
+                    (best, bz, bw) = (e, z, w);
+                }
+            }
+        }
+        (bz, bw)
+    };
+    let (z, w) = search(0.2, 2.0, 90, 1.0, 60.0, 118);
+    let (z, w) = search(z - 0.03, z + 0.03, 60, w - 0.6, w + 0.6, 60);
+    let rms = (sse(z, w) / t.len() as f64).sqrt();
+    (z, w, rms)
+}
