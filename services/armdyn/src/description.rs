@@ -541,20 +541,35 @@ impl ArmsFile {
     }
 
     /// The two arm models: the right as written, the left as its exact mirror image
-    /// ([`ArmModel::mirrored`]).
-    pub fn arms(&self) -> ArmPair {
-        let right = ArmModel::new(&self.right, &self.mount)
-            .expect("a checked description builds (ArmsFile::parse)");
-        ArmPair {
+    /// ([`ArmModel::mirrored`]). Fails only for a description that [`ArmsFile::parse`] would
+    /// have refused (built by hand).
+    pub fn arms(&self) -> Result<ArmPair, Invalid> {
+        let right = ArmModel::new(&self.right, &self.mount)?;
+        Ok(ArmPair {
             left: right.mirrored(),
             right,
-        }
+        })
     }
 }
 
 /// Loads `config/arms.toml` (or another file of its form) and builds both arms.
 pub fn load_arms(path: &Path) -> Result<ArmPair, DescriptionError> {
-    Ok(ArmsFile::load(path)?.arms())
+    let src = std::fs::read_to_string(path).map_err(|e| DescriptionError {
+        file: path.into(),
+        line: None,
+        key: String::new(),
+        message: format!("cannot read: {e}"),
+    })?;
+    let file = ArmsFile::parse(path, &src)?;
+    file.arms().map_err(|e| {
+        let (line, key) = locate(&src, "right", &e.at);
+        DescriptionError {
+            file: path.into(),
+            line,
+            key,
+            message: e.message,
+        }
+    })
 }
 
 /// Line (1-based) of a byte offset.

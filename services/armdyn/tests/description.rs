@@ -88,7 +88,7 @@ fn the_mount_height_moves_the_whole_arm() {
         "base_link_above_ball_centre_m = 0.0",
         "base_link_above_ball_centre_m = -0.105",
     );
-    let low = parse(&src).unwrap().arms();
+    let low = parse(&src).unwrap().arms().unwrap();
     let a = arms();
     let q = a.right.mid_range();
     let (k0, k1) = (a.right.kinematics(&q), low.right.kinematics(&q));
