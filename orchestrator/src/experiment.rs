@@ -976,6 +976,90 @@ mod tests {
         (p, r)
     }
 
+    fn seed_run(seed: u64, figures: &[(&str, f64)]) -> SeedRun {
+        SeedRun {
+            seed,
+            figures: figures.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_failed_seed_counts_as_the_worst_value_and_is_never_dropped() {
+        let metric = metrics::lookup("push_step_loaded").unwrap();
+        let mut runs = vec![
+            seed_run(1, &[("t90_v_s", 1.0), ("mass_true_kg", 50.0)]),
+            seed_run(2, &[("t90_v_s", 2.0), ("mass_true_kg", 60.0)]),
+            seed_run(3, &[("t90_v_s", f64::NAN), ("mass_true_kg", 70.0)]),
+        ];
+        runs[2].failures.push(metric.why_nan("t90_v_s"));
+        let m = aggregate_variant(&runs, metric, &BTreeMap::new());
+        // Dropping the failure would give the median 1.5; counting it as the worst gives 2.0.
+        assert_eq!(m["t90_v_s"], json!(2.0));
+        assert_eq!(
+            m["t90_v_s_p90"],
+            Value::Null,
+            "the p90 lands on the failure"
+        );
+        assert_eq!(m["t90_v_s_worst"], Value::Null);
+        assert_eq!(m["n_seeds"], json!(3));
+        assert_eq!(m["n_failed"], json!(1));
+        let f = &m["failures"][0];
+        assert_eq!(f["seed"], json!(3));
+        assert!(
+            f["reason"].as_str().unwrap().contains("never reached 90 %"),
+            "{f}"
+        );
+        // A descriptive figure is a plain median over what exists, with no worst.
+        assert_eq!(m["mass_true_kg"], json!(60.0));
+        assert!(m.get("mass_true_kg_worst").is_none());
+        assert_eq!(m["per_seed"][2]["figures"]["t90_v_s"], Value::Null);
+
+        // An invalid run's figures are not results, whatever they are.
+        let mut invalid = seed_run(4, &[("t90_v_s", 0.1), ("realtime_factor", 30.0)]);
+        invalid.invalid = Some("'pusher' restarted 1 time(s)".into());
+        runs.push(invalid);
+        let m = aggregate_variant(&runs, metric, &BTreeMap::new());
+        assert_eq!(m["n_failed"], json!(2));
+        assert_eq!(m["n_invalid"], json!(1));
+        // [1, 2, inf, inf]: the median is between 2 and a failure.
+        assert_eq!(m["t90_v_s"], Value::Null);
+        assert_eq!(
+            m["realtime_factor"],
+            json!(30.0),
+            "the realtime factor is measured anyway"
+        );
+
+        // Higher is better: the worst is the smallest, a failure is -inf.
+        let nav = metrics::lookup("navigation").unwrap();
+        let runs = vec![
+            seed_run(1, &[("min_clearance_m", 0.3)]),
+            seed_run(2, &[("min_clearance_m", 0.1)]),
+            seed_run(3, &[("min_clearance_m", 0.2)]),
+        ];
+        let m = aggregate_variant(&runs, nav, &BTreeMap::new());
+        assert_eq!(m["min_clearance_m_worst"], json!(0.1));
+        assert_eq!(m["min_clearance_m"], json!(0.2));
+    }
+
+    #[test]
+    fn evaluation_seeds_by_default_tuning_seeds_on_request() {
+        let (_, r) = file_with("eval", "seeds = 3");
+        let exp = r.unwrap().experiment;
+        let opts = |seed, tuning| ExperimentOptions {
+            seed,
+            seeds: None,
+            tuning,
+            out: None,
+            progress: false,
+            file: None,
+            hook: None,
+        };
+        assert_eq!(opts(None, false).seeds_of(&exp), vec![1001, 1002, 1003]);
+        assert_eq!(opts(None, true).seeds_of(&exp), vec![1, 2, 3]);
+        assert_eq!(opts(Some(7), true).seeds_of(&exp), vec![7, 8, 9]);
+    }
+
     #[test]
     fn the_file_states_its_default_seed_count_and_zero_is_refused() {
         let (_, r) = file_with("none", "");

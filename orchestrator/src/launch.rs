@@ -201,6 +201,14 @@ pub fn spawn(
         .append(true)
         .open(&log_path)
         .map_err(|e| format!("opening {}: {e}", log_path.display()))?;
+    // The command line heads each instance's log: what exactly ran (a run's files, its seed).
+    let mut file = file;
+    let _ = writeln!(
+        file,
+        "# generation {generation}: {} {}",
+        bin.display(),
+        svc.args.join(" ")
+    );
     let file = Arc::new(Mutex::new(file));
     let mut cmd = Command::new(bin);
     cmd.args(&svc.args)

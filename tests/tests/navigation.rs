@@ -27,7 +27,7 @@ fn navigate_reaches_the_goal_without_collision() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
     let run: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("runs/seed1/navigation.json")).unwrap(),
+        &std::fs::read_to_string(dir.join("runs/seed1001/navigation.json")).unwrap(),
     )
     .unwrap();
     println!("{}", serde_json::to_string_pretty(&m).unwrap());
@@ -47,9 +47,9 @@ fn navigate_reaches_the_goal_without_collision() {
     assert!(f("max_accel_mps2") < 1.0);
     assert!(f("realtime_factor") > 0.0);
     for png in [
-        "map_seed1.png",
+        "map_seed1001.png",
         "navigation.png",
-        "runs/seed1/map_paths.png",
+        "runs/seed1001/map_paths.png",
     ] {
         let len = std::fs::metadata(dir.join(png))
             .map(|m| m.len())
@@ -58,7 +58,7 @@ fn navigate_reaches_the_goal_without_collision() {
     }
 
     // The command stream the pusher tracked.
-    let (rec, damage) = Recording::load(&dir.join("runs/seed1/record.jsonl")).unwrap();
+    let (rec, damage) = Recording::load(&dir.join("runs/seed1001/record.jsonl")).unwrap();
     assert!(damage.is_none(), "{damage:?}");
     let v = rec.series("cmd/velocity", "/v_mps");
     let w = rec.series("cmd/velocity", "/omega_radps");
@@ -306,7 +306,7 @@ fn navigate_runs_and_is_evaluated_on_a_map_the_user_brings() {
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
     let run: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("runs/seed1/navigation.json")).unwrap(),
+        &std::fs::read_to_string(dir.join("runs/seed1001/navigation.json")).unwrap(),
     )
     .unwrap();
     println!("{}", serde_json::to_string_pretty(&m).unwrap());
@@ -328,8 +328,8 @@ fn navigate_runs_and_is_evaluated_on_a_map_the_user_brings() {
     assert!(ratio > 0.8 && ratio < 1.3, "path ratio {ratio}");
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
     assert!(report.contains("--map"), "{report}");
-    let png = std::fs::metadata(dir.join("map_seed1.png"))
+    let png = std::fs::metadata(dir.join("map_seed1001.png"))
         .map(|m| m.len())
         .unwrap_or(0);
-    assert!(png > 5_000, "map_seed1.png: {png} bytes");
+    assert!(png > 5_000, "map_seed1001.png: {png} bytes");
 }

@@ -497,6 +497,10 @@ pub struct FeedbackConfig {
     /// error pulled a held chair back at 3 cm/s, and a 10 % error of k overshot every step by 10 %.
     #[serde(default)]
     pub force_loop_time_constant_s: [f64; 2],
+    /// Integrate the velocity error only while the reference model is within this of the command
+    /// it approaches [m/s, rad/s] (0: always).
+    #[serde(default)]
+    pub integrate_when_settled: [f64; 2],
     /// Lead [v s, omega s] of the feedforward over the smooth reference: the inertial force is fed
     /// forward at accel + lead x jerk, a first-order inverse of the lean's lag (2 zeta / w_n of the
     /// balancer's closed loop, about 0.36 s), so that the lean arrives when the chair needs it.
@@ -538,6 +542,7 @@ impl Default for FeedbackConfig {
             reference_model_damping: default_reference_model_damping(),
             force_loop_time_constant_s: [0.0, 0.0],
             feedforward_lead_s: [0.0, 0.0],
+            integrate_when_settled: [0.0, 0.0],
             force_loop_limit: default_force_loop_limit(),
             force_loop_lag: default_force_loop_lag(),
         }
@@ -623,6 +628,10 @@ impl PusherConfig {
         non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
         for i in 0..2 {
             non_negative("feedback.feedforward_lead_s", fb.feedforward_lead_s[i])?;
+            non_negative(
+                "feedback.integrate_when_settled",
+                fb.integrate_when_settled[i],
+            )?;
             non_negative(
                 "feedback.force_loop_time_constant_s",
                 fb.force_loop_time_constant_s[i],
@@ -1061,11 +1070,22 @@ impl Pusher {
         // Commit state only after every fallible step succeeded.
         if cfg.mode == PushMode::Improved {
             let fb = &cfg.feedback;
-            let stopped = fresh_command.is_none() && raw_reference == ChairVelocity::default();
+            // Holding still (no command, or a zero one, and the reference at rest): the velocity
+            // integral decays. Against a breakaway force the chair creeps or sticks at rest, and an
+            // integral learned there pre-loads the next push, which then breaks free and overshoots.
+            let holding = fresh_command.is_none_or(|c| c == ChairVelocity::default());
+            let stopped = holding && raw_reference == ChairVelocity::default();
+            let raw = [raw_reference.v_mps, raw_reference.omega_radps];
+            let model = [model_reference.v_mps, model_reference.omega_radps];
             for (i, e) in error.iter().enumerate() {
-                // Conditional integration (anti-windup): hold the integral while the lean saturates.
+                // Conditional integration (anti-windup): hold the integral while the lean saturates,
+                // and (with `integrate_when_settled`) while the reference model is still moving: a
+                // transient is the feedforward's, and an integrator that learns from the mismatch of
+                // a transient winds up and overshoots after it.
                 self.integral[i] = integral[i];
-                if !lean.saturated && input.measured.is_some() {
+                let settled = fb.integrate_when_settled[i] <= 0.0
+                    || (raw[i] - model[i]).abs() <= fb.integrate_when_settled[i];
+                if !lean.saturated && input.measured.is_some() && settled {
                     self.integral[i] = (self.integral[i] + e * dt)
                         .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
                 }

@@ -117,6 +117,13 @@ pub struct NodeConfig {
     /// Improved mode: feed forward the improved EKF's Coulomb rolling force and scrub torque
     /// (false: the integrator alone supplies what the viscous model lacks).
     pub coulomb_feedforward: bool,
+    /// ... this many of their standard deviations below the estimate (not below 0): at the start
+    /// the estimate is still uncertain, and a chair pushed with more than its friction breaks away
+    /// and overshoots, while one pushed with less only waits for the integrator.
+    pub coulomb_feedforward_sigmas: f64,
+    /// ... but never less scrub torque than this, N m: the casters of every chair resist a turn
+    /// (model notes: 1-5 N m), and before its first turn the EKF knows nothing of it.
+    pub scrub_torque_floor_nm: f64,
 }
 
 impl Default for NodeConfig {
@@ -128,6 +135,8 @@ impl Default for NodeConfig {
             params_max_age_ms: 500,
             feedforward_inertia_sigmas: 0.0,
             coulomb_feedforward: true,
+            coulomb_feedforward_sigmas: 0.0,
+            scrub_torque_floor_nm: 0.0,
         }
     }
 }
@@ -144,6 +153,16 @@ impl NodeConfig {
             && (0.0..=5.0).contains(&self.feedforward_inertia_sigmas))
         {
             return Err("pusher_node.feedforward_inertia_sigmas must be within [0, 5]".into());
+        }
+        if !(self.scrub_torque_floor_nm.is_finite()
+            && (0.0..=20.0).contains(&self.scrub_torque_floor_nm))
+        {
+            return Err("pusher_node.scrub_torque_floor_nm must be within [0, 20] N m".into());
+        }
+        if !(self.coulomb_feedforward_sigmas.is_finite()
+            && (0.0..=5.0).contains(&self.coulomb_feedforward_sigmas))
+        {
+            return Err("pusher_node.coulomb_feedforward_sigmas must be within [0, 5]".into());
         }
         Ok(())
     }
@@ -377,7 +396,15 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 &p.phi_cov,
             );
             node.friction = if node_cfg.coulomb_feedforward {
-                extra_friction(&p)
+                let mut p = p;
+                for i in 0..2 {
+                    p.coulomb[i] -= node_cfg.coulomb_feedforward_sigmas * p.coulomb_std[i];
+                }
+                let mut f = extra_friction(&p);
+                if f.smoothing[1] > 0.0 {
+                    f.scrub_torque_nm = f.scrub_torque_nm.max(node_cfg.scrub_torque_floor_nm);
+                }
+                f
             } else {
                 Default::default()
             };

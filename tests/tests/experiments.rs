@@ -1,0 +1,181 @@
+//! The experiment runner end to end (real processes, lockstep, the stub pipeline): a run in which a
+//! service crashed and was restarted is not a result. It is marked invalid in metrics.json and
+//! report.md, it counts as a failed seed, and the experiment exits non-zero unless its file says
+//! it is about faults.
+
+use e2e_tests::{Scratch, orchestrator, workspace_root};
+use std::path::Path;
+use std::time::Duration;
+
+/// An experiment file on the stub pipeline whose controller crashes `crash_ms` after it starts
+/// (every instance: the supervisor's restarts crash too).
+fn write_experiment(dir: &Path, faults: bool, crash_ms: u64) -> std::path::PathBuf {
+    let p = dir.join(format!("crashing-{faults}.toml"));
+    std::fs::write(
+        &p,
+        format!(
+            "[experiment]\nname = \"crashing\"\ndescription = \"stub controller crashes mid-run\"\n\
+             pipeline = \"config/stub.toml\"\nduration_s = 6.0\nmetrics = \"stub_balance\"\n\
+             seeds = 2\nfaults = {faults}\n\n\
+             [experiment.services.stub-controller]\nextra_args = [\"--crash-after-ms\", \"{crash_ms}\"]\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn metrics(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let scratch = Scratch::new("exp-restart");
+    let file = write_experiment(&scratch.0, false, 300);
+    let out = scratch.0.join("out");
+    let (status, stdout, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        Duration::from_secs(300),
+    );
+    assert!(
+        !status.success(),
+        "a run that lost its controller must fail the experiment\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(stderr.contains("not results"), "{stderr}");
+    let m = metrics(&out);
+    assert_eq!(m["n_seeds"], 2, "{m}");
+    assert_eq!(m["n_invalid"], 2, "{m}");
+    assert_eq!(m["n_failed"], 2, "{m}");
+    let reasons: Vec<String> = m["failures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["reason"].as_str().unwrap().to_string())
+        .collect();
+    assert!(
+        reasons
+            .iter()
+            .all(|r| r.starts_with("invalid run") && r.contains("stub-controller")),
+        "{reasons:?}"
+    );
+    // Evaluation seeds by default; nothing of an invalid run counts as a figure.
+    assert_eq!(m["per_seed"][0]["seed"], 1001, "{m}");
+    assert!(m["max_lean_deg"].is_null(), "{m}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("**invalid run**"), "{report}");
+
+    // The same file about faults: the runs are still marked, the experiment does not fail.
+    let file = write_experiment(&scratch.0, true, 300);
+    let out = scratch.0.join("out-faults");
+    let (status, _, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seeds",
+            "1",
+        ],
+        Duration::from_secs(300),
+    );
+    assert!(status.success(), "{stderr}");
+    assert_eq!(metrics(&out)["n_invalid"], 1);
+
+    // Without the fault the same experiment passes: the test is about the restart, not the plant.
+    let file = write_experiment(&scratch.0, false, 3_600_000);
+    let out = scratch.0.join("out-clean");
+    let (status, _, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seeds",
+            "1",
+            "--tuning",
+        ],
+        Duration::from_secs(300),
+    );
+    assert!(status.success(), "{stderr}");
+    let m = metrics(&out);
+    assert_eq!(
+        (m["n_invalid"].clone(), m["n_failed"].clone()),
+        (0.into(), 0.into())
+    );
+    assert_eq!(
+        m["per_seed"][0]["seed"], 1,
+        "--tuning runs the tuning seeds"
+    );
+}
+
+#[test]
+fn each_seed_draws_its_plant_and_the_robot_gets_only_the_measured_geometry() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let scratch = Scratch::new("exp-randomize");
+    let file = scratch.0.join("random-hold.toml");
+    std::fs::write(
+        &file,
+        "[experiment]\nname = \"random-hold\"\ndescription = \"standing on drawn plants\"\n\
+         pipeline = \"config/pipelines/balance.toml\"\nduration_s = 2.0\nmetrics = \"balance_hold\"\n\
+         seeds = 2\n\n[randomize]\nmeasurement_std_m = 0.005\n[randomize.draw]\n\
+         \"load.mass_kg\" = { uniform = [20.0, 30.0] }\n\
+         \"geometry.handle_spacing_m\" = { uniform = [0.40, 0.50] }\n",
+    )
+    .unwrap();
+    let out = scratch.0.join("out");
+    let (status, stdout, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        Duration::from_secs(300),
+    );
+    assert!(status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    let m = metrics(&out);
+    let mut masses = Vec::new();
+    for s in m["per_seed"].as_array().unwrap() {
+        let seed = s["seed"].as_u64().unwrap();
+        let mass = s["plant"]["load.mass_kg"].as_f64().unwrap();
+        let spacing = s["plant"]["geometry.handle_spacing_m"].as_f64().unwrap();
+        assert!((20.0..=30.0).contains(&mass), "{mass}");
+        let run = out.join(format!("runs/seed{seed}"));
+        // The sim ran the drawn plant ...
+        let settings: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("settings/sim.json")).unwrap())
+                .unwrap();
+        assert_eq!(settings["plant"]["chair"]["mass_kg"].as_f64(), Some(mass));
+        assert_eq!(
+            settings["plant"]["geometry"]["handle_spacing_m"].as_f64(),
+            Some(spacing)
+        );
+        // ... and the robot's services read the chair as measured, not the truth.
+        let measured: toml::Table =
+            toml::from_str(&std::fs::read_to_string(run.join("chair_measured.toml")).unwrap())
+                .unwrap();
+        let seen = measured["geometry"]["handle_spacing_m"].as_float().unwrap();
+        assert!(
+            seen != spacing && (seen - spacing).abs() < 0.03,
+            "{seen} vs {spacing}"
+        );
+        let wrench_log = std::fs::read_to_string(run.join("logs/wrench.log")).unwrap();
+        let command = wrench_log.lines().next().unwrap_or("");
+        assert!(
+            command.contains("chair_measured.toml") && !command.contains("config/truth"),
+            "the wrench service reads the measured chair, never a truth file: {command}"
+        );
+        masses.push(mass);
+    }
+    assert_ne!(masses[0], masses[1], "each seed draws its own plant");
+}
