@@ -113,7 +113,8 @@ pub struct NodeConfig {
     /// never pushed as if it were heavy. Before the EKF has seen the chair accelerate, the prior
     /// (60 +- 30 kg) would push an empty 12 kg chair with 50 % too much force during the first
     /// ramp; a heavy chair pushed too gently only lags until the estimate converges.
-    pub feedforward_inertia_sigmas: f64,
+    /// [mass, yaw inertia].
+    pub feedforward_inertia_sigmas: [f64; 2],
     /// Improved mode: feed forward the improved EKF's Coulomb rolling force and scrub torque
     /// (false: the integrator alone supplies what the viscous model lacks).
     pub coulomb_feedforward: bool,
@@ -133,7 +134,7 @@ impl Default for NodeConfig {
             prior_phi_std: [30.0, 10.0, 5.0, 10.0, 20.0],
             odometry_max_age_ms: 50,
             params_max_age_ms: 500,
-            feedforward_inertia_sigmas: 0.0,
+            feedforward_inertia_sigmas: [0.0, 0.0],
             coulomb_feedforward: true,
             coulomb_feedforward_sigmas: 0.0,
             scrub_torque_floor_nm: 0.0,
@@ -149,8 +150,10 @@ impl NodeConfig {
         if !self.prior_phi_std.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err("pusher_node.prior_phi_std must be positive".into());
         }
-        if !(self.feedforward_inertia_sigmas.is_finite()
-            && (0.0..=5.0).contains(&self.feedforward_inertia_sigmas))
+        if !self
+            .feedforward_inertia_sigmas
+            .iter()
+            .all(|s| s.is_finite() && (0.0..=5.0).contains(s))
         {
             return Err("pusher_node.feedforward_inertia_sigmas must be within [0, 5]".into());
         }
@@ -199,12 +202,12 @@ pub fn fuse_with_prior_std(
     (phi, std)
 }
 
-/// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` standard
-/// deviations below the estimate, but not below 20 % of it.
-pub fn cautious_inertia(phi: &Phi, std: &[f64; 5], sigmas: f64) -> Phi {
+/// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` [mass, yaw]
+/// standard deviations below the estimate, but not below 20 % of it.
+pub fn cautious_inertia(phi: &Phi, std: &[f64; 5], sigmas: [f64; 2]) -> Phi {
     let mut p = *phi;
-    for i in [0, 3] {
-        p.0[i] = (phi.0[i] - sigmas * std[i]).max(0.2 * phi.0[i]);
+    for (i, k) in [(0, sigmas[0]), (3, sigmas[1])] {
+        p.0[i] = (phi.0[i] - k * std[i]).max(0.2 * phi.0[i]);
     }
     p
 }
