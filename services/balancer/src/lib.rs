@@ -147,6 +147,27 @@ pub struct BalancerConfig {
     pub pos_kp_rad_per_m: f64,
     /// Outer PD: desired lean per m/s of ball velocity (standing).
     pub pos_kd_rad_per_mps: f64,
+    /// Learning rate of the CoM lean bias, rad per (m s) of ball position error while standing
+    /// (0: off). The CoM model is an estimate (arm CoM, body CoM height): a whole-robot CoM a
+    /// centimetre off its model needs a lean the model does not know of, which the PD alone
+    /// holds only with the ball standing off its hold point (1 cm at L 0.8 m: ~15 cm at kp 0.08).
+    /// Integrating the ball's offset learns that bias, as a lean added to every desired lean
+    /// (commanded ones too), kept in body axes because the error rides with the body. Stable for
+    /// g ki < g^2 kp kd (Routh on x''' + g kd x'' + g kp x' + g ki x = 0): ki < 0.09 at the gains
+    /// here; 0.03 puts its pole near 0.4 /s, well below the PD's 0.9 rad/s.
+    pub com_bias_learning_rad_per_ms: f64,
+    /// Limit of the learnt CoM lean bias per body axis, rad.
+    pub com_bias_limit_rad: f64,
+    /// Ball offsets below this teach the bias nothing, m: holding the chair, the arms hold the
+    /// ball a few mm off its hold point, and learning from that would lean into the chair
+    /// without end.
+    pub com_bias_deadband_m: f64,
+    /// Take the bias from the first state with the whole CoM model if the robot is at rest then
+    /// (ball below 5 cm/s, lean rate below 1.7 deg/s: the few ms before the arm state arrives
+    /// may have set it moving slightly): a robot placed standing still is balanced, its true CoM over the
+    /// ball, so what the model calls its CoM lean is the model's error (a balance-point
+    /// calibration at start-up). The node turns it off for a restarted instance.
+    pub com_bias_calibrate_at_start: bool,
     /// Cut-off of the first-order low-pass on the ball velocity used by the outer PD.
     pub ball_vel_filter_hz: f64,
     /// Desired-lean limit of the outer PD while standing.
@@ -188,6 +209,10 @@ impl Default for BalancerConfig {
             friction_comp_smoothing_radps: 0.1,
             pos_kp_rad_per_m: 0.08,
             pos_kd_rad_per_mps: 0.12,
+            com_bias_learning_rad_per_ms: 0.03,
+            com_bias_limit_rad: 3.0_f64.to_radians(),
+            com_bias_deadband_m: 0.02,
+            com_bias_calibrate_at_start: true,
             ball_vel_filter_hz: 5.0,
             standing_lean_limit_rad: 5.5_f64.to_radians(),
             command_lean_limit_rad: 10.0_f64.to_radians(),
@@ -223,6 +248,12 @@ impl BalancerConfig {
             ("friction_comp_coulomb_nm", self.friction_comp_coulomb_nm),
             ("pos_kp_rad_per_m", self.pos_kp_rad_per_m),
             ("pos_kd_rad_per_mps", self.pos_kd_rad_per_mps),
+            (
+                "com_bias_learning_rad_per_ms",
+                self.com_bias_learning_rad_per_ms,
+            ),
+            ("com_bias_limit_rad", self.com_bias_limit_rad),
+            ("com_bias_deadband_m", self.com_bias_deadband_m),
             ("yaw_kp_nm_per_rad", self.yaw_kp_nm_per_rad),
             ("yaw_kd_nms_per_rad", self.yaw_kd_nms_per_rad),
             ("arm_mass_kg", self.com_model.arm_mass_kg),
@@ -375,7 +406,17 @@ pub struct BalancerState {
     pub hold_yaw_rad: f64,
     /// Low-passed ball velocity for the outer PD.
     pub ball_vel_filtered_world_mps: [f64; 2],
+    /// Learnt CoM lean bias, body axes (see `com_bias_learning_rad_per_ms`).
+    #[serde(default)]
+    pub com_bias_body_rad: [f64; 2],
+    /// The start-up calibration has been done (or found the robot moving and skipped).
+    #[serde(default)]
+    pub com_bias_calibrated: bool,
 }
+
+/// Ball speed below which an offset from the hold point teaches the CoM lean bias, m/s. The
+/// creep a 1 cm CoM error causes under the PD stays below 2 cm/s.
+const BIAS_LEARNING_MAX_SPEED_MPS: f64 = 0.03;
 
 /// Rotates a horizontal vector by `yaw` (body axes to world axes).
 fn rotate_z(yaw: f64, v: [f64; 2]) -> [f64; 2] {
@@ -577,11 +618,49 @@ impl Balancer {
             }
         }
 
+        // CoM lean bias: learnt while standing at the hold point's PD (not while a command or
+        // the fade after one moves the ball on purpose).
+        // The first state with the whole CoM model (hand positions in) calibrates, or nothing.
+        let model_complete = !cfg.compensate_arm_com || input.hand_pos_body_m.is_some();
+        if cfg.com_bias_calibrate_at_start && !st.com_bias_calibrated && model_complete {
+            st.com_bias_calibrated = true;
+            let at_rest =
+                ball_vel.iter().all(|v| v.abs() < 0.05) && lean_rate.iter().all(|r| r.abs() < 0.03);
+            if at_rest {
+                let lim = cfg.com_bias_limit_rad;
+                let body = rotate_z(-input.yaw_rad, com_lean);
+                st.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
+            }
+        }
+        let mut bias_world = rotate_z(input.yaw_rad, st.com_bias_body_rad);
+        // Only while the ball creeps: a CoM error shows as a slow creep off the hold point, a
+        // ball rolling faster is the PD's transient (after a push, a stale command), which would
+        // wind the bias up.
+        let creeping = st
+            .ball_vel_filtered_world_mps
+            .iter()
+            .all(|v| v.abs() < BIAS_LEARNING_MAX_SPEED_MPS);
+        if st.mode == BalancerMode::Standing
+            && st.upright_blend_world_rad == [0.0; 2]
+            && creeping
+            && cfg.com_bias_learning_rad_per_ms > 0.0
+        {
+            for (k, b) in bias_world.iter_mut().enumerate() {
+                let e = ball_pos[k] - st.hold_ball_pos_world_m[k];
+                let e = e.signum() * (e.abs() - cfg.com_bias_deadband_m).max(0.0);
+                *b -= cfg.com_bias_learning_rad_per_ms * e * dt_s;
+            }
+            let body = rotate_z(-input.yaw_rad, bias_world);
+            let lim = cfg.com_bias_limit_rad;
+            st.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
+            bias_world = rotate_z(input.yaw_rad, st.com_bias_body_rad);
+        }
+
         // Inner PID on the CoM offset.
         let mut torque = [0.0; 2];
         let mut saturated = false;
         for k in 0..2 {
-            let des = st.com_lean_des_world_rad[k];
+            let des = st.com_lean_des_world_rad[k] + bias_world[k];
             let e = com_len[k] * (com_lean[k].sin() - des.sin());
             let e_rate = com_len[k] * com_lean[k].cos() * lean_rate[k];
             // Drive friction acts on the motor angle; cancel the modelled part so that it does not act
@@ -594,7 +673,9 @@ impl Balancer {
                 + cfg.com_kp_nm_per_m * e
                 + cfg.com_ki_nm_per_ms * st.integral_world_ms[k]
                 + cfg.com_kd_nms_per_m * e_rate
-                + cfg.lean_feedforward_nm_per_rad * des.sin();
+                // The torque that holds a lean: the commanded one; the bias is the model's
+                // error, not a lean of the true CoM.
+                + cfg.lean_feedforward_nm_per_rad * st.com_lean_des_world_rad[k].sin();
             let lim = cfg.torque_limit_nm;
             torque[k] = unsat.clamp(-lim, lim);
             let sat = unsat.abs() > lim;

@@ -219,8 +219,10 @@ pub fn main() -> std::process::ExitCode {
 fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
     let ctx = Context::new("balancer", &args.rt)?;
     let section = load_section(args.config.as_deref())?;
-    let ctl = Balancer::new(section.controller.clone())
-        .map_err(|e| runtime::Error::Config(e.to_string()))?;
+    let mut controller = section.controller.clone();
+    // Only a cold start finds the robot placed at rest; a restart may find it leaning on purpose.
+    controller.com_bias_calibrate_at_start &= ctx.generation() == 0;
+    let ctl = Balancer::new(controller).map_err(|e| runtime::Error::Config(e.to_string()))?;
     let mut state_in = ctx.trigger_input(
         &ROBOT_STATE,
         Duration::from_secs_f64(section.state_max_age_s),

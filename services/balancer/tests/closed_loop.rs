@@ -118,6 +118,16 @@ fn run(
     tr
 }
 
+/// The controller without the CoM lean bias (its start-up calibration is a one-off jump the
+/// linearisation cannot hold; its learning has a deadband, so small-signal it is off anyway).
+fn without_bias(cfg: BalancerConfig) -> BalancerConfig {
+    BalancerConfig {
+        com_bias_learning_rad_per_ms: 0.0,
+        com_bias_calibrate_at_start: false,
+        ..cfg
+    }
+}
+
 fn max_abs(v: &[f64]) -> f64 {
     v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
@@ -129,7 +139,7 @@ fn closed_loop_linearisation_is_stable() {
         (
             "default plant, matching friction compensation",
             BallbotParams::default(),
-            BalancerConfig::default(),
+            without_bias(BalancerConfig::default()),
         ),
         (
             "frictionless plant, no compensation",
@@ -138,11 +148,11 @@ fn closed_loop_linearisation_is_stable() {
                 ball_coulomb_friction_nm: 0.0,
                 ..Default::default()
             },
-            BalancerConfig {
+            without_bias(BalancerConfig {
                 friction_comp_viscous_nms_per_rad: 0.0,
                 friction_comp_coulomb_nm: 0.0,
                 ..Default::default()
-            },
+            }),
         ),
     ] {
         check_linear_stability(label, params, cfg);
@@ -363,10 +373,11 @@ fn com_compensation_holds_position_with_arms_forward() {
     for (i, compensate) in [true, false].into_iter().enumerate() {
         let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
         bot.hands_rel_shoulder_body_m = hands;
-        let mut bal = Balancer::new(BalancerConfig {
+        // The PD and the CoM model alone: the bias would learn what the model leaves out.
+        let mut bal = Balancer::new(without_bias(BalancerConfig {
             compensate_arm_com: compensate,
             ..Default::default()
-        })
+        }))
         .unwrap();
         let mut sensors = Sensors::new(SensorNoiseConfig::noiseless(0));
         let tr = run(&mut bot, &mut bal, &mut sensors, 20.0, |_| {
@@ -568,4 +579,50 @@ fn bad_input_and_config_rejected_and_torque_limited() {
             .com_lean_des_x_rad;
     }
     assert!((last - 10.0_f64.to_radians()).abs() < 1e-12);
+}
+
+#[test]
+fn com_bias_learning_and_start_calibration_hold_a_mismatched_robot() {
+    // The truth's arms are heavier with their CoM nearer the hands than the controller's model
+    // (as config/truth/robot.toml against config/robot.toml): with the hands forward the true CoM
+    // sits ~1 cm ahead of the modelled one.
+    let hands = [[0.35, 0.225, -0.515], [0.35, -0.225, -0.515]];
+    let truth = BallbotParams {
+        arm_mass_kg: 13.5,
+        arm_com_fraction: 0.6,
+        ..Default::default()
+    };
+    let mut result = vec![];
+    for learn in [false, true] {
+        let mut bot = Ballbot::new(truth.clone()).unwrap();
+        bot.hands_rel_shoulder_body_m = hands;
+        // Start balanced, the true CoM over the ball, as a robot placed standing.
+        let delta = sim::ComOffset::from_hands(&truth, &hands).lean_offset_world_rad(0.0)[0];
+        bot.state.x = sim::ballbot::PlaneState::at_rest(0.0, -delta, truth.ball_radius_m);
+        let defaults = BalancerConfig::default();
+        let mut bal = Balancer::new(BalancerConfig {
+            com_bias_learning_rad_per_ms: if learn { 0.03 } else { 0.0 },
+            com_bias_calibrate_at_start: learn,
+            ..defaults
+        })
+        .unwrap();
+        let mut sensors = Sensors::new(SensorNoiseConfig::noiseless(0));
+        let tr = run(&mut bot, &mut bal, &mut sensors, 30.0, |_| {
+            BalancerCommand::default()
+        });
+        let x0 = tr.ball_x[0];
+        let max_drift = tr.ball_x.iter().fold(0.0_f64, |m, x| m.max((x - x0).abs()));
+        let n = tr.t.len();
+        let end_drift = (tr.ball_x[n - 1] - x0).abs();
+        let max_com_lean = max_abs(&tr.com_lean_x).to_degrees();
+        println!(
+            "learn {learn}: max drift {max_drift:.3} m, end {end_drift:.3} m, max CoM lean {max_com_lean:.2} deg"
+        );
+        result.push((max_drift, end_drift, max_com_lean));
+    }
+    let (off, on) = (result[0], result[1]);
+    // Without: the PD holds the CoM error only with the ball well off its hold point.
+    assert!(off.1 > 0.05, "the mismatch must matter: {off:?}");
+    assert!(on.0 < 0.03 && on.1 < 0.025, "learnt: {on:?}");
+    assert!(on.2 < 0.3, "learnt: {on:?}");
 }
