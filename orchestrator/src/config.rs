@@ -103,8 +103,9 @@ pub struct ServiceSection {
     #[serde(default = "default_true")]
     pub critical: bool,
     /// No health message for this long means a hang: kill and restart (0 disables).
-    #[serde(default = "default_health_deadline")]
-    pub health_deadline_ms: u64,
+    /// Omitted: 1000 ms in real time, 5000 ms in lockstep (see [`Policy::health_deadline_ms`]).
+    #[serde(default)]
+    pub health_deadline_ms: Option<u64>,
     /// "one_for_one" (default) or "rest_for_one": restarting this service also restarts the
     /// services that depend on it (their state derives from it).
     #[serde(default)]
@@ -141,8 +142,26 @@ pub struct Policy {
     pub max_restarts: u32,
     pub restart_window_s: f64,
     pub critical: bool,
-    pub health_deadline_ms: u64,
+    /// As configured; None: the mode's default ([`Policy::health_deadline_ms`]).
+    pub health_deadline: Option<u64>,
     pub group: Group,
+}
+
+/// Health deadline of a service that does not set its own, real time, ms.
+pub const REALTIME_HEALTH_DEADLINE_MS: u64 = 1000;
+/// The same in lockstep, ms. Simulated time waits for wall time there: a participant starved of
+/// the CPU for a second by other load on a shared machine has not hung, and killing it would make
+/// the run invalid for nothing. A real hang is still caught, a few seconds later.
+pub const LOCKSTEP_HEALTH_DEADLINE_MS: u64 = 5000;
+
+impl Policy {
+    /// The deadline in force for a pipeline in `mode` (0: hang detection off).
+    pub fn health_deadline_ms(&self, mode: Mode) -> u64 {
+        self.health_deadline.unwrap_or(match mode {
+            Mode::Realtime => REALTIME_HEALTH_DEADLINE_MS,
+            Mode::Lockstep => LOCKSTEP_HEALTH_DEADLINE_MS,
+        })
+    }
 }
 
 fn default_backoff_initial() -> u64 {
@@ -156,9 +175,6 @@ fn default_max_restarts() -> u32 {
 }
 fn default_window() -> f64 {
     10.0
-}
-fn default_health_deadline() -> u64 {
-    1000
 }
 
 fn default_true() -> bool {
@@ -382,7 +398,7 @@ impl PipelineConfig {
                     max_restarts: s.max_restarts,
                     restart_window_s: s.restart_window_s,
                     critical: s.critical,
-                    health_deadline_ms: s.health_deadline_ms,
+                    health_deadline: s.health_deadline_ms,
                     group: s.group,
                 },
             });

@@ -396,7 +396,7 @@ impl<'a> Supervisor<'a> {
                 continue;
             }
             // Hang: no health within the deadline (a grace period covers start-up).
-            let dl = self.slots[i].cfg.policy.health_deadline_ms;
+            let dl = self.slots[i].cfg.policy.health_deadline_ms(self.cfg.mode);
             if dl > 0 && self.slots[i].state == SlotState::Running && !self.slots[i].killed_for_hang
             {
                 let slot = &self.slots[i];

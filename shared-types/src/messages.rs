@@ -262,9 +262,10 @@ messages! {
     }
 
     /// Lockstep participant message: join, tick done, or leave.
-    LockstepAck = "ballbot/LockstepAck/v1" {
+    LockstepAck = "ballbot/LockstepAck/v2" {
         participant: FixedStr<32>, "", "Participant (service) name";
         kind: u32, "", "0 join, 1 done, 2 leave";
+        pid: u32, "", "Participant's process id: the master drops a participant whose process is gone";
         tick: u64, "", "Tick done (kind 1), or first tick wanted (kind 0)";
         period_ticks: u64, "", "Participant period in base ticks";
     }

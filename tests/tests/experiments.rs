@@ -65,6 +65,12 @@ fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
             .all(|r| r.starts_with("invalid run") && r.contains("stub-controller")),
         "{reasons:?}"
     );
+    // The clock master waits for the dead controller's acknowledgement (up to the lockstep
+    // timeout, longer than the health deadline) while staying healthy: it is not taken for hung.
+    assert!(
+        reasons.iter().all(|r| !r.contains("'stub-plant'")),
+        "the master was restarted: {reasons:?}"
+    );
     // Evaluation seeds by default; nothing of an invalid run counts as a figure.
     assert_eq!(m["per_seed"][0]["seed"], 1001, "{m}");
     assert!(m["max_lean_deg"].is_null(), "{m}");

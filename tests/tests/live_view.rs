@@ -11,6 +11,9 @@
 
 use e2e_tests::{TestDomain, bin, workspace_root};
 use serde_json::Value;
+use shared_types::{
+    BallbotState, ChairOdometry, HandleWrench, Health, Message, NavPath, VelocityCommand,
+};
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::sync::mpsc::Receiver;
@@ -136,13 +139,14 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
     );
     // Every pipeline topic, with its registry type and JSON schema; plus the scene's channels.
     let ch = &v["channels"];
+    // The registry's type names (versioned: a layout change bumps them).
     for (topic, ty) in [
-        ("robot/state", "ballbot/BallbotState/v1"),
-        ("chair/odom", "ballbot/ChairOdometry/v1"),
-        ("chair/handle_wrench", "ballbot/HandleWrench/v1"),
-        ("nav/path", "ballbot/NavPath/v1"),
-        ("cmd/velocity", "ballbot/VelocityCommand/v1"),
-        ("health/planner", "ballbot/Health/v1"),
+        ("robot/state", BallbotState::TYPE_NAME),
+        ("chair/odom", ChairOdometry::TYPE_NAME),
+        ("chair/handle_wrench", HandleWrench::TYPE_NAME),
+        ("nav/path", NavPath::TYPE_NAME),
+        ("cmd/velocity", VelocityCommand::TYPE_NAME),
+        ("health/planner", Health::TYPE_NAME),
         ("viz/scene", "foxglove.SceneUpdate"),
         ("viz/tf", "foxglove.FrameTransforms"),
     ] {

@@ -669,7 +669,7 @@ impl Context {
             )));
         }
         let mut master = Master::new(&self.node, self.lockstep.clone(), self.stamping())?;
-        master.wait_for_joins(&self.node, &self.shutdown)?;
+        master.wait_for_joins(&self.node, &self.shutdown, &mut || cyc.idle(0))?;
         cyc.running();
         let base = self.base_period_ns;
         let mut k = 0u64;
@@ -685,7 +685,7 @@ impl Context {
             }
             let tick = self.tick(k, stamp, 1, k);
             body(&tick, cyc)?;
-            master.run_tick(&self.node, k, stamp)?;
+            master.run_tick(&self.node, k, stamp, &mut || cyc.idle(stamp))?;
             k += 1;
         }
     }

@@ -58,6 +58,9 @@ fn spin_pause() {
 
 struct Participant {
     period: u64,
+    /// Its process (0: unknown): a participant whose process is gone is dropped at once rather
+    /// than after the ack timeout, so a crashing service does not stall the run.
+    pid: u32,
     notifier: Notifier<ipc::Service>,
     _ev: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
 }
@@ -102,7 +105,7 @@ impl Master {
         })
     }
 
-    fn add(&mut self, node: &Node<ipc::Service>, name: &str, period: u64) -> Result<()> {
+    fn add(&mut self, node: &Node<ipc::Service>, name: &str, period: u64, pid: u32) -> Result<()> {
         if self.parts.contains_key(name) {
             return Ok(());
         }
@@ -118,6 +121,7 @@ impl Master {
             name.to_string(),
             Participant {
                 period: period.max(1),
+                pid,
                 notifier,
                 _ev: ev,
             },
@@ -137,7 +141,7 @@ impl Master {
             let a = *s.payload();
             let name = a.participant.as_str().to_string();
             match a.kind {
-                ack_kind::JOIN => joins.push((name, a.period_ticks)),
+                ack_kind::JOIN => joins.push((name, a.period_ticks, a.pid)),
                 ack_kind::DONE if Some(a.tick) == tick => {
                     done.insert(name);
                 }
@@ -150,8 +154,8 @@ impl Master {
                 _ => {}
             }
         }
-        for (n, p) in joins {
-            self.add(node, &n, p)?;
+        for (n, p, pid) in joins {
+            self.add(node, &n, p, pid)?;
         }
         Ok(())
     }
@@ -161,11 +165,14 @@ impl Master {
         let _ = self.ack_listener.try_wait(|_| {});
     }
 
-    /// Waits until the expected participants joined (or the join timeout passed).
+    /// Waits until the expected participants joined (or the join timeout passed). `keepalive`
+    /// runs between waits: the master's health must not go silent while it waits, or the
+    /// supervisor takes the waiting master for a hung one.
     pub fn wait_for_joins(
         &mut self,
         node: &Node<ipc::Service>,
         shutdown: &crate::signals::ShutdownFlag,
+        keepalive: &mut dyn FnMut() -> Result<()>,
     ) -> Result<()> {
         let start = Instant::now();
         let mut scratch = BTreeSet::new();
@@ -175,7 +182,13 @@ impl Master {
                 .settings
                 .expected
                 .iter()
-                .filter(|e| !self.parts.contains_key(*e))
+                // A restarted participant joins as `name@generation`.
+                .filter(|e| {
+                    !self
+                        .parts
+                        .keys()
+                        .any(|k| k == *e || k.split('@').next() == Some(e.as_str()))
+                })
                 .cloned()
                 .collect();
             if missing.is_empty() || shutdown.requested() {
@@ -189,6 +202,7 @@ impl Master {
                 return Ok(());
             }
             self.wait_acks(Duration::from_millis(20));
+            keepalive()?;
         }
     }
 
@@ -196,8 +210,16 @@ impl Master {
         self.settings.duration_ticks
     }
 
-    /// Announces `tick` to the due participants and waits for all of them.
-    pub fn run_tick(&mut self, node: &Node<ipc::Service>, tick: u64, stamp_ns: i64) -> Result<()> {
+    /// Announces `tick` to the due participants and waits for all of them; `keepalive` runs
+    /// between blocking waits (see [`Master::wait_for_joins`]): waiting up to the ack timeout
+    /// for a dead participant is not a hang of the master.
+    pub fn run_tick(
+        &mut self,
+        node: &Node<ipc::Service>,
+        tick: u64,
+        stamp_ns: i64,
+        keepalive: &mut dyn FnMut() -> Result<()>,
+    ) -> Result<()> {
         let due: BTreeSet<String> = self
             .parts
             .iter()
@@ -249,6 +271,28 @@ impl Master {
             if done.len() != before {
                 last_progress = Instant::now();
             }
+            // Off the spinning path: one syscall per waiting participant per blocking wait.
+            self.drop_exited(&due, &done);
+            keepalive()?;
+        }
+    }
+
+    /// Drops the due participants not done whose process no longer exists.
+    fn drop_exited(&mut self, due: &BTreeSet<String>, done: &BTreeSet<String>) {
+        for n in due {
+            let Some(p) = self.parts.get(n) else { continue };
+            // SAFETY: kill with signal 0 sends nothing; it only checks that the pid exists.
+            if done.contains(n) || p.pid == 0 || unsafe { libc::kill(p.pid as i32, 0) } == 0 {
+                continue;
+            }
+            if std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH) {
+                tracing::warn!(
+                    "lockstep: '{n}' exited (pid {}); continuing without it",
+                    p.pid
+                );
+                self.parts.remove(n);
+                self.dropped += 1;
+            }
         }
     }
 
@@ -279,6 +323,8 @@ pub(crate) struct ParticipantPort {
     acks: Publisher<LockstepAck>,
     joined_seen_tick: bool,
     last_join_wall: u64,
+    /// Wall time of the last clock message of any tick (0: none yet).
+    last_clock_wall: u64,
     last_tick: Option<u64>,
     spin: Duration,
     /// Wall time at which `last_tick` arrived, and the moving average of the wall time per tick:
@@ -328,6 +374,7 @@ impl ParticipantPort {
             acks,
             joined_seen_tick: false,
             last_join_wall: 0,
+            last_clock_wall: 0,
             last_tick: None,
             spin,
             last_tick_wall: None,
@@ -342,6 +389,7 @@ impl ParticipantPort {
         let msg = LockstepAck {
             participant: FixedStr::new(&self.name),
             kind,
+            pid: std::process::id(),
             tick,
             period_ticks: self.period,
             ..Default::default()
@@ -368,7 +416,14 @@ impl ParticipantPort {
     /// Waits up to `timeout` for the master to announce a tick this participant is due at.
     pub fn wait(&mut self, timeout: Duration) -> Result<Wake> {
         // Until the first tick arrives the master may not have subscribed yet: repeat the join.
-        if !self.joined_seen_tick && wall_ns().saturating_sub(self.last_join_wall) > 100_000_000 {
+        // Once the clock has gone silent, the master may have died and a new one be waiting for
+        // its participants: join again (a master that knows us ignores it).
+        let now = wall_ns();
+        let since_join = now.saturating_sub(self.last_join_wall);
+        let clock_silent = now.saturating_sub(self.last_clock_wall) > REJOIN_AFTER_NS;
+        if (!self.joined_seen_tick && since_join > 100_000_000)
+            || (self.joined_seen_tick && clock_silent && since_join > REJOIN_AFTER_NS)
+        {
             self.send(ack_kind::JOIN, 0)?;
         }
         // The master publishes the clock before it notifies: polling the clock for a moment
@@ -420,6 +475,7 @@ impl ParticipantPort {
     fn poll_clock(&mut self) -> Result<Wake> {
         let mut latest = None;
         while let Some(s) = self.clock.receive()? {
+            self.last_clock_wall = wall_ns();
             self.master_dropped = self.master_dropped.max(s.payload().dropped);
             latest = Some((
                 s.payload().tick,
@@ -455,6 +511,12 @@ impl ParticipantPort {
         }
     }
 }
+
+/// A participant that has seen no clock message for this long joins again (ns): a restarted
+/// master knows nobody. Far above a healthy run's gaps between ticks (microseconds to a few ms),
+/// below the supervisor's health deadline (1 s), so a new master has its participants back
+/// before it could be taken for hung.
+const REJOIN_AFTER_NS: u64 = 500_000_000;
 
 /// Default of [`LockstepSettings::spin`].
 pub const DEFAULT_SPIN_US: u64 = 200;
