@@ -52,16 +52,18 @@ use wheelchair::{
     ProjectionLimits, controller_friction, coriolis_times_qd, mass_matrix, solve_mass_matrix,
 };
 
-/// Number of EKF states: [v, omega, phi1..phi5, F_c, tau_s, sigma_omega] (the last three only with
-/// [`EkfConfig::estimate_coulomb`], sigma_omega only with [`EkfConfig::coulomb_yaw_viscous`];
-/// otherwise they stay 0).
-pub const STATE_DIM: usize = 10;
+/// Number of EKF states: [v, omega, phi1..phi5, F_c, tau_s, sigma_omega, F_s] (the last four only
+/// with [`EkfConfig::estimate_coulomb`], sigma_omega only with [`EkfConfig::coulomb_yaw_viscous`],
+/// F_s only with [`EkfConfig::estimate_breakaway`]; otherwise they stay 0).
+pub const STATE_DIM: usize = 11;
 /// Index of the estimated Coulomb rolling force amplitude F_c, N.
 pub const COULOMB_FORCE: usize = 7;
 /// Index of the estimated scrub torque amplitude tau_s, N m.
 pub const SCRUB_TORQUE: usize = 8;
 /// Index of the separately estimated yaw viscous coefficient sigma_omega, N m s/rad.
 pub const YAW_VISCOUS: usize = 9;
+/// Index of the estimated breakaway excess F_s (static over rolling force at standstill), N.
+pub const BREAKAWAY_FORCE: usize = 10;
 pub type StateVector = SVector<f64, STATE_DIM>;
 pub type StateMatrix = SMatrix<f64, STATE_DIM, STATE_DIM>;
 
@@ -153,6 +155,23 @@ pub struct GatingConfig {
     pub min_torque_nm: f64,
     /// ... or the filtered acceleration (difference over one window) exceeds this.
     pub min_accel_mps2: f64,
+    /// Moving-average window (samples) of the odometry the gate decides on, and over which it
+    /// differences the acceleration; 0: the EKF's `measurement_window`. The gate needs a
+    /// smoothed speed even when the filter's own window is short: on the raw camera speed
+    /// (0.01 m/s noise) a 5 cm/s threshold flickers.
+    #[serde(default)]
+    pub window: usize,
+}
+
+impl GatingConfig {
+    /// The gate's window for an EKF whose odometry window is `measurement_window`.
+    pub fn window_for(&self, measurement_window: usize) -> usize {
+        if self.window == 0 {
+            measurement_window
+        } else {
+            self.window
+        }
+    }
 }
 
 impl Default for GatingConfig {
@@ -163,6 +182,7 @@ impl Default for GatingConfig {
             min_force_n: 2.0,
             min_torque_nm: 0.5,
             min_accel_mps2: 0.1,
+            window: 0,
         }
     }
 }
@@ -242,6 +262,91 @@ pub struct EkfConfig {
     /// while it only turns in place. False: the paper's gate (any excitation).
     #[serde(default)]
     pub mass_needs_rolling: bool,
+    /// Coulomb model only: the forward channel's parameters (m, sigma_v, F_c) update only while
+    /// |v| is above this speed (0: the gate's `min_speed_mps`). Below a few cm/s a real chair's
+    /// resistance is not the model's F_c tanh(v / eps): the casters' swivel and the tyres' flat
+    /// spots add a breakaway force (up to 1.8x the rolling one) that decays over a few cm/s
+    /// (Stribeck), and the chair creeps against it while the robot settles. Learnt there, the
+    /// excess went into F_c and, through the F_c / m correlation, into the mass (loaded chairs
+    /// 10-15 % low). At twice a Stribeck speed of 5 cm/s the excess is below 2 % of itself.
+    #[serde(default)]
+    pub forward_min_speed_mps: f64,
+    /// Coulomb model only: the mass (1/m) updates only while the gate's |acceleration| exceeds
+    /// this, m/s^2 (0: no such gate). The mass enters the dynamics only through m vd; at
+    /// constant speed its regressor is the sensed wrench's noise, which as an error in the input
+    /// variable attenuates 1/m: the mass drifted up through every hold (115 kg chair: to 470 kg
+    /// over the 10 s turn with raw, unaveraged inputs). The friction terms keep learning there.
+    #[serde(default)]
+    pub mass_min_accel_mps2: f64,
+    /// Coulomb model only: also estimate the breakaway excess F_s of the rolling resistance at
+    /// standstill, N_v += F_s exp(-(v / v_s)^2) tanh(v / eps_v) (a Stribeck term). A chair's
+    /// casters must swivel and its tyres roll out of their flat spots before it rolls: the force
+    /// to start it is up to twice the rolling one (static over rolling friction of rubber on
+    /// floors), and the excess fades within a few cm/s. The start of every push, where the
+    /// chair accelerates hardest and the mass is identified, is exactly there; a model without
+    /// it puts the excess into F_c and the mass.
+    #[serde(default)]
+    pub estimate_breakaway: bool,
+    /// v_s of that term, m/s (our estimate: the excess fades over 5 cm/s, a caster's swivel
+    /// over its trail of ~5 cm at walking-start speeds).
+    #[serde(default = "default_breakaway_speed_mps")]
+    pub breakaway_speed_mps: f64,
+    /// Initial std of F_s, N (mean 0; our choice: 0.8 x a C_rr 0.04 rolling force of 60 kg).
+    #[serde(default = "default_breakaway_initial_std")]
+    pub breakaway_initial_std: f64,
+    /// Coulomb model only: the forward channel's parameters are estimated as 1/m, sigma_v/m and
+    /// F_c/m (the chair's response to a unit force, its viscous decay rate, its rolling-resistance
+    /// deceleration C_rr g) instead of m, sigma_v, F_c. The forward dynamics vd = F/m - F_c/m
+    /// tanh(v/eps) - sigma_v/m v (+ small yaw couplings) are linear in those, so the EKF's
+    /// Jacobian does not depend on the estimate it is evaluated at: with m, the sensitivity
+    /// d vd / d m = -(F - N)/m^2 was evaluated at the prior's friction (0), the whole push looked
+    /// like acceleration, and the covariance of m collapsed within 0.5 s around a wrong value
+    /// (replay with the true wrench and speed: 10 % error from the paper's prior, 0.5 % from the
+    /// truth). Estimates and covariances are reported in the paper's phi all the same.
+    #[serde(default)]
+    pub inverse_mass_states: bool,
+    /// Initial std of 1/m, 1/kg, with `inverse_mass_states` (the prior mean is 1/phi1_0). The
+    /// linearised 40 kg at 60 kg (0.011/kg) would put a 10 kg chair (0.1/kg) 7 std away; 0.03
+    /// puts it within 3 and a 130 kg one (0.0077/kg) within 0.3 (our choice).
+    #[serde(default = "default_inverse_mass_initial_std")]
+    pub inverse_mass_initial_std: f64,
+    /// With `inverse_mass_states`: the largest mass the estimate may take, kg (keeps 1/m above
+    /// 0). A chair + occupant of 500 kg is far beyond what the robot can push.
+    #[serde(default = "default_max_mass_kg")]
+    pub max_mass_kg: f64,
+    /// Values the Coulomb (improved) model uses instead of the keys above that both models share
+    /// (`[ekf.improved]`); the paper model ignores them. See [`EkfConfig::resolved`].
+    #[serde(default)]
+    pub improved: ImprovedOverrides,
+}
+
+/// Keys both models share that the Coulomb (improved) model may set apart, so that the paper
+/// model keeps its published tuning. `None`: the shared value.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImprovedOverrides {
+    pub gamma_window: Option<usize>,
+    pub measurement_window: Option<usize>,
+    pub gamma_interval_mean: Option<bool>,
+    pub velocity_process_std: Option<[f64; 2]>,
+    pub measurement_std: Option<[f64; 2]>,
+    pub gating_window: Option<usize>,
+}
+
+fn default_inverse_mass_initial_std() -> f64 {
+    0.03
+}
+
+fn default_max_mass_kg() -> f64 {
+    500.0
+}
+
+fn default_breakaway_speed_mps() -> f64 {
+    0.05
+}
+
+fn default_breakaway_initial_std() -> f64 {
+    20.0
 }
 
 impl Default for EkfConfig {
@@ -273,6 +378,15 @@ impl Default for EkfConfig {
             yaw_viscous_process_std: 0.005,
             gamma_interval_mean: false,
             mass_needs_rolling: false,
+            forward_min_speed_mps: 0.0,
+            mass_min_accel_mps2: 0.0,
+            estimate_breakaway: false,
+            breakaway_speed_mps: default_breakaway_speed_mps(),
+            breakaway_initial_std: default_breakaway_initial_std(),
+            inverse_mass_states: false,
+            inverse_mass_initial_std: default_inverse_mass_initial_std(),
+            max_mass_kg: default_max_mass_kg(),
+            improved: ImprovedOverrides::default(),
         }
     }
 }
@@ -281,6 +395,44 @@ impl EkfConfig {
     /// True when sigma_omega is its own state (it needs the Coulomb model).
     pub fn yaw_viscous_estimated(&self) -> bool {
         self.estimate_coulomb && self.coulomb_yaw_viscous
+    }
+
+    /// True when the breakaway excess F_s is estimated (Coulomb model).
+    pub fn breakaway_estimated(&self) -> bool {
+        self.estimate_coulomb && self.estimate_breakaway
+    }
+
+    /// True when the forward channel's parameters are 1/m, sigma_v/m, F_c/m (Coulomb model).
+    pub fn inverse_mass_estimated(&self) -> bool {
+        self.estimate_coulomb && self.inverse_mass_states
+    }
+
+    /// The config the filter runs: with the Coulomb model, [`EkfConfig::improved`]'s values
+    /// replace the shared ones (and are cleared); the paper model's config is returned as is.
+    pub fn resolved(mut self) -> Self {
+        if !self.estimate_coulomb {
+            return self;
+        }
+        let o = std::mem::take(&mut self.improved);
+        if let Some(v) = o.gamma_window {
+            self.gamma_window = v;
+        }
+        if let Some(v) = o.measurement_window {
+            self.measurement_window = v;
+        }
+        if let Some(v) = o.gamma_interval_mean {
+            self.gamma_interval_mean = v;
+        }
+        if let Some(v) = o.velocity_process_std {
+            self.velocity_process_std = v;
+        }
+        if let Some(v) = o.measurement_std {
+            self.measurement_std = v;
+        }
+        if let Some(v) = o.gating_window {
+            self.gating.window = v;
+        }
+        self
     }
 
     /// Sets both windows to `n` (the aligned default).
@@ -339,6 +491,38 @@ impl EkfConfig {
             non_negative(what, v)?;
         }
         positive("yaw_viscous_initial_std", self.yaw_viscous_initial_std)?;
+        non_negative("forward_min_speed_mps", self.forward_min_speed_mps)?;
+        let o = &self.improved;
+        for (what, n) in [
+            ("improved.gamma_window", o.gamma_window),
+            ("improved.measurement_window", o.measurement_window),
+        ] {
+            if n == Some(0) {
+                return Err(SysidError::OutOfRange {
+                    what,
+                    value: 0.0,
+                    limit: 1.0,
+                });
+            }
+        }
+        for s in o.velocity_process_std.iter().flatten() {
+            non_negative("improved.velocity_process_std", *s)?;
+        }
+        for s in o.measurement_std.iter().flatten() {
+            positive("improved.measurement_std", *s)?;
+        }
+        non_negative("mass_min_accel_mps2", self.mass_min_accel_mps2)?;
+        positive("breakaway_speed_mps", self.breakaway_speed_mps)?;
+        positive("breakaway_initial_std", self.breakaway_initial_std)?;
+        positive("inverse_mass_initial_std", self.inverse_mass_initial_std)?;
+        positive("max_mass_kg", self.max_mass_kg)?;
+        if self.max_mass_kg <= self.projection.min_mass_kg {
+            return Err(SysidError::OutOfRange {
+                what: "max_mass_kg",
+                value: self.max_mass_kg,
+                limit: self.projection.min_mass_kg,
+            });
+        }
         non_negative("yaw_viscous_process_std", self.yaw_viscous_process_std)?;
         for v in self
             .coulomb_initial_std
@@ -416,6 +600,9 @@ pub struct GateState {
     /// sigma_omega (always false unless it is estimated on its own).
     #[serde(default)]
     pub yaw_viscous_updated: bool,
+    /// F_s (always false unless it is estimated).
+    #[serde(default)]
+    pub breakaway_updated: bool,
 }
 
 /// The current estimate with derived physical parameters.
@@ -435,6 +622,11 @@ pub struct Estimate {
     /// Estimated [F_c N, tau_s N m] (0 unless `estimate_coulomb`).
     pub coulomb: [f64; 2],
     pub coulomb_std: [f64; 2],
+    /// Estimated breakaway excess F_s, N (0 unless `estimate_breakaway`), and its std.
+    #[serde(default)]
+    pub breakaway_force_n: f64,
+    #[serde(default)]
+    pub breakaway_force_std_n: f64,
     pub gate: GateState,
     /// Number of accepted ticks.
     pub ticks: u64,
@@ -451,7 +643,9 @@ pub struct Ekf {
     /// Filtered Gamma of the previous tick: it acts over [k-1, k] (unless
     /// [`EkfConfig::gamma_interval_mean`]).
     last_gamma: Option<[f64; 2]>,
-    /// Filtered z history (one window) for the excitation acceleration.
+    /// The gate's own moving average of z ([`GatingConfig::window`]).
+    gate_filter: MovingAverage2,
+    /// History of the gate's z (one window) for the excitation acceleration.
     z_history: VecDeque<[f64; 2]>,
     gate: GateState,
     ticks: u64,
@@ -472,6 +666,10 @@ pub struct KnownFriction {
     /// The yaw viscous term is x[9] omega (a state) instead of sigma_v l_w^2 / 4 omega.
     #[serde(default)]
     pub estimated_yaw_viscous: bool,
+    /// Stribeck speed v_s of the estimated breakaway excess x[10] exp(-(v/v_s)^2) tanh(v/eps_v)
+    /// in N_v, m/s; 0 disables it.
+    #[serde(default)]
+    pub estimated_breakaway_speed_mps: f64,
 }
 
 /// Continuous-time dynamics f(x, Gamma) = [M^-1 (Gamma - C qd - N); 0] and its Jacobian df/dx.
@@ -506,8 +704,20 @@ pub fn dynamics_and_jacobian(
     } else {
         0.0
     };
+    // Breakaway excess F_s exp(-(v/v_s)^2) tanh(v/eps_v) and its derivative in v.
+    let f_s = x[BREAKAWAY_FORCE];
+    let v_s = known.estimated_breakaway_speed_mps;
+    let (st, dst_dv) = if v_s > 0.0 && eps_ev > 0.0 {
+        let e = (-(v / v_s).powi(2)).exp();
+        (
+            e * th_ev,
+            e * ((1.0 - th_ev * th_ev) / eps_ev - 2.0 * v / (v_s * v_s) * th_ev),
+        )
+    } else {
+        (0.0, 0.0)
+    };
     let coulomb = Vector2::new(
-        known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev,
+        known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev + f_s * st,
         known.scrub_torque_nm * th_w + tau_s * th_ew,
     );
     let (sigma_w, viscous) = if known.estimated_yaw_viscous {
@@ -540,7 +750,7 @@ pub fn dynamics_and_jacobian(
         0.0
     };
     let dest_dv = if eps_ev > 0.0 {
-        f_c * (1.0 - th_ev * th_ev) / eps_ev
+        f_c * (1.0 - th_ev * th_ev) / eps_ev + f_s * dst_dv
     } else {
         0.0
     };
@@ -594,12 +804,56 @@ pub fn dynamics_and_jacobian(
     jac[(1, COULOMB_FORCE)] = col_fc.y;
     jac[(0, SCRUB_TORQUE)] = col_ts.x;
     jac[(1, SCRUB_TORQUE)] = col_ts.y;
+    let col_fs = m_inv * Vector2::new(-st, 0.0);
+    jac[(0, BREAKAWAY_FORCE)] = col_fs.x;
+    jac[(1, BREAKAWAY_FORCE)] = col_fs.y;
     if known.estimated_yaw_viscous {
         let col_sw = m_inv * Vector2::new(0.0, -w);
         jac[(0, YAW_VISCOUS)] = col_sw.x;
         jac[(1, YAW_VISCOUS)] = col_sw.y;
     }
     Ok((f, jac))
+}
+
+/// States that the inverse-mass coordinates hold per unit mass: sigma_v, F_c, F_s.
+const PER_MASS: [usize; 3] = [6, COULOMB_FORCE, BREAKAWAY_FORCE];
+
+/// The state in the model's coordinates ([v, omega, phi1..phi5, F_c, tau_s, sigma_omega, F_s])
+/// and T = d x_model / d x at `x`. The identity unless [`EkfConfig::inverse_mass_estimated`],
+/// where the filter's state 2 is 1/m and states 6, 7, 10 are sigma_v/m, F_c/m, F_s/m.
+fn to_model(cfg: &EkfConfig, x: &StateVector) -> (StateVector, StateMatrix) {
+    let mut t = StateMatrix::identity();
+    if !cfg.inverse_mass_estimated() {
+        return (*x, t);
+    }
+    let a = x[2];
+    let mut m = *x;
+    m[2] = 1.0 / a;
+    t[(2, 2)] = -1.0 / (a * a);
+    for i in PER_MASS {
+        m[i] = x[i] / a;
+        t[(i, 2)] = -x[i] / (a * a);
+        t[(i, i)] = 1.0 / a;
+    }
+    (m, t)
+}
+
+/// The filter's state of a model-coordinates state, and d x / d x_model there.
+fn from_model(cfg: &EkfConfig, xm: &StateVector) -> (StateVector, StateMatrix) {
+    let mut t = StateMatrix::identity();
+    if !cfg.inverse_mass_estimated() {
+        return (*xm, t);
+    }
+    let m = xm[2];
+    let mut x = *xm;
+    x[2] = 1.0 / m;
+    t[(2, 2)] = -1.0 / (m * m);
+    for i in PER_MASS {
+        x[i] = xm[i] / m;
+        t[(i, 2)] = -xm[i] / (m * m);
+        t[(i, i)] = 1.0 / m;
+    }
+    (x, t)
 }
 
 impl Ekf {
@@ -628,6 +882,23 @@ impl Ekf {
                 p[(YAW_VISCOUS, YAW_VISCOUS)] = cfg.yaw_viscous_initial_std.powi(2);
             }
         }
+        if cfg.breakaway_estimated() {
+            p[(BREAKAWAY_FORCE, BREAKAWAY_FORCE)] = cfg.breakaway_initial_std.powi(2);
+        }
+        let (x, p) = if cfg.inverse_mass_estimated() {
+            // The prior of sigma_v/m and F_c/m is the linearised one of sigma_v and F_c (their
+            // means are ~0, so they are uncorrelated with 1/m); 1/m gets its own std.
+            let (x, t) = from_model(&cfg, &x);
+            let mut p = t * p * t.transpose();
+            for k in 0..STATE_DIM {
+                p[(2, k)] = 0.0;
+                p[(k, 2)] = 0.0;
+            }
+            p[(2, 2)] = cfg.inverse_mass_initial_std.powi(2);
+            (x, p)
+        } else {
+            (x, p)
+        };
         Ok(Self {
             cfg,
             x,
@@ -635,7 +906,8 @@ impl Ekf {
             gamma_filter: MovingAverage2::new(cfg.gamma_window),
             z_filter: MovingAverage2::new(cfg.measurement_window),
             last_gamma: None,
-            z_history: VecDeque::with_capacity(cfg.measurement_window + 1),
+            gate_filter: MovingAverage2::new(cfg.gating.window_for(cfg.measurement_window)),
+            z_history: VecDeque::with_capacity(cfg.gating.window_for(cfg.measurement_window) + 1),
             gate: GateState::default(),
             ticks: 0,
         })
@@ -650,14 +922,25 @@ impl Ekf {
     /// empty (they refill within one window); Coulomb states switched on start at their prior.
     pub fn reconfigured(mut self, cfg: EkfConfig) -> Result<Self, SysidError> {
         cfg.validate()?;
+        // Work in the model's coordinates; the new config's own ones at the end.
+        if self.cfg.inverse_mass_estimated() {
+            let (xm, t) = to_model(&self.cfg, &self.x);
+            self.p = t * self.p * t.transpose();
+            self.x = xm;
+            self.cfg.inverse_mass_states = false;
+        }
         if cfg.gamma_window != self.cfg.gamma_window {
             self.gamma_filter = MovingAverage2::new(cfg.gamma_window);
             self.last_gamma = None;
         }
         if cfg.measurement_window != self.cfg.measurement_window {
             self.z_filter = MovingAverage2::new(cfg.measurement_window);
-            self.z_history.clear();
             self.last_gamma = None;
+        }
+        let gate_window = cfg.gating.window_for(cfg.measurement_window);
+        if gate_window != self.cfg.gating.window_for(self.cfg.measurement_window) {
+            self.gate_filter = MovingAverage2::new(gate_window);
+            self.z_history.clear();
         }
         if cfg.yaw_viscous_estimated() != self.cfg.yaw_viscous_estimated() {
             for k in 0..self.p.nrows() {
@@ -684,6 +967,21 @@ impl Ekf {
                 }
             }
         }
+        if cfg.breakaway_estimated() != self.cfg.breakaway_estimated() {
+            for k in 0..self.p.nrows() {
+                self.p[(BREAKAWAY_FORCE, k)] = 0.0;
+                self.p[(k, BREAKAWAY_FORCE)] = 0.0;
+            }
+            self.x[BREAKAWAY_FORCE] = 0.0;
+            if cfg.breakaway_estimated() {
+                self.p[(BREAKAWAY_FORCE, BREAKAWAY_FORCE)] = cfg.breakaway_initial_std.powi(2);
+            }
+        }
+        if cfg.inverse_mass_estimated() {
+            let (x, t) = from_model(&cfg, &self.x);
+            self.p = t * self.p * t.transpose();
+            self.x = x;
+        }
         self.cfg = cfg;
         Ok(self)
     }
@@ -694,15 +992,23 @@ impl Ekf {
     }
 
     pub fn phi(&self) -> Phi {
-        Phi([self.x[2], self.x[3], self.x[4], self.x[5], self.x[6]])
+        let x = self.state();
+        Phi([x[2], x[3], x[4], x[5], x[6]])
     }
 
-    pub fn state(&self) -> &StateVector {
-        &self.x
+    /// The state in the model's coordinates ([v, omega, phi1..phi5, F_c, tau_s, sigma_omega]),
+    /// whatever the filter's own ([`EkfConfig::inverse_mass_states`]).
+    pub fn state(&self) -> StateVector {
+        to_model(&self.cfg, &self.x).0
     }
 
-    pub fn covariance(&self) -> &StateMatrix {
-        &self.p
+    /// The covariance of [`Ekf::state`] (linearised where the filter's coordinates differ).
+    pub fn covariance(&self) -> StateMatrix {
+        if !self.cfg.inverse_mass_estimated() {
+            return self.p;
+        }
+        let (_, t) = to_model(&self.cfg, &self.x);
+        t * self.p * t.transpose()
     }
 
     /// The known (non-estimated) friction terms of the config.
@@ -718,6 +1024,11 @@ impl Ekf {
                 [0.0, 0.0]
             },
             estimated_yaw_viscous: self.yaw_viscous_estimated(),
+            estimated_breakaway_speed_mps: if self.cfg.breakaway_estimated() {
+                self.cfg.breakaway_speed_mps
+            } else {
+                0.0
+            },
         }
     }
 
@@ -728,11 +1039,13 @@ impl Ekf {
 
     /// The 5x5 parameter block of the covariance.
     pub fn phi_covariance(&self) -> SMatrix<f64, 5, 5> {
-        self.p.fixed_view::<5, 5>(2, 2).into_owned()
+        self.covariance().fixed_view::<5, 5>(2, 2).into_owned()
     }
 
     /// Estimate with derived physical parameters.
     pub fn estimate(&self) -> Estimate {
+        let x = self.state();
+        let p = self.covariance();
         let phi = self.phi();
         // phi is kept projected (phi1 >= 1 kg), so to_physical cannot fail; fall back defensively.
         let physical = phi.to_physical().unwrap_or(PhysicalParams {
@@ -745,25 +1058,27 @@ impl Ekf {
         let mut covariance = [[0.0; STATE_DIM]; STATE_DIM];
         for (i, row) in covariance.iter_mut().enumerate() {
             for (j, c) in row.iter_mut().enumerate() {
-                *c = self.p[(i, j)];
+                *c = p[(i, j)];
             }
         }
         Estimate {
             phi,
             physical,
             sigma_omega_nmsprad: if self.yaw_viscous_estimated() {
-                self.x[YAW_VISCOUS]
+                x[YAW_VISCOUS]
             } else {
                 self.cfg.geometry.sigma_omega(phi.0[4])
             },
-            velocity: ChairVelocity::new(self.x[0], self.x[1]),
-            phi_std: std::array::from_fn(|i| self.p[(2 + i, 2 + i)].max(0.0).sqrt()),
+            velocity: ChairVelocity::new(x[0], x[1]),
+            phi_std: std::array::from_fn(|i| p[(2 + i, 2 + i)].max(0.0).sqrt()),
             covariance,
-            coulomb: [self.x[COULOMB_FORCE], self.x[SCRUB_TORQUE]],
+            coulomb: [x[COULOMB_FORCE], x[SCRUB_TORQUE]],
             coulomb_std: [
-                self.p[(COULOMB_FORCE, COULOMB_FORCE)].max(0.0).sqrt(),
-                self.p[(SCRUB_TORQUE, SCRUB_TORQUE)].max(0.0).sqrt(),
+                p[(COULOMB_FORCE, COULOMB_FORCE)].max(0.0).sqrt(),
+                p[(SCRUB_TORQUE, SCRUB_TORQUE)].max(0.0).sqrt(),
             ],
+            breakaway_force_n: x[BREAKAWAY_FORCE],
+            breakaway_force_std_n: p[(BREAKAWAY_FORCE, BREAKAWAY_FORCE)].max(0.0).sqrt(),
             gate: self.gate,
             ticks: self.ticks,
         }
@@ -801,12 +1116,13 @@ impl Ekf {
             .gamma_filter
             .push([gamma_raw.force_x_n, gamma_raw.torque_z_nm]);
         let z_f = self.z_filter.push([z_raw.v_mps, z_raw.omega_radps]);
-        self.z_history.push_back(z_f);
-        if self.z_history.len() > self.cfg.measurement_window + 1 {
+        let z_g = self.gate_filter.push([z_raw.v_mps, z_raw.omega_radps]);
+        self.z_history.push_back(z_g);
+        if self.z_history.len() > self.cfg.gating.window_for(self.cfg.measurement_window) + 1 {
             self.z_history.pop_front();
         }
 
-        let gate = self.gate_for(z_f, gamma_f, dt);
+        let gate = self.gate_for(z_g, gamma_f, dt);
         self.gate = gate;
 
         match self.last_gamma {
@@ -845,23 +1161,46 @@ impl Ekf {
         let excited = moving && (pushed || accel > g.min_accel_mps2);
         let turning = w > g.min_yaw_rate_radps;
         let rolling = v > g.min_speed_mps;
+        // Forward channel (m, sigma_v, F_c) of the Coulomb model with a breakaway gate or
+        // inverse-mass states: the three update together, only above the breakaway regime (see
+        // `forward_min_speed_mps`); in 1/m coordinates a frozen F_c/m beside a moving 1/m would
+        // drag F_c with m.
+        let c = &self.cfg;
+        let forward_gated =
+            c.estimate_coulomb && (c.forward_min_speed_mps > 0.0 || c.inverse_mass_states);
+        let forward = excited && v > g.min_speed_mps.max(c.forward_min_speed_mps);
+        let mass_excited = !c.estimate_coulomb || accel > c.mass_min_accel_mps2;
         GateState {
             excited,
             phi_updated: [
                 // m multiplies only vd (the x channel's phi2 omega^2 and phi3 omd are their own
                 // parameters): without rolling it is unobservable, and a turn in place let it
                 // wander (34.6 kg chair: 73-84 kg).
-                excited && (rolling || !self.cfg.mass_needs_rolling),
+                if forward_gated {
+                    forward && mass_excited
+                } else {
+                    excited && (rolling || !c.mass_needs_rolling) && mass_excited
+                },
                 excited && turning && rolling,
                 excited && turning,
                 excited && turning,
-                excited,
+                // sigma_v acts in the forward channel only when the yaw viscous term is its own.
+                if forward_gated && c.yaw_viscous_estimated() {
+                    forward
+                } else {
+                    excited
+                },
             ],
             coulomb_updated: [
-                self.cfg.estimate_coulomb && excited && rolling,
-                self.cfg.estimate_coulomb && excited && turning,
+                if forward_gated {
+                    forward
+                } else {
+                    c.estimate_coulomb && excited && rolling
+                },
+                c.estimate_coulomb && excited && turning,
             ],
             yaw_viscous_updated: self.yaw_viscous_estimated() && excited && turning,
+            breakaway_updated: c.breakaway_estimated() && forward,
         }
     }
 
@@ -871,8 +1210,12 @@ impl Ekf {
         dt: f64,
         gate: &GateState,
     ) -> Result<(), SysidError> {
+        let inverse = self.cfg.inverse_mass_estimated();
+        let (xm, t) = to_model(&self.cfg, &self.x);
         let (f, jac) =
-            dynamics_and_jacobian(&self.x, gamma, &self.cfg.geometry, &self.known_friction())?;
+            dynamics_and_jacobian(&xm, gamma, &self.cfg.geometry, &self.known_friction())?;
+        // Chain rule into the filter's coordinates (f has no parameter rows: constants in both).
+        let jac = if inverse { jac * t } else { jac };
         let phi_jac = StateMatrix::identity() + jac * dt;
         self.x += f * dt;
         let mut q = StateMatrix::zeros();
@@ -892,6 +1235,11 @@ impl Ekf {
         }
         if gate.yaw_viscous_updated {
             q[(YAW_VISCOUS, YAW_VISCOUS)] = self.cfg.yaw_viscous_process_std.powi(2) * dt;
+        }
+        if inverse {
+            // The random walks are configured in the model's units.
+            let (_, t_inv) = from_model(&self.cfg, &xm);
+            q = t_inv * q * t_inv.transpose();
         }
         self.p = phi_jac * self.p * phi_jac.transpose() + q;
         Ok(())
@@ -924,6 +1272,9 @@ impl Ekf {
         if !gate.yaw_viscous_updated {
             k.row_mut(YAW_VISCOUS).fill(0.0);
         }
+        if !gate.breakaway_updated {
+            k.row_mut(BREAKAWAY_FORCE).fill(0.0);
+        }
         self.x += k * innovation;
         // Joseph form: valid for the suboptimal (gated) gain and keeps P symmetric PSD.
         let i_kh = StateMatrix::identity() - k * h;
@@ -933,6 +1284,24 @@ impl Ekf {
         if self.cfg.weighted_projection {
             self.project_bounds(gate);
         }
+        if self.cfg.inverse_mass_estimated() {
+            // 1/m within [1/max_mass, 1/min_mass] (never 0: m finite), the rates >= 0, before
+            // the model's coordinates are taken.
+            let lim = &self.cfg.projection;
+            self.x[2] = self.x[2].clamp(1.0 / self.cfg.max_mass_kg, 1.0 / lim.min_mass_kg);
+            self.x[6] = self.x[6].max(lim.min_sigma_v_nspm * self.x[2]);
+            self.x[COULOMB_FORCE] = self.x[COULOMB_FORCE].max(0.0);
+            let (mut xm, _) = to_model(&self.cfg, &self.x);
+            let phi = Phi([xm[2], xm[3], xm[4], xm[5], xm[6]]).project(lim)?;
+            for i in 0..5 {
+                xm[2 + i] = phi.0[i];
+            }
+            xm[SCRUB_TORQUE] = xm[SCRUB_TORQUE].max(0.0);
+            xm[YAW_VISCOUS] = xm[YAW_VISCOUS].max(0.0);
+            xm[BREAKAWAY_FORCE] = xm[BREAKAWAY_FORCE].max(0.0);
+            self.x = from_model(&self.cfg, &xm).0;
+            return Ok(());
+        }
         let phi = self.phi().project(&self.cfg.projection)?;
         for i in 0..5 {
             self.x[2 + i] = phi.0[i];
@@ -941,22 +1310,38 @@ impl Ekf {
         self.x[COULOMB_FORCE] = self.x[COULOMB_FORCE].max(0.0);
         self.x[SCRUB_TORQUE] = self.x[SCRUB_TORQUE].max(0.0);
         self.x[YAW_VISCOUS] = self.x[YAW_VISCOUS].max(0.0);
+        self.x[BREAKAWAY_FORCE] = self.x[BREAKAWAY_FORCE].max(0.0);
         Ok(())
     }
 }
 
 impl Ekf {
-    /// Covariance-weighted projection onto the active lower bounds: x <- x - P_FA P_AA^-1 (x_A - b_A)
+    /// Covariance-weighted projection onto the active bounds: x <- x - P_FA P_AA^-1 (x_A - b_A)
     /// over the states F updated this tick (a frozen parameter is not moved). Active set grown
     /// until no updated state violates its bound (at most one pass per bound).
     fn project_bounds(&mut self, gate: &GateState) {
         let lim = &self.cfg.projection;
-        let mut bounds = vec![(2, lim.min_mass_kg), (6, lim.min_sigma_v_nspm)];
+        // (state, bound, true for an upper bound)
+        let mut bounds = if self.cfg.inverse_mass_estimated() {
+            vec![
+                (2, 1.0 / self.cfg.max_mass_kg, false),
+                (2, 1.0 / lim.min_mass_kg, true),
+                (6, lim.min_sigma_v_nspm * self.x[2], false),
+            ]
+        } else {
+            vec![
+                (2, lim.min_mass_kg, false),
+                (6, lim.min_sigma_v_nspm, false),
+            ]
+        };
         if self.cfg.estimate_coulomb {
-            bounds.extend([(COULOMB_FORCE, 0.0), (SCRUB_TORQUE, 0.0)]);
+            bounds.extend([(COULOMB_FORCE, 0.0, false), (SCRUB_TORQUE, 0.0, false)]);
         }
         if self.yaw_viscous_estimated() {
-            bounds.push((YAW_VISCOUS, 0.0));
+            bounds.push((YAW_VISCOUS, 0.0, false));
+        }
+        if self.cfg.breakaway_estimated() {
+            bounds.push((BREAKAWAY_FORCE, 0.0, false));
         }
         let mut free = vec![0, 1];
         free.extend((0..5).filter(|&i| gate.phi_updated[i]).map(|i| 2 + i));
@@ -968,15 +1353,24 @@ impl Ekf {
         if gate.yaw_viscous_updated {
             free.push(YAW_VISCOUS);
         }
+        if gate.breakaway_updated {
+            free.push(BREAKAWAY_FORCE);
+        }
         let unconstrained = self.x;
         let mut active: Vec<(usize, f64)> = vec![];
         for _ in 0..bounds.len() {
             let newly: Vec<(usize, f64)> = bounds
                 .iter()
                 .copied()
-                .filter(|(i, b)| {
-                    free.contains(i) && self.x[*i] < *b && !active.iter().any(|(a, _)| a == i)
+                .filter(|(i, b, upper)| {
+                    let violated = if *upper {
+                        self.x[*i] > *b
+                    } else {
+                        self.x[*i] < *b
+                    };
+                    free.contains(i) && violated && !active.iter().any(|(a, _)| a == i)
                 })
+                .map(|(i, b, _)| (i, b))
                 .collect();
             if newly.is_empty() {
                 break;
@@ -1037,9 +1431,15 @@ mod tests {
                 estimated_smoothing: [1.5 * eps, 3.0 * eps],
                 // sigma_omega as its own state (x[9] = 2.5) in one case.
                 estimated_yaw_viscous: crr_g > 0.15,
+                // The breakaway excess (x[10] = 6 N) near its Stribeck speed in one case.
+                estimated_breakaway_speed_mps: if crr_g > 0.05 && crr_g < 0.15 {
+                    0.06
+                } else {
+                    0.0
+                },
             };
             let x = StateVector::from_column_slice(&[
-                v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0, 8.0, 1.5, 2.5,
+                v, -0.05, 70.0, 14.0, 1.5, 9.0, 35.0, 8.0, 1.5, 2.5, 6.0,
             ]);
             let (_, jac) = dynamics_and_jacobian(&x, gamma, &geom, &known).unwrap();
             for j in 0..STATE_DIM {
@@ -1061,8 +1461,9 @@ mod tests {
                 }
             }
         }
-        let x =
-            StateVector::from_column_slice(&[0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0, 0.0, 0.0, 0.0]);
+        let x = StateVector::from_column_slice(&[
+            0.3, -0.2, 70.0, 14.0, 1.5, 9.0, 35.0, 0.0, 0.0, 0.0, 0.0,
+        ]);
         let (f0, _) = dynamics_and_jacobian(&x, gamma, &geom, &KnownFriction::default()).unwrap();
         // f agrees with the wheelchair crate's forward dynamics.
         let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
@@ -1494,6 +1895,7 @@ mod tests {
             phi_updated: [true; 5],
             coulomb_updated: [true, true],
             yaw_viscous_updated: false,
+            breakaway_updated: false,
         };
         let mut frozen = ekf.clone();
         ekf.project_bounds(&gate);

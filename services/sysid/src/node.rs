@@ -97,6 +97,7 @@ pub fn load_config(
     if let Some(m) = model {
         cfg.estimate_coulomb = m == ModelArg::Coulomb;
     }
+    let cfg = cfg.resolved();
     let name = path
         .map(|p| p.display().to_string())
         .unwrap_or_else(|| "(defaults)".into());
