@@ -38,6 +38,15 @@
 //! extra state instead of sigma_v l_w^2 / 4, so that the yaw channel cannot pull sigma_v (and
 //! through it the mass).
 //!
+//! Improved model only (issue 13: plants nobody tuned for), each switched by its own key and
+//! argued in its field's docs: the forward channel as 1/m, sigma_v/m, F_c/m
+//! ([`EkfConfig::inverse_mass_states`]: linear in the states, so a far prior does not bend the
+//! Jacobian); a breakaway (Stribeck) excess F_s of the rolling force at standstill
+//! ([`EkfConfig::estimate_breakaway`]: every push starts there); the forward channel learns only
+//! above the breakaway regime ([`EkfConfig::forward_min_speed_mps`]: not from the settling creep);
+//! and `[ekf.improved]` overrides of shared keys ([`EkfConfig::resolved`]) so that the paper
+//! model keeps its published tuning.
+//!
 //! The whole filter (config, state, covariance, filter buffers) is serde-serialisable for a hot-swap.
 
 /// The pipeline node (the only part that touches IPC).
@@ -1169,7 +1178,8 @@ impl Ekf {
         let forward_gated =
             c.estimate_coulomb && (c.forward_min_speed_mps > 0.0 || c.inverse_mass_states);
         let forward = excited && v > g.min_speed_mps.max(c.forward_min_speed_mps);
-        let mass_excited = !c.estimate_coulomb || accel > c.mass_min_accel_mps2;
+        let mass_excited =
+            !c.estimate_coulomb || c.mass_min_accel_mps2 <= 0.0 || accel > c.mass_min_accel_mps2;
         GateState {
             excited,
             phi_updated: [
@@ -1492,6 +1502,33 @@ mod tests {
     }
 
     fn synthetic_run(plant: &Plant, cfg: EkfConfig, seconds: f64, seed: u64) -> Run {
+        synthetic_run_with(plant, cfg, seconds, seed, (3.0, 2.0), |t| {
+            // Velocity steps with turning, repeating every 16 s, starting after 1 s at rest.
+            let phase = (t - 1.0).rem_euclid(16.0);
+            if t < 1.0 {
+                Vector2::zeros()
+            } else if phase < 4.0 {
+                Vector2::new(0.2, 0.0)
+            } else if phase < 8.0 {
+                Vector2::new(0.3, 0.18)
+            } else if phase < 12.0 {
+                Vector2::new(0.1, -0.15)
+            } else {
+                Vector2::new(0.35, 0.1)
+            }
+        })
+    }
+
+    /// [`synthetic_run`] with its own velocity command profile `cmd(t)` and the forward PI
+    /// gains `(kp, ki)` per kg (1/s, 1/s^2).
+    fn synthetic_run_with(
+        plant: &Plant,
+        cfg: EkfConfig,
+        seconds: f64,
+        seed: u64,
+        (kp, ki): (f64, f64),
+        cmd: impl Fn(f64) -> Vector2<f64>,
+    ) -> Run {
         let geom = cfg.geometry;
         let mut ekf = Ekf::new(cfg).unwrap();
         let mut rng = Rng(seed);
@@ -1513,6 +1550,8 @@ mod tests {
                 .unwrap(),
         };
         let mut integ = Vector2::zeros();
+        let interval_mean = cfg.gamma_interval_mean;
+        let mut last_gamma_meas = Vector2::zeros();
         let mut run = Run {
             times_s: vec![],
             mass_kg: vec![],
@@ -1522,31 +1561,25 @@ mod tests {
         let ticks = (seconds * 100.0) as usize;
         for k in 0..ticks {
             let t = k as f64 * 0.01;
-            // Velocity steps with turning, repeating every 16 s, starting after 1 s at rest.
-            let phase = (t - 1.0).rem_euclid(16.0);
-            let cmd = if t < 1.0 {
-                Vector2::zeros()
-            } else if phase < 4.0 {
-                Vector2::new(0.2, 0.0)
-            } else if phase < 8.0 {
-                Vector2::new(0.3, 0.18)
-            } else if phase < 12.0 {
-                Vector2::new(0.1, -0.15)
-            } else {
-                Vector2::new(0.35, 0.1)
-            };
-            let err = cmd - qd;
+            let err = cmd(t) - qd;
             integ += err * 0.01;
             // Gains scale with the true mass: a human-like pusher, about 1 s response.
             let gamma = Vector2::new(
-                mass_true * (3.0 * err.x + 2.0 * integ.x),
+                mass_true * (kp * err.x + ki * integ.x),
                 mass_true * 0.08 * (3.0 * err.y + 2.0 * integ.y),
             );
             // Sensor noise: 1 N / 0.3 N m on the wrench, 0.01 on the odometry.
             let gamma_meas = gamma + Vector2::new(rng.normal(), 0.3 * rng.normal());
             let z = qd + 0.01 * Vector2::new(rng.normal(), rng.normal());
+            // With `gamma_interval_mean` the wrench given with z_k is the one that acted over
+            // [k-1, k] (the node's average over the camera sample's interval): the previous one.
+            let gamma_in = if interval_mean {
+                std::mem::replace(&mut last_gamma_meas, gamma_meas)
+            } else {
+                gamma_meas
+            };
             ekf.step(
-                ChairWrench::from_vector(gamma_meas),
+                ChairWrench::from_vector(gamma_in),
                 ChairVelocity::from_vector(z),
                 0.01,
             )
@@ -1966,6 +1999,205 @@ mod tests {
         };
         assert_eq!(run(true), Phi::PAPER_INITIAL.0[0]);
         assert_ne!(run(false), Phi::PAPER_INITIAL.0[0]);
+    }
+
+    /// The shipped improved model (`config/sysid.toml`, `--model coulomb`).
+    fn shipped_improved() -> EkfConfig {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sysid.toml");
+        crate::node::load_config(Some(&path), Some(crate::node::ModelArg::Coulomb)).unwrap()
+    }
+
+    /// A carpet-like floor (C_rr 0.03) whose casters stick at rest: breakaway 1.8x the rolling
+    /// force, fading over 5 cm/s (the experiment's harshest draw).
+    fn sticky_plant(mass_kg: f64) -> TruthModel {
+        let mut t = TruthParams::loaded_chair();
+        t.mass_kg = mass_kg;
+        t.inertia_com_kgm2 = 0.08 * mass_kg;
+        t.rolling_resistance_coeff = 0.03;
+        t.viscous_nspm = 0.05 * mass_kg;
+        t.breakaway_ratio = 1.8;
+        TruthModel::new(t, ChairGeometry::default()).unwrap()
+    }
+
+    /// Three pushes from rest (0.2 m/s for 3 s from 1, 6, 11 s, stops between), then 5 s at
+    /// rest: every start crosses the breakaway regime.
+    fn stop_and_go(t: f64) -> Vector2<f64> {
+        let c = (t - 1.0).rem_euclid(5.0);
+        if !(1.0..16.0).contains(&t) || c >= 3.0 {
+            Vector2::zeros()
+        } else {
+            Vector2::new(0.2, 0.0)
+        }
+    }
+
+    #[test]
+    fn creep_at_rest_does_not_move_the_mass() {
+        // The settling robot drags the chair backward at 3 cm/s (a stiff velocity loop, as through
+        // the arms' impedance) against the casters' breakaway before any push. Below the forward
+        // gate's speed the model's rolling force is not the plant's, so nothing of the forward
+        // channel may be learnt there.
+        let plant = Plant::Truth(sticky_plant(79.4));
+        let creep = |t: f64| {
+            if t < 1.0 {
+                Vector2::zeros()
+            } else {
+                Vector2::new(-0.03, 0.0)
+            }
+        };
+        let cfg = shipped_improved();
+        assert!(
+            cfg.forward_min_speed_mps >= 0.05,
+            "shipped gate {}",
+            cfg.forward_min_speed_mps
+        );
+        let prior = cfg.initial_phi[0];
+        let gated = synthetic_run_with(&plant, cfg, 5.0, 5, (10.0, 30.0), creep);
+        let ungated = synthetic_run_with(
+            &plant,
+            EkfConfig {
+                forward_min_speed_mps: 0.0,
+                ..cfg
+            },
+            5.0,
+            5,
+            (10.0, 30.0),
+            creep,
+        );
+        let moved = |r: &Run| {
+            r.mass_kg
+                .iter()
+                .map(|m| (m - prior).abs())
+                .fold(0.0, f64::max)
+        };
+        let est = gated.ekf.estimate();
+        eprintln!(
+            "creep: mass moved by {:.3} kg gated, {:.3} kg ungated (F_c {:.2} N gated, {:.2} N ungated)",
+            moved(&gated),
+            moved(&ungated),
+            est.coulomb[0],
+            ungated.ekf.estimate().coulomb[0]
+        );
+        assert!(moved(&gated) < 1e-9, "gated: {}", moved(&gated));
+        assert_eq!(est.coulomb[0], 0.0);
+        assert_eq!(est.breakaway_force_n, 0.0);
+        // The mechanism the gate removes (measured: the mass to its 500 kg limit, F_c 36 N for
+        // a 23 N rolling force): without it the creep moves the mass.
+        assert!(
+            moved(&ungated) > 0.05 * prior,
+            "ungated: {}",
+            moved(&ungated)
+        );
+    }
+
+    #[test]
+    fn breakaway_start_gives_the_mass() {
+        // Pushes from rest on the sticky floor: the chair accelerates hardest exactly where the
+        // breakaway excess acts. With it modelled the mass comes out within 3 % (measured 0.1-2.4
+        // %); without it (`estimate_breakaway = false`) 10.2-10.6 % high at every mass.
+        for m_true in [12.0, 30.0, 79.4, 120.0] {
+            let plant = Plant::Truth(sticky_plant(m_true));
+            let cfg = shipped_improved();
+            assert!(cfg.estimate_breakaway);
+            let with = synthetic_run_with(&plant, cfg, 21.0, 9, (3.0, 2.0), stop_and_go);
+            let without = synthetic_run_with(
+                &plant,
+                EkfConfig {
+                    estimate_breakaway: false,
+                    ..cfg
+                },
+                21.0,
+                9,
+                (3.0, 2.0),
+                stop_and_go,
+            );
+            let (conv, err) = mass_metrics(&with, m_true);
+            let (conv_wo, err_wo) = mass_metrics(&without, m_true);
+            eprintln!(
+                "breakaway start {m_true} kg: with F_s {:.2} % (conv {conv:.2} s, F_s {:.1} N), \
+                 without {:.2} % (conv {conv_wo:.2} s)",
+                100.0 * err / m_true,
+                with.ekf.estimate().breakaway_force_n,
+                100.0 * err_wo / m_true
+            );
+            assert!(err < 0.03 * m_true, "{m_true} kg: error {err}");
+            assert!(conv < 5.0, "{m_true} kg: convergence {conv}");
+        }
+    }
+
+    #[test]
+    fn inverse_mass_states_converge_from_a_far_prior() {
+        // A 12 kg chair from the 60 kg prior: in 1/m the forward dynamics are linear in the
+        // states, so the Jacobian does not depend on the (wrong) prior it is evaluated at.
+        // Measured: 2.4 %, 3.3 s; in m (`inverse_mass_states = false`) 0.2 % but 8.4 s.
+        let m_true = 12.0;
+        let plant = Plant::Truth(sticky_plant(m_true));
+        let cfg = shipped_improved();
+        assert!(cfg.inverse_mass_states);
+        assert_eq!(cfg.initial_phi[0], 60.0);
+        let inv = synthetic_run_with(&plant, cfg, 21.0, 9, (3.0, 2.0), stop_and_go);
+        let direct = synthetic_run_with(
+            &plant,
+            EkfConfig {
+                inverse_mass_states: false,
+                ..cfg
+            },
+            21.0,
+            9,
+            (3.0, 2.0),
+            stop_and_go,
+        );
+        let (conv, err) = mass_metrics(&inv, m_true);
+        let (conv_d, err_d) = mass_metrics(&direct, m_true);
+        eprintln!(
+            "12 kg from 60 kg: 1/m states {:.2} % conv {conv:.2} s; m states {:.2} % conv {conv_d:.2} s",
+            100.0 * err / m_true,
+            100.0 * err_d / m_true
+        );
+        assert!(err < 0.05 * m_true, "error {err}");
+        assert!(conv < 5.0, "convergence {conv}");
+    }
+
+    #[test]
+    fn improved_overrides_leave_the_paper_model_as_published() {
+        let cfg = EkfConfig {
+            improved: ImprovedOverrides {
+                gamma_window: Some(7),
+                gamma_interval_mean: Some(true),
+                velocity_process_std: Some([0.002, 0.003]),
+                gating_window: Some(9),
+                ..Default::default()
+            },
+            inverse_mass_states: true,
+            estimate_breakaway: true,
+            ..Default::default()
+        };
+        let paper = cfg.resolved();
+        assert_eq!(paper, cfg);
+        assert!(!paper.inverse_mass_estimated() && !paper.breakaway_estimated());
+        let improved = EkfConfig {
+            estimate_coulomb: true,
+            ..cfg
+        }
+        .resolved();
+        assert_eq!(improved.gamma_window, 7);
+        assert_eq!(
+            improved.measurement_window,
+            EkfConfig::default().measurement_window
+        );
+        assert!(improved.gamma_interval_mean);
+        assert_eq!(improved.velocity_process_std, [0.002, 0.003]);
+        assert_eq!(improved.gating.window, 9);
+        assert_eq!(improved.improved, ImprovedOverrides::default());
+        assert!(improved.inverse_mass_estimated() && improved.breakaway_estimated());
+        // The shipped file: the paper model keeps its shared values.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/sysid.toml");
+        let paper =
+            crate::node::load_config(Some(&path), Some(crate::node::ModelArg::Paper)).unwrap();
+        assert!(!paper.gamma_interval_mean);
+        assert_eq!(
+            paper.velocity_process_std,
+            EkfConfig::default().velocity_process_std
+        );
     }
 
     #[test]
