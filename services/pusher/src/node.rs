@@ -104,6 +104,12 @@ pub struct NodeConfig {
     pub prior_phi: [f64; 5],
     /// Standard deviation of that prior (kg, kg m, kg m, kg m^2, N s/m).
     pub prior_phi_std: [f64; 5],
+    /// Scale the prior of the mass-proportional parameters (m p_x, m p_y, I + m p^2, sigma_v)
+    /// with the fused mass over the prior's: the prior describes a 60 kg chair, and for the same
+    /// geometry and floor each of them grows with the mass (sigma_v with the weight). Before the
+    /// first turn the EKF knows the mass but not the yaw inertia, and the 60 kg chair's inertia
+    /// turned a 14 kg chair with 3x its inertia's feedforward (yaw overshoot 40 %).
+    pub prior_scales_with_mass: bool,
     /// Chair odometry older than this is not used for feedback, ms.
     pub odometry_max_age_ms: u64,
     /// A parameter estimate older than this is not fused (the last fused value is kept), ms.
@@ -132,6 +138,7 @@ impl Default for NodeConfig {
         Self {
             prior_phi: [60.0, 12.0, 0.0, 6.0, 30.0],
             prior_phi_std: [30.0, 10.0, 5.0, 10.0, 20.0],
+            prior_scales_with_mass: false,
             odometry_max_age_ms: 50,
             params_max_age_ms: 500,
             feedforward_inertia_sigmas: [0.0, 0.0],
@@ -200,6 +207,29 @@ pub fn fuse_with_prior_std(
         (w_prior * prior[i] + w_est * est[i]) / (w_prior + w_est)
     }));
     (phi, std)
+}
+
+/// The prior with its mass-proportional entries (1..5) scaled by the mass fused from the prior
+/// and the estimate over the prior's mass (kept within 0.1-5x).
+pub fn mass_scaled_prior(
+    prior: &[f64; 5],
+    prior_std: &[f64; 5],
+    est: &[f64; 5],
+    est_cov: &[f64; 25],
+) -> ([f64; 5], [f64; 5]) {
+    let (fused, _) = fuse_with_prior_std(prior, prior_std, est, est_cov);
+    let scale = if prior[0] > 0.0 && fused.0[0].is_finite() {
+        (fused.0[0] / prior[0]).clamp(0.1, 5.0)
+    } else {
+        1.0
+    };
+    let mut p = *prior;
+    let mut s = *prior_std;
+    for i in 1..5 {
+        p[i] *= scale;
+        s[i] *= scale;
+    }
+    (p, s)
 }
 
 /// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` [mass, yaw]
@@ -392,12 +422,17 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             command = None;
         }
         if let Some(p) = params_in.fresh(tick)? {
-            (node.phi, node.phi_std) = fuse_with_prior_std(
-                &node_cfg.prior_phi,
-                &node_cfg.prior_phi_std,
-                &p.phi,
-                &p.phi_cov,
-            );
+            let (prior, prior_std) = if node_cfg.prior_scales_with_mass {
+                mass_scaled_prior(
+                    &node_cfg.prior_phi,
+                    &node_cfg.prior_phi_std,
+                    &p.phi,
+                    &p.phi_cov,
+                )
+            } else {
+                (node_cfg.prior_phi, node_cfg.prior_phi_std)
+            };
+            (node.phi, node.phi_std) = fuse_with_prior_std(&prior, &prior_std, &p.phi, &p.phi_cov);
             node.friction = if node_cfg.coulomb_feedforward {
                 let mut p = p;
                 for i in 0..2 {
@@ -603,6 +638,28 @@ mod tests {
         assert_eq!(yaw, 0.4 + out.steering_angle_rad);
         assert_eq!(rate, out.model_reference.omega_radps + 0.01);
         assert_eq!(body_yaw_setpoint(None, &out, 0.0).0, out.steering_angle_rad);
+    }
+
+    #[test]
+    fn prior_follows_the_known_mass_but_not_an_unknown_one() {
+        let prior = [60.0, 12.0, 0.0, 6.0, 30.0];
+        let std = [30.0, 10.0, 5.0, 10.0, 20.0];
+        // The EKF knows a 15 kg chair well, its yaw inertia not at all (as before a first turn).
+        let est = [15.0, 3.0, 0.0, 30.0, 0.0];
+        let mut cov = [0.0; 25];
+        for (i, s) in [0.5f64, 30.0, 30.0, 100.0, 100.0].iter().enumerate() {
+            cov[i * 5 + i] = s * s;
+        }
+        let (p, s) = mass_scaled_prior(&prior, &std, &est, &cov);
+        let k = p[3] / prior[3];
+        assert!((k - 15.0 / 60.0).abs() < 0.02, "scale {k}");
+        assert!((s[3] / std[3] - k).abs() < 1e-12 && p[0] == prior[0]);
+        let fused = fuse_with_prior(&p, &s, &est, &cov);
+        assert!(fused.0[3] < 2.0, "{fused:?}");
+        // Mass unknown too: the prior stays.
+        cov[0] = 1e6;
+        let (p, _) = mass_scaled_prior(&prior, &std, &est, &cov);
+        assert!((p[3] / prior[3] - 1.0).abs() < 0.01, "{p:?}");
     }
 
     #[test]
