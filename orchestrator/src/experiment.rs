@@ -963,7 +963,8 @@ mod tests {
     use super::*;
 
     fn file_with(tag: &str, extra: &str) -> (PathBuf, Result<ExperimentFile, String>) {
-        let dir = std::env::temp_dir().join(format!("exp-seeds-{}", std::process::id()));
+        // One folder per file: tests run in parallel and one removes its folder when done.
+        let dir = std::env::temp_dir().join(format!("exp-seeds-{}-{tag}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join(format!("{tag}.toml"));
         let src = format!(

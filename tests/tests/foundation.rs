@@ -185,7 +185,18 @@ fn config_errors_name_file_line_and_key() {
 fn second_pipeline_on_a_busy_domain_is_refused() {
     let mut d = TestDomain::new("busy");
     let _plant = d.spawn("stub-plant", &[], &[]);
-    std::thread::sleep(Duration::from_millis(300));
+    // Until the plant's iceoryx2 node is registered (a fixed sleep lost the race on a loaded
+    // machine and the orchestrator found the domain free).
+    let t0 = std::time::Instant::now();
+    while !d
+        .leftovers()
+        .iter()
+        .any(|p| p.to_string_lossy().contains("/nodes/"))
+        && t0.elapsed() < Duration::from_secs(10)
+    {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
     let (status, _out, err) = orchestrator(
         &[
             "run",

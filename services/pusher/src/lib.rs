@@ -473,6 +473,12 @@ pub struct FeedbackConfig {
     /// yaw couple also turned the chair and 7 kg m^2 raised the loaded omega overshoot to 76 %.
     #[serde(default)]
     pub extra_yaw_inertia_kgm2: f64,
+    /// The handle offset d at which `extra_yaw_inertia_kgm2` holds, m: the extra inertia is
+    /// scaled by the chair's d over this (it is proportional to the lever d). 0: not scaled.
+    /// With a constant figure a chair with short handles (d 0.10 m) was turned with 1.5x the
+    /// yaw feedforward it needed and overshot its yaw-rate step by 30-50 %.
+    #[serde(default)]
+    pub extra_yaw_inertia_at_offset_m: f64,
     /// Time constants [v s, omega s] of the first-order reference model that the feedback
     /// compares the measurement with (2-DOF): the feedforward acts on the rate-limited reference,
     /// but the lean reaches the handles only after the balancer's lag, so the chair can at best
@@ -537,6 +543,7 @@ impl Default for FeedbackConfig {
             stopped_integral_decay_s: 1.0,
             extra_forward_mass_kg: 0.0,
             extra_yaw_inertia_kgm2: 0.0,
+            extra_yaw_inertia_at_offset_m: 0.0,
             reference_model_time_constant_s: [0.0, 0.0],
             reference_model_natural_freq_radps: [0.0, 0.0],
             reference_model_damping: default_reference_model_damping(),
@@ -626,6 +633,10 @@ impl PusherConfig {
         )?;
         non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
         non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
+        non_negative(
+            "feedback.extra_yaw_inertia_at_offset_m",
+            fb.extra_yaw_inertia_at_offset_m,
+        )?;
         for i in 0..2 {
             non_negative("feedback.feedforward_lead_s", fb.feedforward_lead_s[i])?;
             non_negative(
@@ -987,7 +998,12 @@ impl Pusher {
             let m_chair = mass_matrix(&ff_phi);
             let mut m = m_chair;
             m[(0, 0)] += fb.extra_forward_mass_kg;
-            m[(1, 1)] += fb.extra_yaw_inertia_kgm2;
+            m[(1, 1)] += fb.extra_yaw_inertia_kgm2
+                * if fb.extra_yaw_inertia_at_offset_m > 0.0 {
+                    cfg.geometry.handle_offset_m / fb.extra_yaw_inertia_at_offset_m
+                } else {
+                    1.0
+                };
             let accel = Vector2::new(reference_accel[0], reference_accel[1]);
             let lead = fb.feedforward_lead_s;
             demanded += m
