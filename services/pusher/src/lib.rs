@@ -1437,6 +1437,7 @@ mod tests {
                         measured: Some(ChairVelocity::new(0.2, 0.15)),
                         phi,
                         dt_s: 0.01,
+                        ..Default::default()
                     })
                     .unwrap();
             }
