@@ -9,6 +9,7 @@
 //! All quantities are SI; field names carry the unit (`_m`, `_rad`, `_n`, `_nm`, `_mps`, ...).
 
 pub mod codec;
+pub mod control;
 pub mod fixed_str;
 pub mod header;
 pub mod messages;

@@ -349,6 +349,42 @@ pub mod health_state {
     pub const STOPPING: u32 = 3;
 }
 
+/// Values of `VelocityCommand::source`: who sent the command.
+pub mod velocity_source {
+    /// A scripted teleop profile.
+    pub const SCRIPT: u32 = 0;
+    pub const KEYBOARD: u32 = 1;
+    pub const GAMEPAD: u32 = 2;
+    pub const PLANNER: u32 = 3;
+    /// `tap pub` or a viewer through `tap serve`.
+    pub const TAP: u32 = 4;
+    pub const SUPERVISOR: u32 = 5;
+}
+
+/// Values of `NavStatus::state`.
+pub mod nav_state {
+    pub const IDLE: u32 = 0;
+    /// A goal is set but no odometry has arrived yet.
+    pub const PLANNING: u32 = 1;
+    pub const DRIVING: u32 = 2;
+    pub const REACHED: u32 = 3;
+    pub const UNREACHABLE: u32 = 4;
+    /// No admissible motion, or the odometry is stale: braking.
+    pub const BLOCKED: u32 = 5;
+
+    pub fn name(state: u32) -> &'static str {
+        match state {
+            IDLE => "idle",
+            PLANNING => "planning",
+            DRIVING => "driving",
+            REACHED => "reached",
+            UNREACHABLE => "unreachable",
+            BLOCKED => "blocked",
+            _ => "unknown",
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,8 +12,13 @@
 //!   experiment runner's drawn plant, `--plant`).
 //! * [`nominal`]: the robot's nominal description (`[robot]`, the chair's `[geometry]`), one source
 //!   for every service.
+//! * [`node`]: the [`Node`] trait every service implements, and the generic [`main`] of its
+//!   one-line executable.
 
+pub mod node;
 pub mod nominal;
+
+pub use node::{Declaration, Node, NodeArgs, Port, Ports, main};
 
 use serde::Serialize;
 use serde::de::{DeserializeOwned, DeserializeSeed, IgnoredAny, MapAccess, Visitor};
@@ -47,7 +52,43 @@ impl std::error::Error for ConfigError {}
 
 impl From<ConfigError> for runtime::Error {
     fn from(e: ConfigError) -> Self {
-        runtime::Error::Config(e.to_string())
+        runtime::Error::config(e)
+    }
+}
+
+/// An error of an algorithm crate about a file's values (the file named, the error kept as the
+/// source); `(defaults)` when the service runs without a file.
+#[derive(Debug)]
+pub struct FileError {
+    pub file: Option<PathBuf>,
+    pub source: Box<dyn std::error::Error + Send + Sync + 'static>,
+}
+
+impl fmt::Display for FileError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match &self.file {
+            Some(p) => write!(f, "{}: {}", p.display(), self.source),
+            None => write!(f, "(defaults): {}", self.source),
+        }
+    }
+}
+
+impl std::error::Error for FileError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.source.as_ref())
+    }
+}
+
+/// `.map_err(nodekit::in_file(path))`: the configuration error of `path`'s values.
+pub fn in_file<E: std::error::Error + Send + Sync + 'static>(
+    path: Option<&Path>,
+) -> impl FnOnce(E) -> runtime::Error {
+    let file = path.map(Path::to_path_buf);
+    move |e| {
+        runtime::Error::config(FileError {
+            file,
+            source: Box::new(e),
+        })
     }
 }
 
@@ -320,6 +361,29 @@ pub fn load_optional(
     path.map(|p| ConfigFile::load(p, known_tables)).transpose()
 }
 
+/// An error about `table.key` of `file` ([`ConfigFile::invalid`]), or of the built-in defaults
+/// when the service runs without a file.
+pub fn invalid_in(
+    file: Option<&ConfigFile>,
+    table: &str,
+    key: &str,
+    message: impl fmt::Display,
+) -> ConfigError {
+    match file {
+        Some(f) => f.invalid(table, key, message),
+        None => ConfigError {
+            file: PathBuf::from("(built-in defaults)"),
+            line: None,
+            key: if key.is_empty() {
+                table.to_string()
+            } else {
+                format!("{table}.{key}")
+            },
+            message: message.to_string(),
+        },
+    }
+}
+
 /// Checks that `value` is finite and within `[min, max]`; the error names the key.
 pub fn check_range(
     file: Option<&ConfigFile>,
@@ -332,16 +396,12 @@ pub fn check_range(
     if value.is_finite() && value >= min && value <= max {
         return Ok(());
     }
-    let msg = format!("{value} is out of range [{min}, {max}]");
-    Err(match file {
-        Some(f) => f.invalid(table, key, msg),
-        None => ConfigError {
-            file: PathBuf::from("(built-in defaults)"),
-            line: None,
-            key: format!("{table}.{key}"),
-            message: msg,
-        },
-    })
+    Err(invalid_in(
+        file,
+        table,
+        key,
+        format!("{value} is out of range [{min}, {max}]"),
+    ))
 }
 
 /// A warning that repeats at most once per second of wall time, counting what it suppressed.

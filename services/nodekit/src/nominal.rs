@@ -11,7 +11,7 @@
 
 use crate::{ConfigError, ConfigFile, check_range};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use wheelchair::ChairGeometry;
 
 /// Tables of the nominal robot file.
@@ -70,15 +70,6 @@ impl NominalRobot {
     }
 }
 
-fn builtin(key: String, message: String) -> ConfigError {
-    ConfigError {
-        file: PathBuf::from("(built-in defaults)"),
-        line: None,
-        key,
-        message,
-    }
-}
-
 /// Checks `[robot]`; errors name the key.
 pub fn check_robot(file: Option<&ConfigFile>, r: &NominalRobot) -> Result<(), ConfigError> {
     for (k, v, lo, hi) in [
@@ -120,16 +111,15 @@ pub fn load_robot(path: Option<&Path>) -> Result<(Option<ConfigFile>, NominalRob
 pub fn load_chair_geometry(path: Option<&Path>) -> Result<ChairGeometry, ConfigError> {
     let file = crate::load_optional(path, CHAIR_FILE_TABLES)?;
     let g: ChairGeometry = crate::section_or_default(file.as_ref(), "geometry")?;
-    g.validate().map_err(|e| match &file {
-        Some(f) => f.invalid("geometry", "", e),
-        None => builtin("geometry".into(), e.to_string()),
-    })?;
+    g.validate()
+        .map_err(|e| crate::invalid_in(file.as_ref(), "geometry", "", e))?;
     Ok(g)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::PathBuf;
 
     fn ws(p: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)

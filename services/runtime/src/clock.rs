@@ -17,7 +17,7 @@ impl std::str::FromStr for ClockMode {
         match s {
             "realtime" | "real-time" => Ok(ClockMode::Realtime),
             "lockstep" => Ok(ClockMode::Lockstep),
-            other => Err(Error::Config(format!(
+            other => Err(Error::Setting(format!(
                 "unknown clock mode '{other}': expected 'realtime' or 'lockstep'"
             ))),
         }

@@ -86,7 +86,7 @@ impl LoopSpec {
     /// opened with [`Context::trigger_input`].
     pub fn trigger_on<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
         self.trigger = Some(input.wake_handle().ok_or_else(|| {
-            Error::Config(format!(
+            Error::Setting(format!(
                 "input '{}' was not opened with trigger_input",
                 input.topic()
             ))
@@ -98,7 +98,7 @@ impl LoopSpec {
     /// running the step. The input must have been opened with [`Context::trigger_input`].
     pub fn watch<T: Message>(mut self, input: &Input<T>) -> Result<Self> {
         self.watch.push(input.wake_handle().ok_or_else(|| {
-            Error::Config(format!(
+            Error::Setting(format!(
                 "input '{}' was not opened with trigger_input",
                 input.topic()
             ))
@@ -107,51 +107,29 @@ impl LoopSpec {
     }
 }
 
-/// Everything a service needs from the runtime.
-pub struct Context {
-    service: String,
-    domain: Domain,
-    node: Node<ipc::Service>,
-    mode: ClockMode,
-    generation: u32,
-    seed: u64,
-    base_period_ns: i64,
-    shutdown: ShutdownFlag,
+/// What one service instance is told when it starts: its command line, else the environment
+/// the orchestrator sets (`BALLBOT_*`), else defaults. Resolved without touching iceoryx2, so a
+/// service can resolve its settings (and print what it would open, `--describe`) before, or
+/// without, joining its domain.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    pub service: String,
+    pub domain: Domain,
+    pub mode: ClockMode,
+    pub generation: u32,
+    pub seed: u64,
+    pub base_period_ns: i64,
+    /// The loop rate the orchestrator configured (`BALLBOT_RATE_HZ`).
+    rate_hz: Option<f64>,
     lockstep: LockstepSettings,
-    stale: Rc<RefCell<Vec<bool>>>,
-    latency: LatencyReport,
+    rt_priority: Option<i32>,
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
-    mute: MuteSwitch,
-    /// Lockstep: the master's count of dropped participants, as last announced.
-    lockstep_dropped: std::cell::Cell<u32>,
 }
 
-fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
-    match std::env::var(var) {
-        Ok(v) => v
-            .parse()
-            .map(Some)
-            .map_err(|_| Error::Config(format!("{var}='{v}' cannot be parsed"))),
-        Err(_) => Ok(None),
-    }
-}
-
-impl Context {
-    /// Builds the context of service `default_name`: installs the signal handlers, joins the
-    /// domain, reads the clock mode and generation.
-    pub fn new(default_name: &str, args: &RuntimeArgs) -> Result<Self> {
-        let shutdown = ShutdownFlag::install()
-            .map_err(|e| Error::Config(format!("installing signal handlers: {e}")))?;
-        Self::with_shutdown(default_name, args, shutdown)
-    }
-
-    /// As `new`, with a caller-owned shutdown flag (embedding a participant in another process).
-    pub fn with_shutdown(
-        default_name: &str,
-        args: &RuntimeArgs,
-        shutdown: ShutdownFlag,
-    ) -> Result<Self> {
+impl Launch {
+    /// The launch of service `default_name` (`--name` or `BALLBOT_SERVICE` rename the instance).
+    pub fn resolve(default_name: &str, args: &RuntimeArgs) -> Result<Self> {
         let service = match &args.name {
             Some(n) => n.clone(),
             None => std::env::var("BALLBOT_SERVICE").unwrap_or_else(|_| default_name.to_string()),
@@ -177,36 +155,160 @@ impl Context {
             None => env_parse("BALLBOT_BASE_RATE_HZ")?.unwrap_or(1000.0),
         };
         if !(base_rate.is_finite() && base_rate > 0.0 && base_rate <= 100_000.0) {
-            return Err(Error::Config(format!(
+            return Err(Error::Setting(format!(
                 "BALLBOT_BASE_RATE_HZ={base_rate} is out of range"
             )));
         }
         let base_period_ns = (1e9 / base_rate).round() as i64;
-        let lockstep = lockstep::settings_from_env(base_period_ns)?;
-        if mode == ClockMode::Realtime
-            && let Some(p) = env_parse::<i32>("BALLBOT_RT_PRIORITY")?
-        {
-            set_fifo_priority(p)?;
-        }
-        let node = domain.node(&service)?;
         Ok(Self {
             service,
             domain,
-            node,
             mode,
             generation,
             seed,
             base_period_ns,
-            shutdown,
-            lockstep,
-            stale: Rc::new(RefCell::new(Vec::new())),
-            latency: LatencyReport::default(),
+            rate_hz: env_parse("BALLBOT_RATE_HZ")?,
+            lockstep: lockstep::settings_from_env(base_period_ns)?,
+            rt_priority: env_parse::<i32>("BALLBOT_RT_PRIORITY")?,
             standby: std::env::var("BALLBOT_STANDBY")
                 .map(|v| v == "1")
                 .unwrap_or(false),
+        })
+    }
+
+    /// The loop rate the orchestrator configured, else `default`.
+    pub fn rate_hz(&self, default: f64) -> f64 {
+        self.rate_hz.unwrap_or(default)
+    }
+
+    /// The pipeline's base rate.
+    pub fn base_rate_hz(&self) -> f64 {
+        1e9 / self.base_period_ns as f64
+    }
+
+    /// Base ticks per period of something at `rate_hz`: an error unless the rate divides the base
+    /// rate by a whole number.
+    pub fn ticks_per(&self, rate_hz: f64) -> Result<u64> {
+        ticks_per(self.base_period_ns, rate_hz)
+    }
+}
+
+fn ticks_per(base_period_ns: i64, rate_hz: f64) -> Result<u64> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(Error::Setting(format!("{rate_hz} Hz must be positive")));
+    }
+    let p = 1e9 / rate_hz / base_period_ns as f64;
+    let r = p.round();
+    if r < 1.0 || (p - r).abs() > 1e-6 {
+        return Err(Error::Setting(format!(
+            "{rate_hz} Hz is not the base rate {} Hz divided by a whole number",
+            1e9 / base_period_ns as f64
+        )));
+    }
+    Ok(r as u64)
+}
+
+/// A topic a service opened, as its context saw it (checked against what it declared).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OpenedPort {
+    pub topic: String,
+    pub type_name: &'static str,
+    /// A publisher (else an input or subscriber).
+    pub output: bool,
+}
+
+/// Everything a service needs from the runtime.
+pub struct Context {
+    service: String,
+    domain: Domain,
+    node: Node<ipc::Service>,
+    mode: ClockMode,
+    generation: u32,
+    seed: u64,
+    base_period_ns: i64,
+    rate_hz: Option<f64>,
+    shutdown: ShutdownFlag,
+    lockstep: LockstepSettings,
+    stale: Rc<RefCell<Vec<bool>>>,
+    latency: LatencyReport,
+    /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
+    standby: bool,
+    mute: MuteSwitch,
+    /// Lockstep: the master's count of dropped participants, as last announced.
+    lockstep_dropped: std::cell::Cell<u32>,
+    opened: RefCell<Vec<OpenedPort>>,
+}
+
+fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
+    match std::env::var(var) {
+        Ok(v) => v
+            .parse()
+            .map(Some)
+            .map_err(|_| Error::Setting(format!("{var}='{v}' cannot be parsed"))),
+        Err(_) => Ok(None),
+    }
+}
+
+impl Context {
+    /// Builds the context of service `default_name`: installs the signal handlers, joins the
+    /// domain, reads the clock mode and generation.
+    pub fn new(default_name: &str, args: &RuntimeArgs) -> Result<Self> {
+        Self::launch(Launch::resolve(default_name, args)?)
+    }
+
+    /// The context of a resolved launch, with the signal handlers installed.
+    pub fn launch(launch: Launch) -> Result<Self> {
+        let shutdown = ShutdownFlag::install().map_err(Error::io("installing signal handlers"))?;
+        Self::launch_with_shutdown(launch, shutdown)
+    }
+
+    /// As `new`, with a caller-owned shutdown flag (embedding a participant in another process).
+    pub fn with_shutdown(
+        default_name: &str,
+        args: &RuntimeArgs,
+        shutdown: ShutdownFlag,
+    ) -> Result<Self> {
+        Self::launch_with_shutdown(Launch::resolve(default_name, args)?, shutdown)
+    }
+
+    fn launch_with_shutdown(l: Launch, shutdown: ShutdownFlag) -> Result<Self> {
+        if l.mode == ClockMode::Realtime
+            && let Some(p) = l.rt_priority
+        {
+            set_fifo_priority(p)?;
+        }
+        let node = l.domain.node(&l.service)?;
+        Ok(Self {
+            service: l.service,
+            domain: l.domain,
+            node,
+            mode: l.mode,
+            generation: l.generation,
+            seed: l.seed,
+            base_period_ns: l.base_period_ns,
+            rate_hz: l.rate_hz,
+            shutdown,
+            lockstep: l.lockstep,
+            stale: Rc::new(RefCell::new(Vec::new())),
+            latency: LatencyReport::default(),
+            standby: l.standby,
             mute: Rc::new(std::cell::Cell::new(false)),
             lockstep_dropped: std::cell::Cell::new(0),
+            opened: RefCell::new(Vec::new()),
         })
+    }
+
+    /// The topics this context opened so far.
+    pub fn opened_ports(&self) -> Vec<OpenedPort> {
+        self.opened.borrow().clone()
+    }
+
+    fn note_opened<T: Message>(&self, topic: &str, output: bool) {
+        self.opened.borrow_mut().push(OpenedPort {
+            topic: topic.to_string(),
+            type_name: T::TYPE_NAME,
+            output,
+        });
     }
 
     pub fn service_name(&self) -> &str {
@@ -232,7 +334,7 @@ impl Context {
     }
     /// The loop rate the orchestrator configured (`BALLBOT_RATE_HZ`), else `default`.
     pub fn rate_hz(&self, default: f64) -> Result<f64> {
-        Ok(env_parse("BALLBOT_RATE_HZ")?.unwrap_or(default))
+        Ok(self.rate_hz.unwrap_or(default))
     }
 
     /// Lets the service report a latency figure on its health topic.
@@ -262,7 +364,9 @@ impl Context {
 
     /// A publisher on a topic named at run time (tools).
     pub fn publisher_named<T: Message>(&self, name: &str, qos: &Qos) -> Result<Publisher<T>> {
-        Ok(Publisher::new(&self.node, name, qos, self.stamping())?.with_switch(self.mute.clone()))
+        let p = Publisher::new(&self.node, name, qos, self.stamping())?;
+        self.note_opened::<T>(name, true);
+        Ok(p.with_switch(self.mute.clone()))
     }
 
     /// A streaming subscriber (every message, zero-copy) with a listener to wait on.
@@ -272,7 +376,9 @@ impl Context {
         qos: &Qos,
         buffer: usize,
     ) -> Result<Subscriber<T>> {
-        Subscriber::new(&self.node, name, qos, buffer, true)
+        let sub = Subscriber::new(&self.node, name, qos, buffer, true)?;
+        self.note_opened::<T>(name, false);
+        Ok(sub)
     }
 
     pub fn subscriber<T: Message>(&self, topic: &Topic<T>, buffer: usize) -> Result<Subscriber<T>> {
@@ -314,6 +420,7 @@ impl Context {
         listen: bool,
     ) -> Result<Input<T>> {
         let sub = Subscriber::new(&self.node, name, qos, buffer, listen)?;
+        self.note_opened::<T>(name, false);
         let mut input = Input::new(sub, self.mode, max_age);
         let mut table = self.stale.borrow_mut();
         table.push(true);
@@ -339,20 +446,10 @@ impl Context {
     }
 
     fn period_ticks(&self, rate_hz: f64) -> Result<u64> {
-        if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            return Err(Error::Config(format!(
-                "loop rate {rate_hz} Hz must be positive"
-            )));
-        }
-        let p = 1e9 / rate_hz / self.base_period_ns as f64;
-        let r = p.round();
-        if r < 1.0 || (p - r).abs() > 1e-6 {
-            return Err(Error::Config(format!(
-                "loop rate {rate_hz} Hz is not the base rate {} Hz divided by a whole number",
-                1e9 / self.base_period_ns as f64
-            )));
-        }
-        Ok(r as u64)
+        ticks_per(self.base_period_ns, rate_hz).map_err(|e| match e {
+            Error::Setting(m) => Error::Setting(format!("loop rate {m}")),
+            other => other,
+        })
     }
 
     /// Runs `step` until shutdown (or the end of a lockstep run). The same step code runs on
@@ -599,12 +696,7 @@ impl Context {
                     },
                     timeout,
                 );
-                if let Err(e) = r {
-                    return Err(Error::Ipc {
-                        what: "waiting in the loop".into(),
-                        detail: format!("{e:?}"),
-                    });
-                }
+                r.map_err(crate::error::ipc("waiting in the loop"))?;
             }
             if let Some(e) = err {
                 return Err(e);
@@ -664,7 +756,7 @@ impl Context {
         body: &mut dyn FnMut(&Tick, &mut Cycler) -> Result<()>,
     ) -> Result<RunOutcome> {
         if period_ticks != 1 {
-            return Err(Error::Config(format!(
+            return Err(Error::Setting(format!(
                 "the lockstep clock master must run at the base rate, not every {period_ticks} ticks"
             )));
         }
@@ -736,7 +828,7 @@ impl Context {
 /// service runs on with normal scheduling and says so: a laptop without CAP_SYS_NICE still runs.
 fn set_fifo_priority(priority: i32) -> Result<()> {
     if !(1..=99).contains(&priority) {
-        return Err(Error::Config(format!(
+        return Err(Error::Setting(format!(
             "BALLBOT_RT_PRIORITY={priority} is not a SCHED_FIFO priority (1-99)"
         )));
     }
@@ -825,7 +917,7 @@ impl Cycler {
         {
             state
                 .restore(&bytes)
-                .map_err(|e| Error::Step(format!("restoring the handed-over state: {e}")))?;
+                .map_err(|e| Error::step("restoring the handed-over state", e))?;
             self.swap.standby = false;
             self.publish_after = Some(last);
             tracing::info!("hot-swap: state restored, publishing after tick stamp {last}");
@@ -852,9 +944,9 @@ impl Cycler {
         for e in std::mem::take(&mut self.pending) {
             match e {
                 crate::swap::Event::Handover(to) => {
-                    let bytes = state.snapshot().map_err(|e| {
-                        Error::Step(format!("serializing the state for a hot-swap: {e}"))
-                    })?;
+                    let bytes = state
+                        .snapshot()
+                        .map_err(|e| Error::step("serializing the state for a hot-swap", e))?;
                     self.swap.send_snapshot(tick.stamp_ns, to, &bytes)?;
                     self.swap.mute.set(true);
                     self.swap.shadow = true;

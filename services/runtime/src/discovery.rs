@@ -9,7 +9,7 @@
 //! marker, as `iceoryx2-cli` does), so this works for payload types we do not know.
 
 use crate::domain::Domain;
-use crate::error::{Error, Result, ipc};
+use crate::error::{Error, Result, ipc, ipc_detail};
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
@@ -84,7 +84,7 @@ pub struct TopicInfo {
 
 pub(crate) fn service_name(topic: &str) -> Result<ServiceName> {
     ServiceName::new(topic)
-        .map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
+        .map_err(|e| Error::Setting(format!("invalid topic name '{topic}': {e:?}")))
 }
 
 /// Opens an existing publish-subscribe service whatever its payload type, with the type details
@@ -114,20 +114,16 @@ pub(crate) fn open_custom(
                 | PublishSubscribeOpenError::InternalFailure
                 | PublishSubscribeOpenError::IsMarkedForDestruction),
             ) => {
-                last = Some(format!("{e:?}"));
+                last = Some(e);
                 std::thread::sleep(Duration::from_millis(5));
             }
-            Err(e) => {
-                return Err(Error::Ipc {
-                    what: format!("opening topic '{topic}' generically"),
-                    detail: format!("{e:?}"),
-                });
-            }
+            Err(e) => return Err(ipc(format!("opening topic '{topic}' generically"))(e)),
         }
     }
-    Err(Error::Ipc {
-        what: format!("opening topic '{topic}' generically"),
-        detail: last.unwrap_or_default(),
+    let what = format!("opening topic '{topic}' generically");
+    Err(match last {
+        Some(e) => ipc(what)(e),
+        None => ipc_detail(what, "no attempt"),
     })
 }
 

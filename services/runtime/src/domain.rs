@@ -26,7 +26,7 @@ impl Domain {
                 .chars()
                 .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
         if !ok {
-            return Err(Error::Config(format!(
+            return Err(Error::Setting(format!(
                 "invalid domain name '{name}': use 1-32 characters from [A-Za-z0-9_-]"
             )));
         }
@@ -35,7 +35,7 @@ impl Domain {
         let mut config = Config::default();
         let prefix = format!("bb_{name}_");
         config.global.prefix = FileName::new(prefix.as_bytes())
-            .map_err(|e| Error::Config(format!("domain '{name}' is not a valid prefix: {e:?}")))?;
+            .map_err(|e| Error::Setting(format!("domain '{name}' is not a valid prefix: {e:?}")))?;
         Ok(Self {
             name: name.to_string(),
             config,
@@ -68,7 +68,7 @@ impl Domain {
 
     pub(crate) fn node(&self, name: &str) -> Result<Node<ipc::Service>> {
         let node_name = NodeName::new(name)
-            .map_err(|e| Error::Config(format!("invalid node name '{name}': {e:?}")))?;
+            .map_err(|e| Error::Setting(format!("invalid node name '{name}': {e:?}")))?;
         NodeBuilder::new()
             .name(&node_name)
             .config(&self.config)
@@ -124,7 +124,7 @@ impl Domain {
     pub fn remove_all(&self) -> Result<()> {
         self.cleanup_dead_nodes()?;
         if !self.alive_nodes()?.is_empty() {
-            return Err(Error::Config(format!(
+            return Err(Error::Setting(format!(
                 "domain '{}' still has live nodes; not removing it",
                 self.name
             )));

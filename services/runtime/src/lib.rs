@@ -31,7 +31,7 @@ pub mod swap;
 pub mod timer;
 
 pub use clock::{ClockMode, Tick};
-pub use context::{Context, Handover, LoopSpec, RunOutcome};
+pub use context::{Context, Handover, Launch, LoopSpec, OpenedPort, RunOutcome};
 pub use domain::Domain;
 pub use error::{Error, Result};
 pub use pubsub::{Freshness, Input, Publisher, Subscriber};

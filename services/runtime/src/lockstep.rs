@@ -474,22 +474,21 @@ pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
         .unwrap_or_default();
     let ms = |var: &str, default: u64| -> Result<Duration> {
         match std::env::var(var) {
-            Ok(v) => v
-                .parse::<u64>()
-                .map(Duration::from_millis)
-                .map_err(|_| Error::Config(format!("{var}='{v}' is not a number of milliseconds"))),
+            Ok(v) => v.parse::<u64>().map(Duration::from_millis).map_err(|_| {
+                Error::Setting(format!("{var}='{v}' is not a number of milliseconds"))
+            }),
             Err(_) => Ok(Duration::from_millis(default)),
         }
     };
     let duration_ticks = match std::env::var("BALLBOT_DURATION_S") {
         Ok(v) => {
             let s: f64 = v.parse().map_err(|_| {
-                Error::Config(format!(
+                Error::Setting(format!(
                     "BALLBOT_DURATION_S='{v}' is not a number of seconds"
                 ))
             })?;
             if !(s.is_finite() && s >= 0.0) {
-                return Err(Error::Config(format!(
+                return Err(Error::Setting(format!(
                     "BALLBOT_DURATION_S='{v}' must be >= 0"
                 )));
             }
@@ -509,7 +508,7 @@ pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
         duration_ticks,
         spin: Duration::from_micros(match std::env::var("BALLBOT_LOCKSTEP_SPIN_US") {
             Ok(v) => v.parse::<u64>().map_err(|_| {
-                Error::Config(format!(
+                Error::Setting(format!(
                     "BALLBOT_LOCKSTEP_SPIN_US='{v}' is not a number of microseconds"
                 ))
             })?,

@@ -3,7 +3,7 @@
 //! followed by a `notify`, and waiting consumers sleep on the event's Listener (no busy spinning).
 
 use crate::clock::{ClockMode, Tick, wall_ns};
-use crate::error::{Error, Result, ipc, ipc_lazy};
+use crate::error::{Error, Result, ipc, ipc_detail, ipc_lazy};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -26,7 +26,7 @@ type EvFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Servic
 
 fn service_name(topic: &str) -> Result<ServiceName> {
     ServiceName::new(topic)
-        .map_err(|e| Error::Config(format!("invalid topic name '{topic}': {e:?}")))
+        .map_err(|e| Error::Setting(format!("invalid topic name '{topic}': {e:?}")))
 }
 
 /// Opens (or creates) the publish-subscribe service of a topic with the catalogue's QoS.
@@ -79,14 +79,15 @@ pub(crate) fn open_pubsub<T: Message>(
                 });
             }
             Err(e) => {
-                last = Some(format!("{e:?}"));
+                last = Some(e);
                 std::thread::sleep(Duration::from_millis(2));
             }
         }
     }
-    Err(Error::Ipc {
-        what: format!("opening topic '{topic}'"),
-        detail: last.unwrap_or_default(),
+    let what = format!("opening topic '{topic}'");
+    Err(match last {
+        Some(e) => ipc(what)(e),
+        None => ipc_detail(what, "no attempt"),
     })
 }
 
@@ -104,14 +105,15 @@ pub(crate) fn open_event(node: &Node<ipc::Service>, topic: &str, qos: &Qos) -> R
         {
             Ok(f) => return Ok(f),
             Err(e) => {
-                last = Some(format!("{e:?}"));
+                last = Some(e);
                 std::thread::sleep(Duration::from_millis(2));
             }
         }
     }
-    Err(Error::Ipc {
-        what: format!("opening the event service of '{topic}'"),
-        detail: last.unwrap_or_default(),
+    let what = format!("opening the event service of '{topic}'");
+    Err(match last {
+        Some(e) => ipc(what)(e),
+        None => ipc_detail(what, "no attempt"),
     })
 }
 

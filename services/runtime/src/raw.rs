@@ -7,7 +7,7 @@
 //! as if a real publisher had created it (same name, size, alignment, QoS).
 
 use crate::discovery::{CustomFactory, Probe, TypeInfo, open_custom, service_name, static_config};
-use crate::error::{Error, Result, ipc, ipc_lazy};
+use crate::error::{Error, Result, ipc, ipc_detail, ipc_lazy};
 use crate::pubsub::{open_event, open_pubsub};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -59,7 +59,7 @@ fn open_or_create_custom(probe: &Probe, topic: &str, create_as: Option<&str>) ->
         Some(sc) => sc,
         None => {
             let Some(type_name) = create_as else {
-                return Err(Error::Config(format!(
+                return Err(Error::Setting(format!(
                     "topic '{topic}' does not exist in domain '{}'",
                     probe.domain().name()
                 )));
@@ -70,13 +70,15 @@ fn open_or_create_custom(probe: &Probe, topic: &str, create_as: Option<&str>) ->
                 qos: qos_for(topic),
             };
             keep = Some(visit_type(type_name, creator).ok_or_else(|| {
-                Error::Config(format!(
+                Error::Setting(format!(
                     "cannot create topic '{topic}': type '{type_name}' is not registered"
                 ))
             })??);
-            static_config(probe.domain(), topic)?.ok_or_else(|| Error::Ipc {
-                what: format!("creating topic '{topic}'"),
-                detail: "the service vanished right after creation".into(),
+            static_config(probe.domain(), topic)?.ok_or_else(|| {
+                ipc_detail(
+                    format!("creating topic '{topic}'"),
+                    "the service vanished right after creation",
+                )
             })?
         }
     };
@@ -283,10 +285,10 @@ impl RawPublisher {
             .map_err(ipc_lazy(|| format!("loaning a sample on '{}'", self.topic)))?;
         let dst = sample.payload_mut();
         if dst.len() != bytes.len() {
-            return Err(Error::Ipc {
-                what: format!("loaning a sample on '{}'", self.topic),
-                detail: format!("got {} bytes, need {}", dst.len(), bytes.len()),
-            });
+            return Err(ipc_detail(
+                format!("loaning a sample on '{}'", self.topic),
+                format!("got {} bytes, need {}", dst.len(), bytes.len()),
+            ));
         }
         // SAFETY: dst has exactly bytes.len() one-byte elements; the regions do not overlap.
         unsafe {
@@ -315,7 +317,7 @@ fn create_foreign(probe: &Probe, topic: &str, payload: &TypeInfo) -> Result<Cust
         payload.alignment,
     )
     .map_err(|e| {
-        Error::Config(format!(
+        Error::Setting(format!(
             "type name '{}' does not fit iceoryx2: {e:?}",
             payload.name
         ))
@@ -339,9 +341,11 @@ fn create_foreign(probe: &Probe, topic: &str, payload: &TypeInfo) -> Result<Cust
             .enable_safe_overflow(true)
             .open_or_create()
     };
-    r.map_err(|e: PublishSubscribeOpenOrCreateError| Error::Ipc {
-        what: format!("creating topic '{topic}' for type '{}'", payload.name),
-        detail: format!("{e:?}"),
+    r.map_err(|e: PublishSubscribeOpenOrCreateError| {
+        ipc(format!(
+            "creating topic '{topic}' for type '{}'",
+            payload.name
+        ))(e)
     })
 }
 

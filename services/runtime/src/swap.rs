@@ -116,10 +116,13 @@ impl SwapPort {
         bytes: &[u8],
     ) -> Result<()> {
         if bytes.len() > HANDOVER_CAPACITY {
-            return Err(crate::Error::Step(format!(
-                "state snapshot of {} bytes exceeds the handover capacity of {HANDOVER_CAPACITY}",
-                bytes.len()
-            )));
+            return Err(crate::Error::step(
+                "sending the state for a hot-swap",
+                format!(
+                    "its snapshot of {} bytes exceeds the handover capacity of {HANDOVER_CAPACITY}",
+                    bytes.len()
+                ),
+            ));
         }
         let mut msg = HandoverState {
             last_tick_stamp_ns,

@@ -23,10 +23,7 @@ impl fmt::Debug for DeadlineTimer {
 }
 
 fn os_error(what: &str) -> Error {
-    Error::Ipc {
-        what: what.into(),
-        detail: std::io::Error::last_os_error().to_string(),
-    }
+    Error::io(what)(std::io::Error::last_os_error())
 }
 
 impl DeadlineTimer {
@@ -41,9 +38,11 @@ impl DeadlineTimer {
         if raw < 0 {
             return Err(os_error("creating the loop's deadline timer"));
         }
-        let fd = FileDescriptor::new(raw).ok_or_else(|| Error::Ipc {
-            what: "creating the loop's deadline timer".into(),
-            detail: format!("timerfd_create returned an unusable descriptor {raw}"),
+        let fd = FileDescriptor::new(raw).ok_or_else(|| {
+            crate::error::ipc_detail(
+                "creating the loop's deadline timer",
+                format!("timerfd_create returned an unusable descriptor {raw}"),
+            )
         })?;
         Ok(Self { fd })
     }
