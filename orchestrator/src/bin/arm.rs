@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    arm::node::main()
+    nodekit::main::<arm::node::ArmNode>()
 }

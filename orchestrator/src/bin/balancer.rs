@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    balancer::node::main()
+    nodekit::main::<balancer::node::BalancerNode>()
 }

@@ -1,4 +1,4 @@
 //! `planner` service binary (code in the `planner` crate).
 fn main() -> std::process::ExitCode {
-    planner::node::main()
+    nodekit::main::<planner::node::PlannerNode>()
 }

@@ -1,4 +1,4 @@
 //! `pusher` service binary (code in the `pusher` crate).
 fn main() -> std::process::ExitCode {
-    pusher::node::main()
+    nodekit::main::<pusher::node::PusherNode>()
 }

@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    scripted::node::main()
+    nodekit::main::<scripted::node::ScriptedNode>()
 }

@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    sim::node::main()
+    nodekit::main::<sim::node::SimNode>()
 }

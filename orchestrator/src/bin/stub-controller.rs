@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    stubs::controller::main()
+    nodekit::main::<stubs::controller::StubController>()
 }

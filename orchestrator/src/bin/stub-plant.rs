@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    stubs::plant::main()
+    nodekit::main::<stubs::plant::StubPlant>()
 }

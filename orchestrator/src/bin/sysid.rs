@@ -1,4 +1,4 @@
 //! `sysid` service binary (code in the `sysid` crate).
 fn main() -> std::process::ExitCode {
-    sysid::node::main()
+    nodekit::main::<sysid::node::SysidNode>()
 }

@@ -1,4 +1,4 @@
 //! `teleop` service binary (code in the `teleop` crate).
 fn main() -> std::process::ExitCode {
-    teleop::node::main()
+    nodekit::main::<teleop::node::TeleopNode>()
 }

@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    wrench::node::main()
+    nodekit::main::<wrench::node::WrenchNode>()
 }

@@ -8,14 +8,13 @@
 //! keeps holding the chair where it is, and a pusher that dies stops pushing (the arm springs
 //! relax to where the hands are). A target outside the workspace is rejected the same way.
 
-use crate::{ArmError, ArmInput, ArmTarget, ImpedanceConfig, ImpedanceController};
+use crate::{ArmError, ArmInput, ArmOutput, ArmTarget, ImpedanceConfig, ImpedanceController};
 use clap::Parser;
-use nodekit::{ConfigError, Throttle, check_range};
-use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
+use nodekit::{ConfigError, NodeArgs, Ports, Throttle, check_range};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
-use shared_types::ArmCommand;
 use shared_types::topics::{ARM_COMMAND, ARM_STATE, EE_TARGETS};
+use shared_types::{ArmCommand, ArmState, EeTargets};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -26,7 +25,7 @@ pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 #[command(name = "arm", about = "Task-space impedance controller of both arms")]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Robot file; this service reads its [arm] table [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -70,15 +69,7 @@ pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
             ArmError::InvalidConfig { name, .. } => *name,
             _ => "",
         };
-        match &file {
-            Some(f) => f.invalid("arm.impedance", key, &e),
-            None => ConfigError {
-                file: PathBuf::from("(built-in defaults)"),
-                line: None,
-                key: format!("arm.impedance.{key}"),
-                message: e.to_string(),
-            },
-        }
+        nodekit::invalid_in(file.as_ref(), "arm.impedance", key, &e)
     })?;
     Ok(s)
 }
@@ -121,60 +112,37 @@ pub fn choose_target(
     }
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("arm");
-    nodekit::exit_on(run(args), "arm")
+/// What the arm service runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct ArmSettings {
+    pub rate_hz: f64,
+    pub section: ArmSection,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("arm", &args.rt)?;
-    let section = load_section(args.config.as_deref())?;
-    let ctl = ImpedanceController::new(section.impedance.clone())
-        .map_err(|e| runtime::Error::Config(e.to_string()))?;
-    let mut arm_in = ctx.trigger_input(
-        &ARM_STATE,
-        Duration::from_secs_f64(section.arm_state_max_age_s),
-    )?;
-    let mut targets_in = ctx.input(
-        &EE_TARGETS,
-        Duration::from_secs_f64(section.targets_max_age_s),
-    )?;
-    let mut cmd_out = ctx.publisher(&ARM_COMMAND)?;
-    let spec = LoopSpec::periodic(ctx.rate_hz(500.0)?).trigger_on(&arm_in)?;
-    // Start in "holding" with nothing latched yet: the first measurement is latched.
-    let mut mode = TargetMode::Tracking;
-    let mut started = false;
-    let mut warn = Throttle::default();
-    tracing::info!(
-        "arm up in domain '{}' ({})",
-        ctx.domain().name(),
-        ctx.mode()
-    );
-    ctx.run(spec, |tick| {
-        let Some(a) = arm_in.fresh(tick)? else {
-            return Ok(());
-        };
-        let input = ArmInput {
-            hand_pos_body_m: a.hand_pos_body_m,
-            hand_vel_body_mps: a.hand_vel_body_mps,
-        };
-        let fresh = targets_in.fresh(tick)?;
-        let before = mode;
-        let target = choose_target(&mut mode, fresh.as_ref(), a.hand_pos_body_m);
-        if let (TargetMode::Holding(p), TargetMode::Tracking) = (mode, before) {
-            if started {
-                tracing::warn!("end-effector targets stale: holding the hands at {p:?} m");
-            } else {
-                tracing::info!(
-                    "no end-effector targets: holding the hands where they start, {p:?} m"
-                );
-            }
-        }
-        started = true;
-        let out = match ctl.step(&input, &target) {
-            Ok(o) => o,
-            // A bad target (outside the workspace, non-finite): hold where the hands are.
+/// The arm service.
+pub struct ArmNode {
+    rate_hz: f64,
+    ctl: ImpedanceController,
+    arm_in: Input<ArmState>,
+    targets_in: Input<EeTargets>,
+    cmd_out: Publisher<ArmCommand>,
+    /// Starts "tracking" with nothing latched: the first measurement without targets is latched.
+    mode: TargetMode,
+    started: bool,
+    warn: Throttle,
+}
+
+impl ArmNode {
+    /// The command for one arm sample: tracks the target; a bad target (outside the workspace,
+    /// non-finite) holds the hands where they are; a bad hand state gives no command.
+    fn command(
+        &mut self,
+        input: &ArmInput,
+        target: &ArmTarget,
+        hands: [[f64; 3]; 2],
+    ) -> Option<ArmOutput> {
+        match self.ctl.step(input, target) {
+            Ok(o) => Some(o),
             Err(
                 e @ (ArmError::OutOfWorkspace {
                     field: "target position",
@@ -185,30 +153,112 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                     ..
                 }),
             ) => {
-                warn.warn(|| format!("end-effector target rejected ({e}): holding the hands"));
+                self.warn
+                    .warn(|| format!("end-effector target rejected ({e}): holding the hands"));
                 let mut hold = TargetMode::Tracking;
-                let t = choose_target(&mut hold, None, a.hand_pos_body_m);
-                match ctl.step(&input, &t) {
-                    Ok(o) => o,
+                let t = choose_target(&mut hold, None, hands);
+                match self.ctl.step(input, &t) {
+                    Ok(o) => Some(o),
                     Err(e) => {
-                        warn.warn(|| format!("hand state rejected: {e}"));
-                        return Ok(());
+                        self.warn.warn(|| format!("hand state rejected: {e}"));
+                        None
                     }
                 }
             }
             Err(e) => {
-                warn.warn(|| format!("hand state rejected: {e}"));
-                return Ok(());
+                self.warn.warn(|| format!("hand state rejected: {e}"));
+                None
             }
+        }
+    }
+}
+
+impl nodekit::Node for ArmNode {
+    const NAME: &'static str = "arm";
+    type Args = Args;
+    type Settings = ArmSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<ArmSettings> {
+        Ok(ArmSettings {
+            rate_hz: launch.rate_hz(500.0),
+            section: load_section(args.config.as_deref())?,
+        })
+    }
+
+    fn ports(s: &ArmSettings) -> Ports {
+        Ports::new(s.rate_hz)
+            .input(&ARM_STATE)
+            .optional_input(&EE_TARGETS)
+            .output(&ARM_COMMAND)
+    }
+
+    fn open(ctx: &Context, s: ArmSettings) -> runtime::Result<Self> {
+        let ctl = ImpedanceController::new(s.section.impedance.clone())
+            .map_err(runtime::Error::config)?;
+        let node = Self {
+            rate_hz: s.rate_hz,
+            ctl,
+            arm_in: ctx.trigger_input(
+                &ARM_STATE,
+                Duration::from_secs_f64(s.section.arm_state_max_age_s),
+            )?,
+            targets_in: ctx.input(
+                &EE_TARGETS,
+                Duration::from_secs_f64(s.section.targets_max_age_s),
+            )?,
+            cmd_out: ctx.publisher(&ARM_COMMAND)?,
+            mode: TargetMode::Tracking,
+            started: false,
+            warn: Throttle::default(),
         };
-        cmd_out.publish(
+        tracing::info!(
+            "arm up in domain '{}' ({})",
+            ctx.domain().name(),
+            ctx.mode()
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        LoopSpec::periodic(self.rate_hz).trigger_on(&self.arm_in)
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let Some(a) = self.arm_in.fresh(tick)? else {
+            return Ok(());
+        };
+        let input = ArmInput {
+            hand_pos_body_m: a.hand_pos_body_m,
+            hand_vel_body_mps: a.hand_vel_body_mps,
+        };
+        let fresh = self.targets_in.fresh(tick)?;
+        let before = self.mode;
+        let target = choose_target(&mut self.mode, fresh.as_ref(), a.hand_pos_body_m);
+        if let (TargetMode::Holding(p), TargetMode::Tracking) = (self.mode, before) {
+            if self.started {
+                tracing::warn!("end-effector targets stale: holding the hands at {p:?} m");
+            } else {
+                tracing::info!(
+                    "no end-effector targets: holding the hands where they start, {p:?} m"
+                );
+            }
+        }
+        self.started = true;
+        let Some(out) = self.command(&input, &target, a.hand_pos_body_m) else {
+            return Ok(());
+        };
+        self.cmd_out.publish(
             tick,
             ArmCommand {
                 force_body_n: out.force_body_n,
                 ..Default::default()
             },
         )
-    })
+    }
 }
 
 #[cfg(test)]

@@ -18,12 +18,11 @@ use crate::{
     LeanCommand,
 };
 use clap::Parser;
-use nodekit::{ConfigError, ConfigFile, Throttle, check_range};
-use runtime::context::RuntimeArgs;
-use runtime::{Context, Freshness, Handover, LoopSpec};
+use nodekit::{ConfigError, ConfigFile, NodeArgs, Ports, Throttle, check_range};
+use runtime::{Context, Freshness, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
-use shared_types::BallTorque;
 use shared_types::topics::{ARM_STATE, BALL_TORQUE, LEAN_COMMAND, ROBOT_STATE};
+use shared_types::{ArmState, BallTorque, BallbotState};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -37,7 +36,7 @@ pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Nominal robot file; this service reads its [robot] and [balancer] tables [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -131,15 +130,7 @@ fn controller_error(file: Option<&ConfigFile>, e: &BalancerError) -> ConfigError
     } else {
         "balancer.controller"
     };
-    match file {
-        Some(f) => f.invalid(table, key, e),
-        None => ConfigError {
-            file: PathBuf::from("(built-in defaults)"),
-            line: None,
-            key: format!("{table}.{key}"),
-            message: e.to_string(),
-        },
-    }
+    nodekit::invalid_in(file, table, key, e)
 }
 
 /// Translates a lean-command message into the controller's command, or an error naming what
@@ -184,14 +175,15 @@ pub struct BalancerSnapshot {
     pub was_fresh_cmd: bool,
 }
 
-/// The node's live state; its configuration is its own, not the predecessor's.
-pub struct BalancerNode {
+/// The controller's live state (what a hot-swap hands over); its configuration is its own, not
+/// the predecessor's.
+pub struct BalancerLive {
     pub ctl: Balancer,
     pub last_state: Option<(u32, u64, i64)>,
     pub was_fresh_cmd: bool,
 }
 
-impl Handover for BalancerNode {
+impl BalancerLive {
     fn snapshot(&self) -> Result<Vec<u8>, String> {
         runtime::context::encode_snapshot(&BalancerSnapshot {
             controller: self.ctl.state().clone(),
@@ -210,78 +202,30 @@ impl Handover for BalancerNode {
     }
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("balancer");
-    nodekit::exit_on(run(args), "balancer")
+/// What the balancer runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct BalancerSettings {
+    pub rate_hz: f64,
+    pub section: BalancerSection,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("balancer", &args.rt)?;
-    let section = load_section(args.config.as_deref())?;
-    let ctl = Balancer::new(section.controller.clone())
-        .map_err(|e| runtime::Error::Config(e.to_string()))?;
-    let mut state_in = ctx.trigger_input(
-        &ROBOT_STATE,
-        Duration::from_secs_f64(section.state_max_age_s),
-    )?;
-    let mut arm_in = ctx.input(
-        &ARM_STATE,
-        Duration::from_secs_f64(section.arm_state_max_age_s),
-    )?;
-    let mut lean_in = ctx.input(
-        &LEAN_COMMAND,
-        Duration::from_secs_f64(section.lean_command_max_age_s),
-    )?;
-    let mut torque_out = ctx.publisher(&BALL_TORQUE)?;
-    let rate = ctx.rate_hz(500.0)?;
-    let mut spec = LoopSpec::periodic(rate).trigger_on(&state_in)?;
-    if section.state_poll_lead_us > 0.0 {
-        spec = spec.spin_before_trigger(Duration::from_secs_f64(section.state_poll_lead_us * 1e-6));
-    }
-    let limit = section.controller.command_lean_limit_rad;
-    let max_dt = section.controller.max_dt_s;
-    let mut node = BalancerNode {
-        ctl,
-        last_state: None,
-        was_fresh_cmd: false,
-    };
-    let mut warn_cmd = Throttle::default();
-    let mut warn_step = Throttle::default();
-    tracing::info!(
-        "balancer up in domain '{}' ({}), generation {}",
-        ctx.domain().name(),
-        ctx.mode(),
-        ctx.generation()
-    );
-    ctx.run_handover(spec, &mut node, |node, tick| {
-        let Some(s) = state_in.fresh(tick)? else {
-            return Ok(());
-        };
-        let h = s.header;
-        // Each state is balanced on once: repeating a torque for an old state would keep the
-        // motor watchdog fed while the sensor stream is dead.
-        let dt = match node.last_state {
-            Some((g, seq, _)) if g == h.generation && seq == h.seq => return Ok(()),
-            Some((g, _, stamp)) if g == h.generation => (h.stamp_ns - stamp) as f64 * 1e-9,
-            _ => tick.dt_s(),
-        };
-        node.last_state = Some((h.generation, h.seq, h.stamp_ns));
-        if dt <= 0.0 {
-            return Ok(());
-        }
-        let hands = arm_in.fresh(tick)?.map(|a| a.hand_pos_body_m);
-        let lean_msg = lean_in.get(tick)?;
-        let fresh = matches!(lean_msg, Freshness::Fresh(_));
-        if node.was_fresh_cmd && !fresh {
-            tracing::warn!("lean command stale: returning upright and holding position");
-        }
-        node.was_fresh_cmd = fresh;
-        let (cmd, warning) = command_from(lean_msg.fresh().as_ref(), limit);
-        if let Some(w) = warning {
-            warn_cmd.warn(|| w);
-        }
-        let input = BalancerInput {
+/// The balancer service.
+pub struct BalancerNode {
+    pub live: BalancerLive,
+    section: BalancerSection,
+    rate_hz: f64,
+    state_in: Input<BallbotState>,
+    arm_in: Input<ArmState>,
+    lean_in: Input<shared_types::LeanCommand>,
+    torque_out: Publisher<BallTorque>,
+    warn_cmd: Throttle,
+    warn_step: Throttle,
+}
+
+impl BalancerNode {
+    /// The controller's input from a state and the hands.
+    fn input(s: &BallbotState, hands: Option<[[f64; 3]; 2]>) -> BalancerInput {
+        BalancerInput {
             lean_x_rad: s.lean_rad[0],
             lean_y_rad: s.lean_rad[1],
             lean_rate_x_radps: s.lean_rate_radps[0],
@@ -293,27 +237,147 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             yaw_rad: s.yaw_rad,
             yaw_rate_radps: s.yaw_rate_radps,
             hand_pos_body_m: hands,
+        }
+    }
+
+    /// The lean command of this tick (fresh, else upright), with its warnings.
+    fn command(&mut self, tick: &Tick) -> runtime::Result<BalancerCommand> {
+        let lean_msg = self.lean_in.get(tick)?;
+        let fresh = matches!(lean_msg, Freshness::Fresh(_));
+        if self.live.was_fresh_cmd && !fresh {
+            tracing::warn!("lean command stale: returning upright and holding position");
+        }
+        self.live.was_fresh_cmd = fresh;
+        let (cmd, warning) = command_from(
+            lean_msg.fresh().as_ref(),
+            self.section.controller.command_lean_limit_rad,
+        );
+        if let Some(w) = warning {
+            self.warn_cmd.warn(|| w);
+        }
+        Ok(cmd)
+    }
+}
+
+impl nodekit::Node for BalancerNode {
+    const NAME: &'static str = "balancer";
+    type Args = Args;
+    type Settings = BalancerSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<BalancerSettings> {
+        Ok(BalancerSettings {
+            rate_hz: launch.rate_hz(500.0),
+            section: load_section(args.config.as_deref())?,
+        })
+    }
+
+    fn ports(s: &BalancerSettings) -> Ports {
+        Ports::new(s.rate_hz)
+            .input(&ROBOT_STATE)
+            .optional_input(&ARM_STATE)
+            .optional_input(&LEAN_COMMAND)
+            .output(&BALL_TORQUE)
+    }
+
+    fn open(ctx: &Context, s: BalancerSettings) -> runtime::Result<Self> {
+        let section = s.section;
+        let ctl = Balancer::new(section.controller.clone()).map_err(runtime::Error::config)?;
+        let node = Self {
+            state_in: ctx.trigger_input(
+                &ROBOT_STATE,
+                Duration::from_secs_f64(section.state_max_age_s),
+            )?,
+            arm_in: ctx.input(
+                &ARM_STATE,
+                Duration::from_secs_f64(section.arm_state_max_age_s),
+            )?,
+            lean_in: ctx.input(
+                &LEAN_COMMAND,
+                Duration::from_secs_f64(section.lean_command_max_age_s),
+            )?,
+            torque_out: ctx.publisher(&BALL_TORQUE)?,
+            live: BalancerLive {
+                ctl,
+                last_state: None,
+                was_fresh_cmd: false,
+            },
+            section,
+            rate_hz: s.rate_hz,
+            warn_cmd: Throttle::default(),
+            warn_step: Throttle::default(),
         };
+        tracing::info!(
+            "balancer up in domain '{}' ({}), generation {}",
+            ctx.domain().name(),
+            ctx.mode(),
+            ctx.generation()
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        let spec = LoopSpec::periodic(self.rate_hz).trigger_on(&self.state_in)?;
+        let lead_us = self.section.state_poll_lead_us;
+        Ok(if lead_us > 0.0 {
+            spec.spin_before_trigger(Duration::from_secs_f64(lead_us * 1e-6))
+        } else {
+            spec
+        })
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let Some(s) = self.state_in.fresh(tick)? else {
+            return Ok(());
+        };
+        let h = s.header;
+        // Each state is balanced on once: repeating a torque for an old state would keep the
+        // motor watchdog fed while the sensor stream is dead.
+        let dt = match self.live.last_state {
+            Some((g, seq, _)) if g == h.generation && seq == h.seq => return Ok(()),
+            Some((g, _, stamp)) if g == h.generation => (h.stamp_ns - stamp) as f64 * 1e-9,
+            _ => tick.dt_s(),
+        };
+        self.live.last_state = Some((h.generation, h.seq, h.stamp_ns));
+        if dt <= 0.0 {
+            return Ok(());
+        }
+        let hands = self.arm_in.fresh(tick)?.map(|a| a.hand_pos_body_m);
+        let cmd = self.command(tick)?;
+        let input = Self::input(&s, hands);
         // A gap longer than the controller accepts (a stalled sim) integrates as its maximum.
-        let out = match node.ctl.step(&input, &cmd, dt.min(max_dt)) {
+        let max_dt = self.section.controller.max_dt_s;
+        let out = match self.live.ctl.step(&input, &cmd, dt.min(max_dt)) {
             Ok(o) => o,
             Err(e) => {
-                warn_step.warn(|| format!("state {} not balanced on: {e}", h.seq));
+                self.warn_step
+                    .warn(|| format!("state {} not balanced on: {e}", h.seq));
                 return Ok(());
             }
         };
-        torque_out.publish(
+        self.torque_out.publish(
             tick,
             BallTorque {
                 torque_nm: [out.ball_torque_x_nm, out.ball_torque_y_nm],
                 yaw_torque_nm: out.yaw_torque_nm,
                 state_seq: h.seq,
                 state_stamp_ns: h.stamp_ns,
-                state_recv_wall_ns: state_in.latest_recv_wall_ns().unwrap_or(0),
+                state_recv_wall_ns: self.state_in.latest_recv_wall_ns().unwrap_or(0),
                 ..Default::default()
             },
         )
-    })
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        self.live.snapshot()
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.live.restore(snapshot)
+    }
 }
 
 #[cfg(test)]
@@ -338,7 +402,7 @@ mod tests {
 
     #[test]
     fn handover_continues_the_controller_under_the_successors_config() {
-        let mut old = BalancerNode {
+        let mut old = BalancerLive {
             ctl: Balancer::new(BalancerConfig::default()).unwrap(),
             last_state: Some((0, 41, 82_000_000)),
             was_fresh_cmd: true,
@@ -353,7 +417,7 @@ mod tests {
             com_ki_nm_per_ms: 30.0,
             ..BalancerConfig::default()
         };
-        let mut new = BalancerNode {
+        let mut new = BalancerLive {
             ctl: Balancer::new(new_cfg.clone()).unwrap(),
             last_state: None,
             was_fresh_cmd: false,

@@ -26,45 +26,22 @@ use crate::local::Twist2;
 use crate::maps::{Scenario, random_map};
 use crate::navigator::{NavConfig, NavOutput, NavState, Navigator};
 use clap::Parser;
-use runtime::context::RuntimeArgs;
-use runtime::{Context, Freshness, LoopSpec};
+use nodekit::{ConfigError, ConfigFile, NodeArgs, Ports};
+use runtime::{Context, Freshness, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
+use shared_types::messages::{nav_state, velocity_source};
 use shared_types::topics::{CHAIR_ODOMETRY, NAV_GOAL, NAV_PATH, NAV_STATUS, VELOCITY_COMMAND};
-use shared_types::{NAV_PATH_CAPACITY, NavPath, NavStatus, VelocityCommand};
+use shared_types::{
+    ChairOdometry, NAV_PATH_CAPACITY, NavGoal, NavPath, NavStatus, VelocityCommand,
+};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// `VelocityCommand::source` of the planner.
-pub const SOURCE_PLANNER: u32 = 3;
 /// Measured speeds below this (m/s, rad/s) are odometry noise (0.01 std), not motion.
 const MOVING_THRESHOLD: f64 = 0.05;
 /// Default map, relative to the working directory (the orchestrator runs in the workspace root).
 pub const DEFAULT_MAP: &str = "config/maps/lab.yaml";
-
-/// Values of `NavStatus::state`.
-pub mod nav_state {
-    pub const IDLE: u32 = 0;
-    /// A goal is set but no odometry has arrived yet.
-    pub const PLANNING: u32 = 1;
-    pub const DRIVING: u32 = 2;
-    pub const REACHED: u32 = 3;
-    pub const UNREACHABLE: u32 = 4;
-    /// No admissible motion, or the odometry is stale: braking.
-    pub const BLOCKED: u32 = 5;
-
-    pub fn name(state: u32) -> &'static str {
-        match state {
-            IDLE => "idle",
-            PLANNING => "planning",
-            DRIVING => "driving",
-            REACHED => "reached",
-            UNREACHABLE => "unreachable",
-            BLOCKED => "blocked",
-            _ => "unknown",
-        }
-    }
-}
 
 /// `x,y,heading` in m, m, rad.
 fn parse_pose(s: &str) -> Result<[f64; 3], String> {
@@ -93,7 +70,7 @@ fn parse_pose(s: &str) -> Result<[f64; 3], String> {
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Map: ROS map_server YAML beside its PGM [default: config/maps/lab.yaml]
     #[arg(long, conflicts_with = "random_map")]
     pub map: Option<PathBuf>,
@@ -146,40 +123,38 @@ pub struct PlannerFile {
     pub planner_node: NodeConfig,
 }
 
+/// Tables of the planner's parameter file.
+pub const PLANNER_TABLES: &[&str] = &["navigation", "planner_node"];
+
 impl PlannerFile {
-    /// Parses the file; errors name the file and the line.
-    pub fn parse(src: &str, file: &Path) -> Result<Self, String> {
-        let f: PlannerFile = toml::from_str(src).map_err(|e| {
-            match e
-                .span()
-                .map(|s| src[..s.start.min(src.len())].matches('\n').count() + 1)
-            {
-                Some(line) => format!("{}:{line}: {}", file.display(), e.message()),
-                None => format!("{}: {}", file.display(), e.message()),
-            }
-        })?;
-        if f.planner_node.odometry_max_age_ms == 0 {
-            return Err(format!(
-                "{}: planner_node.odometry_max_age_ms must be > 0",
-                file.display()
-            ));
-        }
-        f.navigation
-            .validate()
-            .map_err(|e| format!("{}: [navigation]: {e}", file.display()))?;
-        Ok(f)
+    /// Parses the file; errors name the file, the line and the key.
+    pub fn parse(src: &str, file: &Path) -> Result<Self, ConfigError> {
+        Self::from_file(&ConfigFile::parse(file, src.to_string(), PLANNER_TABLES)?)
     }
 
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let src = std::fs::read_to_string(path)
-            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        Self::parse(&src, path)
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::from_file(&ConfigFile::load(path, PLANNER_TABLES)?)
+    }
+
+    fn from_file(f: &ConfigFile) -> Result<Self, ConfigError> {
+        let out = PlannerFile {
+            navigation: f.section("navigation")?,
+            planner_node: f.section("planner_node")?,
+        };
+        if out.planner_node.odometry_max_age_ms == 0 {
+            return Err(f.invalid("planner_node", "odometry_max_age_ms", "must be > 0"));
+        }
+        out.navigation
+            .validate()
+            .map_err(|e| f.invalid("navigation", "", e))?;
+        Ok(out)
     }
 }
 
 /// Everything the node runs on, resolved from the arguments.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize)]
 pub struct Setup {
+    #[serde(skip)]
     pub grid: Grid,
     /// Human-readable origin of the map (file or random seed).
     pub map_label: String,
@@ -194,7 +169,7 @@ fn pose(p: [f64; 3]) -> Pose2 {
 }
 
 /// Resolves map, scenario, goal and odometry origin. `run_seed` is used by `--random-map` alone.
-pub fn resolve(args: &Args, run_seed: u64) -> Result<Setup, String> {
+pub fn resolve(args: &Args, run_seed: u64) -> runtime::Result<Setup> {
     let (grid, map_label, scenario) = match args.random_map {
         Some(seed) => {
             let seed = seed.unwrap_or(run_seed);
@@ -213,18 +188,16 @@ pub fn resolve(args: &Args, run_seed: u64) -> Result<Setup, String> {
                 .map
                 .clone()
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_MAP));
-            let grid = crate::mapio::load_map(&map).map_err(|e| e.to_string())?;
+            let grid = crate::mapio::load_map(&map).map_err(runtime::Error::config)?;
+            let beside = map.with_extension("toml");
             let scenario = match &args.scenario {
-                Some(p) => Some(Scenario::load(p).map_err(|e| e.to_string())?),
-                None => {
-                    let beside = map.with_extension("toml");
-                    if beside.is_file() {
-                        Some(Scenario::load(&beside).map_err(|e| e.to_string())?)
-                    } else {
-                        None
-                    }
-                }
+                Some(p) => Some(p.as_path()),
+                None => beside.is_file().then_some(beside.as_path()),
             };
+            let scenario = scenario
+                .map(Scenario::load)
+                .transpose()
+                .map_err(runtime::Error::config)?;
             (grid, map.display().to_string(), scenario)
         }
     };
@@ -312,84 +285,37 @@ fn finite_or(v: f64, fallback: f64) -> f64 {
     if v.is_finite() { v } else { fallback }
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("planner");
-    match run(args) {
-        Ok(o) => {
-            tracing::info!("planner stopped: {o:?}");
-            std::process::ExitCode::SUCCESS
-        }
-        Err(e) => {
-            tracing::error!("planner failed: {e}");
-            eprintln!("planner: {e}");
-            std::process::ExitCode::FAILURE
-        }
-    }
+/// What the planner runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlannerSettings {
+    pub rate_hz: f64,
+    /// The parameter file, with the local planner's rate set to the loop's.
+    pub file: PlannerFile,
+    pub setup: Setup,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let file = match &args.config {
-        Some(p) => PlannerFile::load(p).map_err(runtime::Error::Config)?,
-        None => PlannerFile::default(),
-    };
-    let ctx = Context::new("planner", &args.rt)?;
-    let setup = resolve(&args, ctx.seed()).map_err(runtime::Error::Config)?;
-    let rate_hz = ctx.rate_hz(args.rate_hz)?;
-    let mut cfg = file.navigation;
-    // The window is accel / rate wide: it must be the rate the loop really runs at.
-    cfg.local.rate_hz = rate_hz;
-    let mut nav = Navigator::new(&setup.grid, cfg)
-        .map_err(|e| runtime::Error::Config(format!("planner config: {e}")))?;
+/// The planner service.
+pub struct PlannerNode {
+    rate_hz: f64,
+    odom_origin: Pose2,
+    nav: Navigator,
+    odom_in: Input<ChairOdometry>,
+    goal_in: Input<NavGoal>,
+    cmd_out: Publisher<VelocityCommand>,
+    path_out: Publisher<NavPath>,
+    status_out: Publisher<NavStatus>,
+    /// What a hot-swap hands over.
+    st: PlannerState,
+    published_path: Option<Arc<Vec<[f64; 2]>>>,
+    last_state: Option<u32>,
+    last_stale_warn_ns: Option<i64>,
+}
 
-    tracing::info!(
-        "planner up in domain '{}' ({}), {rate_hz} Hz, map {} ({} x {} cells at {} m), odometry origin in the map ({:.2}, {:.2}, {:.2})",
-        ctx.domain().name(),
-        ctx.mode(),
-        setup.map_label,
-        setup.grid.width(),
-        setup.grid.height(),
-        setup.grid.resolution_m(),
-        setup.odom_origin.x_m,
-        setup.odom_origin.y_m,
-        setup.odom_origin.heading_rad
-    );
-    if let (Some(s), Some(g)) = (setup.start, setup.goal) {
-        // Tells the user at once whether the configured goal is reachable from the start.
-        match nav.planner().plan(&s, &g) {
-            Ok(p) => tracing::info!(
-                "start ({:.2}, {:.2}) -> goal ({:.2}, {:.2}): A* path {:.2} m",
-                s.x_m,
-                s.y_m,
-                g.x_m,
-                g.y_m,
-                p.astar_length_m
-            ),
-            Err(e) => tracing::warn!("from the scenario's start: {e}"),
-        }
-    }
-
-    let mut odom_in = ctx.input(
-        &CHAIR_ODOMETRY,
-        Duration::from_millis(file.planner_node.odometry_max_age_ms),
-    )?;
-    // Event-like: the latest goal holds whatever its age.
-    let mut goal_in = ctx.input(&NAV_GOAL, Duration::MAX)?;
-    let mut cmd_out = ctx.publisher(&VELOCITY_COMMAND)?;
-    let mut path_out = ctx.publisher(&NAV_PATH)?;
-    let mut status_out = ctx.publisher(&NAV_STATUS)?;
-
-    let mut state = PlannerState {
-        goal: setup.goal.map(|g| [g.x_m, g.y_m, g.heading_rad]),
-        ..Default::default()
-    };
-    let mut published_path: Option<Arc<Vec<[f64; 2]>>> = None;
-    let mut last_state: Option<u32> = None;
-    let mut last_stale_warn_ns: Option<i64> = None;
-
-    ctx.run_stateful(LoopSpec::periodic(rate_hz), &mut state, |st, tick| {
-        // Goal: a new message on nav/goal replaces the current goal.
-        if let Some(g) = goal_in.get(tick)?.any() {
+impl PlannerNode {
+    /// A new message on nav/goal replaces the current goal.
+    fn take_goal(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let st = &mut self.st;
+        if let Some(g) = self.goal_in.get(tick)?.any() {
             let id = (g.header.generation, g.header.seq, g.header.stamp_ns);
             if st.goal_msg != Some(id) {
                 st.goal_msg = Some(id);
@@ -407,89 +333,192 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
             }
         }
         match st.goal {
-            Some(g) => nav.set_goal(pose(g)),
-            None if nav.goal().is_some() => nav.clear_goal(),
+            Some(g) => self.nav.set_goal(pose(g)),
+            None if self.nav.goal().is_some() => self.nav.clear_goal(),
             None => {}
         }
+        Ok(())
+    }
 
+    /// A navigation step on fresh odometry: publishes a new path, fills the status.
+    fn navigate(
+        &mut self,
+        tick: &Tick,
+        o: &ChairOdometry,
+        status: &mut NavStatus,
+    ) -> runtime::Result<Twist2> {
+        let p = odom_to_map(&self.odom_origin, o.pose);
+        let measured = Twist2::new(o.v_mps, o.omega_radps);
+        // A fresh instance without a handed-over command continues from the motion it sees
+        // (a restart while driving); below the odometry's noise that motion is rest.
+        let moving = |x: f64| if x.abs() > MOVING_THRESHOLD { x } else { 0.0 };
+        let last = self.st.last_cmd.unwrap_or([
+            moving(measured.v_mps.max(0.0)),
+            moving(measured.omega_radps),
+        ]);
+        self.nav.set_last_command(Twist2::new(last[0], last[1]));
+        let out: NavOutput = self.nav.step(p, measured);
+        if self
+            .published_path
+            .as_ref()
+            .is_none_or(|a| !Arc::ptr_eq(a, &out.path))
+        {
+            self.path_out.publish(tick, path_message(&out.path))?;
+            self.published_path = Some(Arc::clone(&out.path));
+        }
+        status.state = state_code(out.state);
+        status.pose = [p.x_m, p.y_m, p.heading_rad];
+        status.clearance_m = finite_or(out.clearance_m, 0.0);
+        status.dist_to_goal_m = if self.st.goal.is_some() {
+            remaining_path_m(&out.path, [p.x_m, p.y_m]).unwrap_or(out.distance_to_goal_m)
+        } else {
+            0.0
+        };
+        status.dist_to_goal_m = finite_or(status.dist_to_goal_m, 0.0);
+        if out.state == NavState::Unreachable && self.last_state != Some(status.state) {
+            tracing::warn!(
+                "goal ({:.2}, {:.2}, {:.2}) is unreachable: {}; bringing the chair to rest",
+                status.goal[0],
+                status.goal[1],
+                status.goal[2],
+                self.nav
+                    .last_error()
+                    .map(|e| e.to_string())
+                    .unwrap_or_else(|| "blocked for too long".into())
+            );
+        }
+        Ok(Twist2::new(out.cmd_v_mps, out.cmd_omega_radps))
+    }
+
+    /// Without a fresh pose: brake from the last command; `state` while a goal is set.
+    fn brake(&mut self, status: &mut NavStatus, state_with_goal: u32) -> Twist2 {
+        status.state = if self.st.goal.is_some() {
+            state_with_goal
+        } else {
+            nav_state::IDLE
+        };
+        if let Some(l) = self.st.last_cmd {
+            self.nav.set_last_command(Twist2::new(l[0], l[1]));
+        }
+        self.nav.brake()
+    }
+}
+
+impl nodekit::Node for PlannerNode {
+    const NAME: &'static str = "planner";
+    type Args = Args;
+    type Settings = PlannerSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<PlannerSettings> {
+        let mut file = match &args.config {
+            Some(p) => PlannerFile::load(p)?,
+            None => PlannerFile::default(),
+        };
+        let setup = resolve(&args, launch.seed)?;
+        let rate_hz = launch.rate_hz(args.rate_hz);
+        // The window is accel / rate wide: it must be the rate the loop really runs at.
+        file.navigation.local.rate_hz = rate_hz;
+        Ok(PlannerSettings {
+            rate_hz,
+            file,
+            setup,
+        })
+    }
+
+    fn ports(s: &PlannerSettings) -> Ports {
+        Ports::new(s.rate_hz)
+            .input(&CHAIR_ODOMETRY)
+            .optional_input(&NAV_GOAL)
+            .output(&VELOCITY_COMMAND)
+            .output_at(&NAV_PATH, 0.0)
+            .output(&NAV_STATUS)
+    }
+
+    fn open(ctx: &Context, s: PlannerSettings) -> runtime::Result<Self> {
+        let setup = s.setup;
+        let nav = Navigator::new(&setup.grid, s.file.navigation).map_err(runtime::Error::config)?;
+        tracing::info!(
+            "planner up in domain '{}' ({}), {} Hz, map {} ({} x {} cells at {} m), odometry origin in the map ({:.2}, {:.2}, {:.2})",
+            ctx.domain().name(),
+            ctx.mode(),
+            s.rate_hz,
+            setup.map_label,
+            setup.grid.width(),
+            setup.grid.height(),
+            setup.grid.resolution_m(),
+            setup.odom_origin.x_m,
+            setup.odom_origin.y_m,
+            setup.odom_origin.heading_rad
+        );
+        if let (Some(st), Some(g)) = (setup.start, setup.goal) {
+            // Tells the user at once whether the configured goal is reachable from the start.
+            match nav.planner().plan(&st, &g) {
+                Ok(p) => tracing::info!(
+                    "start ({:.2}, {:.2}) -> goal ({:.2}, {:.2}): A* path {:.2} m",
+                    st.x_m,
+                    st.y_m,
+                    g.x_m,
+                    g.y_m,
+                    p.astar_length_m
+                ),
+                Err(e) => tracing::warn!("from the scenario's start: {e}"),
+            }
+        }
+        Ok(Self {
+            rate_hz: s.rate_hz,
+            odom_origin: setup.odom_origin,
+            nav,
+            odom_in: ctx.input(
+                &CHAIR_ODOMETRY,
+                Duration::from_millis(s.file.planner_node.odometry_max_age_ms),
+            )?,
+            // Event-like: the latest goal holds whatever its age.
+            goal_in: ctx.input(&NAV_GOAL, Duration::MAX)?,
+            cmd_out: ctx.publisher(&VELOCITY_COMMAND)?,
+            path_out: ctx.publisher(&NAV_PATH)?,
+            status_out: ctx.publisher(&NAV_STATUS)?,
+            st: PlannerState {
+                goal: setup.goal.map(|g| [g.x_m, g.y_m, g.heading_rad]),
+                ..Default::default()
+            },
+            published_path: None,
+            last_state: None,
+            last_stale_warn_ns: None,
+        })
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        Ok(LoopSpec::periodic(self.rate_hz))
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        self.take_goal(tick)?;
         let mut status = NavStatus {
-            goal: st.goal.unwrap_or([0.0; 3]),
+            goal: self.st.goal.unwrap_or([0.0; 3]),
             ..Default::default()
         };
-        let odom = odom_in.get(tick)?;
-        let cmd = match odom {
-            Freshness::Fresh(o) => {
-                let p = odom_to_map(&setup.odom_origin, o.pose);
-                let measured = Twist2::new(o.v_mps, o.omega_radps);
-                // A fresh instance without a handed-over command continues from the motion it sees
-                // (a restart while driving); below the odometry's noise that motion is rest.
-                let moving = |x: f64| if x.abs() > MOVING_THRESHOLD { x } else { 0.0 };
-                let last = st.last_cmd.unwrap_or([
-                    moving(measured.v_mps.max(0.0)),
-                    moving(measured.omega_radps),
-                ]);
-                nav.set_last_command(Twist2::new(last[0], last[1]));
-                let out: NavOutput = nav.step(p, measured);
-                if published_path
-                    .as_ref()
-                    .is_none_or(|a| !Arc::ptr_eq(a, &out.path))
-                {
-                    path_out.publish(tick, path_message(&out.path))?;
-                    published_path = Some(Arc::clone(&out.path));
-                }
-                status.state = state_code(out.state);
-                status.pose = [p.x_m, p.y_m, p.heading_rad];
-                status.clearance_m = finite_or(out.clearance_m, 0.0);
-                status.dist_to_goal_m = if st.goal.is_some() {
-                    remaining_path_m(&out.path, [p.x_m, p.y_m]).unwrap_or(out.distance_to_goal_m)
-                } else {
-                    0.0
-                };
-                status.dist_to_goal_m = finite_or(status.dist_to_goal_m, 0.0);
-                if out.state == NavState::Unreachable && last_state != Some(status.state) {
-                    tracing::warn!(
-                        "goal ({:.2}, {:.2}, {:.2}) is unreachable: {}; bringing the chair to rest",
-                        status.goal[0],
-                        status.goal[1],
-                        status.goal[2],
-                        nav.last_error()
-                            .map(|e| e.to_string())
-                            .unwrap_or_else(|| "blocked for too long".into())
-                    );
-                }
-                Twist2::new(out.cmd_v_mps, out.cmd_omega_radps)
-            }
+        let cmd = match self.odom_in.get(tick)? {
+            Freshness::Fresh(o) => self.navigate(tick, &o, &mut status)?,
             Freshness::Stale { age_ns, .. } => {
-                if last_stale_warn_ns.is_none_or(|t| tick.stamp_ns - t > 1_000_000_000) {
-                    last_stale_warn_ns = Some(tick.stamp_ns);
+                if self
+                    .last_stale_warn_ns
+                    .is_none_or(|t| tick.stamp_ns - t > 1_000_000_000)
+                {
+                    self.last_stale_warn_ns = Some(tick.stamp_ns);
                     tracing::warn!(
                         "chair/odom is stale ({:.0} ms old): braking",
                         age_ns as f64 * 1e-6
                     );
                 }
-                status.state = if st.goal.is_some() {
-                    nav_state::BLOCKED
-                } else {
-                    nav_state::IDLE
-                };
-                if let Some(l) = st.last_cmd {
-                    nav.set_last_command(Twist2::new(l[0], l[1]));
-                }
-                nav.brake()
+                self.brake(&mut status, nav_state::BLOCKED)
             }
-            Freshness::Missing => {
-                status.state = if st.goal.is_some() {
-                    nav_state::PLANNING
-                } else {
-                    nav_state::IDLE
-                };
-                if let Some(l) = st.last_cmd {
-                    nav.set_last_command(Twist2::new(l[0], l[1]));
-                }
-                nav.brake()
-            }
+            Freshness::Missing => self.brake(&mut status, nav_state::PLANNING),
         };
-        if last_state != Some(status.state) {
+        if self.last_state != Some(status.state) {
             tracing::info!(
                 "navigation {} (pose {:.2}, {:.2}, {:.2})",
                 nav_state::name(status.state),
@@ -497,21 +526,30 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 status.pose[1],
                 status.pose[2]
             );
-            last_state = Some(status.state);
+            self.last_state = Some(status.state);
         }
-        st.last_cmd = Some([cmd.v_mps, cmd.omega_radps]);
+        self.st.last_cmd = Some([cmd.v_mps, cmd.omega_radps]);
         status.cmd = [cmd.v_mps, cmd.omega_radps];
-        cmd_out.publish(
+        self.cmd_out.publish(
             tick,
             VelocityCommand {
                 v_mps: cmd.v_mps,
                 omega_radps: cmd.omega_radps,
-                source: SOURCE_PLANNER,
+                source: velocity_source::PLANNER,
                 ..Default::default()
             },
         )?;
-        status_out.publish(tick, status)
-    })
+        self.status_out.publish(tick, status)
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        runtime::context::encode_snapshot(&self.st)
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.st = runtime::context::decode_snapshot(snapshot)?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -572,7 +610,9 @@ mod tests {
         );
         let s = resolve(&args(&["--random-map", "5"]), 99).unwrap();
         assert_eq!(s.start, Some(st));
-        let e = resolve(&args(&["--map", "/nonexistent/m.yaml"]), 1).unwrap_err();
+        let e = resolve(&args(&["--map", "/nonexistent/m.yaml"]), 1)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/nonexistent/m.yaml"), "{e}");
     }
 
@@ -607,12 +647,21 @@ mod tests {
         let f = Path::new("p.toml");
         let ok = PlannerFile::parse("[navigation.local]\nv_max_mps = 0.3\n", f).unwrap();
         assert_eq!(ok.navigation.local.v_max_mps, 0.3);
-        let e = PlannerFile::parse("[navigation.local]\nv_max = 0.3\n", f).unwrap_err();
-        assert!(e.starts_with("p.toml:2:"), "{e}");
-        let e = PlannerFile::parse("[navigation.local]\naccel_v_mps2 = -1.0\n", f).unwrap_err();
+        let e = PlannerFile::parse("[navigation.local]\nv_max = 0.3\n", f)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("p.toml:2: navigation.local.v_max:"), "{e}");
+        let e = PlannerFile::parse("[navigation.local]\naccel_v_mps2 = -1.0\n", f)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("accel_v_mps2"), "{e}");
-        let e = PlannerFile::parse("[planner_node]\nodometry_max_age_ms = 0\n", f).unwrap_err();
-        assert!(e.contains("odometry_max_age_ms"), "{e}");
+        let e = PlannerFile::parse("[planner_node]\nodometry_max_age_ms = 0\n", f)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("p.toml:1: planner_node.odometry_max_age_ms: must be > 0"),
+            "{e}"
+        );
         // The shipped file parses.
         PlannerFile::load(&root().join("config/planner.toml")).unwrap();
     }

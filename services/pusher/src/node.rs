@@ -24,16 +24,18 @@
 
 use crate::{PushMode, Pusher, PusherConfig, PusherInput, PusherOutput};
 use clap::Parser;
-use nodekit::Throttle;
-use runtime::context::RuntimeArgs;
+use nodekit::{NodeArgs, Ports, Throttle};
 use runtime::pubsub::Freshness;
-use runtime::{Context, Handover, LoopSpec};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{
     CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, HANDLE_WRENCH, LEAN_COMMAND, PUSHER_STATUS,
     SAFETY_COMMAND, VELOCITY_COMMAND,
 };
-use shared_types::{EeTargets, LeanCommand, PusherStatus};
+use shared_types::{
+    ChairOdometry, ChairParams, EeTargets, HandleWrench, LeanCommand, PusherStatus, SafetyCommand,
+    VelocityCommand,
+};
 use std::path::PathBuf;
 use std::time::Duration;
 use wheelchair::{ChairVelocity, Phi};
@@ -69,7 +71,7 @@ pub fn apply_steering(cfg: &mut PusherConfig, arg: Option<SteeringArg>) {
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Parameter file with a [pusher] table (the controller's tunables) and an optional
     /// [pusher_node] table (prior, input ages); missing keys take the defaults
     #[arg(long)]
@@ -223,12 +225,6 @@ pub fn body_yaw_setpoint(
     )
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("pusher");
-    nodekit::exit_on(run(args), "pusher")
-}
-
 /// The pusher's robot model from the nominal description.
 pub fn robot_of(r: &nodekit::nominal::NominalRobot) -> crate::RobotLeanConfig {
     crate::RobotLeanConfig {
@@ -259,13 +255,13 @@ pub fn load_config(
             ModeArg::Improved => PushMode::Improved,
         };
     }
-    let name = path
-        .map(|p| p.display().to_string())
-        .unwrap_or_else(|| "(defaults)".into());
-    cfg.validate()
-        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
-    node.validate()
-        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
+    cfg.validate().map_err(nodekit::in_file(path))?;
+    node.validate().map_err(|e| {
+        runtime::Error::config(nodekit::FileError {
+            file: path.map(std::path::Path::to_path_buf),
+            source: e.into(),
+        })
+    })?;
     Ok((cfg, node))
 }
 
@@ -273,7 +269,7 @@ pub fn load_config(
 /// successor continues the controller (reference, steering angle, integrators), the fused
 /// parameter estimate and its last output under its own tunables (`swap pusher --set ...`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PusherNode {
+pub struct PusherLive {
     pub pusher: Pusher,
     pub phi: Phi,
     /// Standard deviations of the fused `phi`.
@@ -287,15 +283,15 @@ pub struct PusherNode {
     pub was_stale: bool,
 }
 
-impl Handover for PusherNode {
-    fn snapshot(&self) -> Result<Vec<u8>, String> {
+impl PusherLive {
+    pub fn snapshot(&self) -> Result<Vec<u8>, String> {
         runtime::context::encode_snapshot(self)
     }
 
-    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
-        let old: PusherNode = runtime::context::decode_snapshot(snapshot)?;
+    pub fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        let old: PusherLive = runtime::context::decode_snapshot(snapshot)?;
         let cfg = *self.pusher.config();
-        *self = PusherNode {
+        *self = PusherLive {
             pusher: old.pusher.reconfigured(cfg).map_err(|e| e.to_string())?,
             ..old
         };
@@ -303,158 +299,105 @@ impl Handover for PusherNode {
     }
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let (mut cfg, node_cfg) = load_config(
-        args.config.as_deref(),
-        args.mode,
-        args.robot.as_deref(),
-        args.chair.as_deref(),
-    )?;
-    apply_steering(&mut cfg, args.steering);
-    let pusher = Pusher::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
-    let ctx = Context::new("pusher", &args.rt)?;
-    let rate_hz = ctx.rate_hz(args.rate_hz)?;
-    let timeout = Duration::from_secs_f64(cfg.reference.command_timeout_s);
-    let mut cmd_in = ctx.input(&VELOCITY_COMMAND, timeout)?;
-    let mut params_in = ctx.input(
-        &CHAIR_PARAMS,
-        Duration::from_millis(node_cfg.params_max_age_ms),
-    )?;
-    let mut odom_in = ctx.input(
-        &CHAIR_ODOMETRY,
-        Duration::from_millis(node_cfg.odometry_max_age_ms),
-    )?;
-    // The safety command is event-like: its latest value holds whatever its age.
-    let mut safety_in = ctx.input(&SAFETY_COMMAND, Duration::from_secs(3600))?;
-    // The force loop closes on the measured handle wrench (the arms' torque sensing).
-    let mut wrench_in = ctx.input(
-        &HANDLE_WRENCH,
-        Duration::from_millis(node_cfg.odometry_max_age_ms),
-    )?;
-    let mut lean_out = ctx.publisher(&LEAN_COMMAND)?;
-    let mut ee_out = ctx.publisher(&EE_TARGETS)?;
-    let mut status_out = ctx.publisher(&PUSHER_STATUS)?;
-    let mode_code = match cfg.mode {
-        PushMode::Paper => 0,
-        PushMode::Improved => 1,
-    };
-    tracing::info!(
-        "pusher up in domain '{}' ({}), mode {:?}, steering {}, {rate_hz} Hz",
-        ctx.domain().name(),
-        ctx.mode(),
-        cfg.mode,
-        if cfg.steering.enabled { "on" } else { "off" }
-    );
+/// What the pusher runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct PusherSettings {
+    pub rate_hz: f64,
+    pub controller: PusherConfig,
+    pub node: NodeConfig,
+}
 
-    let mut node = PusherNode {
-        pusher,
-        phi: Phi(node_cfg.prior_phi),
-        phi_std: node_cfg.prior_phi_std,
-        friction: Default::default(),
-        heading_rad: None,
-        last_out: None,
-        was_stale: true,
-    };
-    let mut warn_cmd = Throttle::default();
-    let mut warn_step = Throttle::default();
+/// The pusher service.
+pub struct PusherNode {
+    pub live: PusherLive,
+    rate_hz: f64,
+    node_cfg: NodeConfig,
+    cmd_in: Input<VelocityCommand>,
+    params_in: Input<ChairParams>,
+    odom_in: Input<ChairOdometry>,
+    safety_in: Input<SafetyCommand>,
+    wrench_in: Input<HandleWrench>,
+    lean_out: Publisher<LeanCommand>,
+    ee_out: Publisher<EeTargets>,
+    status_out: Publisher<PusherStatus>,
+    mode_code: u32,
+    warn_cmd: Throttle,
+    warn_step: Throttle,
+}
 
-    ctx.run_handover(LoopSpec::periodic(rate_hz), &mut node, |node, tick| {
-        let dt_s = tick.dt_s();
-        let (mut command, command_age_s) = match cmd_in.get(tick)? {
+impl PusherNode {
+    /// The velocity command and its age; None when missing or overridden by a safety stop.
+    fn command(&mut self, tick: &Tick) -> runtime::Result<(Option<VelocityCommand>, f64, bool)> {
+        let (mut command, command_age_s) = match self.cmd_in.get(tick)? {
             Freshness::Fresh(m) => (Some(m), (tick.stamp_ns - m.header.stamp_ns) as f64 * 1e-9),
             Freshness::Stale { msg, age_ns } => (Some(msg), age_ns as f64 * 1e-9),
             Freshness::Missing => (None, 0.0),
         };
-        let safety_stop = safety_in.get(tick)?.any().is_some_and(|s| s.stop != 0);
+        let safety_stop = self.safety_in.get(tick)?.any().is_some_and(|s| s.stop != 0);
         if safety_stop {
             command = None;
         }
-        if let Some(p) = params_in.fresh(tick)? {
-            (node.phi, node.phi_std) = fuse_with_prior_std(
-                &node_cfg.prior_phi,
-                &node_cfg.prior_phi_std,
-                &p.phi,
-                &p.phi_cov,
-            );
-            node.friction = if node_cfg.coulomb_feedforward {
+        Ok((command, command_age_s, safety_stop))
+    }
+
+    /// Fuses a fresh parameter estimate with the prior; updates the heading from the odometry.
+    fn estimates(&mut self, tick: &Tick) -> runtime::Result<Option<ChairOdometry>> {
+        let (cfg, live) = (&self.node_cfg, &mut self.live);
+        if let Some(p) = self.params_in.fresh(tick)? {
+            (live.phi, live.phi_std) =
+                fuse_with_prior_std(&cfg.prior_phi, &cfg.prior_phi_std, &p.phi, &p.phi_cov);
+            live.friction = if cfg.coulomb_feedforward {
                 extra_friction(&p)
             } else {
                 Default::default()
             };
         }
-        let odom = odom_in.fresh(tick)?;
+        let odom = self.odom_in.fresh(tick)?;
         if let Some(o) = odom {
-            node.heading_rad = Some(o.pose[2]);
+            live.heading_rad = Some(o.pose[2]);
         }
-        let measured = odom.map(|o| ChairVelocity::new(o.v_mps, o.omega_radps));
-        let mut input = PusherInput {
-            command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
-            command_age_s: command_age_s.max(0.0),
-            measured,
-            phi: node.phi,
-            dt_s,
-            friction: node.friction,
-            feedforward_phi: Some(cautious_inertia(
-                &node.phi,
-                &node.phi_std,
-                node_cfg.feedforward_inertia_sigmas,
-            )),
-            measured_wrench: wrench_in.fresh(tick)?.map(|w| {
-                (
-                    wheelchair::ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm),
-                    w.filter_delay_s,
-                )
-            }),
-        };
-        let out = match node.pusher.step(&input) {
-            Ok(o) => o,
+        Ok(odom)
+    }
+
+    /// The controller's output: a refused input (NaN, beyond the limits) stops as if the command
+    /// were stale; a failing step keeps the last output (None before the first).
+    fn output(&mut self, input: &mut PusherInput) -> Option<PusherOutput> {
+        match self.live.pusher.step(input) {
+            Ok(o) => Some(o),
             Err(e) => {
-                // A bad command (NaN, beyond the limits) is refused: stop as if it were stale.
-                warn_cmd.warn(|| format!("input refused, bringing the chair to rest: {e}"));
+                self.warn_cmd
+                    .warn(|| format!("input refused, bringing the chair to rest: {e}"));
                 input.command = None;
-                match node.pusher.step(&input) {
-                    Ok(o) => o,
+                match self.live.pusher.step(input) {
+                    Ok(o) => Some(o),
                     Err(e) => {
                         // Only a bad estimate or dt gets here: keep the last output.
-                        warn_step.warn(|| {
+                        self.warn_step.warn(|| {
                             format!("controller step failed, holding the last output: {e}")
                         });
-                        match node.last_out {
-                            Some(o) => o,
-                            None => return Ok(()),
-                        }
+                        self.live.last_out
                     }
                 }
             }
-        };
-        if out.command_stale != node.was_stale {
-            if out.command_stale {
-                tracing::warn!(
-                    "velocity command {}: bringing the chair to rest",
-                    if safety_stop {
-                        "overridden by a safety stop"
-                    } else {
-                        "stale or missing"
-                    }
-                );
-            } else {
-                tracing::info!("velocity command fresh");
-            }
-            node.was_stale = out.command_stale;
         }
-        let beta_rate = node
+    }
+
+    /// Lean command (with the body yaw), hand targets and status of one output.
+    fn publish(&mut self, tick: &Tick, out: &PusherOutput, dt_s: f64) -> runtime::Result<()> {
+        let live = &self.live;
+        let beta_rate = live
             .last_out
             .map(|l| (out.steering_angle_rad - l.steering_angle_rad) / dt_s)
             .unwrap_or(0.0);
         let mut lean = LeanCommand::default();
         lean.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
-        (lean.yaw_rad, lean.yaw_rate_radps) = body_yaw_setpoint(node.heading_rad, &out, beta_rate);
+        (lean.yaw_rad, lean.yaw_rate_radps) = body_yaw_setpoint(live.heading_rad, out, beta_rate);
         lean.hold_position = 0;
-        lean_out.publish(tick, lean)?;
+        self.lean_out.publish(tick, lean)?;
 
         let mut ee = EeTargets::default();
         ee.pos_body_m = [out.hand_targets.left_m, out.hand_targets.right_m];
-        if let Some(l) = node.last_out {
+        if let Some(l) = live.last_out {
             for (arm, (now, before)) in [
                 (out.hand_targets.left_m, l.hand_targets.left_m),
                 (out.hand_targets.right_m, l.hand_targets.right_m),
@@ -467,7 +410,7 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 }
             }
         }
-        ee_out.publish(tick, ee)?;
+        self.ee_out.publish(tick, ee)?;
 
         let mut st = PusherStatus::default();
         st.steering_angle_rad = out.steering_angle_rad;
@@ -475,12 +418,155 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         st.ref_v_mps = out.reference.v_mps;
         st.ref_omega_radps = out.reference.omega_radps;
         st.wrench_des = [out.demanded.force_x_n, out.demanded.torque_z_nm];
-        st.mode = mode_code;
+        st.mode = self.mode_code;
         st.cmd_stale = out.command_stale as u32;
-        status_out.publish(tick, st)?;
-        node.last_out = Some(out);
+        self.status_out.publish(tick, st)
+    }
+}
+
+impl nodekit::Node for PusherNode {
+    const NAME: &'static str = "pusher";
+    type Args = Args;
+    type Settings = PusherSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<PusherSettings> {
+        let (mut controller, node) = load_config(
+            args.config.as_deref(),
+            args.mode,
+            args.robot.as_deref(),
+            args.chair.as_deref(),
+        )?;
+        apply_steering(&mut controller, args.steering);
+        Ok(PusherSettings {
+            rate_hz: launch.rate_hz(args.rate_hz),
+            controller,
+            node,
+        })
+    }
+
+    fn ports(s: &PusherSettings) -> Ports {
+        Ports::new(s.rate_hz)
+            .input(&VELOCITY_COMMAND)
+            .optional_input(&CHAIR_PARAMS)
+            .input(&CHAIR_ODOMETRY)
+            .optional_input(&SAFETY_COMMAND)
+            .optional_input(&HANDLE_WRENCH)
+            .output(&LEAN_COMMAND)
+            .output(&EE_TARGETS)
+            .output(&PUSHER_STATUS)
+    }
+
+    fn open(ctx: &Context, s: PusherSettings) -> runtime::Result<Self> {
+        let (cfg, node_cfg) = (s.controller, s.node);
+        let pusher = Pusher::new(cfg).map_err(runtime::Error::config)?;
+        let timeout = Duration::from_secs_f64(cfg.reference.command_timeout_s);
+        let odometry_age = Duration::from_millis(node_cfg.odometry_max_age_ms);
+        let node = Self {
+            cmd_in: ctx.input(&VELOCITY_COMMAND, timeout)?,
+            params_in: ctx.input(
+                &CHAIR_PARAMS,
+                Duration::from_millis(node_cfg.params_max_age_ms),
+            )?,
+            odom_in: ctx.input(&CHAIR_ODOMETRY, odometry_age)?,
+            // The safety command is event-like: its latest value holds whatever its age.
+            safety_in: ctx.input(&SAFETY_COMMAND, Duration::from_secs(3600))?,
+            // The force loop closes on the measured handle wrench (the arms' torque sensing).
+            wrench_in: ctx.input(&HANDLE_WRENCH, odometry_age)?,
+            lean_out: ctx.publisher(&LEAN_COMMAND)?,
+            ee_out: ctx.publisher(&EE_TARGETS)?,
+            status_out: ctx.publisher(&PUSHER_STATUS)?,
+            mode_code: match cfg.mode {
+                PushMode::Paper => 0,
+                PushMode::Improved => 1,
+            },
+            live: PusherLive {
+                pusher,
+                phi: Phi(node_cfg.prior_phi),
+                phi_std: node_cfg.prior_phi_std,
+                friction: Default::default(),
+                heading_rad: None,
+                last_out: None,
+                was_stale: true,
+            },
+            rate_hz: s.rate_hz,
+            node_cfg,
+            warn_cmd: Throttle::default(),
+            warn_step: Throttle::default(),
+        };
+        tracing::info!(
+            "pusher up in domain '{}' ({}), mode {:?}, steering {}, {} Hz",
+            ctx.domain().name(),
+            ctx.mode(),
+            cfg.mode,
+            if cfg.steering.enabled { "on" } else { "off" },
+            s.rate_hz
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        Ok(LoopSpec::periodic(self.rate_hz))
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let dt_s = tick.dt_s();
+        let (command, command_age_s, safety_stop) = self.command(tick)?;
+        let odom = self.estimates(tick)?;
+        let live = &self.live;
+        let measured = odom.map(|o| ChairVelocity::new(o.v_mps, o.omega_radps));
+        let mut input = PusherInput {
+            command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
+            command_age_s: command_age_s.max(0.0),
+            measured,
+            phi: live.phi,
+            dt_s,
+            friction: live.friction,
+            feedforward_phi: Some(cautious_inertia(
+                &live.phi,
+                &live.phi_std,
+                self.node_cfg.feedforward_inertia_sigmas,
+            )),
+            measured_wrench: self.wrench_in.fresh(tick)?.map(|w| {
+                (
+                    wheelchair::ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm),
+                    w.filter_delay_s,
+                )
+            }),
+        };
+        let Some(out) = self.output(&mut input) else {
+            return Ok(());
+        };
+        if out.command_stale != self.live.was_stale {
+            if out.command_stale {
+                tracing::warn!(
+                    "velocity command {}: bringing the chair to rest",
+                    if safety_stop {
+                        "overridden by a safety stop"
+                    } else {
+                        "stale or missing"
+                    }
+                );
+            } else {
+                tracing::info!("velocity command fresh");
+            }
+            self.live.was_stale = out.command_stale;
+        }
+        self.publish(tick, &out, dt_s)?;
+        self.live.last_out = Some(out);
         Ok(())
-    })
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        self.live.snapshot()
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.live.restore(snapshot)
+    }
 }
 
 #[cfg(test)]
@@ -494,7 +580,7 @@ mod tests {
             ..PusherConfig::default()
         };
         let phi = Phi([70.0, 14.0, 0.0, 12.0, 30.0]);
-        let mut old = PusherNode {
+        let mut old = PusherLive {
             pusher: Pusher::new(cfg).unwrap(),
             phi,
             phi_std: [1.0; 5],
@@ -519,7 +605,7 @@ mod tests {
         }
         let mut new_cfg = cfg;
         new_cfg.feedback.kp_per_s[0] = cfg.feedback.kp_per_s[0] * 0.5;
-        let mut new = PusherNode {
+        let mut new = PusherLive {
             pusher: Pusher::new(new_cfg).unwrap(),
             phi: Phi([60.0, 0.0, 0.0, 30.0, 0.001]),
             phi_std: [1.0; 5],

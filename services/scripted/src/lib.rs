@@ -79,7 +79,7 @@ pub struct DisturbanceProfile {
 }
 
 /// A whole profile file.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Profile {
     pub lean: Option<LeanProfile>,
     pub disturbance: Option<DisturbanceProfile>,

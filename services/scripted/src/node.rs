@@ -3,9 +3,9 @@
 
 use crate::{DisturbanceProfile, LeanProfile, MAX_LEAN_DEG, Profile, disturbance_at, lean_at};
 use clap::Parser;
-use nodekit::{ConfigError, ConfigFile};
-use runtime::context::RuntimeArgs;
-use runtime::{ClockMode, Context, LoopSpec};
+use nodekit::{ConfigError, ConfigFile, NodeArgs, Ports};
+use runtime::{ClockMode, Context, Launch, LoopSpec, Publisher, Tick};
+use serde::{Deserialize, Serialize};
 use shared_types::topics::{BODY_DISTURBANCE, LEAN_COMMAND};
 use shared_types::{BodyDisturbance, LeanCommand};
 use std::path::{Path, PathBuf};
@@ -19,7 +19,7 @@ pub const PROFILE_TABLES: &[&str] = &["lean", "disturbance"];
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Profile file with [lean] and/or [disturbance] tables
     #[arg(long)]
     pub profile: PathBuf,
@@ -102,73 +102,138 @@ pub fn load_profile(path: &Path) -> Result<Profile, ConfigError> {
     Ok(Profile { lean, disturbance })
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("scripted");
-    nodekit::exit_on(run(args), "scripted")
+/// What the scripted service runs with: the profile it plays (the metrics read the lean step
+/// from it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ScriptedSettings {
+    pub rate_hz: f64,
+    pub profile_file: PathBuf,
+    #[serde(flatten)]
+    pub profile: Profile,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("scripted", &args.rt)?;
-    let profile = load_profile(&args.profile)?;
-    let mut lean_out = profile
-        .lean
-        .as_ref()
-        .map(|_| ctx.publisher(&LEAN_COMMAND))
-        .transpose()?;
-    let mut dist_out = profile
-        .disturbance
-        .as_ref()
-        .map(|_| ctx.publisher(&BODY_DISTURBANCE))
-        .transpose()?;
-    let spec = LoopSpec::periodic(ctx.rate_hz(100.0)?);
-    let lockstep = ctx.mode() == ClockMode::Lockstep;
-    let mut t0: Option<i64> = None;
-    tracing::info!(
-        "scripted up in domain '{}' ({}), profile {}",
-        ctx.domain().name(),
-        ctx.mode(),
-        args.profile.display()
-    );
-    ctx.run(spec, |tick| {
+/// The scripted service.
+pub struct ScriptedNode {
+    settings: ScriptedSettings,
+    lean_out: Option<Publisher<LeanCommand>>,
+    dist_out: Option<Publisher<BodyDisturbance>>,
+    lockstep: bool,
+    t0: Option<i64>,
+}
+
+impl ScriptedNode {
+    fn publish_lean(&mut self, tick: &Tick, t: f64) -> runtime::Result<()> {
+        let (Some(p), Some(out)) = (&self.settings.profile.lean, self.lean_out.as_mut()) else {
+            return Ok(());
+        };
+        let Some(seg) = lean_at(p, t) else {
+            return Ok(());
+        };
+        let msg = LeanCommand {
+            com_lean_body_rad: if seg.hold_position {
+                [0.0; 2]
+            } else {
+                [
+                    seg.com_lean_forward_deg.to_radians(),
+                    seg.com_lean_left_deg.to_radians(),
+                ]
+            },
+            yaw_rad: p.yaw_rad,
+            yaw_rate_radps: 0.0,
+            hold_position: u32::from(seg.hold_position),
+            ..Default::default()
+        };
+        out.publish(tick, msg)
+    }
+
+    fn publish_disturbance(&mut self, tick: &Tick, t: f64) -> runtime::Result<()> {
+        let (Some(p), Some(out)) = (&self.settings.profile.disturbance, self.dist_out.as_mut())
+        else {
+            return Ok(());
+        };
+        // Zero outside the pulses, so a pulse ends on time instead of when it goes stale.
+        let (force_n, height_m) = disturbance_at(p, t).unwrap_or(([0.0; 3], 1.0));
+        out.publish(
+            tick,
+            BodyDisturbance {
+                force_n,
+                height_m,
+                ..Default::default()
+            },
+        )
+    }
+}
+
+impl nodekit::Node for ScriptedNode {
+    const NAME: &'static str = "scripted";
+    type Args = Args;
+    type Settings = ScriptedSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<ScriptedSettings> {
+        Ok(ScriptedSettings {
+            rate_hz: launch.rate_hz(100.0),
+            profile: load_profile(&args.profile)?,
+            profile_file: args.profile,
+        })
+    }
+
+    fn ports(s: &ScriptedSettings) -> Ports {
+        let mut p = Ports::new(s.rate_hz);
+        if s.profile.lean.is_some() {
+            p = p.output(&LEAN_COMMAND);
+        }
+        if s.profile.disturbance.is_some() {
+            p = p.output(&BODY_DISTURBANCE);
+        }
+        p
+    }
+
+    fn open(ctx: &Context, settings: ScriptedSettings) -> runtime::Result<Self> {
+        let lean_out = settings
+            .profile
+            .lean
+            .as_ref()
+            .map(|_| ctx.publisher(&LEAN_COMMAND))
+            .transpose()?;
+        let dist_out = settings
+            .profile
+            .disturbance
+            .as_ref()
+            .map(|_| ctx.publisher(&BODY_DISTURBANCE))
+            .transpose()?;
+        tracing::info!(
+            "scripted up in domain '{}' ({}), profile {}",
+            ctx.domain().name(),
+            ctx.mode(),
+            settings.profile_file.display()
+        );
+        Ok(Self {
+            settings,
+            lean_out,
+            dist_out,
+            lockstep: ctx.mode() == ClockMode::Lockstep,
+            t0: None,
+        })
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        Ok(LoopSpec::periodic(self.settings.rate_hz))
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
         // Lockstep time starts at 0 with the run; real time at this node's first tick.
-        let t0 = *t0.get_or_insert(if lockstep { 0 } else { tick.stamp_ns });
+        let lockstep = self.lockstep;
+        let t0 = *self
+            .t0
+            .get_or_insert(if lockstep { 0 } else { tick.stamp_ns });
         let t = (tick.stamp_ns - t0) as f64 * 1e-9;
-        if let (Some(p), Some(out)) = (&profile.lean, lean_out.as_mut())
-            && let Some(seg) = lean_at(p, t)
-        {
-            {
-                let msg = LeanCommand {
-                    com_lean_body_rad: if seg.hold_position {
-                        [0.0; 2]
-                    } else {
-                        [
-                            seg.com_lean_forward_deg.to_radians(),
-                            seg.com_lean_left_deg.to_radians(),
-                        ]
-                    },
-                    yaw_rad: p.yaw_rad,
-                    yaw_rate_radps: 0.0,
-                    hold_position: u32::from(seg.hold_position),
-                    ..Default::default()
-                };
-                out.publish(tick, msg)?;
-            }
-        }
-        if let (Some(p), Some(out)) = (&profile.disturbance, dist_out.as_mut()) {
-            // Zero outside the pulses, so a pulse ends on time instead of when it goes stale.
-            let (force_n, height_m) = disturbance_at(p, t).unwrap_or(([0.0; 3], 1.0));
-            out.publish(
-                tick,
-                BodyDisturbance {
-                    force_n,
-                    height_m,
-                    ..Default::default()
-                },
-            )?;
-        }
-        Ok(())
-    })
+        self.publish_lean(tick, t)?;
+        self.publish_disturbance(tick, t)
+    }
 }
 
 #[cfg(test)]

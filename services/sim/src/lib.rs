@@ -11,12 +11,14 @@
 
 pub mod ballbot;
 pub mod error;
+pub mod latency;
 pub mod linear;
 pub mod node;
 pub mod params;
 pub mod plant;
 pub mod rng;
 pub mod sensors;
+pub mod settings;
 pub mod watchdog;
 
 pub use ballbot::{

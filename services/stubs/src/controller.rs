@@ -3,8 +3,8 @@
 //! exercise the supervisor (crash after a while, hang, open a topic with the wrong type).
 
 use clap::Parser;
-use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
+use nodekit::{NodeArgs, Ports};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{BALL_TORQUE, ROBOT_STATE};
 use shared_types::{BallTorque, BallbotState, Qos};
@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     #[arg(long, default_value_t = 200.0)]
     pub kp: f64,
     #[arg(long, default_value_t = 20.0)]
@@ -48,67 +48,133 @@ pub struct ControllerState {
     pub cycles: u64,
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("stub-controller");
-    crate::exit_on(run(args), "stub-controller")
+/// What the stub controller runs with (its flags, the loop rate resolved).
+#[derive(Debug, Clone, Serialize)]
+pub struct ControllerSettings {
+    pub kp: f64,
+    pub kd: f64,
+    pub ki: f64,
+    pub rate_hz: f64,
+    pub periodic: bool,
+    pub crash_after_ms: Option<u64>,
+    pub hang_after_ms: Option<u64>,
+    pub wrong_type: bool,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("stub-controller", &args.rt)?;
-    if args.wrong_type {
-        // A "new binary" whose message layout changed: opening must fail with a clear error.
-        let _p = ctx.publisher_named::<BallbotState>(BALL_TORQUE.name(), &Qos::CONTROL)?;
-    }
-    let rate = ctx.rate_hz(args.rate_hz)?;
-    let mut state_in = ctx.trigger_input(&ROBOT_STATE, Duration::from_millis(10))?;
-    let mut torque_out = ctx.publisher(&BALL_TORQUE)?;
-    let spec = if args.periodic {
-        LoopSpec::periodic(rate)
-    } else {
-        LoopSpec::periodic(rate).trigger_on(&state_in)?
-    };
-    tracing::info!(
-        "stub-controller up in domain '{}' ({})",
-        ctx.domain().name(),
-        ctx.mode()
-    );
-    let t0 = Instant::now();
-    let mut st = ControllerState::default();
-    ctx.run_stateful(spec, &mut st, |st, tick| {
-        if args
-            .crash_after_ms
-            .is_some_and(|ms| t0.elapsed() > Duration::from_millis(ms))
-        {
+/// The stub controller.
+pub struct StubController {
+    s: ControllerSettings,
+    state_in: Input<BallbotState>,
+    torque_out: Publisher<BallTorque>,
+    t0: Instant,
+    st: ControllerState,
+}
+
+impl StubController {
+    /// The injected faults, due after their delay.
+    fn inject_faults(&self) {
+        let after =
+            |ms: Option<u64>| ms.is_some_and(|ms| self.t0.elapsed() > Duration::from_millis(ms));
+        if after(self.s.crash_after_ms) {
             eprintln!("stub-controller: injected crash");
             std::process::exit(3);
         }
-        if args
-            .hang_after_ms
-            .is_some_and(|ms| t0.elapsed() > Duration::from_millis(ms))
-        {
+        if after(self.s.hang_after_ms) {
             eprintln!("stub-controller: injected hang");
             loop {
                 std::thread::sleep(Duration::from_secs(1));
             }
         }
-        let Some(s) = state_in.fresh(tick)? else {
+    }
+}
+
+impl nodekit::Node for StubController {
+    const NAME: &'static str = "stub-controller";
+    type Args = Args;
+    type Settings = ControllerSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(a: Args, launch: &Launch) -> runtime::Result<ControllerSettings> {
+        Ok(ControllerSettings {
+            kp: a.kp,
+            kd: a.kd,
+            ki: a.ki,
+            rate_hz: launch.rate_hz(a.rate_hz),
+            periodic: a.periodic,
+            crash_after_ms: a.crash_after_ms,
+            hang_after_ms: a.hang_after_ms,
+            wrong_type: a.wrong_type,
+        })
+    }
+
+    fn ports(s: &ControllerSettings) -> Ports {
+        Ports::new(s.rate_hz)
+            .input(&ROBOT_STATE)
+            .output(&BALL_TORQUE)
+    }
+
+    fn open(ctx: &Context, s: ControllerSettings) -> runtime::Result<Self> {
+        if s.wrong_type {
+            // A "new binary" whose message layout changed: opening must fail with a clear error.
+            let _p = ctx.publisher_named::<BallbotState>(BALL_TORQUE.name(), &Qos::CONTROL)?;
+        }
+        let node = Self {
+            state_in: ctx.trigger_input(&ROBOT_STATE, Duration::from_millis(10))?,
+            torque_out: ctx.publisher(&BALL_TORQUE)?,
+            t0: Instant::now(),
+            st: ControllerState::default(),
+            s,
+        };
+        tracing::info!(
+            "stub-controller up in domain '{}' ({})",
+            ctx.domain().name(),
+            ctx.mode()
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        let spec = LoopSpec::periodic(self.s.rate_hz);
+        if self.s.periodic {
+            Ok(spec)
+        } else {
+            spec.trigger_on(&self.state_in)
+        }
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        self.inject_faults();
+        let Some(s) = self.state_in.fresh(tick)? else {
             return Ok(());
         };
+        let st = &mut self.st;
         st.integral += s.lean_rad[0] * tick.dt_s();
         st.cycles += 1;
+        let a = &self.s;
         let t = BallTorque {
             torque_nm: [
-                args.kp * s.lean_rad[0] + args.kd * s.lean_rate_radps[0] + args.ki * st.integral,
+                a.kp * s.lean_rad[0] + a.kd * s.lean_rate_radps[0] + a.ki * st.integral,
                 0.0,
             ],
             // Carries the handed-over state so tests can see it continue across a swap.
             yaw_torque_nm: st.cycles as f64,
             state_seq: s.header.seq,
             state_stamp_ns: s.header.stamp_ns,
-            state_recv_wall_ns: state_in.latest_recv_wall_ns().unwrap_or(0),
+            state_recv_wall_ns: self.state_in.latest_recv_wall_ns().unwrap_or(0),
             ..Default::default()
         };
-        torque_out.publish(tick, t)
-    })
+        self.torque_out.publish(tick, t)
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        runtime::context::encode_snapshot(&self.st)
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.st = runtime::context::decode_snapshot(snapshot)?;
+        Ok(())
+    }
 }

@@ -32,20 +32,3 @@ impl SplitMix {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 }
-
-pub(crate) fn exit_on(
-    r: runtime::Result<runtime::RunOutcome>,
-    what: &str,
-) -> std::process::ExitCode {
-    match r {
-        Ok(o) => {
-            tracing::info!("{what} stopped: {o:?}");
-            std::process::ExitCode::SUCCESS
-        }
-        Err(e) => {
-            tracing::error!("{what} failed: {e}");
-            eprintln!("{what}: {e}");
-            std::process::ExitCode::FAILURE
-        }
-    }
-}

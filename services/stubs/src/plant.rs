@@ -2,10 +2,11 @@
 
 use crate::SplitMix;
 use clap::Parser;
-use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
-use shared_types::BallbotState;
+use nodekit::{NodeArgs, Ports};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
+use serde::Serialize;
 use shared_types::topics::{BALL_TORQUE, ROBOT_STATE};
+use shared_types::{BallTorque, BallbotState};
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
@@ -15,7 +16,7 @@ use std::time::Duration;
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Initial lean [rad]
     #[arg(long, default_value_t = 0.02)]
     pub initial_lean_rad: f64,
@@ -50,40 +51,90 @@ impl Pendulum {
     }
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("stub-plant");
-    crate::exit_on(run(args), "stub-plant")
+/// What the stub plant runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlantSettings {
+    pub initial_lean_rad: f64,
+    pub noise_rad: f64,
+    pub torque_max_age_ms: u64,
+    pub seed: u64,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("stub-plant", &args.rt)?;
-    let mut state_out = ctx.publisher(&ROBOT_STATE)?;
-    let mut torque_in = ctx.input(&BALL_TORQUE, Duration::from_millis(args.torque_max_age_ms))?;
-    let mut rng = SplitMix::new(ctx.seed());
-    let mut p = Pendulum {
-        lean_rad: args.initial_lean_rad,
-        lean_rate_radps: 0.0,
-        ball_pos_m: 0.0,
-        ball_vel_mps: 0.0,
-    };
-    tracing::info!(
-        "stub-plant up in domain '{}' ({})",
-        ctx.domain().name(),
-        ctx.mode()
-    );
-    ctx.run(LoopSpec::periodic(1000.0), |tick| {
+/// The stub plant, clock master at a fixed 1 kHz.
+pub struct StubPlant {
+    p: Pendulum,
+    noise_rad: f64,
+    rng: SplitMix,
+    state_out: Publisher<BallbotState>,
+    torque_in: Input<BallTorque>,
+}
+
+/// The plant's fixed loop rate.
+const RATE_HZ: f64 = 1000.0;
+
+impl nodekit::Node for StubPlant {
+    const NAME: &'static str = "stub-plant";
+    type Args = Args;
+    type Settings = PlantSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(a: Args, launch: &Launch) -> runtime::Result<PlantSettings> {
+        Ok(PlantSettings {
+            initial_lean_rad: a.initial_lean_rad,
+            noise_rad: a.noise_rad,
+            torque_max_age_ms: a.torque_max_age_ms,
+            seed: launch.seed,
+        })
+    }
+
+    fn ports(_: &PlantSettings) -> Ports {
+        Ports::new(RATE_HZ)
+            .optional_input(&BALL_TORQUE)
+            .output(&ROBOT_STATE)
+    }
+
+    fn open(ctx: &Context, s: PlantSettings) -> runtime::Result<Self> {
+        let node = Self {
+            state_out: ctx.publisher(&ROBOT_STATE)?,
+            torque_in: ctx.input(&BALL_TORQUE, Duration::from_millis(s.torque_max_age_ms))?,
+            rng: SplitMix::new(s.seed),
+            noise_rad: s.noise_rad,
+            p: Pendulum {
+                lean_rad: s.initial_lean_rad,
+                lean_rate_radps: 0.0,
+                ball_pos_m: 0.0,
+                ball_vel_mps: 0.0,
+            },
+        };
+        tracing::info!(
+            "stub-plant up in domain '{}' ({})",
+            ctx.domain().name(),
+            ctx.mode()
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        Ok(LoopSpec::periodic(RATE_HZ))
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
         // Watchdog as a motor driver would do: a stale command is not applied.
-        let torque = torque_in
+        let torque = self
+            .torque_in
             .fresh(tick)?
             .map(|t| t.torque_nm[0])
             .unwrap_or(0.0);
+        let p = &mut self.p;
         p.step(torque, tick.dt_s());
         let mut s = BallbotState::default();
-        s.lean_rad[0] = p.lean_rad + args.noise_rad * rng.normal();
+        s.lean_rad[0] = p.lean_rad + self.noise_rad * self.rng.normal();
         s.lean_rate_radps[0] = p.lean_rate_radps;
         s.ball_pos_m[0] = p.ball_pos_m;
         s.ball_vel_mps[0] = p.ball_vel_mps;
-        state_out.publish(tick, s)
-    })
+        self.state_out.publish(tick, s)
+    }
 }

@@ -81,7 +81,7 @@ fn main() {
     let args = Args::parse();
     let mut cfg = ekf_config(&args);
     let (_, mut wcfg) =
-        wrench::node::load_config(Some(&args.robot), Some(&args.chair), 500.0).expect("wrench cfg");
+        wrench::config::load(Some(&args.robot), Some(&args.chair), 500.0).expect("wrench cfg");
     cfg.geometry = wcfg.geometry;
     wcfg.window = 1;
     let mut summary = vec![];

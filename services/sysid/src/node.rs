@@ -23,12 +23,11 @@
 
 use crate::{Ekf, EkfConfig};
 use clap::Parser;
-use nodekit::Throttle;
-use runtime::context::RuntimeArgs;
-use runtime::{Context, Handover, LoopSpec};
+use nodekit::{NodeArgs, Ports, Throttle};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{ARM_STATE, CHAIR_ODOMETRY, CHAIR_PARAMS, HANDLE_WRENCH};
-use shared_types::{ArmState, ChairParams};
+use shared_types::{ArmState, ChairOdometry, ChairParams, HandleWrench};
 use std::path::PathBuf;
 use std::time::Duration;
 use wheelchair::{ChairVelocity, ChairWrench};
@@ -42,7 +41,8 @@ pub enum ModelArg {
     Coulomb,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum WrenchSource {
     /// Raw chair wrench recomputed from robot/arm_state (aligned filtering inside the EKF).
     ArmState,
@@ -57,7 +57,7 @@ pub enum WrenchSource {
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Parameter file with an [ekf] table (the filter's tunables) [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -81,12 +81,6 @@ pub struct Args {
     pub max_age_ms: u64,
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("sysid");
-    nodekit::exit_on(run(args), "sysid")
-}
-
 /// The EKF config of the file's `[ekf]` table, with `--model` applied.
 pub fn load_config(
     path: Option<&std::path::Path>,
@@ -97,11 +91,7 @@ pub fn load_config(
     if let Some(m) = model {
         cfg.estimate_coulomb = m == ModelArg::Coulomb;
     }
-    let name = path
-        .map(|p| p.display().to_string())
-        .unwrap_or_else(|| "(defaults)".into());
-    cfg.validate()
-        .map_err(|e| runtime::Error::Config(format!("{name}: {e}")))?;
+    cfg.validate().map_err(nodekit::in_file(path))?;
     Ok(cfg)
 }
 
@@ -123,23 +113,23 @@ pub struct SysidSnapshot {
     pub last_odom_stamp_ns: Option<i64>,
 }
 
-/// The node's live state. `cfg` is this instance's own configuration: a successor keeps the
+/// The filter's live state. `cfg` is this instance's own configuration: a successor keeps the
 /// handed-over estimate under its own tunables (`swap sysid --set ...`).
-pub struct SysidNode {
+pub struct SysidLive {
     pub cfg: EkfConfig,
     pub ekf: Option<Ekf>,
     pub last_odom_stamp_ns: Option<i64>,
 }
 
-impl Handover for SysidNode {
-    fn snapshot(&self) -> Result<Vec<u8>, String> {
+impl SysidLive {
+    pub fn snapshot(&self) -> Result<Vec<u8>, String> {
         runtime::context::encode_snapshot(&SysidSnapshot {
             ekf: self.ekf.clone(),
             last_odom_stamp_ns: self.last_odom_stamp_ns,
         })
     }
 
-    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+    pub fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
         let s: SysidSnapshot = runtime::context::decode_snapshot(snapshot)?;
         let ekf = match s.ekf {
             Some(old) => {
@@ -241,131 +231,228 @@ pub fn message(est: &crate::Estimate) -> ChairParams {
     m
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let mut cfg = load_config(args.config.as_deref(), args.model)?;
-    let (_, mut wcfg) =
-        wrench::node::load_config(args.robot.as_deref(), args.chair.as_deref(), 500.0)?;
-    // Geometry from the chair file (the same the wrench service uses); no other chair table is read.
-    cfg.geometry = wcfg.geometry;
-    let ctx = Context::new("sysid", &args.rt)?;
-    let rate_hz = ctx.rate_hz(args.rate_hz)?;
-    let dt_s = 1.0 / rate_hz;
-    let max_age = Duration::from_millis(args.max_age_ms);
-    // One filter step per odometry sample: in real time a free-running 100 Hz loop beside the
-    // sim's 100 Hz odometry saw some samples twice and skipped others, and that jitter in z (and
-    // in the acceleration it implies) biased the mass estimate towards zero (errors in variables).
-    let mut odom_in = ctx.trigger_input(&CHAIR_ODOMETRY, max_age)?;
-    let mut params_out = ctx.publisher(&CHAIR_PARAMS)?;
-    // Raw path: a window of one sample gives the raw wrench, every 500 Hz sample is used.
-    wcfg.window = 1;
-    let mut raw_wrench =
-        wrench::WrenchEstimator::new(wcfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
-    let (mut arm_in, mut wrench_in) = match args.wrench_source {
-        WrenchSource::ArmState => {
-            // Deep queue: 5 samples arrive per tick; the default depth would drop some.
-            let q = ARM_STATE.spec.qos;
-            (
-                Some(ctx.input_named::<ArmState>(
+/// What the EKF service runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct SysidSettings {
+    pub rate_hz: f64,
+    pub max_age_ms: u64,
+    pub wrench_source: WrenchSource,
+    /// The filter, with the measured chair geometry.
+    pub ekf: EkfConfig,
+    /// The raw chair wrench's estimator (a window of one sample: every 500 Hz sample is used).
+    pub raw_wrench: wrench::WrenchConfig,
+}
+
+/// Where Gamma comes from, opened.
+// One value per process, built once: the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
+enum GammaInput {
+    /// Raw samples of the arm state, averaged over each odometry sample's interval.
+    Arm {
+        input: Input<ArmState>,
+        raw: wrench::WrenchEstimator,
+        aligner: WrenchAligner,
+    },
+    /// The wrench service's filtered output.
+    Filtered(Input<HandleWrench>),
+}
+
+/// The EKF service.
+pub struct SysidNode {
+    pub live: SysidLive,
+    rate_hz: f64,
+    odom_in: Input<ChairOdometry>,
+    gamma: GammaInput,
+    params_out: Publisher<ChairParams>,
+    warn: Throttle,
+    warn_missing: Throttle,
+}
+
+impl SysidNode {
+    /// Gamma for the odometry sample over (from, to]; None pauses the filter this tick.
+    fn gamma(&mut self, tick: &Tick, from: i64, to: i64) -> runtime::Result<Option<ChairWrench>> {
+        let dt_s = 1.0 / self.rate_hz;
+        match &mut self.gamma {
+            GammaInput::Arm {
+                input,
+                raw,
+                aligner,
+            } => {
+                for (a, _) in input.take_all(tick)? {
+                    match raw.update(&hand_sample(&a)) {
+                        Ok(e) => aligner.push(
+                            a.header.stamp_ns,
+                            e.chair_raw.force_x_n,
+                            e.chair_raw.torque_o_nm,
+                        ),
+                        Err(e) => self.warn.warn(|| format!("arm sample not used: {e}")),
+                    }
+                }
+                let g = aligner.take(from, to);
+                if g.is_none() {
+                    self.warn_missing.warn(|| {
+                        "no arm data within the odometry sample's interval: filter paused".into()
+                    });
+                }
+                Ok(g)
+            }
+            GammaInput::Filtered(input) => {
+                let Some(w) = input.fresh(tick)? else {
+                    self.warn_missing
+                        .warn(|| "no fresh handle wrench: filter paused".into());
+                    return Ok(None);
+                };
+                if self.live.ekf.is_none() {
+                    // Gamma is already averaged with group delay D: filter z with a window of the
+                    // same delay, (n - 1) / 2 dt = D.
+                    let n = (2.0 * w.filter_delay_s / dt_s + 1.0).round().max(1.0) as usize;
+                    let c = EkfConfig {
+                        gamma_window: 1,
+                        measurement_window: n,
+                        ..self.live.cfg
+                    };
+                    tracing::info!(
+                        "Gamma pre-filtered (delay {:.1} ms): z window {n} samples",
+                        w.filter_delay_s * 1e3
+                    );
+                    self.live.ekf = Some(Ekf::new(c).map_err(runtime::Error::config)?);
+                }
+                Ok(Some(ChairWrench::new(
+                    w.chair_force_n[0],
+                    w.chair_torque_o_nm,
+                )))
+            }
+        }
+    }
+}
+
+impl nodekit::Node for SysidNode {
+    const NAME: &'static str = "sysid";
+    type Args = Args;
+    type Settings = SysidSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<SysidSettings> {
+        let mut ekf = load_config(args.config.as_deref(), args.model)?;
+        let (_, mut raw_wrench) =
+            wrench::config::load(args.robot.as_deref(), args.chair.as_deref(), 500.0)?;
+        // Geometry from the chair file (the same the wrench service uses); no other chair table
+        // is read.
+        ekf.geometry = raw_wrench.geometry;
+        raw_wrench.window = 1;
+        Ok(SysidSettings {
+            rate_hz: launch.rate_hz(args.rate_hz),
+            max_age_ms: args.max_age_ms,
+            wrench_source: args.wrench_source,
+            ekf,
+            raw_wrench,
+        })
+    }
+
+    fn ports(s: &SysidSettings) -> Ports {
+        let p = Ports::new(s.rate_hz).input(&CHAIR_ODOMETRY);
+        match s.wrench_source {
+            WrenchSource::ArmState => p.input(&ARM_STATE),
+            WrenchSource::HandleWrench => p.input(&HANDLE_WRENCH),
+        }
+        .output(&CHAIR_PARAMS)
+    }
+
+    fn open(ctx: &Context, s: SysidSettings) -> runtime::Result<Self> {
+        let max_age = Duration::from_millis(s.max_age_ms);
+        let cfg = s.ekf;
+        // One filter step per odometry sample: in real time a free-running 100 Hz loop beside the
+        // sim's 100 Hz odometry saw some samples twice and skipped others, and that jitter in z
+        // (and in the acceleration it implies) biased the mass estimate towards zero (errors in
+        // variables).
+        let odom_in = ctx.trigger_input(&CHAIR_ODOMETRY, max_age)?;
+        let params_out = ctx.publisher(&CHAIR_PARAMS)?;
+        let (gamma, ekf) = match s.wrench_source {
+            WrenchSource::ArmState => {
+                // Deep queue: 5 samples arrive per tick; the default depth would drop some.
+                let q = ARM_STATE.spec.qos;
+                let input = ctx.input_named::<ArmState>(
                     ARM_STATE.spec.name,
                     &q,
                     32.min(q.max_buffer),
                     max_age,
-                )?),
+                )?;
+                let raw =
+                    wrench::WrenchEstimator::new(s.raw_wrench).map_err(runtime::Error::config)?;
+                let ekf = Ekf::new(cfg).map_err(runtime::Error::config)?;
+                let aligner = WrenchAligner::default();
+                (
+                    GammaInput::Arm {
+                        input,
+                        raw,
+                        aligner,
+                    },
+                    Some(ekf),
+                )
+            }
+            // Built at the first message: the z window follows the upstream filter's delay.
+            WrenchSource::HandleWrench => (
+                GammaInput::Filtered(ctx.input(&HANDLE_WRENCH, max_age)?),
                 None,
-            )
-        }
-        WrenchSource::HandleWrench => (None, Some(ctx.input(&HANDLE_WRENCH, max_age)?)),
-    };
-    let ekf: Option<Ekf> = match args.wrench_source {
-        WrenchSource::ArmState => {
-            Some(Ekf::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?)
-        }
-        // Built at the first message: the z window follows the upstream filter's delay.
-        WrenchSource::HandleWrench => None,
-    };
-    tracing::info!(
-        "sysid up in domain '{}' ({}), {rate_hz} Hz, model {}, Gamma from {:?}",
-        ctx.domain().name(),
-        ctx.mode(),
-        if cfg.estimate_coulomb {
-            "coulomb"
-        } else {
-            "paper"
-        },
-        args.wrench_source
-    );
-    let mut warn = Throttle::default();
-    let mut warn_missing = Throttle::default();
-    let mut aligner = WrenchAligner::default();
-    let spec = LoopSpec::periodic(rate_hz).trigger_on(&odom_in)?;
-    let mut node = SysidNode {
-        cfg,
-        ekf,
-        last_odom_stamp_ns: None,
-    };
-    ctx.run_handover(spec, &mut node, |node, tick| {
-        let cfg = node.cfg;
-        let Some(odom) = odom_in.fresh(tick)? else {
-            warn_missing.warn(|| "no fresh chair odometry: filter paused".into());
+            ),
+        };
+        tracing::info!(
+            "sysid up in domain '{}' ({}), {} Hz, model {}, Gamma from {:?}",
+            ctx.domain().name(),
+            ctx.mode(),
+            s.rate_hz,
+            if cfg.estimate_coulomb {
+                "coulomb"
+            } else {
+                "paper"
+            },
+            s.wrench_source
+        );
+        Ok(Self {
+            live: SysidLive {
+                cfg,
+                ekf,
+                last_odom_stamp_ns: None,
+            },
+            rate_hz: s.rate_hz,
+            odom_in,
+            gamma,
+            params_out,
+            warn: Throttle::default(),
+            warn_missing: Throttle::default(),
+        })
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        LoopSpec::periodic(self.rate_hz).trigger_on(&self.odom_in)
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let dt_s = 1.0 / self.rate_hz;
+        let Some(odom) = self.odom_in.fresh(tick)? else {
+            self.warn_missing
+                .warn(|| "no fresh chair odometry: filter paused".into());
             return Ok(());
         };
+        let live = &mut self.live;
         let stamp = odom_sample_stamp_ns(&odom);
-        if node.last_odom_stamp_ns.is_some_and(|l| stamp <= l) {
+        if live.last_odom_stamp_ns.is_some_and(|l| stamp <= l) {
             // Already filtered this sample (no new camera sample since).
             return Ok(());
         }
-        let step_dt_s = sample_interval_s(node.last_odom_stamp_ns, stamp, dt_s);
-        let from = node
+        let step_dt_s = sample_interval_s(live.last_odom_stamp_ns, stamp, dt_s);
+        let from = live
             .last_odom_stamp_ns
             .unwrap_or(stamp - (dt_s * 1e9) as i64);
-        node.last_odom_stamp_ns = Some(stamp);
-        let gamma = if let Some(arm) = arm_in.as_mut() {
-            for (a, _) in arm.take_all(tick)? {
-                match raw_wrench.update(&hand_sample(&a)) {
-                    Ok(e) => aligner.push(
-                        a.header.stamp_ns,
-                        e.chair_raw.force_x_n,
-                        e.chair_raw.torque_o_nm,
-                    ),
-                    Err(e) => warn.warn(|| format!("arm sample not used: {e}")),
-                }
-            }
-            match aligner.take(from, stamp) {
-                Some(g) => g,
-                None => {
-                    warn_missing.warn(|| {
-                        "no arm data within the odometry sample's interval: filter paused".into()
-                    });
-                    return Ok(());
-                }
-            }
-        } else {
-            let Some(w) = wrench_in
-                .as_mut()
-                .and_then(|w| w.fresh(tick).transpose())
-                .transpose()?
-            else {
-                warn_missing.warn(|| "no fresh handle wrench: filter paused".into());
-                return Ok(());
-            };
-            if node.ekf.is_none() {
-                // Gamma is already averaged with group delay D: filter z with a window of the same
-                // delay, (n - 1) / 2 dt = D.
-                let n = (2.0 * w.filter_delay_s / dt_s + 1.0).round().max(1.0) as usize;
-                let c = EkfConfig {
-                    gamma_window: 1,
-                    measurement_window: n,
-                    ..cfg
-                };
-                tracing::info!(
-                    "Gamma pre-filtered (delay {:.1} ms): z window {n} samples",
-                    w.filter_delay_s * 1e3
-                );
-                node.ekf = Some(Ekf::new(c).map_err(|e| runtime::Error::Config(e.to_string()))?);
-            }
-            ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm)
+        live.last_odom_stamp_ns = Some(stamp);
+        let Some(gamma) = self.gamma(tick, from, stamp)? else {
+            return Ok(());
         };
-        let Some(filter) = node.ekf.as_mut() else {
+        let cfg = self.live.cfg;
+        let Some(filter) = self.live.ekf.as_mut() else {
             return Ok(());
         };
         match filter.step(
@@ -378,14 +465,23 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                 if cfg.estimate_coulomb {
                     m.coulomb_smoothing = cfg.coulomb_smoothing;
                 }
-                params_out.publish(tick, m)
+                self.params_out.publish(tick, m)
             }
             Err(e) => {
-                warn.warn(|| format!("EKF step refused, estimate unchanged: {e}"));
+                self.warn
+                    .warn(|| format!("EKF step refused, estimate unchanged: {e}"));
                 Ok(())
             }
         }
-    })
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        self.live.snapshot()
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.live.restore(snapshot)
+    }
 }
 
 #[cfg(test)]
@@ -394,7 +490,7 @@ mod tests {
 
     #[test]
     fn handover_keeps_the_estimate_under_the_successors_config() {
-        let mut old = SysidNode {
+        let mut old = SysidLive {
             cfg: EkfConfig::default(),
             ekf: Some(Ekf::new(EkfConfig::default()).unwrap()),
             last_odom_stamp_ns: Some(1_230_000_000),
@@ -417,7 +513,7 @@ mod tests {
             phi_process_std: [0.5; 5],
             ..EkfConfig::default()
         };
-        let mut new = SysidNode {
+        let mut new = SysidLive {
             cfg: new_cfg,
             ekf: Some(Ekf::new(new_cfg).unwrap()),
             last_odom_stamp_ns: None,

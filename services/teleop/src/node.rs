@@ -16,17 +16,14 @@
 
 use crate::{Command, Limits, Profile, RateLimiter, clamp_command};
 use clap::Parser;
-use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
+use nodekit::{NodeArgs, Ports};
+use runtime::signals::ShutdownFlag;
+use runtime::{Context, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
 use shared_types::VelocityCommand;
+use shared_types::messages::velocity_source;
 use shared_types::topics::VELOCITY_COMMAND;
 use std::path::PathBuf;
-
-/// `VelocityCommand::source` codes.
-pub const SOURCE_SCRIPT: u32 = 0;
-pub const SOURCE_KEYBOARD: u32 = 1;
-pub const SOURCE_GAMEPAD: u32 = 2;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -36,7 +33,7 @@ pub const SOURCE_GAMEPAD: u32 = 2;
 #[command(group(clap::ArgGroup::new("source").required(true).args(["profile", "keyboard", "gamepad"])))]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Scripted profile (TOML: [[segment]] kind = step | ramp | hold)
     #[arg(long)]
     pub profile: Option<PathBuf>,
@@ -73,20 +70,10 @@ pub fn load_config(path: Option<&std::path::Path>) -> runtime::Result<TeleopFile
         keyboard: nodekit::section_or_default(file.as_ref(), "keyboard")?,
         gamepad: nodekit::section_or_default(file.as_ref(), "gamepad")?,
     };
-    let name = path
-        .map(|p| p.display().to_string())
-        .unwrap_or_else(|| "(defaults)".into());
-    let bad = |e: crate::TeleopError| runtime::Error::Config(format!("{name}: {e}"));
-    f.limits.validate().map_err(bad)?;
-    f.keyboard.validate().map_err(bad)?;
-    f.gamepad.validate().map_err(bad)?;
+    f.limits.validate().map_err(nodekit::in_file(path))?;
+    f.keyboard.validate().map_err(nodekit::in_file(path))?;
+    f.gamepad.validate().map_err(nodekit::in_file(path))?;
     Ok(f)
-}
-
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("teleop");
-    nodekit::exit_on(run(args), "teleop")
 }
 
 /// Validates and clamps one raw command; logs what was clamped (throttled).
@@ -110,6 +97,30 @@ pub fn checked(raw: Command, limits: &Limits, warn: &mut nodekit::Throttle) -> O
     }
 }
 
+/// Where the commands come from, as configured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SourceSettings {
+    /// A scripted profile; after its end, keep publishing its last command or stop.
+    Profile {
+        file: PathBuf,
+        hold_at_end: bool,
+    },
+    Keyboard,
+    Gamepad,
+}
+
+/// What the teleop service runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct TeleopSettings {
+    pub rate_hz: f64,
+    pub config: TeleopFile,
+    pub source: SourceSettings,
+    /// The loaded profile (checked against the limits).
+    #[serde(skip)]
+    profile: Option<Profile>,
+}
+
 enum Source {
     Script {
         profile: Profile,
@@ -122,45 +133,21 @@ enum Source {
     Gamepad(gamepad_io::Pad),
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let cfg = load_config(args.config.as_deref())?;
-    let mut source = if let Some(p) = &args.profile {
-        let profile = Profile::load(p).map_err(|e| runtime::Error::Config(e.to_string()))?;
-        profile
-            .check_limits(&cfg.limits, &p.display().to_string())
-            .map_err(|e| runtime::Error::Config(e.to_string()))?;
-        Source::Script {
-            profile,
-            start_ns: None,
-            hold_at_end: args.hold_at_end,
-            announced_end: false,
-        }
-    } else if args.keyboard {
-        Source::Keyboard(keyboard_io::Keys::open(cfg.keyboard, cfg.limits)?)
-    } else {
-        #[cfg(feature = "gamepad")]
-        {
-            Source::Gamepad(gamepad_io::Pad::open(cfg.gamepad)?)
-        }
-        #[cfg(not(feature = "gamepad"))]
-        {
-            return Err(runtime::Error::Config(
-                "--gamepad needs the `gamepad` feature: cargo build -p orchestrator --features gamepad (needs libudev-dev and pkg-config)".into(),
-            ));
-        }
-    };
-    let ctx = Context::new("teleop", &args.rt)?;
-    let rate_hz = ctx.rate_hz(args.rate_hz)?;
-    let mut out = ctx.publisher(&VELOCITY_COMMAND)?;
-    let mut limiter = RateLimiter::new(Command::ZERO);
-    let mut warn = nodekit::Throttle::default();
-    tracing::info!(
-        "teleop up in domain '{}' ({}), {rate_hz} Hz",
-        ctx.domain().name(),
-        ctx.mode()
-    );
-    let outcome = ctx.run(LoopSpec::periodic(rate_hz), |tick| {
-        let (raw, code) = match &mut source {
+/// The teleop service.
+pub struct TeleopNode {
+    rate_hz: f64,
+    cfg: TeleopFile,
+    source: Source,
+    out: Publisher<VelocityCommand>,
+    limiter: RateLimiter,
+    warn: nodekit::Throttle,
+    shutdown: ShutdownFlag,
+}
+
+impl TeleopNode {
+    /// This tick's raw command and its source code; None: nothing to publish.
+    fn raw_command(&mut self, tick: &Tick) -> runtime::Result<Option<(Command, u32)>> {
+        Ok(Some(match &mut self.source {
             Source::Script {
                 profile,
                 start_ns,
@@ -174,34 +161,127 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
                         tracing::info!("profile finished at {t:.2} s: no more commands");
                         *announced_end = true;
                     }
-                    return Ok(());
+                    return Ok(None);
                 }
-                (profile.command_at(t), SOURCE_SCRIPT)
+                (profile.command_at(t), velocity_source::SCRIPT)
             }
             Source::Keyboard(k) => match k.poll(tick.dt_s())? {
-                keyboard_io::Poll::Command(c) => (c, SOURCE_KEYBOARD),
+                keyboard_io::Poll::Command(c) => (c, velocity_source::KEYBOARD),
                 keyboard_io::Poll::Quit => {
-                    ctx.shutdown_flag().request();
-                    return Ok(());
+                    self.shutdown.request();
+                    return Ok(None);
                 }
             },
             #[cfg(feature = "gamepad")]
-            Source::Gamepad(g) => (g.poll(&cfg.limits)?, SOURCE_GAMEPAD),
+            Source::Gamepad(g) => (g.poll(&self.cfg.limits)?, velocity_source::GAMEPAD),
+        }))
+    }
+}
+
+impl nodekit::Node for TeleopNode {
+    const NAME: &'static str = "teleop";
+    type Args = Args;
+    type Settings = TeleopSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<TeleopSettings> {
+        let config = load_config(args.config.as_deref())?;
+        let (source, profile) = if let Some(p) = args.profile {
+            let profile = Profile::load(&p).map_err(runtime::Error::config)?;
+            profile
+                .check_limits(&config.limits, &p.display().to_string())
+                .map_err(runtime::Error::config)?;
+            let s = SourceSettings::Profile {
+                file: p,
+                hold_at_end: args.hold_at_end,
+            };
+            (s, Some(profile))
+        } else if args.keyboard {
+            (SourceSettings::Keyboard, None)
+        } else {
+            (SourceSettings::Gamepad, None)
         };
-        let Some(c) = checked(raw, &cfg.limits, &mut warn) else {
+        Ok(TeleopSettings {
+            rate_hz: launch.rate_hz(args.rate_hz),
+            config,
+            source,
+            profile,
+        })
+    }
+
+    fn ports(s: &TeleopSettings) -> Ports {
+        Ports::new(s.rate_hz).output(&VELOCITY_COMMAND)
+    }
+
+    fn open(ctx: &Context, s: TeleopSettings) -> runtime::Result<Self> {
+        let cfg = s.config;
+        let source = match (s.source, s.profile) {
+            (SourceSettings::Profile { hold_at_end, .. }, Some(profile)) => Source::Script {
+                profile,
+                start_ns: None,
+                hold_at_end,
+                announced_end: false,
+            },
+            (SourceSettings::Keyboard, _) => {
+                Source::Keyboard(keyboard_io::Keys::open(cfg.keyboard, cfg.limits)?)
+            }
+            _ => open_gamepad(&cfg)?,
+        };
+        let node = Self {
+            rate_hz: s.rate_hz,
+            cfg,
+            source,
+            out: ctx.publisher(&VELOCITY_COMMAND)?,
+            limiter: RateLimiter::new(Command::ZERO),
+            warn: nodekit::Throttle::default(),
+            shutdown: ctx.shutdown_flag(),
+        };
+        tracing::info!(
+            "teleop up in domain '{}' ({}), {} Hz",
+            ctx.domain().name(),
+            ctx.mode(),
+            node.rate_hz
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        Ok(LoopSpec::periodic(self.rate_hz))
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let Some((raw, code)) = self.raw_command(tick)? else {
             return Ok(());
         };
-        let c = limiter
-            .apply(c, tick.dt_s(), &cfg.limits)
-            .map_err(|e| runtime::Error::Config(e.to_string()))?;
+        let limits = self.cfg.limits;
+        let Some(c) = checked(raw, &limits, &mut self.warn) else {
+            return Ok(());
+        };
+        let c = self
+            .limiter
+            .apply(c, tick.dt_s(), &limits)
+            .map_err(|e| runtime::Error::step("rate-limiting the command", e))?;
         let mut m = VelocityCommand::default();
         m.v_mps = c.v_mps;
         m.omega_radps = c.omega_radps;
         m.source = code;
-        out.publish(tick, m)
-    });
-    drop(source);
-    outcome
+        self.out.publish(tick, m)
+    }
+}
+
+#[cfg(feature = "gamepad")]
+fn open_gamepad(cfg: &TeleopFile) -> runtime::Result<Source> {
+    Ok(Source::Gamepad(gamepad_io::Pad::open(cfg.gamepad)?))
+}
+
+#[cfg(not(feature = "gamepad"))]
+fn open_gamepad(_: &TeleopFile) -> runtime::Result<Source> {
+    Err(runtime::Error::Setting(
+        "--gamepad needs the `gamepad` feature: cargo build -p orchestrator --features gamepad (needs libudev-dev and pkg-config)".into(),
+    ))
 }
 
 /// Keyboard input in raw mode (crossterm). Raw mode is undone on drop, also on an error path.
@@ -236,15 +316,13 @@ mod keyboard_io {
     impl Keys {
         pub fn open(cfg: KeyConfig, limits: Limits) -> runtime::Result<Self> {
             if !std::io::stdin().is_terminal() {
-                return Err(runtime::Error::Config(
+                return Err(runtime::Error::Setting(
                     "--keyboard needs a terminal: stdin is not a TTY (run `teleop --keyboard` in its own terminal, not under the orchestrator)".into(),
                 ));
             }
-            let teleop =
-                KeyTeleop::new(cfg, limits).map_err(|e| runtime::Error::Config(e.to_string()))?;
-            crossterm::terminal::enable_raw_mode().map_err(|e| {
-                runtime::Error::Config(format!("cannot put the terminal in raw mode: {e}"))
-            })?;
+            let teleop = KeyTeleop::new(cfg, limits).map_err(runtime::Error::config)?;
+            crossterm::terminal::enable_raw_mode()
+                .map_err(runtime::Error::io("putting the terminal in raw mode"))?;
             print!("{HELP}");
             print!(
                 "\r\nHold a key to keep driving: the robot stops {} s after the last key. Ctrl-C: quit\r\n\r\n",
@@ -260,10 +338,9 @@ mod keyboard_io {
         /// Reads every pending key (never blocks), then the command; redraws the status line
         /// when what it says changed.
         pub fn poll(&mut self, dt_s: f64) -> runtime::Result<Poll> {
-            let io =
-                |e: std::io::Error| runtime::Error::Config(format!("reading the keyboard: {e}"));
-            while event::poll(Duration::ZERO).map_err(io)? {
-                if let Event::Key(k) = event::read().map_err(io)? {
+            let io = || runtime::Error::io("reading the keyboard");
+            while event::poll(Duration::ZERO).map_err(io())? {
+                if let Event::Key(k) = event::read().map_err(io())? {
                     if k.kind == KeyEventKind::Release {
                         continue;
                     }
@@ -326,10 +403,10 @@ mod gamepad_io {
     impl Pad {
         pub fn open(cfg: GamepadConfig) -> runtime::Result<Self> {
             let gilrs =
-                Gilrs::new().map_err(|e| runtime::Error::Config(format!("gamepad: {e}")))?;
+                Gilrs::new().map_err(|e| runtime::Error::Setting(format!("gamepad: {e}")))?;
             let n = gilrs.gamepads().count();
             if n == 0 {
-                return Err(runtime::Error::Config(
+                return Err(runtime::Error::Setting(
                     "gamepad: no gamepad connected".into(),
                 ));
             }
@@ -363,7 +440,7 @@ mod gamepad_io {
                 return Ok(Command::ZERO);
             }
             gamepad_command(self.axes[0], self.axes[1], self.enable, &self.cfg, limits)
-                .map_err(|e| runtime::Error::Config(e.to_string()))
+                .map_err(|e| runtime::Error::step("reading the gamepad", e))
         }
     }
 }

@@ -17,6 +17,7 @@
 //! positions; all filtered outputs share the group delay (N - 1) / 2 samples ([`group_delay_samples`]).
 //! The raw chair wrench is also returned so that the EKF can apply its own, aligned filter.
 
+pub mod config;
 pub mod node;
 
 use nalgebra::{Matrix2, Vector2, Vector3};

@@ -14,19 +14,16 @@
 //! the same amount (or filter it with the same average) before pairing it with the wrench, or
 //! the mass estimate is biased (model notes section 3).
 
+use crate::config::WrenchSection;
 use crate::{HandSample, WrenchConfig, WrenchEstimator};
 use clap::Parser;
-use nodekit::{ConfigError, Throttle, check_range};
-use runtime::context::RuntimeArgs;
-use runtime::{Context, LoopSpec};
-use serde::{Deserialize, Serialize};
-use shared_types::HandleWrench;
+use nodekit::{NodeArgs, Ports, Throttle};
+use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
+use serde::Serialize;
 use shared_types::topics::{ARM_STATE, HANDLE_WRENCH};
-use std::path::{Path, PathBuf};
+use shared_types::{ArmState, HandleWrench};
+use std::path::PathBuf;
 use std::time::Duration;
-
-/// Tables of the nominal robot file (`config/robot.toml`).
-pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -35,7 +32,7 @@ pub const ROBOT_TABLES: &[&str] = nodekit::nominal::ROBOT_FILE_TABLES;
 )]
 pub struct Args {
     #[command(flatten)]
-    pub rt: RuntimeArgs,
+    pub node: NodeArgs,
     /// Robot file; this service reads its [wrench] table [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -44,76 +41,11 @@ pub struct Args {
     pub chair: Option<PathBuf>,
 }
 
-/// `[wrench]` of the robot file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct WrenchSection {
-    /// Older arm data is not filtered in (nothing is published).
-    pub arm_state_max_age_s: f64,
-    /// Moving-average window N [samples at the arm-state rate]; delay (N - 1) / 2 samples.
-    pub window_samples: usize,
-    /// Allowed |measured hand distance - handle spacing| before the chair frame is refused.
-    pub hand_spacing_tolerance_m: f64,
-    /// True if the arm sensors report the chair's reaction on the robot instead of the force
-    /// the hands apply.
-    pub sensed_force_on_robot: bool,
-}
-
-impl Default for WrenchSection {
-    fn default() -> Self {
-        let d = WrenchConfig::default();
-        Self {
-            arm_state_max_age_s: 0.01,
-            window_samples: d.window,
-            hand_spacing_tolerance_m: d.hand_spacing_tolerance_m,
-            sensed_force_on_robot: d.sensed_force_on_robot,
-        }
-    }
-}
-
-/// Reads `[wrench]` of the robot file and `[geometry]` of the chair file into the estimator's
-/// configuration at `rate_hz`.
-pub fn load_config(
-    robot: Option<&Path>,
-    chair: Option<&Path>,
-    rate_hz: f64,
-) -> Result<(WrenchSection, WrenchConfig), ConfigError> {
-    let rf = nodekit::load_optional(robot, ROBOT_TABLES)?;
-    let s: WrenchSection = nodekit::section_or_default(rf.as_ref(), "wrench")?;
-    check_range(
-        rf.as_ref(),
-        "wrench",
-        "arm_state_max_age_s",
-        s.arm_state_max_age_s,
-        0.0,
-        10.0,
-    )?;
-    check_range(
-        rf.as_ref(),
-        "wrench",
-        "window_samples",
-        s.window_samples as f64,
-        1.0,
-        10_000.0,
-    )?;
-    check_range(
-        rf.as_ref(),
-        "wrench",
-        "hand_spacing_tolerance_m",
-        s.hand_spacing_tolerance_m,
-        1e-6,
-        1.0,
-    )?;
-    // The chair as measured (the nominal chair file), the same geometry the EKF and pusher use.
-    let geometry = nodekit::nominal::load_chair_geometry(chair)?;
-    let cfg = WrenchConfig {
-        geometry,
-        window: s.window_samples,
-        rate_hz,
-        hand_spacing_tolerance_m: s.hand_spacing_tolerance_m,
-        sensed_force_on_robot: s.sensed_force_on_robot,
-    };
-    Ok((s, cfg))
+/// What the wrench service runs with.
+#[derive(Debug, Clone, Serialize)]
+pub struct WrenchSettings {
+    pub section: WrenchSection,
+    pub estimator: WrenchConfig,
 }
 
 /// The message for one estimate.
@@ -129,43 +61,77 @@ pub fn message(e: &crate::WrenchEstimate, delay_s: f64) -> HandleWrench {
     }
 }
 
-pub fn main() -> std::process::ExitCode {
-    let args = Args::parse();
-    runtime::logging::init("wrench");
-    nodekit::exit_on(run(args), "wrench")
+/// The wrench service.
+pub struct WrenchNode {
+    est: WrenchEstimator,
+    delay_s: f64,
+    arm_in: Input<ArmState>,
+    out: Publisher<HandleWrench>,
+    /// (generation, seq) of the last arm sample filtered in.
+    last: Option<(u32, u64)>,
+    warn: Throttle,
 }
 
-fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
-    let ctx = Context::new("wrench", &args.rt)?;
-    let rate = ctx.rate_hz(500.0)?;
-    let (section, cfg) = load_config(args.config.as_deref(), args.chair.as_deref(), rate)?;
-    let mut est = WrenchEstimator::new(cfg).map_err(|e| runtime::Error::Config(e.to_string()))?;
-    let delay_s = est.group_delay_s();
-    let mut arm_in = ctx.trigger_input(
-        &ARM_STATE,
-        Duration::from_secs_f64(section.arm_state_max_age_s),
-    )?;
-    let mut out = ctx.publisher(&HANDLE_WRENCH)?;
-    let spec = LoopSpec::periodic(rate).trigger_on(&arm_in)?;
-    let mut last: Option<(u32, u64)> = None;
-    let mut warn = Throttle::default();
-    tracing::info!(
-        "wrench up in domain '{}' ({}): moving average of {} samples, delay {:.1} ms",
-        ctx.domain().name(),
-        ctx.mode(),
-        cfg.window,
-        delay_s * 1e3
-    );
-    ctx.run(spec, |tick| {
-        let Some(a) = arm_in.fresh(tick)? else {
+impl nodekit::Node for WrenchNode {
+    const NAME: &'static str = "wrench";
+    type Args = Args;
+    type Settings = WrenchSettings;
+
+    fn node_args(args: &Args) -> &NodeArgs {
+        &args.node
+    }
+
+    fn settings(args: Args, launch: &Launch) -> runtime::Result<WrenchSettings> {
+        let rate = launch.rate_hz(500.0);
+        let (section, estimator) =
+            crate::config::load(args.config.as_deref(), args.chair.as_deref(), rate)?;
+        Ok(WrenchSettings { section, estimator })
+    }
+
+    fn ports(s: &WrenchSettings) -> Ports {
+        Ports::new(s.estimator.rate_hz)
+            .input(&ARM_STATE)
+            .output(&HANDLE_WRENCH)
+    }
+
+    fn open(ctx: &Context, s: WrenchSettings) -> runtime::Result<Self> {
+        let est = WrenchEstimator::new(s.estimator).map_err(runtime::Error::config)?;
+        let delay_s = est.group_delay_s();
+        let node = Self {
+            est,
+            delay_s,
+            arm_in: ctx.trigger_input(
+                &ARM_STATE,
+                Duration::from_secs_f64(s.section.arm_state_max_age_s),
+            )?,
+            out: ctx.publisher(&HANDLE_WRENCH)?,
+            last: None,
+            warn: Throttle::default(),
+        };
+        tracing::info!(
+            "wrench up in domain '{}' ({}): moving average of {} samples, delay {:.1} ms",
+            ctx.domain().name(),
+            ctx.mode(),
+            s.estimator.window,
+            delay_s * 1e3
+        );
+        Ok(node)
+    }
+
+    fn loop_spec(&self) -> runtime::Result<LoopSpec> {
+        LoopSpec::periodic(self.est.config().rate_hz).trigger_on(&self.arm_in)
+    }
+
+    fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let Some(a) = self.arm_in.fresh(tick)? else {
             return Ok(());
         };
         // Each sample once: the average's delay is only (N - 1) / 2 samples if none repeats.
         let id = (a.header.generation, a.header.seq);
-        if last == Some(id) {
+        if self.last == Some(id) {
             return Ok(());
         }
-        last = Some(id);
+        self.last = Some(id);
         let sample = HandSample {
             left_force_n: a.hand_force_body_n[0],
             right_force_n: a.hand_force_body_n[1],
@@ -175,33 +141,19 @@ fn run(args: Args) -> runtime::Result<runtime::RunOutcome> {
         // The estimate describes the data (N - 1) / 2 samples before the newest sample, which is
         // itself older than this tick's stamp (lockstep: by one base tick).
         let age_s = ((tick.stamp_ns - a.header.stamp_ns).max(0)) as f64 * 1e-9;
-        match est.update(&sample) {
-            Ok(e) => out.publish(tick, message(&e, delay_s + age_s)),
+        match self.est.update(&sample) {
+            Ok(e) => self.out.publish(tick, message(&e, self.delay_s + age_s)),
             Err(e) => {
-                warn.warn(|| format!("arm sample not used: {e}"));
+                self.warn.warn(|| format!("arm sample not used: {e}"));
                 Ok(())
             }
         }
-    })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn shipped_files_give_the_documented_delay() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        let (s, cfg) = load_config(
-            Some(&root.join("config/robot.toml")),
-            Some(&root.join("config/chair.toml")),
-            500.0,
-        )
-        .unwrap();
-        assert_eq!(s, WrenchSection::default());
-        let est = WrenchEstimator::new(cfg).unwrap();
-        assert!((est.group_delay_s() - 0.049).abs() < 1e-12);
-    }
 
     #[test]
     fn message_carries_both_frames() {
