@@ -8,6 +8,7 @@ use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
 use runtime::{Context, Domain};
 use shared_types::BallTorque;
+use shared_types::control::{ControlReply, ControlRequest, PipelineStatus};
 use shared_types::topics::BALL_TORQUE;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -17,22 +18,18 @@ const KILLS: usize = 20;
 /// The swapped service runs on a fixed 500 Hz grid, so a missed tick is a missing 2 ms stamp.
 const PERIOD_NS: i64 = 2_000_000;
 
-fn status(domain: &Domain) -> Result<serde_json::Value, String> {
-    let r = runtime::control::request(domain, r#"{"cmd":"status"}"#, Duration::from_secs(3))
-        .map_err(|e| e.to_string())?;
-    let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
-    Ok(v["status"].clone())
+fn status(domain: &Domain) -> Result<PipelineStatus, String> {
+    match runtime::control::request(domain, &ControlRequest::Status, Duration::from_secs(3)) {
+        Ok(ControlReply::Status { status }) => Ok(status),
+        Ok(other) => Err(format!("unexpected answer {other:?}")),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
-fn controller(st: &serde_json::Value) -> (u64, u64) {
-    let s = st["services"]
-        .as_array()
-        .and_then(|a| a.iter().find(|s| s["name"] == "stub-controller").cloned())
-        .unwrap_or_default();
-    (
-        s["pid"].as_u64().unwrap_or(0),
-        s["generation"].as_u64().unwrap_or(0),
-    )
+fn controller(st: &PipelineStatus) -> (u64, u64) {
+    st.service("stub-controller")
+        .map(|s| (s.pid.unwrap_or(0) as u64, s.generation as u64))
+        .unwrap_or((0, 0))
 }
 
 pub fn restart_main() -> std::process::ExitCode {
@@ -195,14 +192,9 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
     }
     // Hot-swap while recording every output of the service.
     while sub.receive().map_err(|e| e.to_string())?.is_some() {}
-    let r = runtime::control::request(
-        domain,
-        r#"{"cmd":"swap","service":"stub-controller"}"#,
-        Duration::from_secs(3),
-    )
-    .map_err(|e| e.to_string())?;
-    let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
-    let id = v["swap_id"].as_u64().ok_or(format!("swap refused: {r}"))?;
+    let id = runtime::control::start_swap(domain, "stub-controller", None, &[])
+        .map_err(|e| e.to_string())?
+        .map_err(|why| format!("swap refused: {why}"))?;
     let mut outputs: Vec<(i64, u64, u32)> = Vec::new();
     let t0 = Instant::now();
     let mut done_at = None;
@@ -213,17 +205,14 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
             let m: &BallTorque = s.payload();
             outputs.push((m.header.stamp_ns, m.header.wall_ns, m.header.generation));
         }
-        if done_at.is_none() {
-            let q = format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#);
-            let r = runtime::control::request(domain, &q, Duration::from_secs(3))
-                .map_err(|e| e.to_string())?;
-            let v: serde_json::Value = serde_json::from_str(&r).map_err(|e| e.to_string())?;
-            if v["done"] == true {
-                if v["swapped"] != true {
-                    return Err(format!("swap failed: {}", v["message"]));
-                }
-                done_at = Some(Instant::now());
+        if done_at.is_none()
+            && let Some((swapped, message)) =
+                runtime::control::swap_result(domain, id).map_err(|e| e.to_string())?
+        {
+            if !swapped {
+                return Err(format!("swap failed: {message}"));
             }
+            done_at = Some(Instant::now());
         }
         if t0.elapsed() > Duration::from_secs(30) {
             return Err("swap did not finish".into());

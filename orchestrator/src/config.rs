@@ -49,6 +49,10 @@ pub struct PipelineSection {
     /// Topics the orchestrator records in-process (JSON lines, deterministic in lockstep).
     #[serde(default)]
     pub record: Vec<Spanned<String>>,
+    /// Topics that come from outside the pipeline (teleop in another terminal, a viewer through
+    /// `tap serve`): the wiring check needs no producer for them.
+    #[serde(default)]
+    pub external: Vec<Spanned<String>>,
 }
 
 fn default_spin() -> u64 {
@@ -200,6 +204,8 @@ pub struct PipelineConfig {
     pub lockstep_timeout_ms: u64,
     pub lockstep_spin_us: u64,
     pub record: Vec<String>,
+    /// Topics from outside the pipeline (no producer needed).
+    pub external: Vec<String>,
     pub services: Vec<ServiceConfig>,
 }
 
@@ -425,13 +431,18 @@ impl PipelineConfig {
                 ),
             ));
         }
-        for r in &p.record {
-            if shared_types::topics::find(r.get_ref()).is_none() {
-                return Err(err(
-                    Some(r.span()),
-                    "pipeline.record",
-                    format!("unknown topic '{}'", r.get_ref()),
-                ));
+        for (key, list) in [
+            ("pipeline.record", &p.record),
+            ("pipeline.external", &p.external),
+        ] {
+            for r in list {
+                if shared_types::topics::find(r.get_ref()).is_none() {
+                    return Err(err(
+                        Some(r.span()),
+                        key,
+                        format!("unknown topic '{}'", r.get_ref()),
+                    ));
+                }
             }
         }
         let services = start_order(services).map_err(|m| err(None, "services", m))?;
@@ -447,6 +458,7 @@ impl PipelineConfig {
             lockstep_timeout_ms: p.lockstep_timeout_ms,
             lockstep_spin_us: p.lockstep_spin_us,
             record: p.record.into_iter().map(|r| r.into_inner()).collect(),
+            external: p.external.into_iter().map(|r| r.into_inner()).collect(),
             services,
         })
     }

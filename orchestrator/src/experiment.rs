@@ -454,8 +454,6 @@ fn run_config(
             svc.args = (h.rewrite_args)(&svc.name, &svc.args);
         }
     }
-    // A stale file of an earlier run of this label must not pass for this run's.
-    let _ = std::fs::remove_file(run_dir.join(crate::recording::SIM_SETTINGS_FILE));
     let draws = exp.randomize.as_ref().map(|r| r.draw(seed));
     let mut measured = None;
     if let (Some(spec), Some(d)) = (&exp.randomize, &draws) {
@@ -473,17 +471,9 @@ fn run_config(
             sim.args.push(plant.display().to_string());
         }
     }
-    for s in cfg.services.iter_mut() {
-        if s.bin == "sim" {
-            s.args.push("--settings-out".into());
-            s.args.push(
-                run_dir
-                    .join(crate::recording::SIM_SETTINGS_FILE)
-                    .display()
-                    .to_string(),
-            );
-        } else if let Some(m) = &measured {
-            // The robot's services read the chair as measured, not the nominal default.
+    if let Some(m) = &measured {
+        // The robot's services read the chair as measured, not the nominal default.
+        for s in cfg.services.iter_mut().filter(|s| s.bin != "sim") {
             set_arg_value(&mut s.args, "--chair", &m.display().to_string());
         }
     }

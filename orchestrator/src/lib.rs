@@ -15,3 +15,4 @@ pub mod recording;
 pub mod run;
 pub mod status_line;
 pub mod supervisor;
+pub mod wiring;

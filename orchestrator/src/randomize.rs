@@ -22,7 +22,7 @@ use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
 /// Tables a draw may name (the sim's plant overlay).
-pub const TABLES: &[&str] = sim::node::PLANT_OVERLAY_TABLES;
+pub const TABLES: &[&str] = sim::settings::PLANT_OVERLAY_TABLES;
 
 /// One distribution.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]

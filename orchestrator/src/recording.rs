@@ -16,16 +16,41 @@ pub struct Recording {
     pub context: Option<Value>,
 }
 
-/// Where the experiment runner has the sim write its resolved plant, relative to the run folder.
-pub const SIM_SETTINGS_FILE: &str = "settings/sim.json";
+/// Where every service writes its resolved settings, `<service>.json`, relative to the run folder.
+pub const SETTINGS_DIR: &str = "settings";
 
 impl Recording {
-    /// The resolved plant of the run this recording belongs to (the file the sim wrote into the
-    /// run folder), if there is one.
-    pub fn sim_settings(&self) -> Option<Result<sim::node::SimSettings, String>> {
+    /// The resolved settings that service `service` of this recording's run wrote into the run
+    /// folder, if it did.
+    pub fn settings_of<T: serde::de::DeserializeOwned>(
+        &self,
+        service: &str,
+    ) -> Option<Result<T, String>> {
         let dir = self.path.as_ref()?.parent()?;
-        let p = dir.join(SIM_SETTINGS_FILE);
-        p.exists().then(|| sim::node::read_settings(&p))
+        let p = dir.join(SETTINGS_DIR).join(format!("{service}.json"));
+        p.exists().then(|| {
+            let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+        })
+    }
+
+    /// As [`Recording::settings_of`], failing when the run wrote none (a recording without its
+    /// run folder cannot say what ran).
+    pub fn settings<T: serde::de::DeserializeOwned>(&self, service: &str) -> Result<T, String> {
+        self.settings_of(service).unwrap_or_else(|| {
+            Err(format!(
+                "the run of {} left no {SETTINGS_DIR}/{service}.json (its settings) beside it",
+                self.path
+                    .as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_else(|| "this recording".into())
+            ))
+        })
+    }
+
+    /// The resolved plant (the sim's settings) of the run this recording belongs to.
+    pub fn sim_settings(&self) -> Result<sim::settings::SimSettings, String> {
+        self.settings("sim")
     }
 
     /// Loads a JSON-lines recording. A damaged line (e.g. the last one of a killed run) ends the

@@ -118,6 +118,16 @@ pub fn run(
     mut opts: RunOptions,
 ) -> Result<RunReport, String> {
     let domain = Domain::resolve(cfg.domain.as_deref()).map_err(|e| e.to_string())?;
+    // What every service reads and writes, from its binary, before anything starts.
+    let flow = crate::wiring::dataflow(cfg)?;
+    crate::wiring::check(&flow).map_err(|problems| {
+        format!(
+            "{}: the wiring check fails (`orchestrator graph {}` draws it):\n  - {}",
+            cfg.file.display(),
+            cfg.file.display(),
+            problems.join("\n  - ")
+        )
+    })?;
     check_domain_free(&domain)?;
     std::fs::create_dir_all(&opts.out_dir)
         .map_err(|e| format!("creating {}: {e}", opts.out_dir.display()))?;
@@ -139,7 +149,18 @@ pub fn run(
     let control =
         ControlServer::new(&domain).map_err(|e| format!("domain '{}': {e}", domain.name()))?;
     // Resolves every binary before starting anything, so a typo does not leave half a pipeline.
-    let mut sup = Supervisor::new(cfg, domain.clone(), logs, participants, shutdown)?;
+    // Each service writes its resolved settings here, for the metrics; none of an earlier run
+    // may pass for this run's.
+    let settings_dir = opts.out_dir.join(crate::recording::SETTINGS_DIR);
+    let _ = std::fs::remove_dir_all(&settings_dir);
+    let mut sup = Supervisor::new(
+        cfg,
+        domain.clone(),
+        logs,
+        settings_dir,
+        participants,
+        shutdown,
+    )?;
     let mut status_line = (cfg.mode == Mode::Realtime)
         .then(|| crate::status_line::StatusLine::new(sup.context()))
         .transpose()?;

@@ -3,8 +3,8 @@
 //! (`\r`) about 4 times a second; otherwise (a log file, a pipe) a plain line every 5 s.
 
 use crate::supervisor::{Slot, SlotState};
-use planner::node::nav_state;
 use runtime::Context;
+use shared_types::messages::nav_state;
 use shared_types::topics::{CHAIR_ODOMETRY, CHAIR_PARAMS, NAV_STATUS};
 use shared_types::{ChairOdometry, ChairParams, NavStatus};
 use std::io::{IsTerminal, Write};

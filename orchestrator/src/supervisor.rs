@@ -8,7 +8,9 @@ use crate::launch::{self, LogSink, Managed};
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
 use runtime::{Context, Domain};
-use serde_json::{Value, json};
+use shared_types::control::{
+    ControlReply, ControlRequest, PipelineStatus, ServiceState, ServiceStatus,
+};
 use shared_types::messages::{control_command, health_state};
 use shared_types::topics::{CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, health_topic};
 use shared_types::{ChairOdometry, FixedStr, Health, Qos, SafetyCommand, ServiceControl};
@@ -48,14 +50,19 @@ pub enum SlotState {
 }
 
 impl SlotState {
-    fn name(&self) -> &'static str {
+    /// As the control protocol reports it.
+    fn public(&self) -> ServiceState {
         match self {
-            SlotState::Running => "running",
-            SlotState::Restarting { .. } => "restarting",
-            SlotState::Failed(_) => "failed",
-            SlotState::Finished => "finished",
-            SlotState::Stopped => "stopped",
+            SlotState::Running => ServiceState::Running,
+            SlotState::Restarting { .. } => ServiceState::Restarting,
+            SlotState::Failed(_) => ServiceState::Failed,
+            SlotState::Finished => ServiceState::Finished,
+            SlotState::Stopped => ServiceState::Stopped,
         }
+    }
+
+    fn name(&self) -> &'static str {
+        self.public().as_str()
     }
 }
 
@@ -116,6 +123,8 @@ pub struct Supervisor<'a> {
     safety: runtime::Publisher<SafetyCommand>,
     odom: runtime::Subscriber<ChairOdometry>,
     logs: LogSink,
+    /// Where the services write their resolved settings (the run folder's `settings/`).
+    settings_dir: PathBuf,
     participants: Vec<String>,
     swaps: Vec<Swap>,
     finished_swaps: Vec<(u64, Result<String, String>)>,
@@ -139,6 +148,7 @@ impl<'a> Supervisor<'a> {
         cfg: &'a PipelineConfig,
         domain: Domain,
         logs: LogSink,
+        settings_dir: PathBuf,
         participants: Vec<String>,
         shutdown: &ShutdownFlag,
     ) -> Result<Self, String> {
@@ -195,6 +205,7 @@ impl<'a> Supervisor<'a> {
             safety,
             odom,
             logs,
+            settings_dir,
             participants,
             swaps: Vec::new(),
             finished_swaps: Vec::new(),
@@ -205,15 +216,25 @@ impl<'a> Supervisor<'a> {
         })
     }
 
-    fn spawn_slot(&mut self, i: usize) -> Result<(), String> {
-        let slot = &mut self.slots[i];
-        let env = launch::service_env(
+    /// The environment of one instance: the pipeline's, and where it writes its settings.
+    fn service_env(&self, svc: &ServiceConfig, generation: u32) -> Vec<(String, String)> {
+        let mut env = launch::service_env(
             self.cfg,
-            &slot.cfg,
+            svc,
             self.domain.name(),
-            slot.generation,
+            generation,
             &self.participants,
         );
+        env.push((
+            nodekit::node::SETTINGS_DIR_ENV.into(),
+            self.settings_dir.display().to_string(),
+        ));
+        env
+    }
+
+    fn spawn_slot(&mut self, i: usize) -> Result<(), String> {
+        let env = self.service_env(&self.slots[i].cfg, self.slots[i].generation);
+        let slot = &mut self.slots[i];
         let t0 = Instant::now();
         let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, slot.generation)?;
         tracing::debug!("spawned {} in {:?}", slot.cfg.name, t0.elapsed());
@@ -515,8 +536,8 @@ impl<'a> Supervisor<'a> {
         }
     }
 
-    pub fn status_json(&self) -> Value {
-        let services: Vec<Value> = self
+    pub fn status(&self) -> PipelineStatus {
+        let services = self
             .slots
             .iter()
             .map(|s| {
@@ -526,69 +547,78 @@ impl<'a> Supervisor<'a> {
                     .map(|(_, h)| (h.rate_hz, h.overruns, h.state))
                     .unwrap_or((0.0, 0, health_state::STARTING));
                 let state = match (&s.state, hstate) {
-                    (SlotState::Running, health_state::STANDBY) => "standby",
-                    (SlotState::Running, health_state::STARTING) => "starting",
-                    (st, _) => st.name(),
+                    (SlotState::Running, health_state::STANDBY) => ServiceState::Standby,
+                    (SlotState::Running, health_state::STARTING) => ServiceState::Starting,
+                    (st, _) => st.public(),
                 };
-                json!({
-                    "name": s.cfg.name,
-                    "pid": s.instance.as_ref().map(|m| m.pid()),
-                    "state": state,
-                    "restarts": s.restarts,
-                    "generation": s.generation,
-                    "uptime_s": s.instance.as_ref().map(|m| m.started.elapsed().as_secs_f64()).unwrap_or(0.0),
-                    "rate_hz": rate,
-                    "overruns": overruns,
-                    "critical": s.cfg.policy.critical,
-                    "last_exit": s.last_exit,
-                    "failure": match &s.state { SlotState::Failed(w) => Some(w.clone()), _ => None },
-                })
+                ServiceStatus {
+                    name: s.cfg.name.clone(),
+                    pid: s.instance.as_ref().map(|m| m.pid()),
+                    state,
+                    restarts: s.restarts,
+                    generation: s.generation,
+                    uptime_s: s
+                        .instance
+                        .as_ref()
+                        .map(|m| m.started.elapsed().as_secs_f64())
+                        .unwrap_or(0.0),
+                    rate_hz: rate,
+                    overruns,
+                    critical: s.cfg.policy.critical,
+                    last_exit: s.last_exit.clone(),
+                    failure: match &s.state {
+                        SlotState::Failed(w) => Some(w.clone()),
+                        _ => None,
+                    },
+                }
             })
             .collect();
-        json!({
-            "pipeline": self.cfg.name,
-            "domain": self.domain.name(),
-            "mode": self.cfg.mode.as_str(),
-            "uptime_s": self.started.elapsed().as_secs_f64(),
-            "services": services,
-        })
-    }
-
-    /// Answers one control-channel request.
-    pub fn handle_request(&mut self, text: &str) -> String {
-        let req: Value = match serde_json::from_str(text) {
-            Ok(v) => v,
-            Err(e) => {
-                return json!({"ok": false, "error": format!("bad request: {e}")}).to_string();
-            }
-        };
-        match req["cmd"].as_str() {
-            Some("status") => json!({"ok": true, "status": self.status_json()}).to_string(),
-            Some("stop") => {
-                self.stop_requested = true;
-                json!({"ok": true}).to_string()
-            }
-            Some("swap") => match self.begin_swap(&req) {
-                Ok(id) => json!({"ok": true, "swap_id": id}).to_string(),
-                Err(e) => json!({"ok": false, "error": e}).to_string(),
-            },
-            Some("swap_status") => {
-                let id = req["swap_id"].as_u64().unwrap_or(0);
-                if self.swaps.iter().any(|s| s.id == id) {
-                    return json!({"ok": true, "done": false}).to_string();
-                }
-                match self.finished_swaps.iter().find(|(i, _)| *i == id) {
-                    Some((_, Ok(m))) => json!({"ok": true, "done": true, "swapped": true, "message": m}).to_string(),
-                    Some((_, Err(e))) => json!({"ok": true, "done": true, "swapped": false, "message": e}).to_string(),
-                    None => json!({"ok": false, "error": format!("no swap {id}")}).to_string(),
-                }
-            }
-            other => json!({"ok": false, "error": format!("unknown command {other:?}; expected status, stop, swap, swap_status")}).to_string(),
+        PipelineStatus {
+            pipeline: self.cfg.name.clone(),
+            domain: self.domain.name().to_string(),
+            mode: self.cfg.mode.as_str().to_string(),
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            services,
         }
     }
 
-    fn begin_swap(&mut self, req: &Value) -> Result<u64, String> {
-        let name = req["service"].as_str().ok_or("swap needs a service")?;
+    /// Answers one control-channel request.
+    pub fn handle_request(&mut self, req: ControlRequest) -> ControlReply {
+        match req {
+            ControlRequest::Status => ControlReply::Status {
+                status: self.status(),
+            },
+            ControlRequest::Stop => {
+                self.stop_requested = true;
+                ControlReply::Stopping
+            }
+            ControlRequest::Swap { service, bin, set } => {
+                match self.begin_swap(&service, bin.as_deref(), &set) {
+                    Ok(swap_id) => ControlReply::SwapStarted { swap_id },
+                    Err(error) => ControlReply::Refused { error },
+                }
+            }
+            ControlRequest::SwapStatus { swap_id } => {
+                if self.swaps.iter().any(|s| s.id == swap_id) {
+                    return ControlReply::SwapPending { swap_id };
+                }
+                match self.finished_swaps.iter().find(|(i, _)| *i == swap_id) {
+                    Some((_, r)) => ControlReply::SwapDone {
+                        swap_id,
+                        swapped: r.is_ok(),
+                        message: match r {
+                            Ok(m) | Err(m) => m.clone(),
+                        },
+                    },
+                    None => ControlReply::Refused {
+                        error: format!("no swap {swap_id}"),
+                    },
+                }
+            }
+        }
+    }
+
+    fn begin_swap(&mut self, name: &str, bin: Option<&str>, set: &[String]) -> Result<u64, String> {
         let i = self
             .slots
             .iter()
@@ -613,28 +643,19 @@ impl<'a> Supervisor<'a> {
             ));
         }
         let mut new_cfg = self.slots[i].cfg.clone();
-        let new_bin = match req["bin"].as_str() {
+        let new_bin = match bin {
             Some(b) => launch::resolve_bin(b).map_err(|e| format!("replacement binary: {e}"))?,
             None => self.slots[i].bin.clone(),
         };
-        if let Some(sets) = req["set"].as_array() {
-            for kv in sets {
-                let kv = kv.as_str().unwrap_or_default();
-                let (k, v) = kv
-                    .split_once('=')
-                    .ok_or_else(|| format!("--set '{kv}' is not key=value"))?;
-                new_cfg.args.push(format!("--{k}"));
-                new_cfg.args.push(v.to_string());
-            }
+        for kv in set {
+            let (k, v) = kv
+                .split_once('=')
+                .ok_or_else(|| format!("--set '{kv}' is not key=value"))?;
+            new_cfg.args.push(format!("--{k}"));
+            new_cfg.args.push(v.to_string());
         }
         let generation = self.slots[i].generation + 1;
-        let mut env = launch::service_env(
-            self.cfg,
-            &new_cfg,
-            self.domain.name(),
-            generation,
-            &self.participants,
-        );
+        let mut env = self.service_env(&new_cfg, generation);
         env.push(("BALLBOT_STANDBY".into(), "1".into()));
         let new = launch::spawn(&new_cfg, &new_bin, &env, &self.logs, generation)
             .map_err(|e| format!("replacement failed to start: {e}"))?;

@@ -2,6 +2,7 @@
 //! starting processes and killing exactly those (by pid, never by name), and checking that a
 //! domain leaves nothing behind in /dev/shm or /tmp/iceoryx2.
 
+pub use shared_types::control::{ControlReply, ControlRequest};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -118,42 +119,31 @@ impl TestDomain {
         pid
     }
 
-    /// A control-channel request to this domain's orchestrator, parsed.
-    pub fn control(&self, json: &str) -> serde_json::Value {
-        let r = runtime::control::request(&self.domain(), json, Duration::from_secs(5))
-            .expect("control request");
-        serde_json::from_str(&r).expect("control response is JSON")
+    /// A control-channel request to this domain's orchestrator.
+    pub fn control(&self, req: &ControlRequest) -> ControlReply {
+        runtime::control::request(&self.domain(), req, Duration::from_secs(5))
+            .expect("control request")
     }
 
     /// Requests a hot-swap of `service` with `--set` overrides (and another binary if given) and
-    /// waits up to `timeout` for it to end; returns the final `swap_status`, or the refusal.
+    /// waits up to `timeout` for it to end: (the new instance is the service, what happened), or
+    /// the orchestrator's refusal.
     pub fn swap(
         &self,
         service: &str,
         set: &[&str],
         bin: Option<&str>,
         timeout: Duration,
-    ) -> serde_json::Value {
-        let req = serde_json::json!({"cmd": "swap", "service": service, "set": set, "bin": bin});
-        let r = self.control(&req.to_string());
-        let Some(id) = r["swap_id"].as_u64() else {
-            return r;
-        };
-        let t0 = std::time::Instant::now();
-        loop {
-            let v = self.control(&format!(r#"{{"cmd":"swap_status","swap_id":{id}}}"#));
-            if v["done"] == true {
-                return v;
-            }
-            assert!(
-                t0.elapsed() < timeout,
-                "swap {id} of {service} did not end within {timeout:?}"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
+    ) -> Result<(bool, String), String> {
+        let set: Vec<String> = set.iter().map(|s| s.to_string()).collect();
+        let id = runtime::control::start_swap(&self.domain(), service, bin, &set)
+            .expect("control request")?;
+        Ok(runtime::control::wait_for_swap(&self.domain(), id, timeout)
+            .unwrap_or_else(|e| panic!("swap {id} of {service}: {e}")))
     }
 
-    /// Waits until the orchestrator answers and `pred(status)` holds.
+    /// Waits until the orchestrator answers and `pred(status)` holds (the status as JSON, as
+    /// `orchestrator status --json` prints it).
     pub fn wait_status(
         &self,
         timeout: Duration,
@@ -162,16 +152,16 @@ impl TestDomain {
         let t0 = Instant::now();
         let mut last = serde_json::Value::Null;
         while t0.elapsed() < timeout {
-            if let Ok(r) = runtime::control::request(
+            if let Ok(ControlReply::Status { status }) = runtime::control::request(
                 &self.domain(),
-                r#"{"cmd":"status"}"#,
+                &ControlRequest::Status,
                 Duration::from_secs(2),
-            ) && let Ok(v) = serde_json::from_str::<serde_json::Value>(&r)
-            {
-                if pred(&v["status"]) {
-                    return v["status"].clone();
+            ) {
+                let v = serde_json::to_value(&status).expect("status serializes");
+                if pred(&v) {
+                    return v;
                 }
-                last = v["status"].clone();
+                last = v;
             }
             std::thread::sleep(Duration::from_millis(50));
         }

@@ -55,7 +55,7 @@ static ONE_PIPELINE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// recording's tail shows a robot without its controller.
 fn stop(d: &mut TestDomain, orch: u32, log: &Path) -> f64 {
     let t_stop = runtime::clock::monotonic_ns() as f64 * 1e-9;
-    d.control(r#"{"cmd":"stop"}"#);
+    d.control(&e2e_tests::ControlRequest::Stop);
     let status = d.wait(orch, Duration::from_secs(20)).expect("stop");
     assert!(
         status.success(),
@@ -85,8 +85,10 @@ fn hot_swapped_ekf_continues_its_estimate() {
     d.wait_status(Duration::from_secs(30), all_running);
     // 9 s into the run: 7 s of the v step, the estimate has left the 60 kg prior.
     std::thread::sleep(Duration::from_secs(9));
-    let done = d.swap("sysid", &["max-age-ms=60"], None, Duration::from_secs(20));
-    assert_eq!(done["swapped"], true, "{done}");
+    let (swapped, msg) = d
+        .swap("sysid", &["max-age-ms=60"], None, Duration::from_secs(20))
+        .expect("swap accepted");
+    assert!(swapped, "{msg}");
     std::thread::sleep(Duration::from_secs(2));
     stop(&mut d, orch, &log);
 

@@ -95,7 +95,7 @@ fn lean_step_tracks_and_chair_speed_matches_statics() {
     let out = Scratch::new("lean");
     let duration = 20.0;
     let rec = lockstep_run("config/pipelines/lean-step.toml", &d.name, duration, &out);
-    let setup = orchestrator::metrics::robot::lean_step_setup("lean-step").expect("set-up");
+    let setup = orchestrator::metrics::robot::lean_step_setup(&rec).expect("set-up");
     let ev =
         orchestrator::metrics::robot::evaluate_lean_step(&rec, duration, &setup).expect("metrics");
     println!("lean-step ({duration} s): {:?}", ev.metrics);

@@ -131,7 +131,7 @@ fn non_critical_crash_loop_is_marked_failed_and_the_rest_runs_on() {
         service(st, "stub-plant")["state"] == "running"
     });
     assert!(service(&st, "stub-plant")["rate_hz"].as_f64().unwrap() > 100.0);
-    d.control(r#"{"cmd":"stop"}"#);
+    d.control(&e2e_tests::ControlRequest::Stop);
     let status = d.wait(orch, Duration::from_secs(15)).expect("stop");
     assert_eq!(
         status.code(),
@@ -182,15 +182,17 @@ fn swap_hands_over_state_without_a_missed_or_duplicated_tick() {
     );
     d.wait_status(Duration::from_secs(20), running);
     std::thread::sleep(Duration::from_millis(500));
-    let done = d.swap(
-        "stub-controller",
-        &["ki=0.5"],
-        None,
-        Duration::from_secs(20),
-    );
-    assert_eq!(done["swapped"], true, "{done}");
+    let (swapped, msg) = d
+        .swap(
+            "stub-controller",
+            &["ki=0.5"],
+            None,
+            Duration::from_secs(20),
+        )
+        .expect("swap accepted");
+    assert!(swapped, "{msg}");
     std::thread::sleep(Duration::from_millis(500));
-    d.control(r#"{"cmd":"stop"}"#);
+    d.control(&e2e_tests::ControlRequest::Stop);
     let status = d.wait(orch, Duration::from_secs(15)).expect("stop");
     assert!(
         status.success(),
@@ -258,31 +260,20 @@ fn swap_rollbacks_keep_the_old_instance() {
         d.swap("stub-controller", &[set], bin, Duration::from_secs(30))
     };
     // Bad binary: refused before anything starts.
-    let r = swap("kp=200", Some("/nonexistent/stub-controller"));
-    assert_eq!(r["ok"], false);
-    assert!(
-        r["error"].as_str().unwrap().contains("does not exist"),
-        "{r}"
-    );
+    let why = swap("kp=200", Some("/nonexistent/stub-controller")).unwrap_err();
+    assert!(why.contains("does not exist"), "{why}");
     // Mismatching topic type: the replacement cannot open its ports.
-    let r = swap("wrong-type=true", None);
-    assert_eq!(r["swapped"], false, "{r}");
+    let (swapped, msg) = swap("wrong-type=true", None).expect("swap accepted");
+    assert!(!swapped, "{msg}");
+    assert!(msg.contains("rolled back"), "{msg}");
     assert!(
-        r["message"].as_str().unwrap().contains("rolled back"),
-        "{r}"
-    );
-    assert!(
-        r["message"].as_str().unwrap().contains("does not match"),
-        "the reason names the type mismatch: {r}"
+        msg.contains("does not match"),
+        "the reason names the type mismatch: {msg}"
     );
     // Crash during warm-up.
-    let r = swap("crash-after-ms=100", None);
-    assert_eq!(r["swapped"], false, "{r}");
-    assert!(
-        r["message"].as_str().unwrap().contains("warm-up")
-            || r["message"].as_str().unwrap().contains("start-up"),
-        "{r}"
-    );
+    let (swapped, msg) = swap("crash-after-ms=100", None).expect("swap accepted");
+    assert!(!swapped, "{msg}");
+    assert!(msg.contains("warm-up") || msg.contains("start-up"), "{msg}");
     // The old instance ran through all of it.
     let st = d.wait_status(Duration::from_secs(5), running);
     assert_eq!(pid_of(&st, "stub-controller"), pid);

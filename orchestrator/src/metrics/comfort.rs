@@ -14,13 +14,9 @@
 
 use super::pushing::smooth_zero_phase;
 use super::{Evaluated, MetricSet, Sense};
-use crate::config::PipelineConfig;
-use crate::experiment::{EXPERIMENT_DIR, ExperimentFile};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
-use clap::Parser;
 use std::f64::consts::{PI, TAU};
-use std::path::Path;
 use wheelchair::{ChairGeometry, ChairState, ChairWrench, TruthModel, TruthParams};
 
 const LEAN: &str = "max norm of the whole-robot CoM lean over the run (truth/robot, both planes); a fall is 20 deg";
@@ -316,28 +312,11 @@ fn interp(series: &[(f64, f64)], t: f64) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // Truth parameters of the run
 
-/// The run's truth chair (parameters and geometry) for experiment `name` and `seed`: re-reads the
-/// sim's arguments of the experiment (its file and pipeline, like the runner) and loads them with
-/// the sim's own loader. One place, so that it can read a settings file the sim writes instead.
-pub fn truth_chair(
-    rec: &Recording,
-    name: &str,
-    seed: u64,
-) -> Result<(TruthParams, ChairGeometry), String> {
-    // The plant the run actually had, as the sim wrote it into the run folder.
-    if let Some(s) = rec.sim_settings() {
-        let s = s?;
-        return Ok((s.plant.chair, s.plant.geometry));
-    }
-    let file = Path::new(EXPERIMENT_DIR).join(format!("{name}.toml"));
-    let exp = ExperimentFile::load(&file)?;
-    let cfg =
-        PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
-    let a = sim::node::Args::try_parse_from(super::robot::service_args(&exp, &cfg, "sim")?)
-        .map_err(|e| format!("sim args of {}: {e}", cfg.file.display()))?;
-    let settings =
-        sim::node::load_settings(sim::node::TruthFiles::of(&a), seed).map_err(|e| e.to_string())?;
-    Ok((settings.plant.chair, settings.plant.geometry))
+/// The run's truth chair (parameters and geometry), from the plant the sim wrote into the run
+/// folder.
+pub fn truth_chair(rec: &Recording) -> Result<(TruthParams, ChairGeometry), String> {
+    let s = rec.sim_settings()?;
+    Ok((s.plant.chair, s.plant.geometry))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -648,7 +627,7 @@ fn rms_from(t: &[f64], y: &[f64], t_from: f64) -> f64 {
 pub const SMOOTHNESS_CUTOFF_HZ: f64 = 5.0;
 
 fn smoothness(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
-    let (params, geometry) = truth_chair(rec, "smoothness", rec.seed.unwrap_or(1))?;
+    let (params, geometry) = truth_chair(rec)?;
     evaluate_smoothness(rec, &params, &geometry)
 }
 
@@ -1049,7 +1028,7 @@ pub fn f_min_statics(
 }
 
 fn compliance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
-    let (params, geometry) = truth_chair(rec, "compliance", rec.seed.unwrap_or(1))?;
+    let (params, geometry) = truth_chair(rec)?;
     evaluate_compliance(rec, &params, &geometry)
 }
 
@@ -1833,6 +1812,8 @@ mod tests {
 
     #[test]
     fn the_shipped_files_load_and_take_three_seeds() {
+        use crate::experiment::{EXPERIMENT_DIR, ExperimentFile};
+        use std::path::Path;
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         for name in ["smoothness", "compliance", "steering-ablation"] {
             let p = root.join(EXPERIMENT_DIR).join(format!("{name}.toml"));

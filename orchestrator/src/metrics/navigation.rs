@@ -18,10 +18,10 @@ use super::pushing::smooth_zero_phase;
 use super::{Evaluated, MetricSet, Sense};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
-use planner::node::nav_state;
 use planner::{DistanceField, Footprint, FootprintConfig, Grid, Pose2, wrap_angle};
 use plotters::prelude::*;
 use serde_json::{Value, json};
+use shared_types::messages::nav_state;
 use std::path::{Path, PathBuf};
 
 const ROWS: &[(&str, &str, &str)] = &[
@@ -251,7 +251,11 @@ pub fn user_map_hook(
         }
     }
     let cfg = match Path::new("config/planner.toml") {
-        p if p.is_file() => planner::node::PlannerFile::load(p)?.navigation,
+        p if p.is_file() => {
+            planner::node::PlannerFile::load(p)
+                .map_err(|e| e.to_string())?
+                .navigation
+        }
         _ => planner::NavConfig::default(),
     };
     let nav = planner::Navigator::new(&grid, cfg).map_err(|e| e.to_string())?;

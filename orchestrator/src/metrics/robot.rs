@@ -6,13 +6,9 @@
 //! and profile files; those are read with the services' own loaders.
 
 use super::{Evaluated, MetricSet, Sense};
-use crate::config::PipelineConfig;
-use crate::experiment::{EXPERIMENT_DIR, ExperimentFile};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
-use clap::Parser;
 use sim::PlantConfig;
-use std::path::Path;
 
 pub const SETS: &[MetricSet] = &[
     MetricSet {
@@ -209,7 +205,7 @@ fn balance_hold(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> 
 /// monotonic in v). Returns (F [N], v [m/s]).
 pub fn predicted_chair_speed(cfg: &PlantConfig, com_lean_rad: f64) -> (f64, f64) {
     let p = &cfg.robot;
-    let com = sim::node::com_offset_hands_on_handles(cfg);
+    let com = sim::settings::com_offset_hands_on_handles(cfg);
     let l = com.forward_m.hypot(com.height_m);
     let force =
         p.body_mass_kg() * p.gravity_mps2 * l * com_lean_rad.sin() / cfg.geometry.handle_height_m;
@@ -246,41 +242,13 @@ pub struct LeanStepSetup {
     pub lean_rad: f64,
 }
 
-/// The argv of the pipeline's `bin` service as the experiment runs it (its overrides applied).
-pub(super) fn service_args(
-    exp: &ExperimentFile,
-    cfg: &PipelineConfig,
-    bin: &str,
-) -> Result<Vec<String>, String> {
-    let svc = cfg
-        .services
-        .iter()
-        .find(|s| s.bin == bin)
-        .ok_or_else(|| format!("{}: no '{bin}' service", cfg.file.display()))?;
-    let mut args = svc.args.clone();
-    if let Some(o) = exp.experiment.services.get(&svc.name) {
-        if let Some(a) = &o.args {
-            args = a.clone();
-        }
-        args.extend(o.extra_args.iter().cloned());
-    }
-    Ok(std::iter::once(bin.to_string()).chain(args).collect())
-}
-
-/// Reads the configuration of experiment `name` (relative to the working directory, like the
-/// runner): the sim's files and the scripted profile's lean step.
-pub fn lean_step_setup(name: &str) -> Result<LeanStepSetup, String> {
-    let file = Path::new(EXPERIMENT_DIR).join(format!("{name}.toml"));
-    let exp = ExperimentFile::load(&file)?;
-    let cfg =
-        PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
-    let a = sim::node::Args::try_parse_from(service_args(&exp, &cfg, "sim")?)
-        .map_err(|e| format!("sim args of {}: {e}", cfg.file.display()))?;
-    let settings =
-        sim::node::load_settings(sim::node::TruthFiles::of(&a), 1).map_err(|e| e.to_string())?;
-    let s = scripted::node::Args::try_parse_from(service_args(&exp, &cfg, "scripted")?)
-        .map_err(|e| format!("scripted args of {}: {e}", cfg.file.display()))?;
-    let profile = scripted::node::load_profile(&s.profile).map_err(|e| e.to_string())?;
+/// The set-up of a lean-step run, from the settings its services wrote into the run folder: the
+/// sim's plant and the scripted profile's lean step.
+pub fn lean_step_setup(rec: &Recording) -> Result<LeanStepSetup, String> {
+    let plant = rec.sim_settings()?.plant;
+    let profile = rec
+        .settings::<scripted::node::ScriptedSettings>("scripted")?
+        .profile;
     let step = profile
         .lean
         .as_ref()
@@ -289,21 +257,16 @@ pub fn lean_step_setup(name: &str) -> Result<LeanStepSetup, String> {
                 .iter()
                 .find(|g| !g.hold_position && g.com_lean_forward_deg != 0.0)
         })
-        .ok_or_else(|| format!("{}: no forward lean segment", s.profile.display()))?;
+        .ok_or("the scripted profile of the run has no forward lean segment")?;
     Ok(LeanStepSetup {
-        plant: settings.plant,
+        plant,
         edge_s: step.start_s,
         lean_rad: step.com_lean_forward_deg.to_radians(),
     })
 }
 
 fn lean_step(rec: &Recording, duration_s: f64) -> Result<Evaluated, String> {
-    let mut setup = lean_step_setup("lean-step")?;
-    // The plant the run actually had (a randomized one differs from the files).
-    if let Some(s) = rec.sim_settings() {
-        setup.plant = s?.plant;
-    }
-    evaluate_lean_step(rec, duration_s, &setup)
+    evaluate_lean_step(rec, duration_s, &lean_step_setup(rec)?)
 }
 
 /// The lean-step figures of a recording for a given set-up (tests run shorter recordings).

@@ -162,7 +162,7 @@ fn map_from_file(path: &Path, odom_origin: Option<[f64; 3]>) -> R<SceneMap> {
         path.as_os_str(),
     ])
     .map_err(|e| e.to_string())?;
-    let s = planner::node::resolve(&args, 0)?;
+    let s = planner::node::resolve(&args, 0).map_err(|e| e.to_string())?;
     Ok(SceneMap {
         grid: s.grid,
         odom_origin: odom_origin.unwrap_or(pose_arr(s.odom_origin)),
@@ -215,7 +215,7 @@ fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
     if args.map.is_none() && args.random_map.is_none() {
         args.map = Some(cwd.join(planner::node::DEFAULT_MAP));
     }
-    let s = planner::node::resolve(&args, seed)?;
+    let s = planner::node::resolve(&args, seed).map_err(|e| e.to_string())?;
     Ok(Some(SceneMap {
         grid: s.grid,
         odom_origin: pose_arr(s.odom_origin),

@@ -8,12 +8,10 @@
 
 use crate::decode::Codec;
 use serde_json::{Value, json};
+use shared_types::messages::velocity_source;
 
 /// Topics a viewer may publish on through `tap serve`.
 pub const CLIENT_TOPICS: &[&str] = &["nav/goal", "cmd/velocity"];
-
-/// `VelocityCommand::source` of commands that come through tap.
-pub const SOURCE_TAP: u32 = 4;
 
 fn num(v: &Value, ptr: &str) -> Option<f64> {
     v.pointer(ptr).and_then(Value::as_f64)
@@ -35,7 +33,7 @@ pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
                     ));
                 }
             }
-            Ok(json!({"v_mps": vx, "omega_radps": wz, "source": SOURCE_TAP}))
+            Ok(json!({"v_mps": vx, "omega_radps": wz, "source": velocity_source::TAP}))
         }
         "nav/goal"
             if v.get("pose").is_some_and(Value::is_object) || v.get("position").is_some() =>
@@ -123,7 +121,7 @@ mod tests {
             (v["v_mps"].as_f64(), v["omega_radps"].as_f64()),
             (Some(0.2), Some(-0.1))
         );
-        assert_eq!(v["source"], SOURCE_TAP);
+        assert_eq!(v["source"], velocity_source::TAP);
 
         let g = registered(NavGoal::TYPE_NAME).unwrap();
         let yaw = 1.2f64;

@@ -1,0 +1,109 @@
+//! `orchestrator experiment NAME`: run one of the paper's experiments in lockstep and report its
+//! figures.
+
+use crate::experiment::{self, ExperimentOptions};
+use runtime::signals::ShutdownFlag;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Experiment name
+    #[arg(required_unless_present_any = ["list", "file"])]
+    pub name: Option<String>,
+    /// List the experiments
+    #[arg(long)]
+    pub list: bool,
+    /// First seed [default: the evaluation seeds, 1001 on (the file's `first_seed`); with
+    /// --tuning, 1]
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Number of seeds (seed, seed+1, ...): figures are medians with p90, worst and failures
+    /// [default: the experiment file's `seeds`, else 1]
+    #[arg(long)]
+    pub seeds: Option<u32>,
+    /// Run on the tuning seeds (from 1), the ones config values are chosen on, instead of the
+    /// evaluation seeds the reported figures come from
+    #[arg(long)]
+    pub tuning: bool,
+    /// An experiment file of your own instead of config/experiments/NAME.toml
+    #[arg(long)]
+    pub file: Option<PathBuf>,
+    /// Output directory [default: target/experiments/NAME]
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Navigation experiments: run on this map_server map (YAML beside its PGM) instead
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// With --map: start pose x,y,heading of O [default: the map's scenario TOML]
+    #[arg(long, requires = "map", allow_hyphen_values = true)]
+    pub start: Option<String>,
+    /// With --map: goal pose x,y,heading of O [default: the map's scenario TOML]
+    #[arg(long, requires = "map", allow_hyphen_values = true)]
+    pub goal: Option<String>,
+}
+
+pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
+    if args.list {
+        return match experiment::list() {
+            Ok(l) => {
+                for (n, d) in l {
+                    println!("{n:<18} {d}");
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => super::fail(e),
+        };
+    }
+    if args.seeds == Some(0) {
+        return super::fail("--seeds must be at least 1");
+    }
+    if args.seed == Some(0) {
+        return super::fail("--seed must be at least 1");
+    }
+    let hook = match &args.map {
+        Some(m) => match crate::metrics::navigation::user_map_hook(
+            m,
+            args.start.as_deref(),
+            args.goal.as_deref(),
+        ) {
+            Ok(h) => Some(h),
+            Err(e) => return super::fail(e),
+        },
+        None => None,
+    };
+    let opts = ExperimentOptions {
+        seed: args.seed,
+        seeds: args.seeds,
+        tuning: args.tuning,
+        out: args.out,
+        progress: true,
+        file: args.file,
+        hook,
+    };
+    let name = args.name.unwrap_or_default();
+    match experiment::run(&name, &opts, shutdown) {
+        Ok(o) => {
+            println!(
+                "{}",
+                std::fs::read_to_string(o.dir.join("report.md")).unwrap_or_default()
+            );
+            println!("orchestrator: results in {}", o.dir.display());
+            if o.n_failed > 0 {
+                eprintln!(
+                    "orchestrator: {} seed run(s) failed; their reasons are in report.md and metrics.json",
+                    o.n_failed
+                );
+            }
+            if o.failed() {
+                return super::fail(format!(
+                    "{} run(s) are not results, so the experiment failed: {}",
+                    o.invalid.len(),
+                    o.invalid.join("; ")
+                ));
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => super::fail(e),
+    }
+}
