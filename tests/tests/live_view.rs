@@ -137,8 +137,8 @@ fn a_foxglove_client_watches_the_pipeline_and_sends_a_goal_the_planner_takes() {
     // Every pipeline topic, with its registry type and JSON schema; plus the scene's channels.
     let ch = &v["channels"];
     for (topic, ty) in [
-        ("robot/state", "ballbot/BallbotState/v1"),
-        ("chair/odom", "ballbot/ChairOdometry/v1"),
+        ("robot/state", "ballbot/BallbotState/v2"),
+        ("chair/odom", "ballbot/ChairOdometry/v2"),
         ("chair/handle_wrench", "ballbot/HandleWrench/v1"),
         ("nav/path", "ballbot/NavPath/v1"),
         ("cmd/velocity", "ballbot/VelocityCommand/v1"),
