@@ -115,10 +115,18 @@ pub struct NodeConfig {
     /// never pushed as if it were heavy. Before the EKF has seen the chair accelerate, the prior
     /// (60 +- 30 kg) would push an empty 12 kg chair with 50 % too much force during the first
     /// ramp; a heavy chair pushed too gently only lags until the estimate converges.
-    pub feedforward_inertia_sigmas: f64,
+    /// [mass, yaw inertia].
+    pub feedforward_inertia_sigmas: [f64; 2],
     /// Improved mode: feed forward the improved EKF's Coulomb rolling force and scrub torque
     /// (false: the integrator alone supplies what the viscous model lacks).
     pub coulomb_feedforward: bool,
+    /// ... this many of their standard deviations below the estimate (not below 0): at the start
+    /// the estimate is still uncertain, and a chair pushed with more than its friction breaks away
+    /// and overshoots, while one pushed with less only waits for the integrator.
+    pub coulomb_feedforward_sigmas: f64,
+    /// ... but never less scrub torque than this, N m: the casters of every chair resist a turn
+    /// (model notes: 1-5 N m), and before its first turn the EKF knows nothing of it.
+    pub scrub_torque_floor_nm: f64,
 }
 
 impl Default for NodeConfig {
@@ -128,8 +136,10 @@ impl Default for NodeConfig {
             prior_phi_std: [30.0, 10.0, 5.0, 10.0, 20.0],
             odometry_max_age_ms: 50,
             params_max_age_ms: 500,
-            feedforward_inertia_sigmas: 0.0,
+            feedforward_inertia_sigmas: [0.0, 0.0],
             coulomb_feedforward: true,
+            coulomb_feedforward_sigmas: 0.0,
+            scrub_torque_floor_nm: 0.0,
         }
     }
 }
@@ -142,10 +152,22 @@ impl NodeConfig {
         if !self.prior_phi_std.iter().all(|s| s.is_finite() && *s > 0.0) {
             return Err("pusher_node.prior_phi_std must be positive".into());
         }
-        if !(self.feedforward_inertia_sigmas.is_finite()
-            && (0.0..=5.0).contains(&self.feedforward_inertia_sigmas))
+        if !self
+            .feedforward_inertia_sigmas
+            .iter()
+            .all(|s| s.is_finite() && (0.0..=5.0).contains(s))
         {
             return Err("pusher_node.feedforward_inertia_sigmas must be within [0, 5]".into());
+        }
+        if !(self.scrub_torque_floor_nm.is_finite()
+            && (0.0..=20.0).contains(&self.scrub_torque_floor_nm))
+        {
+            return Err("pusher_node.scrub_torque_floor_nm must be within [0, 20] N m".into());
+        }
+        if !(self.coulomb_feedforward_sigmas.is_finite()
+            && (0.0..=5.0).contains(&self.coulomb_feedforward_sigmas))
+        {
+            return Err("pusher_node.coulomb_feedforward_sigmas must be within [0, 5]".into());
         }
         Ok(())
     }
@@ -182,12 +204,12 @@ pub fn fuse_with_prior_std(
     (phi, std)
 }
 
-/// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` standard
-/// deviations below the estimate, but not below 20 % of it.
-pub fn cautious_inertia(phi: &Phi, std: &[f64; 5], sigmas: f64) -> Phi {
+/// The cautious inertial parameters of the feedforward: mass and yaw inertia `sigmas` [mass, yaw]
+/// standard deviations below the estimate, but not below 20 % of it.
+pub fn cautious_inertia(phi: &Phi, std: &[f64; 5], sigmas: [f64; 2]) -> Phi {
     let mut p = *phi;
-    for i in [0, 3] {
-        p.0[i] = (phi.0[i] - sigmas * std[i]).max(0.2 * phi.0[i]);
+    for (i, k) in [(0, sigmas[0]), (3, sigmas[1])] {
+        p.0[i] = (phi.0[i] - k * std[i]).max(0.2 * phi.0[i]);
     }
     p
 }
@@ -347,7 +369,15 @@ impl PusherNode {
             (live.phi, live.phi_std) =
                 fuse_with_prior_std(&cfg.prior_phi, &cfg.prior_phi_std, &p.phi, &p.phi_cov);
             live.friction = if cfg.coulomb_feedforward {
-                extra_friction(&p)
+                let mut p = p;
+                for i in 0..2 {
+                    p.coulomb[i] -= cfg.coulomb_feedforward_sigmas * p.coulomb_std[i];
+                }
+                let mut f = extra_friction(&p);
+                if f.smoothing[1] > 0.0 {
+                    f.scrub_torque_nm = f.scrub_torque_nm.max(cfg.scrub_torque_floor_nm);
+                }
+                f
             } else {
                 Default::default()
             };
