@@ -659,7 +659,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("p.toml:1: planner_node.odometry_max_age_ms: must be > 0"),
+            e.contains("p.toml:2: planner_node.odometry_max_age_ms: must be > 0"),
             "{e}"
         );
         // The shipped file parses.
