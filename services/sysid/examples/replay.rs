@@ -434,7 +434,7 @@ fn run() -> Result<(), String> {
                 PathBuf::from("config/chair.toml")
             }
         });
-        let (_, mut wcfg) = wrench::node::load_config(Some(&args.robot), Some(&chair), 500.0)
+        let (_, mut wcfg) = wrench::config::load(Some(&args.robot), Some(&chair), 500.0)
             .map_err(|e| e.to_string())?;
         wcfg.window = 1;
         let cfg = EkfConfig {
