@@ -625,8 +625,14 @@ fn sigkilled_recording_stays_readable() {
     std::thread::sleep(Duration::from_millis(1200));
     signal(rec.id(), libc::SIGKILL);
     let _ = rec.wait();
-    let (msgs, err) = read_with_mcap(&a);
-    assert!(err.is_some(), "a killed recording has no footer");
+    let (msgs, _err) = read_with_mcap(&a);
+    // No footer and no summary. (Whether the message stream ends in an error depends on where
+    // the last flush ended: at a record boundary it just stops; seen once in a full suite run.)
+    let buf = std::fs::read(&a).unwrap();
+    assert!(
+        !matches!(mcap::Summary::read(&buf), Ok(Some(_))),
+        "a killed recording has no footer"
+    );
     let states = msgs.iter().filter(|m| m.0 == "robot/state").count();
     assert!(states > 200, "only {states} states survived");
     assert!(
