@@ -3,6 +3,7 @@
 //! the largest gap between consecutive outputs and the missed / duplicated ticks. Writes
 //! `target/bench/restart.json`.
 
+use crate::error::{Error, Result};
 use crate::recording::quantile;
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
@@ -18,11 +19,13 @@ const KILLS: usize = 20;
 /// The swapped service runs on a fixed 500 Hz grid, so a missed tick is a missing 2 ms stamp.
 const PERIOD_NS: i64 = 2_000_000;
 
-fn status(domain: &Domain) -> Result<PipelineStatus, String> {
+fn status(domain: &Domain) -> Result<PipelineStatus> {
     match runtime::control::request(domain, &ControlRequest::Status, Duration::from_secs(3)) {
         Ok(ControlReply::Status { status }) => Ok(status),
-        Ok(other) => Err(format!("unexpected answer {other:?}")),
-        Err(e) => Err(e.to_string()),
+        Ok(other) => Err(Error::invalid(format!(
+            "the orchestrator's status request got the answer {other:?}"
+        ))),
+        Err(e) => Err(Error::runtime("asking the pipeline's status")(e)),
     }
 }
 
@@ -43,14 +46,15 @@ pub fn restart_main() -> std::process::ExitCode {
     }
 }
 
-fn run() -> Result<(), String> {
+fn run() -> Result<()> {
     let domain_name = format!("rbench{}", std::process::id());
-    let domain = Domain::new(&domain_name).map_err(|e| e.to_string())?;
+    let domain = Domain::new(&domain_name).map_err(Error::runtime("the bench's domain"))?;
     let dir = PathBuf::from("target/bench/restart-run");
-    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(&dir).map_err(Error::io("creating", &dir))?;
     // The stub pipeline with a periodic 500 Hz controller and room for the 20 restarts.
-    let mut cfg = std::fs::read_to_string("config/stub.toml")
-        .map_err(|e| format!("config/stub.toml: {e} (run from the repository root)"))?;
+    let stub = std::path::Path::new("config/stub.toml");
+    let mut cfg = std::fs::read_to_string(stub)
+        .map_err(Error::io("reading (run from the repository root)", stub))?;
     cfg = cfg.replace(
         "record = [\"robot/state\", \"robot/ball_torque\"]",
         "record = []",
@@ -66,12 +70,15 @@ fn run() -> Result<(), String> {
         "bin = \"stub-plant\"\nrate_hz = 1000.0\nrt_priority = 60",
     );
     if !cfg.contains("--periodic") || cfg.matches("rt_priority").count() != 2 {
-        return Err("config/stub.toml changed: update restart-bench's edits of it".into());
+        return Err(Error::invalid(
+            "config/stub.toml changed: update restart-bench's edits of it",
+        ));
     }
     let cfg_path = dir.join("pipeline.toml");
-    std::fs::write(&cfg_path, cfg).map_err(|e| e.to_string())?;
+    std::fs::write(&cfg_path, cfg).map_err(Error::io("writing", &cfg_path))?;
     let exe = crate::launch::bin_dir().join("orchestrator");
-    let log = std::fs::File::create(dir.join("orchestrator.log")).map_err(|e| e.to_string())?;
+    let log_path = dir.join("orchestrator.log");
+    let log = std::fs::File::create(&log_path).map_err(Error::io("creating", &log_path))?;
     let mut orch = Command::new(&exe)
         .args([
             "run",
@@ -83,10 +90,13 @@ fn run() -> Result<(), String> {
             &dir.to_string_lossy(),
         ])
         .stdin(Stdio::null())
-        .stdout(log.try_clone().map_err(|e| e.to_string())?)
+        .stdout(log.try_clone().map_err(Error::io("sharing", &log_path))?)
         .stderr(log)
         .spawn()
-        .map_err(|e| format!("starting {}: {e}", exe.display()))?;
+        .map_err(Error::service(
+            "orchestrator",
+            format!("starting {}", exe.display()),
+        ))?;
     let result = measure(&domain);
     // SAFETY: our own child; SIGTERM stops the pipeline in order.
     unsafe { libc::kill(orch.id() as i32, libc::SIGTERM) };
@@ -118,7 +128,7 @@ fn run() -> Result<(), String> {
     );
     let out = PathBuf::from("target/bench/restart.json");
     std::fs::write(&out, serde_json::to_string_pretty(&json).expect("json"))
-        .map_err(|e| e.to_string())?;
+        .map_err(Error::io("writing", &out))?;
     println!("wrote {}", out.display());
     Ok(())
 }
@@ -128,7 +138,7 @@ fn run() -> Result<(), String> {
 /// elsewhere in the recorded window.
 type Measured = (Vec<f64>, f64, u64, u64, u64);
 
-fn measure(domain: &Domain) -> Result<Measured, String> {
+fn measure(domain: &Domain) -> Result<Measured> {
     let args = RuntimeArgs {
         domain: Some(domain.name().into()),
         name: Some("probe".into()),
@@ -142,82 +152,134 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
             break st;
         }
         if t0.elapsed() > Duration::from_secs(20) {
-            return Err("the pipeline did not come up".into());
+            return Err(Error::service_msg(
+                "stub-controller",
+                "the pipeline did not come up within 20 s",
+            ));
         }
         std::thread::sleep(Duration::from_millis(50));
     };
     let ctx = Context::with_shutdown("probe", &args, ShutdownFlag::manual())
-        .map_err(|e| e.to_string())?;
+        .map_err(Error::runtime("the bench's probe node"))?;
     let sub = ctx
         .subscriber(&BALL_TORQUE, 256)
-        .map_err(|e| e.to_string())?;
+        .map_err(Error::runtime("subscribing to robot/ball_torque"))?;
     let (hname, hqos) = shared_types::topics::health_topic("stub-controller");
     let health = ctx
         .subscriber_named::<shared_types::Health>(&hname, &hqos, 64)
-        .map_err(|e| e.to_string())?;
-    let mut ready = Vec::new();
+        .map_err(Error::runtime(format!("subscribing to {hname}")))?;
     std::thread::sleep(Duration::from_millis(500));
-    let (mut pid, mut generation) = controller(&st);
-    let mut restarts = Vec::new();
+    let (restarts, ready) = measure_restarts(domain, &st, &sub, &health)?;
+    let outputs = record_swap(domain, &sub)?;
+    let (gap_ms, missed, duplicated, missed_elsewhere) = swap_ticks(&outputs)?;
+    if !ready.is_empty() {
+        println!(
+            "  of which kill -> new instance up with its ports open: p50 {:.1} ms, max {:.1} ms",
+            quantile(&ready, 0.5),
+            ready.iter().cloned().fold(0.0, f64::max)
+        );
+    }
+    Ok((restarts, gap_ms, missed, duplicated, missed_elsewhere))
+}
+
+/// A failed receive or wait on the probe's subscribers.
+fn probe() -> impl FnOnce(runtime::Error) -> Error {
+    Error::runtime("the bench's probe reading the pipeline")
+}
+
+/// SIGKILLs the controller KILLS times: each time from the kill to the new instance's first
+/// output [s], and to its first health message (process up, ports open) [ms].
+fn measure_restarts(
+    domain: &Domain,
+    st: &PipelineStatus,
+    sub: &runtime::Subscriber<BallTorque>,
+    health: &runtime::Subscriber<shared_types::Health>,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (mut pid, mut generation) = controller(st);
+    let (mut restarts, mut ready) = (Vec::new(), Vec::new());
     for _ in 0..KILLS {
-        while sub.receive().map_err(|e| e.to_string())?.is_some() {}
+        while sub.receive().map_err(probe())?.is_some() {}
         let kill_wall = runtime::clock::wall_ns();
         // SAFETY: a pid the orchestrator reported for its own child.
         unsafe { libc::kill(pid as i32, libc::SIGKILL) };
         let deadline = Instant::now() + Duration::from_secs(5);
         let mut first = None;
         while first.is_none() && Instant::now() < deadline {
-            sub.wait(Duration::from_millis(20))
-                .map_err(|e| e.to_string())?;
-            while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+            sub.wait(Duration::from_millis(20)).map_err(probe())?;
+            while let Some(s) = sub.receive().map_err(probe())? {
                 let h = s.payload().header;
                 if u64::from(h.generation) > generation && first.is_none() {
                     first = Some(h.wall_ns);
                 }
             }
         }
-        let f = first.ok_or("no message from the restarted instance within 5 s")?;
+        let f = first.ok_or_else(|| {
+            Error::service_msg(
+                "stub-controller",
+                "no message from the restarted instance within 5 s",
+            )
+        })?;
         restarts.push(f.saturating_sub(kill_wall) as f64 * 1e-9);
         // The new instance's first health message marks "process up, ports open".
-        while let Some(h) = health.receive().map_err(|e| e.to_string())? {
+        while let Some(h) = health.receive().map_err(probe())? {
             if u64::from(h.payload().header.generation) > generation {
                 ready.push(h.payload().header.wall_ns.saturating_sub(kill_wall) as f64 * 1e-6);
                 break;
             }
         }
-        while health.receive().map_err(|e| e.to_string())?.is_some() {}
+        while health.receive().map_err(probe())?.is_some() {}
         std::thread::sleep(Duration::from_millis(200));
         let st = status(domain)?;
         (pid, generation) = controller(&st);
     }
-    // Hot-swap while recording every output of the service.
-    while sub.receive().map_err(|e| e.to_string())?.is_some() {}
+    Ok((restarts, ready))
+}
+
+/// Hot-swaps the controller while recording every output: (stamp, wall time, generation), until
+/// 300 ms after the swap finished.
+fn record_swap(
+    domain: &Domain,
+    sub: &runtime::Subscriber<BallTorque>,
+) -> Result<Vec<(i64, u64, u32)>> {
+    while sub.receive().map_err(probe())?.is_some() {}
     let id = runtime::control::start_swap(domain, "stub-controller", None, &[])
-        .map_err(|e| e.to_string())?
-        .map_err(|why| format!("swap refused: {why}"))?;
+        .map_err(Error::runtime("requesting the swap"))?
+        .map_err(|why| Error::invalid(format!("swap refused: {why}")))?;
     let mut outputs: Vec<(i64, u64, u32)> = Vec::new();
     let t0 = Instant::now();
     let mut done_at = None;
     while done_at.is_none_or(|t: Instant| t.elapsed() < Duration::from_millis(300)) {
-        sub.wait(Duration::from_millis(10))
-            .map_err(|e| e.to_string())?;
-        while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+        sub.wait(Duration::from_millis(10)).map_err(probe())?;
+        while let Some(s) = sub.receive().map_err(probe())? {
             let m: &BallTorque = s.payload();
             outputs.push((m.header.stamp_ns, m.header.wall_ns, m.header.generation));
         }
         if done_at.is_none()
-            && let Some((swapped, message)) =
-                runtime::control::swap_result(domain, id).map_err(|e| e.to_string())?
+            && let Some((swapped, message)) = runtime::control::swap_result(domain, id)
+                .map_err(Error::runtime("asking the swap's result"))?
         {
             if !swapped {
-                return Err(format!("swap failed: {message}"));
+                return Err(Error::service_msg(
+                    "stub-controller",
+                    format!("swap failed: {message}"),
+                ));
             }
             done_at = Some(Instant::now());
         }
         if t0.elapsed() > Duration::from_secs(30) {
-            return Err("swap did not finish".into());
+            return Err(Error::service_msg(
+                "stub-controller",
+                "swap did not finish in 30 s",
+            ));
         }
     }
+    Ok(outputs)
+}
+
+/// The swap's largest output gap [ms], ticks missed and duplicated across the switch (outputs
+/// of different generations), and ticks missed elsewhere in the window.
+fn swap_ticks(outputs: &[(i64, u64, u32)]) -> Result<(f64, u64, u64, u64)> {
+    let mut outputs = outputs.to_vec();
     outputs.sort_by_key(|o| (o.0, o.2));
     let mut gap_ns = 0u64;
     let (mut missed, mut duplicated, mut missed_elsewhere) = (0u64, 0u64, 0u64);
@@ -239,22 +301,10 @@ fn measure(domain: &Domain) -> Result<Measured, String> {
     }
     let gens: std::collections::BTreeSet<u32> = outputs.iter().map(|o| o.2).collect();
     if gens.len() < 2 {
-        return Err(format!(
-            "the swap's outputs came from generations {gens:?} only"
+        return Err(Error::service_msg(
+            "stub-controller",
+            format!("the swap's outputs came from generations {gens:?} only"),
         ));
     }
-    if !ready.is_empty() {
-        println!(
-            "  of which kill -> new instance up with its ports open: p50 {:.1} ms, max {:.1} ms",
-            quantile(&ready, 0.5),
-            ready.iter().cloned().fold(0.0, f64::max)
-        );
-    }
-    Ok((
-        restarts,
-        gap_ns as f64 * 1e-6,
-        missed,
-        duplicated,
-        missed_elsewhere,
-    ))
+    Ok((gap_ns as f64 * 1e-6, missed, duplicated, missed_elsewhere))
 }

@@ -15,6 +15,7 @@
 //! (non-zero exit) unless the file says `faults = true`.
 
 use crate::config::{Mode, PipelineConfig};
+use crate::error::{ConfigError, Error, Result};
 use crate::metrics::{self, Evaluated, MetricSet, Sense};
 use crate::randomize::{Draws, RandomizeSpec};
 use crate::recording::{Recording, median, quantile};
@@ -102,44 +103,52 @@ pub struct ExperimentFile {
 }
 
 impl ExperimentFile {
-    pub fn load(path: &Path) -> Result<Self, String> {
+    pub fn load(path: &Path) -> std::result::Result<Self, ConfigError> {
+        let err = |line: Option<usize>, key: &str, message: String| ConfigError {
+            file: path.to_path_buf(),
+            line,
+            key: key.to_string(),
+            message,
+        };
         let src = std::fs::read_to_string(path)
-            .map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+            .map_err(|e| err(None, "", format!("cannot read: {e}")))?;
         let f: ExperimentFile = toml::from_str(&src).map_err(|e| {
             let line = e.span().map(|s| src[..s.start].lines().count().max(1));
-            match line {
-                Some(l) => format!("{}:{l}: {}", path.display(), e.message()),
-                None => format!("{}: {}", path.display(), e.message()),
-            }
+            err(line, "", e.message().to_string())
         })?;
         if !(f.experiment.duration_s.is_finite() && f.experiment.duration_s > 0.0) {
-            return Err(format!(
-                "{}: experiment.duration_s must be positive",
-                path.display()
+            return Err(err(
+                None,
+                "experiment.duration_s",
+                "must be positive".into(),
             ));
         }
         if f.experiment.seeds == Some(0) {
-            return Err(format!(
-                "{}: experiment.seeds = 0: an experiment needs at least one seed",
-                path.display()
+            return Err(err(
+                None,
+                "experiment.seeds",
+                "= 0: an experiment needs at least one seed".into(),
             ));
         }
         if let Some(r) = &f.randomize {
-            r.validate()
-                .map_err(|e| format!("{}: {e}", path.display()))?;
+            r.validate().map_err(|e| err(None, "", e))?;
         }
         if f.experiment.first_seed == Some(0) {
-            return Err(format!(
-                "{}: experiment.first_seed must be at least 1",
-                path.display()
+            return Err(err(
+                None,
+                "experiment.first_seed",
+                "must be at least 1".into(),
             ));
         }
         if metrics::lookup(&f.experiment.metrics).is_none() {
-            return Err(format!(
-                "{}: experiment.metrics: unknown metric set '{}' (known: {})",
-                path.display(),
-                f.experiment.metrics,
-                metrics::names().join(", ")
+            return Err(err(
+                None,
+                "experiment.metrics",
+                format!(
+                    "unknown metric set '{}' (known: {})",
+                    f.experiment.metrics,
+                    metrics::names().join(", ")
+                ),
             ));
         }
         Ok(f)
@@ -147,9 +156,12 @@ impl ExperimentFile {
 }
 
 /// `NAME: description` of every experiment file.
-pub fn list() -> Result<Vec<(String, String)>, String> {
+pub fn list() -> Result<Vec<(String, String)>> {
     let mut out = Vec::new();
-    let dir = std::fs::read_dir(EXPERIMENT_DIR).map_err(|e| format!("{EXPERIMENT_DIR}: {e}"))?;
+    let dir = std::fs::read_dir(EXPERIMENT_DIR).map_err(Error::io(
+        "listing (run from the repository root)",
+        Path::new(EXPERIMENT_DIR),
+    ))?;
     for entry in dir.flatten() {
         let p = entry.path();
         if p.extension().is_some_and(|e| e == "toml") {
@@ -233,17 +245,19 @@ fn apply(
     cfg: &mut PipelineConfig,
     overrides: &IndexMap<String, ServiceOverride>,
     file: &Path,
-) -> Result<(), String> {
+) -> Result<()> {
     for (name, o) in overrides {
         let svc = cfg
             .services
             .iter_mut()
             .find(|s| &s.name == name)
             .ok_or_else(|| {
-                format!(
-                    "{}: services.{name}: the pipeline has no such service",
-                    file.display()
-                )
+                Error::Config(ConfigError {
+                    file: file.to_path_buf(),
+                    line: None,
+                    key: format!("services.{name}"),
+                    message: "the pipeline has no such service".into(),
+                })
             })?;
         if let Some(a) = &o.args {
             svc.args = a.clone();
@@ -276,12 +290,15 @@ impl SeedRun {
 }
 
 /// The experiment file of `name` (or the user's `file`).
-fn resolve(name: &str, file: Option<&Path>) -> Result<PathBuf, String> {
+fn resolve(name: &str, file: Option<&Path>) -> Result<PathBuf> {
     if let Some(f) = file {
         return if f.exists() {
             Ok(f.to_path_buf())
         } else {
-            Err(format!("experiment file {} does not exist", f.display()))
+            Err(Error::invalid(format!(
+                "experiment file {} does not exist",
+                f.display()
+            )))
         };
     }
     let file = PathBuf::from(EXPERIMENT_DIR).join(format!("{name}.toml"));
@@ -293,37 +310,35 @@ fn resolve(name: &str, file: Option<&Path>) -> Result<PathBuf, String> {
         .into_iter()
         .map(|(n, _)| n)
         .collect();
-    Err(format!(
+    Err(Error::invalid(format!(
         "no experiment '{name}' ({} does not exist); known: {}",
         file.display(),
         known.join(", ")
-    ))
+    )))
 }
 
 /// Runs an experiment; its outputs are written even when runs failed.
-pub fn run(
-    name: &str,
-    opts: &ExperimentOptions,
-    shutdown: &ShutdownFlag,
-) -> Result<Outcome, String> {
+pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Result<Outcome> {
     let file = resolve(name, opts.file.as_deref())?;
     let exp = ExperimentFile::load(&file)?;
     let mut metric = metrics::lookup(&exp.experiment.metrics).expect("validated");
     if let Some(h) = &opts.hook {
         if !h.applies_to.contains(&exp.experiment.metrics.as_str()) {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "that option applies to experiments with metrics {}; '{name}' has '{}'",
                 h.applies_to.join(" or "),
                 exp.experiment.metrics
-            ));
+            )));
         }
-        metric = metrics::lookup(h.metrics).ok_or("the hook's metric set is unknown")?;
+        metric = metrics::lookup(h.metrics).ok_or_else(|| {
+            Error::invalid(format!("the hook's metric set '{}' is unknown", h.metrics))
+        })?;
     }
     let out = opts
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("target/experiments").join(&exp.experiment.name));
-    std::fs::create_dir_all(&out).map_err(|e| format!("creating {}: {e}", out.display()))?;
+    std::fs::create_dir_all(&out).map_err(Error::io("creating", &out))?;
     let variants: Vec<Variant> = if exp.variant.is_empty() {
         vec![Variant {
             name: String::new(),
@@ -342,7 +357,7 @@ pub fn run(
     for v in &variants {
         for &seed in &seeds {
             if shutdown.requested() {
-                return Err("interrupted".into());
+                return Err(Error::Interrupted);
             }
             let label = if v.name.is_empty() {
                 format!("seed{seed}")
@@ -385,16 +400,18 @@ pub fn run(
         b.finish_and_clear();
     }
     let json = aggregate(&results, metric, &exp.experiment.aggregate);
+    let metrics_json = out.join("metrics.json");
     std::fs::write(
-        out.join("metrics.json"),
+        &metrics_json,
         serde_json::to_string_pretty(&json).expect("json"),
     )
-    .map_err(|e| format!("writing metrics.json: {e}"))?;
+    .map_err(Error::io("writing", &metrics_json))?;
     if seeds.len() >= 5 || exp.randomize.is_some() {
         write_distribution_plot(&out, metric, &results);
     }
     let md = report_md(&exp, metric, &json, &seeds, &results);
-    std::fs::write(out.join("report.md"), md).map_err(|e| format!("writing report.md: {e}"))?;
+    let report = out.join("report.md");
+    std::fs::write(&report, md).map_err(Error::io("writing", &report))?;
     let n_failed = results.values().flatten().filter(|r| r.failed()).count();
     Ok(Outcome {
         dir: out,
@@ -436,10 +453,9 @@ fn run_config(
     seed: u64,
     run_index: u64,
     run_dir: &Path,
-) -> Result<(PipelineConfig, Option<Draws>), String> {
+) -> Result<(PipelineConfig, Option<Draws>)> {
     let (exp, file) = (place.exp, place.file);
-    let mut cfg =
-        PipelineConfig::load(Path::new(&exp.experiment.pipeline)).map_err(|e| e.to_string())?;
+    let mut cfg = PipelineConfig::load(Path::new(&exp.experiment.pipeline))?;
     cfg.mode = Mode::Lockstep;
     cfg.duration_s = exp.experiment.duration_s;
     cfg.seed = seed;
@@ -535,7 +551,7 @@ fn run_seed(
     shutdown: &ShutdownFlag,
     bar: Option<indicatif::ProgressBar>,
     base_s: f64,
-) -> Result<(SeedRun, Option<Evaluated>), String> {
+) -> Result<(SeedRun, Option<Evaluated>)> {
     let (exp, metric) = (place.exp, place.metric);
     let (cfg, plant) = run_config(place, v, seed, run_index, run_dir)?;
     let report = run::run(
@@ -552,7 +568,7 @@ fn run_seed(
         },
     )?;
     if report.interrupted {
-        return Err("interrupted".into());
+        return Err(Error::Interrupted);
     }
     let mut r = SeedRun {
         seed,
@@ -568,10 +584,10 @@ fn run_seed(
     let evaluated = report
         .recording
         .clone()
-        .ok_or("the experiment records nothing (no record topics)".to_string())
+        .ok_or_else(|| Error::invalid("the experiment records nothing (no record topics)"))
         .and_then(|p| Recording::load(&p))
         .and_then(|(mut rec, damage)| match damage {
-            Some(d) => Err(format!("recording damaged: {d}")),
+            Some(d) => Err(Error::recording(format!("damaged: {d}"))),
             None => {
                 rec.seed = Some(seed);
                 rec.context = place.hook.map(|h| h.context.clone());
@@ -952,7 +968,7 @@ fn report_md(
 mod tests {
     use super::*;
 
-    fn file_with(tag: &str, extra: &str) -> (PathBuf, Result<ExperimentFile, String>) {
+    fn file_with(tag: &str, extra: &str) -> (PathBuf, std::result::Result<ExperimentFile, String>) {
         // One folder per file: tests run in parallel and one removes its folder when done.
         let dir = std::env::temp_dir().join(format!("exp-seeds-{}-{tag}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -963,7 +979,7 @@ mod tests {
             metrics::names()[0]
         );
         std::fs::write(&p, src).unwrap();
-        let r = ExperimentFile::load(&p);
+        let r = ExperimentFile::load(&p).map_err(|e| e.to_string());
         (p, r)
     }
 

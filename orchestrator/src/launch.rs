@@ -1,6 +1,7 @@
 //! Starting, watching and stopping service processes.
 
 use crate::config::{Mode, PipelineConfig, ServiceConfig};
+use crate::error::{Error, Result};
 use std::fs::File;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::CommandExt;
@@ -19,13 +20,13 @@ pub fn bin_dir() -> PathBuf {
 }
 
 /// Resolves a service's `bin`: a path if it contains '/', else next to the orchestrator, else PATH.
-pub fn resolve_bin(bin: &str) -> Result<PathBuf, String> {
+pub fn resolve_bin(bin: &str) -> Result<PathBuf> {
     if bin.contains('/') {
         let p = PathBuf::from(bin);
         return if p.is_file() {
             Ok(p)
         } else {
-            Err(format!("executable '{bin}' does not exist"))
+            Err(Error::invalid(format!("executable '{bin}' does not exist")))
         };
     }
     let local = bin_dir().join(bin);
@@ -40,10 +41,10 @@ pub fn resolve_bin(bin: &str) -> Result<PathBuf, String> {
             }
         }
     }
-    Err(format!(
+    Err(Error::invalid(format!(
         "executable '{bin}' not found next to {} nor on PATH (build the workspace: cargo build --release)",
         bin_dir().display()
-    ))
+    )))
 }
 
 /// Environment for one service process.
@@ -192,15 +193,14 @@ pub fn spawn(
     env: &[(String, String)],
     logs: &LogSink,
     generation: u32,
-) -> Result<Managed, String> {
-    std::fs::create_dir_all(&logs.dir)
-        .map_err(|e| format!("creating {}: {e}", logs.dir.display()))?;
+) -> Result<Managed> {
+    std::fs::create_dir_all(&logs.dir).map_err(Error::io("creating", &logs.dir))?;
     let log_path = logs.dir.join(format!("{}.log", svc.name));
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&log_path)
-        .map_err(|e| format!("opening {}: {e}", log_path.display()))?;
+        .map_err(Error::io("opening", &log_path))?;
     // The command line heads each instance's log: what exactly ran (a run's files, its seed).
     let mut file = file;
     let _ = writeln!(
@@ -217,9 +217,10 @@ pub fn spawn(
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .process_group(0);
-    let mut child = cmd
-        .spawn()
-        .map_err(|e| format!("starting service '{}' ({}): {e}", svc.name, bin.display()))?;
+    let mut child = cmd.spawn().map_err(Error::service(
+        &svc.name,
+        format!("starting {}", bin.display()),
+    ))?;
     let out = child.stdout.take().expect("piped stdout");
     let err = child.stderr.take().expect("piped stderr");
     let threads = vec![

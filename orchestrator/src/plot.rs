@@ -1,5 +1,6 @@
 //! PNG line plots for experiment reports (plotters, bitmap backend, a system TTF font).
 
+use crate::error::{Error, Result};
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -28,8 +29,9 @@ const FONT_CANDIDATES: &[&str] = &[
 ];
 
 /// Registers a system font once (plotters' ab_glyph backend has none built in).
-pub(crate) fn ensure_font() -> Result<(), String> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+pub(crate) fn ensure_font() -> Result<()> {
+    // The outcome is cached for every later plot; an error is kept as its message.
+    static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         for p in FONT_CANDIDATES {
             if let Ok(bytes) = std::fs::read(p) {
@@ -44,6 +46,17 @@ pub(crate) fn ensure_font() -> Result<(), String> {
         ))
     })
     .clone()
+    .map_err(|m| Error::Model {
+        what: "loading a font for the plots".into(),
+        source: m.into(),
+    })
+}
+
+/// Maps a plotters error on the PNG at `path` (`.map_err(drawing(path))`).
+pub(crate) fn drawing<E: std::error::Error + Send + Sync + 'static>(
+    path: &Path,
+) -> impl FnOnce(E) -> Error + use<E> {
+    Error::model(format!("drawing {}", path.display()))
 }
 
 const COLORS: [RGBColor; 6] = [
@@ -56,11 +69,11 @@ const COLORS: [RGBColor; 6] = [
 ];
 
 /// Draws panels stacked vertically into one PNG.
-pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<(), String> {
+pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<()> {
     ensure_font()?;
     let h = 320 * panels.len().max(1) as u32;
     let root = BitMapBackend::new(path, (960, h)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    root.fill(&WHITE).map_err(drawing(path))?;
     let areas = root.split_evenly((panels.len().max(1), 1));
     for (panel, area) in panels.iter().zip(areas.iter()) {
         let pts = panel.series.iter().flat_map(|s| s.points.iter());
@@ -83,14 +96,14 @@ pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<(), String> {
             .x_label_area_size(36)
             .y_label_area_size(60)
             .build_cartesian_2d(x0..x1.max(x0 + 1e-9), (y0 - pad)..(y1 + pad))
-            .map_err(|e| e.to_string())?;
+            .map_err(drawing(path))?;
         chart
             .configure_mesh()
             .x_desc(&panel.x_label)
             .y_desc(&panel.y_label)
             .label_style(("sans-serif", 14))
             .draw()
-            .map_err(|e| e.to_string())?;
+            .map_err(drawing(path))?;
         for (i, s) in panel.series.iter().enumerate() {
             let color = COLORS[i % COLORS.len()];
             let width = if s.reference { 1 } else { 2 };
@@ -99,7 +112,7 @@ pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<(), String> {
                     s.points.iter().copied(),
                     color.stroke_width(width),
                 ))
-                .map_err(|e| e.to_string())?
+                .map_err(drawing(path))?
                 .label(&s.label)
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
@@ -111,9 +124,9 @@ pub fn line_plot(path: &Path, panels: &[Panel]) -> Result<(), String> {
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
             .draw()
-            .map_err(|e| e.to_string())?;
+            .map_err(drawing(path))?;
     }
-    root.present().map_err(|e| e.to_string())?;
+    root.present().map_err(drawing(path))?;
     Ok(())
 }
 
@@ -134,11 +147,11 @@ pub struct StripPanel {
 }
 
 /// Draws distribution panels (figures over seeds) in a grid of two columns into one PNG.
-pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
+pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<()> {
     ensure_font()?;
     let rows = panels.len().div_ceil(2).max(1);
     let root = BitMapBackend::new(path, (1200, 300 * rows as u32)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    root.fill(&WHITE).map_err(drawing(path))?;
     let areas = root.split_evenly((rows, 2));
     for (panel, area) in panels.iter().zip(areas.iter()) {
         let vals = panel
@@ -163,7 +176,7 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
             .x_label_area_size(30)
             .y_label_area_size(60)
             .build_cartesian_2d(-0.5..(n - 0.5), (y0 - pad)..(y1 + pad))
-            .map_err(|e| e.to_string())?;
+            .map_err(drawing(path))?;
         let labels: Vec<String> = panel.groups.iter().map(|g| g.label.clone()).collect();
         chart
             .configure_mesh()
@@ -180,7 +193,7 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
             .y_desc(&panel.y_label)
             .label_style(("sans-serif", 13))
             .draw()
-            .map_err(|e| e.to_string())?;
+            .map_err(drawing(path))?;
         for (i, g) in panel.groups.iter().enumerate() {
             let color = COLORS[i % COLORS.len()];
             let k = g.values.len().max(1) as f64;
@@ -194,7 +207,7 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
                     let dx = 0.3 * ((j as f64 + 0.5) / k - 0.5);
                     Circle::new((i as f64 + dx, *v), 4, color.filled())
                 });
-            chart.draw_series(dots).map_err(|e| e.to_string())?;
+            chart.draw_series(dots).map_err(drawing(path))?;
             let mut finite: Vec<f64> = g.values.iter().copied().filter(|v| v.is_finite()).collect();
             if !finite.is_empty() {
                 finite.sort_by(f64::total_cmp);
@@ -204,7 +217,7 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
                         [(i as f64 - 0.25, med), (i as f64 + 0.25, med)],
                         BLACK.stroke_width(3),
                     ))
-                    .map_err(|e| e.to_string())?;
+                    .map_err(drawing(path))?;
             }
         }
         if let Some((y, label)) = &panel.reference {
@@ -213,7 +226,7 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
                     [(-0.5, *y), (n - 0.5, *y)],
                     COLORS[5].stroke_width(1),
                 ))
-                .map_err(|e| e.to_string())?
+                .map_err(drawing(path))?
                 .label(label)
                 .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], COLORS[5]));
             chart
@@ -222,9 +235,9 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<(), String> {
                 .border_style(BLACK)
                 .label_font(("sans-serif", 12))
                 .draw()
-                .map_err(|e| e.to_string())?;
+                .map_err(drawing(path))?;
         }
     }
-    root.present().map_err(|e| e.to_string())?;
+    root.present().map_err(drawing(path))?;
     Ok(())
 }

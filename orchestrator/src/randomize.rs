@@ -201,18 +201,18 @@ pub fn write_run_files(
     draws: &Draws,
     nominal_chair: Option<&Path>,
     run_dir: &Path,
-) -> Result<(PathBuf, Option<PathBuf>), String> {
-    std::fs::create_dir_all(run_dir).map_err(|e| format!("{}: {e}", run_dir.display()))?;
+) -> crate::error::Result<(PathBuf, Option<PathBuf>)> {
+    use crate::error::Error;
+    std::fs::create_dir_all(run_dir).map_err(Error::io("creating", run_dir))?;
     let plant = run_dir.join("plant.toml");
-    std::fs::write(&plant, overlay_toml(draws)).map_err(|e| format!("{}: {e}", plant.display()))?;
+    std::fs::write(&plant, overlay_toml(draws)).map_err(Error::io("writing", &plant))?;
     if !spec.draws_geometry() {
         return Ok((plant, None));
     }
     let mut geometry: toml::Table = match nominal_chair {
         Some(p) => {
-            let src = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let doc: toml::Table =
-                toml::from_str(&src).map_err(|e| format!("{}: {e}", p.display()))?;
+            let src = std::fs::read_to_string(p).map_err(Error::io("reading", p))?;
+            let doc: toml::Table = toml::from_str(&src).map_err(Error::parse(p))?;
             doc.get("geometry")
                 .and_then(|g| g.as_table())
                 .cloned()
@@ -229,9 +229,9 @@ pub fn write_run_files(
     let text = format!(
         "# The drawn chair as the robot measured it (tape measure, std {} m): the nominal chair file of this run.\n{}",
         spec.measurement_std_m,
-        toml::to_string(&doc).map_err(|e| e.to_string())?
+        toml::to_string(&doc).map_err(Error::parse(&measured))?
     );
-    std::fs::write(&measured, text).map_err(|e| format!("{}: {e}", measured.display()))?;
+    std::fs::write(&measured, text).map_err(Error::io("writing", &measured))?;
     Ok((plant, Some(measured)))
 }
 

@@ -5,6 +5,7 @@
 //! The loop only copies the messages out; a writer thread formats and writes them (JSON costs
 //! microseconds per message, and in lockstep every tick waits for the recorder's acknowledgement).
 
+use crate::error::{Error, Result};
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
 use runtime::{ClockMode, Context, Input, LoopSpec, Tick};
@@ -142,11 +143,7 @@ pub struct RecorderSpec {
 
 /// Runs the recorder until the lockstep run ends or `shutdown` is set. Call on its own thread:
 /// iceoryx2 ipc ports are not Send, so everything is created here.
-pub fn run(
-    spec: RecorderSpec,
-    shutdown: ShutdownFlag,
-    progress: Arc<Progress>,
-) -> Result<u64, String> {
+pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) -> Result<u64> {
     let args = RuntimeArgs {
         domain: Some(spec.domain.clone()),
         lockstep: spec.mode == ClockMode::Lockstep,
@@ -155,11 +152,12 @@ pub fn run(
         base_rate_hz: Some(spec.base_rate_hz),
         ..Default::default()
     };
-    let ctx = Context::with_shutdown(RECORDER_NAME, &args, shutdown).map_err(|e| e.to_string())?;
+    let ctx = Context::with_shutdown(RECORDER_NAME, &args, shutdown)
+        .map_err(Error::runtime("starting the recorder"))?;
     let mut streams = Vec::new();
     for (i, t) in spec.topics.iter().enumerate() {
         let type_name = shared_types::topics::find(t)
-            .ok_or(format!("unknown topic '{t}'"))?
+            .ok_or_else(|| Error::invalid(format!("record: unknown topic '{t}'")))?
             .type_name;
         let s = visit_type(
             type_name,
@@ -169,17 +167,16 @@ pub fn run(
                 index: i,
             },
         )
-        .ok_or(format!("no decoder for type '{type_name}'"))?
-        .map_err(|e| e.to_string())?;
+        .ok_or_else(|| Error::invalid(format!("record: no decoder for type '{type_name}'")))?
+        .map_err(Error::runtime(format!("recording topic '{t}'")))?;
         streams.push(s);
     }
-    let file = std::fs::File::create(&spec.out)
-        .map_err(|e| format!("creating {}: {e}", spec.out.display()))?;
+    let file = std::fs::File::create(&spec.out).map_err(Error::io("creating", &spec.out))?;
     let (to_writer, batches) = std::sync::mpsc::sync_channel::<Vec<Entry>>(WRITER_QUEUE_BATCHES);
     let writer = std::thread::Builder::new()
         .name("recorder-writer".into())
         .spawn(move || write_lines(batches, std::io::BufWriter::new(file)))
-        .map_err(|e| format!("starting the recorder's writer thread: {e}"))?;
+        .map_err(Error::io("starting the writer thread of", &spec.out))?;
     let mut batch: Vec<Entry> = Vec::new();
     let mut total = 0u64;
     // False once the writer stopped (an I/O error, reported when it is joined).
@@ -229,16 +226,17 @@ pub fn run(
         mode: spec.mode,
     };
     for s in streams.iter_mut() {
-        s.take(&end, &mut batch).map_err(|e| e.to_string())?;
+        s.take(&end, &mut batch)
+            .map_err(Error::runtime("taking the last messages"))?;
     }
     total += send_batch(&mut batch);
     drop(to_writer);
     let written = writer
         .join()
-        .map_err(|_| "the recorder's writer thread panicked".to_string())?
-        .map_err(|e| format!("writing {}: {e}", spec.out.display()))?;
+        .map_err(|_| Error::invalid("the recorder's writer thread panicked"))?
+        .map_err(Error::io("writing", &spec.out))?;
     debug_assert_eq!(written, total);
-    outcome.map_err(|e| e.to_string())?;
+    outcome.map_err(Error::runtime("the recorder's loop"))?;
     progress.messages.store(written, Ordering::Relaxed);
     Ok(written)
 }

@@ -1,5 +1,6 @@
 //! Reading a run's recording (the recorder's JSON lines) back for metrics and plots.
 
+use crate::error::{Error, Result};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -22,42 +23,38 @@ pub const SETTINGS_DIR: &str = "settings";
 impl Recording {
     /// The resolved settings that service `service` of this recording's run wrote into the run
     /// folder, if it did.
-    pub fn settings_of<T: serde::de::DeserializeOwned>(
-        &self,
-        service: &str,
-    ) -> Option<Result<T, String>> {
+    pub fn settings_of<T: serde::de::DeserializeOwned>(&self, service: &str) -> Option<Result<T>> {
         let dir = self.path.as_ref()?.parent()?;
         let p = dir.join(SETTINGS_DIR).join(format!("{service}.json"));
         p.exists().then(|| {
-            let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
-            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+            let text = std::fs::read_to_string(&p).map_err(Error::io("reading", &p))?;
+            serde_json::from_str(&text).map_err(Error::parse(&p))
         })
     }
 
     /// As [`Recording::settings_of`], failing when the run wrote none (a recording without its
     /// run folder cannot say what ran).
-    pub fn settings<T: serde::de::DeserializeOwned>(&self, service: &str) -> Result<T, String> {
+    pub fn settings<T: serde::de::DeserializeOwned>(&self, service: &str) -> Result<T> {
         self.settings_of(service).unwrap_or_else(|| {
-            Err(format!(
+            Err(Error::recording(format!(
                 "the run of {} left no {SETTINGS_DIR}/{service}.json (its settings) beside it",
                 self.path
                     .as_ref()
                     .map(|p| p.display().to_string())
                     .unwrap_or_else(|| "this recording".into())
-            ))
+            )))
         })
     }
 
     /// The resolved plant (the sim's settings) of the run this recording belongs to.
-    pub fn sim_settings(&self) -> Result<sim::settings::SimSettings, String> {
+    pub fn sim_settings(&self) -> Result<sim::settings::SimSettings> {
         self.settings("sim")
     }
 
     /// Loads a JSON-lines recording. A damaged line (e.g. the last one of a killed run) ends the
     /// read with the messages before it, and is reported by line number.
-    pub fn load(path: &Path) -> Result<(Self, Option<String>), String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("reading {}: {e}", path.display()))?;
+    pub fn load(path: &Path) -> Result<(Self, Option<String>)> {
+        let text = std::fs::read_to_string(path).map_err(Error::io("reading", path))?;
         let mut rec = Recording {
             path: Some(path.to_path_buf()),
             ..Default::default()

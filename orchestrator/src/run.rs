@@ -2,6 +2,7 @@
 //! Ctrl-C / SIGTERM or at the end of the duration, reap every child, clean the domain.
 
 use crate::config::{Mode, PipelineConfig};
+use crate::error::{Error, Result};
 use crate::launch::LogSink;
 use crate::recorder::{self, Progress, RecorderSpec};
 use crate::supervisor::{StopReason, Supervisor};
@@ -82,20 +83,23 @@ const TOOL_NODES: &[&str] = &["tap", "orchestrator-client", "probe"];
 
 /// Refuses a domain that another pipeline uses: two pipelines on one domain would mix their
 /// topics. Tools (tap, status queries) do not count.
-pub fn check_domain_free(domain: &Domain) -> Result<(), String> {
-    domain.cleanup_dead_nodes().map_err(|e| e.to_string())?;
+pub fn check_domain_free(domain: &Domain) -> Result<()> {
+    let listing = || format!("listing the nodes of domain '{}'", domain.name());
+    domain
+        .cleanup_dead_nodes()
+        .map_err(Error::runtime(listing()))?;
     let alive: Vec<(String, i32)> = domain
         .alive_nodes()
-        .map_err(|e| e.to_string())?
+        .map_err(Error::runtime(listing()))?
         .into_iter()
         .filter(|(n, _)| !TOOL_NODES.contains(&n.as_str()))
         .collect();
     if let Some((_, pid)) = alive.iter().find(|(n, _)| n.starts_with("orchestrator")) {
-        return Err(format!(
+        return Err(Error::invalid(format!(
             "domain '{}' is already in use by another orchestrator (pid {pid}); stop it (orchestrator stop --domain {}) or pick another --domain",
             domain.name(),
             domain.name()
-        ));
+        )));
     }
     if alive.is_empty() {
         return Ok(());
@@ -104,33 +108,29 @@ pub fn check_domain_free(domain: &Domain) -> Result<(), String> {
         .iter()
         .map(|(n, p)| format!("{n} (pid {p})"))
         .collect();
-    Err(format!(
+    Err(Error::invalid(format!(
         "domain '{}' is already in use by {} live process(es): {}; stop that pipeline or pick another --domain",
         domain.name(),
         alive.len(),
         who.join(", ")
-    ))
+    )))
 }
 
 pub fn run(
     cfg: &PipelineConfig,
     shutdown: &ShutdownFlag,
     mut opts: RunOptions,
-) -> Result<RunReport, String> {
-    let domain = Domain::resolve(cfg.domain.as_deref()).map_err(|e| e.to_string())?;
+) -> Result<RunReport> {
+    let domain = Domain::resolve(cfg.domain.as_deref())
+        .map_err(Error::runtime("resolving the pipeline's domain"))?;
     // What every service reads and writes, from its binary, before anything starts.
     let flow = crate::wiring::dataflow(cfg)?;
-    crate::wiring::check(&flow).map_err(|problems| {
-        format!(
-            "{}: the wiring check fails (`orchestrator graph {}` draws it):\n  - {}",
-            cfg.file.display(),
-            cfg.file.display(),
-            problems.join("\n  - ")
-        )
+    crate::wiring::check(&flow).map_err(|problems| Error::Wiring {
+        file: cfg.file.clone(),
+        problems,
     })?;
     check_domain_free(&domain)?;
-    std::fs::create_dir_all(&opts.out_dir)
-        .map_err(|e| format!("creating {}: {e}", opts.out_dir.display()))?;
+    std::fs::create_dir_all(&opts.out_dir).map_err(Error::io("creating", &opts.out_dir))?;
     let logs = LogSink {
         dir: opts.out_dir.join("logs"),
         echo: opts.echo_logs,
@@ -146,8 +146,10 @@ pub fn run(
         participants.push(recorder::RECORDER_NAME.into());
     }
     // The control channel doubles as the "one orchestrator per domain" lock.
-    let control =
-        ControlServer::new(&domain).map_err(|e| format!("domain '{}': {e}", domain.name()))?;
+    let control = ControlServer::new(&domain).map_err(Error::runtime(format!(
+        "opening the control channel of domain '{}'",
+        domain.name()
+    )))?;
     // Resolves every binary before starting anything, so a typo does not leave half a pipeline.
     // Each service writes its resolved settings here, for the metrics; none of an earlier run
     // may pass for this run's.
@@ -167,63 +169,27 @@ pub fn run(
     let t0 = Instant::now();
     let progress = Arc::new(Progress::default());
     let rec_shutdown = ShutdownFlag::manual();
-    let rec_thread = recording.as_ref().map(|path| {
-        let spec = RecorderSpec {
-            domain: domain.name().to_string(),
-            mode: to_clock(cfg.mode),
-            base_rate_hz: cfg.base_rate_hz,
-            topics: cfg.record.clone(),
-            out: path.clone(),
-        };
-        let (flag, prog) = (rec_shutdown.clone(), progress.clone());
-        std::thread::spawn(move || recorder::run(spec, flag, prog))
-    });
+    let rec_thread = recording
+        .as_ref()
+        .map(|path| spawn_recorder(cfg, &domain, path, &rec_shutdown, &progress));
     let start_error = sup.start_all().err();
-    let mut reason = StopReason::AllExited;
-    if start_error.is_none() {
-        let deadline = (cfg.mode == Mode::Realtime && cfg.duration_s > 0.0)
-            .then(|| t0 + Duration::from_secs_f64(cfg.duration_s));
-        let mut last_progress = Instant::now();
-        loop {
-            if shutdown.requested() {
-                reason = StopReason::Signal;
-                break;
-            }
-            if deadline.is_some_and(|d| Instant::now() >= d) {
-                reason = StopReason::Duration;
-                break;
-            }
-            if let Some(r) = sup.poll() {
-                reason = r;
-                break;
-            }
-            if let Err(e) = control.poll(|req| sup.handle_request(req)) {
-                tracing::warn!("control channel: {e}");
-            }
-            if let Some(f) = opts.on_progress.as_mut()
-                && last_progress.elapsed() > Duration::from_millis(100)
-            {
-                last_progress = Instant::now();
-                f(progress.elapsed_sim_ns().max(0) as f64 * 1e-9);
-            }
-            if let Some(l) = status_line.as_mut() {
-                l.poll(&sup.slots);
-            }
-            // Short: the restart latency budget is tens of milliseconds.
-            std::thread::sleep(Duration::from_millis(1));
+    let reason = match start_error {
+        None => {
+            let mut watch = Watch {
+                control: &control,
+                shutdown,
+                progress: &progress,
+                status_line: status_line.as_mut(),
+                on_progress: opts.on_progress.as_mut(),
+            };
+            let deadline = (cfg.mode == Mode::Realtime && cfg.duration_s > 0.0)
+                .then(|| t0 + Duration::from_secs_f64(cfg.duration_s));
+            watch.until_stop(&mut sup, deadline)
         }
-    }
+        Some(_) => StopReason::AllExited,
+    };
     if reason == StopReason::LockstepEnded {
-        // Participants leave on their own after the master's end-of-run message.
-        let settle = Instant::now();
-        while settle.elapsed() < Duration::from_secs(5)
-            && sup
-                .slots
-                .iter_mut()
-                .any(|s| s.instance.as_mut().is_some_and(|m| m.poll().is_none()))
-        {
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        settle_participants(&mut sup);
     }
     // Dropped here: its ports must go before the domain is cleaned.
     if let Some(mut l) = status_line.take() {
@@ -253,14 +219,7 @@ pub fn run(
         .filter(|s| s.restarts > 0)
         .map(|s| (s.cfg.name.clone(), s.restarts))
         .collect();
-    let mut recorded = 0;
-    if let Some(t) = rec_thread {
-        match t.join() {
-            Ok(Ok(n)) => recorded = n,
-            Ok(Err(e)) => failures.push(("recorder".into(), e)),
-            Err(_) => failures.push(("recorder".into(), "panicked".into())),
-        }
-    }
+    let recorded = rec_thread.map_or(0, |t| join_recorder(t, &mut failures));
     let wall_s = t0.elapsed().as_secs_f64();
     drop(sup);
     drop(control);
@@ -286,4 +245,95 @@ pub fn run(
             .lockstep_dropped
             .load(std::sync::atomic::Ordering::Relaxed),
     })
+}
+
+/// The recorder runs in a thread of the orchestrator (a lockstep participant of its own).
+fn spawn_recorder(
+    cfg: &PipelineConfig,
+    domain: &Domain,
+    path: &std::path::Path,
+    shutdown: &ShutdownFlag,
+    progress: &Arc<Progress>,
+) -> std::thread::JoinHandle<Result<u64>> {
+    let spec = RecorderSpec {
+        domain: domain.name().to_string(),
+        mode: to_clock(cfg.mode),
+        base_rate_hz: cfg.base_rate_hz,
+        topics: cfg.record.clone(),
+        out: path.to_path_buf(),
+    };
+    let (flag, prog) = (shutdown.clone(), progress.clone());
+    std::thread::spawn(move || recorder::run(spec, flag, prog))
+}
+
+/// Messages the recorder wrote; its failure joins the run's failures.
+fn join_recorder(
+    t: std::thread::JoinHandle<Result<u64>>,
+    failures: &mut Vec<(String, String)>,
+) -> u64 {
+    match t.join() {
+        Ok(Ok(n)) => n,
+        Ok(Err(e)) => {
+            failures.push(("recorder".into(), e.to_string()));
+            0
+        }
+        Err(_) => {
+            failures.push(("recorder".into(), "panicked".into()));
+            0
+        }
+    }
+}
+
+/// Participants leave on their own after the master's end-of-run message: give them 5 s.
+fn settle_participants(sup: &mut Supervisor) {
+    let settle = Instant::now();
+    while settle.elapsed() < Duration::from_secs(5)
+        && sup
+            .slots
+            .iter_mut()
+            .any(|s| s.instance.as_mut().is_some_and(|m| m.poll().is_none()))
+    {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// What the orchestrator's main loop watches while the pipeline runs.
+struct Watch<'a> {
+    control: &'a ControlServer,
+    shutdown: &'a ShutdownFlag,
+    progress: &'a Progress,
+    status_line: Option<&'a mut crate::status_line::StatusLine>,
+    on_progress: Option<&'a mut Box<dyn FnMut(f64)>>,
+}
+
+impl Watch<'_> {
+    /// Supervises until a signal, the deadline, the end of the run or an escalation.
+    fn until_stop(&mut self, sup: &mut Supervisor, deadline: Option<Instant>) -> StopReason {
+        let mut last_progress = Instant::now();
+        loop {
+            if self.shutdown.requested() {
+                return StopReason::Signal;
+            }
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                return StopReason::Duration;
+            }
+            if let Some(r) = sup.poll() {
+                return r;
+            }
+            if let Err(e) = self.control.poll(|req| sup.handle_request(req)) {
+                tracing::warn!("control channel: {e}");
+            }
+            if let Some(f) = self.on_progress.as_mut()
+                && last_progress.elapsed() > Duration::from_millis(100)
+            {
+                last_progress = Instant::now();
+                f(self.progress.elapsed_sim_ns().max(0) as f64 * 1e-9);
+            }
+            if let Some(l) = self.status_line.as_mut() {
+                l.poll(&sup.slots);
+            }
+            // Short: the restart latency budget is tens of milliseconds.
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
 }

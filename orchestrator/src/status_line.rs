@@ -84,12 +84,12 @@ pub struct StatusLine {
 
 impl StatusLine {
     /// Opens the subscribers on the orchestrator's own node (the supervisor's context).
-    pub fn new(ctx: &Context) -> Result<Self, String> {
-        let e = |x: runtime::Error| format!("status line: {x}");
+    pub fn new(ctx: &Context) -> crate::error::Result<Self> {
+        let e = || crate::error::Error::runtime("opening the status line's subscribers");
         Ok(Self {
-            odom: ctx.subscriber(&CHAIR_ODOMETRY, 4).map_err(e)?,
-            params: ctx.subscriber(&CHAIR_PARAMS, 4).map_err(e)?,
-            nav: ctx.subscriber(&NAV_STATUS, 4).map_err(e)?,
+            odom: ctx.subscriber(&CHAIR_ODOMETRY, 4).map_err(e())?,
+            params: ctx.subscriber(&CHAIR_PARAMS, 4).map_err(e())?,
+            nav: ctx.subscriber(&NAV_STATUS, 4).map_err(e())?,
             snap: Snapshot::default(),
             tty: std::io::stdout().is_terminal(),
             started: Instant::now(),

@@ -4,6 +4,7 @@
 //! (status, stop, swap) and performs hot-swaps, make-before-break.
 
 use crate::config::{Group, Mode, PipelineConfig, Restart, ServiceConfig};
+use crate::error::{Error, Result};
 use crate::launch::{self, LogSink, Managed};
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
@@ -127,12 +128,16 @@ pub struct Supervisor<'a> {
     settings_dir: PathBuf,
     participants: Vec<String>,
     swaps: Vec<Swap>,
-    finished_swaps: Vec<(u64, Result<String, String>)>,
+    finished_swaps: Vec<(u64, SwapOutcome)>,
     next_swap_id: u64,
     stop_requested: bool,
     pub failures: Vec<(String, String)>,
     pub started: Instant,
 }
+
+/// How a swap ended, as the control channel reports it: the message of a success or of the
+/// rollback.
+type SwapOutcome = std::result::Result<String, String>;
 
 fn now_stamp(mode: Mode) -> i64 {
     match mode {
@@ -151,31 +156,34 @@ impl<'a> Supervisor<'a> {
         settings_dir: PathBuf,
         participants: Vec<String>,
         shutdown: &ShutdownFlag,
-    ) -> Result<Self, String> {
+    ) -> Result<Self> {
         let args = RuntimeArgs {
             domain: Some(domain.name().into()),
             name: Some("orchestrator".into()),
             ..Default::default()
         };
         let ctx = Context::with_shutdown("orchestrator", &args, shutdown.clone())
-            .map_err(|e| e.to_string())?;
+            .map_err(Error::runtime("opening the supervisor's node"))?;
         let mut slots = Vec::new();
         let mut health = Vec::new();
         let mut ctl = Vec::new();
         for s in &cfg.services {
             let bin =
-                launch::resolve_bin(&s.bin).map_err(|e| format!("service '{}': {e}", s.name))?;
+                launch::resolve_bin(&s.bin).map_err(Error::service(&s.name, "its executable"))?;
             let (hname, hqos) = health_topic(&s.name);
             health.push(
                 ctx.subscriber_named::<Health>(&hname, &hqos, 16)
-                    .map_err(|e| e.to_string())?,
+                    .map_err(Error::runtime(format!("subscribing to {hname}")))?,
             );
             ctl.push(
                 ctx.publisher_named::<ServiceControl>(
                     &format!("{SERVICE_CONTROL_PREFIX}{}", s.name),
                     &SWAP_QOS,
                 )
-                .map_err(|e| e.to_string())?,
+                .map_err(Error::runtime(format!(
+                    "opening the control topic of '{}'",
+                    s.name
+                )))?,
             );
             slots.push(Slot {
                 cfg: s.clone(),
@@ -191,10 +199,12 @@ impl<'a> Supervisor<'a> {
                 last_exit: None,
             });
         }
-        let safety = ctx.publisher(&SAFETY_COMMAND).map_err(|e| e.to_string())?;
+        let safety = ctx
+            .publisher(&SAFETY_COMMAND)
+            .map_err(Error::runtime("opening the safety stop"))?;
         let odom = ctx
             .subscriber(&CHAIR_ODOMETRY, 8)
-            .map_err(|e| e.to_string())?;
+            .map_err(Error::runtime("subscribing to the chair odometry"))?;
         Ok(Self {
             cfg,
             domain,
@@ -232,7 +242,7 @@ impl<'a> Supervisor<'a> {
         env
     }
 
-    fn spawn_slot(&mut self, i: usize) -> Result<(), String> {
+    fn spawn_slot(&mut self, i: usize) -> Result<()> {
         let env = self.service_env(&self.slots[i].cfg, self.slots[i].generation);
         let slot = &mut self.slots[i];
         let t0 = Instant::now();
@@ -253,7 +263,7 @@ impl<'a> Supervisor<'a> {
     }
 
     /// Starts every service in order.
-    pub fn start_all(&mut self) -> Result<(), String> {
+    pub fn start_all(&mut self) -> Result<()> {
         for i in 0..self.slots.len() {
             self.spawn_slot(i)?;
         }
@@ -343,7 +353,18 @@ impl<'a> Supervisor<'a> {
             }
             return None;
         }
-        // Restart intensity: at most max_restarts within the window.
+        self.schedule_restart(i, &name, &desc, &policy)
+    }
+
+    /// Restarts slot `i` after its backoff, unless it went past its restart intensity (at most
+    /// max_restarts within the window): then it is failed, and a critical one stops the pipeline.
+    fn schedule_restart(
+        &mut self,
+        i: usize,
+        name: &str,
+        desc: &str,
+        policy: &crate::config::Policy,
+    ) -> Option<StopReason> {
         let now = Instant::now();
         let window = Duration::from_secs_f64(policy.restart_window_s);
         let slot = &mut self.slots[i];
@@ -359,7 +380,7 @@ impl<'a> Supervisor<'a> {
                 "'{name}' exceeded its restart intensity ({} restarts within {:.1} s); last failure: {desc}",
                 policy.max_restarts, policy.restart_window_s
             );
-            self.failures.push((name.clone(), why.clone()));
+            self.failures.push((name.to_string(), why.clone()));
             if policy.critical {
                 slot.state = SlotState::Failed(why.clone());
                 return Some(StopReason::Escalation(format!("critical service {why}")));
@@ -383,20 +404,24 @@ impl<'a> Supervisor<'a> {
             n + 1
         );
         if policy.group == Group::RestForOne {
-            for j in self.dependents(i) {
-                let dep = self.slots[j].cfg.name.clone();
-                if let Some(m) = self.slots[j].instance.as_mut() {
-                    tracing::warn!("rest_for_one: restarting {dep} with {name}");
-                    m.stop(Duration::from_secs(2));
-                    m.join_logs();
-                }
-                self.slots[j].instance = None;
-                self.slots[j].state = SlotState::Restarting {
-                    at: now + Duration::from_millis(delay_ms),
-                };
-            }
+            self.restart_dependents(i, now + Duration::from_millis(delay_ms));
         }
         None
+    }
+
+    /// rest_for_one: the services started after slot `i` that depend on it restart with it.
+    fn restart_dependents(&mut self, i: usize, at: Instant) {
+        let name = self.slots[i].cfg.name.clone();
+        for j in self.dependents(i) {
+            let dep = self.slots[j].cfg.name.clone();
+            if let Some(m) = self.slots[j].instance.as_mut() {
+                tracing::warn!("rest_for_one: restarting {dep} with {name}");
+                m.stop(Duration::from_secs(2));
+                m.join_logs();
+            }
+            self.slots[j].instance = None;
+            self.slots[j].state = SlotState::Restarting { at };
+        }
     }
 
     /// One supervision step: exits, hangs, restarts, swaps. Returns a reason to stop, if any.
@@ -450,8 +475,8 @@ impl<'a> Supervisor<'a> {
                 self.slots[i].restarts += 1;
                 if let Err(e) = self.spawn_slot(i) {
                     let name = self.slots[i].cfg.name.clone();
-                    self.failures.push((name.clone(), e.clone()));
-                    self.slots[i].state = SlotState::Failed(e.clone());
+                    self.failures.push((name.clone(), e.to_string()));
+                    self.slots[i].state = SlotState::Failed(e.to_string());
                     if self.slots[i].cfg.policy.critical {
                         stop.get_or_insert(StopReason::Escalation(format!(
                             "critical service '{name}' could not be restarted: {e}"
@@ -595,7 +620,9 @@ impl<'a> Supervisor<'a> {
             ControlRequest::Swap { service, bin, set } => {
                 match self.begin_swap(&service, bin.as_deref(), &set) {
                     Ok(swap_id) => ControlReply::SwapStarted { swap_id },
-                    Err(error) => ControlReply::Refused { error },
+                    Err(e) => ControlReply::Refused {
+                        error: e.to_string(),
+                    },
                 }
             }
             ControlRequest::SwapStatus { swap_id } => {
@@ -618,39 +645,43 @@ impl<'a> Supervisor<'a> {
         }
     }
 
-    fn begin_swap(&mut self, name: &str, bin: Option<&str>, set: &[String]) -> Result<u64, String> {
+    fn begin_swap(&mut self, name: &str, bin: Option<&str>, set: &[String]) -> Result<u64> {
         let i = self
             .slots
             .iter()
             .position(|s| s.cfg.name == name)
             .ok_or_else(|| {
-                format!(
+                Error::invalid(format!(
                     "unknown service '{name}' (known: {})",
                     self.slots
                         .iter()
                         .map(|s| s.cfg.name.as_str())
                         .collect::<Vec<_>>()
                         .join(", ")
-                )
+                ))
             })?;
         if self.swaps.iter().any(|s| s.slot == i) {
-            return Err(format!("a swap of '{name}' is already in progress"));
+            return Err(Error::invalid(format!(
+                "a swap of '{name}' is already in progress"
+            )));
         }
         if self.slots[i].state != SlotState::Running || self.slots[i].instance.is_none() {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "'{name}' is not running ({})",
                 self.slots[i].state.name()
-            ));
+            )));
         }
         let mut new_cfg = self.slots[i].cfg.clone();
         let new_bin = match bin {
-            Some(b) => launch::resolve_bin(b).map_err(|e| format!("replacement binary: {e}"))?,
+            Some(b) => {
+                launch::resolve_bin(b).map_err(Error::service(name, "its replacement binary"))?
+            }
             None => self.slots[i].bin.clone(),
         };
         for kv in set {
             let (k, v) = kv
                 .split_once('=')
-                .ok_or_else(|| format!("--set '{kv}' is not key=value"))?;
+                .ok_or_else(|| Error::invalid(format!("--set '{kv}' is not key=value")))?;
             new_cfg.args.push(format!("--{k}"));
             new_cfg.args.push(v.to_string());
         }
@@ -658,7 +689,7 @@ impl<'a> Supervisor<'a> {
         let mut env = self.service_env(&new_cfg, generation);
         env.push(("BALLBOT_STANDBY".into(), "1".into()));
         let new = launch::spawn(&new_cfg, &new_bin, &env, &self.logs, generation)
-            .map_err(|e| format!("replacement failed to start: {e}"))?;
+            .map_err(Error::service(name, "its replacement failed to start"))?;
         let id = self.next_swap_id;
         self.next_swap_id += 1;
         tracing::info!(
@@ -690,116 +721,129 @@ impl<'a> Supervisor<'a> {
     fn poll_swaps(&mut self) {
         let mut i = 0;
         while i < self.swaps.len() {
-            let (slot, generation, phase) = (
-                self.swaps[i].slot,
-                self.swaps[i].generation,
-                self.swaps[i].phase,
-            );
-            let exited = self.swaps[i].new.poll();
-            if exited.is_some() {
-                // Its last lines (why it failed) must be in the log before the tail is read.
-                self.swaps[i].new.join_logs();
+            match self.swap_verdict(i) {
+                Some(r) => {
+                    let sw = self.swaps.remove(i);
+                    let id = sw.id;
+                    let r = self.finish_swap(sw, r);
+                    self.finished_swaps.push((id, r));
+                }
+                None => i += 1,
             }
-            let name = self.slots[slot].cfg.name.clone();
-            let log_tail = || {
-                let p = self.logs.dir.join(format!("{name}.log"));
-                std::fs::read_to_string(&p)
-                    .map(|t| {
-                        t.lines()
-                            .rev()
-                            .take(3)
-                            .collect::<Vec<_>>()
-                            .into_iter()
-                            .rev()
-                            .collect::<Vec<_>>()
-                            .join(" | ")
-                    })
-                    .unwrap_or_default()
-            };
-            let mut result: Option<Result<String, String>> = None;
-            match phase {
-                SwapPhase::Starting | SwapPhase::WarmingUp(_) => {
-                    if let Some(s) = exited {
-                        result = Some(Err(format!(
-                            "rolled back: the replacement {} during {} ({}); the old instance keeps running. Log: {}",
-                            if s.success() { "exited" } else { "crashed" },
-                            if phase == SwapPhase::Starting {
-                                "start-up"
-                            } else {
-                                "warm-up"
-                            },
-                            launch::describe(&s),
-                            log_tail()
-                        )));
-                    } else if phase == SwapPhase::Starting
-                        && self.swaps[i].started.elapsed() > SWAP_START_TIMEOUT
-                    {
-                        result = Some(Err(format!(
-                            "rolled back: the replacement did not come up in standby within {SWAP_START_TIMEOUT:?}"
-                        )));
-                    } else if let SwapPhase::WarmingUp(t) = phase
-                        && t.elapsed() > SWAP_WARMUP
-                    {
-                        self.send_ctl(slot, control_command::HANDOVER, generation);
-                        self.swaps[i].phase = SwapPhase::HandingOver(Instant::now());
-                    }
-                }
-                SwapPhase::HandingOver(t) => {
-                    if let Some(s) = exited {
-                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
-                        result = Some(Err(format!(
-                            "rolled back: the replacement crashed during the handover ({}); the old instance resumed",
-                            launch::describe(&s)
-                        )));
-                    } else if t.elapsed() > SWAP_HANDOVER_TIMEOUT {
-                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
-                        result = Some(Err("rolled back: the replacement did not take over within the handover timeout; the old instance resumed".into()));
-                    }
-                }
-                SwapPhase::Probation(t) => {
-                    if let Some(s) = exited {
-                        self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
-                        result = Some(Err(format!(
-                            "rolled back: the replacement crashed right after the switch ({}); the old instance resumed",
-                            launch::describe(&s)
-                        )));
-                    } else if t.elapsed() > SWAP_PROBATION {
-                        result = Some(Ok(String::new()));
-                    }
+        }
+    }
+
+    /// The last three lines of a service's log, for a rollback message.
+    fn log_tail(&self, name: &str) -> String {
+        let p = self.logs.dir.join(format!("{name}.log"));
+        std::fs::read_to_string(&p)
+            .map(|t| {
+                let mut last: Vec<&str> = t.lines().rev().take(3).collect();
+                last.reverse();
+                last.join(" | ")
+            })
+            .unwrap_or_default()
+    }
+
+    /// Moves swap `i` through its phases (start-up, warm-up, handover, probation); its outcome
+    /// once it is over.
+    fn swap_verdict(&mut self, i: usize) -> Option<SwapOutcome> {
+        let (slot, generation, phase) = (
+            self.swaps[i].slot,
+            self.swaps[i].generation,
+            self.swaps[i].phase,
+        );
+        let exited = self.swaps[i].new.poll();
+        if exited.is_some() {
+            // Its last lines (why it failed) must be in the log before the tail is read.
+            self.swaps[i].new.join_logs();
+        }
+        let name = self.slots[slot].cfg.name.clone();
+        let log_tail = || self.log_tail(&name);
+        let mut result: Option<SwapOutcome> = None;
+        match phase {
+            SwapPhase::Starting | SwapPhase::WarmingUp(_) => {
+                if let Some(s) = exited {
+                    result = Some(Err(format!(
+                        "rolled back: the replacement {} during {} ({}); the old instance keeps running. Log: {}",
+                        if s.success() { "exited" } else { "crashed" },
+                        if phase == SwapPhase::Starting {
+                            "start-up"
+                        } else {
+                            "warm-up"
+                        },
+                        launch::describe(&s),
+                        log_tail()
+                    )));
+                } else if phase == SwapPhase::Starting
+                    && self.swaps[i].started.elapsed() > SWAP_START_TIMEOUT
+                {
+                    result = Some(Err(format!(
+                        "rolled back: the replacement did not come up in standby within {SWAP_START_TIMEOUT:?}"
+                    )));
+                } else if let SwapPhase::WarmingUp(t) = phase
+                    && t.elapsed() > SWAP_WARMUP
+                {
+                    self.send_ctl(slot, control_command::HANDOVER, generation);
+                    self.swaps[i].phase = SwapPhase::HandingOver(Instant::now());
                 }
             }
-            if let Some(r) = result {
-                let sw = self.swaps.remove(i);
-                let id = sw.id;
-                let r = match r {
-                    Ok(_) => {
-                        // Make-before-break done: the old instance goes, the new one is the service.
-                        if let Some(mut old) = self.slots[slot].instance.take() {
-                            old.stop(Duration::from_secs(3));
-                            old.join_logs();
-                        }
-                        let s = &mut self.slots[slot];
-                        s.instance = Some(sw.new);
-                        s.generation = sw.generation;
-                        s.cfg = sw.new_cfg.clone();
-                        s.bin = sw.new_bin.clone();
-                        s.last_health = None;
-                        s.spawned_at = Instant::now();
-                        let m = format!("swapped '{name}' to generation {}", sw.generation);
-                        tracing::info!("swap {}: {m}", sw.id);
-                        Ok(m)
-                    }
-                    Err(e) => {
-                        let mut new = sw.new;
-                        new.stop(Duration::from_secs(2));
-                        new.join_logs();
-                        tracing::warn!("swap {id} of {name}: {e}");
-                        Err(e)
-                    }
-                };
-                self.finished_swaps.push((id, r));
-            } else {
-                i += 1;
+            SwapPhase::HandingOver(t) => {
+                if let Some(s) = exited {
+                    self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                    result = Some(Err(format!(
+                        "rolled back: the replacement crashed during the handover ({}); the old instance resumed",
+                        launch::describe(&s)
+                    )));
+                } else if t.elapsed() > SWAP_HANDOVER_TIMEOUT {
+                    self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                    result = Some(Err("rolled back: the replacement did not take over within the handover timeout; the old instance resumed".into()));
+                }
+            }
+            SwapPhase::Probation(t) => {
+                if let Some(s) = exited {
+                    self.send_ctl(slot, control_command::RESUME, self.slots[slot].generation);
+                    result = Some(Err(format!(
+                        "rolled back: the replacement crashed right after the switch ({}); the old instance resumed",
+                        launch::describe(&s)
+                    )));
+                } else if t.elapsed() > SWAP_PROBATION {
+                    result = Some(Ok(String::new()));
+                }
+            }
+        }
+        result
+    }
+
+    /// Ends a swap: on success the old instance goes and the new one is the service (make before
+    /// break); on a rollback the replacement goes.
+    fn finish_swap(&mut self, sw: Swap, r: SwapOutcome) -> SwapOutcome {
+        let (slot, id) = (sw.slot, sw.id);
+        let name = self.slots[slot].cfg.name.clone();
+        match r {
+            Ok(_) => {
+                // Make-before-break done: the old instance goes, the new one is the service.
+                if let Some(mut old) = self.slots[slot].instance.take() {
+                    old.stop(Duration::from_secs(3));
+                    old.join_logs();
+                }
+                let s = &mut self.slots[slot];
+                s.instance = Some(sw.new);
+                s.generation = sw.generation;
+                s.cfg = sw.new_cfg.clone();
+                s.bin = sw.new_bin.clone();
+                s.last_health = None;
+                s.spawned_at = Instant::now();
+                let m = format!("swapped '{name}' to generation {}", sw.generation);
+                tracing::info!("swap {}: {m}", sw.id);
+                Ok(m)
+            }
+            Err(e) => {
+                let mut new = sw.new;
+                new.stop(Duration::from_secs(2));
+                new.join_logs();
+                tracing::warn!("swap {id} of {name}: {e}");
+                Err(e)
             }
         }
     }

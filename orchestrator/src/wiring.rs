@@ -10,6 +10,7 @@
 //! It costs one short process per service (no iceoryx2, a few milliseconds) per run.
 
 use crate::config::PipelineConfig;
+use crate::error::{Error, Result};
 use crate::launch;
 use nodekit::{Declaration, Port, Ports};
 use shared_types::topics::{self, SAFETY_COMMAND};
@@ -41,8 +42,8 @@ pub struct Dataflow {
 pub fn describe_service(
     cfg: &PipelineConfig,
     svc: &crate::config::ServiceConfig,
-) -> Result<Declaration, String> {
-    let bin = launch::resolve_bin(&svc.bin).map_err(|e| format!("service '{}': {e}", svc.name))?;
+) -> Result<Declaration> {
+    let bin = launch::resolve_bin(&svc.bin).map_err(Error::service(&svc.name, "its executable"))?;
     let env = launch::service_env(
         cfg,
         svc,
@@ -58,43 +59,54 @@ pub fn describe_service(
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .map_err(|e| format!("service '{}': starting {}: {e}", svc.name, bin.display()))?;
+        .map_err(Error::service(
+            &svc.name,
+            format!("starting {} --describe", bin.display()),
+        ))?;
     // A binary that does not know --describe might just run: it gets a few seconds.
     let t0 = Instant::now();
-    while child.try_wait().map_err(|e| e.to_string())?.is_none() {
+    let waiting = || format!("waiting for {} --describe", bin.display());
+    while child
+        .try_wait()
+        .map_err(Error::service(&svc.name, waiting()))?
+        .is_none()
+    {
         if t0.elapsed() > Duration::from_secs(10) {
             let _ = child.kill();
             let _ = child.wait();
-            return Err(format!(
-                "service '{}': `{} --describe` did not answer within 10 s (every service runs on nodekit::Node, whose binaries answer it)",
-                svc.name,
-                bin.display()
+            return Err(Error::service_msg(
+                &svc.name,
+                format!(
+                    "`{} --describe` did not answer within 10 s (every service runs on nodekit::Node, whose binaries answer it)",
+                    bin.display()
+                ),
             ));
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    let out = child.wait_with_output().map_err(|e| e.to_string())?;
+    let out = child
+        .wait_with_output()
+        .map_err(Error::service(&svc.name, waiting()))?;
     let stderr = String::from_utf8_lossy(&out.stderr);
     if !out.status.success() {
-        return Err(format!(
-            "service '{}' refuses its configuration: {}",
-            svc.name,
-            stderr.trim()
+        return Err(Error::service_msg(
+            &svc.name,
+            format!("refuses its configuration: {}", stderr.trim()),
         ));
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(text.trim()).map_err(|e| {
+    serde_json::from_str(text.trim()).map_err(Error::service(
+        &svc.name,
         format!(
-            "service '{}': `{} --describe` printed no declaration ({e}): {}",
-            svc.name,
+            "`{} --describe` printed no declaration: '{}'",
             bin.display(),
             text.trim()
-        )
-    })
+        ),
+    ))
 }
 
 /// The dataflow of `cfg`: every service described, plus the orchestrator's own ports.
-pub fn dataflow(cfg: &PipelineConfig) -> Result<Dataflow, String> {
+pub fn dataflow(cfg: &PipelineConfig) -> Result<Dataflow> {
     let mut nodes = Vec::new();
     for svc in &cfg.services {
         nodes.push(describe_service(cfg, svc)?);
@@ -173,7 +185,7 @@ fn divides(base_hz: f64, rate_hz: f64) -> bool {
 /// The wiring check: every input has a producer in the pipeline (or is optional, or comes from
 /// outside), of the same type as the catalogue's; a topic has one producer; every rate divides
 /// the base rate. Every problem is listed, each naming the services and the topic.
-pub fn check(d: &Dataflow) -> Result<(), Vec<String>> {
+pub fn check(d: &Dataflow) -> std::result::Result<(), Vec<String>> {
     let mut problems = Vec::new();
     for n in &d.nodes {
         if !divides(d.base_rate_hz, n.ports.rate_hz) && n.service != ORCHESTRATOR {

@@ -58,13 +58,17 @@ pub fn main(args: Args) -> ExitCode {
 }
 
 /// The shipped pipelines, in a fixed order.
-pub fn shipped_pipelines() -> Result<Vec<PathBuf>, String> {
+pub fn shipped_pipelines() -> crate::error::Result<Vec<PathBuf>> {
     let mut files = vec![
         PathBuf::from(super::DEFAULT_PIPELINE),
         PathBuf::from("config/stub.toml"),
     ];
-    let mut more: Vec<PathBuf> = std::fs::read_dir("config/pipelines")
-        .map_err(|e| format!("config/pipelines: {e} (run from the repository root)"))?
+    let dir = Path::new("config/pipelines");
+    let mut more: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(crate::error::Error::io(
+            "listing (run from the repository root)",
+            dir,
+        ))?
         .flatten()
         .map(|e| e.path())
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
@@ -82,7 +86,7 @@ fn topic_table(write: Option<&Path>) -> ExitCode {
     };
     for f in files {
         let flow = PipelineConfig::load(&f)
-            .map_err(|e| e.to_string())
+            .map_err(crate::error::Error::from)
             .and_then(|c| wiring::dataflow(&c));
         match flow {
             Ok(d) => flows.push(d),

@@ -14,6 +14,7 @@
 
 use super::pushing::smooth_zero_phase;
 use super::{Evaluated, MetricSet, Sense};
+use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 use std::f64::consts::{PI, TAU};
@@ -314,7 +315,7 @@ fn interp(series: &[(f64, f64)], t: f64) -> f64 {
 
 /// The run's truth chair (parameters and geometry), from the plant the sim wrote into the run
 /// folder.
-pub fn truth_chair(rec: &Recording) -> Result<(TruthParams, ChairGeometry), String> {
+pub fn truth_chair(rec: &Recording) -> Result<(TruthParams, ChairGeometry)> {
     let s = rec.sim_settings()?;
     Ok((s.plant.chair, s.plant.geometry))
 }
@@ -351,7 +352,7 @@ impl CommandPath {
         start: [f64; 3],
         t0: f64,
         t1: f64,
-    ) -> Result<Self, String> {
+    ) -> Result<Self> {
         let n = ((t1 - t0) / REF_DT_S).ceil().max(1.0) as usize;
         let mut p = CommandPath {
             s_m: Vec::with_capacity(n + 1),
@@ -365,14 +366,14 @@ impl CommandPath {
             let t = t0 + k as f64 * REF_DT_S;
             let (v, w) = (interp(cmd_v, t), interp(cmd_w, t));
             if v.abs() < STILL_MPS && w.abs() > 1e-6 {
-                return Err(format!(
+                return Err(Error::recording(format!(
                     "cmd/velocity turns at standstill at t = {t:.2} s (omega {w} rad/s, v {v} m/s): the smoothness drive needs a path, with no turn in place"
-                ));
+                )));
             }
             if v < -STILL_MPS {
-                return Err(format!(
+                return Err(Error::recording(format!(
                     "cmd/velocity reverses at t = {t:.2} s: the smoothness drive must go forward"
-                ));
+                )));
             }
             p.s_m.push(s);
             p.x_m.push(x);
@@ -521,7 +522,7 @@ pub fn simulate_reference(
     path: &CommandPath,
     v_ref: &[f64],
     t0: f64,
-) -> Result<ReferenceRun, String> {
+) -> Result<ReferenceRun> {
     let n = v_ref.len();
     // Reference arc length, pose and rates on the grid.
     let mut s = 0.0;
@@ -588,7 +589,7 @@ pub fn simulate_reference(
         out.omega_radps.push(st.omega_radps);
         st = model
             .step_rk4(&st, input, REF_DT_S)
-            .map_err(|e| format!("reference chair: {e}"))?;
+            .map_err(Error::model("integrating the reference chair"))?;
     }
     // Deviation on a 0.1 s subsample (the path's nearest-point search is linear).
     out.path_dev_max_m = (0..n)
@@ -626,7 +627,7 @@ fn rms_from(t: &[f64], y: &[f64], t_from: f64) -> f64 {
 /// Low-pass cutoff of the smoothness metric (model notes section 4), Hz.
 pub const SMOOTHNESS_CUTOFF_HZ: f64 = 5.0;
 
-fn smoothness(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn smoothness(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let (params, geometry) = truth_chair(rec)?;
     evaluate_smoothness(rec, &params, &geometry)
 }
@@ -636,26 +637,30 @@ pub fn evaluate_smoothness(
     rec: &Recording,
     params: &TruthParams,
     geometry: &ChairGeometry,
-) -> Result<Evaluated, String> {
+) -> Result<Evaluated> {
     let v = rec.series("truth/chair", "/v_mps");
     let w = rec.series("truth/chair", "/omega_radps");
     let px = rec.series("truth/chair", "/pose/0");
     let py = rec.series("truth/chair", "/pose/1");
     let ph = rec.series("truth/chair", "/pose/2");
     if v.len() < 10 || w.len() != v.len() || px.len() != v.len() || ph.len() != v.len() {
-        return Err("truth/chair missing or incomplete in the recording".into());
+        return Err(Error::recording(
+            "truth/chair missing or incomplete in the recording",
+        ));
     }
     let cmd_v = rec.series("cmd/velocity", "/v_mps");
     let cmd_w = rec.series("cmd/velocity", "/omega_radps");
     if cmd_v.is_empty() || cmd_w.len() != cmd_v.len() {
-        return Err("cmd/velocity missing in the recording (no teleop commands)".into());
+        return Err(Error::recording(
+            "cmd/velocity missing in the recording (no teleop commands)",
+        ));
     }
     let t_motion = cmd_v
         .iter()
         .zip(&cmd_w)
         .find(|((_, a), (_, b))| a.abs() > 1e-9 || b.abs() > 1e-9)
         .map(|p| p.0.0)
-        .ok_or("cmd/velocity never commands motion")?;
+        .ok_or_else(|| Error::recording("cmd/velocity never commands motion"))?;
     // The reference starts from rest at the command sample before the first motion.
     let t0 = cmd_v
         .iter()
@@ -665,13 +670,14 @@ pub fn evaluate_smoothness(
     let t: Vec<f64> = v.iter().map(|p| p.0).collect();
     let t_end = *t.last().unwrap_or(&t0);
     if t_end <= t0 + 1.0 {
-        return Err(format!(
+        return Err(Error::recording(format!(
             "the run ends at {t_end:.1} s, before the drive (from {t0:.1} s)"
-        ));
+        )));
     }
     let start = [interp(&px, t0), interp(&py, t0), interp(&ph, t0)];
     let path = CommandPath::integrate(&cmd_v, &cmd_w, start, t0, t_end)?;
-    let model = TruthModel::new(*params, *geometry).map_err(|e| format!("truth chair: {e}"))?;
+    let model =
+        TruthModel::new(*params, *geometry).map_err(Error::model("the run's truth chair"))?;
     let n = path.s_m.len() - 1;
     let mj = simulate_reference(
         &model,
@@ -819,11 +825,13 @@ pub struct ComplianceTrace {
 }
 
 impl ComplianceTrace {
-    pub fn from_recording(rec: &Recording) -> Result<Self, String> {
+    pub fn from_recording(rec: &Recording) -> Result<Self> {
         let robot = rec.topic("truth/robot");
         let chair = rec.topic("truth/chair");
         if robot.len() < 10 || chair.len() < 10 {
-            return Err("truth/robot or truth/chair missing in the recording".into());
+            return Err(Error::recording(
+                "truth/robot or truth/chair missing in the recording",
+            ));
         }
         let f = |m: &serde_json::Value, p: &str| m.pointer(p).and_then(|v| v.as_f64());
         let mut tr = ComplianceTrace::default();
@@ -849,9 +857,9 @@ impl ComplianceTrace {
                 f(c, "/v_mps"),
                 f(c, "/omega_radps"),
             ) else {
-                return Err(format!(
+                return Err(Error::recording(format!(
                     "truth/robot or truth/chair at t = {t} s lacks a field"
-                ));
+                )));
             };
             tr.t_s.push(*t);
             tr.ball_vel_mps.push(bv);
@@ -862,7 +870,9 @@ impl ComplianceTrace {
             tr.omega_radps.push(w);
         }
         if tr.t_s.len() < 10 {
-            return Err("truth/robot and truth/chair share too few stamps".into());
+            return Err(Error::recording(
+                "truth/robot and truth/chair share too few stamps",
+            ));
         }
         Ok(tr)
     }
@@ -1027,7 +1037,7 @@ pub fn f_min_statics(
     )
 }
 
-fn compliance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn compliance(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let (params, geometry) = truth_chair(rec)?;
     evaluate_compliance(rec, &params, &geometry)
 }
@@ -1044,7 +1054,7 @@ pub fn evaluate_compliance(
     rec: &Recording,
     params: &TruthParams,
     geometry: &ChairGeometry,
-) -> Result<Evaluated, String> {
+) -> Result<Evaluated> {
     let handle_offset_m = geometry.handle_offset_m;
     let tr = ComplianceTrace::from_recording(rec)?;
     let force: Vec<(f64, [f64; 2])> = tr
@@ -1073,9 +1083,9 @@ pub fn evaluate_compliance(
     let mut recoveries = Vec::new();
     for (axis, name) in [(0usize, "x"), (1, "y")] {
         let Some(p) = impulse(axis) else {
-            return Err(format!(
+            return Err(Error::recording(format!(
                 "no {name} push (under {RAMP_MIN_S} s) in truth/robot body_force_n"
-            ));
+            )));
         };
         let (dr, dc, ratio) = transmission(&tr, &p, handle_offset_m, AFTER_PUSH_S);
         // The recovery window ends at the next push (of any kind), the next change of the
@@ -1125,7 +1135,9 @@ pub fn evaluate_compliance(
         .map(|p| interp(&heights, p.start_s + 1.0))
         .unwrap_or(f64::NAN);
     if !push_height.is_finite() {
-        return Err("sim/disturbance (the push height) missing in the recording".into());
+        return Err(Error::recording(
+            "sim/disturbance (the push height) missing in the recording",
+        ));
     }
     let (fx, fy) = f_min_statics(params, geometry, push_height);
     ev.metrics.insert("f_min_x_statics_n".into(), fx);
@@ -1276,14 +1288,16 @@ pub fn lateral_lean(lean_i: [f64; 2], yaw_rad: f64) -> f64 {
     -yaw_rad.sin() * lean_i[0] + yaw_rad.cos() * lean_i[1]
 }
 
-fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let lx = rec.series("truth/robot", "/com_lean_rad/0");
     let ly = rec.series("truth/robot", "/com_lean_rad/1");
     let yaw = rec.series("truth/robot", "/yaw_rad");
     let heading = rec.series("truth/chair", "/pose/2");
     let w = rec.series("truth/chair", "/omega_radps");
     if lx.len() < 10 || ly.len() != lx.len() || yaw.len() != lx.len() || w.len() < 10 {
-        return Err("truth/robot or truth/chair missing in the recording".into());
+        return Err(Error::recording(
+            "truth/robot or truth/chair missing in the recording",
+        ));
     }
     let cmd_w = rec.series("cmd/velocity", "/omega_radps");
     let cmd_lat = rec.series("robot/lean_cmd", "/com_lean_body_rad/1");
@@ -1291,7 +1305,7 @@ fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated, Str
     // The turn: from the first sample of a nonzero omega command to its last.
     let turning: Vec<&(f64, f64)> = cmd_w.iter().filter(|(_, x)| x.abs() > 1e-9).collect();
     let (Some(first), Some(last)) = (turning.first(), turning.last()) else {
-        return Err("no turn in cmd/velocity".into());
+        return Err(Error::recording("no turn in cmd/velocity"));
     };
     let (t_on, t_off) = (first.0, last.0);
     // The hold: where the command is at its largest magnitude.
@@ -1578,7 +1592,7 @@ mod tests {
         let still = vec![(0.0, 0.0), (10.0, 0.0)];
         let turn = vec![(0.0, 0.0), (1.0, 0.3), (10.0, 0.3)];
         let e = CommandPath::integrate(&still, &turn, [0.0; 3], 0.0, 10.0).unwrap_err();
-        assert!(e.contains("turn in place"), "{e}");
+        assert!(e.to_string().contains("turn in place"), "{e}");
     }
 
     /// A recording with the given chair trace at 100 Hz and the command at 50 Hz.
@@ -1755,7 +1769,7 @@ mod tests {
             m["body_force_n"] = json!([0.0, 0.0, 0.0]);
         }
         let e = evaluate_compliance(&quiet, &p, &g).unwrap_err();
-        assert!(e.contains("no x push"), "{e}");
+        assert!(e.to_string().contains("no x push"), "{e}");
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod navigation;
 pub mod pushing;
 pub mod robot;
 
+use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 use std::collections::BTreeMap;
@@ -45,7 +46,7 @@ pub struct MetricSet {
     pub senses: &'static [(&'static str, Sense)],
     /// Why a figure can come out NaN: the failure reason reported for that seed.
     pub why_nan: &'static [(&'static str, &'static str)],
-    pub compute: fn(&Recording, f64) -> Result<Evaluated, String>,
+    pub compute: fn(&Recording, f64) -> Result<Evaluated>,
 }
 
 const STUB_SETS: &[MetricSet] = &[MetricSet {
@@ -107,10 +108,10 @@ pub fn names() -> Vec<&'static str> {
     all().map(|s| s.name).collect()
 }
 
-fn stub_balance(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn stub_balance(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let lean = rec.series("robot/state", "/lean_rad/0");
     if lean.is_empty() {
-        return Err("no robot/state in the recording".into());
+        return Err(Error::recording("no robot/state in the recording"));
     }
     let deg: Vec<(f64, f64)> = lean.iter().map(|(t, v)| (*t, v.to_degrees())).collect();
     let max = deg.iter().map(|(_, v)| v.abs()).fold(0.0, f64::max);

@@ -16,6 +16,7 @@ type Polyline = Vec<(f64, f64)>;
 
 use super::pushing::smooth_zero_phase;
 use super::{Evaluated, MetricSet, Sense};
+use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 use planner::{DistanceField, Footprint, FootprintConfig, Grid, Pose2, wrap_angle};
@@ -130,14 +131,22 @@ pub const SETS: &[MetricSet] = &[
 /// Metric sets `--map` replaces.
 const MAP_EXPERIMENTS: &[&str] = &["navigation", "navigation_random"];
 
-fn user_map(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
-    let c = rec
-        .context
-        .as_ref()
-        .ok_or("navigation_map needs the map from the command line (experiment NAME --map FILE)")?;
-    let path = PathBuf::from(c["map"].as_str().ok_or("context without a map")?);
-    let pose = |k: &str| pose_of(c, &format!("/{k}")).ok_or(format!("context without {k}"));
-    let grid = planner::load_map(&path).map_err(|e| e.to_string())?;
+fn user_map(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
+    let c = rec.context.as_ref().ok_or_else(|| {
+        Error::recording(
+            "navigation_map needs the map from the command line (experiment NAME --map FILE)",
+        )
+    })?;
+    let path = PathBuf::from(
+        c["map"]
+            .as_str()
+            .ok_or_else(|| Error::recording("context without a map"))?,
+    );
+    let pose = |k: &str| {
+        pose_of(c, &format!("/{k}")).ok_or_else(|| Error::recording(format!("context without {k}")))
+    };
+    let grid = planner::load_map(&path)
+        .map_err(Error::model(format!("loading the map {}", path.display())))?;
     let label = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -151,17 +160,21 @@ fn user_map(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
     )
 }
 
-fn parse_pose_arg(s: &str, what: &str) -> Result<Pose2, String> {
+fn parse_pose_arg(s: &str, what: &str) -> Result<Pose2> {
     let v: Vec<f64> = s
         .split(',')
         .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("--{what} '{s}': expected x,y,heading (m, m, rad), e.g. 1.2,4.0,0"))?;
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| {
+            Error::invalid(format!(
+                "--{what} '{s}': expected x,y,heading (m, m, rad), e.g. 1.2,4.0,0"
+            ))
+        })?;
     match v[..] {
         [x, y, h] if v.iter().all(|c| c.is_finite()) => Ok(Pose2::new(x, y, h)),
-        _ => Err(format!(
+        _ => Err(Error::invalid(format!(
             "--{what} '{s}': expected three finite numbers x,y,heading"
-        )),
+        ))),
     }
 }
 
@@ -215,56 +228,64 @@ pub fn user_map_hook(
     map: &Path,
     start: Option<&str>,
     goal: Option<&str>,
-) -> Result<crate::experiment::RunHook, String> {
-    let map = std::fs::canonicalize(map).map_err(|e| format!("--map {}: {e}", map.display()))?;
-    let grid = planner::load_map(&map).map_err(|e| e.to_string())?;
+) -> Result<crate::experiment::RunHook> {
+    let map = std::fs::canonicalize(map).map_err(Error::io("--map: resolving", map))?;
+    let grid = planner::load_map(&map)
+        .map_err(Error::model(format!("--map: loading {}", map.display())))?;
     let beside = map.with_extension("toml");
     let scenario = if beside.is_file() {
-        Some(planner::Scenario::load(&beside).map_err(|e| e.to_string())?)
+        Some(
+            planner::Scenario::load(&beside).map_err(Error::model(format!(
+                "loading the scenario {}",
+                beside.display()
+            )))?,
+        )
     } else {
         None
     };
-    let pick = |arg: Option<&str>, what: &str, from: Option<Pose2>| -> Result<Pose2, String> {
+    let pick = |arg: Option<&str>, what: &str, from: Option<Pose2>| -> Result<Pose2> {
         match (arg, from) {
             (Some(s), _) => parse_pose_arg(s, what),
             (None, Some(p)) => Ok(p),
-            (None, None) => Err(format!(
+            (None, None) => Err(Error::invalid(format!(
                 "--map {}: give --{what} x,y,heading (no scenario {} beside the map)",
                 map.display(),
                 beside.display()
-            )),
+            ))),
         }
     };
     let start = pick(start, "start", scenario.map(|s| s.start_pose()))?;
     let goal = pick(goal, "goal", scenario.map(|s| s.goal_pose()))?;
-    let fp = Footprint::new(FootprintConfig::default()).map_err(|e| e.to_string())?;
+    let fp = Footprint::new(FootprintConfig::default())
+        .map_err(Error::model("the default footprint"))?;
     for (what, p) in [("start", &start), ("goal", &goal)] {
         let c = fp.exact_clearance_m(&grid, p, 1.0);
         if c <= 0.0 {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "--map {}: the footprint (chair + robot) at the {what} ({:.2}, {:.2}, {:.2}) touches an obstacle or leaves the map",
                 map.display(),
                 p.x_m,
                 p.y_m,
                 p.heading_rad
-            ));
+            )));
         }
     }
     let cfg = match Path::new("config/planner.toml") {
         p if p.is_file() => {
             planner::node::PlannerFile::load(p)
-                .map_err(|e| e.to_string())?
+                .map_err(Error::model("loading config/planner.toml"))?
                 .navigation
         }
         _ => planner::NavConfig::default(),
     };
-    let nav = planner::Navigator::new(&grid, cfg).map_err(|e| e.to_string())?;
-    nav.planner().plan(&start, &goal).map_err(|e| {
-        format!(
-            "--map {}: no path from the start to the goal: {e}",
+    let nav = planner::Navigator::new(&grid, cfg)
+        .map_err(Error::model("the planner on the user's map"))?;
+    nav.planner()
+        .plan(&start, &goal)
+        .map_err(Error::model(format!(
+            "--map {}: no path from the start to the goal",
             map.display()
-        )
-    })?;
+        )))?;
     let context = json!({
         "map": map.display().to_string(),
         "start": [start.x_m, start.y_m, start.heading_rad],
@@ -284,7 +305,7 @@ pub fn user_map_hook(
     })
 }
 
-fn lab(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn lab(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let s = planner::lab_scenario();
     evaluate_and_report(
         rec,
@@ -295,10 +316,8 @@ fn lab(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
     )
 }
 
-fn random(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
-    let seed = rec.seed.ok_or(
-        "navigation_random needs the run's seed to regenerate its map (run it as an experiment)",
-    )?;
+fn random(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
+    let seed = rec.seed.ok_or_else(|| Error::recording("navigation_random needs the run's seed to regenerate its map (run it as an experiment)"))?;
     let (grid, start, goal) = planner::random_map(seed);
     evaluate_and_report(rec, &grid, start, goal, &format!("random map {seed}"))
 }
@@ -400,9 +419,9 @@ pub fn evaluate(
     grid: &Grid,
     start: Pose2,
     scenario_goal: Pose2,
-) -> Result<NavEvaluation, String> {
+) -> Result<NavEvaluation> {
     let fp_cfg = FootprintConfig::default();
-    let fp = Footprint::new(fp_cfg).map_err(|e| e.to_string())?;
+    let fp = Footprint::new(fp_cfg).map_err(Error::model("the default footprint"))?;
     let df = DistanceField::new(grid);
     let truth: Vec<(f64, Pose2)> = rec
         .topic("truth/chair")
@@ -410,13 +429,15 @@ pub fn evaluate(
         .filter_map(|(t, m)| pose_of(m, "/pose").map(|p| (*t, p)))
         .collect();
     let Some(&(_, truth0)) = truth.first() else {
-        return Err(
-            "no truth/chair in the recording (record it for the navigation metrics)".into(),
-        );
+        return Err(Error::recording(
+            "no truth/chair in the recording (record it for the navigation metrics)",
+        ));
     };
     let status = rec.topic("nav/status");
     if status.is_empty() {
-        return Err("no nav/status in the recording: did the planner run?".into());
+        return Err(Error::recording(
+            "no nav/status in the recording: did the planner run?",
+        ));
     }
     // Map frame = the frame in which the chair's first truth pose is the start pose.
     let to_map = compose(&start, &inverse(&truth0));
@@ -645,7 +666,7 @@ fn evaluate_and_report(
     start: Pose2,
     goal: Pose2,
     map: &str,
-) -> Result<Evaluated, String> {
+) -> Result<Evaluated> {
     let e = evaluate(rec, grid, start, goal)?;
     let mut ev = Evaluated::default();
     for (k, v) in e.figures() {
@@ -657,8 +678,8 @@ fn evaluate_and_report(
     // Per-run outputs beside the recording; the map also in the experiment directory.
     if let Some(run_dir) = rec.path.as_deref().and_then(Path::parent) {
         let json = serde_json::to_string_pretty(&e.to_json(map)).expect("json");
-        std::fs::write(run_dir.join("navigation.json"), json)
-            .map_err(|err| format!("writing {}: {err}", run_dir.display()))?;
+        let file = run_dir.join("navigation.json");
+        std::fs::write(&file, json).map_err(Error::io("writing", &file))?;
         let label = run_dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
@@ -740,7 +761,7 @@ fn evaluate_and_report(
 
 /// The map (blocking cells), every plan (the first one bold), the driven path of O, and the
 /// footprint at the start, the goal and the end of the run.
-pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Result<(), String> {
+pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Result<()> {
     crate::plot::ensure_font()?;
     let res = grid.resolution_m();
     let [ox, oy, _] = grid.origin();
@@ -748,15 +769,15 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
     let px_per_m = 90.0;
     let size = ((w_m * px_per_m) as u32 + 90, (h_m * px_per_m) as u32 + 110);
     let root = BitMapBackend::new(path, size).into_drawing_area();
-    let err = |x: &dyn std::fmt::Display| x.to_string();
-    root.fill(&WHITE).map_err(|x| err(&x))?;
+    let err = crate::plot::drawing;
+    root.fill(&WHITE).map_err(err(path))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(50)
         .build_cartesian_2d(ox..ox + w_m, oy..oy + h_m)
-        .map_err(|x| err(&x))?;
+        .map_err(err(path))?;
     chart
         .configure_mesh()
         .disable_mesh()
@@ -764,7 +785,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
         .y_desc("y [m]")
         .label_style(("sans-serif", 14))
         .draw()
-        .map_err(|x| err(&x))?;
+        .map_err(err(path))?;
     // Blocking cells, merged into runs per row (far fewer rectangles).
     let mut rects = Vec::new();
     for iy in 0..grid.height() as i64 {
@@ -787,8 +808,9 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
             let b = grid.map_to_world(x1 as f64 * res, (iy + 1) as f64 * res);
             Rectangle::new([(a[0], a[1]), (b[0], b[1])], RGBColor(60, 60, 60).filled())
         }))
-        .map_err(|x| err(&x))?;
-    let fp = Footprint::new(FootprintConfig::default()).map_err(|x| err(&x))?;
+        .map_err(err(path))?;
+    let fp = Footprint::new(FootprintConfig::default())
+        .map_err(Error::model("the default footprint"))?;
     let outline = |p: &Pose2| -> (Polyline, Polyline) {
         let rect: Vec<(f64, f64)> = fp
             .chair_corners(p)
@@ -818,7 +840,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
                 rect,
                 color.stroke_width(2),
             )))
-            .map_err(|x| err(&x))?
+            .map_err(err(path))?
             .label(label)
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
@@ -828,7 +850,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
                 disc,
                 color.stroke_width(2),
             )))
-            .map_err(|x| err(&x))?;
+            .map_err(err(path))?;
     }
     let grey = RGBColor(150, 150, 150);
     let (rect, disc) = outline(&e.final_pose);
@@ -837,7 +859,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
             PathElement::new(rect, grey.stroke_width(1)),
             PathElement::new(disc, grey.stroke_width(1)),
         ])
-        .map_err(|x| err(&x))?;
+        .map_err(err(path))?;
     let blue = RGBColor(31, 119, 180);
     for (i, plan) in e.plans.iter().enumerate().rev() {
         let pts: Vec<(f64, f64)> = plan.iter().map(|p| (p[0], p[1])).collect();
@@ -850,7 +872,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
                     blue.mix(0.35).stroke_width(1)
                 },
             ))
-            .map_err(|x| err(&x))?;
+            .map_err(err(path))?;
         if i == 0 {
             s.label(format!(
                 "planned (A*, {:.2} m; {} plan(s))",
@@ -868,7 +890,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
             e.driven.iter().map(|(_, p)| (p[0], p[1])),
             red.stroke_width(2),
         ))
-        .map_err(|x| err(&x))?
+        .map_err(err(path))?
         .label(format!(
             "driven by O ({:.2} m, min clearance {:.3} m)",
             e.driven_m, e.min_clearance_m
@@ -881,8 +903,8 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
         .border_style(BLACK)
         .label_font(("sans-serif", 14))
         .draw()
-        .map_err(|x| err(&x))?;
-    root.present().map_err(|x| err(&x))?;
+        .map_err(err(path))?;
+    root.present().map_err(err(path))?;
     Ok(())
 }
 
@@ -1006,6 +1028,7 @@ mod tests {
         assert!(
             evaluate(&empty, &g, start, goal)
                 .unwrap_err()
+                .to_string()
                 .contains("truth/chair")
         );
     }
@@ -1075,14 +1098,17 @@ mod tests {
         let yaml = planner::save_map(&g, &dir, "room").unwrap();
         // No scenario beside it: start and goal must be given.
         let e = user_map_hook(&yaml, None, None).err().unwrap();
+        let e = e.to_string();
         assert!(e.contains("--start") && e.contains("room.toml"), "{e}");
         let e = user_map_hook(&yaml, Some("1,2"), Some("5,3,0"))
             .err()
-            .unwrap();
+            .unwrap()
+            .to_string();
         assert!(e.contains("--start '1,2'"), "{e}");
         let e = user_map_hook(&yaml, Some("3.0,1.0,0"), Some("5,3,0"))
             .err()
-            .unwrap();
+            .unwrap()
+            .to_string();
         assert!(e.contains("at the start") && e.contains("touches"), "{e}");
         let h = user_map_hook(&yaml, Some("1.2,2.0,0"), Some("4.8,2.0,0")).unwrap();
         assert_eq!(h.metrics, "navigation_map");
@@ -1097,7 +1123,8 @@ mod tests {
         let yaml2 = planner::save_map(&closed, &dir, "closed").unwrap();
         let e = user_map_hook(&yaml2, Some("1.2,2.0,0"), Some("4.8,2.0,0"))
             .err()
-            .unwrap();
+            .unwrap()
+            .to_string();
         assert!(e.contains("no path"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

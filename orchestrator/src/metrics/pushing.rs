@@ -11,6 +11,7 @@
 //!   (truth), wrapped.
 
 use super::{Evaluated, MetricSet, Sense};
+use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 
@@ -270,16 +271,18 @@ struct Common {
     end_s: f64,
 }
 
-fn common(rec: &Recording) -> Result<Common, String> {
+fn common(rec: &Recording) -> Result<Common> {
     let v = rec.series("truth/chair", "/v_mps");
     let w = rec.series("truth/chair", "/omega_radps");
     if v.len() < 10 {
-        return Err("truth/chair missing in the recording".into());
+        return Err(Error::recording("truth/chair missing in the recording"));
     }
     let cmd_v = rec.series("cmd/velocity", "/v_mps");
     let cmd_w = rec.series("cmd/velocity", "/omega_radps");
     if cmd_v.is_empty() {
-        return Err("cmd/velocity missing in the recording (no teleop commands)".into());
+        return Err(Error::recording(
+            "cmd/velocity missing in the recording (no teleop commands)",
+        ));
     }
     let end_s = v.last().map(|p| p.0).unwrap_or(0.0);
     Ok(Common {
@@ -330,18 +333,20 @@ fn max_abs(v: &[(f64, f64)]) -> f64 {
 /// (true mass, estimate, error %, convergence time, estimate series, truth series).
 type MassFigures = (f64, f64, f64, f64, Vec<(f64, f64)>, Vec<(f64, f64)>);
 
-fn mass_figures(rec: &Recording, first_motion_s: f64, end_s: f64) -> Result<MassFigures, String> {
+fn mass_figures(rec: &Recording, first_motion_s: f64, end_s: f64) -> Result<MassFigures> {
     let m_hat = rec.series("chair/params", "/mass_kg");
     let m_true = rec.series("truth/chair", "/mass_kg");
     let m_true = m_true
         .last()
         .map(|p| p.1)
-        .ok_or("truth/chair has no mass")?;
+        .ok_or_else(|| Error::recording("truth/chair has no mass"))?;
     if m_hat.is_empty() {
-        return Err("chair/params missing in the recording (is sysid running?)".into());
+        return Err(Error::recording(
+            "chair/params missing in the recording (is sysid running?)",
+        ));
     }
-    let final_mean =
-        mean(&window(&m_hat, end_s - 5.0, end_s + 1.0)).ok_or("no m_hat in the final 5 s")?;
+    let final_mean = mean(&window(&m_hat, end_s - 5.0, end_s + 1.0))
+        .ok_or_else(|| Error::recording("no m_hat in the final 5 s"))?;
     let band = 0.05 * final_mean;
     let last_exit = m_hat
         .iter()
@@ -396,10 +401,11 @@ fn tracking_panels(c: &Common) -> Vec<Panel> {
     ]
 }
 
-fn step(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn step(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let c = common(rec)?;
-    let ev_v = first_edge(&c.cmd_v).ok_or("no v step in cmd/velocity")?;
-    let ev_w = first_edge(&c.cmd_w).ok_or("no omega step in cmd/velocity")?;
+    let ev_v = first_edge(&c.cmd_v).ok_or_else(|| Error::recording("no v step in cmd/velocity"))?;
+    let ev_w =
+        first_edge(&c.cmd_w).ok_or_else(|| Error::recording("no omega step in cmd/velocity"))?;
     // A hold ends at the next edge of either channel.
     let next_edge = |after: f64| {
         edges(&c.cmd_v, 1e-9)
@@ -463,10 +469,11 @@ fn ss_over(y: &[(f64, f64)], start: f64, end: f64, target: f64) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn max_speed(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn max_speed(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let c = common(rec)?;
-    let ev_v = first_edge(&c.cmd_v).ok_or("no v ramp in cmd/velocity")?;
-    let ev_w = first_edge(&c.cmd_w).ok_or("no omega ramp in cmd/velocity")?;
+    let ev_v = first_edge(&c.cmd_v).ok_or_else(|| Error::recording("no v ramp in cmd/velocity"))?;
+    let ev_w =
+        first_edge(&c.cmd_w).ok_or_else(|| Error::recording("no omega ramp in cmd/velocity"))?;
     let (s_v, e_v) = hold_after(&c, ev_v);
     let (s_w, e_w) = hold_after(&c, ev_w);
     // The v command during the turning hold (the command in its steady-state window).
@@ -501,9 +508,10 @@ fn max_speed(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
     Ok(ev)
 }
 
-fn turn_in_place(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn turn_in_place(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let c = common(rec)?;
-    let ev_w = first_edge(&c.cmd_w).ok_or("no omega step in cmd/velocity")?;
+    let ev_w =
+        first_edge(&c.cmd_w).ok_or_else(|| Error::recording("no omega step in cmd/velocity"))?;
     let (s, e) = hold_after(&c, ev_w);
     let errs: Vec<f64> =
         c.w.iter()

@@ -6,6 +6,7 @@
 //! and profile files; those are read with the services' own loaders.
 
 use super::{Evaluated, MetricSet, Sense};
+use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 use sim::PlantConfig;
@@ -126,13 +127,15 @@ fn line(label: &str, points: Vec<(f64, f64)>, reference: bool) -> Series {
     }
 }
 
-fn balance_hold(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> {
+fn balance_hold(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let lx = rec.series("truth/robot", "/com_lean_rad/0");
     let ly = rec.series("truth/robot", "/com_lean_rad/1");
     let bx = rec.series("truth/robot", "/ball_pos_m/0");
     let by = rec.series("truth/robot", "/ball_pos_m/1");
     if lx.is_empty() || lx.len() != ly.len() || bx.len() != lx.len() || by.len() != lx.len() {
-        return Err("truth/robot missing or incomplete in the recording".into());
+        return Err(Error::recording(
+            "truth/robot missing or incomplete in the recording",
+        ));
     }
     let lean: Vec<(f64, f64)> = zip(&lx, &ly)
         .iter()
@@ -157,7 +160,7 @@ fn balance_hold(rec: &Recording, _duration_s: f64) -> Result<Evaluated, String> 
     let cy = rec.series("truth/chair", "/pose/1");
     let chair_drift = match (cx.first(), cx.last(), cy.first(), cy.last()) {
         (Some(a), Some(b), Some(c), Some(d)) => (b.1 - a.1).hypot(d.1 - c.1),
-        _ => return Err("truth/chair missing in the recording".into()),
+        _ => return Err(Error::recording("truth/chair missing in the recording")),
     };
     let mut ev = Evaluated::default();
     ev.metrics.insert("max_lean_deg".into(), max_lean);
@@ -244,7 +247,7 @@ pub struct LeanStepSetup {
 
 /// The set-up of a lean-step run, from the settings its services wrote into the run folder: the
 /// sim's plant and the scripted profile's lean step.
-pub fn lean_step_setup(rec: &Recording) -> Result<LeanStepSetup, String> {
+pub fn lean_step_setup(rec: &Recording) -> Result<LeanStepSetup> {
     let plant = rec.sim_settings()?.plant;
     let profile = rec
         .settings::<scripted::node::ScriptedSettings>("scripted")?
@@ -257,7 +260,9 @@ pub fn lean_step_setup(rec: &Recording) -> Result<LeanStepSetup, String> {
                 .iter()
                 .find(|g| !g.hold_position && g.com_lean_forward_deg != 0.0)
         })
-        .ok_or("the scripted profile of the run has no forward lean segment")?;
+        .ok_or_else(|| {
+            Error::recording("the scripted profile of the run has no forward lean segment")
+        })?;
     Ok(LeanStepSetup {
         plant,
         edge_s: step.start_s,
@@ -265,7 +270,7 @@ pub fn lean_step_setup(rec: &Recording) -> Result<LeanStepSetup, String> {
     })
 }
 
-fn lean_step(rec: &Recording, duration_s: f64) -> Result<Evaluated, String> {
+fn lean_step(rec: &Recording, duration_s: f64) -> Result<Evaluated> {
     evaluate_lean_step(rec, duration_s, &lean_step_setup(rec)?)
 }
 
@@ -274,12 +279,14 @@ pub fn evaluate_lean_step(
     rec: &Recording,
     duration_s: f64,
     setup: &LeanStepSetup,
-) -> Result<Evaluated, String> {
+) -> Result<Evaluated> {
     let lean = rec.series("truth/robot", "/com_lean_rad/0");
     let v = rec.series("truth/chair", "/v_mps");
     let fx = rec.series("truth/chair", "/force_x_n");
     if lean.is_empty() || v.is_empty() {
-        return Err("truth/robot or truth/chair missing in the recording".into());
+        return Err(Error::recording(
+            "truth/robot or truth/chair missing in the recording",
+        ));
     }
     let edge = setup.edge_s;
     let cmd = setup.lean_rad;
