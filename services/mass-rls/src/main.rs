@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    nodekit::main::<mass_rls::node::MassRlsNode>()
+}
