@@ -269,208 +269,34 @@ impl PipelineConfig {
     }
 
     pub fn parse(path: &Path, src: &str) -> Result<Self, ConfigError> {
-        let err = |span: Option<std::ops::Range<usize>>, key: &str, message: String| ConfigError {
-            file: path.into(),
-            line: span.map(|s| line_of(src, s.start)),
-            key: key.to_string(),
-            message,
-        };
+        let at = Located { path, src };
         let raw: RawPipeline = toml::from_str(src).map_err(|e| {
             let msg = e.message().to_string();
             let key = e.span().map(|s| key_at(src, s.start)).unwrap_or_default();
-            err(e.span(), &key, msg)
+            at.err(e.span(), &key, msg)
         })?;
         let p = raw.pipeline;
+        check_pipeline_table(&p, &at)?;
         let base = *p.base_rate_hz.get_ref();
-        if !(base.is_finite() && base > 0.0 && base <= 100_000.0) {
-            return Err(err(
-                Some(p.base_rate_hz.span()),
-                "pipeline.base_rate_hz",
-                format!("{base} Hz is out of range (0, 100000]"),
-            ));
-        }
-        let dur = *p.duration_s.get_ref();
-        if !(dur.is_finite() && dur >= 0.0) {
-            return Err(err(
-                Some(p.duration_s.span()),
-                "pipeline.duration_s",
-                format!("{dur} must be a non-negative number of seconds (0: until stopped)"),
-            ));
-        }
-        if let Some(d) = &p.domain {
-            runtime::Domain::new(d.get_ref())
-                .map_err(|e| err(Some(d.span()), "pipeline.domain", e.to_string()))?;
-        }
         // Services are parsed one by one so an error can name the service.
         let mut services = Vec::new();
-        let mut spans = Vec::new();
-        for (name, s) in &raw.services {
-            let key = format!("services.{name}");
-            if !s.enabled {
-                continue;
-            }
-            let header_span = src.find(&format!("[services.{name}]")).map(|o| o..o + 1);
-            let rate = *s.rate_hz.get_ref();
-            let span_or = |sp: std::ops::Range<usize>| {
-                if sp.start == sp.end {
-                    header_span.clone()
-                } else {
-                    Some(sp)
-                }
-            };
-            if !(rate.is_finite() && rate > 0.0) {
-                return Err(err(
-                    span_or(s.rate_hz.span()),
-                    &format!("{key}.rate_hz"),
-                    format!("{rate} Hz must be positive"),
-                ));
-            }
-            let ratio = base / rate;
-            if (ratio - ratio.round()).abs() > 1e-6 || ratio.round() < 1.0 {
-                return Err(err(
-                    span_or(s.rate_hz.span()),
-                    &format!("{key}.rate_hz"),
-                    format!(
-                        "{rate} Hz does not divide the base rate {base} Hz (lockstep needs a whole number of base ticks per cycle)"
-                    ),
-                ));
-            }
-            if !(s.restart_window_s.is_finite() && s.restart_window_s > 0.0) {
-                return Err(err(
-                    header_span.clone(),
-                    &format!("{key}.restart_window_s"),
-                    format!(
-                        "{} must be a positive number of seconds",
-                        s.restart_window_s
-                    ),
-                ));
-            }
-            if s.bin.get_ref().trim().is_empty() {
-                return Err(err(
-                    span_or(s.bin.span()),
-                    &format!("{key}.bin"),
-                    "is empty".into(),
-                ));
-            }
-            let rt_priority = match &s.rt_priority {
-                None => None,
-                Some(p) => {
-                    let v = *p.get_ref();
-                    if !(1..=99).contains(&v) {
-                        return Err(err(
-                            span_or(p.span()),
-                            &format!("{key}.rt_priority"),
-                            format!("{v} is not a SCHED_FIFO priority (1-99)"),
-                        ));
-                    }
-                    Some(v as u8)
-                }
-            };
-            let mut env = Vec::new();
-            for (k, v) in &s.env {
-                let v = match v {
-                    toml::Value::String(s) => s.clone(),
-                    toml::Value::Integer(i) => i.to_string(),
-                    toml::Value::Float(f) => f.to_string(),
-                    toml::Value::Boolean(b) => b.to_string(),
-                    other => {
-                        return Err(err(
-                            header_span.clone(),
-                            &format!("{key}.env.{k}"),
-                            format!("must be a string, number or bool, not {}", other.type_str()),
-                        ));
-                    }
-                };
-                env.push((k.clone(), v));
-            }
-            spans.push(
-                s.after
-                    .iter()
-                    .map(|a| (a.get_ref().clone(), span_or(a.span())))
-                    .collect::<Vec<_>>(),
-            );
-            services.push(ServiceConfig {
-                name: name.clone(),
-                bin: s.bin.get_ref().clone(),
-                args: s.args.clone(),
-                rate_hz: rate,
-                after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
-                env,
-                rt_priority,
-                policy: Policy {
-                    restart: s.restart,
-                    backoff_initial_ms: s.backoff_initial_ms,
-                    backoff_max_ms: s.backoff_max_ms.max(s.backoff_initial_ms),
-                    max_restarts: s.max_restarts,
-                    restart_window_s: s.restart_window_s,
-                    critical: s.critical,
-                    health_deadline: s.health_deadline_ms,
-                    group: s.group,
-                },
-            });
+        let mut after_spans = Vec::new();
+        for (name, s) in raw.services.iter().filter(|(_, s)| s.enabled) {
+            let (svc, spans) = parse_service(name, s, base, &at)?;
+            services.push(svc);
+            after_spans.push(spans);
         }
-        if services.is_empty() {
-            return Err(err(None, "services", "no enabled service".into()));
-        }
-        let names: BTreeSet<_> = services.iter().map(|s| s.name.clone()).collect();
-        for (s, sp) in services.iter().zip(&spans) {
-            for (dep, span) in sp {
-                if !names.contains(dep) {
-                    return Err(err(
-                        span.clone(),
-                        &format!("services.{}.after", s.name),
-                        format!(
-                            "unknown service '{dep}' (known: {})",
-                            names.iter().cloned().collect::<Vec<_>>().join(", ")
-                        ),
-                    ));
-                }
-            }
-        }
-        let master = p.clock_master.get_ref().clone();
-        if !names.contains(&master) {
-            return Err(err(
-                Some(p.clock_master.span()),
-                "pipeline.clock_master",
-                format!("unknown service '{master}'"),
-            ));
-        }
-        if let Some(m) = services.iter().find(|s| s.name == master)
-            && (m.rate_hz - base).abs() > 1e-9
-        {
-            return Err(err(
-                Some(p.clock_master.span()),
-                "pipeline.clock_master",
-                format!(
-                    "'{master}' runs at {} Hz but the clock master must run at the base rate {base} Hz",
-                    m.rate_hz
-                ),
-            ));
-        }
-        for (key, list) in [
-            ("pipeline.record", &p.record),
-            ("pipeline.external", &p.external),
-        ] {
-            for r in list {
-                if shared_types::topics::find(r.get_ref()).is_none() {
-                    return Err(err(
-                        Some(r.span()),
-                        key,
-                        format!("unknown topic '{}'", r.get_ref()),
-                    ));
-                }
-            }
-        }
-        let services = start_order(services).map_err(|m| err(None, "services", m))?;
+        check_references(&services, &after_spans, &p, &at)?;
+        let services = start_order(services).map_err(|m| at.err(None, "services", m))?;
         Ok(Self {
             file: path.into(),
             name: p.name,
             domain: p.domain.map(|d| d.into_inner()),
             mode: p.mode,
             seed: p.seed,
-            duration_s: dur,
+            duration_s: *p.duration_s.get_ref(),
             base_rate_hz: base,
-            clock_master: master,
+            clock_master: p.clock_master.into_inner(),
             lockstep_timeout_ms: p.lockstep_timeout_ms,
             lockstep_spin_us: p.lockstep_spin_us,
             record: p.record.into_iter().map(|r| r.into_inner()).collect(),
@@ -482,6 +308,239 @@ impl PipelineConfig {
     pub fn service(&self, name: &str) -> Option<&ServiceConfig> {
         self.services.iter().find(|s| s.name == name)
     }
+}
+
+/// Where a pipeline file's errors point: the file, and its text for line numbers.
+struct Located<'a> {
+    path: &'a Path,
+    src: &'a str,
+}
+
+type Span = std::ops::Range<usize>;
+/// The services a service's `after` names, with where each is written.
+type AfterSpans = Vec<(String, Option<Span>)>;
+
+impl Located<'_> {
+    fn err(&self, span: Option<Span>, key: &str, message: String) -> ConfigError {
+        ConfigError {
+            file: self.path.into(),
+            line: span.map(|s| line_of(self.src, s.start)),
+            key: key.to_string(),
+            message,
+        }
+    }
+}
+
+/// The `[pipeline]` table's own values: base rate, duration, domain name.
+fn check_pipeline_table(p: &PipelineSection, at: &Located<'_>) -> Result<(), ConfigError> {
+    let base = *p.base_rate_hz.get_ref();
+    if !(base.is_finite() && base > 0.0 && base <= 100_000.0) {
+        return Err(at.err(
+            Some(p.base_rate_hz.span()),
+            "pipeline.base_rate_hz",
+            format!("{base} Hz is out of range (0, 100000]"),
+        ));
+    }
+    let dur = *p.duration_s.get_ref();
+    if !(dur.is_finite() && dur >= 0.0) {
+        return Err(at.err(
+            Some(p.duration_s.span()),
+            "pipeline.duration_s",
+            format!("{dur} must be a non-negative number of seconds (0: until stopped)"),
+        ));
+    }
+    if let Some(d) = &p.domain {
+        runtime::Domain::new(d.get_ref())
+            .map_err(|e| at.err(Some(d.span()), "pipeline.domain", e.to_string()))?;
+    }
+    Ok(())
+}
+
+// Long: one check per key of the table, in the file's order (each names its key and line).
+/// One enabled `[services.NAME]` table, checked; with the spans of its `after` entries (for the
+/// errors of [`check_references`]).
+fn parse_service(
+    name: &str,
+    s: &ServiceSection,
+    base: f64,
+    at: &Located<'_>,
+) -> Result<(ServiceConfig, AfterSpans), ConfigError> {
+    let key = format!("services.{name}");
+    let header_span = at.src.find(&format!("[services.{name}]")).map(|o| o..o + 1);
+    // A default value has an empty span: point at the table's header instead.
+    let span_or = |sp: Span| {
+        if sp.start == sp.end {
+            header_span.clone()
+        } else {
+            Some(sp)
+        }
+    };
+    let rate = *s.rate_hz.get_ref();
+    if !(rate.is_finite() && rate > 0.0) {
+        return Err(at.err(
+            span_or(s.rate_hz.span()),
+            &format!("{key}.rate_hz"),
+            format!("{rate} Hz must be positive"),
+        ));
+    }
+    let ratio = base / rate;
+    if (ratio - ratio.round()).abs() > 1e-6 || ratio.round() < 1.0 {
+        return Err(at.err(
+            span_or(s.rate_hz.span()),
+            &format!("{key}.rate_hz"),
+            format!(
+                "{rate} Hz does not divide the base rate {base} Hz (lockstep needs a whole number of base ticks per cycle)"
+            ),
+        ));
+    }
+    if !(s.restart_window_s.is_finite() && s.restart_window_s > 0.0) {
+        return Err(at.err(
+            header_span.clone(),
+            &format!("{key}.restart_window_s"),
+            format!(
+                "{} must be a positive number of seconds",
+                s.restart_window_s
+            ),
+        ));
+    }
+    if s.bin.get_ref().trim().is_empty() {
+        return Err(at.err(
+            span_or(s.bin.span()),
+            &format!("{key}.bin"),
+            "is empty".into(),
+        ));
+    }
+    let rt_priority = match &s.rt_priority {
+        None => None,
+        Some(p) => {
+            let v = *p.get_ref();
+            if !(1..=99).contains(&v) {
+                return Err(at.err(
+                    span_or(p.span()),
+                    &format!("{key}.rt_priority"),
+                    format!("{v} is not a SCHED_FIFO priority (1-99)"),
+                ));
+            }
+            Some(v as u8)
+        }
+    };
+    let env = service_env(&s.env, &key, header_span.clone(), at)?;
+    let spans = s
+        .after
+        .iter()
+        .map(|a| (a.get_ref().clone(), span_or(a.span())))
+        .collect();
+    let svc = ServiceConfig {
+        name: name.to_string(),
+        bin: s.bin.get_ref().clone(),
+        args: s.args.clone(),
+        rate_hz: rate,
+        after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
+        env,
+        rt_priority,
+        policy: Policy {
+            restart: s.restart,
+            backoff_initial_ms: s.backoff_initial_ms,
+            backoff_max_ms: s.backoff_max_ms.max(s.backoff_initial_ms),
+            max_restarts: s.max_restarts,
+            restart_window_s: s.restart_window_s,
+            critical: s.critical,
+            health_deadline: s.health_deadline_ms,
+            group: s.group,
+        },
+    };
+    Ok((svc, spans))
+}
+
+/// A service's `env` table as strings (numbers and bools written out).
+fn service_env(
+    table: &toml::Table,
+    key: &str,
+    header_span: Option<Span>,
+    at: &Located<'_>,
+) -> Result<Vec<(String, String)>, ConfigError> {
+    let mut env = Vec::new();
+    for (k, v) in table {
+        let v = match v {
+            toml::Value::String(s) => s.clone(),
+            toml::Value::Integer(i) => i.to_string(),
+            toml::Value::Float(f) => f.to_string(),
+            toml::Value::Boolean(b) => b.to_string(),
+            other => {
+                return Err(at.err(
+                    header_span,
+                    &format!("{key}.env.{k}"),
+                    format!("must be a string, number or bool, not {}", other.type_str()),
+                ));
+            }
+        };
+        env.push((k.clone(), v));
+    }
+    Ok(env)
+}
+
+/// Names between tables: `after` entries and the clock master are services of the file (the
+/// master at the base rate), recorded and external topics are in the catalogue.
+fn check_references(
+    services: &[ServiceConfig],
+    after_spans: &[AfterSpans],
+    p: &PipelineSection,
+    at: &Located<'_>,
+) -> Result<(), ConfigError> {
+    if services.is_empty() {
+        return Err(at.err(None, "services", "no enabled service".into()));
+    }
+    let names: BTreeSet<_> = services.iter().map(|s| s.name.clone()).collect();
+    for (s, sp) in services.iter().zip(after_spans) {
+        for (dep, span) in sp {
+            if !names.contains(dep) {
+                return Err(at.err(
+                    span.clone(),
+                    &format!("services.{}.after", s.name),
+                    format!(
+                        "unknown service '{dep}' (known: {})",
+                        names.iter().cloned().collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+        }
+    }
+    let master = p.clock_master.get_ref();
+    let base = *p.base_rate_hz.get_ref();
+    if !names.contains(master) {
+        return Err(at.err(
+            Some(p.clock_master.span()),
+            "pipeline.clock_master",
+            format!("unknown service '{master}'"),
+        ));
+    }
+    if let Some(m) = services.iter().find(|s| &s.name == master)
+        && (m.rate_hz - base).abs() > 1e-9
+    {
+        return Err(at.err(
+            Some(p.clock_master.span()),
+            "pipeline.clock_master",
+            format!(
+                "'{master}' runs at {} Hz but the clock master must run at the base rate {base} Hz",
+                m.rate_hz
+            ),
+        ));
+    }
+    for (key, list) in [
+        ("pipeline.record", &p.record),
+        ("pipeline.external", &p.external),
+    ] {
+        for r in list {
+            if shared_types::topics::find(r.get_ref()).is_none() {
+                return Err(at.err(
+                    Some(r.span()),
+                    key,
+                    format!("unknown topic '{}'", r.get_ref()),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Topological order by `after`, ties in declaration order; a cycle is an error.

@@ -116,6 +116,9 @@ pub fn check_domain_free(domain: &Domain) -> Result<()> {
     )))
 }
 
+// Long (about 100 lines): the run's resources are made and released in one order (control
+// channel, supervisor, status line, recorder, then the same backwards, the domain last); the
+// steps between are the helpers below.
 pub fn run(
     cfg: &PipelineConfig,
     shutdown: &ShutdownFlag,
@@ -123,12 +126,7 @@ pub fn run(
 ) -> Result<RunReport> {
     let domain = Domain::resolve(cfg.domain.as_deref())
         .map_err(Error::runtime("resolving the pipeline's domain"))?;
-    // What every service reads and writes, from its binary, before anything starts.
-    let flow = crate::wiring::dataflow(cfg)?;
-    crate::wiring::check(&flow).map_err(|problems| Error::Wiring {
-        file: cfg.file.clone(),
-        problems,
-    })?;
+    check_wiring(cfg)?;
     check_domain_free(&domain)?;
     std::fs::create_dir_all(&opts.out_dir).map_err(Error::io("creating", &opts.out_dir))?;
     let logs = LogSink {
@@ -136,15 +134,6 @@ pub fn run(
         echo: opts.echo_logs,
     };
     let recording = (!cfg.record.is_empty()).then(|| opts.out_dir.join("record.jsonl"));
-    let mut participants: Vec<String> = cfg
-        .services
-        .iter()
-        .filter(|s| s.name != cfg.clock_master)
-        .map(|s| s.name.clone())
-        .collect();
-    if recording.is_some() {
-        participants.push(recorder::RECORDER_NAME.into());
-    }
     // The control channel doubles as the "one orchestrator per domain" lock.
     let control = ControlServer::new(&domain).map_err(Error::runtime(format!(
         "opening the control channel of domain '{}'",
@@ -160,7 +149,7 @@ pub fn run(
         domain.clone(),
         logs,
         settings_dir,
-        participants,
+        participants(cfg, recording.is_some()),
         shutdown,
     )?;
     let mut status_line = (cfg.mode == Mode::Realtime)
@@ -203,22 +192,14 @@ pub fn run(
         }
         _ => None,
     };
-    let reason_text = match &reason {
-        StopReason::Escalation(m) => m.clone(),
-        r => format!("{r:?}"),
-    };
+    let reason_text = escalation.clone().unwrap_or_else(|| format!("{reason:?}"));
     // In real time the chair is brought to rest before the services go; a finished lockstep run
     // has nothing left to move.
     let wait_for_rest = cfg.mode == Mode::Realtime && !matches!(reason, StopReason::AllExited);
     sup.safe_stop(&reason_text, wait_for_rest);
     rec_shutdown.request();
     let mut failures = std::mem::take(&mut sup.failures);
-    let restarts: Vec<(String, u32)> = sup
-        .slots
-        .iter()
-        .filter(|s| s.restarts > 0)
-        .map(|s| (s.cfg.name.clone(), s.restarts))
-        .collect();
+    let restarts = sup.restarts();
     let recorded = rec_thread.map_or(0, |t| join_recorder(t, &mut failures));
     let wall_s = t0.elapsed().as_secs_f64();
     drop(sup);
@@ -245,6 +226,29 @@ pub fn run(
             .lockstep_dropped
             .load(std::sync::atomic::Ordering::Relaxed),
     })
+}
+
+/// What every service reads and writes, from its binary, checked before anything starts.
+fn check_wiring(cfg: &PipelineConfig) -> Result<()> {
+    let flow = crate::wiring::dataflow(cfg)?;
+    crate::wiring::check(&flow).map_err(|problems| Error::Wiring {
+        file: cfg.file.clone(),
+        problems,
+    })
+}
+
+/// The lockstep participants besides the clock master: the services, and the recorder.
+fn participants(cfg: &PipelineConfig, recording: bool) -> Vec<String> {
+    let mut out: Vec<String> = cfg
+        .services
+        .iter()
+        .filter(|s| s.name != cfg.clock_master)
+        .map(|s| s.name.clone())
+        .collect();
+    if recording {
+        out.push(recorder::RECORDER_NAME.into());
+    }
+    out
 }
 
 /// The recorder runs in a thread of the orchestrator (a lockstep participant of its own).

@@ -848,6 +848,15 @@ impl<'a> Supervisor<'a> {
         }
     }
 
+    /// The services restarted during the run, with how often.
+    pub fn restarts(&self) -> Vec<(String, u32)> {
+        self.slots
+            .iter()
+            .filter(|s| s.restarts > 0)
+            .map(|s| (s.cfg.name.clone(), s.restarts))
+            .collect()
+    }
+
     pub fn context(&self) -> &Context {
         &self.ctx
     }
