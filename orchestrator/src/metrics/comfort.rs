@@ -513,6 +513,22 @@ impl ReferenceRun {
     }
 }
 
+/// The reference's pose and yaw rate on the grid: along `path` at the speed `v_ref`.
+fn reference_grid(path: &CommandPath, v_ref: &[f64]) -> (Vec<(f64, f64, f64)>, Vec<f64>) {
+    let mut s = 0.0;
+    let mut ref_pose = Vec::with_capacity(v_ref.len());
+    let mut ref_w = Vec::with_capacity(v_ref.len());
+    for (k, v) in v_ref.iter().enumerate() {
+        if k > 0 {
+            s += 0.5 * (v_ref[k - 1] + v).max(0.0) * REF_DT_S;
+        }
+        let i = path.index_at(s.min(path.length_m()));
+        ref_pose.push((path.x_m[i], path.y_m[i], path.heading_rad[i]));
+        ref_w.push(path.curvature_per_m[i] * v);
+    }
+    (ref_pose, ref_w)
+}
+
 /// Pushes the truth chair along `path` at the reference speed `v_ref` (grid from `t0`) with a
 /// computed-torque PD: wrench = M(phi) [a_des, alpha_des] + C(q) q + N_truth(q), where a_des and
 /// alpha_des are the reference's accelerations plus critically damped feedback on the along-track
@@ -524,18 +540,7 @@ pub fn simulate_reference(
     t0: f64,
 ) -> Result<ReferenceRun> {
     let n = v_ref.len();
-    // Reference arc length, pose and rates on the grid.
-    let mut s = 0.0;
-    let mut ref_pose = Vec::with_capacity(n);
-    let mut ref_w = Vec::with_capacity(n);
-    for (k, v) in v_ref.iter().enumerate() {
-        if k > 0 {
-            s += 0.5 * (v_ref[k - 1] + v).max(0.0) * REF_DT_S;
-        }
-        let i = path.index_at(s.min(path.length_m()));
-        ref_pose.push((path.x_m[i], path.y_m[i], path.heading_rad[i]));
-        ref_w.push(path.curvature_per_m[i] * v);
-    }
+    let (ref_pose, ref_w) = reference_grid(path, v_ref);
     let deriv = |x: &[f64], k: usize| {
         let (a, b) = (k.saturating_sub(1), (k + 1).min(x.len() - 1));
         if b > a {
@@ -655,18 +660,7 @@ pub fn evaluate_smoothness(
             "cmd/velocity missing in the recording (no teleop commands)",
         ));
     }
-    let t_motion = cmd_v
-        .iter()
-        .zip(&cmd_w)
-        .find(|((_, a), (_, b))| a.abs() > 1e-9 || b.abs() > 1e-9)
-        .map(|p| p.0.0)
-        .ok_or_else(|| Error::recording("cmd/velocity never commands motion"))?;
-    // The reference starts from rest at the command sample before the first motion.
-    let t0 = cmd_v
-        .iter()
-        .rev()
-        .find(|(t, _)| *t < t_motion)
-        .map_or(t_motion, |p| p.0);
+    let t0 = drive_start(&cmd_v, &cmd_w)?;
     let t: Vec<f64> = v.iter().map(|p| p.0).collect();
     let t_end = *t.last().unwrap_or(&t0);
     if t_end <= t0 + 1.0 {
@@ -679,18 +673,10 @@ pub fn evaluate_smoothness(
     let model =
         TruthModel::new(*params, *geometry).map_err(Error::model("the run's truth chair"))?;
     let n = path.s_m.len() - 1;
-    let mj = simulate_reference(
-        &model,
-        &path,
-        &reference_speed(&cmd_v, t0, n, SpeedProfile::MinJerkChanges),
-        t0,
-    )?;
-    let r2r = simulate_reference(
-        &model,
-        &path,
-        &reference_speed(&cmd_v, t0, n, SpeedProfile::RestToRest),
-        t0,
-    )?;
+    let reference =
+        |profile| simulate_reference(&model, &path, &reference_speed(&cmd_v, t0, n, profile), t0);
+    let mj = reference(SpeedProfile::MinJerkChanges)?;
+    let r2r = reference(SpeedProfile::RestToRest)?;
     let vv: Vec<f64> = v.iter().map(|p| p.1).collect();
     let ww: Vec<f64> = w.iter().map(|p| p.1).collect();
     let (ax, ay) = chair_frame_accel(&t, &vv, &ww, SMOOTHNESS_CUTOFF_HZ);
@@ -722,6 +708,47 @@ pub fn evaluate_smoothness(
     ] {
         ev.metrics.insert(k.into(), val);
     }
+    let accel = AccelTraces {
+        t: &t,
+        robot: (&ax, &ay),
+        reference: (&rax, &ray),
+    };
+    ev.plots
+        .push(("fig8b".into(), fig8b_panels(&px, &py, &mj, &path, &accel)));
+    Ok(ev)
+}
+
+/// When the drive starts: the reference starts from rest at the command sample before the
+/// first commanded motion.
+fn drive_start(cmd_v: &[(f64, f64)], cmd_w: &[(f64, f64)]) -> Result<f64> {
+    let t_motion = cmd_v
+        .iter()
+        .zip(cmd_w)
+        .find(|((_, a), (_, b))| a.abs() > 1e-9 || b.abs() > 1e-9)
+        .map(|p| p.0.0)
+        .ok_or_else(|| Error::recording("cmd/velocity never commands motion"))?;
+    Ok(cmd_v
+        .iter()
+        .rev()
+        .find(|(t, _)| *t < t_motion)
+        .map_or(t_motion, |p| p.0))
+}
+
+/// The chair-frame accelerations [x, y] of the robot's run and of the human-like reference.
+struct AccelTraces<'a> {
+    t: &'a [f64],
+    robot: (&'a [f64], &'a [f64]),
+    reference: (&'a [f64], &'a [f64]),
+}
+
+/// Fig. 8 (b): the chair's path and accelerations against the human-like reference.
+fn fig8b_panels(
+    px: &[(f64, f64)],
+    py: &[(f64, f64)],
+    mj: &ReferenceRun,
+    path: &CommandPath,
+    accel: &AccelTraces<'_>,
+) -> Vec<Panel> {
     let every = |xs: &[f64], ys: &[f64]| -> Vec<(f64, f64)> {
         xs.iter()
             .zip(ys)
@@ -729,44 +756,48 @@ pub fn evaluate_smoothness(
             .map(|(a, b)| (*a, *b))
             .collect()
     };
-    ev.plots.push((
-        "fig8b".into(),
-        vec![
-            Panel {
-                title: "Chair trajectory (rear-axle centre O)".into(),
-                x_label: "x [m]".into(),
-                y_label: "y [m]".into(),
-                series: vec![
-                    line(
-                        "robot (truth)",
-                        px.iter().zip(&py).map(|(a, b)| (a.1, b.1)).collect(),
-                        false,
-                    ),
-                    line("human-like reference", every(&mj.x_m, &mj.y_m), false),
-                    line("commanded path", every(&path.x_m, &path.y_m), true),
-                ],
-            },
-            Panel {
-                title: "Chair acceleration along {W} x (low-passed 5 Hz)".into(),
-                x_label: "time [s]".into(),
-                y_label: "a_x [m/s^2]".into(),
-                series: vec![
-                    line("robot", pair(&t, &ax), false),
-                    line("human-like reference", pair(&t, &rax), false),
-                ],
-            },
-            Panel {
-                title: "Chair acceleration along {W} y (v omega, low-passed 5 Hz)".into(),
-                x_label: "time [s]".into(),
-                y_label: "a_y [m/s^2]".into(),
-                series: vec![
-                    line("robot", pair(&t, &ay), false),
-                    line("human-like reference", pair(&t, &ray), false),
-                ],
-            },
-        ],
-    ));
-    Ok(ev)
+    vec![
+        Panel {
+            title: "Chair trajectory (rear-axle centre O)".into(),
+            x_label: "x [m]".into(),
+            y_label: "y [m]".into(),
+            series: vec![
+                line(
+                    "robot (truth)",
+                    px.iter().zip(py).map(|(a, b)| (a.1, b.1)).collect(),
+                    false,
+                ),
+                line("human-like reference", every(&mj.x_m, &mj.y_m), false),
+                line("commanded path", every(&path.x_m, &path.y_m), true),
+            ],
+        },
+        Panel {
+            title: "Chair acceleration along {W} x (low-passed 5 Hz)".into(),
+            x_label: "time [s]".into(),
+            y_label: "a_x [m/s^2]".into(),
+            series: vec![
+                line("robot", pair(accel.t, accel.robot.0), false),
+                line(
+                    "human-like reference",
+                    pair(accel.t, accel.reference.0),
+                    false,
+                ),
+            ],
+        },
+        Panel {
+            title: "Chair acceleration along {W} y (v omega, low-passed 5 Hz)".into(),
+            x_label: "time [s]".into(),
+            y_label: "a_y [m/s^2]".into(),
+            series: vec![
+                line("robot", pair(accel.t, accel.robot.1), false),
+                line(
+                    "human-like reference",
+                    pair(accel.t, accel.reference.1),
+                    false,
+                ),
+            ],
+        },
+    ]
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1055,7 +1086,7 @@ pub fn evaluate_compliance(
     params: &TruthParams,
     geometry: &ChairGeometry,
 ) -> Result<Evaluated> {
-    let handle_offset_m = geometry.handle_offset_m;
+    let d = geometry.handle_offset_m;
     let tr = ComplianceTrace::from_recording(rec)?;
     let force: Vec<(f64, [f64; 2])> = tr
         .t_s
@@ -1063,73 +1094,12 @@ pub fn evaluate_compliance(
         .copied()
         .zip(tr.body_force_n.iter().copied())
         .collect();
-    let pushes = find_pushes(&force);
-    let impulse = |axis: usize| {
-        pushes
-            .iter()
-            .find(|p| p.axis == axis && p.end_s - p.start_s < RAMP_MIN_S)
-            .copied()
-    };
-    let ramp = |axis: usize| {
-        pushes
-            .iter()
-            .find(|p| p.axis == axis && p.end_s - p.start_s >= RAMP_MIN_S)
-            .copied()
-    };
-    let cmd_v = rec.series("cmd/velocity", "/v_mps");
-    let v_smooth = smooth_zero_phase(&pair(&tr.t_s, &tr.v_mps), 0.2);
-    let t_end = *tr.t_s.last().unwrap_or(&0.0);
+    let pushes = Pushes(find_pushes(&force));
     let mut ev = Evaluated::default();
-    let mut recoveries = Vec::new();
-    for (axis, name) in [(0usize, "x"), (1, "y")] {
-        let Some(p) = impulse(axis) else {
-            return Err(Error::recording(format!(
-                "no {name} push (under {RAMP_MIN_S} s) in truth/robot body_force_n"
-            )));
-        };
-        let (dr, dc, ratio) = transmission(&tr, &p, handle_offset_m, AFTER_PUSH_S);
-        // The recovery window ends at the next push (of any kind), the next change of the
-        // command, or the run's end; before the first two by the moving average's half width,
-        // which sees them early.
-        let until = pushes
-            .iter()
-            .map(|q| q.start_s)
-            .chain(
-                cmd_v
-                    .windows(2)
-                    .filter(|w| (w[1].1 - w[0].1).abs() > 1e-9)
-                    .map(|w| w[0].0),
-            )
-            .filter(|s| *s > p.end_s)
-            .map(|s| s - 0.1)
-            .fold(t_end, f64::min);
-        let target = interp(&cmd_v, p.start_s);
-        let rec_s = recovery_time(&v_smooth, target, RECOVERY_BAND_MPS, p.end_s, until);
-        recoveries.push(rec_s);
-        ev.metrics.insert(format!("transmission_{name}"), ratio);
-        ev.metrics.insert(format!("robot_dv_{name}_mps"), dr);
-        ev.metrics.insert(format!("chair_dv_{name}_mps"), dc);
-        ev.metrics.insert(format!("recovery_{name}_s"), rec_s);
-        let f = ramp(axis).map_or(f64::NAN, |r| {
-            f_min(
-                &tr,
-                &r,
-                handle_offset_m,
-                (0.01, 1f64.to_radians()),
-                F_MIN_DRIFT_S,
-            )
-        });
-        ev.metrics.insert(format!("f_min_{name}_n"), f);
-        if axis == 0 {
-            // Whether the robot was tracking at all when pushed: the mean chair speed over 2 s.
-            let i0 = tr.index_at(p.start_s - 2.0);
-            let i1 = tr.index_at(p.start_s);
-            let v = tr.v_mps[i0..i1.max(i0 + 1)].iter().sum::<f64>() / (i1.max(i0 + 1) - i0) as f64;
-            ev.metrics.insert("tracked_speed_mps".into(), v);
-        }
-    }
+    let recoveries = push_figures(rec, &tr, &pushes, d, &mut ev)?;
     let heights = rec.series("sim/disturbance", "/height_m");
     let push_height = pushes
+        .0
         .iter()
         .find(|p| p.end_s - p.start_s >= RAMP_MIN_S)
         .map(|p| interp(&heights, p.start_s + 1.0))
@@ -1152,12 +1122,107 @@ pub fn evaluate_compliance(
         .map(|l| l[0].hypot(l[1]).to_degrees())
         .fold(f64::NAN, f64::max);
     ev.metrics.insert("max_lean_deg".into(), lean);
+    ev.plots
+        .push(("fig8a".into(), fig8a_panels(rec, &tr, &pushes, d)));
+    let ramp_panels = fmin_panels(&tr, &pushes, d);
+    if !ramp_panels.is_empty() {
+        ev.plots.push(("fmin".into(), ramp_panels));
+    }
+    Ok(ev)
+}
 
-    // Fig. 8 (a): trajectories and velocities of robot and chair around the pushes.
+/// The pushes of a compliance run: short impulses and slow force ramps, per axis.
+struct Pushes(Vec<Push>);
+
+impl Pushes {
+    fn impulse(&self, axis: usize) -> Option<Push> {
+        self.0
+            .iter()
+            .find(|p| p.axis == axis && p.end_s - p.start_s < RAMP_MIN_S)
+            .copied()
+    }
+
+    fn ramp(&self, axis: usize) -> Option<Push> {
+        self.0
+            .iter()
+            .find(|p| p.axis == axis && p.end_s - p.start_s >= RAMP_MIN_S)
+            .copied()
+    }
+}
+
+/// Per axis: the impulse's transmission and recovery, the ramp's F_min; the recovery times.
+fn push_figures(
+    rec: &Recording,
+    tr: &ComplianceTrace,
+    pushes: &Pushes,
+    handle_offset_m: f64,
+    ev: &mut Evaluated,
+) -> Result<Vec<f64>> {
+    let cmd_v = rec.series("cmd/velocity", "/v_mps");
+    let v_smooth = smooth_zero_phase(&pair(&tr.t_s, &tr.v_mps), 0.2);
+    let t_end = *tr.t_s.last().unwrap_or(&0.0);
+    let mut recoveries = Vec::new();
+    for (axis, name) in [(0usize, "x"), (1, "y")] {
+        let Some(p) = pushes.impulse(axis) else {
+            return Err(Error::recording(format!(
+                "no {name} push (under {RAMP_MIN_S} s) in truth/robot body_force_n"
+            )));
+        };
+        let (dr, dc, ratio) = transmission(tr, &p, handle_offset_m, AFTER_PUSH_S);
+        // The recovery window ends at the next push (of any kind), the next change of the
+        // command, or the run's end; before the first two by the moving average's half width,
+        // which sees them early.
+        let until = pushes
+            .0
+            .iter()
+            .map(|q| q.start_s)
+            .chain(
+                cmd_v
+                    .windows(2)
+                    .filter(|w| (w[1].1 - w[0].1).abs() > 1e-9)
+                    .map(|w| w[0].0),
+            )
+            .filter(|s| *s > p.end_s)
+            .map(|s| s - 0.1)
+            .fold(t_end, f64::min);
+        let target = interp(&cmd_v, p.start_s);
+        let rec_s = recovery_time(&v_smooth, target, RECOVERY_BAND_MPS, p.end_s, until);
+        recoveries.push(rec_s);
+        ev.metrics.insert(format!("transmission_{name}"), ratio);
+        ev.metrics.insert(format!("robot_dv_{name}_mps"), dr);
+        ev.metrics.insert(format!("chair_dv_{name}_mps"), dc);
+        ev.metrics.insert(format!("recovery_{name}_s"), rec_s);
+        let f = pushes.ramp(axis).map_or(f64::NAN, |r| {
+            f_min(
+                tr,
+                &r,
+                handle_offset_m,
+                (0.01, 1f64.to_radians()),
+                F_MIN_DRIFT_S,
+            )
+        });
+        ev.metrics.insert(format!("f_min_{name}_n"), f);
+        if axis == 0 {
+            // Whether the robot was tracking at all when pushed: the mean chair speed over 2 s.
+            let i0 = tr.index_at(p.start_s - 2.0);
+            let i1 = tr.index_at(p.start_s);
+            let v = tr.v_mps[i0..i1.max(i0 + 1)].iter().sum::<f64>() / (i1.max(i0 + 1) - i0) as f64;
+            ev.metrics.insert("tracked_speed_mps".into(), v);
+        }
+    }
+    Ok(recoveries)
+}
+
+// Long: one figure's four panels, each a few series of the same trace.
+/// Fig. 8 (a): trajectories and velocities of robot and chair around the pushes, up to the
+/// first force ramp.
+fn fig8a_panels(rec: &Recording, tr: &ComplianceTrace, pushes: &Pushes, d: f64) -> Vec<Panel> {
+    let t_end = *tr.t_s.last().unwrap_or(&0.0);
     let axis_series = |k: usize, f: &dyn Fn(usize) -> [f64; 2]| -> Vec<(f64, f64)> {
         (0..tr.t_s.len()).map(|i| (tr.t_s[i], f(i)[k])).collect()
     };
     let window_end = pushes
+        .0
         .iter()
         .filter(|p| p.end_s - p.start_s >= RAMP_MIN_S)
         .map(|p| p.start_s)
@@ -1165,87 +1230,87 @@ pub fn evaluate_compliance(
     let clip = |s: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
         s.into_iter().filter(|(t, _)| *t <= window_end).collect()
     };
-    let d = handle_offset_m;
-    ev.plots.push((
-        "fig8a".into(),
-        vec![
-            Panel {
-                title: "Trajectories while tracking 0.1 m/s, pushed in x then y ({I})".into(),
-                x_label: "x [m]".into(),
-                y_label: "y [m]".into(),
-                series: vec![
-                    line(
-                        "robot ball (truth)",
-                        rec.series("truth/robot", "/ball_pos_m/0")
-                            .iter()
-                            .zip(rec.series("truth/robot", "/ball_pos_m/1"))
-                            .filter(|(a, _)| a.0 <= window_end)
-                            .map(|(a, b)| (a.1, b.1))
-                            .collect(),
-                        false,
-                    ),
-                    line(
-                        "chair handle midpoint (truth)",
-                        (0..tr.t_s.len())
-                            .filter(|&i| tr.t_s[i] <= window_end)
-                            .map(|i| {
-                                let h = tr.handle_position(i, d);
-                                (h[0], h[1])
-                            })
-                            .collect(),
-                        false,
-                    ),
-                ],
-            },
-            Panel {
-                title: "Velocity along x ({I})".into(),
-                x_label: "time [s]".into(),
-                y_label: "v_x [m/s]".into(),
-                series: vec![
-                    line(
-                        "robot ball",
-                        clip(axis_series(0, &|i| tr.ball_vel_mps[i])),
-                        false,
-                    ),
-                    line(
-                        "chair handles",
-                        clip(axis_series(0, &|i| tr.handle_velocity(i, d))),
-                        false,
-                    ),
-                ],
-            },
-            Panel {
-                title: "Velocity along y ({I})".into(),
-                x_label: "time [s]".into(),
-                y_label: "v_y [m/s]".into(),
-                series: vec![
-                    line(
-                        "robot ball",
-                        clip(axis_series(1, &|i| tr.ball_vel_mps[i])),
-                        false,
-                    ),
-                    line(
-                        "chair handles",
-                        clip(axis_series(1, &|i| tr.handle_velocity(i, d))),
-                        false,
-                    ),
-                ],
-            },
-            Panel {
-                title: "Body push (truth)".into(),
-                x_label: "time [s]".into(),
-                y_label: "force [N]".into(),
-                series: vec![
-                    line("F_x", clip(axis_series(0, &|i| tr.body_force_n[i])), false),
-                    line("F_y", clip(axis_series(1, &|i| tr.body_force_n[i])), false),
-                ],
-            },
-        ],
-    ));
+    vec![
+        Panel {
+            title: "Trajectories while tracking 0.1 m/s, pushed in x then y ({I})".into(),
+            x_label: "x [m]".into(),
+            y_label: "y [m]".into(),
+            series: vec![
+                line(
+                    "robot ball (truth)",
+                    rec.series("truth/robot", "/ball_pos_m/0")
+                        .iter()
+                        .zip(rec.series("truth/robot", "/ball_pos_m/1"))
+                        .filter(|(a, _)| a.0 <= window_end)
+                        .map(|(a, b)| (a.1, b.1))
+                        .collect(),
+                    false,
+                ),
+                line(
+                    "chair handle midpoint (truth)",
+                    (0..tr.t_s.len())
+                        .filter(|&i| tr.t_s[i] <= window_end)
+                        .map(|i| {
+                            let h = tr.handle_position(i, d);
+                            (h[0], h[1])
+                        })
+                        .collect(),
+                    false,
+                ),
+            ],
+        },
+        Panel {
+            title: "Velocity along x ({I})".into(),
+            x_label: "time [s]".into(),
+            y_label: "v_x [m/s]".into(),
+            series: vec![
+                line(
+                    "robot ball",
+                    clip(axis_series(0, &|i| tr.ball_vel_mps[i])),
+                    false,
+                ),
+                line(
+                    "chair handles",
+                    clip(axis_series(0, &|i| tr.handle_velocity(i, d))),
+                    false,
+                ),
+            ],
+        },
+        Panel {
+            title: "Velocity along y ({I})".into(),
+            x_label: "time [s]".into(),
+            y_label: "v_y [m/s]".into(),
+            series: vec![
+                line(
+                    "robot ball",
+                    clip(axis_series(1, &|i| tr.ball_vel_mps[i])),
+                    false,
+                ),
+                line(
+                    "chair handles",
+                    clip(axis_series(1, &|i| tr.handle_velocity(i, d))),
+                    false,
+                ),
+            ],
+        },
+        Panel {
+            title: "Body push (truth)".into(),
+            x_label: "time [s]".into(),
+            y_label: "force [N]".into(),
+            series: vec![
+                line("F_x", clip(axis_series(0, &|i| tr.body_force_n[i])), false),
+                line("F_y", clip(axis_series(1, &|i| tr.body_force_n[i])), false),
+            ],
+        },
+    ]
+}
+
+/// The force ramps: the chair's motion beyond its drift against the push force, per axis.
+fn fmin_panels(tr: &ComplianceTrace, pushes: &Pushes, d: f64) -> Vec<Panel> {
     let mut ramp_panels = Vec::new();
     for (axis, name) in [(0usize, "x"), (1, "y")] {
-        let Some(r) = ramp(axis) else { continue };
-        let motion = ramp_motion(&tr, &r, d, F_MIN_DRIFT_S);
+        let Some(r) = pushes.ramp(axis) else { continue };
+        let motion = ramp_motion(tr, &r, d, F_MIN_DRIFT_S);
         let of = |k: usize, scale: f64| -> Vec<(f64, f64)> {
             motion
                 .iter()
@@ -1274,10 +1339,7 @@ pub fn evaluate_compliance(
             series,
         });
     }
-    if !ramp_panels.is_empty() {
-        ev.plots.push(("fmin".into(), ramp_panels));
-    }
-    Ok(ev)
+    ramp_panels
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1302,22 +1364,12 @@ fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let cmd_w = rec.series("cmd/velocity", "/omega_radps");
     let cmd_lat = rec.series("robot/lean_cmd", "/com_lean_body_rad/1");
     let beta_cmd = rec.series("pusher/status", "/steering_angle_rad");
-    // The turn: from the first sample of a nonzero omega command to its last.
-    let turning: Vec<&(f64, f64)> = cmd_w.iter().filter(|(_, x)| x.abs() > 1e-9).collect();
-    let (Some(first), Some(last)) = (turning.first(), turning.last()) else {
-        return Err(Error::recording("no turn in cmd/velocity"));
-    };
-    let (t_on, t_off) = (first.0, last.0);
-    // The hold: where the command is at its largest magnitude.
-    let w_hold = turning
-        .iter()
-        .map(|p| p.1)
-        .fold(0.0f64, |a, b| if b.abs() > a.abs() { b } else { a });
-    let hold_end = turning
-        .iter()
-        .filter(|p| (p.1 - w_hold).abs() < 1e-9)
-        .map(|p| p.0)
-        .fold(t_on, f64::max);
+    let Turn {
+        t_on,
+        t_off,
+        w_hold,
+        hold_end,
+    } = Turn::of(&cmd_w)?;
     let lateral: Vec<(f64, f64)> = lx
         .iter()
         .zip(&ly)
@@ -1343,18 +1395,7 @@ fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let w_mean = last5(&w_smooth);
     let lat_abs: Vec<(f64, f64)> = lateral.iter().map(|(t, x)| (*t, x.abs())).collect();
     let cmd_lat_deg: Vec<(f64, f64)> = cmd_lat.iter().map(|(t, x)| (*t, x.to_degrees())).collect();
-    let mut j = 0;
-    let mut steer = Vec::new();
-    for (t, y) in &yaw {
-        while j + 1 < heading.len() && heading[j + 1].0 <= *t + 1e-9 {
-            j += 1;
-        }
-        if let Some((th, h)) = heading.get(j)
-            && (th - t).abs() < 0.02
-        {
-            steer.push((*t, wrap(y - h).to_degrees()));
-        }
-    }
+    let steer = steering_angle_deg(&yaw, &heading);
     let max_lean = lx
         .iter()
         .zip(&ly)
@@ -1380,41 +1421,105 @@ fn steering_ablation(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     }
     ev.plots.push((
         "fig7".into(),
-        vec![
-            Panel {
-                title: "Lateral CoM lean phi_y ({B} left)".into(),
-                x_label: "time [s]".into(),
-                y_label: "lean [deg]".into(),
-                series: vec![
-                    line("actual (truth)", lateral, false),
-                    line("commanded (pusher)", cmd_lat_deg, true),
-                ],
-            },
-            Panel {
-                title: "Steering angle beta".into(),
-                x_label: "time [s]".into(),
-                y_label: "beta [deg]".into(),
-                series: vec![
-                    line("actual: body yaw - chair heading (truth)", steer, false),
-                    line(
-                        "commanded (pusher/status)",
-                        beta_cmd.iter().map(|(t, x)| (*t, x.to_degrees())).collect(),
-                        true,
-                    ),
-                ],
-            },
-            Panel {
-                title: "Yaw-rate tracking".into(),
-                x_label: "time [s]".into(),
-                y_label: "omega [rad/s]".into(),
-                series: vec![
-                    line("command", cmd_w, true),
-                    line("chair omega (truth, 0.2 s MA)", w_smooth, false),
-                ],
-            },
-        ],
+        fig7_panels(lateral, cmd_lat_deg, steer, &beta_cmd, cmd_w, w_smooth),
     ));
     Ok(ev)
+}
+
+/// The turn of a steering run: from the first sample of a nonzero omega command to its last,
+/// and the hold at the command's largest magnitude.
+struct Turn {
+    t_on: f64,
+    t_off: f64,
+    w_hold: f64,
+    hold_end: f64,
+}
+
+impl Turn {
+    fn of(cmd_w: &[(f64, f64)]) -> Result<Self> {
+        let turning: Vec<&(f64, f64)> = cmd_w.iter().filter(|(_, x)| x.abs() > 1e-9).collect();
+        let (Some(first), Some(last)) = (turning.first(), turning.last()) else {
+            return Err(Error::recording("no turn in cmd/velocity"));
+        };
+        let (t_on, t_off) = (first.0, last.0);
+        let w_hold = turning
+            .iter()
+            .map(|p| p.1)
+            .fold(0.0f64, |a, b| if b.abs() > a.abs() { b } else { a });
+        let hold_end = turning
+            .iter()
+            .filter(|p| (p.1 - w_hold).abs() < 1e-9)
+            .map(|p| p.0)
+            .fold(t_on, f64::max);
+        Ok(Self {
+            t_on,
+            t_off,
+            w_hold,
+            hold_end,
+        })
+    }
+}
+
+/// The steering angle beta = body yaw - chair heading [deg], where both have a sample within
+/// 20 ms.
+fn steering_angle_deg(yaw: &[(f64, f64)], heading: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let mut j = 0;
+    let mut steer = Vec::new();
+    for (t, y) in yaw {
+        while j + 1 < heading.len() && heading[j + 1].0 <= *t + 1e-9 {
+            j += 1;
+        }
+        if let Some((th, h)) = heading.get(j)
+            && (th - t).abs() < 0.02
+        {
+            steer.push((*t, wrap(y - h).to_degrees()));
+        }
+    }
+    steer
+}
+
+/// Fig. 7: lateral lean, steering angle and yaw-rate tracking over the turn.
+fn fig7_panels(
+    lateral: Vec<(f64, f64)>,
+    cmd_lat_deg: Vec<(f64, f64)>,
+    steer: Vec<(f64, f64)>,
+    beta_cmd: &[(f64, f64)],
+    cmd_w: Vec<(f64, f64)>,
+    w_smooth: Vec<(f64, f64)>,
+) -> Vec<Panel> {
+    vec![
+        Panel {
+            title: "Lateral CoM lean phi_y ({B} left)".into(),
+            x_label: "time [s]".into(),
+            y_label: "lean [deg]".into(),
+            series: vec![
+                line("actual (truth)", lateral, false),
+                line("commanded (pusher)", cmd_lat_deg, true),
+            ],
+        },
+        Panel {
+            title: "Steering angle beta".into(),
+            x_label: "time [s]".into(),
+            y_label: "beta [deg]".into(),
+            series: vec![
+                line("actual: body yaw - chair heading (truth)", steer, false),
+                line(
+                    "commanded (pusher/status)",
+                    beta_cmd.iter().map(|(t, x)| (*t, x.to_degrees())).collect(),
+                    true,
+                ),
+            ],
+        },
+        Panel {
+            title: "Yaw-rate tracking".into(),
+            x_label: "time [s]".into(),
+            y_label: "omega [rad/s]".into(),
+            series: vec![
+                line("command", cmd_w, true),
+                line("chair omega (truth, 0.2 s MA)", w_smooth, false),
+            ],
+        },
+    ]
 }
 
 #[cfg(test)]
