@@ -414,6 +414,8 @@ fn polyline_m(points: &[[f64; 2]]) -> f64 {
 
 /// Measures one run on `grid` with the scenario's `start` and `goal` (the goal of the planner's
 /// status wins if it pursued another one).
+// Long: the evaluation's steps are the helpers below; what is left is reading the topics and
+// the 25 figures of the NavEvaluation it returns.
 pub fn evaluate(
     rec: &Recording,
     grid: &Grid,
@@ -422,7 +424,6 @@ pub fn evaluate(
 ) -> Result<NavEvaluation> {
     let fp_cfg = FootprintConfig::default();
     let fp = Footprint::new(fp_cfg).map_err(Error::model("the default footprint"))?;
-    let df = DistanceField::new(grid);
     let truth: Vec<(f64, Pose2)> = rec
         .topic("truth/chair")
         .iter()
@@ -452,102 +453,38 @@ pub fn evaluate(
         .and_then(|(_, m)| pose_of(m, "/goal"))
         .unwrap_or(scenario_goal);
 
-    // Driven path, footprint clearance and collisions at every truth sample (10 ms).
-    let mut driven = Vec::with_capacity(truth.len());
-    let mut min_clear = 1.0f64;
-    let mut collisions = 0usize;
-    let mut in_contact = false;
-    let mut clearance_plot = Vec::new();
     let robot_truth: Vec<(f64, [f64; 2])> = rec
         .topic("truth/robot")
         .iter()
         .filter_map(|(t, m)| xy_of(m, "/ball_pos_m").map(|p| (*t, to_map.transform(p[0], p[1]))))
         .collect();
-    let mut min_robot = 1.0f64;
-    let mut ri = 0usize;
-    for (k, (t, p)) in truth.iter().enumerate() {
-        let pm = compose(&to_map, p);
-        driven.push((*t, [pm.x_m, pm.y_m]));
-        // The exact check is costly; the conservative bound says when it cannot lower the minimum
-        // or reveal a contact.
-        let bound = fp.clearance_lower_bound_m(&df, &pm, 1.0);
-        let mut c = if bound > 0.0 && bound >= min_clear {
-            bound.min(1.0)
-        } else {
-            fp.exact_clearance_m(grid, &pm, 1.0)
-        };
-        // The robot disc where the simulated ball really is (the footprint assumes it 0.5 m behind O).
-        while ri + 1 < robot_truth.len() && robot_truth[ri + 1].0 <= *t {
-            ri += 1;
-        }
-        if let Some((_, rc)) = robot_truth.get(ri) {
-            let b = df.distance_lower_bound_m(rc[0], rc[1]) - fp_cfg.robot_radius_m;
-            let rcl = if b > 0.0 && b >= min_robot {
-                b.min(1.0)
-            } else {
-                disc_clearance_m(grid, *rc, fp_cfg.robot_radius_m, 1.0)
-            };
-            min_robot = min_robot.min(rcl);
-            c = c.min(rcl);
-        }
-        min_clear = min_clear.min(c);
-        let contact = c <= 0.0;
-        if contact && !in_contact {
-            collisions += 1;
-        }
-        in_contact = contact;
-        if k % 10 == 0 {
-            clearance_plot.push((*t, fp.exact_clearance_m(grid, &pm, 1.0)));
-        }
-    }
+    let Clearances {
+        driven,
+        min_clear,
+        collisions,
+        clearance_plot,
+        min_robot,
+    } = Clearances::along(
+        grid,
+        &fp,
+        fp_cfg.robot_radius_m,
+        &truth,
+        &robot_truth,
+        &to_map,
+    );
     let driven_m = polyline_m(&driven.iter().map(|d| d.1).collect::<Vec<_>>());
-
-    let plans: Vec<Vec<[f64; 2]>> = rec
-        .topic("nav/path")
-        .iter()
-        .filter_map(|(_, m)| {
-            let n = m["len"].as_u64()? as usize;
-            let pts = m["points_m"].as_array()?;
-            Some(
-                pts.iter()
-                    .take(n)
-                    .filter_map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
-                    .collect::<Vec<_>>(),
-            )
-        })
-        .filter(|p: &Vec<[f64; 2]>| !p.is_empty())
-        .collect();
+    let plans = planned_paths(rec);
     let planned_m = plans.first().map(|p| polyline_m(p)).unwrap_or(f64::NAN);
 
-    let t_active = status
-        .iter()
-        .find(|(_, m)| {
-            m["state"]
-                .as_u64()
-                .is_some_and(|s| s != nav_state::IDLE as u64)
-        })
-        .map(|(t, _)| *t);
-    let t_reached = status
-        .iter()
-        .find(|(_, m)| m["state"].as_u64() == Some(nav_state::REACHED as u64))
-        .map(|(t, _)| *t);
+    let t_active = first_status_time(status, |s| s != nav_state::IDLE as u64);
+    let t_reached = first_status_time(status, |s| s == nav_state::REACHED as u64);
     let time_to_goal_s = match (t_active, t_reached) {
         (Some(a), Some(r)) => r - a,
         _ => f64::NAN,
     };
-
-    let accel: Vec<(f64, f64)> = rec
-        .topic("truth/chair")
-        .iter()
-        .filter_map(|(t, m)| xy_of(m, "/accel_w_mps2").map(|a| (*t, a[0].hypot(a[1]))))
-        .collect();
-    let max_accel_mps2 = smooth_zero_phase(&accel, 0.2)
-        .into_iter()
-        .fold(0.0, |m, (_, a)| f64::max(m, a));
-
+    let max_accel_mps2 = max_smoothed_accel_mps2(rec);
     let final_pose = compose(&to_map, &truth.last().expect("not empty").1);
-    let final_xy_error_m = final_pose.distance_to(&goal);
-    let final_yaw_error_rad = wrap_angle(goal.heading_rad - final_pose.heading_rad).abs();
+    let (final_xy_error_m, final_yaw_error_rad) = pose_error(&final_pose, &goal);
     let reached = t_reached.is_some();
     // The navigation task ends when the planner reports `reached`: judge the true pose then.
     let (arrival_xy_error_m, arrival_yaw_error_rad) = match t_reached {
@@ -558,38 +495,18 @@ pub fn evaluate(
                 .or(truth.last())
                 .map(|(_, p)| compose(&to_map, p))
                 .expect("not empty");
-            (
-                p.distance_to(&goal),
-                wrap_angle(goal.heading_rad - p.heading_rad).abs(),
-            )
+            pose_error(&p, &goal)
         }
         None => (f64::NAN, f64::NAN),
     };
-    let xy_tol_m = 0.25;
-    let yaw_tol_rad = 0.2;
-    let mut why = Vec::new();
-    if collisions > 0 {
-        why.push(format!(
-            "{collisions} collision(s), minimum clearance {min_clear:.3} m"
-        ));
-    }
-    if !reached {
-        let last = status.last().map(|(_, m)| m);
-        let state = last
-            .and_then(|m| m["state"].as_u64())
-            .map(|s| nav_state::name(s as u32))
-            .unwrap_or("?");
-        why.push(format!(
-            "the planner never reported `reached` (last state `{state}`, {:.2} m of path left; the chair ended {final_xy_error_m:.3} m and {final_yaw_error_rad:.3} rad from the goal)",
-            last.and_then(|m| m["dist_to_goal_m"].as_f64())
-                .unwrap_or(f64::NAN)
-        ));
-    }
-    if reached && (arrival_xy_error_m > xy_tol_m || arrival_yaw_error_rad > yaw_tol_rad) {
-        why.push(format!(
-            "arrived {arrival_xy_error_m:.3} m and {arrival_yaw_error_rad:.3} rad from the goal (tolerances {xy_tol_m} m, {yaw_tol_rad} rad)"
-        ));
-    }
+    let why = failure_reasons(
+        collisions,
+        min_clear,
+        status,
+        t_reached.is_some(),
+        (final_xy_error_m, final_yaw_error_rad),
+        (arrival_xy_error_m, arrival_yaw_error_rad),
+    );
     let success = why.is_empty();
     Ok(NavEvaluation {
         success,
@@ -619,6 +536,162 @@ pub fn evaluate(
         clearance: clearance_plot,
         final_pose,
     })
+}
+
+/// When nav/status first reports a state for which `state` holds.
+fn first_status_time(status: &[(f64, Value)], state: impl Fn(u64) -> bool) -> Option<f64> {
+    status
+        .iter()
+        .find(|(_, m)| m["state"].as_u64().is_some_and(&state))
+        .map(|(t, _)| *t)
+}
+
+/// The chair's largest acceleration magnitude (truth, 0.2 s zero-phase average).
+fn max_smoothed_accel_mps2(rec: &Recording) -> f64 {
+    let accel: Vec<(f64, f64)> = rec
+        .topic("truth/chair")
+        .iter()
+        .filter_map(|(t, m)| xy_of(m, "/accel_w_mps2").map(|a| (*t, a[0].hypot(a[1]))))
+        .collect();
+    smooth_zero_phase(&accel, 0.2)
+        .into_iter()
+        .fold(0.0, |m, (_, a)| f64::max(m, a))
+}
+
+/// (distance [m], |heading error| [rad]) of a pose from the goal.
+fn pose_error(p: &Pose2, goal: &Pose2) -> (f64, f64) {
+    (
+        p.distance_to(goal),
+        wrap_angle(goal.heading_rad - p.heading_rad).abs(),
+    )
+}
+
+/// Driven path, footprint clearance and collisions at every truth sample (10 ms).
+struct Clearances {
+    driven: Vec<(f64, [f64; 2])>,
+    min_clear: f64,
+    collisions: usize,
+    clearance_plot: Vec<(f64, f64)>,
+    min_robot: f64,
+}
+
+impl Clearances {
+    fn along(
+        grid: &Grid,
+        fp: &Footprint,
+        robot_radius_m: f64,
+        truth: &[(f64, Pose2)],
+        robot_truth: &[(f64, [f64; 2])],
+        to_map: &Pose2,
+    ) -> Self {
+        let df = DistanceField::new(grid);
+        let mut driven = Vec::with_capacity(truth.len());
+        let mut min_clear = 1.0f64;
+        let mut collisions = 0usize;
+        let mut in_contact = false;
+        let mut clearance_plot = Vec::new();
+        let mut min_robot = 1.0f64;
+        let mut ri = 0usize;
+        for (k, (t, p)) in truth.iter().enumerate() {
+            let pm = compose(to_map, p);
+            driven.push((*t, [pm.x_m, pm.y_m]));
+            // The exact check is costly; the conservative bound says when it cannot lower the
+            // minimum or reveal a contact.
+            let bound = fp.clearance_lower_bound_m(&df, &pm, 1.0);
+            let mut c = if bound > 0.0 && bound >= min_clear {
+                bound.min(1.0)
+            } else {
+                fp.exact_clearance_m(grid, &pm, 1.0)
+            };
+            // The robot disc where the simulated ball really is (the footprint assumes it 0.5 m
+            // behind O).
+            while ri + 1 < robot_truth.len() && robot_truth[ri + 1].0 <= *t {
+                ri += 1;
+            }
+            if let Some((_, rc)) = robot_truth.get(ri) {
+                let b = df.distance_lower_bound_m(rc[0], rc[1]) - robot_radius_m;
+                let rcl = if b > 0.0 && b >= min_robot {
+                    b.min(1.0)
+                } else {
+                    disc_clearance_m(grid, *rc, robot_radius_m, 1.0)
+                };
+                min_robot = min_robot.min(rcl);
+                c = c.min(rcl);
+            }
+            min_clear = min_clear.min(c);
+            let contact = c <= 0.0;
+            if contact && !in_contact {
+                collisions += 1;
+            }
+            in_contact = contact;
+            if k % 10 == 0 {
+                clearance_plot.push((*t, fp.exact_clearance_m(grid, &pm, 1.0)));
+            }
+        }
+        Self {
+            driven,
+            min_clear,
+            collisions,
+            clearance_plot,
+            min_robot,
+        }
+    }
+}
+
+/// Every global plan the planner published, in order.
+fn planned_paths(rec: &Recording) -> Vec<Vec<[f64; 2]>> {
+    rec.topic("nav/path")
+        .iter()
+        .filter_map(|(_, m)| {
+            let n = m["len"].as_u64()? as usize;
+            let pts = m["points_m"].as_array()?;
+            Some(
+                pts.iter()
+                    .take(n)
+                    .filter_map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
+                    .collect::<Vec<_>>(),
+            )
+        })
+        .filter(|p: &Vec<[f64; 2]>| !p.is_empty())
+        .collect()
+}
+
+/// Why a navigation run failed (empty: it succeeded): collisions, no arrival, or an arrival
+/// outside the tolerances. Errors are (xy [m], yaw [rad]).
+fn failure_reasons(
+    collisions: usize,
+    min_clear: f64,
+    status: &[(f64, serde_json::Value)],
+    reached: bool,
+    (final_xy_error_m, final_yaw_error_rad): (f64, f64),
+    (arrival_xy_error_m, arrival_yaw_error_rad): (f64, f64),
+) -> Vec<String> {
+    let xy_tol_m = 0.25;
+    let yaw_tol_rad = 0.2;
+    let mut why = Vec::new();
+    if collisions > 0 {
+        why.push(format!(
+            "{collisions} collision(s), minimum clearance {min_clear:.3} m"
+        ));
+    }
+    if !reached {
+        let last = status.last().map(|(_, m)| m);
+        let state = last
+            .and_then(|m| m["state"].as_u64())
+            .map(|s| nav_state::name(s as u32))
+            .unwrap_or("?");
+        why.push(format!(
+            "the planner never reported `reached` (last state `{state}`, {:.2} m of path left; the chair ended {final_xy_error_m:.3} m and {final_yaw_error_rad:.3} rad from the goal)",
+            last.and_then(|m| m["dist_to_goal_m"].as_f64())
+                .unwrap_or(f64::NAN)
+        ));
+    }
+    if reached && (arrival_xy_error_m > xy_tol_m || arrival_yaw_error_rad > yaw_tol_rad) {
+        why.push(format!(
+            "arrived {arrival_xy_error_m:.3} m and {arrival_yaw_error_rad:.3} rad from the goal (tolerances {xy_tol_m} m, {yaw_tol_rad} rad)"
+        ));
+    }
+    why
 }
 
 impl NavEvaluation {
@@ -675,90 +748,179 @@ fn evaluate_and_report(
     if let Some(f) = &e.failure {
         tracing::warn!("navigation run on the {map} failed: {f}");
     }
-    // Per-run outputs beside the recording; the map also in the experiment directory.
-    if let Some(run_dir) = rec.path.as_deref().and_then(Path::parent) {
-        let json = serde_json::to_string_pretty(&e.to_json(map)).expect("json");
-        let file = run_dir.join("navigation.json");
-        std::fs::write(&file, json).map_err(Error::io("writing", &file))?;
-        let label = run_dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let title = format!(
-            "{map}, {label}: {}",
-            if e.success {
-                "success".to_string()
-            } else {
-                "FAILED".to_string()
-            }
-        );
-        let mut targets: Vec<PathBuf> = vec![run_dir.join("map_paths.png")];
-        if let Some(exp_dir) = run_dir
-            .parent()
-            .filter(|p| p.file_name().is_some_and(|n| n == "runs"))
-            .and_then(Path::parent)
-        {
-            targets.push(exp_dir.join(format!("map_{label}.png")));
-        }
-        for t in targets {
-            if let Err(err) = map_plot(&t, grid, &e, &title) {
-                tracing::warn!("map plot {} not written: {err}", t.display());
-            }
-        }
-    }
-    let series = |topic: &str, ptr: &str| rec.series(topic, ptr);
-    ev.plots.push((
-        "navigation".into(),
-        vec![
-            Panel {
-                title: "Chair forward speed".into(),
-                x_label: "time [s]".into(),
-                y_label: "v [m/s]".into(),
-                series: vec![
-                    Series {
-                        label: "planner command".into(),
-                        points: series("cmd/velocity", "/v_mps"),
-                        reference: true,
-                    },
-                    Series {
-                        label: "chair (truth)".into(),
-                        points: series("truth/chair", "/v_mps"),
-                        reference: false,
-                    },
-                ],
-            },
-            Panel {
-                title: "Chair yaw rate".into(),
-                x_label: "time [s]".into(),
-                y_label: "omega [rad/s]".into(),
-                series: vec![
-                    Series {
-                        label: "planner command".into(),
-                        points: series("cmd/velocity", "/omega_radps"),
-                        reference: true,
-                    },
-                    Series {
-                        label: "chair (truth)".into(),
-                        points: series("truth/chair", "/omega_radps"),
-                        reference: false,
-                    },
-                ],
-            },
-            Panel {
-                title: "Footprint clearance (exact, truth pose)".into(),
-                x_label: "time [s]".into(),
-                y_label: "clearance [m]".into(),
-                series: vec![Series {
-                    label: "clearance, capped at 1 m".into(),
-                    points: e.clearance.clone(),
-                    reference: false,
-                }],
-            },
-        ],
-    ));
+    write_run_outputs(rec, grid, &e, map)?;
+    ev.plots
+        .push(("navigation".into(), navigation_panels(rec, &e)));
     Ok(ev)
 }
 
+/// Per-run outputs beside the recording (navigation.json, the map with the paths); the map
+/// also in the experiment directory.
+fn write_run_outputs(rec: &Recording, grid: &Grid, e: &NavEvaluation, map: &str) -> Result<()> {
+    let Some(run_dir) = rec.path.as_deref().and_then(Path::parent) else {
+        return Ok(());
+    };
+    let json = serde_json::to_string_pretty(&e.to_json(map)).expect("json");
+    let file = run_dir.join("navigation.json");
+    std::fs::write(&file, json).map_err(Error::io("writing", &file))?;
+    let label = run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let title = format!(
+        "{map}, {label}: {}",
+        if e.success {
+            "success".to_string()
+        } else {
+            "FAILED".to_string()
+        }
+    );
+    let mut targets: Vec<PathBuf> = vec![run_dir.join("map_paths.png")];
+    if let Some(exp_dir) = run_dir
+        .parent()
+        .filter(|p| p.file_name().is_some_and(|n| n == "runs"))
+        .and_then(Path::parent)
+    {
+        targets.push(exp_dir.join(format!("map_{label}.png")));
+    }
+    for t in targets {
+        if let Err(err) = map_plot(&t, grid, e, &title) {
+            tracing::warn!("map plot {} not written: {err}", t.display());
+        }
+    }
+    Ok(())
+}
+
+/// The run's command tracking and clearance over time.
+fn navigation_panels(rec: &Recording, e: &NavEvaluation) -> Vec<Panel> {
+    let series = |topic: &str, ptr: &str| rec.series(topic, ptr);
+    vec![
+        Panel {
+            title: "Chair forward speed".into(),
+            x_label: "time [s]".into(),
+            y_label: "v [m/s]".into(),
+            series: vec![
+                Series {
+                    label: "planner command".into(),
+                    points: series("cmd/velocity", "/v_mps"),
+                    reference: true,
+                },
+                Series {
+                    label: "chair (truth)".into(),
+                    points: series("truth/chair", "/v_mps"),
+                    reference: false,
+                },
+            ],
+        },
+        Panel {
+            title: "Chair yaw rate".into(),
+            x_label: "time [s]".into(),
+            y_label: "omega [rad/s]".into(),
+            series: vec![
+                Series {
+                    label: "planner command".into(),
+                    points: series("cmd/velocity", "/omega_radps"),
+                    reference: true,
+                },
+                Series {
+                    label: "chair (truth)".into(),
+                    points: series("truth/chair", "/omega_radps"),
+                    reference: false,
+                },
+            ],
+        },
+        Panel {
+            title: "Footprint clearance (exact, truth pose)".into(),
+            x_label: "time [s]".into(),
+            y_label: "clearance [m]".into(),
+            series: vec![Series {
+                label: "clearance, capped at 1 m".into(),
+                points: e.clearance.clone(),
+                reference: false,
+            }],
+        },
+    ]
+}
+
+/// The map's blocking cells as runs per row (x0, x1, y), far fewer rectangles than cells.
+fn blocking_runs(grid: &Grid) -> Vec<(i64, i64, i64)> {
+    let mut rects = Vec::new();
+    for iy in 0..grid.height() as i64 {
+        let mut ix = 0i64;
+        while ix < grid.width() as i64 {
+            if grid.is_blocking(ix, iy) {
+                let x0 = ix;
+                while ix < grid.width() as i64 && grid.is_blocking(ix, iy) {
+                    ix += 1;
+                }
+                rects.push((x0, ix, iy));
+            } else {
+                ix += 1;
+            }
+        }
+    }
+    rects
+}
+
+/// The footprint at a pose: the chair's rectangle and the robot's disc, as closed outlines.
+fn footprint_outline(fp: &Footprint, p: &Pose2) -> (Polyline, Polyline) {
+    let rect: Vec<(f64, f64)> = fp
+        .chair_corners(p)
+        .iter()
+        .chain(std::iter::once(&fp.chair_corners(p)[0]))
+        .map(|c| (c[0], c[1]))
+        .collect();
+    let rc = fp.robot_center(p);
+    let r = fp.config().robot_radius_m;
+    let disc = (0..=32)
+        .map(|k| {
+            let a = k as f64 / 32.0 * std::f64::consts::TAU;
+            (rc[0] + r * a.cos(), rc[1] + r * a.sin())
+        })
+        .collect();
+    (rect, disc)
+}
+
+type MapChart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// Every plan, the first bold and labelled, the replans faint.
+fn draw_plans(chart: &mut MapChart<'_, '_>, e: &NavEvaluation, path: &Path) -> Result<()> {
+    let err = crate::plot::drawing;
+    let blue = RGBColor(31, 119, 180);
+    for (i, plan) in e.plans.iter().enumerate().rev() {
+        let pts: Vec<(f64, f64)> = plan.iter().map(|p| (p[0], p[1])).collect();
+        let s = chart
+            .draw_series(LineSeries::new(
+                pts,
+                if i == 0 {
+                    blue.stroke_width(3)
+                } else {
+                    blue.mix(0.35).stroke_width(1)
+                },
+            ))
+            .map_err(err(path))?;
+        if i == 0 {
+            s.label(format!(
+                "planned (A*, {:.2} m; {} plan(s))",
+                e.planned_m,
+                e.plans.len()
+            ))
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(3))
+            });
+        }
+    }
+    Ok(())
+}
+
+// Long: one figure drawn layer by layer (map, footprints, plans, driven path, legend).
 /// The map (blocking cells), every plan (the first one bold), the driven path of O, and the
 /// footprint at the start, the goal and the end of the run.
 pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Result<()> {
@@ -786,24 +948,8 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(err(path))?;
-    // Blocking cells, merged into runs per row (far fewer rectangles).
-    let mut rects = Vec::new();
-    for iy in 0..grid.height() as i64 {
-        let mut ix = 0i64;
-        while ix < grid.width() as i64 {
-            if grid.is_blocking(ix, iy) {
-                let x0 = ix;
-                while ix < grid.width() as i64 && grid.is_blocking(ix, iy) {
-                    ix += 1;
-                }
-                rects.push((x0, ix, iy));
-            } else {
-                ix += 1;
-            }
-        }
-    }
     chart
-        .draw_series(rects.iter().map(|&(x0, x1, iy)| {
+        .draw_series(blocking_runs(grid).iter().map(|&(x0, x1, iy)| {
             let a = grid.map_to_world(x0 as f64 * res, iy as f64 * res);
             let b = grid.map_to_world(x1 as f64 * res, (iy + 1) as f64 * res);
             Rectangle::new([(a[0], a[1]), (b[0], b[1])], RGBColor(60, 60, 60).filled())
@@ -811,23 +957,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
         .map_err(err(path))?;
     let fp = Footprint::new(FootprintConfig::default())
         .map_err(Error::model("the default footprint"))?;
-    let outline = |p: &Pose2| -> (Polyline, Polyline) {
-        let rect: Vec<(f64, f64)> = fp
-            .chair_corners(p)
-            .iter()
-            .chain(std::iter::once(&fp.chair_corners(p)[0]))
-            .map(|c| (c[0], c[1]))
-            .collect();
-        let rc = fp.robot_center(p);
-        let r = fp.config().robot_radius_m;
-        let disc = (0..=32)
-            .map(|k| {
-                let a = k as f64 / 32.0 * std::f64::consts::TAU;
-                (rc[0] + r * a.cos(), rc[1] + r * a.sin())
-            })
-            .collect();
-        (rect, disc)
-    };
+    let outline = |p: &Pose2| footprint_outline(&fp, p);
     let green = RGBColor(44, 160, 44);
     let orange = RGBColor(255, 127, 14);
     for (p, color, label) in [
@@ -860,30 +990,7 @@ pub fn map_plot(path: &Path, grid: &Grid, e: &NavEvaluation, title: &str) -> Res
             PathElement::new(disc, grey.stroke_width(1)),
         ])
         .map_err(err(path))?;
-    let blue = RGBColor(31, 119, 180);
-    for (i, plan) in e.plans.iter().enumerate().rev() {
-        let pts: Vec<(f64, f64)> = plan.iter().map(|p| (p[0], p[1])).collect();
-        let s = chart
-            .draw_series(LineSeries::new(
-                pts,
-                if i == 0 {
-                    blue.stroke_width(3)
-                } else {
-                    blue.mix(0.35).stroke_width(1)
-                },
-            ))
-            .map_err(err(path))?;
-        if i == 0 {
-            s.label(format!(
-                "planned (A*, {:.2} m; {} plan(s))",
-                e.planned_m,
-                e.plans.len()
-            ))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(3))
-            });
-        }
-    }
+    draw_plans(&mut chart, e, path)?;
     let red = RGBColor(214, 39, 40);
     chart
         .draw_series(LineSeries::new(
