@@ -290,28 +290,7 @@ pub fn evaluate_lean_step(
     }
     let edge = setup.edge_s;
     let cmd = setup.lean_rad;
-    let before: Vec<f64> = lean
-        .iter()
-        .filter(|(t, _)| *t < edge && *t >= edge - 0.5)
-        .map(|(_, x)| *x)
-        .collect();
-    let init = if before.is_empty() {
-        0.0
-    } else {
-        before.iter().sum::<f64>() / before.len() as f64
-    };
-    let step = cmd - init;
-    let t90 = lean
-        .iter()
-        .find(|(t, x)| *t >= edge && (x - init) >= 0.9 * step)
-        .map(|(t, _)| t - edge)
-        .unwrap_or(f64::NAN);
-    let peak = lean
-        .iter()
-        .filter(|(t, _)| *t >= edge)
-        .map(|(_, x)| *x)
-        .fold(f64::MIN, f64::max);
-    let overshoot = ((peak - cmd) / step * 100.0).max(0.0);
+    let (t90, overshoot) = lean_step_response(&lean, edge, cmd);
     let t_end = lean.last().map(|p| p.0).unwrap_or(duration_s);
     let window = t_end - 3.0;
     let lean_ss = mean_after(&lean, window).unwrap_or(f64::NAN);
@@ -334,53 +313,95 @@ pub fn evaluate_lean_step(
     ] {
         ev.metrics.insert(k.into(), val);
     }
+    let predicted = (force_pred, speed_pred);
+    ev.plots.push((
+        "lean_step".into(),
+        lean_step_panels(&lean, v, fx, setup, t_end, predicted),
+    ));
+    Ok(ev)
+}
+
+/// Rise time to 90 % [s] and overshoot [%] of the lean after the step at `edge` to `cmd`,
+/// from the mean lean over the 0.5 s before it.
+fn lean_step_response(lean: &[(f64, f64)], edge: f64, cmd: f64) -> (f64, f64) {
+    let before: Vec<f64> = lean
+        .iter()
+        .filter(|(t, _)| *t < edge && *t >= edge - 0.5)
+        .map(|(_, x)| *x)
+        .collect();
+    let init = if before.is_empty() {
+        0.0
+    } else {
+        before.iter().sum::<f64>() / before.len() as f64
+    };
+    let step = cmd - init;
+    let t90 = lean
+        .iter()
+        .find(|(t, x)| *t >= edge && (x - init) >= 0.9 * step)
+        .map(|(t, _)| t - edge)
+        .unwrap_or(f64::NAN);
+    let peak = lean
+        .iter()
+        .filter(|(t, _)| *t >= edge)
+        .map(|(_, x)| *x)
+        .fold(f64::MIN, f64::max);
+    (t90, ((peak - cmd) / step * 100.0).max(0.0))
+}
+
+/// The lean step's response, the chair's speed and the hands' force against the statics'
+/// predictions `(force, speed)`.
+fn lean_step_panels(
+    lean: &[(f64, f64)],
+    v: Vec<(f64, f64)>,
+    fx: Vec<(f64, f64)>,
+    setup: &LeanStepSetup,
+    t_end: f64,
+    (force_pred, speed_pred): (f64, f64),
+) -> Vec<Panel> {
+    let (edge, cmd) = (setup.edge_s, setup.lean_rad);
     let cmd_line = vec![
         (0.0, 0.0),
         (edge, 0.0),
         (edge, cmd.to_degrees()),
         (t_end, cmd.to_degrees()),
     ];
-    ev.plots.push((
-        "lean_step".into(),
-        vec![
-            Panel {
-                title: "CoM lean: command and response (truth, x-z plane)".into(),
-                x_label: "time [s]".into(),
-                y_label: "lean [deg]".into(),
-                series: vec![
-                    line("CoM lean", deg(&lean), false),
-                    line("command", cmd_line, true),
-                ],
-            },
-            Panel {
-                title: "Chair forward speed".into(),
-                x_label: "time [s]".into(),
-                y_label: "speed [m/s]".into(),
-                series: vec![
-                    line("chair (truth)", v, false),
-                    line(
-                        "statics + friction",
-                        vec![(edge, speed_pred), (t_end, speed_pred)],
-                        true,
-                    ),
-                ],
-            },
-            Panel {
-                title: "Force of the hands on the chair along its x axis".into(),
-                x_label: "time [s]".into(),
-                y_label: "force [N]".into(),
-                series: vec![
-                    line("F_x (truth)", fx, false),
-                    line(
-                        "statics m_b g L' sin(phi) / h_f",
-                        vec![(edge, force_pred), (t_end, force_pred)],
-                        true,
-                    ),
-                ],
-            },
-        ],
-    ));
-    Ok(ev)
+    vec![
+        Panel {
+            title: "CoM lean: command and response (truth, x-z plane)".into(),
+            x_label: "time [s]".into(),
+            y_label: "lean [deg]".into(),
+            series: vec![
+                line("CoM lean", deg(lean), false),
+                line("command", cmd_line, true),
+            ],
+        },
+        Panel {
+            title: "Chair forward speed".into(),
+            x_label: "time [s]".into(),
+            y_label: "speed [m/s]".into(),
+            series: vec![
+                line("chair (truth)", v, false),
+                line(
+                    "statics + friction",
+                    vec![(edge, speed_pred), (t_end, speed_pred)],
+                    true,
+                ),
+            ],
+        },
+        Panel {
+            title: "Force of the hands on the chair along its x axis".into(),
+            x_label: "time [s]".into(),
+            y_label: "force [N]".into(),
+            series: vec![
+                line("F_x (truth)", fx, false),
+                line(
+                    "statics m_b g L' sin(phi) / h_f",
+                    vec![(edge, force_pred), (t_end, force_pred)],
+                    true,
+                ),
+            ],
+        },
+    ]
 }
 
 #[cfg(test)]
