@@ -339,14 +339,7 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
         .clone()
         .unwrap_or_else(|| PathBuf::from("target/experiments").join(&exp.experiment.name));
     std::fs::create_dir_all(&out).map_err(Error::io("creating", &out))?;
-    let variants: Vec<Variant> = if exp.variant.is_empty() {
-        vec![Variant {
-            name: String::new(),
-            services: IndexMap::new(),
-        }]
-    } else {
-        exp.variant.clone()
-    };
+    let variants = variants_of(&exp);
     let seeds = opts.seeds_of(&exp.experiment);
     let bar = opts
         .progress
@@ -359,11 +352,7 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
             if shutdown.requested() {
                 return Err(Error::Interrupted);
             }
-            let label = if v.name.is_empty() {
-                format!("seed{seed}")
-            } else {
-                format!("{}-seed{seed}", v.name)
-            };
+            let label = run_label(v, seed);
             if let Some(b) = &bar {
                 b.set_message(format!("{} {label}", exp.experiment.name));
             }
@@ -399,19 +388,7 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let json = aggregate(&results, metric, &exp.experiment.aggregate);
-    let metrics_json = out.join("metrics.json");
-    std::fs::write(
-        &metrics_json,
-        serde_json::to_string_pretty(&json).expect("json"),
-    )
-    .map_err(Error::io("writing", &metrics_json))?;
-    if seeds.len() >= 5 || exp.randomize.is_some() {
-        write_distribution_plot(&out, metric, &results);
-    }
-    let md = report_md(&exp, metric, &json, &seeds, &results);
-    let report = out.join("report.md");
-    std::fs::write(&report, md).map_err(Error::io("writing", &report))?;
+    write_outputs(&out, &exp, metric, &seeds, &results)?;
     let n_failed = results.values().flatten().filter(|r| r.failed()).count();
     Ok(Outcome {
         dir: out,
@@ -419,6 +396,50 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
         n_failed,
         faults: exp.experiment.faults,
     })
+}
+
+/// The file's variants, or one unnamed variant.
+fn variants_of(exp: &ExperimentFile) -> Vec<Variant> {
+    if exp.variant.is_empty() {
+        vec![Variant {
+            name: String::new(),
+            services: IndexMap::new(),
+        }]
+    } else {
+        exp.variant.clone()
+    }
+}
+
+/// The run folder's name: `seed<N>` or `<variant>-seed<N>`.
+fn run_label(v: &Variant, seed: u64) -> String {
+    if v.name.is_empty() {
+        format!("seed{seed}")
+    } else {
+        format!("{}-seed{seed}", v.name)
+    }
+}
+
+/// metrics.json, the distribution plot (5 seeds or more, or randomized plants), report.md.
+fn write_outputs(
+    out: &Path,
+    exp: &ExperimentFile,
+    metric: &MetricSet,
+    seeds: &[u64],
+    results: &BTreeMap<String, Vec<SeedRun>>,
+) -> Result<()> {
+    let json = aggregate(results, metric, &exp.experiment.aggregate);
+    let metrics_json = out.join("metrics.json");
+    std::fs::write(
+        &metrics_json,
+        serde_json::to_string_pretty(&json).expect("json"),
+    )
+    .map_err(Error::io("writing", &metrics_json))?;
+    if seeds.len() >= 5 || exp.randomize.is_some() {
+        write_distribution_plot(out, metric, results);
+    }
+    let md = report_md(exp, metric, &json, seeds, results);
+    let report = out.join("report.md");
+    std::fs::write(&report, md).map_err(Error::io("writing", &report))
 }
 
 fn progress_bar(runs: usize, duration_s: f64) -> indicatif::ProgressBar {
@@ -647,59 +668,87 @@ pub fn aggregate_variant(
     keys.dedup();
     let mut m = Map::new();
     for k in &keys {
-        let sense = metric.sense(k);
-        let valid: Vec<f64> = runs
-            .iter()
-            .filter(|r| r.invalid.is_none() || k == "realtime_factor")
-            .filter_map(|r| r.figures.get(k))
-            .copied()
-            .filter(|v| v.is_finite())
-            .collect();
-        // Every seed counts: a missing figure is the worst possible value.
-        let worst_value = match sense {
-            Sense::HigherBetter => f64::NEG_INFINITY,
-            _ => f64::INFINITY,
-        };
-        let all: Vec<f64> = runs
-            .iter()
-            .map(|r| match r.figures.get(k) {
-                Some(v) if v.is_finite() && (r.invalid.is_none() || k == "realtime_factor") => *v,
-                _ => worst_value,
-            })
-            .collect();
-        let center = match reducers.get(k).copied().unwrap_or(Reducer::Median) {
-            Reducer::Median if sense == Sense::Descriptive => median(&valid),
-            Reducer::Median => quantile_with_failures(&all, 0.5),
-            Reducer::Mean => valid.iter().sum::<f64>() / valid.len() as f64,
-            Reducer::Sum => valid.iter().sum(),
-            Reducer::Min => valid.iter().copied().fold(f64::NAN, f64::min),
-            Reducer::Max => valid.iter().copied().fold(f64::NAN, f64::max),
-        };
-        m.insert(k.clone(), num(center));
-        if runs.len() > 1 {
-            m.insert(
-                format!("{k}_iqr"),
-                num(quantile(&valid, 0.75) - quantile(&valid, 0.25)),
-            );
-            match sense {
-                Sense::LowerBetter => {
-                    m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.9)));
-                    m.insert(
-                        format!("{k}_worst"),
-                        num(all.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
-                    );
-                }
-                Sense::HigherBetter => {
-                    m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.1)));
-                    m.insert(
-                        format!("{k}_worst"),
-                        num(all.iter().copied().fold(f64::INFINITY, f64::min)),
-                    );
-                }
-                Sense::Descriptive => {}
+        let reducer = reducers.get(k).copied().unwrap_or(Reducer::Median);
+        figure_statistics(k, runs, metric.sense(k), reducer, &mut m);
+    }
+    m.insert("n_seeds".into(), json!(runs.len()));
+    m.insert(
+        "n_failed".into(),
+        json!(runs.iter().filter(|r| r.failed()).count()),
+    );
+    m.insert("failures".into(), Value::Array(failures_json(runs)));
+    m.insert(
+        "n_invalid".into(),
+        json!(runs.iter().filter(|r| r.invalid.is_some()).count()),
+    );
+    m.insert("per_seed".into(), Value::Array(per_seed_json(runs)));
+    m
+}
+
+/// One figure over the seeds: its center (the reducer's), and with several seeds its spread,
+/// p90 and worst, where a seed without a finite figure counts as the worst value.
+fn figure_statistics(
+    k: &str,
+    runs: &[SeedRun],
+    sense: Sense,
+    reducer: Reducer,
+    m: &mut Map<String, Value>,
+) {
+    let valid: Vec<f64> = runs
+        .iter()
+        .filter(|r| r.invalid.is_none() || k == "realtime_factor")
+        .filter_map(|r| r.figures.get(k))
+        .copied()
+        .filter(|v| v.is_finite())
+        .collect();
+    // Every seed counts: a missing figure is the worst possible value.
+    let worst_value = match sense {
+        Sense::HigherBetter => f64::NEG_INFINITY,
+        _ => f64::INFINITY,
+    };
+    let all: Vec<f64> = runs
+        .iter()
+        .map(|r| match r.figures.get(k) {
+            Some(v) if v.is_finite() && (r.invalid.is_none() || k == "realtime_factor") => *v,
+            _ => worst_value,
+        })
+        .collect();
+    let center = match reducer {
+        Reducer::Median if sense == Sense::Descriptive => median(&valid),
+        Reducer::Median => quantile_with_failures(&all, 0.5),
+        Reducer::Mean => valid.iter().sum::<f64>() / valid.len() as f64,
+        Reducer::Sum => valid.iter().sum(),
+        Reducer::Min => valid.iter().copied().fold(f64::NAN, f64::min),
+        Reducer::Max => valid.iter().copied().fold(f64::NAN, f64::max),
+    };
+    m.insert(k.to_string(), num(center));
+    if runs.len() > 1 {
+        m.insert(
+            format!("{k}_iqr"),
+            num(quantile(&valid, 0.75) - quantile(&valid, 0.25)),
+        );
+        match sense {
+            Sense::LowerBetter => {
+                m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.9)));
+                m.insert(
+                    format!("{k}_worst"),
+                    num(all.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
+                );
             }
+            Sense::HigherBetter => {
+                m.insert(format!("{k}_p90"), num(quantile_with_failures(&all, 0.1)));
+                m.insert(
+                    format!("{k}_worst"),
+                    num(all.iter().copied().fold(f64::INFINITY, f64::min)),
+                );
+            }
+            Sense::Descriptive => {}
         }
     }
+}
+
+/// Every seed's failures and invalid runs, as {seed, reason}.
+fn failures_json(runs: &[SeedRun]) -> Vec<Value> {
     let mut failures = Vec::new();
     for r in runs {
         if let Some(why) = &r.invalid {
@@ -709,18 +758,12 @@ pub fn aggregate_variant(
             failures.push(json!({"seed": r.seed, "reason": why}));
         }
     }
-    m.insert("n_seeds".into(), json!(runs.len()));
-    m.insert(
-        "n_failed".into(),
-        json!(runs.iter().filter(|r| r.failed()).count()),
-    );
-    m.insert("failures".into(), Value::Array(failures));
-    m.insert(
-        "n_invalid".into(),
-        json!(runs.iter().filter(|r| r.invalid.is_some()).count()),
-    );
-    let per_seed: Vec<Value> = runs
-        .iter()
+    failures
+}
+
+/// Every seed's figures, failures and drawn plant.
+fn per_seed_json(runs: &[SeedRun]) -> Vec<Value> {
+    runs.iter()
         .map(|r| {
             let figures: Map<String, Value> = r
                 .figures
@@ -738,9 +781,7 @@ pub fn aggregate_variant(
             }
             e
         })
-        .collect();
-    m.insert("per_seed".into(), Value::Array(per_seed));
-    m
+        .collect()
 }
 
 /// Every variant's figures; with variants, each under its name plus the overall realtime factor.
@@ -845,13 +886,25 @@ fn report_md(
     seeds: &[u64],
     results: &BTreeMap<String, Vec<SeedRun>>,
 ) -> String {
+    let mut s = report_intro(exp, seeds);
+    s.push_str(&figure_table(exp, metric, json, seeds));
+    s.push_str(&format!("\n{}\n", metric.notes));
+    s.push_str(&failures_md(results));
+    if let Some(spec) = &exp.randomize {
+        s.push_str(&plants_md(spec));
+    }
+    s
+}
+
+/// What ran, on which seeds, and how to read the table.
+fn report_intro(exp: &ExperimentFile, seeds: &[u64]) -> String {
     let e = &exp.experiment;
     let kind = if seeds.first().is_some_and(|s| *s >= FIRST_EVALUATION_SEED) {
         "evaluation seeds (no config value was tuned on them)"
     } else {
         "tuning seeds"
     };
-    let mut s = format!(
+    format!(
         "# Experiment `{}`\n\n{}\n\nPipeline `{}`, lockstep, {} s simulated, {kind} {:?}{}. Figures are measured from each run's own recording (`runs/*/record.jsonl`); with several seeds a cell reads `median [p90, worst]` over the seeds, where a seed whose figure could not be computed counts as the worst value (`failed` where the statistic lands on one).\n\n",
         e.name,
         e.description,
@@ -863,7 +916,17 @@ fn report_md(
         } else {
             ""
         }
-    );
+    )
+}
+
+/// The figures with the paper's values, per variant (`median [p90, worst]` over several seeds).
+fn figure_table(
+    exp: &ExperimentFile,
+    metric: &metrics::MetricSet,
+    json: &Value,
+    seeds: &[u64],
+) -> String {
+    let mut s = String::new();
     let variants: Vec<Option<String>> = if exp.variant.is_empty() {
         vec![None]
     } else {
@@ -920,7 +983,11 @@ fn report_md(
         ));
     }
     s.push_str(" seeds with a figure that could not be computed, or an invalid run |\n");
-    s.push_str(&format!("\n{}\n", metric.notes));
+    s
+}
+
+/// Why seeds failed or are not results, if any did.
+fn failures_md(results: &BTreeMap<String, Vec<SeedRun>>) -> String {
     let mut failures = String::new();
     for (variant, runs) in results {
         for r in runs {
@@ -937,30 +1004,34 @@ fn report_md(
             }
         }
     }
-    if !failures.is_empty() {
-        s.push_str("\n## Failures\n\n");
-        s.push_str(&failures);
+    if failures.is_empty() {
+        failures
+    } else {
+        format!("\n## Failures\n\n{failures}")
     }
-    if let Some(spec) = &exp.randomize {
-        s.push_str("\n## Plants\n\nEach seed draws its plant:\n\n");
-        for (k, d) in &spec.draw {
-            let dist = match (d.uniform, d.normal) {
-                (Some([lo, hi]), _) => format!("uniform [{lo}, {hi}]"),
-                (_, Some([m, sd])) => format!("normal ({m}, {sd})"),
-                _ => String::new(),
-            };
-            let times = d
-                .times
-                .as_ref()
-                .map(|t| format!(" x `{t}`"))
-                .unwrap_or_default();
-            s.push_str(&format!("- `{k}`: {dist}{times}\n"));
-        }
-        s.push_str(&format!(
-            "\nThe robot's services read the nominal files; a drawn chair geometry reaches them as measured (std {} m).\n",
-            spec.measurement_std_m
-        ));
+}
+
+/// The distributions a randomized experiment draws its plants from.
+fn plants_md(spec: &RandomizeSpec) -> String {
+    let mut s = String::new();
+    s.push_str("\n## Plants\n\nEach seed draws its plant:\n\n");
+    for (k, d) in &spec.draw {
+        let dist = match (d.uniform, d.normal) {
+            (Some([lo, hi]), _) => format!("uniform [{lo}, {hi}]"),
+            (_, Some([m, sd])) => format!("normal ({m}, {sd})"),
+            _ => String::new(),
+        };
+        let times = d
+            .times
+            .as_ref()
+            .map(|t| format!(" x `{t}`"))
+            .unwrap_or_default();
+        s.push_str(&format!("- `{k}`: {dist}{times}\n"));
     }
+    s.push_str(&format!(
+        "\nThe robot's services read the nominal files; a drawn chair geometry reaches them as measured (std {} m).\n",
+        spec.measurement_std_m
+    ));
     s
 }
 
