@@ -46,12 +46,9 @@ pub fn restart_main() -> std::process::ExitCode {
     }
 }
 
-fn run() -> Result<()> {
-    let domain_name = format!("rbench{}", std::process::id());
-    let domain = Domain::new(&domain_name).map_err(Error::runtime("the bench's domain"))?;
-    let dir = PathBuf::from("target/bench/restart-run");
-    std::fs::create_dir_all(&dir).map_err(Error::io("creating", &dir))?;
-    // The stub pipeline with a periodic 500 Hz controller and room for the 20 restarts.
+/// The stub pipeline with a periodic 500 Hz controller, room for the 20 restarts and the control
+/// loops under SCHED_FIFO, written into `dir`.
+fn bench_pipeline(dir: &std::path::Path) -> Result<PathBuf> {
     let stub = std::path::Path::new("config/stub.toml");
     let mut cfg = std::fs::read_to_string(stub)
         .map_err(Error::io("reading (run from the repository root)", stub))?;
@@ -76,6 +73,15 @@ fn run() -> Result<()> {
     }
     let cfg_path = dir.join("pipeline.toml");
     std::fs::write(&cfg_path, cfg).map_err(Error::io("writing", &cfg_path))?;
+    Ok(cfg_path)
+}
+
+fn run() -> Result<()> {
+    let domain_name = format!("rbench{}", std::process::id());
+    let domain = Domain::new(&domain_name).map_err(Error::runtime("the bench's domain"))?;
+    let dir = PathBuf::from("target/bench/restart-run");
+    std::fs::create_dir_all(&dir).map_err(Error::io("creating", &dir))?;
+    let cfg_path = bench_pipeline(&dir)?;
     let exe = crate::launch::bin_dir().join("orchestrator");
     let log_path = dir.join("orchestrator.log");
     let log = std::fs::File::create(&log_path).map_err(Error::io("creating", &log_path))?;

@@ -154,90 +154,106 @@ pub fn strip_plot(path: &Path, panels: &[StripPanel]) -> Result<()> {
     root.fill(&WHITE).map_err(drawing(path))?;
     let areas = root.split_evenly((rows, 2));
     for (panel, area) in panels.iter().zip(areas.iter()) {
-        let vals = panel
-            .groups
-            .iter()
-            .flat_map(|g| g.values.iter().copied())
-            .chain(panel.reference.as_ref().map(|r| r.0))
-            .filter(|v| v.is_finite());
-        let (mut y0, mut y1) = (f64::MAX, f64::MIN);
-        for v in vals {
-            y0 = y0.min(v);
-            y1 = y1.max(v);
-        }
-        if y0 > y1 {
-            (y0, y1) = (0.0, 1.0);
-        }
-        let pad = ((y1 - y0) * 0.1).max(1e-6 * y1.abs().max(1.0));
-        let n = panel.groups.len().max(1) as f64;
-        let mut chart = ChartBuilder::on(area)
-            .caption(&panel.title, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(60)
-            .build_cartesian_2d(-0.5..(n - 0.5), (y0 - pad)..(y1 + pad))
-            .map_err(drawing(path))?;
-        let labels: Vec<String> = panel.groups.iter().map(|g| g.label.clone()).collect();
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(panel.groups.len().max(1))
-            .x_label_formatter(&|x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    labels.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
-            .y_desc(&panel.y_label)
-            .label_style(("sans-serif", 13))
-            .draw()
-            .map_err(drawing(path))?;
-        for (i, g) in panel.groups.iter().enumerate() {
-            let color = COLORS[i % COLORS.len()];
-            let k = g.values.len().max(1) as f64;
-            // Deterministic horizontal spread so that equal values stay visible.
-            let dots = g
-                .values
-                .iter()
-                .enumerate()
-                .filter(|(_, v)| v.is_finite())
-                .map(|(j, v)| {
-                    let dx = 0.3 * ((j as f64 + 0.5) / k - 0.5);
-                    Circle::new((i as f64 + dx, *v), 4, color.filled())
-                });
-            chart.draw_series(dots).map_err(drawing(path))?;
-            let mut finite: Vec<f64> = g.values.iter().copied().filter(|v| v.is_finite()).collect();
-            if !finite.is_empty() {
-                finite.sort_by(f64::total_cmp);
-                let med = finite[finite.len() / 2];
-                chart
-                    .draw_series(LineSeries::new(
-                        [(i as f64 - 0.25, med), (i as f64 + 0.25, med)],
-                        BLACK.stroke_width(3),
-                    ))
-                    .map_err(drawing(path))?;
+        strip_panel(area, panel, path)?;
+    }
+    root.present().map_err(drawing(path))?;
+    Ok(())
+}
+
+/// The range of a strip panel's finite values and its reference, (0, 1) when it has none.
+fn strip_range(panel: &StripPanel) -> (f64, f64) {
+    let vals = panel
+        .groups
+        .iter()
+        .flat_map(|g| g.values.iter().copied())
+        .chain(panel.reference.as_ref().map(|r| r.0))
+        .filter(|v| v.is_finite());
+    let (mut y0, mut y1) = (f64::MAX, f64::MIN);
+    for v in vals {
+        y0 = y0.min(v);
+        y1 = y1.max(v);
+    }
+    if y0 > y1 {
+        (y0, y1) = (0.0, 1.0);
+    }
+    (y0, y1)
+}
+
+/// One panel: each group's values as dots with their median, and the reference line.
+fn strip_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    panel: &StripPanel,
+    path: &Path,
+) -> Result<()> {
+    let (y0, y1) = strip_range(panel);
+    let pad = ((y1 - y0) * 0.1).max(1e-6 * y1.abs().max(1.0));
+    let n = panel.groups.len().max(1) as f64;
+    let mut chart = ChartBuilder::on(area)
+        .caption(&panel.title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5..(n - 0.5), (y0 - pad)..(y1 + pad))
+        .map_err(drawing(path))?;
+    let labels: Vec<String> = panel.groups.iter().map(|g| g.label.clone()).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(panel.groups.len().max(1))
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                labels.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
             }
-        }
-        if let Some((y, label)) = &panel.reference {
+        })
+        .y_desc(&panel.y_label)
+        .label_style(("sans-serif", 13))
+        .draw()
+        .map_err(drawing(path))?;
+    for (i, g) in panel.groups.iter().enumerate() {
+        let color = COLORS[i % COLORS.len()];
+        let k = g.values.len().max(1) as f64;
+        // Deterministic horizontal spread so that equal values stay visible.
+        let dots = g
+            .values
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(j, v)| {
+                let dx = 0.3 * ((j as f64 + 0.5) / k - 0.5);
+                Circle::new((i as f64 + dx, *v), 4, color.filled())
+            });
+        chart.draw_series(dots).map_err(drawing(path))?;
+        let mut finite: Vec<f64> = g.values.iter().copied().filter(|v| v.is_finite()).collect();
+        if !finite.is_empty() {
+            finite.sort_by(f64::total_cmp);
+            let med = finite[finite.len() / 2];
             chart
                 .draw_series(LineSeries::new(
-                    [(-0.5, *y), (n - 0.5, *y)],
-                    COLORS[5].stroke_width(1),
+                    [(i as f64 - 0.25, med), (i as f64 + 0.25, med)],
+                    BLACK.stroke_width(3),
                 ))
-                .map_err(drawing(path))?
-                .label(label)
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], COLORS[5]));
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 12))
-                .draw()
                 .map_err(drawing(path))?;
         }
     }
-    root.present().map_err(drawing(path))?;
+    if let Some((y, label)) = &panel.reference {
+        chart
+            .draw_series(LineSeries::new(
+                [(-0.5, *y), (n - 0.5, *y)],
+                COLORS[5].stroke_width(1),
+            ))
+            .map_err(drawing(path))?
+            .label(label)
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], COLORS[5]));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 12))
+            .draw()
+            .map_err(drawing(path))?;
+    }
     Ok(())
 }
