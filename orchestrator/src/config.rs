@@ -7,6 +7,7 @@ use toml::Spanned;
 
 /// A configuration error with its location (file, line, key): the one type every config uses.
 pub use nodekit::ConfigError;
+use nodekit::{key_at, line_of};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -223,38 +224,6 @@ pub struct PipelineConfig {
     /// Topics from outside the pipeline (no producer needed).
     pub external: Vec<String>,
     pub services: Vec<ServiceConfig>,
-}
-
-/// The dotted key at a byte offset: the enclosing `[table]` plus the `key =` of that line.
-fn key_at(src: &str, offset: usize) -> String {
-    let before = &src[..offset.min(src.len())];
-    let line_start = before.rfind('\n').map(|i| i + 1).unwrap_or(0);
-    let line = src[line_start..].lines().next().unwrap_or("");
-    let table = before
-        .lines()
-        .rev()
-        .map(str::trim)
-        .find(|l| l.starts_with('[') && l.ends_with(']'))
-        .map(|l| l.trim_matches(|c| c == '[' || c == ']').to_string())
-        .unwrap_or_default();
-    let k = line.split('=').next().map(str::trim).unwrap_or("");
-    match (
-        table.is_empty(),
-        k.is_empty() || line.trim_start().starts_with('['),
-    ) {
-        (true, _) => k.to_string(),
-        (false, true) => table,
-        (false, false) => format!("{table}.{k}"),
-    }
-}
-
-/// Line (1-based) of a byte offset.
-fn line_of(src: &str, offset: usize) -> usize {
-    src[..offset.min(src.len())]
-        .bytes()
-        .filter(|b| *b == b'\n')
-        .count()
-        + 1
 }
 
 impl PipelineConfig {

@@ -24,6 +24,7 @@ use indexmap::IndexMap;
 use runtime::signals::ShutdownFlag;
 use serde::Deserialize;
 use serde_json::{Map, Value, json};
+use stats::quantile_with_failures;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -629,26 +630,6 @@ fn run_seed(
             r.failures.push(format!("metrics: {e}"));
             Ok((r, None))
         }
-    }
-}
-
-/// The q-quantile where failed seeds are infinitely bad (+inf or -inf): it is itself a failure
-/// (infinite) when it lands on one.
-fn quantile_with_failures(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    let f = pos - lo as f64;
-    if f == 0.0 || s[lo] == s[hi] {
-        s[lo]
-    } else if s[lo].is_infinite() || s[hi].is_infinite() {
-        if f < 0.5 { s[lo] } else { s[hi] }
-    } else {
-        s[lo] + (s[hi] - s[lo]) * f
     }
 }
 

@@ -103,33 +103,11 @@ impl Recording {
     }
 }
 
-/// Median of a slice (NaN-free input).
-pub fn median(v: &[f64]) -> f64 {
-    quantile(v, 0.5)
-}
-
-/// Linear-interpolated quantile.
-pub fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s: Vec<f64> = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
-}
+pub use stats::{median, quantile};
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantiles() {
-        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(quantile(&[0.0, 10.0], 0.25), 2.5);
-        assert!(median(&[]).is_nan());
-    }
 
     #[test]
     fn truncated_recording_reads_up_to_damage() {

@@ -13,20 +13,13 @@ use shared_types::control::{
     ControlReply, ControlRequest, PipelineStatus, ServiceState, ServiceStatus,
 };
 use shared_types::messages::{control_command, health_state};
-use shared_types::topics::{CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, health_topic};
-use shared_types::{ChairOdometry, FixedStr, Health, Qos, SafetyCommand, ServiceControl};
+use shared_types::topics::{
+    CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, SWAP_QOS, health_topic,
+};
+use shared_types::{ChairOdometry, FixedStr, Health, SafetyCommand, ServiceControl};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-
-const SWAP_QOS: Qos = Qos {
-    history: 0,
-    max_buffer: 8,
-    buffer: 8,
-    max_publishers: 4,
-    max_subscribers: 8,
-    max_nodes: 16,
-};
 
 /// How long a swap's new instance may take to come up in standby.
 const SWAP_START_TIMEOUT: Duration = Duration::from_secs(10);

@@ -137,6 +137,16 @@ pub const LOCKSTEP_WAKE_PREFIX: &str = "lockstep/wake/";
 /// `ctl/<service>` (orchestrator commands).
 pub const HANDOVER_PREFIX: &str = "handover/";
 pub const SERVICE_CONTROL_PREFIX: &str = "ctl/";
+/// QoS of the hot-swap topics (`ctl/<service>` and `handover/<service>`): no history, a few
+/// messages buffered, room for the old and the new instance and the supervisor.
+pub const SWAP_QOS: Qos = Qos {
+    history: 0,
+    max_buffer: 8,
+    buffer: 8,
+    max_publishers: 4,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
 /// The orchestrator's request-response control channel.
 pub const ORCHESTRATOR_CONTROL: &str = "orchestrator/control";
 

@@ -280,26 +280,14 @@ fn mass_figures(
     (mean, 100.0 * (mean - m_true).abs() / m_true, conv)
 }
 
-/// The experiment's quantile: linear between order statistics, a failure (inf) counts as worst.
+/// The experiment's quantile (`stats::quantile_with_failures`), with a non-finite figure (a seed
+/// that never converged) counted as a failure.
 fn quantile_with_failures(v: &[f64], q: f64) -> f64 {
-    let mut s: Vec<f64> = v
+    let s: Vec<f64> = v
         .iter()
         .map(|x| if x.is_finite() { *x } else { f64::INFINITY })
         .collect();
-    if s.is_empty() {
-        return f64::NAN;
-    }
-    s.sort_by(f64::total_cmp);
-    let pos = q * (s.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    let f = pos - lo as f64;
-    if f == 0.0 || s[lo] == s[hi] {
-        s[lo]
-    } else if s[lo].is_infinite() || s[hi].is_infinite() {
-        if f < 0.5 { s[lo] } else { s[hi] }
-    } else {
-        s[lo] + (s[hi] - s[lo]) * f
-    }
+    stats::quantile_with_failures(&s, q)
 }
 
 /// One estimate per filtered odometry sample: (t s, estimate).

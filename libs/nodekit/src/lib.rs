@@ -93,7 +93,7 @@ pub fn in_file<E: std::error::Error + Send + Sync + 'static>(
 }
 
 /// Line (1-based) of a byte offset.
-fn line_of(src: &str, offset: usize) -> usize {
+pub fn line_of(src: &str, offset: usize) -> usize {
     src[..offset.min(src.len())]
         .bytes()
         .filter(|b| *b == b'\n')
@@ -102,7 +102,7 @@ fn line_of(src: &str, offset: usize) -> usize {
 }
 
 /// The dotted key at a byte offset: the enclosing `[table]` plus the `key =` of that line.
-fn key_at(src: &str, offset: usize) -> String {
+pub fn key_at(src: &str, offset: usize) -> String {
     let before = &src[..offset.min(src.len())];
     let line_start = before.rfind('\n').map(|i| i + 1).unwrap_or(0);
     let line = src[line_start..].lines().next().unwrap_or("");

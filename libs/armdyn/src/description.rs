@@ -1,5 +1,5 @@
 //! The arm description as written in `config/arms.toml`: serde structs, the loader (errors name the
-//! file, the line and the dotted key, as `services/nodekit` reports config errors), the checks, and
+//! file, the line and the dotted key, as `libs/nodekit` reports config errors), the checks, and
 //! the left arm as the mirror image of the right.
 //!
 //! The file keeps the URDF's conventions: a joint's `xyz_m` / `rpy_rad` place the child frame in the

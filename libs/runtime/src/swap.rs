@@ -11,17 +11,8 @@ use crate::error::Result;
 use crate::pubsub::{MuteSwitch, Publisher, Stamping, Subscriber};
 use iceoryx2::prelude::*;
 use shared_types::messages::{HANDOVER_CAPACITY, control_command};
-use shared_types::topics::{HANDOVER_PREFIX, SERVICE_CONTROL_PREFIX};
-use shared_types::{HandoverState, Qos, ServiceControl};
-
-const SWAP_QOS: Qos = Qos {
-    history: 0,
-    max_buffer: 8,
-    buffer: 8,
-    max_publishers: 4,
-    max_subscribers: 8,
-    max_nodes: 16,
-};
+use shared_types::topics::{HANDOVER_PREFIX, SERVICE_CONTROL_PREFIX, SWAP_QOS};
+use shared_types::{HandoverState, ServiceControl};
 
 pub(crate) enum Event {
     /// Old instance: hand the state over to this generation now.
