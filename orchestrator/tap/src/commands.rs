@@ -1,32 +1,35 @@
 //! The subcommands.
 
 use crate::decode::{self, Codec, codec_for};
+use crate::error::{Error, PayloadError, Result};
 use crate::mcapio::{self, ChannelDesc, Recorder};
-use crate::resolve::{self, Sub, subscribe};
+use crate::resolve::{self, Sub, pipeline_running, running_topics, subscribe};
 use crate::stats::{DropCounter, Window};
 use crate::{Cli, Cmd, StatArgs};
 use runtime::Domain;
-use runtime::clock::{monotonic_ns, wall_ns};
-use runtime::discovery::{Probe, TypeInfo};
+use runtime::clock::wall_ns;
+use runtime::discovery::{Participant, Probe, TopicInfo, TypeInfo};
 use runtime::raw::{RawPublisher, Waiter};
 use runtime::signals::ShutdownFlag;
 use serde_json::{Value, json};
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
+use std::path::Path;
 use std::time::{Duration, Instant};
-
-type R<T = ()> = Result<T, String>;
 
 struct Tap {
     probe: Probe,
     shutdown: ShutdownFlag,
 }
 
-pub fn run(cli: Cli) -> R {
-    let domain = Domain::resolve(cli.domain.as_deref()).map_err(|e| e.to_string())?;
-    let shutdown =
-        ShutdownFlag::install().map_err(|e| format!("installing signal handlers: {e}"))?;
-    let probe = Probe::new(&domain, "tap").map_err(|e| e.to_string())?;
+pub fn run(cli: Cli) -> Result {
+    let domain =
+        Domain::resolve(cli.domain.as_deref()).map_err(Error::runtime("choosing the domain"))?;
+    let shutdown = ShutdownFlag::install().map_err(Error::os("installing signal handlers"))?;
+    let probe = Probe::new(&domain, "tap").map_err(Error::runtime(format!(
+        "opening domain '{}'",
+        domain.name()
+    )))?;
     let tap = Tap { probe, shutdown };
     match cli.cmd {
         Cmd::List { rates, rate_time } => tap.list(rates, rate_time),
@@ -97,15 +100,15 @@ fn emit(s: &str) -> bool {
     o.write_all(s.as_bytes()).and_then(|_| o.flush()).is_ok()
 }
 
-fn deadline(duration: Option<f64>) -> R<Option<Instant>> {
+pub(crate) fn deadline(duration: Option<f64>) -> Result<Option<Instant>> {
     match duration {
         None => Ok(None),
         Some(d) if d.is_finite() && d >= 0.0 => {
             Ok(Some(Instant::now() + Duration::from_secs_f64(d)))
         }
-        Some(d) => Err(format!(
+        Some(d) => Err(Error::Usage(format!(
             "--duration {d} must be a non-negative number of seconds"
-        )),
+        ))),
     }
 }
 
@@ -126,9 +129,9 @@ impl Tap {
         &self,
         subs: &mut [Sub],
         until: Option<Instant>,
-        mut f: impl FnMut(Ev<'_>) -> R<bool>,
-    ) -> R {
-        let waiter = Waiter::new().map_err(|e| e.to_string())?;
+        mut f: impl FnMut(Ev<'_>) -> Result<bool>,
+    ) -> Result {
+        let waiter = Waiter::new().map_err(Error::runtime("creating a waiter"))?;
         loop {
             if self.shutdown.requested() || until.is_some_and(|u| Instant::now() >= u) {
                 return Ok(());
@@ -139,11 +142,16 @@ impl Tap {
                 if let Some(u) = until {
                     t = t.min(u.saturating_duration_since(Instant::now()));
                 }
-                waiter.wait(&refs, t).map_err(|e| e.to_string())?;
+                waiter
+                    .wait(&refs, t)
+                    .map_err(Error::runtime("waiting for samples"))?;
             }
             for (i, s) in subs.iter_mut().enumerate() {
                 loop {
-                    let Some(sample) = s.sub.receive().map_err(|e| e.to_string())? else {
+                    let received = s.sub.receive();
+                    let Some(sample) = received
+                        .map_err(Error::runtime(format!("receiving on '{}'", s.topic())))?
+                    else {
                         break;
                     };
                     let recv_wall = wall_ns();
@@ -168,10 +176,10 @@ impl Tap {
         }
     }
 
-    fn list(&self, rates: bool, rate_time: f64) -> R {
-        let topics = self.probe.topics().map_err(|e| e.to_string())?;
+    fn list(&self, rates: bool, rate_time: f64) -> Result {
+        let topics = self.topics()?;
         if topics.is_empty() {
-            if !self.probe.pipeline_running().map_err(|e| e.to_string())? {
+            if !pipeline_running(&self.probe)? {
                 return Err(resolve::no_pipeline(&self.probe));
             }
             emit(&format!(
@@ -180,214 +188,104 @@ impl Tap {
             ));
             return Ok(());
         }
-        let mut rate = HashMap::new();
-        if rates {
-            let names: Vec<String> = topics.iter().map(|t| t.name.clone()).collect();
-            let mut subs = subscribe(&self.probe, &names, None, true)?;
-            // (count, first, last) of publish stamps (or receive times for unknown types).
-            let mut seen: Vec<(u64, u64, u64)> = vec![(0, 0, 0); subs.len()];
-            self.pump(&mut subs, deadline(Some(rate_time))?, |ev| {
-                if let Ev::Msg {
-                    i,
-                    sub,
-                    bytes,
-                    recv_wall,
-                } = ev
-                {
-                    let t = decode::header(&*sub.codec, bytes)
-                        .map(|h| h.wall_ns)
-                        .unwrap_or(recv_wall);
-                    let e = &mut seen[i];
-                    if e.0 == 0 {
-                        e.1 = t;
-                    }
-                    e.0 += 1;
-                    e.2 = t;
-                }
-                Ok(true)
-            })?;
-            for (s, (n, a, b)) in subs.iter().zip(seen) {
-                let r = if n >= 2 && b > a {
-                    (n - 1) as f64 / ((b - a) as f64 * 1e-9)
-                } else {
-                    0.0
-                };
-                rate.insert(s.topic().to_string(), r);
-            }
-        }
-        let mut out = format!(
-            "{:<28} {:<32} {:>8} {:>4} {:>4}{}\n",
-            "TOPIC",
-            "TYPE",
-            "SIZE",
-            "PUB",
-            "SUB",
-            if rates { "      RATE" } else { "" }
-        );
-        let count = |v: &Option<Vec<_>>| {
-            v.as_ref()
-                .map(|v| v.len().to_string())
-                .unwrap_or("?".into())
+        let rate = if rates {
+            Some(self.measure_rates(&topics, rate_time)?)
+        } else {
+            None
         };
-        for t in &topics {
-            let known = if decode::registered(&t.payload.name).is_some() {
-                ""
-            } else {
-                " (unknown)"
-            };
-            out.push_str(&format!(
-                "{:<28} {:<32} {:>8} {:>4} {:>4}",
-                t.name,
-                format!("{}{known}", t.payload.name),
-                t.payload.size,
-                count(&t.publishers),
-                t.subscribers
-                    .as_ref()
-                    .map(|v| v.len().to_string())
-                    .unwrap_or("?".into()),
-            ));
-            if rates {
-                out.push_str(&format!(
-                    " {:>9.1} Hz",
-                    rate.get(&t.name).copied().unwrap_or(0.0)
-                ));
-            }
-            out.push('\n');
-        }
-        emit(&out);
+        emit(&list_table(&topics, rate.as_ref()));
         Ok(())
     }
 
-    fn info(&self, topic: &str) -> R {
-        let running = self.probe.topics().map_err(|e| e.to_string())?;
+    fn topics(&self) -> Result<Vec<TopicInfo>> {
+        self.probe
+            .topics()
+            .map_err(Error::runtime("listing the domain's topics"))
+    }
+
+    /// Each topic's rate over `rate_time` seconds [Hz], from its publish stamps (receive times
+    /// for unknown types).
+    fn measure_rates(&self, topics: &[TopicInfo], rate_time: f64) -> Result<HashMap<String, f64>> {
+        let names: Vec<String> = topics.iter().map(|t| t.name.clone()).collect();
+        let mut subs = subscribe(&self.probe, &names, None, true)?;
+        // (count, first, last) of publish stamps (or receive times for unknown types).
+        let mut seen: Vec<(u64, u64, u64)> = vec![(0, 0, 0); subs.len()];
+        self.pump(&mut subs, deadline(Some(rate_time))?, |ev| {
+            if let Ev::Msg {
+                i,
+                sub,
+                bytes,
+                recv_wall,
+            } = ev
+            {
+                let t = decode::header(&*sub.codec, bytes)
+                    .map(|h| h.wall_ns)
+                    .unwrap_or(recv_wall);
+                let e = &mut seen[i];
+                if e.0 == 0 {
+                    e.1 = t;
+                }
+                e.0 += 1;
+                e.2 = t;
+            }
+            Ok(true)
+        })?;
+        let mut rate = HashMap::new();
+        for (s, (n, a, b)) in subs.iter().zip(seen) {
+            let r = if n >= 2 && b > a {
+                (n - 1) as f64 / ((b - a) as f64 * 1e-9)
+            } else {
+                0.0
+            };
+            rate.insert(s.topic().to_string(), r);
+        }
+        Ok(rate)
+    }
+
+    fn info(&self, topic: &str) -> Result {
+        let running = self.topics()?;
         let live = running.iter().find(|t| t.name == topic);
         let spec = shared_types::topics::find(topic);
-        if live.is_none() && spec.is_none() {
-            return Err(resolve::unknown_topic(&self.probe, topic, &running));
-        }
-        let (type_name, size, align) = match (live, spec) {
-            (Some(l), _) => (l.payload.name.clone(), l.payload.size, l.payload.alignment),
-            (None, Some(s)) => {
-                let c = decode::registered(s.type_name).ok_or("catalogue type not registered")?;
-                (s.type_name.to_string(), c.size(), c.alignment())
-            }
-            (None, None) => unreachable!("checked above"),
-        };
-        let codec = codec_for(&type_name, size, align);
-        let mut o = String::new();
-        o.push_str(&format!("topic:   {topic}\n"));
-        o.push_str(&format!(
-            "type:    {type_name} ({size} bytes, alignment {align}){}\n",
-            if codec.has_header() {
-                ""
-            } else {
-                " - not in the registry, shown as hex"
-            }
-        ));
-        if !codec.doc().trim().is_empty() {
-            o.push_str(&format!(
-                "doc:     {}\n",
-                codec.doc().trim().replace('\n', " ")
-            ));
-        }
-        if let Some(s) = spec {
-            o.push_str(&format!(
-                "catalog: producer {}, nominal rate {} Hz{}\n",
-                s.producer,
-                s.rate_hz,
-                if s.truth {
-                    ", TRUTH (evaluation only)"
-                } else {
-                    ""
-                }
-            ));
-        }
-        match live {
-            Some(l) => {
-                let q = &l.qos;
-                o.push_str(&format!(
-                    "qos:     history {}, max buffer {}, max borrowed {}, max publishers {}, max subscribers {}, max nodes {}, safe overflow {}{}\n",
-                    q.history,
-                    q.max_buffer,
-                    q.max_borrowed,
-                    q.max_publishers,
-                    q.max_subscribers,
-                    q.max_nodes,
-                    if q.safe_overflow { "yes" } else { "no" },
-                    if l.has_event { ", with event service" } else { "" }
-                ));
-            }
-            None => {
-                let q = spec.map(|s| s.qos).unwrap_or(shared_types::Qos::CONTROL);
-                o.push_str(&format!(
-                    "qos:     (catalogue) history {}, max buffer {}, buffer {}, max publishers {}, max subscribers {}, max nodes {}\n",
-                    q.history, q.max_buffer, q.buffer, q.max_publishers, q.max_subscribers, q.max_nodes
-                ));
-            }
-        }
+        let ty = self.topic_type(topic, &running)?;
+        let codec = codec_for(&ty.name, ty.size, ty.alignment);
+        let mut o = info_type(topic, &ty, &*codec, spec);
+        o.push_str(&match live {
+            Some(l) => info_live_qos(l),
+            None => info_catalogue_qos(spec),
+        });
         if codec.has_header() {
-            o.push_str("layout:\n");
-            o.push_str(&format!(
-                "  {:>6} {:>6}  {:<24} {:<18} {:<16} doc\n",
-                "offset", "size", "field", "type", "unit"
-            ));
-            o.push_str(&format!(
-                "  {:>6} {:>6}  {:<24} {:<18} {:<16} seq, stamp_ns (sim time), wall_ns (publish, CLOCK_REALTIME), generation, flags\n",
-                0, 32, "header", "Header", ""
-            ));
-            for f in codec.fields() {
-                o.push_str(&format!(
-                    "  {:>6} {:>6}  {:<24} {:<18} {:<16} {}\n",
-                    f.offset, f.size, f.name, f.ty, f.unit, f.doc
-                ));
-            }
+            o.push_str(&info_layout(&*codec));
         }
-        match live {
-            None => o.push_str(&format!(
+        o.push_str(&match live {
+            Some(l) => info_participants(l),
+            None => format!(
                 "status:  not running in domain '{}'\n",
                 self.probe.domain().name()
-            )),
-            Some(l) => {
-                let who = |p: &runtime::discovery::Participant| {
-                    format!(
-                        "{} (pid {}{})",
-                        p.node,
-                        p.pid,
-                        if p.alive { "" } else { ", DEAD" }
-                    )
-                };
-                o.push_str("participants:\n");
-                match &l.publishers {
-                    Some(v) if !v.is_empty() => o.push_str(&format!(
-                        "  publishers:  {}\n",
-                        v.iter().map(who).collect::<Vec<_>>().join(", ")
-                    )),
-                    Some(_) => o.push_str("  publishers:  none\n"),
-                    None => o.push_str("  publishers:  unknown\n"),
-                }
-                match &l.subscribers {
-                    Some(v) if !v.is_empty() => o.push_str(&format!(
-                        "  subscribers: {}\n",
-                        v.iter()
-                            .map(|(p, b)| format!("{} buffer {b}", who(p)))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    )),
-                    Some(_) => o.push_str("  subscribers: none\n"),
-                    None => o.push_str("  subscribers: unknown\n"),
-                }
-                o.push_str(&format!(
-                    "  nodes:       {}\n",
-                    if l.nodes.is_empty() {
-                        "none".to_string()
-                    } else {
-                        l.nodes.iter().map(who).collect::<Vec<_>>().join(", ")
-                    }
-                ));
-            }
-        }
+            ),
+        });
         emit(&o);
         Ok(())
+    }
+
+    /// The payload type of `topic`: as it runs, else from the catalogue.
+    fn topic_type(&self, topic: &str, running: &[TopicInfo]) -> Result<TypeInfo> {
+        if let Some(l) = running.iter().find(|t| t.name == topic) {
+            return Ok(l.payload.clone());
+        }
+        let Some(s) = shared_types::topics::find(topic) else {
+            return Err(resolve::unknown_topic(&self.probe, topic, running));
+        };
+        let c = decode::registered(s.type_name).ok_or_else(|| {
+            Error::Unavailable(format!(
+                "catalogue type '{}' of '{topic}' is not registered",
+                s.type_name
+            ))
+        })?;
+        Ok(TypeInfo {
+            name: s.type_name.into(),
+            size: c.size(),
+            alignment: c.alignment(),
+        })
     }
 
     fn echo(
@@ -398,7 +296,7 @@ impl Tap {
         field: Option<&str>,
         duration: Option<f64>,
         wait: bool,
-    ) -> R {
+    ) -> Result {
         let mut subs = subscribe(&self.probe, &[topic.to_string()], None, wait)?;
         let mut n = 0u64;
         let mut field_err = None;
@@ -412,24 +310,29 @@ impl Tap {
             else {
                 return Ok(true);
             };
+            let to_json = |bytes| {
+                sub.codec
+                    .to_json(bytes)
+                    .map_err(Error::decode("decoding a sample on", topic))
+            };
             let line = match (field, json) {
                 (Some(path), _) => {
-                    let v = sub.codec.to_json(bytes)?;
+                    let v = to_json(bytes)?;
                     match decode::field(&v, path) {
                         Some(x) if json => format!("{x}\n"),
                         Some(Value::String(s)) => format!("{s}\n"),
                         Some(x) => format!("{x}\n"),
                         None => {
-                            field_err = Some(format!(
+                            field_err = Some(Error::Usage(format!(
                                 "'{path}' is not a field of {}; fields: {}",
                                 sub.codec.type_name(),
                                 decode::field_names(&*sub.codec).join(", ")
-                            ));
+                            )));
                             return Ok(false);
                         }
                     }
                 }
-                (None, true) => format!("{}\n", sub.codec.to_json(bytes)?),
+                (None, true) => format!("{}\n", to_json(bytes)?),
                 (None, false) => decode::human(topic, &*sub.codec, bytes, recv_wall),
             };
             if !emit(&line) {
@@ -444,20 +347,20 @@ impl Tap {
         }
     }
 
-    fn stat_loop(&self, a: &StatArgs, delay: bool) -> R {
+    fn stat_loop(&self, a: &StatArgs, delay: bool) -> Result {
         if !(a.every.is_finite() && a.every > 0.0) {
-            return Err(format!(
+            return Err(Error::Usage(format!(
                 "--every {} must be a positive number of seconds",
                 a.every
-            ));
+            )));
         }
         let mut subs = subscribe(&self.probe, &a.topics, None, a.wait)?;
         if delay && let Some(s) = subs.iter().find(|s| !s.codec.has_header()) {
-            return Err(format!(
+            return Err(Error::Usage(format!(
                 "'{}' carries '{}', which tap cannot decode: no header, so no publish stamp to measure delay from",
                 s.topic(),
                 s.codec.type_name()
-            ));
+            )));
         }
         let mut win: Vec<Window> = subs.iter().map(|_| Window::new(a.window)).collect();
         // Per topic: (generation, last publish stamp) for intervals.
@@ -514,11 +417,11 @@ impl Tap {
         Ok(())
     }
 
-    fn hz(&self, a: &StatArgs) -> R {
+    fn hz(&self, a: &StatArgs) -> Result {
         self.stat_loop(a, false)
     }
 
-    fn delay(&self, a: &StatArgs) -> R {
+    fn delay(&self, a: &StatArgs) -> Result {
         self.stat_loop(a, true)
     }
 
@@ -530,31 +433,10 @@ impl Tap {
         once: bool,
         count: Option<u64>,
         wait_ms: u64,
-    ) -> R {
-        let running = self.probe.topics().map_err(|e| e.to_string())?;
-        let ty = match (
-            running.iter().find(|t| t.name == topic),
-            shared_types::topics::find(topic),
-        ) {
-            (Some(l), _) => l.payload.clone(),
-            (None, Some(s)) => {
-                let c = decode::registered(s.type_name).ok_or("catalogue type not registered")?;
-                TypeInfo {
-                    name: s.type_name.into(),
-                    size: c.size(),
-                    alignment: c.alignment(),
-                }
-            }
-            (None, None) => return Err(resolve::unknown_topic(&self.probe, topic, &running)),
-        };
+    ) -> Result {
+        let ty = self.topic_type(topic, &self.topics()?)?;
         let codec = codec_for(&ty.name, ty.size, ty.alignment);
-        let v: Value = serde_json::from_str(json).map_err(|e| {
-            format!(
-                "bad JSON for '{topic}': {e}; {} fields: {}",
-                ty.name,
-                decode::field_names(&*codec).join(", ")
-            )
-        })?;
+        let v = decode::parse_json_text(topic, &*codec, json.as_bytes())?;
         let template = crate::validate::message(topic, &*codec, &v)?;
         let rate = if once {
             None
@@ -564,43 +446,69 @@ impl Tap {
         if let Some(r) = rate
             && !(r.is_finite() && r > 0.0 && r <= 100_000.0)
         {
-            return Err(format!("--rate {r} must be in (0, 100000] Hz"));
+            return Err(Error::Usage(format!(
+                "--rate {r} must be in (0, 100000] Hz"
+            )));
         }
-        let mut publisher =
-            RawPublisher::open(&self.probe, topic, &ty).map_err(|e| e.to_string())?;
-        if once {
-            // A one-shot goal must reach its consumer: wait for one to be connected.
-            let t0 = Instant::now();
-            while publisher.subscriber_count() == 0 && t0.elapsed() < Duration::from_millis(wait_ms)
-            {
-                if self.shutdown.requested() {
-                    return Ok(());
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if publisher.subscriber_count() == 0 {
-                eprintln!("tap: no subscriber on '{topic}' after {wait_ms} ms; publishing anyway");
-            }
+        let mut publisher = RawPublisher::open(&self.probe, topic, &ty)
+            .map_err(Error::runtime(format!("publishing on '{topic}'")))?;
+        if once && !self.wait_for_subscriber(&publisher, Duration::from_millis(wait_ms)) {
+            return Ok(());
         }
-        let base = decode::header(&*codec, &template).unwrap_or_default();
+        let sent = self.publish_loop(
+            &mut publisher,
+            &*codec,
+            &template,
+            if once { Some(1) } else { count },
+            rate.map(|r| Duration::from_secs_f64(1.0 / r)),
+        )?;
+        // Keep the publisher a moment so consumers that drain once per cycle still find the
+        // sample (history keeps it only while the publisher exists).
+        self.sleep_interruptible(Duration::from_millis(300));
+        eprintln!("tap: published {sent} message(s) on '{topic}'");
+        Ok(())
+    }
+
+    /// A one-shot goal must reach its consumer: waits up to `wait` for one to be connected
+    /// (publishing anyway after that). False when interrupted.
+    fn wait_for_subscriber(&self, publisher: &RawPublisher, wait: Duration) -> bool {
+        let t0 = Instant::now();
+        while publisher.subscriber_count() == 0 && t0.elapsed() < wait {
+            if self.shutdown.requested() {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if publisher.subscriber_count() == 0 {
+            eprintln!(
+                "tap: no subscriber on '{}' after {} ms; publishing anyway",
+                publisher.topic(),
+                wait.as_millis()
+            );
+        }
+        true
+    }
+
+    /// Sends `template` up to `limit` times, one per `period` (back to back without one),
+    /// stamped like a real-time service; returns how many were sent.
+    fn publish_loop(
+        &self,
+        publisher: &mut RawPublisher,
+        codec: &dyn Codec,
+        template: &[u8],
+        limit: Option<u64>,
+        period: Option<Duration>,
+    ) -> Result<u64> {
         let mut seq = 0u64;
-        let limit = if once { Some(1) } else { count };
-        let period = rate.map(|r| Duration::from_secs_f64(1.0 / r));
         let mut next = Instant::now();
-        loop {
-            if self.shutdown.requested() || limit.is_some_and(|l| seq >= l) {
-                break;
-            }
-            let mut bytes = template.clone();
+        while !(self.shutdown.requested() || limit.is_some_and(|l| seq >= l)) {
+            let mut bytes = template.to_vec();
             seq += 1;
-            // Stamped like a real-time service: sequence from 1, sim time = CLOCK_MONOTONIC,
-            // wall clock at send; generation and flags as given (no-op for unknown types).
-            let mut h = base;
-            h.seq = seq;
-            h.stamp_ns = monotonic_ns();
-            h.wall_ns = wall_ns();
-            decode::set_header(&*codec, &mut bytes, h);
-            publisher.send(&bytes).map_err(|e| e.to_string())?;
+            decode::stamp_realtime(codec, &mut bytes, seq);
+            publisher.send(&bytes).map_err(Error::runtime(format!(
+                "publishing on '{}'",
+                publisher.topic()
+            )))?;
             if let Some(p) = period {
                 next += p;
                 let now = Instant::now();
@@ -611,11 +519,7 @@ impl Tap {
                 }
             }
         }
-        // Keep the publisher a moment so consumers that drain once per cycle still find the
-        // sample (history keeps it only while the publisher exists).
-        self.sleep_interruptible(Duration::from_millis(300));
-        eprintln!("tap: published {seq} message(s) on '{topic}'");
-        Ok(())
+        Ok(seq)
     }
 
     fn sleep_interruptible(&self, d: Duration) {
@@ -631,15 +535,38 @@ impl Tap {
 
     fn record(
         &self,
-        out: &std::path::Path,
+        out: &Path,
         topics: &[String],
         all: bool,
         duration: Option<f64>,
         wait: bool,
-    ) -> R {
-        let mut names: Vec<String> = if all {
-            let t = self.probe.topics().map_err(|e| e.to_string())?;
-            if t.is_empty() && !self.probe.pipeline_running().map_err(|e| e.to_string())? {
+    ) -> Result {
+        let names = self.record_names(topics, all)?;
+        let mut session = RecordSession::start(&self.probe, out, &names, wait)?;
+        eprintln!(
+            "tap: recording {} topic(s) to {}",
+            session.subs.len(),
+            out.display()
+        );
+        let start = Instant::now();
+        let until = deadline(duration)?;
+        let write_err = self.record_loop(&mut session, until, all)?;
+        let RecordSession { rec, subs, .. } = session;
+        let fin = rec.finish();
+        emit(&record_summary(&subs, start.elapsed().as_secs_f64(), out));
+        if let Some(e) = write_err {
+            return Err(Error::RecordingCut {
+                source: Box::new(e),
+            });
+        }
+        fin
+    }
+
+    /// The topics to record: as named (once each), or every running one with `--all`.
+    fn record_names(&self, topics: &[String], all: bool) -> Result<Vec<String>> {
+        let names: Vec<String> = if all {
+            let t = self.topics()?;
+            if t.is_empty() && !pipeline_running(&self.probe)? {
                 return Err(resolve::no_pipeline(&self.probe));
             }
             t.into_iter().map(|t| t.name).collect()
@@ -647,34 +574,31 @@ impl Tap {
             topics.to_vec()
         };
         if names.is_empty() && !all {
-            return Err("name the topics to record, or pass --all".into());
+            return Err(Error::usage("name the topics to record, or pass --all"));
         }
-        let mut seen = std::collections::HashSet::new();
-        names.retain(|n| seen.insert(n.clone()));
-        let mut subs = subscribe(&self.probe, &names, None, wait)?;
-        let mut rec = Recorder::create(out)?;
-        let mut chans = Vec::new();
-        for s in &subs {
-            chans.push(add_channel(&mut rec, s)?);
-        }
-        eprintln!(
-            "tap: recording {} topic(s) to {}",
-            subs.len(),
-            out.display()
-        );
-        let start = Instant::now();
-        let until = deadline(duration)?;
+        Ok(resolve::unique(&names))
+    }
+
+    /// Writes what arrives until a signal, `until`, or a write error, which is returned (the
+    /// file is then finished with what it holds). With `all`, topics that appear are added.
+    fn record_loop(
+        &self,
+        session: &mut RecordSession,
+        until: Option<Instant>,
+        all: bool,
+    ) -> Result<Option<Error>> {
         let mut write_err = None;
-        let mut next_discovery = Instant::now() + Duration::from_secs(1);
         loop {
-            self.pump(&mut subs, until, |ev| {
+            let next_discovery = Instant::now() + Duration::from_secs(1);
+            let RecordSession { rec, subs, chans } = &mut *session;
+            self.pump(subs, until, |ev| {
                 let r = match ev {
                     Ev::Msg {
                         i,
                         sub,
                         bytes,
                         recv_wall,
-                    } => write_msg(&mut rec, chans[i], sub, bytes, recv_wall),
+                    } => write_msg(rec, chans[i], sub, bytes, recv_wall),
                     Ev::Idle => rec.flush_if_due(),
                 };
                 match r {
@@ -689,60 +613,34 @@ impl Tap {
                 || self.shutdown.requested()
                 || until.is_some_and(|u| Instant::now() >= u)
             {
-                break;
+                return Ok(write_err);
             }
-            // --all: pick up topics that appeared since (a service started late).
-            next_discovery = Instant::now() + Duration::from_secs(1);
-            let known: Vec<String> = subs.iter().map(|s| s.topic().to_string()).collect();
-            let new: Vec<String> = self
-                .probe
-                .topics()
-                .map_err(|e| e.to_string())?
-                .into_iter()
-                .map(|t| t.name)
-                .filter(|n| !known.contains(n))
-                .collect();
-            if !new.is_empty() {
-                for s in subscribe(&self.probe, &new, None, true)? {
-                    chans.push(add_channel(&mut rec, &s)?);
-                    eprintln!("tap: now also recording '{}'", s.topic());
-                    subs.push(s);
-                }
-            }
+            self.record_new_topics(session)?;
         }
-        let fin = rec.finish();
-        let secs = start.elapsed().as_secs_f64();
-        let total: u64 = subs.iter().map(|s| s.drops.received).sum();
-        let total_drops: u64 = subs.iter().map(|s| s.drops.dropped).sum();
-        let mut o = format!(
-            "recorded {total} messages ({total_drops} dropped) on {} topic(s) in {secs:.2} s to {}\n{:<28} {:>10} {:>8}\n",
-            subs.len(),
-            out.display(),
-            "TOPIC",
-            "MESSAGES",
-            "DROPS"
-        );
-        for s in &subs {
-            o.push_str(&format!(
-                "{:<28} {:>10} {:>8}\n",
-                s.topic(),
-                s.drops.received,
-                s.drops.dropped
-            ));
-        }
-        emit(&o);
-        if let Some(e) = write_err {
-            return Err(format!(
-                "{}: {e} (the file holds everything up to the error)",
-                out.display()
-            ));
-        }
-        fin.map_err(|e| format!("{}: {e}", out.display()))
     }
 
-    fn replay(&self, file: &std::path::Path, speed: f64, looping: bool, only: &[String]) -> R {
+    /// `--all`: picks up topics that appeared since (a service started late).
+    fn record_new_topics(&self, session: &mut RecordSession) -> Result {
+        let known: Vec<String> = session.subs.iter().map(|s| s.topic().to_string()).collect();
+        let new: Vec<String> = running_topics(&self.probe)?
+            .into_iter()
+            .filter(|n| !known.contains(n))
+            .collect();
+        if !new.is_empty() {
+            for s in subscribe(&self.probe, &new, None, true)? {
+                let topic = s.topic().to_string();
+                session.add(s)?;
+                eprintln!("tap: now also recording '{topic}'");
+            }
+        }
+        Ok(())
+    }
+
+    fn replay(&self, file: &Path, speed: f64, looping: bool, only: &[String]) -> Result {
         if !(speed.is_finite() && speed > 0.0) {
-            return Err(format!("--speed {speed} must be a positive number"));
+            return Err(Error::Usage(format!(
+                "--speed {speed} must be a positive number"
+            )));
         }
         let rec = mcapio::read_file(file)?;
         if let Some(d) = &rec.damage {
@@ -752,96 +650,29 @@ impl Tap {
                 rec.messages.len()
             );
         }
-        let in_file: Vec<&str> = rec.channels.values().map(|c| c.topic.as_str()).collect();
-        for t in only {
-            if !in_file.contains(&t.as_str()) {
-                let m = resolve::close_matches(t, in_file.iter().copied());
-                return Err(format!(
-                    "topic '{t}' is not in {}{}",
-                    file.display(),
-                    if m.is_empty() {
-                        format!("; it has: {}", in_file.join(", "))
-                    } else {
-                        format!("; did you mean: {}?", m.join(", "))
-                    }
-                ));
-            }
-        }
-        // Publishers per channel (topics sorted for a stable setup order).
-        let mut ids: Vec<u16> = rec
-            .channels
-            .iter()
-            .filter(|(_, c)| only.is_empty() || only.contains(&c.topic))
-            .map(|(id, _)| *id)
-            .collect();
-        ids.sort_by_key(|id| rec.channels[id].topic.clone());
-        let mut pubs: BTreeMap<u16, (Box<dyn Codec>, RawPublisher)> = BTreeMap::new();
-        for id in ids {
-            let c = &rec.channels[&id];
-            if c.size == 0 {
-                return Err(format!(
-                    "channel '{}' of {} has no payload size: not a tap recording",
-                    c.topic,
-                    file.display()
-                ));
-            }
-            let codec = codec_for(&c.type_name, c.size, c.alignment);
-            let ty = TypeInfo {
-                name: c.type_name.clone(),
-                size: c.size,
-                alignment: c.alignment,
-            };
-            let p = RawPublisher::open(&self.probe, &c.topic, &ty)
-                .map_err(|e| format!("replaying '{}': {e}", c.topic))?;
-            pubs.insert(id, (codec, p));
-        }
+        check_replay_topics(file, &rec, only)?;
+        let mut pubs = self.replay_publishers(file, &rec, only)?;
         let mut msgs: Vec<&mcapio::ReadMessage> = rec
             .messages
             .iter()
             .filter(|m| pubs.contains_key(&m.channel))
             .collect();
         msgs.sort_by_key(|m| m.log_time);
-        let Some(t0) = msgs.first().map(|m| m.log_time) else {
-            return Err(format!("{}: no messages to replay", file.display()));
+        let (Some(first), Some(last)) = (msgs.first(), msgs.last()) else {
+            return Err(Error::Recording {
+                path: file.to_path_buf(),
+                problem: "no messages to replay".into(),
+            });
         };
-        let t_last = msgs.last().map(|m| m.log_time).unwrap_or(t0);
+        let (t0, t_last) = (first.log_time, last.log_time);
         eprintln!(
             "tap: replaying {} message(s) on {} topic(s), {:.2} s of recording at x{speed}",
             msgs.len(),
             pubs.len(),
             (t_last - t0) as f64 * 1e-9
         );
-        let mut sent = 0u64;
         let started = Instant::now();
-        'outer: loop {
-            let start = Instant::now();
-            for m in &msgs {
-                if self.shutdown.requested() {
-                    break 'outer;
-                }
-                let due = start + Duration::from_secs_f64((m.log_time - t0) as f64 * 1e-9 / speed);
-                let now = Instant::now();
-                if due > now {
-                    self.sleep_interruptible(due - now);
-                    if self.shutdown.requested() {
-                        break 'outer;
-                    }
-                }
-                let (codec, p) = pubs.get_mut(&m.channel).ok_or("channel vanished")?;
-                let v: Value = serde_json::from_slice(&m.data).map_err(|e| {
-                    format!("message {} on '{}' is not JSON: {e}", m.sequence, p.topic())
-                })?;
-                let mut bytes = codec
-                    .parse_json(&v)
-                    .map_err(|e| format!("message on '{}': {e}", p.topic()))?;
-                decode::set_wall_ns(&**codec, &mut bytes, wall_ns());
-                p.send(&bytes).map_err(|e| e.to_string())?;
-                sent += 1;
-            }
-            if !looping {
-                break;
-            }
-        }
+        let sent = self.replay_loop(&msgs, t0, &mut pubs, speed, looping)?;
         self.sleep_interruptible(Duration::from_millis(200));
         emit(&format!(
             "replayed {sent} message(s) on {} topic(s) in {:.2} s\n",
@@ -850,9 +681,338 @@ impl Tap {
         ));
         Ok(())
     }
+
+    /// A publisher per replayed channel (set up in topic order, for a stable order).
+    fn replay_publishers(
+        &self,
+        file: &Path,
+        rec: &mcapio::Recording,
+        only: &[String],
+    ) -> Result<ReplayPublishers> {
+        let mut ids: Vec<u16> = rec
+            .channels
+            .iter()
+            .filter(|(_, c)| only.is_empty() || only.contains(&c.topic))
+            .map(|(id, _)| *id)
+            .collect();
+        ids.sort_by_key(|id| rec.channels[id].topic.clone());
+        let mut pubs = ReplayPublishers::new();
+        for id in ids {
+            let c = &rec.channels[&id];
+            if c.size == 0 {
+                return Err(Error::Recording {
+                    path: file.to_path_buf(),
+                    problem: format!(
+                        "channel '{}' has no payload size: not a tap recording",
+                        c.topic
+                    ),
+                });
+            }
+            let codec = codec_for(&c.type_name, c.size, c.alignment);
+            let ty = TypeInfo {
+                name: c.type_name.clone(),
+                size: c.size,
+                alignment: c.alignment,
+            };
+            let p = RawPublisher::open(&self.probe, &c.topic, &ty)
+                .map_err(Error::runtime(format!("replaying '{}'", c.topic)))?;
+            pubs.insert(id, (codec, p));
+        }
+        Ok(pubs)
+    }
+
+    /// Sends `msgs` (sorted by log time, the first at `t0`) with their recorded spacing scaled
+    /// by 1/`speed`, over and over with `looping`; returns how many were sent.
+    fn replay_loop(
+        &self,
+        msgs: &[&mcapio::ReadMessage],
+        t0: u64,
+        pubs: &mut ReplayPublishers,
+        speed: f64,
+        looping: bool,
+    ) -> Result<u64> {
+        let mut sent = 0u64;
+        loop {
+            let start = Instant::now();
+            for m in msgs {
+                if self.shutdown.requested() {
+                    return Ok(sent);
+                }
+                let due = start + Duration::from_secs_f64((m.log_time - t0) as f64 * 1e-9 / speed);
+                let now = Instant::now();
+                if due > now {
+                    self.sleep_interruptible(due - now);
+                    if self.shutdown.requested() {
+                        return Ok(sent);
+                    }
+                }
+                let (codec, p) = pubs
+                    .get_mut(&m.channel)
+                    .expect("messages are filtered to channels with a publisher");
+                replay_one(&**codec, p, m)?;
+                sent += 1;
+            }
+            if !looping {
+                return Ok(sent);
+            }
+        }
+    }
 }
 
-fn add_channel(rec: &mut Recorder, s: &Sub) -> R<u16> {
+/// The publishers of a replay, by channel id.
+type ReplayPublishers = BTreeMap<u16, (Box<dyn Codec>, RawPublisher)>;
+
+/// A recording's subscriptions and the channel each writes to.
+struct RecordSession {
+    rec: Recorder,
+    subs: Vec<Sub>,
+    chans: Vec<u16>,
+}
+
+impl RecordSession {
+    /// Subscribes to `names`, then creates `out` with a channel per topic.
+    fn start(probe: &Probe, out: &Path, names: &[String], wait: bool) -> Result<Self> {
+        let subs = subscribe(probe, names, None, wait)?;
+        let mut session = RecordSession {
+            rec: Recorder::create(out)?,
+            subs: Vec::new(),
+            chans: Vec::new(),
+        };
+        for s in subs {
+            session.add(s)?;
+        }
+        Ok(session)
+    }
+
+    fn add(&mut self, s: Sub) -> Result {
+        self.chans.push(add_channel(&mut self.rec, &s)?);
+        self.subs.push(s);
+        Ok(())
+    }
+}
+
+/// What `tap record` prints at the end: totals, then messages and drops per topic.
+fn record_summary(subs: &[Sub], secs: f64, out: &Path) -> String {
+    let total: u64 = subs.iter().map(|s| s.drops.received).sum();
+    let total_drops: u64 = subs.iter().map(|s| s.drops.dropped).sum();
+    let mut o = format!(
+        "recorded {total} messages ({total_drops} dropped) on {} topic(s) in {secs:.2} s to {}\n{:<28} {:>10} {:>8}\n",
+        subs.len(),
+        out.display(),
+        "TOPIC",
+        "MESSAGES",
+        "DROPS"
+    );
+    for s in subs {
+        o.push_str(&format!(
+            "{:<28} {:>10} {:>8}\n",
+            s.topic(),
+            s.drops.received,
+            s.drops.dropped
+        ));
+    }
+    o
+}
+
+/// `--topics` of a replay must be in the file.
+fn check_replay_topics(file: &Path, rec: &mcapio::Recording, only: &[String]) -> Result {
+    let in_file: Vec<&str> = rec.channels.values().map(|c| c.topic.as_str()).collect();
+    for t in only {
+        if !in_file.contains(&t.as_str()) {
+            let m = resolve::close_matches(t, in_file.iter().copied());
+            return Err(Error::Unavailable(format!(
+                "topic '{t}' is not in {}{}",
+                file.display(),
+                if m.is_empty() {
+                    format!("; it has: {}", in_file.join(", "))
+                } else {
+                    format!("; did you mean: {}?", m.join(", "))
+                }
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Republishes one recorded message, re-stamped with the wall clock of now.
+fn replay_one(codec: &dyn Codec, p: &mut RawPublisher, m: &mcapio::ReadMessage) -> Result {
+    let topic = p.topic().to_string();
+    let v: Value = serde_json::from_slice(&m.data)
+        .map_err(PayloadError::json("not JSON", ""))
+        .map_err(Error::decode(format!("message {} on", m.sequence), &topic))?;
+    let mut bytes = codec
+        .parse_json(&v)
+        .map_err(Error::decode("replaying a message on", &topic))?;
+    decode::set_wall_ns(codec, &mut bytes, wall_ns());
+    p.send(&bytes)
+        .map_err(Error::runtime(format!("replaying on '{topic}'")))
+}
+
+/// `tap info`: the topic, its type, doc and catalogue entry.
+fn info_type(
+    topic: &str,
+    ty: &TypeInfo,
+    codec: &dyn Codec,
+    spec: Option<shared_types::topics::TopicSpec>,
+) -> String {
+    let mut o = format!("topic:   {topic}\n");
+    o.push_str(&format!(
+        "type:    {} ({} bytes, alignment {}){}\n",
+        ty.name,
+        ty.size,
+        ty.alignment,
+        if codec.has_header() {
+            ""
+        } else {
+            " - not in the registry, shown as hex"
+        }
+    ));
+    if !codec.doc().trim().is_empty() {
+        o.push_str(&format!(
+            "doc:     {}\n",
+            codec.doc().trim().replace('\n', " ")
+        ));
+    }
+    if let Some(s) = spec {
+        o.push_str(&format!(
+            "catalog: producer {}, nominal rate {} Hz{}\n",
+            s.producer,
+            s.rate_hz,
+            if s.truth {
+                ", TRUTH (evaluation only)"
+            } else {
+                ""
+            }
+        ));
+    }
+    o
+}
+
+fn info_live_qos(l: &TopicInfo) -> String {
+    let q = &l.qos;
+    format!(
+        "qos:     history {}, max buffer {}, max borrowed {}, max publishers {}, max subscribers {}, max nodes {}, safe overflow {}{}\n",
+        q.history,
+        q.max_buffer,
+        q.max_borrowed,
+        q.max_publishers,
+        q.max_subscribers,
+        q.max_nodes,
+        if q.safe_overflow { "yes" } else { "no" },
+        if l.has_event {
+            ", with event service"
+        } else {
+            ""
+        }
+    )
+}
+
+fn info_catalogue_qos(spec: Option<shared_types::topics::TopicSpec>) -> String {
+    let q = spec.map(|s| s.qos).unwrap_or(shared_types::Qos::CONTROL);
+    format!(
+        "qos:     (catalogue) history {}, max buffer {}, buffer {}, max publishers {}, max subscribers {}, max nodes {}\n",
+        q.history, q.max_buffer, q.buffer, q.max_publishers, q.max_subscribers, q.max_nodes
+    )
+}
+
+/// The header and each field: offset, size, type, unit, doc.
+fn info_layout(codec: &dyn Codec) -> String {
+    let mut o = String::from("layout:\n");
+    o.push_str(&format!(
+        "  {:>6} {:>6}  {:<24} {:<18} {:<16} doc\n",
+        "offset", "size", "field", "type", "unit"
+    ));
+    o.push_str(&format!(
+        "  {:>6} {:>6}  {:<24} {:<18} {:<16} seq, stamp_ns (sim time), wall_ns (publish, CLOCK_REALTIME), generation, flags\n",
+        0, 32, "header", "Header", ""
+    ));
+    for f in codec.fields() {
+        o.push_str(&format!(
+            "  {:>6} {:>6}  {:<24} {:<18} {:<16} {}\n",
+            f.offset, f.size, f.name, f.ty, f.unit, f.doc
+        ));
+    }
+    o
+}
+
+fn info_participants(l: &TopicInfo) -> String {
+    fn who(p: &Participant) -> String {
+        format!(
+            "{} (pid {}{})",
+            p.node,
+            p.pid,
+            if p.alive { "" } else { ", DEAD" }
+        )
+    }
+    fn line(label: &str, v: Option<Vec<String>>) -> String {
+        match v {
+            Some(v) if !v.is_empty() => format!("  {label} {}\n", v.join(", ")),
+            Some(_) => format!("  {label} none\n"),
+            None => format!("  {label} unknown\n"),
+        }
+    }
+    let mut o = String::from("participants:\n");
+    let pubs = l.publishers.as_ref().map(|v| v.iter().map(who).collect());
+    o.push_str(&line("publishers: ", pubs));
+    let subs = l.subscribers.as_ref().map(|v| {
+        v.iter()
+            .map(|(p, b)| format!("{} buffer {b}", who(p)))
+            .collect()
+    });
+    o.push_str(&line("subscribers:", subs));
+    o.push_str(&format!(
+        "  nodes:       {}\n",
+        if l.nodes.is_empty() {
+            "none".to_string()
+        } else {
+            l.nodes.iter().map(who).collect::<Vec<_>>().join(", ")
+        }
+    ));
+    o
+}
+
+/// `tap list`'s table; a RATE column when rates were measured.
+fn list_table(topics: &[TopicInfo], rate: Option<&HashMap<String, f64>>) -> String {
+    let mut out = format!(
+        "{:<28} {:<32} {:>8} {:>4} {:>4}{}\n",
+        "TOPIC",
+        "TYPE",
+        "SIZE",
+        "PUB",
+        "SUB",
+        if rate.is_some() { "      RATE" } else { "" }
+    );
+    fn count<T>(v: &Option<Vec<T>>) -> String {
+        v.as_ref()
+            .map(|v| v.len().to_string())
+            .unwrap_or("?".into())
+    }
+    for t in topics {
+        let known = if decode::registered(&t.payload.name).is_some() {
+            ""
+        } else {
+            " (unknown)"
+        };
+        out.push_str(&format!(
+            "{:<28} {:<32} {:>8} {:>4} {:>4}",
+            t.name,
+            format!("{}{known}", t.payload.name),
+            t.payload.size,
+            count(&t.publishers),
+            count(&t.subscribers),
+        ));
+        if let Some(rate) = rate {
+            out.push_str(&format!(
+                " {:>9.1} Hz",
+                rate.get(&t.name).copied().unwrap_or(0.0)
+            ));
+        }
+        out.push('\n');
+    }
+    out
+}
+
+fn add_channel(rec: &mut Recorder, s: &Sub) -> Result<u16> {
     rec.add_channel(
         &ChannelDesc {
             topic: s.topic().to_string(),
@@ -864,9 +1024,14 @@ fn add_channel(rec: &mut Recorder, s: &Sub) -> R<u16> {
     )
 }
 
-fn write_msg(rec: &mut Recorder, chan: u16, sub: &Sub, bytes: &[u8], recv_wall: u64) -> R {
-    let v = sub.codec.to_json(bytes)?;
-    let data = serde_json::to_vec(&v).map_err(|e| e.to_string())?;
+fn write_msg(rec: &mut Recorder, chan: u16, sub: &Sub, bytes: &[u8], recv_wall: u64) -> Result {
+    let data = sub
+        .codec
+        .to_json(bytes)
+        .and_then(|v| {
+            serde_json::to_vec(&v).map_err(PayloadError::json("encoding the sample as JSON", ""))
+        })
+        .map_err(Error::decode("recording a sample on", sub.topic()))?;
     match decode::header(&*sub.codec, bytes) {
         Some(h) => rec.write(chan, h.seq, h.wall_ns, h.stamp_ns.max(0) as u64, &data),
         None => rec.write(chan, sub.drops.received, recv_wall, recv_wall, &data),

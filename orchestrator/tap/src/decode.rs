@@ -1,6 +1,7 @@
 //! Decoding samples through the `shared-types` registry: bytes <-> typed message <-> JSON.
 //! A type that is not registered is shown as hex with its type name.
 
+use crate::error::{Error, PayloadError};
 use serde_json::{Map, Value, json};
 use shared_types::{FieldInfo, Header, Message, MessageVisitor, visit_type};
 use std::mem::size_of;
@@ -14,14 +15,17 @@ pub trait Codec {
     fn fields(&self) -> &'static [FieldInfo];
     fn doc(&self) -> &'static str;
     /// The message as JSON (serde form), or `{"type_name", "hex"}` for unknown types.
-    fn to_json(&self, bytes: &[u8]) -> Result<Value, String>;
+    fn to_json(&self, bytes: &[u8]) -> Result<Value, PayloadError>;
     /// `to_json` as text, without the intermediate `Value` (the bridge's hot path).
-    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, String> {
-        serde_json::to_vec(&self.to_json(bytes)?).map_err(|e| e.to_string())
+    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, PayloadError> {
+        serde_json::to_vec(&self.to_json(bytes)?).map_err(PayloadError::json(
+            format!("encoding {} as JSON", self.type_name()),
+            "",
+        ))
     }
     /// Builds a sample from JSON. Registered types accept a partial object (the rest is the
     /// default message); unknown types need the `hex` form.
-    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, String>;
+    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, PayloadError>;
     /// JSON schema of `to_json`'s output, for MCAP channels.
     fn schema(&self) -> Value;
     /// Whether the payload starts with our `Header`.
@@ -44,6 +48,31 @@ pub fn set_header(codec: &dyn Codec, bytes: &mut [u8], h: Header) {
         // SAFETY: as in `header`, the first bytes are a `Header`; the buffer is large enough.
         unsafe { std::ptr::write_unaligned(bytes.as_mut_ptr() as *mut Header, h) }
     }
+}
+
+/// Stamps a sample like a real-time service: sequence `seq`, sim time = CLOCK_MONOTONIC, wall
+/// clock now; generation and flags as given (no-op for unknown types).
+pub fn stamp_realtime(codec: &dyn Codec, bytes: &mut [u8], seq: u64) {
+    let mut h = header(codec, bytes).unwrap_or_default();
+    h.seq = seq;
+    h.stamp_ns = runtime::clock::monotonic_ns();
+    h.wall_ns = runtime::clock::wall_ns();
+    set_header(codec, bytes, h);
+}
+
+/// A message for `topic` given as JSON text (`tap pub`, a viewer's message data); a syntax error
+/// names the type's fields.
+pub fn parse_json_text(topic: &str, codec: &dyn Codec, text: &[u8]) -> Result<Value, Error> {
+    serde_json::from_slice(text)
+        .map_err(PayloadError::json(
+            "",
+            format!(
+                "{} fields: {}",
+                codec.type_name(),
+                field_names(codec).join(", ")
+            ),
+        ))
+        .map_err(Error::decode("bad JSON for", topic))
 }
 
 /// Overwrites the header's wall-clock publish time in a sample (replay re-stamps it).
@@ -70,7 +99,7 @@ fn merge(
     patch: &Value,
     path: &str,
     known: &dyn Fn(&str) -> bool,
-) -> Result<(), String> {
+) -> Result<(), PayloadError> {
     match (base, patch) {
         (Value::Object(b), Value::Object(p)) => {
             for (k, v) in p {
@@ -84,7 +113,7 @@ fn merge(
                     None if known(&sub) => {
                         b.insert(k.clone(), v.clone());
                     }
-                    None => return Err(format!("unknown field '{sub}'")),
+                    None => return Err(PayloadError::Invalid(format!("unknown field '{sub}'"))),
                 }
             }
             Ok(())
@@ -97,26 +126,26 @@ fn merge(
 }
 
 impl<T: Message> Typed<T> {
-    fn decode(&self, bytes: &[u8]) -> Result<T, String> {
+    fn decode(&self, bytes: &[u8]) -> Result<T, PayloadError> {
         if bytes.len() != size_of::<T>() {
-            return Err(format!(
+            return Err(PayloadError::Invalid(format!(
                 "{} is {} bytes, the sample has {}",
                 T::TYPE_NAME,
                 size_of::<T>(),
                 bytes.len()
-            ));
+            )));
         }
         // bool and char have invalid bit patterns: such a type must not be read from raw bytes.
         if let Some(f) = T::FIELDS
             .iter()
             .find(|f| f.ty.contains("bool") || f.ty.contains("char"))
         {
-            return Err(format!(
+            return Err(PayloadError::Invalid(format!(
                 "{} has a {} field ('{}'); not decodable from raw bytes",
                 T::TYPE_NAME,
                 f.ty,
                 f.name
-            ));
+            )));
         }
         // SAFETY: the sample comes from a service of this exact type name and size (iceoryx2
         // checked both on open); every field is a number, array of numbers or FixedStr, for which
@@ -158,15 +187,15 @@ impl<T: Message> Codec for Typed<T> {
     fn doc(&self) -> &'static str {
         T::DOC
     }
-    fn to_json(&self, bytes: &[u8]) -> Result<Value, String> {
+    fn to_json(&self, bytes: &[u8]) -> Result<Value, PayloadError> {
         let m = self.decode(bytes)?;
-        serde_json::to_value(m).map_err(|e| format!("encoding {} as JSON: {e}", T::TYPE_NAME))
+        serde_json::to_value(m).map_err(encoding_error::<T>())
     }
-    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, String> {
+    fn to_json_bytes(&self, bytes: &[u8]) -> Result<Vec<u8>, PayloadError> {
         let m = self.decode(bytes)?;
-        serde_json::to_vec(&m).map_err(|e| format!("encoding {} as JSON: {e}", T::TYPE_NAME))
+        serde_json::to_vec(&m).map_err(encoding_error::<T>())
     }
-    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, String> {
+    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, PayloadError> {
         let hint = || {
             format!(
                 "expected fields of {}: {}",
@@ -175,15 +204,16 @@ impl<T: Message> Codec for Typed<T> {
             )
         };
         if !v.is_object() {
-            return Err(format!(
+            return Err(PayloadError::Invalid(format!(
                 "a {} must be a JSON object; {}",
                 T::TYPE_NAME,
                 hint()
-            ));
+            )));
         }
-        let mut full = serde_json::to_value(T::default()).map_err(|e| e.to_string())?;
-        merge(&mut full, v, "", &|_| false).map_err(|e| format!("{e}; {}", hint()))?;
-        let m: T = serde_json::from_value(full).map_err(|e| format!("{e}; {}", hint()))?;
+        let mut full = serde_json::to_value(T::default()).map_err(encoding_error::<T>())?;
+        merge(&mut full, v, "", &|_| false)
+            .map_err(|e| PayloadError::Invalid(format!("{e}; {}", hint())))?;
+        let m: T = serde_json::from_value(full).map_err(PayloadError::json("", hint()))?;
         Ok(self.encode(&m))
     }
     fn schema(&self) -> Value {
@@ -194,8 +224,12 @@ impl<T: Message> Codec for Typed<T> {
     }
 }
 
+fn encoding_error<T: Message>() -> impl FnOnce(serde_json::Error) -> PayloadError {
+    PayloadError::json(format!("encoding {} as JSON", T::TYPE_NAME), "")
+}
+
 /// A sample as its registered type `T` (the bridge's scene reads typed messages).
-pub fn decode_as<T: Message>(bytes: &[u8]) -> Result<T, String> {
+pub fn decode_as<T: Message>(bytes: &[u8]) -> Result<T, PayloadError> {
     Typed::<T>(std::marker::PhantomData).decode(bytes)
 }
 
@@ -214,14 +248,15 @@ pub fn hex(bytes: &[u8]) -> String {
     s
 }
 
-pub fn unhex(s: &str) -> Result<Vec<u8>, String> {
+pub fn unhex(s: &str) -> Result<Vec<u8>, PayloadError> {
     if !s.len().is_multiple_of(2) {
-        return Err("hex string of odd length".into());
+        return Err(PayloadError::invalid("hex string of odd length"));
     }
     (0..s.len())
         .step_by(2)
         .map(|i| {
-            u8::from_str_radix(&s[i..i + 2], 16).map_err(|_| format!("bad hex at character {i}"))
+            u8::from_str_radix(&s[i..i + 2], 16)
+                .map_err(|_| PayloadError::Invalid(format!("bad hex at character {i}")))
         })
         .collect()
 }
@@ -242,24 +277,24 @@ impl Codec for Unknown {
     fn doc(&self) -> &'static str {
         ""
     }
-    fn to_json(&self, bytes: &[u8]) -> Result<Value, String> {
+    fn to_json(&self, bytes: &[u8]) -> Result<Value, PayloadError> {
         Ok(json!({"type_name": self.name, "size": bytes.len(), "hex": hex(bytes)}))
     }
-    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, String> {
+    fn parse_json(&self, v: &Value) -> Result<Vec<u8>, PayloadError> {
         let h = v.get("hex").and_then(Value::as_str).ok_or_else(|| {
-            format!(
+            PayloadError::Invalid(format!(
                 "type '{}' is not registered: give the payload as {{\"hex\": \"...\"}}",
                 self.name
-            )
+            ))
         })?;
         let b = unhex(h)?;
         if b.len() != self.size {
-            return Err(format!(
+            return Err(PayloadError::Invalid(format!(
                 "'{}' is {} bytes, the hex gives {}",
                 self.name,
                 self.size,
                 b.len()
-            ));
+            )));
         }
         Ok(b)
     }
@@ -409,17 +444,24 @@ mod tests {
     #[test]
     fn bad_json_names_the_problem_and_the_fields() {
         let c = registered(VelocityCommand::TYPE_NAME).unwrap();
-        let e = c.parse_json(&json!({"speed": 1.0})).unwrap_err();
+        let e = c
+            .parse_json(&json!({"speed": 1.0}))
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("unknown field 'speed'") && e.contains("v_mps: f64"),
             "{e}"
         );
-        let e = c.parse_json(&json!({"v_mps": "fast"})).unwrap_err();
+        let err = c.parse_json(&json!({"v_mps": "fast"})).unwrap_err();
+        let e = err.to_string();
         assert!(
             e.contains("invalid type") && e.contains("omega_radps"),
             "{e}"
         );
-        let e = c.parse_json(&json!([1, 2])).unwrap_err();
+        // serde's own error is kept as the cause.
+        let cause = std::error::Error::source(&err).expect("the serde error is the source");
+        assert!(cause.to_string().contains("invalid type"), "{cause}");
+        let e = c.parse_json(&json!([1, 2])).unwrap_err().to_string();
         assert!(e.contains("must be a JSON object"), "{e}");
     }
 
@@ -447,6 +489,7 @@ mod tests {
         assert!(
             c.parse_json(&json!({"hex": "01"}))
                 .unwrap_err()
+                .to_string()
                 .contains("3 bytes")
         );
         // A registered name with another size is not decoded as that type.

@@ -9,6 +9,7 @@
 
 pub mod commands;
 pub mod decode;
+pub mod error;
 pub mod mcapio;
 pub mod resolve;
 pub mod scene;

@@ -15,12 +15,13 @@
 //! SIGKILL loses at most that much; the file then lacks its summary and footer, which the
 //! reader here (and `mcap`'s own with `IgnoreEndMagic`) tolerates.
 
+use crate::error::{Error, PayloadError, Result};
 use mcap::read::ChunkReader;
 use mcap::records::Record;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 pub const FLUSH_INTERVAL: Duration = Duration::from_millis(100);
@@ -36,42 +37,49 @@ pub struct ChannelDesc {
 
 pub struct Recorder {
     w: mcap::Writer<BufWriter<File>>,
+    /// The file, for errors.
+    path: PathBuf,
     last_flush: Instant,
 }
 
 impl Recorder {
-    pub fn create(path: &Path) -> Result<Self, String> {
-        let f = File::create(path).map_err(|e| format!("creating {}: {e}", path.display()))?;
+    pub fn create(path: &Path) -> Result<Self> {
+        let f = File::create(path).map_err(Error::io("creating", path))?;
         let w = mcap::WriteOptions::new()
             .compression(None)
             .profile("")
             .chunk_size(Some(1 << 20))
             .create(BufWriter::new(f))
-            .map_err(|e| format!("starting {}: {e}", path.display()))?;
+            .map_err(Error::mcap("starting the recording", path))?;
         Ok(Self {
             w,
+            path: path.to_path_buf(),
             last_flush: Instant::now(),
         })
     }
 
     /// Adds a channel with its JSON schema; returns its id.
-    pub fn add_channel(
-        &mut self,
-        c: &ChannelDesc,
-        schema: &serde_json::Value,
-    ) -> Result<u16, String> {
-        let data = serde_json::to_vec(schema).map_err(|e| e.to_string())?;
+    pub fn add_channel(&mut self, c: &ChannelDesc, schema: &serde_json::Value) -> Result<u16> {
+        let data = serde_json::to_vec(schema)
+            .map_err(PayloadError::json("encoding the schema", ""))
+            .map_err(Error::decode("recording", &c.topic))?;
         let sid = self
             .w
             .add_schema(&c.type_name, "jsonschema", &data)
-            .map_err(|e| format!("adding schema {}: {e}", c.type_name))?;
+            .map_err(Error::mcap(
+                format!("adding schema {}", c.type_name),
+                &self.path,
+            ))?;
         let mut meta = BTreeMap::new();
         meta.insert("type_name".to_string(), c.type_name.clone());
         meta.insert("size".to_string(), c.size.to_string());
         meta.insert("alignment".to_string(), c.alignment.to_string());
         self.w
             .add_channel(sid, &c.topic, "json", &meta)
-            .map_err(|e| format!("adding channel {}: {e}", c.topic))
+            .map_err(Error::mcap(
+                format!("adding channel {}", c.topic),
+                &self.path,
+            ))
     }
 
     pub fn write(
@@ -81,7 +89,7 @@ impl Recorder {
         log_time: u64,
         publish_time: u64,
         data: &[u8],
-    ) -> Result<(), String> {
+    ) -> Result {
         let h = mcap::records::MessageHeader {
             channel_id: channel,
             sequence: seq as u32,
@@ -90,22 +98,26 @@ impl Recorder {
         };
         self.w
             .write_to_known_channel(&h, data)
-            .map_err(|e| format!("writing a message: {e}"))?;
+            .map_err(Error::mcap("writing a message", &self.path))?;
         self.flush_if_due()
     }
 
     /// Closes the chunk and hands the bytes to the OS if the flush interval passed.
-    pub fn flush_if_due(&mut self) -> Result<(), String> {
+    pub fn flush_if_due(&mut self) -> Result {
         if self.last_flush.elapsed() >= FLUSH_INTERVAL {
             self.last_flush = Instant::now();
-            self.w.flush().map_err(|e| format!("flushing: {e}"))?;
+            self.w
+                .flush()
+                .map_err(Error::mcap("flushing", &self.path))?;
         }
         Ok(())
     }
 
     /// Writes the summary and footer.
-    pub fn finish(mut self) -> Result<(), String> {
-        self.w.finish().map_err(|e| format!("finishing: {e}"))?;
+    pub fn finish(mut self) -> Result {
+        self.w
+            .finish()
+            .map_err(Error::mcap("finishing", &self.path))?;
         Ok(())
     }
 }
@@ -142,6 +154,9 @@ pub struct Recording {
     pub damage: Option<Damage>,
 }
 
+/// A step of reading a file; Err is why reading stops there (the damage's reason).
+type Reading<T = ()> = std::result::Result<T, String>;
+
 #[derive(Default)]
 struct Acc {
     rec: Recording,
@@ -151,7 +166,7 @@ struct Acc {
 
 impl Acc {
     /// Takes one record; Err(reason) stops the read.
-    fn take(&mut self, r: Record<'_>) -> Result<(), String> {
+    fn take(&mut self, r: Record<'_>) -> Reading {
         match r {
             Record::Schema { header, data } => {
                 self.rec
@@ -211,91 +226,108 @@ impl Acc {
 /// Reads an MCAP file up to the first damage (truncation, corrupt record, CRC mismatch).
 pub fn read_bytes(buf: &[u8]) -> Recording {
     let mut acc = Acc::default();
-    let stop = |acc: Acc, offset: usize, reason: String| {
-        let mut r = acc.finish();
+    if !buf.starts_with(mcap::MAGIC) {
+        return acc.stop(0, "not an MCAP file (bad magic)".into());
+    }
+    let mut off = mcap::MAGIC.len();
+    loop {
+        let (op, body) = match next_record(buf, off) {
+            Ok(r) => r,
+            Err(reason) => return acc.stop(off, reason),
+        };
+        match acc.take_top(buf, off, op, body) {
+            Ok(Next::More) => off += RECORD_HEADER + body.len(),
+            Ok(Next::End) => return acc.finish(),
+            Err((at, reason)) => return acc.stop(at, reason),
+        }
+    }
+}
+
+/// Opcode (1 byte) and length (u64) before each record's body.
+const RECORD_HEADER: usize = 9;
+
+/// The opcode and body of the top-level record at `off`, or why there is none.
+fn next_record(buf: &[u8], off: usize) -> Reading<(u8, &[u8])> {
+    if off == buf.len() {
+        return Err("the file ends without a footer (the recording was interrupted)".into());
+    }
+    if buf.len() - off < RECORD_HEADER {
+        return Err(format!(
+            "a record header is cut off ({} of 9 bytes)",
+            buf.len() - off
+        ));
+    }
+    let op = buf[off];
+    let len = u64::from_le_bytes(buf[off + 1..off + 9].try_into().unwrap_or([0; 8]));
+    let avail = (buf.len() - off - RECORD_HEADER) as u64;
+    if len > avail {
+        return Err(format!(
+            "record 0x{op:02x} of {len} bytes is cut off after {avail} bytes"
+        ));
+    }
+    let body_at = off + RECORD_HEADER;
+    Ok((op, &buf[body_at..body_at + len as usize]))
+}
+
+/// Whether reading goes on after a top-level record.
+enum Next {
+    More,
+    End,
+}
+
+impl Acc {
+    /// The recording read so far, with where and why reading stopped.
+    fn stop(self, offset: usize, reason: String) -> Recording {
+        let mut r = self.finish();
         r.damage = Some(Damage {
             offset: offset as u64,
             reason,
         });
         r
-    };
-    if buf.len() < mcap::MAGIC.len() || &buf[..mcap::MAGIC.len()] != mcap::MAGIC {
-        return stop(acc, 0, "not an MCAP file (bad magic)".into());
     }
-    let mut off = mcap::MAGIC.len();
-    loop {
-        if off == buf.len() {
-            return stop(
-                acc,
-                off,
-                "the file ends without a footer (the recording was interrupted)".into(),
-            );
-        }
-        if buf.len() - off < 9 {
-            return stop(
-                acc,
-                off,
-                format!(
-                    "a record header is cut off ({} of 9 bytes)",
-                    buf.len() - off
-                ),
-            );
-        }
-        let op = buf[off];
-        let len = u64::from_le_bytes(buf[off + 1..off + 9].try_into().unwrap_or([0; 8]));
-        let avail = (buf.len() - off - 9) as u64;
-        if len > avail {
-            return stop(
-                acc,
-                off,
-                format!("record 0x{op:02x} of {len} bytes is cut off after {avail} bytes"),
-            );
-        }
-        let body = &buf[off + 9..off + 9 + len as usize];
-        let rec = match mcap::parse_record(op, body) {
-            Ok(r) => r,
-            Err(e) => return stop(acc, off, format!("corrupt record 0x{op:02x}: {e}")),
-        };
+
+    /// Applies the top-level record `op`/`body` found at `off` of `buf`; `End` at a footer
+    /// followed by the end magic, Err((offset, reason)) where reading must stop.
+    fn take_top(
+        &mut self,
+        buf: &[u8],
+        off: usize,
+        op: u8,
+        body: &[u8],
+    ) -> std::result::Result<Next, (usize, String)> {
+        let rec = mcap::parse_record(op, body)
+            .map_err(|e| (off, format!("corrupt record 0x{op:02x}: {e}")))?;
         match rec {
-            Record::Chunk { header, data } => {
-                let reader = match ChunkReader::new(header, &data) {
-                    Ok(r) => r,
-                    Err(e) => return stop(acc, off, format!("unreadable chunk: {e}")),
-                };
-                // All or nothing: the CRC is checked at the chunk's end, so records of a corrupt
-                // chunk are only applied once the whole chunk read cleanly.
-                let records: Result<Vec<_>, _> = reader.collect();
-                let records = match records {
-                    Ok(r) => r,
-                    Err(e) => return stop(acc, off, format!("corrupt chunk: {e}")),
-                };
-                for r in records {
-                    if let Err(e) = acc.take(r) {
-                        return stop(acc, off, e);
-                    }
-                }
-            }
+            Record::Chunk { header, data } => self.take_chunk(header, &data).map_err(|e| (off, e)),
             Record::Footer(_) => {
-                let end = off + 9 + len as usize;
-                if buf.len() < end + mcap::MAGIC.len()
-                    || &buf[end..end + mcap::MAGIC.len()] != mcap::MAGIC
-                {
-                    return stop(acc, end, "the end magic is missing".into());
+                let end = off + RECORD_HEADER + body.len();
+                if !buf[end..].starts_with(mcap::MAGIC) {
+                    return Err((end, "the end magic is missing".into()));
                 }
-                return acc.finish();
+                return Ok(Next::End);
             }
-            other => {
-                if let Err(e) = acc.take(other) {
-                    return stop(acc, off, e);
-                }
-            }
+            other => self.take(other).map_err(|e| (off, e)),
+        }?;
+        Ok(Next::More)
+    }
+
+    /// Takes a chunk's records, all or nothing: the CRC is checked at the chunk's end, so
+    /// records of a corrupt chunk are only applied once the whole chunk read cleanly.
+    fn take_chunk(&mut self, header: mcap::records::ChunkHeader, data: &[u8]) -> Reading {
+        let reader =
+            ChunkReader::new(header, data).map_err(|e| format!("unreadable chunk: {e}"))?;
+        let records: Vec<_> = reader
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("corrupt chunk: {e}"))?;
+        for r in records {
+            self.take(r)?;
         }
-        off += 9 + len as usize;
+        Ok(())
     }
 }
 
-pub fn read_file(path: &Path) -> Result<Recording, String> {
-    let buf = std::fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+pub fn read_file(path: &Path) -> Result<Recording> {
+    let buf = std::fs::read(path).map_err(Error::io("reading", path))?;
     Ok(read_bytes(&buf))
 }
 
@@ -345,7 +377,7 @@ mod tests {
         let buf = std::fs::read(&p).unwrap();
         let msgs: Vec<_> = mcap::MessageStream::new(&buf)
             .unwrap()
-            .collect::<Result<_, _>>()
+            .collect::<std::result::Result<_, _>>()
             .unwrap();
         assert_eq!(msgs.len(), 35);
         assert_eq!(

@@ -2,6 +2,7 @@
 //! wrong: an unknown topic names its close matches, a missing pipeline is called that.
 
 use crate::decode::{Codec, codec_for};
+use crate::error::{Error, Result};
 use crate::stats::DropCounter;
 use runtime::discovery::{Probe, TopicInfo};
 use runtime::raw::RawSubscriber;
@@ -38,16 +39,16 @@ pub fn close_matches<'a>(name: &str, candidates: impl IntoIterator<Item = &'a st
     scored.into_iter().take(5).map(|(_, c)| c).collect()
 }
 
-pub fn no_pipeline(probe: &Probe) -> String {
-    format!(
+pub fn no_pipeline(probe: &Probe) -> Error {
+    Error::Unavailable(format!(
         "no running pipeline in domain '{}': no live iceoryx2 node is attached to it \
          (start the pipeline, choose the domain with --domain or BALLBOT_DOMAIN, or pass --wait)",
         probe.domain().name()
-    )
+    ))
 }
 
 /// The error for a topic that neither runs nor is in the catalogue.
-pub fn unknown_topic(probe: &Probe, name: &str, running: &[TopicInfo]) -> String {
+pub fn unknown_topic(probe: &Probe, name: &str, running: &[TopicInfo]) -> Error {
     let mut names: Vec<&str> = running.iter().map(|t| t.name.as_str()).collect();
     names.extend(shared_types::topics::CATALOGUE.iter().map(|s| s.name));
     let m = close_matches(name, names);
@@ -63,7 +64,30 @@ pub fn unknown_topic(probe: &Probe, name: &str, running: &[TopicInfo]) -> String
     if running.is_empty() && !probe.pipeline_running().unwrap_or(false) {
         msg.push_str(" (and no pipeline is running in this domain)");
     }
-    msg
+    Error::Unavailable(msg)
+}
+
+/// Whether a live node is attached to the domain.
+pub fn pipeline_running(probe: &Probe) -> Result<bool> {
+    probe
+        .pipeline_running()
+        .map_err(Error::runtime("looking for a running pipeline"))
+}
+
+/// The names of the domain's running topics.
+pub fn running_topics(probe: &Probe) -> Result<Vec<String>> {
+    Ok(probe
+        .topics()
+        .map_err(Error::runtime("listing the domain's topics"))?
+        .into_iter()
+        .map(|t| t.name)
+        .collect())
+}
+
+/// `names` without repeats, in their first order.
+pub fn unique(names: &[String]) -> Vec<String> {
+    let mut seen = std::collections::HashSet::new();
+    names.iter().filter(|n| seen.insert(*n)).cloned().collect()
 }
 
 /// One subscription with its decoder and drop counter.
@@ -88,15 +112,17 @@ pub fn subscribe(
     topics: &[String],
     buffer: Option<usize>,
     wait: bool,
-) -> Result<Vec<Sub>, String> {
-    let running = probe.topics().map_err(|e| e.to_string())?;
+) -> Result<Vec<Sub>> {
+    let running = probe
+        .topics()
+        .map_err(Error::runtime("listing the domain's topics"))?;
     let mut out = Vec::new();
     for t in topics {
         let exists = running.iter().any(|r| &r.name == t);
         let create_as = if exists {
             None
         } else if let Some(spec) = shared_types::topics::find(t) {
-            if !wait && !probe.pipeline_running().map_err(|e| e.to_string())? {
+            if !wait && !pipeline_running(probe)? {
                 return Err(no_pipeline(probe));
             }
             Some(spec.type_name)
@@ -104,7 +130,7 @@ pub fn subscribe(
             return Err(unknown_topic(probe, t, &running));
         };
         let sub = RawSubscriber::open(probe, t, buffer.unwrap_or(usize::MAX), create_as)
-            .map_err(|e| format!("subscribing to '{t}': {e}"))?;
+            .map_err(Error::runtime(format!("subscribing to '{t}'")))?;
         if create_as.is_some() || sub.publisher_count() == 0 {
             eprintln!("tap: '{t}' has no publisher yet; waiting for one");
         }

@@ -13,13 +13,14 @@
 //! client's thread and published by the calling thread; a refused one gets a `status` error.
 
 use crate::decode::{self, Codec, decode_as, registered};
-use crate::resolve::{self, Sub, subscribe};
+use crate::error::{Error, Result};
+use crate::resolve::{self, Sub, pipeline_running, running_topics, subscribe};
 use crate::scene::{self, SceneGeometry, SceneInputs};
 use crate::validate::{self, CLIENT_TOPICS};
 use crate::ws::{self, ClientMessage};
 use clap::Parser;
 use planner::Grid;
-use runtime::clock::{monotonic_ns, wall_ns};
+use runtime::clock::wall_ns;
 use runtime::discovery::{Probe, TypeInfo};
 use runtime::raw::RawPublisher;
 use runtime::signals::ShutdownFlag;
@@ -34,8 +35,6 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::{Message, WebSocket};
-
-type R<T = ()> = Result<T, String>;
 
 /// How often the shared-memory side collects what arrived (batches the work: one wake-up per
 /// period instead of one per sample; 50 Hz is smooth in a viewer, and 10 samples of a 500 Hz
@@ -110,6 +109,22 @@ impl Client {
     fn status(&self, level: u8, msg: &str) {
         self.control(ws::status(level, msg));
     }
+
+    /// The control messages, and one poll's worth of data (so that a fast producer cannot
+    /// starve the client's reads).
+    fn take_outbox(&self) -> (Vec<String>, Vec<Vec<u8>>) {
+        let mut st = self.lock();
+        let c: Vec<String> = st.control.drain(..).collect();
+        let mut d = Vec::new();
+        while let Some(f) = st.data.pop_front() {
+            st.data_bytes -= f.len();
+            d.push(f);
+            if d.len() >= 4096 {
+                break;
+            }
+        }
+        (c, d)
+    }
 }
 
 impl ClientState {
@@ -155,14 +170,15 @@ fn pose_arr(p: planner::Pose2) -> [f64; 3] {
 }
 
 /// The map from `--map` (with its scenario's start as the odometry origin, as the planner does).
-fn map_from_file(path: &Path, odom_origin: Option<[f64; 3]>) -> R<SceneMap> {
+fn map_from_file(path: &Path, odom_origin: Option<[f64; 3]>) -> Result<SceneMap> {
+    let what = || format!("loading the map {}", path.display());
     let args = planner::node::Args::try_parse_from([
         "planner".as_ref(),
         "--map".as_ref(),
         path.as_os_str(),
     ])
-    .map_err(|e| e.to_string())?;
-    let s = planner::node::resolve(&args, 0).map_err(|e| e.to_string())?;
+    .map_err(Error::map(what()))?;
+    let s = planner::node::resolve(&args, 0).map_err(Error::map(what()))?;
     Ok(SceneMap {
         grid: s.grid,
         odom_origin: odom_origin.unwrap_or(pose_arr(s.odom_origin)),
@@ -172,8 +188,9 @@ fn map_from_file(path: &Path, odom_origin: Option<[f64; 3]>) -> R<SceneMap> {
 
 /// The running planner's map and odometry origin, resolved from its own command line, working
 /// directory and seed exactly as it resolved them (`/proc/<pid>` of the `nav/status` publisher).
-fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
-    let Some(t) = probe.topic("nav/status").map_err(|e| e.to_string())? else {
+fn map_from_planner(probe: &Probe) -> Result<Option<SceneMap>> {
+    let status = probe.topic("nav/status");
+    let Some(t) = status.map_err(Error::runtime("looking up the publisher of nav/status"))? else {
         return Ok(None);
     };
     let Some(pid) = t
@@ -186,15 +203,18 @@ fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
         return Ok(None);
     };
     let proc = PathBuf::from(format!("/proc/{pid}"));
-    let read =
-        |f: &str| std::fs::read(proc.join(f)).map_err(|e| format!("planner pid {pid}: {f}: {e}"));
+    let read = |f: &str| {
+        let path = proc.join(f);
+        std::fs::read(&path).map_err(Error::io("reading the planner's", &path))
+    };
     let argv: Vec<String> = read("cmdline")?
         .split(|b| *b == 0)
         .filter(|a| !a.is_empty())
         .map(|a| String::from_utf8_lossy(a).into_owned())
         .collect();
+    let cwd_link = proc.join("cwd");
     let cwd =
-        std::fs::read_link(proc.join("cwd")).map_err(|e| format!("planner pid {pid}: cwd: {e}"))?;
+        std::fs::read_link(&cwd_link).map_err(Error::io("reading the planner's", &cwd_link))?;
     let seed = read("environ")?
         .split(|b| *b == 0)
         .filter_map(|kv| std::str::from_utf8(kv).ok())
@@ -202,7 +222,7 @@ fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
         .and_then(|s| s.parse::<u64>().ok())
         .unwrap_or(0);
     let mut args = planner::node::Args::try_parse_from(&argv)
-        .map_err(|e| format!("planner pid {pid}: its arguments: {e}"))?;
+        .map_err(Error::map(format!("planner pid {pid}: its arguments")))?;
     let abs = |p: &mut Option<PathBuf>| {
         if let Some(x) = p
             && x.is_relative()
@@ -215,21 +235,13 @@ fn map_from_planner(probe: &Probe) -> R<Option<SceneMap>> {
     if args.map.is_none() && args.random_map.is_none() {
         args.map = Some(cwd.join(planner::node::DEFAULT_MAP));
     }
-    let s = planner::node::resolve(&args, seed).map_err(|e| e.to_string())?;
+    let s = planner::node::resolve(&args, seed)
+        .map_err(Error::map(format!("planner pid {pid}: resolving its map")))?;
     Ok(Some(SceneMap {
         grid: s.grid,
         odom_origin: pose_arr(s.odom_origin),
         label: s.map_label,
     }))
-}
-
-fn running_topics(probe: &Probe) -> R<Vec<String>> {
-    Ok(probe
-        .topics()
-        .map_err(|e| e.to_string())?
-        .into_iter()
-        .map(|t| t.name)
-        .collect())
 }
 
 /// Subscriptions of the shared-memory thread: topics, with their channel if advertised.
@@ -240,83 +252,74 @@ struct Source {
     scene: Option<usize>,
 }
 
-pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
-    if !(o.scene_hz.is_finite() && o.scene_hz > 0.0 && o.scene_hz <= 100.0) {
-        return Err(format!("--scene-hz {} must be in (0, 100]", o.scene_hz));
-    }
-    if o.backlog_kib == 0 {
-        return Err("--backlog-kib must be > 0".into());
-    }
-    let until = match o.duration {
-        None => None,
-        Some(d) if d.is_finite() && d >= 0.0 => Some(Instant::now() + Duration::from_secs_f64(d)),
-        Some(d) => {
-            return Err(format!(
-                "--duration {d} must be a non-negative number of seconds"
-            ));
-        }
-    };
+pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> Result {
+    let until = check_options(o)?;
     let all = o.topics.is_empty();
-    if all && !o.wait && !probe.pipeline_running().map_err(|e| e.to_string())? {
+    if all && !o.wait && !pipeline_running(probe)? {
         return Err(resolve::no_pipeline(probe));
     }
-    let mut scene_map = match &o.map {
+    let scene_map = match &o.map {
         Some(p) => Some(map_from_file(p, o.odom_origin)?),
         None => None,
     };
-    let listener = TcpListener::bind((o.bind.as_str(), o.port))
-        .map_err(|e| format!("listening on {}:{}: {e}", o.bind, o.port))?;
-    let addr = listener.local_addr().map_err(|e| e.to_string())?;
-    listener
-        .set_nonblocking(true)
-        .map_err(|e| format!("listener: {e}"))?;
-
+    let (listener, addr) = listen(&o.bind, o.port)?;
     let hub = Arc::new(Mutex::new(Hub::default()));
-    let backlog = o.backlog_kib * 1024;
-    let mut bridge = Bridge {
-        probe,
-        hub: hub.clone(),
-        sources: Vec::new(),
-        backlog,
-        next_channel: 0,
-        scene_channel: 0,
-        tf_channel: 0,
-        publishers: HashMap::new(),
-        scene_latest: vec![None; SCENE_SOURCES.len()],
-    };
-    let names: Vec<String> = if all {
-        probe
-            .topics()
-            .map_err(|e| e.to_string())?
-            .into_iter()
-            .map(|t| t.name)
-            .collect()
+    let names = if all {
+        running_topics(probe)?
     } else {
-        let mut seen = std::collections::HashSet::new();
-        o.topics
-            .iter()
-            .filter(|t| seen.insert(*t))
-            .cloned()
-            .collect()
+        resolve::unique(&o.topics)
     };
-    bridge.add(subscribe(probe, &names, None, o.wait)?, true);
-    bridge.scene_channel = bridge.add_channel(
-        scene::SCENE_TOPIC,
-        scene::SCENE_SCHEMA,
-        &scene::scene_schema(),
-    );
-    bridge.tf_channel = bridge.add_channel(scene::TF_TOPIC, scene::TF_SCHEMA, &scene::tf_schema());
-    bridge.add_scene_sources(&running_topics(probe)?)?;
-
+    let bridge = Bridge::start(probe, hub.clone(), o.backlog_kib * 1024, &names, o.wait)?;
     let (pub_tx, pub_rx) = mpsc::channel::<Publish>();
     let accept = {
-        let hub = hub.clone();
-        let shutdown = shutdown.clone();
+        let (hub, shutdown) = (hub.clone(), shutdown.clone());
         std::thread::Builder::new()
             .name("tap-serve-accept".into())
             .spawn(move || accept_loop(listener, hub, pub_tx, shutdown))
-            .map_err(|e| e.to_string())?
+            .map_err(Error::os("starting the thread accepting connections"))?
     };
+    announce(&bridge, addr, scene_map.as_ref());
+    let mut serving = Serving::new(bridge, pub_rx, scene_map, all, o.scene_hz);
+    let result = serving.run(shutdown, until);
+    // Closes the clients: their threads end, the accept loop sees the flag.
+    shutdown.request();
+    for c in &lock_hub(&hub).clients {
+        c.lock().closed = true;
+    }
+    let _ = accept.join();
+    serving.bridge.report_final();
+    result
+}
+
+/// The deadline of `--duration`, once the other options are checked.
+fn check_options(o: &ServeOptions) -> Result<Option<Instant>> {
+    if !(o.scene_hz.is_finite() && o.scene_hz > 0.0 && o.scene_hz <= 100.0) {
+        return Err(Error::Usage(format!(
+            "--scene-hz {} must be in (0, 100]",
+            o.scene_hz
+        )));
+    }
+    if o.backlog_kib == 0 {
+        return Err(Error::usage("--backlog-kib must be > 0"));
+    }
+    crate::commands::deadline(o.duration)
+}
+
+/// The non-blocking listener the accept thread polls.
+fn listen(bind: &str, port: u16) -> Result<(TcpListener, SocketAddr)> {
+    let listener = TcpListener::bind((bind, port))
+        .map_err(Error::os(format!("listening on {bind}:{port}")))?;
+    let addr = listener
+        .local_addr()
+        .map_err(Error::os("the listener's address"))?;
+    listener
+        .set_nonblocking(true)
+        .map_err(Error::os("listener"))?;
+    Ok((listener, addr))
+}
+
+/// What the bridge serves and where, for the terminal.
+fn announce(bridge: &Bridge<'_>, addr: SocketAddr, scene_map: Option<&SceneMap>) {
     eprintln!(
         "tap: serving {} topic(s) and the 3D scene ({}, {}) on ws://{addr} ({}); in Foxglove or Lichtblick: Open connection -> Foxglove WebSocket -> ws://{addr}",
         bridge
@@ -328,7 +331,7 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
         scene::TF_TOPIC,
         ws::SUBPROTOCOL
     );
-    if let Some(m) = &scene_map {
+    if let Some(m) = scene_map {
         eprintln!(
             "tap: scene map {} ({} x {} cells)",
             m.label,
@@ -336,99 +339,141 @@ pub fn run(probe: &Probe, shutdown: &ShutdownFlag, o: &ServeOptions) -> R {
             m.grid.height()
         );
     }
+}
 
-    let geo = SceneGeometry::default();
-    let scene_period = Duration::from_secs_f64(1.0 / o.scene_hz);
-    let mut next_scene = Instant::now();
-    let mut next_discovery = Instant::now() + DISCOVERY_EVERY;
-    let mut next_report = Instant::now() + REPORT_EVERY;
-    let mut planner_map_failed = false;
-    let mut next_map_try = Instant::now();
-    let mut map_try_every = Duration::from_secs(1);
-    let mut next_tick = Instant::now();
-    let result = loop {
-        if shutdown.requested() || until.is_some_and(|u| Instant::now() >= u) {
-            break Ok(());
-        }
-        while let Ok(p) = pub_rx.try_recv() {
-            bridge.publish(p);
-        }
-        let routes = bridge.routes();
-        if let Err(e) = bridge.pump(&routes) {
-            break Err(e);
-        }
+/// The shared-memory thread's loop: the bridge and what is due when.
+struct Serving<'a> {
+    bridge: Bridge<'a>,
+    pub_rx: mpsc::Receiver<Publish>,
+    scene_map: Option<SceneMap>,
+    map_lookup: MapLookup,
+    geo: SceneGeometry,
+    /// `--all`: topics that appear later are served too.
+    all: bool,
+    scene_period: Duration,
+    next_scene: Instant,
+    next_discovery: Instant,
+    next_report: Instant,
+    next_tick: Instant,
+}
+
+impl<'a> Serving<'a> {
+    fn new(
+        bridge: Bridge<'a>,
+        pub_rx: mpsc::Receiver<Publish>,
+        scene_map: Option<SceneMap>,
+        all: bool,
+        scene_hz: f64,
+    ) -> Self {
         let now = Instant::now();
-        if now >= next_scene {
-            next_scene = (next_scene + scene_period).max(now);
-            bridge.scene(&routes, scene_map.as_ref(), &geo);
+        Serving {
+            bridge,
+            pub_rx,
+            scene_map,
+            map_lookup: MapLookup::new(now),
+            geo: SceneGeometry::default(),
+            all,
+            scene_period: Duration::from_secs_f64(1.0 / scene_hz),
+            next_scene: now,
+            next_discovery: now + DISCOVERY_EVERY,
+            next_report: now + REPORT_EVERY,
+            next_tick: now,
         }
-        if now >= next_discovery {
-            next_discovery = now + DISCOVERY_EVERY;
-            let scene_complete = SCENE_SOURCES
-                .iter()
-                .all(|t| bridge.sources.iter().any(|s| s.sub.topic() == *t));
-            match if all || !scene_complete {
-                running_topics(probe)
-            } else {
-                Ok(Vec::new())
-            } {
-                Ok(running) => {
-                    if all && let Err(e) = bridge.discover(&running) {
-                        eprintln!("tap: discovering new topics: {e}");
-                    }
-                    if let Err(e) = bridge.add_scene_sources(&running) {
-                        eprintln!("tap: scene topics: {e}");
-                    }
-                }
-                Err(e) => eprintln!("tap: listing topics: {e}"),
-            }
-        }
-        // The scene's map, as soon as a planner runs: looked up after 1 s, 2 s, 4 s, then every
-        // 10 s (a lookup lists the domain's services, and a pipeline may have no planner).
-        if scene_map.is_none() && o.map.is_none() && !planner_map_failed && now >= next_map_try {
-            next_map_try = now + map_try_every;
-            map_try_every = (map_try_every * 2).min(DISCOVERY_EVERY);
-            match map_from_planner(probe) {
-                Ok(Some(m)) => {
-                    eprintln!(
-                        "tap: scene map {} ({} x {} cells), from the running planner",
-                        m.label,
-                        m.grid.width(),
-                        m.grid.height()
-                    );
-                    scene_map = Some(m);
-                    for c in &lock_hub(&hub).clients {
-                        c.lock().map_due = true;
-                    }
-                }
-                Ok(None) => {}
-                Err(e) => {
-                    eprintln!("tap: no scene map: {e} (pass --map FILE.yaml)");
-                    // Asked once: a map the planner cannot give will not appear later.
-                    planner_map_failed = true;
-                }
-            }
-        }
-        if now >= next_report {
-            next_report = now + REPORT_EVERY;
-            bridge.report();
-        }
-        next_tick += POLL;
-        let now = Instant::now();
-        if next_tick > now {
-            std::thread::sleep(next_tick - now);
-        } else {
-            next_tick = now;
-        }
-    };
-    // Closes the clients: their threads end, the accept loop sees the flag.
-    shutdown.request();
-    for c in &lock_hub(&hub).clients {
-        c.lock().closed = true;
     }
-    let _ = accept.join();
-    bridge.report_final();
-    result
+
+    /// Steps every `POLL` until a signal or `until`.
+    fn run(&mut self, shutdown: &ShutdownFlag, until: Option<Instant>) -> Result {
+        loop {
+            if shutdown.requested() || until.is_some_and(|u| Instant::now() >= u) {
+                return Ok(());
+            }
+            self.step()?;
+            self.next_tick += POLL;
+            let now = Instant::now();
+            if self.next_tick > now {
+                std::thread::sleep(self.next_tick - now);
+            } else {
+                self.next_tick = now;
+            }
+        }
+    }
+
+    /// Publishes the clients' commands, forwards what arrived, and does what is due.
+    fn step(&mut self) -> Result {
+        while let Ok(p) = self.pub_rx.try_recv() {
+            self.bridge.publish(p);
+        }
+        let routes = self.bridge.routes();
+        self.bridge.pump(&routes)?;
+        let now = Instant::now();
+        if now >= self.next_scene {
+            self.next_scene = (self.next_scene + self.scene_period).max(now);
+            self.bridge
+                .scene(&routes, self.scene_map.as_ref(), &self.geo);
+        }
+        if now >= self.next_discovery {
+            self.next_discovery = now + DISCOVERY_EVERY;
+            self.bridge.rediscover(self.all);
+        }
+        if self.scene_map.is_none()
+            && let Some(m) = self.map_lookup.poll(self.bridge.probe, now)
+        {
+            self.scene_map = Some(m);
+            for c in &lock_hub(&self.bridge.hub).clients {
+                c.lock().map_due = true;
+            }
+        }
+        if now >= self.next_report {
+            self.next_report = now + REPORT_EVERY;
+            self.bridge.report();
+        }
+        Ok(())
+    }
+}
+
+/// The scene's map, as soon as a planner runs: looked up after 1 s, 2 s, 4 s, then every 10 s
+/// (a lookup lists the domain's services, and a pipeline may have no planner).
+struct MapLookup {
+    /// Asked once: a map the planner cannot give will not appear later.
+    failed: bool,
+    next_try: Instant,
+    every: Duration,
+}
+
+impl MapLookup {
+    fn new(now: Instant) -> Self {
+        MapLookup {
+            failed: false,
+            next_try: now,
+            every: Duration::from_secs(1),
+        }
+    }
+
+    /// The running planner's map, if a try is due and it gives one.
+    fn poll(&mut self, probe: &Probe, now: Instant) -> Option<SceneMap> {
+        if self.failed || now < self.next_try {
+            return None;
+        }
+        self.next_try = now + self.every;
+        self.every = (self.every * 2).min(DISCOVERY_EVERY);
+        match map_from_planner(probe) {
+            Ok(Some(m)) => {
+                eprintln!(
+                    "tap: scene map {} ({} x {} cells), from the running planner",
+                    m.label,
+                    m.grid.width(),
+                    m.grid.height()
+                );
+                Some(m)
+            }
+            Ok(None) => None,
+            Err(e) => {
+                eprintln!("tap: no scene map: {e} (pass --map FILE.yaml)");
+                self.failed = true;
+                None
+            }
+        }
+    }
 }
 
 struct Bridge<'a> {
@@ -447,7 +492,60 @@ struct Bridge<'a> {
 /// Per channel id: (client, subscription id) of every subscriber.
 type Routes = Vec<Vec<(Arc<Client>, u32)>>;
 
-impl Bridge<'_> {
+impl<'a> Bridge<'a> {
+    /// Subscribes to `names` (advertised), the scene's sources and the scene's channels.
+    fn start(
+        probe: &'a Probe,
+        hub: Arc<Mutex<Hub>>,
+        backlog: usize,
+        names: &[String],
+        wait: bool,
+    ) -> Result<Self> {
+        let mut bridge = Bridge {
+            probe,
+            hub,
+            sources: Vec::new(),
+            backlog,
+            next_channel: 0,
+            scene_channel: 0,
+            tf_channel: 0,
+            publishers: HashMap::new(),
+            scene_latest: vec![None; SCENE_SOURCES.len()],
+        };
+        bridge.add(subscribe(probe, names, None, wait)?, true);
+        bridge.scene_channel = bridge.add_channel(
+            scene::SCENE_TOPIC,
+            scene::SCENE_SCHEMA,
+            &scene::scene_schema(),
+        );
+        bridge.tf_channel =
+            bridge.add_channel(scene::TF_TOPIC, scene::TF_SCHEMA, &scene::tf_schema());
+        bridge.add_scene_sources(&running_topics(probe)?)?;
+        Ok(bridge)
+    }
+
+    /// Every `DISCOVERY_EVERY`: topics that appeared (with `all`) and scene sources that started.
+    /// Failures are reported, not fatal: the topics served so far go on.
+    fn rediscover(&mut self, all: bool) {
+        let scene_complete = SCENE_SOURCES
+            .iter()
+            .all(|t| self.sources.iter().any(|s| s.sub.topic() == *t));
+        if !all && scene_complete {
+            return;
+        }
+        match running_topics(self.probe) {
+            Ok(running) => {
+                if all && let Err(e) = self.discover(&running) {
+                    eprintln!("tap: discovering new topics: {e}");
+                }
+                if let Err(e) = self.add_scene_sources(&running) {
+                    eprintln!("tap: scene topics: {e}");
+                }
+            }
+            Err(e) => eprintln!("tap: listing topics: {e}"),
+        }
+    }
+
     fn add_channel(&mut self, topic: &str, schema_name: &str, schema: &Value) -> u32 {
         let id = self.next_channel;
         self.next_channel += 1;
@@ -487,7 +585,7 @@ impl Bridge<'_> {
     }
 
     /// Scene sources that run but are not read yet (not advertised unless they were asked for).
-    fn add_scene_sources(&mut self, running: &[String]) -> R {
+    fn add_scene_sources(&mut self, running: &[String]) -> Result {
         let missing: Vec<String> = SCENE_SOURCES
             .iter()
             .filter(|s| running.iter().any(|r| r == *s))
@@ -501,7 +599,7 @@ impl Bridge<'_> {
     }
 
     /// `--all`: topics that appeared since (a service started late).
-    fn discover(&mut self, running: &[String]) -> R {
+    fn discover(&mut self, running: &[String]) -> Result {
         let new: Vec<String> = running
             .iter()
             .filter(|n| {
@@ -556,10 +654,13 @@ impl Bridge<'_> {
     }
 
     /// Copies what arrived on shared memory to the subscribed clients.
-    fn pump(&mut self, routes: &Routes) -> R {
+    fn pump(&mut self, routes: &Routes) -> Result {
         for s in &mut self.sources {
             loop {
-                let Some(sample) = s.sub.sub.receive().map_err(|e| e.to_string())? else {
+                let received = s.sub.sub.receive();
+                let Some(sample) = received
+                    .map_err(Error::runtime(format!("receiving on '{}'", s.sub.topic())))?
+                else {
                     break;
                 };
                 let bytes = sample.bytes();
@@ -578,7 +679,11 @@ impl Bridge<'_> {
                 if subscribers.is_empty() {
                     continue;
                 }
-                let json = s.sub.codec.to_json_bytes(bytes)?;
+                let json = s
+                    .sub
+                    .codec
+                    .to_json_bytes(bytes)
+                    .map_err(Error::decode("serving a sample on", s.sub.topic()))?;
                 let t = h.map(|h| h.wall_ns).unwrap_or_else(wall_ns);
                 for (c, sub_id) in subscribers {
                     c.lock()
@@ -643,33 +748,7 @@ impl Bridge<'_> {
     }
 
     fn publish(&mut self, p: Publish) {
-        let r = (|| -> R<bool> {
-            if !self.publishers.contains_key(&p.topic) {
-                let spec = shared_types::topics::find(&p.topic).ok_or("not a catalogue topic")?;
-                let codec = registered(spec.type_name).ok_or("type not registered")?;
-                let ty = TypeInfo {
-                    name: spec.type_name.into(),
-                    size: codec.size(),
-                    alignment: codec.alignment(),
-                };
-                let publisher =
-                    RawPublisher::open(self.probe, &p.topic, &ty).map_err(|e| e.to_string())?;
-                self.publishers
-                    .insert(p.topic.clone(), (codec, publisher, 0));
-            }
-            let (codec, publisher, seq) = self.publishers.get_mut(&p.topic).expect("inserted");
-            let mut bytes = p.bytes;
-            *seq += 1;
-            // Stamped like `tap pub`: a real-time service's clocks, our own sequence.
-            let mut h = decode::header(&**codec, &bytes).unwrap_or_default();
-            h.seq = *seq;
-            h.stamp_ns = monotonic_ns();
-            h.wall_ns = wall_ns();
-            decode::set_header(&**codec, &mut bytes, h);
-            publisher.send(&bytes).map_err(|e| e.to_string())?;
-            Ok(*seq == 1)
-        })();
-        match r {
+        match self.publish_checked(&p.topic, p.bytes) {
             Ok(true) => p
                 .client
                 .status(ws::INFO, &format!("tap serve: publishing on '{}'", p.topic)),
@@ -679,6 +758,36 @@ impl Bridge<'_> {
                 &format!("tap serve: publishing on '{}' failed: {e}", p.topic),
             ),
         }
+    }
+
+    /// Publishes a checked command on `topic`, opening its publisher the first time (true then).
+    fn publish_checked(&mut self, topic: &str, mut bytes: Vec<u8>) -> Result<bool> {
+        if !self.publishers.contains_key(topic) {
+            let not_client_topic = || {
+                Error::Unavailable(format!(
+                    "'{topic}': not a catalogue topic with a registered type"
+                ))
+            };
+            let spec = shared_types::topics::find(topic).ok_or_else(not_client_topic)?;
+            let codec = registered(spec.type_name).ok_or_else(not_client_topic)?;
+            let ty = TypeInfo {
+                name: spec.type_name.into(),
+                size: codec.size(),
+                alignment: codec.alignment(),
+            };
+            let publisher = RawPublisher::open(self.probe, topic, &ty)
+                .map_err(Error::runtime(format!("opening a publisher on '{topic}'")))?;
+            self.publishers
+                .insert(topic.to_string(), (codec, publisher, 0));
+        }
+        let (codec, publisher, seq) = self.publishers.get_mut(topic).expect("inserted");
+        *seq += 1;
+        // Stamped like `tap pub`: a real-time service's clocks, our own sequence.
+        decode::stamp_realtime(&**codec, &mut bytes, *seq);
+        publisher
+            .send(&bytes)
+            .map_err(Error::runtime(format!("publishing on '{topic}'")))?;
+        Ok(*seq == 1)
     }
 
     /// Clients that dropped messages since the last report are told, and so is the terminal.
@@ -769,10 +878,10 @@ fn is_would_block(e: &tungstenite::Error) -> bool {
 }
 
 /// The WebSocket handshake, offering our subprotocol to a client that asks for it.
-fn handshake(stream: TcpStream) -> R<WebSocket<TcpStream>> {
+fn handshake(stream: TcpStream) -> Result<WebSocket<TcpStream>> {
     stream
         .set_read_timeout(Some(Duration::from_secs(5)))
-        .map_err(|e| e.to_string())?;
+        .map_err(Error::os("setting the handshake's timeout"))?;
     let cb = |req: &tungstenite::handshake::server::Request,
               mut resp: tungstenite::handshake::server::Response| {
         let asked = req
@@ -794,8 +903,13 @@ fn handshake(stream: TcpStream) -> R<WebSocket<TcpStream>> {
         .write_buffer_size(64 * 1024)
         .max_write_buffer_size(16 << 20)
         .max_message_size(Some(1 << 20));
-    tungstenite::accept_hdr_with_config(stream, cb, Some(cfg))
-        .map_err(|e| format!("handshake: {e}"))
+    tungstenite::accept_hdr_with_config(stream, cb, Some(cfg)).map_err(|e| match e {
+        tungstenite::HandshakeError::Failure(e) => Error::websocket("handshake")(e),
+        // A blocking socket is interrupted only by its read timeout.
+        tungstenite::HandshakeError::Interrupted(_) => {
+            Error::websocket("handshake")(tungstenite::Error::Io(ErrorKind::TimedOut.into()))
+        }
+    })
 }
 
 fn serve_client(
@@ -804,136 +918,46 @@ fn serve_client(
     hub: &Mutex<Hub>,
     pubs: &mpsc::Sender<Publish>,
     shutdown: &ShutdownFlag,
-) -> R {
-    stream.set_nonblocking(false).map_err(|e| e.to_string())?;
-    let _ = stream.set_nodelay(true);
-    {
-        use std::os::fd::AsRawFd;
-        // SAFETY: setsockopt on the fd of a socket we own, with a c_int option value.
-        let r = unsafe {
-            libc::setsockopt(
-                stream.as_raw_fd(),
-                libc::SOL_SOCKET,
-                libc::SO_SNDBUF,
-                &SOCKET_SEND_BUFFER as *const libc::c_int as *const libc::c_void,
-                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-            )
-        };
-        if r != 0 {
-            eprintln!(
-                "tap: client {addr}: cannot bound the send buffer: {}",
-                std::io::Error::last_os_error()
-            );
-        }
+) -> Result {
+    bound_send_buffer(&stream, addr)?;
+    let sock = handshake(stream)?;
+    for (what, r) in [
+        (
+            "setting the read timeout",
+            sock.get_ref().set_read_timeout(Some(CLIENT_WAIT)),
+        ),
+        (
+            "setting the write timeout",
+            sock.get_ref().set_write_timeout(Some(CLIENT_WAIT)),
+        ),
+    ] {
+        r.map_err(Error::os(what))?;
     }
-    let mut sock = handshake(stream)?;
-    sock.get_ref()
-        .set_read_timeout(Some(CLIENT_WAIT))
-        .map_err(|e| e.to_string())?;
-    sock.get_ref()
-        .set_write_timeout(Some(CLIENT_WAIT))
-        .map_err(|e| e.to_string())?;
-    let client = Arc::new(Client {
-        addr,
-        st: Mutex::new(ClientState::default()),
-    });
-    {
-        let mut h = lock_hub(hub);
-        client.control(ws::server_info(
-            "ballbot tap serve",
-            &format!("{}", wall_ns()),
-            true,
-        ));
-        client.control(ws::advertise(&h.channels));
-        h.clients.push(client.clone());
-    }
+    let client = join_hub(hub, addr);
     eprintln!("tap: client {addr} connected");
-    // Client channel id -> (topic, codec).
-    let mut channels: HashMap<u32, (String, Box<dyn Codec>)> = HashMap::new();
-    let mut blocked = false;
+    let mut conn = Connection {
+        sock,
+        client,
+        channels: HashMap::new(),
+        blocked: false,
+    };
     let result = loop {
-        if shutdown.requested() || client.lock().closed {
-            let _ = sock.close(None);
-            let _ = sock.flush();
+        if shutdown.requested() || conn.client.lock().closed {
+            let _ = conn.sock.close(None);
+            let _ = conn.sock.flush();
             break Ok(());
         }
-        // Write: control first, then data, until the socket is full.
-        if blocked {
-            match sock.flush() {
-                Ok(()) => blocked = false,
-                Err(e) if is_would_block(&e) => {}
-                Err(e) => break Err(format!("writing: {e}")),
-            }
+        if let Err(e) = conn.write_outbox() {
+            break Err(e);
         }
-        if !blocked {
-            let (control, data) = {
-                let mut st = client.lock();
-                let c: Vec<String> = st.control.drain(..).collect();
-                let mut d = Vec::new();
-                // One poll's worth at a time, so a fast producer cannot starve the reads.
-                while let Some(f) = st.data.pop_front() {
-                    st.data_bytes -= f.len();
-                    d.push(f);
-                    if d.len() >= 4096 {
-                        break;
-                    }
-                }
-                (c, d)
-            };
-            let mut n = 0u64;
-            let mut err = None;
-            for m in control
-                .into_iter()
-                .map(Message::text)
-                .chain(data.into_iter().map(Message::binary))
-            {
-                match sock.write(m) {
-                    Ok(()) => n += 1,
-                    Err(e) if is_would_block(&e) => {
-                        // Buffered by the socket wrapper: it goes out with the next flush.
-                        n += 1;
-                        blocked = true;
-                    }
-                    Err(tungstenite::Error::WriteBufferFull(_)) => {
-                        client.lock().dropped += 1;
-                        blocked = true;
-                    }
-                    Err(e) => {
-                        err = Some(format!("writing: {e}"));
-                        break;
-                    }
-                }
-            }
-            if let Some(e) = err {
-                break Err(e);
-            }
-            client.lock().sent += n;
-            if n > 0 && !blocked {
-                match sock.flush() {
-                    Ok(()) => {}
-                    Err(e) if is_would_block(&e) => blocked = true,
-                    Err(e) => break Err(format!("writing: {e}")),
-                }
-            }
-        }
-        // Read one request (waits at most CLIENT_WAIT).
-        match sock.read() {
-            Ok(Message::Text(t)) => on_text(&client, hub, &mut channels, t.as_str()),
-            Ok(Message::Binary(b)) => on_binary(&client, &channels, pubs, &b),
-            Ok(Message::Close(_)) => break Ok(()),
-            Ok(_) => {}
-            Err(e) if is_would_block(&e) => {}
-            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
-                break Ok(());
-            }
-            Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::ConnectionReset => {
-                break Ok(());
-            }
-            Err(e) => break Err(format!("reading: {e}")),
+        match conn.read_request(hub, pubs) {
+            Ok(true) => {}
+            Ok(false) => break Ok(()),
+            Err(e) => break Err(e),
         }
     };
     let st = {
-        let mut st = client.lock();
+        let mut st = conn.client.lock();
         st.closed = true;
         (st.sent, st.dropped)
     };
@@ -944,44 +968,130 @@ fn serve_client(
     result
 }
 
-fn on_text(
-    client: &Arc<Client>,
-    hub: &Mutex<Hub>,
-    channels: &mut HashMap<u32, (String, Box<dyn Codec>)>,
-    text: &str,
-) {
+/// A blocking socket with a bounded kernel send buffer (see `SOCKET_SEND_BUFFER`).
+fn bound_send_buffer(stream: &TcpStream, addr: SocketAddr) -> Result {
+    use std::os::fd::AsRawFd;
+    stream
+        .set_nonblocking(false)
+        .map_err(Error::os("making the socket blocking"))?;
+    let _ = stream.set_nodelay(true);
+    // SAFETY: setsockopt on the fd of a socket we own, with a c_int option value.
+    let r = unsafe {
+        libc::setsockopt(
+            stream.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_SNDBUF,
+            &SOCKET_SEND_BUFFER as *const libc::c_int as *const libc::c_void,
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        )
+    };
+    if r != 0 {
+        eprintln!(
+            "tap: client {addr}: cannot bound the send buffer: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+    Ok(())
+}
+
+/// A new client, greeted with the server info and every channel so far, joins the hub.
+fn join_hub(hub: &Mutex<Hub>, addr: SocketAddr) -> Arc<Client> {
+    let client = Arc::new(Client {
+        addr,
+        st: Mutex::new(ClientState::default()),
+    });
+    let mut h = lock_hub(hub);
+    client.control(ws::server_info(
+        "ballbot tap serve",
+        &format!("{}", wall_ns()),
+        true,
+    ));
+    client.control(ws::advertise(&h.channels));
+    h.clients.push(client.clone());
+    client
+}
+
+/// The client channels a viewer advertised: id -> (topic, codec).
+type ClientChannels = HashMap<u32, (String, Box<dyn Codec>)>;
+
+/// One client's socket, on its own thread.
+struct Connection {
+    sock: WebSocket<TcpStream>,
+    client: Arc<Client>,
+    channels: ClientChannels,
+    /// The socket was full: flush before writing more.
+    blocked: bool,
+}
+
+impl Connection {
+    /// Writes the outbox, control first, then data, until the socket is full.
+    fn write_outbox(&mut self) -> Result {
+        if self.blocked {
+            match self.sock.flush() {
+                Ok(()) => self.blocked = false,
+                Err(e) if is_would_block(&e) => return Ok(()),
+                Err(e) => return Err(Error::websocket("writing")(e)),
+            }
+        }
+        let (control, data) = self.client.take_outbox();
+        let mut n = 0u64;
+        for m in control
+            .into_iter()
+            .map(Message::text)
+            .chain(data.into_iter().map(Message::binary))
+        {
+            match self.sock.write(m) {
+                Ok(()) => n += 1,
+                Err(e) if is_would_block(&e) => {
+                    // Buffered by the socket wrapper: it goes out with the next flush.
+                    n += 1;
+                    self.blocked = true;
+                }
+                Err(tungstenite::Error::WriteBufferFull(_)) => {
+                    self.client.lock().dropped += 1;
+                    self.blocked = true;
+                }
+                Err(e) => return Err(Error::websocket("writing")(e)),
+            }
+        }
+        self.client.lock().sent += n;
+        if n > 0 && !self.blocked {
+            match self.sock.flush() {
+                Ok(()) => {}
+                Err(e) if is_would_block(&e) => self.blocked = true,
+                Err(e) => return Err(Error::websocket("writing")(e)),
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads and handles one request (waits at most `CLIENT_WAIT`); false once the client left.
+    fn read_request(&mut self, hub: &Mutex<Hub>, pubs: &mpsc::Sender<Publish>) -> Result<bool> {
+        match self.sock.read() {
+            Ok(Message::Text(t)) => on_text(&self.client, hub, &mut self.channels, t.as_str()),
+            Ok(Message::Binary(b)) => on_binary(&self.client, &self.channels, pubs, &b),
+            Ok(Message::Close(_)) => return Ok(false),
+            Ok(_) => {}
+            Err(e) if is_would_block(&e) => {}
+            Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
+                return Ok(false);
+            }
+            Err(tungstenite::Error::Io(e)) if e.kind() == ErrorKind::ConnectionReset => {
+                return Ok(false);
+            }
+            Err(e) => return Err(Error::websocket("reading")(e)),
+        }
+        Ok(true)
+    }
+}
+
+fn on_text(client: &Arc<Client>, hub: &Mutex<Hub>, channels: &mut ClientChannels, text: &str) {
     let msg = match ws::parse_client_text(text) {
         Ok(m) => m,
         Err(e) => return client.status(ws::ERROR, &format!("tap serve: {e}")),
     };
     match msg {
-        ClientMessage::Subscribe(subs) => {
-            let (known, scene): (Vec<u32>, Option<u32>) = {
-                let h = lock_hub(hub);
-                (
-                    h.channels.iter().map(|c| c.id).collect(),
-                    h.channels.iter().find(|c| c.topic == scene::SCENE_TOPIC).map(|c| c.id),
-                )
-            };
-            let mut st = client.lock();
-            let mut bad = Vec::new();
-            for s in subs {
-                if !known.contains(&s.channel_id) {
-                    bad.push(s.channel_id);
-                    continue;
-                }
-                if Some(s.channel_id) == scene {
-                    st.map_due = true;
-                }
-                st.subs.insert(s.id, s.channel_id);
-            }
-            if !bad.is_empty() {
-                st.control.push_back(ws::status(
-                    ws::WARNING,
-                    &format!("tap serve: no channel {bad:?}; nothing subscribed for those"),
-                ));
-            }
-        }
+        ClientMessage::Subscribe(subs) => subscribe_client(client, hub, subs),
         ClientMessage::Unsubscribe(ids) => {
             let mut st = client.lock();
             for id in ids {
@@ -990,31 +1100,12 @@ fn on_text(
         }
         ClientMessage::Advertise(chs) => {
             for c in chs {
-                if !CLIENT_TOPICS.contains(&c.topic.as_str()) {
-                    client.status(
-                        ws::ERROR,
-                        &format!(
-                            "tap serve: publishing on '{}' is refused; a viewer may publish on {}",
-                            c.topic,
-                            CLIENT_TOPICS.join(" and ")
-                        ),
-                    );
-                    continue;
+                match client_channel(&c) {
+                    Ok(codec) => {
+                        channels.insert(c.id, (c.topic, codec));
+                    }
+                    Err(e) => client.status(ws::ERROR, &format!("tap serve: {e}")),
                 }
-                if c.encoding != "json" {
-                    client.status(
-                        ws::ERROR,
-                        &format!(
-                            "tap serve: channel '{}' has encoding '{}'; only json is accepted",
-                            c.topic, c.encoding
-                        ),
-                    );
-                    continue;
-                }
-                let codec = shared_types::topics::find(&c.topic)
-                    .and_then(|s| registered(s.type_name))
-                    .expect("client topics are registered catalogue topics");
-                channels.insert(c.id, (c.topic, codec));
             }
         }
         ClientMessage::Unadvertise(ids) => {
@@ -1029,24 +1120,72 @@ fn on_text(
     }
 }
 
+/// Subscriptions to channels that exist; the scene's map is sent again to a new scene subscriber.
+fn subscribe_client(client: &Client, hub: &Mutex<Hub>, subs: Vec<ws::Subscription>) {
+    let (known, scene): (Vec<u32>, Option<u32>) = {
+        let h = lock_hub(hub);
+        (
+            h.channels.iter().map(|c| c.id).collect(),
+            h.channels
+                .iter()
+                .find(|c| c.topic == scene::SCENE_TOPIC)
+                .map(|c| c.id),
+        )
+    };
+    let mut st = client.lock();
+    let mut bad = Vec::new();
+    for s in subs {
+        if !known.contains(&s.channel_id) {
+            bad.push(s.channel_id);
+            continue;
+        }
+        if Some(s.channel_id) == scene {
+            st.map_due = true;
+        }
+        st.subs.insert(s.id, s.channel_id);
+    }
+    if !bad.is_empty() {
+        st.control.push_back(ws::status(
+            ws::WARNING,
+            &format!("tap serve: no channel {bad:?}; nothing subscribed for those"),
+        ));
+    }
+}
+
+/// The codec of a channel a viewer advertises, if it may publish on it.
+fn client_channel(c: &ws::ClientChannel) -> Result<Box<dyn Codec>> {
+    if !CLIENT_TOPICS.contains(&c.topic.as_str()) {
+        return Err(Error::Client(format!(
+            "publishing on '{}' is refused; a viewer may publish on {}",
+            c.topic,
+            CLIENT_TOPICS.join(" and ")
+        )));
+    }
+    if c.encoding != "json" {
+        return Err(Error::Client(format!(
+            "channel '{}' has encoding '{}'; only json is accepted",
+            c.topic, c.encoding
+        )));
+    }
+    Ok(shared_types::topics::find(&c.topic)
+        .and_then(|s| registered(s.type_name))
+        .expect("client topics are registered catalogue topics"))
+}
+
 fn on_binary(
     client: &Arc<Client>,
-    channels: &HashMap<u32, (String, Box<dyn Codec>)>,
+    channels: &ClientChannels,
     pubs: &mpsc::Sender<Publish>,
     b: &[u8],
 ) {
-    let r = (|| -> R<Publish> {
-        let (id, payload) = ws::parse_client_binary(b)?;
-        let (topic, codec) = channels
-            .get(&id)
-            .ok_or_else(|| format!("client channel {id} was not advertised (or was refused)"))?;
-        let v: Value = serde_json::from_slice(payload).map_err(|e| {
-            format!(
-                "bad JSON for '{topic}': {e}; {} fields: {}",
-                codec.type_name(),
-                decode::field_names(&**codec).join(", ")
-            )
+    let r = (|| -> Result<Publish> {
+        let (id, payload) = ws::parse_client_binary(b).map_err(Error::Protocol)?;
+        let (topic, codec) = channels.get(&id).ok_or_else(|| {
+            Error::Client(format!(
+                "client channel {id} was not advertised (or was refused)"
+            ))
         })?;
+        let v = decode::parse_json_text(topic, &**codec, payload)?;
         let bytes = validate::message(topic, &**codec, &v)?;
         Ok(Publish {
             client: client.clone(),
@@ -1091,7 +1230,8 @@ mod tests {
         assert_eq!(m.odom_origin, [1.0, 2.0, 3.0]);
         let e = map_from_file(Path::new("/nonexistent/map.yaml"), None)
             .err()
-            .unwrap();
+            .unwrap()
+            .to_string();
         assert!(e.contains("/nonexistent/map.yaml"), "{e}");
     }
 

@@ -7,6 +7,7 @@
 //! (`geometry_msgs/PoseStamped` or `Pose`: `position`, `orientation` quaternion) on `nav/goal`.
 
 use crate::decode::Codec;
+use crate::error::{Error, PayloadError};
 use serde_json::{Value, json};
 use shared_types::messages::velocity_source;
 
@@ -18,7 +19,7 @@ fn num(v: &Value, ptr: &str) -> Option<f64> {
 }
 
 /// Rewrites a Foxglove panel's message into our type's fields; other JSON is returned unchanged.
-pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
+pub fn translate(topic: &str, v: &Value) -> Result<Value, PayloadError> {
     match topic {
         "cmd/velocity" if v.get("linear").is_some() || v.get("angular").is_some() => {
             let vx = num(v, "/linear/x").unwrap_or(0.0);
@@ -28,9 +29,9 @@ pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
                 if let Some(x) = num(v, p)
                     && x != 0.0
                 {
-                    return Err(format!(
+                    return Err(PayloadError::Invalid(format!(
                         "Twist {p} = {x}: the chair drives only forward (linear.x) and turns (angular.z)"
-                    ));
+                    )));
                 }
             }
             Ok(json!({"v_mps": vx, "omega_radps": wz, "source": velocity_source::TAP}))
@@ -39,8 +40,9 @@ pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
             if v.get("pose").is_some_and(Value::is_object) || v.get("position").is_some() =>
         {
             let p = v.get("pose").unwrap_or(v);
-            let x = num(p, "/position/x").ok_or("pose without position.x")?;
-            let y = num(p, "/position/y").ok_or("pose without position.y")?;
+            let missing = |c: &str| PayloadError::Invalid(format!("pose without position.{c}"));
+            let x = num(p, "/position/x").ok_or_else(|| missing("x"))?;
+            let y = num(p, "/position/y").ok_or_else(|| missing("y"))?;
             let q = [
                 num(p, "/orientation/x").unwrap_or(0.0),
                 num(p, "/orientation/y").unwrap_or(0.0),
@@ -49,7 +51,9 @@ pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
             ];
             let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
             if n.is_nan() || n <= 1e-9 {
-                return Err("pose orientation is a zero quaternion".into());
+                return Err(PayloadError::invalid(
+                    "pose orientation is a zero quaternion",
+                ));
             }
             let [qx, qy, qz, qw] = q.map(|c| c / n);
             let heading = (2.0 * (qw * qz + qx * qy)).atan2(1.0 - 2.0 * (qy * qy + qz * qz));
@@ -60,18 +64,19 @@ pub fn translate(topic: &str, v: &Value) -> Result<Value, String> {
 }
 
 /// The sample for `topic` from JSON, or why it is refused.
-pub fn message(topic: &str, codec: &dyn Codec, v: &Value) -> Result<Vec<u8>, String> {
-    let v = translate(topic, v).map_err(|e| format!("bad message for '{topic}': {e}"))?;
-    let bytes = codec
-        .parse_json(&v)
-        .map_err(|e| format!("bad message for '{topic}': {e}"))?;
-    let full = codec.to_json(&bytes)?;
-    check(topic, &full).map_err(|e| format!("refused on '{topic}': {e}"))?;
+pub fn message(topic: &str, codec: &dyn Codec, v: &Value) -> Result<Vec<u8>, Error> {
+    let bytes = translate(topic, v)
+        .and_then(|v| codec.parse_json(&v))
+        .map_err(Error::decode("bad message for", topic))?;
+    let full = codec
+        .to_json(&bytes)
+        .map_err(Error::decode("decoding the message built for", topic))?;
+    check(topic, &full).map_err(Error::decode("refused on", topic))?;
     Ok(bytes)
 }
 
 /// Range checks of the commands a consumer acts on.
-fn check(topic: &str, m: &Value) -> Result<(), String> {
+fn check(topic: &str, m: &Value) -> Result<(), PayloadError> {
     match topic {
         "cmd/velocity" => {
             let (v, w) = (
@@ -79,19 +84,24 @@ fn check(topic: &str, m: &Value) -> Result<(), String> {
                 num(m, "/omega_radps").unwrap_or(f64::NAN),
             );
             let limits = teleop::Limits::default();
-            let c = teleop::clamp_command(v, w, &limits).map_err(|e| e.to_string())?;
+            let c = teleop::clamp_command(v, w, &limits).map_err(|e| PayloadError::Refused {
+                what: "by the teleop check".into(),
+                source: e.into(),
+            })?;
             if c.was_clamped() {
-                return Err(format!(
+                return Err(PayloadError::Invalid(format!(
                     "v {v} m/s, omega {w} rad/s is outside the teleop limits (v {} .. {} m/s, |omega| <= {} rad/s)",
                     limits.v_min_mps, limits.v_max_mps, limits.omega_max_radps
-                ));
+                )));
             }
             Ok(())
         }
         "nav/goal" => {
             let t = num(m, "/tolerance_m").unwrap_or(0.0);
             if t < 0.0 {
-                return Err(format!("tolerance_m = {t} must be >= 0"));
+                return Err(PayloadError::Invalid(format!(
+                    "tolerance_m = {t} must be >= 0"
+                )));
             }
             Ok(())
         }
@@ -141,31 +151,41 @@ mod tests {
     #[test]
     fn bad_commands_are_refused_naming_the_problem() {
         let c = registered(VelocityCommand::TYPE_NAME).unwrap();
-        let e = message("cmd/velocity", &*c, &json!({"v_mps": 2.0})).unwrap_err();
+        let e = message("cmd/velocity", &*c, &json!({"v_mps": 2.0}))
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("outside the teleop limits") && e.contains("0.45"),
             "{e}"
         );
-        let e = message("cmd/velocity", &*c, &json!({"speed": 1.0})).unwrap_err();
+        let e = message("cmd/velocity", &*c, &json!({"speed": 1.0}))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("unknown field 'speed'"), "{e}");
         let e = message(
             "cmd/velocity",
             &*c,
             &json!({"linear": {"x": 0.1, "y": 0.3}}),
         )
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("linear/y"), "{e}");
         let g = registered(NavGoal::TYPE_NAME).unwrap();
-        let e = message("nav/goal", &*g, &json!({"pose": [1.0, 2.0]})).unwrap_err();
+        let e = message("nav/goal", &*g, &json!({"pose": [1.0, 2.0]}))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("bad message for 'nav/goal'"), "{e}");
-        let e = message("nav/goal", &*g, &json!({"pose": {"position": {"y": 1.0}}})).unwrap_err();
+        let e = message("nav/goal", &*g, &json!({"pose": {"position": {"y": 1.0}}}))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("position.x"), "{e}");
         let e = message(
             "nav/goal",
             &*g,
             &json!({"pose": [1.0, 2.0, 0.0], "tolerance_m": -1.0}),
         )
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("tolerance_m"), "{e}");
     }
 }

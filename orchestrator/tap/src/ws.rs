@@ -6,6 +6,7 @@
 //! `subscribe`, `unsubscribe`, `advertise`, `unadvertise` (text) and client message data (binary:
 //! opcode 1, u32 client channel id, payload).
 
+use crate::error::PayloadError;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -119,9 +120,10 @@ struct Raw {
     channel_ids: Option<Vec<u32>>,
 }
 
-pub fn parse_client_text(text: &str) -> Result<ClientMessage, String> {
-    let r: Raw = serde_json::from_str(text).map_err(|e| format!("not a protocol message: {e}"))?;
-    let need = |what: &str| format!("'{}' without '{what}'", r.op);
+pub fn parse_client_text(text: &str) -> Result<ClientMessage, PayloadError> {
+    let r: Raw =
+        serde_json::from_str(text).map_err(PayloadError::json("not a protocol message", ""))?;
+    let need = |what: &str| PayloadError::Invalid(format!("'{}' without '{what}'", r.op));
     Ok(match r.op.as_str() {
         "subscribe" => {
             ClientMessage::Subscribe(r.subscriptions.ok_or_else(|| need("subscriptions"))?)
@@ -138,18 +140,19 @@ pub fn parse_client_text(text: &str) -> Result<ClientMessage, String> {
 }
 
 /// Client message data: (client channel id, payload).
-pub fn parse_client_binary(b: &[u8]) -> Result<(u32, &[u8]), String> {
+pub fn parse_client_binary(b: &[u8]) -> Result<(u32, &[u8]), PayloadError> {
+    let invalid = |m: String| Err(PayloadError::Invalid(m));
     match b.first() {
-        None => Err("empty binary message".into()),
+        None => invalid("empty binary message".into()),
         Some(&OP_MESSAGE_DATA) if b.len() >= 5 => {
             let id = u32::from_le_bytes([b[1], b[2], b[3], b[4]]);
             Ok((id, &b[5..]))
         }
-        Some(&OP_MESSAGE_DATA) => Err(format!(
+        Some(&OP_MESSAGE_DATA) => invalid(format!(
             "message data of {} bytes has no channel id",
             b.len()
         )),
-        Some(op) => Err(format!(
+        Some(op) => invalid(format!(
             "binary opcode {op} is not supported (only 1, message data)"
         )),
     }
@@ -198,15 +201,16 @@ mod tests {
     #[test]
     fn client_messages_parse_and_bad_ones_are_named() {
         assert_eq!(
-            parse_client_text(r#"{"op":"subscribe","subscriptions":[{"id":0,"channelId":4}]}"#),
-            Ok(ClientMessage::Subscribe(vec![Subscription {
+            parse_client_text(r#"{"op":"subscribe","subscriptions":[{"id":0,"channelId":4}]}"#)
+                .unwrap(),
+            ClientMessage::Subscribe(vec![Subscription {
                 id: 0,
                 channel_id: 4
-            }]))
+            }])
         );
         assert_eq!(
-            parse_client_text(r#"{"op":"unsubscribe","subscriptionIds":[0, 2]}"#),
-            Ok(ClientMessage::Unsubscribe(vec![0, 2]))
+            parse_client_text(r#"{"op":"unsubscribe","subscriptionIds":[0, 2]}"#).unwrap(),
+            ClientMessage::Unsubscribe(vec![0, 2])
         );
         let a = parse_client_text(
             r#"{"op":"advertise","channels":[{"id":1,"topic":"nav/goal","encoding":"json","schemaName":"x"}]}"#,
@@ -214,22 +218,24 @@ mod tests {
         .unwrap();
         assert!(matches!(&a, ClientMessage::Advertise(c) if c[0].topic == "nav/goal"));
         assert_eq!(
-            parse_client_text(r#"{"op":"getParameters","parameterNames":[]}"#),
-            Ok(ClientMessage::Unsupported("getParameters".into()))
+            parse_client_text(r#"{"op":"getParameters","parameterNames":[]}"#).unwrap(),
+            ClientMessage::Unsupported("getParameters".into())
         );
         assert!(
             parse_client_text(r#"{"op":"subscribe"}"#)
                 .unwrap_err()
+                .to_string()
                 .contains("subscriptions")
         );
         assert!(parse_client_text("nonsense").is_err());
         assert_eq!(
-            parse_client_binary(&[1, 5, 0, 0, 0, b'x']),
-            Ok((5, &b"x"[..]))
+            parse_client_binary(&[1, 5, 0, 0, 0, b'x']).unwrap(),
+            (5, &b"x"[..])
         );
         assert!(
             parse_client_binary(&[2, 0, 0, 0, 0])
                 .unwrap_err()
+                .to_string()
                 .contains("opcode 2")
         );
         assert!(parse_client_binary(&[1, 0]).is_err());
