@@ -394,8 +394,32 @@ fn robot_entity(inp: &SceneInputs, geo: &SceneGeometry, stamp_ns: u64) -> Option
         return None;
     }
     let mut e = entity("robot", "body", stamp_ns);
-    // Everything in {B} (shoulder centre, yaw-aligned): the ball and the body axis are found by
-    // undoing the lean from the shoulder.
+    push_ball_and_body(&mut e, s, geo);
+    if let Some(a) = &inp.arms {
+        push_arms(&mut e, a, geo);
+    }
+    // A label above the head: what a user watches the run for.
+    let text = robot_label(inp);
+    if !text.is_empty() {
+        push(
+            &mut e,
+            "texts",
+            json!({
+                "pose": pose([0.0, 0.0, 0.35], IDENTITY), "billboard": true, "font_size": 14.0,
+                "scale_invariant": true, "color": color(1.0, 1.0, 1.0, 1.0), "text": text
+            }),
+        );
+    }
+    Some(Value::Object(e))
+}
+
+/// The ball and the body between it and the shoulder, in {B} (shoulder centre, yaw-aligned):
+/// the ball and the body axis are found by undoing the lean from the shoulder.
+fn push_ball_and_body(
+    e: &mut serde_json::Map<String, Value>,
+    s: &BallbotState,
+    geo: &SceneGeometry,
+) {
     let yaw_inv = quat_yaw(-s.yaw_rad);
     let axis_b = rotate(yaw_inv, body_axis(s.lean_rad));
     let ball_b = [
@@ -404,7 +428,7 @@ fn robot_entity(inp: &SceneInputs, geo: &SceneGeometry, stamp_ns: u64) -> Option
         -axis_b[2] * geo.shoulder_height_m,
     ];
     push(
-        &mut e,
+        e,
         "spheres",
         json!({
             "pose": pose(ball_b, IDENTITY),
@@ -414,7 +438,7 @@ fn robot_entity(inp: &SceneInputs, geo: &SceneGeometry, stamp_ns: u64) -> Option
     );
     let mid = [ball_b[0] * 0.5, ball_b[1] * 0.5, ball_b[2] * 0.5];
     push(
-        &mut e,
+        e,
         "cylinders",
         json!({
             "pose": pose(mid, quat_z_to(axis_b)),
@@ -423,33 +447,38 @@ fn robot_entity(inp: &SceneInputs, geo: &SceneGeometry, stamp_ns: u64) -> Option
             "color": color(0.8, 0.8, 0.82, 0.9),
         }),
     );
-    if let Some(a) = &inp.arms {
-        let mut segs = Vec::new();
-        for (i, side) in [(0usize, 1.0), (1, -1.0)] {
-            let h = a.hand_pos_body_m[i];
-            if !finite(&h) {
-                continue;
-            }
-            segs.push(v3([0.0, side * geo.shoulder_lateral_m, 0.0]));
-            segs.push(v3(h));
-            push(
-                &mut e,
-                "spheres",
-                json!({"pose": pose(h, IDENTITY), "size": v3([0.07; 3]), "color": color(0.95, 0.75, 0.2, 1.0)}),
-            );
+}
+
+/// Each arm as a line from its shoulder to its hand, with the hand as a sphere.
+fn push_arms(e: &mut serde_json::Map<String, Value>, a: &ArmState, geo: &SceneGeometry) {
+    let mut segs = Vec::new();
+    for (i, side) in [(0usize, 1.0), (1, -1.0)] {
+        let h = a.hand_pos_body_m[i];
+        if !finite(&h) {
+            continue;
         }
-        if !segs.is_empty() {
-            push(
-                &mut e,
-                "lines",
-                json!({
-                    "type": 2, "pose": pose([0.0; 3], IDENTITY), "thickness": 0.05, "scale_invariant": false,
-                    "points": segs, "color": color(0.95, 0.75, 0.2, 1.0), "colors": [], "indices": []
-                }),
-            );
-        }
+        segs.push(v3([0.0, side * geo.shoulder_lateral_m, 0.0]));
+        segs.push(v3(h));
+        push(
+            e,
+            "spheres",
+            json!({"pose": pose(h, IDENTITY), "size": v3([0.07; 3]), "color": color(0.95, 0.75, 0.2, 1.0)}),
+        );
     }
-    // A label above the head: what a user watches the run for.
+    if !segs.is_empty() {
+        push(
+            e,
+            "lines",
+            json!({
+                "type": 2, "pose": pose([0.0; 3], IDENTITY), "thickness": 0.05, "scale_invariant": false,
+                "points": segs, "color": color(0.95, 0.75, 0.2, 1.0), "colors": [], "indices": []
+            }),
+        );
+    }
+}
+
+/// The chair's speed and the estimated mass, as far as they are known.
+fn robot_label(inp: &SceneInputs) -> String {
     let mut text = String::new();
     if let Some(o) = &inp.odom
         && o.v_mps.is_finite()
@@ -464,17 +493,7 @@ fn robot_entity(inp: &SceneInputs, geo: &SceneGeometry, stamp_ns: u64) -> Option
         }
         text.push_str(&format!("est. mass {:.1} kg", p.mass_kg));
     }
-    if !text.is_empty() {
-        push(
-            &mut e,
-            "texts",
-            json!({
-                "pose": pose([0.0, 0.0, 0.35], IDENTITY), "billboard": true, "font_size": 14.0,
-                "scale_invariant": true, "color": color(1.0, 1.0, 1.0, 1.0), "text": text
-            }),
-        );
-    }
-    Some(Value::Object(e))
+    text
 }
 
 /// Handle forces as arrows from each hand, along the force the hand applies to its handle.
