@@ -117,6 +117,23 @@ pub struct Progress {
 }
 
 impl Progress {
+    /// After a drain of the tick stamped `stamp_ns`: `total` messages so far.
+    fn drained(&self, stamp_ns: i64, total: u64, lockstep_dropped: u32) {
+        let now = runtime::clock::wall_ns();
+        if self
+            .first_wall_ns
+            .compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed)
+            .is_ok()
+        {
+            self.first_stamp_ns.store(stamp_ns, Ordering::Relaxed);
+        }
+        self.last_wall_ns.store(now, Ordering::Relaxed);
+        self.stamp_ns.store(stamp_ns, Ordering::Relaxed);
+        self.messages.store(total, Ordering::Relaxed);
+        self.lockstep_dropped
+            .store(lockstep_dropped, Ordering::Relaxed);
+    }
+
     /// Simulated time covered so far [ns].
     pub fn elapsed_sim_ns(&self) -> i64 {
         self.stamp_ns.load(Ordering::Relaxed) - self.first_stamp_ns.load(Ordering::Relaxed)
@@ -141,6 +158,28 @@ pub struct RecorderSpec {
     pub out: PathBuf,
 }
 
+/// One stream per recorded topic, typed from the catalogue.
+fn open_streams(ctx: &Context, topics: &[String]) -> Result<Vec<Box<dyn Stream>>> {
+    let mut streams = Vec::new();
+    for (i, t) in topics.iter().enumerate() {
+        let type_name = shared_types::topics::find(t)
+            .ok_or_else(|| Error::invalid(format!("record: unknown topic '{t}'")))?
+            .type_name;
+        let s = visit_type(
+            type_name,
+            Opener {
+                ctx,
+                topic: t.clone(),
+                index: i,
+            },
+        )
+        .ok_or_else(|| Error::invalid(format!("record: no decoder for type '{type_name}'")))?
+        .map_err(Error::runtime(format!("recording topic '{t}'")))?;
+        streams.push(s);
+    }
+    Ok(streams)
+}
+
 /// Runs the recorder until the lockstep run ends or `shutdown` is set. Call on its own thread:
 /// iceoryx2 ipc ports are not Send, so everything is created here.
 pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) -> Result<u64> {
@@ -154,23 +193,7 @@ pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) 
     };
     let ctx = Context::with_shutdown(RECORDER_NAME, &args, shutdown)
         .map_err(Error::runtime("starting the recorder"))?;
-    let mut streams = Vec::new();
-    for (i, t) in spec.topics.iter().enumerate() {
-        let type_name = shared_types::topics::find(t)
-            .ok_or_else(|| Error::invalid(format!("record: unknown topic '{t}'")))?
-            .type_name;
-        let s = visit_type(
-            type_name,
-            Opener {
-                ctx: &ctx,
-                topic: t.clone(),
-                index: i,
-            },
-        )
-        .ok_or_else(|| Error::invalid(format!("record: no decoder for type '{type_name}'")))?
-        .map_err(Error::runtime(format!("recording topic '{t}'")))?;
-        streams.push(s);
-    }
+    let mut streams = open_streams(&ctx, &spec.topics)?;
     let file = std::fs::File::create(&spec.out).map_err(Error::io("creating", &spec.out))?;
     let (to_writer, batches) = std::sync::mpsc::sync_channel::<Vec<Entry>>(WRITER_QUEUE_BATCHES);
     let writer = std::thread::Builder::new()
@@ -195,22 +218,7 @@ pub fn run(spec: RecorderSpec, shutdown: ShutdownFlag, progress: Arc<Progress>) 
             s.take(tick, &mut batch)?;
         }
         total += send_batch(&mut batch);
-        let now = runtime::clock::wall_ns();
-        if progress
-            .first_wall_ns
-            .compare_exchange(0, now, Ordering::Relaxed, Ordering::Relaxed)
-            .is_ok()
-        {
-            progress
-                .first_stamp_ns
-                .store(tick.stamp_ns, Ordering::Relaxed);
-        }
-        progress.last_wall_ns.store(now, Ordering::Relaxed);
-        progress.stamp_ns.store(tick.stamp_ns, Ordering::Relaxed);
-        progress.messages.store(total, Ordering::Relaxed);
-        progress
-            .lockstep_dropped
-            .store(ctx.lockstep_dropped(), Ordering::Relaxed);
+        progress.drained(tick.stamp_ns, total, ctx.lockstep_dropped());
         Ok(())
     });
     // The end-of-run message carries the final count.
