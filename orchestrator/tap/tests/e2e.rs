@@ -96,7 +96,15 @@ impl Env {
         loop {
             let o = self.tap(&["list"]);
             let s = String::from_utf8_lossy(&o.stdout).to_string();
-            if s.contains("robot/state") && s.contains("robot/ball_torque") {
+            // Both topics with their publisher: the plant's subscriber alone already creates
+            // robot/ball_torque, before a slow-starting controller has opened its side.
+            let published = |t: &str| {
+                s.lines()
+                    .find(|l| l.starts_with(t))
+                    .and_then(|l| l.split_whitespace().nth(3)?.parse::<u32>().ok())
+                    .is_some_and(|n| n > 0)
+            };
+            if published("robot/state ") && published("robot/ball_torque ") {
                 break;
             }
             assert!(
