@@ -132,6 +132,10 @@ impl Domain {
         // SAFETY: checked just above that no process uses the domain any more.
         unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&self.config) }
             .map_err(crate::error::ipc("removing the global management segment"))?;
+        // The services' checkpoints: the pipeline is over, nothing will resume from them.
+        for f in crate::checkpoint::files(self) {
+            let _ = std::fs::remove_file(f);
+        }
         Ok(())
     }
 }

@@ -15,6 +15,7 @@
 //! (iceoryx2's own handlers are disabled because they do not chain), and isolates pipelines by
 //! iceoryx2 prefix ("domain").
 
+pub mod checkpoint;
 pub mod clock;
 pub mod context;
 pub mod control;

@@ -16,6 +16,7 @@ pub mod linear;
 pub mod node;
 pub mod params;
 pub mod plant;
+pub mod resume;
 pub mod rng;
 pub mod sensors;
 pub mod settings;

@@ -28,11 +28,13 @@
 
 use crate::ballbot::rotate_z;
 use crate::latency::SensorToTorque;
+use crate::resume::{CHECKPOINT_VERSION, SimCheckpoint};
 use crate::settings::{SimSection, SimSettings, TruthFiles};
 use crate::{ExternalBodyForce, Plant, PlantConfig, PlantInputs, PlantTruth, TorqueCommand};
 use clap::Parser;
 use nalgebra::Vector2;
 use nodekit::{NodeArgs, Ports, Throttle};
+use runtime::checkpoint::Checkpoint;
 use runtime::{ClockMode, Context, Input, Launch, LoopSpec, Publisher, Tick};
 use shared_types::topics::{
     ARM_COMMAND, ARM_STATE, BALL_TORQUE, BODY_DISTURBANCE, CHAIR_ODOMETRY, CHAIR_TRUTH,
@@ -109,6 +111,7 @@ struct Warnings {
     torque: Throttle,
     disturbance: Throttle,
     gap: Throttle,
+    checkpoint: Throttle,
 }
 
 /// The simulator service: the plant, its inputs and outputs.
@@ -137,9 +140,88 @@ pub struct SimNode {
     /// Commands that arrived on a tick without integration (the first) act from the next step.
     carry: PlantInputs,
     warn: Warnings,
+    /// Real time: the world's state, written every tick, for a restarted sim to resume from.
+    checkpoint: Option<Checkpoint>,
+    /// Of the run's resolved plant settings: a checkpoint of another plant is not resumed.
+    fingerprint: u64,
+    /// Most base ticks the next tick integrates (more after a resume: the outage elapses).
+    catch_up_steps: i64,
 }
 
+/// An overrun integrates at most this many missed base ticks (a stall is not replayed).
+const MAX_CATCH_UP_STEPS: i64 = 100;
+/// After a restart the outage elapses physically, up to this long [s].
+const MAX_OUTAGE_S: f64 = 5.0;
+
 impl SimNode {
+    /// The state between two ticks (the checkpoint and the hot-swap snapshot).
+    fn checkpoint_state(&self) -> SimCheckpoint {
+        SimCheckpoint {
+            version: CHECKPOINT_VERSION,
+            fingerprint: self.fingerprint,
+            t0_ns: self.t0_ns,
+            last_stamp_ns: self.last_stamp_ns,
+            carry: self.carry,
+            arm_was_fresh: self.arm_was_fresh,
+            plant: self.plant.snapshot(),
+        }
+    }
+
+    /// Continues from a checkpoint's bytes; on an error nothing changed.
+    fn resume_from(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let c = SimCheckpoint::decode(bytes, self.fingerprint)?;
+        self.plant.restore(c.plant).map_err(|e| e.to_string())?;
+        self.t0_ns = c.t0_ns;
+        self.last_stamp_ns = c.last_stamp_ns;
+        self.carry = c.carry;
+        self.arm_was_fresh = c.arm_was_fresh;
+        Ok(())
+    }
+
+    /// A restarted sim: the world where the killed one left it, if its checkpoint is valid.
+    fn resume_after_restart(&mut self) {
+        let Some(newest) = self.checkpoint.as_ref().and_then(Checkpoint::newest) else {
+            tracing::warn!("restarted without a checkpoint: the world starts afresh");
+            return;
+        };
+        match self.resume_from(&newest.1) {
+            Ok(()) => {
+                self.catch_up_steps = (MAX_OUTAGE_S / self.dt_s) as i64;
+                let c = self.plant.truth().chair;
+                tracing::info!(
+                    "resumed the world from the checkpoint at plant time {:.3} s (chair at {:.2}, {:.2} m); the outage elapses on the next tick, without torque",
+                    self.plant.time_s(),
+                    c.pos_x_m,
+                    c.pos_y_m
+                );
+            }
+            Err(why) => tracing::warn!("checkpoint not used: {why}; the world starts afresh"),
+        }
+    }
+
+    /// Real time: the world's state after this tick, for a successor.
+    fn write_checkpoint(&mut self) {
+        let Some(bytes) = self
+            .checkpoint
+            .is_some()
+            .then(|| self.checkpoint_state().encode())
+        else {
+            return;
+        };
+        let written = bytes.and_then(|b| {
+            self.checkpoint
+                .as_mut()
+                .expect("checked")
+                .write(&b)
+                .map_err(|e| e.to_string())
+        });
+        if let Err(e) = written {
+            self.warn
+                .checkpoint
+                .warn(|| format!("checkpoint not written: {e}"));
+        }
+    }
+
     /// Base ticks to integrate: one per tick; real time may have skipped some (overrun).
     fn steps_due(&mut self, tick: &Tick) -> i64 {
         let steps = match self.last_stamp_ns {
@@ -147,11 +229,12 @@ impl SimNode {
             Some(l) => ((tick.stamp_ns - l) / self.base_ns).max(0),
         };
         self.last_stamp_ns = Some(tick.stamp_ns);
-        if steps > 100 {
+        let limit = std::mem::replace(&mut self.catch_up_steps, MAX_CATCH_UP_STEPS);
+        if steps > limit {
             self.warn.gap.warn(|| {
-                format!("the sim fell {steps} ticks behind; integrating only 100 of them")
+                format!("the sim fell {steps} ticks behind; integrating only {limit} of them")
             });
-            100
+            limit
         } else {
             steps
         }
@@ -442,10 +525,16 @@ impl nodekit::Node for SimNode {
             cfg.watchdog.hold_s
         );
         let base_ns = ctx.base_period_ns();
-        Ok(Self {
+        let realtime = ctx.mode() == ClockMode::Realtime;
+        // In lockstep the clock master's restart restarts the clock: nothing to resume.
+        let checkpoint = realtime
+            .then(|| Checkpoint::open(ctx.domain(), "sim"))
+            .transpose()?;
+        let fingerprint = crate::resume::fingerprint(&(&cfg, &s));
+        let mut node = Self {
             latency: SensorToTorque::new(s.latency_window, ctx.latency_report()),
             torque_poll: Duration::from_secs_f64(s.torque_poll_us * 1e-6),
-            realtime: ctx.mode() == ClockMode::Realtime,
+            realtime,
             rate_hz: run.rate_hz,
             every_state: run.every_state,
             every_odom: run.every_odom,
@@ -464,7 +553,14 @@ impl nodekit::Node for SimNode {
             arm_was_fresh: false,
             carry: PlantInputs::default(),
             warn: Warnings::default(),
-        })
+            checkpoint,
+            fingerprint,
+            catch_up_steps: MAX_CATCH_UP_STEPS,
+        };
+        if ctx.generation() > 0 {
+            node.resume_after_restart();
+        }
+        Ok(node)
     }
 
     fn loop_spec(&self) -> runtime::Result<LoopSpec> {
@@ -496,12 +592,25 @@ impl nodekit::Node for SimNode {
         if self.realtime {
             self.latency.report();
         }
+        self.write_checkpoint();
         Ok(())
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, String> {
+        self.checkpoint_state().encode()
+    }
+
+    fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
+        self.resume_from(snapshot)
     }
 
     fn stopped(&mut self) {
         if self.realtime {
             self.latency.finish();
+        }
+        // A clean stop: nobody resumes this world.
+        if let Some(c) = self.checkpoint.take() {
+            c.remove();
         }
     }
 }

@@ -125,6 +125,18 @@ pub struct PlantTruth {
     pub applied_torque_nm: [f64; 3],
 }
 
+/// What of the [`Plant`] evolves: its state vector, clock, motor watchdog, arm forces and sensors
+/// (their biases, drifts, random generators and the camera's pending samples).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlantSnapshot {
+    pub state: Vec<f64>,
+    pub time_s: f64,
+    pub watchdog: MotorWatchdog,
+    pub arm_force_body_n: [[f64; 3]; 2],
+    pub sensors: Sensors,
+    pub chair_accel_w_mps2: [f64; 2],
+}
+
 /// The coupled simulator.
 #[derive(Debug, Clone)]
 pub struct Plant {
@@ -412,6 +424,47 @@ impl Plant {
         check_finite("robot state", &robot.to_array())?;
         check_finite("chair state", &chair.to_array())?;
         self.set_state(robot, chair);
+        Ok(())
+    }
+
+    /// The plant's evolving state (what a restarted simulator resumes from); the configuration
+    /// and the chair model are rebuilt from the run's settings.
+    pub fn snapshot(&self) -> PlantSnapshot {
+        PlantSnapshot {
+            state: self.state.to_vec(),
+            time_s: self.time_s,
+            watchdog: self.watchdog.clone(),
+            arm_force_body_n: self.arm_force_body_n,
+            sensors: self.sensors.clone(),
+            chair_accel_w_mps2: self.chair_accel_w_mps2,
+        }
+    }
+
+    /// Continues from `snap`; a snapshot of another shape or with a non-finite value is refused
+    /// and the plant is left as it was.
+    pub fn restore(&mut self, snap: PlantSnapshot) -> Result<(), SimError> {
+        let state: [f64; PLANT_STATE_LEN] =
+            snap.state
+                .as_slice()
+                .try_into()
+                .map_err(|_| SimError::InvalidParameter {
+                    name: "checkpoint state",
+                    value: snap.state.len() as f64,
+                    reason: "has another length than this plant's state",
+                })?;
+        check_finite("checkpoint state", &state)?;
+        check_finite("checkpoint time", &[snap.time_s])?;
+        check_finite(
+            "checkpoint arm forces",
+            snap.arm_force_body_n.as_flattened(),
+        )?;
+        check_finite("checkpoint chair acceleration", &snap.chair_accel_w_mps2)?;
+        self.state = state;
+        self.time_s = snap.time_s;
+        self.watchdog = snap.watchdog;
+        self.arm_force_body_n = snap.arm_force_body_n;
+        self.sensors = snap.sensors;
+        self.chair_accel_w_mps2 = snap.chair_accel_w_mps2;
         Ok(())
     }
 
