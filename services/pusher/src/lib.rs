@@ -576,33 +576,14 @@ pub struct PusherConfig {
 }
 
 impl PusherConfig {
+    /// Checks every parameter, group by group in the file's order; the first bad one is named.
     pub fn validate(&self) -> Result<(), PusherError> {
         self.geometry.validate()?;
         positive("robot.body_mass_kg", self.robot.body_mass_kg)?;
         positive("robot.com_height_m", self.robot.com_height_m)?;
         positive("robot.gravity_mps2", self.robot.gravity_mps2)?;
-        positive("optimizer.force_scale_n", self.optimizer.force_scale_n)?;
-        positive("optimizer.torque_scale_nm", self.optimizer.torque_scale_nm)?;
-        non_negative(
-            "optimizer.lean_regularization_per_rad2",
-            self.optimizer.lean_regularization_per_rad2,
-        )?;
-        positive("optimizer.lean_limit_rad", self.optimizer.lean_limit_rad)?;
-        positive("steering.limit_rad", self.steering.limit_rad)?;
-        if self.steering.limit_rad >= std::f64::consts::FRAC_PI_2 {
-            return Err(PusherError::OutOfRange {
-                what: "steering.limit_rad",
-                value: self.steering.limit_rad,
-                limit: std::f64::consts::FRAC_PI_2,
-            });
-        }
-        positive("steering.blend_speed_mps", self.steering.blend_speed_mps)?;
-        positive("steering.blend_force_n", self.steering.blend_force_n)?;
-        positive("steering.rate_limit_radps", self.steering.rate_limit_radps)?;
-        non_negative(
-            "steering.improved_limit_rad",
-            self.steering.improved_limit_rad,
-        )?;
+        self.optimizer.validate()?;
+        self.steering.validate()?;
         finite(
             "targets",
             &[
@@ -610,52 +591,103 @@ impl PusherConfig {
                 self.targets.shoulder_height_m,
             ],
         )?;
-        let r = &self.reference;
-        positive("reference.accel_limit_mps2", r.accel_limit_mps2)?;
-        positive("reference.yaw_accel_limit_radps2", r.yaw_accel_limit_radps2)?;
-        positive("reference.stop_decel_mps2", r.stop_decel_mps2)?;
-        positive("reference.stop_yaw_decel_radps2", r.stop_yaw_decel_radps2)?;
-        positive("reference.command_timeout_s", r.command_timeout_s)?;
-        positive("reference.max_speed_mps", r.max_speed_mps)?;
-        positive("reference.max_yaw_rate_radps", r.max_yaw_rate_radps)?;
-        for w in r.smoothing_natural_freq_radps {
+        self.reference.validate()?;
+        self.feedback.validate()
+    }
+}
+
+impl LeanOptimizerConfig {
+    fn validate(&self) -> Result<(), PusherError> {
+        positive("optimizer.force_scale_n", self.force_scale_n)?;
+        positive("optimizer.torque_scale_nm", self.torque_scale_nm)?;
+        non_negative(
+            "optimizer.lean_regularization_per_rad2",
+            self.lean_regularization_per_rad2,
+        )?;
+        positive("optimizer.lean_limit_rad", self.lean_limit_rad)?;
+        Ok(())
+    }
+}
+
+impl SteeringConfig {
+    fn validate(&self) -> Result<(), PusherError> {
+        positive("steering.limit_rad", self.limit_rad)?;
+        if self.limit_rad >= std::f64::consts::FRAC_PI_2 {
+            return Err(PusherError::OutOfRange {
+                what: "steering.limit_rad",
+                value: self.limit_rad,
+                limit: std::f64::consts::FRAC_PI_2,
+            });
+        }
+        positive("steering.blend_speed_mps", self.blend_speed_mps)?;
+        positive("steering.blend_force_n", self.blend_force_n)?;
+        positive("steering.rate_limit_radps", self.rate_limit_radps)?;
+        non_negative("steering.improved_limit_rad", self.improved_limit_rad)?;
+        Ok(())
+    }
+}
+
+impl ReferenceConfig {
+    fn validate(&self) -> Result<(), PusherError> {
+        positive("reference.accel_limit_mps2", self.accel_limit_mps2)?;
+        positive(
+            "reference.yaw_accel_limit_radps2",
+            self.yaw_accel_limit_radps2,
+        )?;
+        positive("reference.stop_decel_mps2", self.stop_decel_mps2)?;
+        positive(
+            "reference.stop_yaw_decel_radps2",
+            self.stop_yaw_decel_radps2,
+        )?;
+        positive("reference.command_timeout_s", self.command_timeout_s)?;
+        positive("reference.max_speed_mps", self.max_speed_mps)?;
+        positive("reference.max_yaw_rate_radps", self.max_yaw_rate_radps)?;
+        for w in self.smoothing_natural_freq_radps {
             non_negative("reference.smoothing_natural_freq_radps", w)?;
         }
-        let fb = &self.feedback;
+        Ok(())
+    }
+}
+
+impl FeedbackConfig {
+    fn validate(&self) -> Result<(), PusherError> {
         for i in 0..2 {
-            non_negative("feedback.kp_per_s", fb.kp_per_s[i])?;
-            non_negative("feedback.ki_per_s2", fb.ki_per_s2[i])?;
-            non_negative("feedback.integral_limit", fb.integral_limit[i])?;
+            non_negative("feedback.kp_per_s", self.kp_per_s[i])?;
+            non_negative("feedback.ki_per_s2", self.ki_per_s2[i])?;
+            non_negative("feedback.integral_limit", self.integral_limit[i])?;
         }
         positive(
             "feedback.stopped_integral_decay_s",
-            fb.stopped_integral_decay_s,
+            self.stopped_integral_decay_s,
         )?;
-        non_negative("feedback.extra_forward_mass_kg", fb.extra_forward_mass_kg)?;
-        non_negative("feedback.extra_yaw_inertia_kgm2", fb.extra_yaw_inertia_kgm2)?;
+        non_negative("feedback.extra_forward_mass_kg", self.extra_forward_mass_kg)?;
+        non_negative(
+            "feedback.extra_yaw_inertia_kgm2",
+            self.extra_yaw_inertia_kgm2,
+        )?;
         non_negative(
             "feedback.extra_yaw_inertia_at_offset_m",
-            fb.extra_yaw_inertia_at_offset_m,
+            self.extra_yaw_inertia_at_offset_m,
         )?;
         for i in 0..2 {
-            non_negative("feedback.feedforward_lead_s", fb.feedforward_lead_s[i])?;
+            non_negative("feedback.feedforward_lead_s", self.feedforward_lead_s[i])?;
             non_negative(
                 "feedback.integrate_when_settled",
-                fb.integrate_when_settled[i],
+                self.integrate_when_settled[i],
             )?;
             non_negative(
                 "feedback.force_loop_time_constant_s",
-                fb.force_loop_time_constant_s[i],
+                self.force_loop_time_constant_s[i],
             )?;
-            non_negative("feedback.force_loop_limit", fb.force_loop_limit[i])?;
+            non_negative("feedback.force_loop_limit", self.force_loop_limit[i])?;
         }
-        for w in fb.reference_model_natural_freq_radps {
+        for w in self.reference_model_natural_freq_radps {
             non_negative("feedback.reference_model_natural_freq_radps", w)?;
         }
-        for z in fb.reference_model_damping {
+        for z in self.reference_model_damping {
             positive("feedback.reference_model_damping", z)?;
         }
-        for tau in fb.reference_model_time_constant_s {
+        for tau in self.reference_model_time_constant_s {
             non_negative("feedback.reference_model_time_constant_s", tau)?;
         }
         Ok(())
@@ -771,6 +803,37 @@ fn first_order_lag(current: f64, target: f64, tau_s: f64, dt_s: f64) -> f64 {
 fn second_order_lag(x: f64, rate: f64, target: f64, w: f64, z: f64, dt: f64) -> (f64, f64) {
     let rate = rate + dt * (w * w * (target - x) - 2.0 * z * w * rate);
     (x + dt * rate, rate)
+}
+
+/// The reference stage of one tick.
+#[derive(Debug, Clone, Copy)]
+struct ReferenceStage {
+    /// The rate-limited command (the next tick ramps from it).
+    raw: ChairVelocity,
+    /// The reference the wrench is computed at: `raw`, smoothed in the improved mode.
+    smooth: ChairVelocity,
+    /// Its acceleration per channel [m/s^2, rad/s^2].
+    accel: [f64; 2],
+    /// Its jerk per channel [m/s^3, rad/s^3] (improved mode's smoothing; else 0).
+    jerk: [f64; 2],
+    /// The smoothing filter's next state: [velocity, acceleration] per channel.
+    filter: [[f64; 2]; 2],
+}
+
+/// The wrench stage of one tick; the improved mode's quantities are at rest in the paper mode.
+#[derive(Debug, Clone, Copy)]
+struct WrenchStage {
+    /// The wrench the lean must produce [N, N m].
+    demanded: Vector2<f64>,
+    /// The reference model's velocity error [m/s, rad/s] (0 without a measurement).
+    error: [f64; 2],
+    /// The reference model's output and its rate.
+    model_reference: ChairVelocity,
+    model_rate: [f64; 2],
+    /// The velocity-error integral after the bumpless handover, before this tick's integration.
+    integral: [f64; 2],
+    /// What the chair itself should receive (improved mode), for the force loop.
+    chair_demand: Option<Vector2<f64>>,
 }
 
 /// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
@@ -892,9 +955,69 @@ impl Pusher {
         self.force_correction
     }
 
-    /// One tick. On error the state is unchanged (the caller keeps its last output or stops).
+    /// One tick: input checks, reference model, feedforward and feedback wrench, steering, lean
+    /// optimizer, end-effector targets. On error the state is unchanged (the caller keeps its last
+    /// output or stops).
     pub fn step(&mut self, input: &PusherInput) -> Result<PusherOutput, PusherError> {
         let cfg = self.cfg;
+        let (phi, fresh_command) = self.checked_input(input)?;
+        let dt = input.dt_s;
+        let reference = self.reference_stage(fresh_command, dt);
+        let wrench = self.wrench_stage(input, &phi, &reference)?;
+        let demanded = ChairWrench::from_vector(wrench.demanded);
+        let steering = self.steering_stage(&phi, reference.smooth, dt);
+        let lean = optimize_lean(
+            &cfg.optimizer,
+            self.k_n_per_rad(),
+            cfg.geometry.handle_offset_m,
+            steering,
+            demanded,
+        )?;
+
+        // Commit state only after every fallible step succeeded.
+        if cfg.mode == PushMode::Improved {
+            self.integrate_velocity_error(
+                input,
+                fresh_command,
+                &reference,
+                &wrench,
+                lean.saturated,
+            );
+        }
+        self.reference = reference.raw;
+        self.smooth_reference = reference.filter;
+        self.model_reference = wrench.model_reference;
+        self.model_reference_rate = wrench.model_rate;
+        if cfg.mode == PushMode::Improved {
+            self.last_model = Some((phi, input.friction));
+            if let Some(d) = wrench.chair_demand {
+                self.update_force_loop([d.x, d.y], input, lean.saturated);
+            }
+        }
+        self.steering_angle_rad = steering;
+
+        Ok(PusherOutput {
+            lean_x_rad: lean.lean_x_rad,
+            lean_y_rad: lean.lean_y_rad,
+            steering_angle_rad: steering,
+            hand_targets: hand_targets(&cfg.targets, &cfg.geometry, steering),
+            reference: reference.smooth,
+            reference_accel: reference.accel,
+            model_reference: wrench.model_reference,
+            demanded,
+            achieved: lean.achieved,
+            lean_saturated: lean.saturated,
+            command_stale: fresh_command.is_none(),
+        })
+    }
+
+    /// Checks the tick's inputs; returns the projected chair parameters and the command if it is
+    /// fresh.
+    fn checked_input(
+        &self,
+        input: &PusherInput,
+    ) -> Result<(Phi, Option<ChairVelocity>), PusherError> {
+        let cfg = &self.cfg;
         positive("dt_s", input.dt_s)?;
         finite("command_age_s", &[input.command_age_s])?;
         let phi = input.phi.project(&cfg.projection)?;
@@ -922,12 +1045,16 @@ impl Pusher {
         if let Some(m) = input.measured {
             finite("measured velocity", &[m.v_mps, m.omega_radps])?;
         }
-        let dt = input.dt_s;
+        Ok((phi, fresh_command))
+    }
 
-        // Reference: the paper mode follows a fresh command directly; everything else is rate limited,
-        // and a stale command always ramps to rest (never a jump).
+    /// Reference: the paper mode follows a fresh command directly; everything else is rate limited,
+    /// and a stale command always ramps to rest (never a jump). The improved mode then smooths it
+    /// by a second-order lag, whose rate is the reference's acceleration.
+    fn reference_stage(&self, fresh_command: Option<ChairVelocity>, dt: f64) -> ReferenceStage {
+        let cfg = &self.cfg;
         let previous = self.reference;
-        let mut reference = match (fresh_command, cfg.mode) {
+        let raw = match (fresh_command, cfg.mode) {
             (Some(c), PushMode::Paper) => c,
             (Some(c), PushMode::Improved) => ChairVelocity::new(
                 rate_limit(previous.v_mps, c.v_mps, cfg.reference.accel_limit_mps2 * dt),
@@ -946,195 +1073,246 @@ impl Pusher {
                 ),
             ),
         };
-        let raw_reference = reference;
-        let mut reference_accel = [
-            (reference.v_mps - previous.v_mps) / dt,
-            (reference.omega_radps - previous.omega_radps) / dt,
+        let mut accel = [
+            (raw.v_mps - previous.v_mps) / dt,
+            (raw.omega_radps - previous.omega_radps) / dt,
         ];
-        let mut reference_jerk = [0.0; 2];
-        let mut smooth = self.smooth_reference;
+        let mut jerk = [0.0; 2];
+        let mut filter = self.smooth_reference;
+        let mut smooth = raw;
         if cfg.mode == PushMode::Improved {
-            let raw = [reference.v_mps, reference.omega_radps];
+            let raw = [raw.v_mps, raw.omega_radps];
             let mut out = raw;
             for i in 0..2 {
                 let w = cfg.reference.smoothing_natural_freq_radps[i];
                 if w > 0.0 {
-                    let [x, xd] = smooth[i];
+                    let [x, xd] = filter[i];
                     let (x, xd_new) = second_order_lag(x, xd, raw[i], w, 1.0, dt);
-                    reference_jerk[i] = (xd_new - xd) / dt;
-                    smooth[i] = [x, xd_new];
+                    jerk[i] = (xd_new - xd) / dt;
+                    filter[i] = [x, xd_new];
                     out[i] = x;
-                    reference_accel[i] = xd_new;
+                    accel[i] = xd_new;
                 } else {
-                    smooth[i] = [raw[i], reference_accel[i]];
+                    filter[i] = [raw[i], accel[i]];
                 }
             }
-            reference = ChairVelocity::new(out[0], out[1]);
+            smooth = ChairVelocity::new(out[0], out[1]);
         }
+        ReferenceStage {
+            raw,
+            smooth,
+            accel,
+            jerk,
+            filter,
+        }
+    }
 
-        let mut demanded = quasi_static_wrench(&phi, &cfg.geometry, reference).to_vector();
-        if cfg.mode == PushMode::Improved {
-            finite(
-                "friction estimate",
-                &[
-                    input.friction.coulomb_force_n,
-                    input.friction.scrub_torque_nm,
-                ],
-            )?;
-            demanded += input.friction.at(&phi, &cfg.geometry, reference);
+    /// The wrench the lean must produce: the quasi-static wrench at the reference (the paper's
+    /// controller); the improved mode adds the estimated extra friction and its feedback stage.
+    fn wrench_stage(
+        &self,
+        input: &PusherInput,
+        phi: &Phi,
+        reference: &ReferenceStage,
+    ) -> Result<WrenchStage, PusherError> {
+        let cfg = &self.cfg;
+        let quasi_static = quasi_static_wrench(phi, &cfg.geometry, reference.smooth).to_vector();
+        if cfg.mode != PushMode::Improved {
+            return Ok(WrenchStage {
+                demanded: quasi_static,
+                error: [0.0; 2],
+                model_reference: reference.smooth,
+                model_rate: [0.0; 2],
+                integral: self.integral,
+                chair_demand: None,
+            });
         }
-        let mut error = [0.0; 2];
-        let mut model_reference = reference;
-        let mut model_rate = [0.0; 2];
+        finite(
+            "friction estimate",
+            &[
+                input.friction.coulomb_force_n,
+                input.friction.scrub_torque_nm,
+            ],
+        )?;
+        let demanded = quasi_static + input.friction.at(phi, &cfg.geometry, reference.smooth);
+        self.feedback_stage(input, phi, reference, demanded)
+    }
+
+    /// Improved mode: inertial feedforward of the reference's acceleration (and lead on its jerk),
+    /// PI feedback of the reference model's velocity error through the same inertia, and the force
+    /// loop's correction.
+    fn feedback_stage(
+        &self,
+        input: &PusherInput,
+        phi: &Phi,
+        reference: &ReferenceStage,
+        mut demanded: Vector2<f64>,
+    ) -> Result<WrenchStage, PusherError> {
+        let cfg = &self.cfg;
+        let fb = &cfg.feedback;
+        let ff_phi = match input.feedforward_phi {
+            Some(p) => p.project(&cfg.projection)?,
+            None => *phi,
+        };
+        let (m_chair, m) = self.lean_inertia(&ff_phi);
+        let accel = Vector2::new(reference.accel[0], reference.accel[1]);
+        let lead = fb.feedforward_lead_s;
+        demanded +=
+            m * (accel + Vector2::new(lead[0] * reference.jerk[0], lead[1] * reference.jerk[1]));
+        let (model_reference, model_rate) = self.reference_model(reference.smooth, input.dt_s);
+        let error = match input.measured {
+            Some(meas) => [
+                model_reference.v_mps - meas.v_mps,
+                model_reference.omega_radps - meas.omega_radps,
+            ],
+            None => [0.0; 2],
+        };
+        let integral = self.handed_over_integral(m, phi, &input.friction, reference.smooth);
+        let correction = Vector2::new(
+            fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0],
+            fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * integral[1],
+        );
+        demanded += m * correction;
+        // What the chair itself should receive: the demand without the robot's own share.
+        let chair_demand = Some(demanded - (m - m_chair) * (accel + correction));
+        demanded += Vector2::new(self.force_correction[0], self.force_correction[1]);
+        Ok(WrenchStage {
+            demanded,
+            error,
+            model_reference,
+            model_rate,
+            integral,
+            chair_demand,
+        })
+    }
+
+    /// Inertia of everything the lean accelerates: the chair's mass matrix, and that plus the
+    /// robot's own share.
+    fn lean_inertia(&self, ff_phi: &Phi) -> (Matrix2<f64>, Matrix2<f64>) {
+        let fb = &self.cfg.feedback;
+        let m_chair = mass_matrix(ff_phi);
+        let mut m = m_chair;
+        m[(0, 0)] += fb.extra_forward_mass_kg;
+        m[(1, 1)] += fb.extra_yaw_inertia_kgm2
+            * if fb.extra_yaw_inertia_at_offset_m > 0.0 {
+                self.cfg.geometry.handle_offset_m / fb.extra_yaw_inertia_at_offset_m
+            } else {
+                1.0
+            };
+        (m_chair, m)
+    }
+
+    /// The reference model's next output and rate: per channel a second-order lag of the
+    /// reference, or a first-order one where no natural frequency is set.
+    fn reference_model(&self, reference: ChairVelocity, dt: f64) -> (ChairVelocity, [f64; 2]) {
+        let fb = &self.cfg.feedback;
+        let tau = fb.reference_model_time_constant_s;
+        let prev = [self.model_reference.v_mps, self.model_reference.omega_radps];
+        let target = [reference.v_mps, reference.omega_radps];
+        let mut next = [0.0; 2];
+        let mut rate = [0.0; 2];
+        for i in 0..2 {
+            let w = fb.reference_model_natural_freq_radps[i];
+            (next[i], rate[i]) = if w > 0.0 {
+                let z = fb.reference_model_damping[i];
+                second_order_lag(prev[i], self.model_reference_rate[i], target[i], w, z, dt)
+            } else {
+                (first_order_lag(prev[i], target[i], tau[i], dt), 0.0)
+            };
+        }
+        (ChairVelocity::new(next[0], next[1]), rate)
+    }
+
+    /// The integrator holds the force the model lacks. When the model's estimate of the force at
+    /// the reference changes (the EKF learns the friction), the integrator hands the same amount
+    /// over (bumpless): otherwise both supply it until the integrator unwinds, and the chair
+    /// overshoots.
+    fn handed_over_integral(
+        &self,
+        m: Matrix2<f64>,
+        phi: &Phi,
+        friction: &ExtraFriction,
+        reference: ChairVelocity,
+    ) -> [f64; 2] {
+        let cfg = &self.cfg;
+        let fb = &cfg.feedback;
         let mut integral = self.integral;
-        let mut chair_demand: Option<Vector2<f64>> = None;
-        if cfg.mode == PushMode::Improved {
-            let fb = &cfg.feedback;
-            // Inertia of everything the lean accelerates: the chair and the robot itself.
-            let ff_phi = match input.feedforward_phi {
-                Some(p) => p.project(&cfg.projection)?,
-                None => phi,
-            };
-            let m_chair = mass_matrix(&ff_phi);
-            let mut m = m_chair;
-            m[(0, 0)] += fb.extra_forward_mass_kg;
-            m[(1, 1)] += fb.extra_yaw_inertia_kgm2
-                * if fb.extra_yaw_inertia_at_offset_m > 0.0 {
-                    cfg.geometry.handle_offset_m / fb.extra_yaw_inertia_at_offset_m
-                } else {
-                    1.0
-                };
-            let accel = Vector2::new(reference_accel[0], reference_accel[1]);
-            let lead = fb.feedforward_lead_s;
-            demanded += m
-                * (accel + Vector2::new(lead[0] * reference_jerk[0], lead[1] * reference_jerk[1]));
-            let tau = fb.reference_model_time_constant_s;
-            let prev = [self.model_reference.v_mps, self.model_reference.omega_radps];
-            let target = [reference.v_mps, reference.omega_radps];
-            let mut next = [0.0; 2];
+        let model_force = |p: &Phi, f: &ExtraFriction| {
+            quasi_static_wrench(p, &cfg.geometry, reference).to_vector()
+                + f.at(p, &cfg.geometry, reference)
+        };
+        if let Some((p_old, f_old)) = &self.last_model
+            && let Some(m_inv) = m.try_inverse()
+        {
+            let handed = m_inv * (model_force(phi, friction) - model_force(p_old, f_old));
             for i in 0..2 {
-                let w = fb.reference_model_natural_freq_radps[i];
-                (next[i], model_rate[i]) = if w > 0.0 {
-                    let z = fb.reference_model_damping[i];
-                    second_order_lag(prev[i], self.model_reference_rate[i], target[i], w, z, dt)
-                } else {
-                    (first_order_lag(prev[i], target[i], tau[i], dt), 0.0)
-                };
-            }
-            model_reference = ChairVelocity::new(next[0], next[1]);
-            if let Some(meas) = input.measured {
-                error = [
-                    model_reference.v_mps - meas.v_mps,
-                    model_reference.omega_radps - meas.omega_radps,
-                ];
-            }
-            // The integrator holds the force the model lacks. When the model's estimate of the
-            // force at the reference changes (the EKF learns the friction), the integrator hands
-            // the same amount over (bumpless): otherwise both supply it until the integrator
-            // unwinds, and the chair overshoots.
-            let model_force = |p: &Phi, f: &ExtraFriction| {
-                quasi_static_wrench(p, &cfg.geometry, reference).to_vector()
-                    + f.at(p, &cfg.geometry, reference)
-            };
-            if let Some((p_old, f_old)) = &self.last_model
-                && let Some(m_inv) = m.try_inverse()
-            {
-                let handed =
-                    m_inv * (model_force(&phi, &input.friction) - model_force(p_old, f_old));
-                for i in 0..2 {
-                    if fb.ki_per_s2[i] > 0.0 {
-                        integral[i] = (integral[i] - handed[i] / fb.ki_per_s2[i])
-                            .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
-                    }
+                if fb.ki_per_s2[i] > 0.0 {
+                    integral[i] = (integral[i] - handed[i] / fb.ki_per_s2[i])
+                        .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
                 }
             }
-            let correction = Vector2::new(
-                fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0],
-                fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * integral[1],
-            );
-            demanded += m * correction;
-            // What the chair itself should receive: the demand without the robot's own share.
-            chair_demand = Some(demanded - (m - m_chair) * (accel + correction));
-            demanded += Vector2::new(self.force_correction[0], self.force_correction[1]);
         }
-        let demanded = ChairWrench::from_vector(demanded);
+        integral
+    }
 
-        // Steering from the quasi-static wrench at the (smooth) reference, rate limited; the improved
-        // mode saturates it at its own limit (0 by the shipped config: no steering).
+    /// Steering from the quasi-static wrench at the (smooth) reference, rate limited; the improved
+    /// mode saturates it at its own limit (0 by the shipped config: no steering).
+    fn steering_stage(&self, phi: &Phi, reference: ChairVelocity, dt: f64) -> f64 {
+        let cfg = &self.cfg;
         let mut steering_cfg = cfg.steering;
         if cfg.mode == PushMode::Improved {
             steering_cfg.limit_rad = steering_cfg.limit_rad.min(steering_cfg.improved_limit_rad);
         }
         let beta_target = if steering_cfg.enabled && steering_cfg.limit_rad > 0.0 {
-            steering_angle_rad(&steering_cfg, &phi, &cfg.geometry, reference)
+            steering_angle_rad(&steering_cfg, phi, &cfg.geometry, reference)
         } else {
             0.0
         };
-        let steering = rate_limit(
+        rate_limit(
             self.steering_angle_rad,
             beta_target,
             cfg.steering.rate_limit_radps * dt,
-        );
-        let lean = optimize_lean(
-            &cfg.optimizer,
-            self.k_n_per_rad(),
-            cfg.geometry.handle_offset_m,
-            steering,
-            demanded,
-        )?;
+        )
+    }
 
-        // Commit state only after every fallible step succeeded.
-        if cfg.mode == PushMode::Improved {
-            let fb = &cfg.feedback;
-            // Holding still (no command, or a zero one, and the reference at rest): the velocity
-            // integral decays. Against a breakaway force the chair creeps or sticks at rest, and an
-            // integral learned there pre-loads the next push, which then breaks free and overshoots.
-            let holding = fresh_command.is_none_or(|c| c == ChairVelocity::default());
-            let stopped = holding && raw_reference == ChairVelocity::default();
-            let raw = [raw_reference.v_mps, raw_reference.omega_radps];
-            let model = [model_reference.v_mps, model_reference.omega_radps];
-            for (i, e) in error.iter().enumerate() {
-                // Conditional integration (anti-windup): hold the integral while the lean saturates,
-                // and (with `integrate_when_settled`) while the reference model is still moving: a
-                // transient is the feedforward's, and an integrator that learns from the mismatch of
-                // a transient winds up and overshoots after it.
-                self.integral[i] = integral[i];
-                let settled = fb.integrate_when_settled[i] <= 0.0
-                    || (raw[i] - model[i]).abs() <= fb.integrate_when_settled[i];
-                if !lean.saturated && input.measured.is_some() && settled {
-                    self.integral[i] = (self.integral[i] + e * dt)
-                        .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
-                }
-                if stopped {
-                    self.integral[i] *= (-dt / fb.stopped_integral_decay_s).exp();
-                }
+    /// Improved mode, committing the tick: the velocity-error integral after the handover, with
+    /// this tick's error integrated when allowed.
+    fn integrate_velocity_error(
+        &mut self,
+        input: &PusherInput,
+        fresh_command: Option<ChairVelocity>,
+        reference: &ReferenceStage,
+        wrench: &WrenchStage,
+        lean_saturated: bool,
+    ) {
+        let fb = &self.cfg.feedback;
+        let dt = input.dt_s;
+        // Holding still (no command, or a zero one, and the reference at rest): the velocity
+        // integral decays. Against a breakaway force the chair creeps or sticks at rest, and an
+        // integral learned there pre-loads the next push, which then breaks free and overshoots.
+        let holding = fresh_command.is_none_or(|c| c == ChairVelocity::default());
+        let stopped = holding && reference.raw == ChairVelocity::default();
+        let raw = [reference.raw.v_mps, reference.raw.omega_radps];
+        let model = [
+            wrench.model_reference.v_mps,
+            wrench.model_reference.omega_radps,
+        ];
+        for (i, e) in wrench.error.iter().enumerate() {
+            // Conditional integration (anti-windup): hold the integral while the lean saturates,
+            // and (with `integrate_when_settled`) while the reference model is still moving: a
+            // transient is the feedforward's, and an integrator that learns from the mismatch of
+            // a transient winds up and overshoots after it.
+            self.integral[i] = wrench.integral[i];
+            let settled = fb.integrate_when_settled[i] <= 0.0
+                || (raw[i] - model[i]).abs() <= fb.integrate_when_settled[i];
+            if !lean_saturated && input.measured.is_some() && settled {
+                self.integral[i] =
+                    (self.integral[i] + e * dt).clamp(-fb.integral_limit[i], fb.integral_limit[i]);
+            }
+            if stopped {
+                self.integral[i] *= (-dt / fb.stopped_integral_decay_s).exp();
             }
         }
-        self.reference = raw_reference;
-        self.smooth_reference = smooth;
-        self.model_reference = model_reference;
-        self.model_reference_rate = model_rate;
-        if cfg.mode == PushMode::Improved {
-            self.last_model = Some((phi, input.friction));
-            if let Some(d) = chair_demand {
-                self.update_force_loop([d.x, d.y], input, lean.saturated);
-            }
-        }
-        self.steering_angle_rad = steering;
-
-        Ok(PusherOutput {
-            lean_x_rad: lean.lean_x_rad,
-            lean_y_rad: lean.lean_y_rad,
-            steering_angle_rad: steering,
-            hand_targets: hand_targets(&cfg.targets, &cfg.geometry, steering),
-            reference,
-            reference_accel,
-            model_reference,
-            demanded,
-            achieved: lean.achieved,
-            lean_saturated: lean.saturated,
-            command_stale: fresh_command.is_none(),
-        })
     }
 }
 
