@@ -232,7 +232,44 @@ impl Default for BalancerConfig {
 impl BalancerConfig {
     /// Checks every value.
     pub fn validate(&self) -> Result<(), BalancerError> {
-        let non_negative = [
+        for (name, value) in self.non_negative_values() {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(BalancerError::InvalidConfig {
+                    name,
+                    value,
+                    reason: "must be finite and >= 0",
+                });
+            }
+        }
+        for (name, value) in self.positive_values() {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(BalancerError::InvalidConfig {
+                    name,
+                    value,
+                    reason: "must be finite and > 0",
+                });
+            }
+        }
+        if self.command_lean_limit_rad > 20.0_f64.to_radians() {
+            return Err(BalancerError::InvalidConfig {
+                name: "command_lean_limit_rad",
+                value: self.command_lean_limit_rad,
+                reason: "must stay below the 20 deg fall limit",
+            });
+        }
+        if !(0.0..=1.0).contains(&self.com_model.arm_com_fraction) {
+            return Err(BalancerError::InvalidConfig {
+                name: "arm_com_fraction",
+                value: self.com_model.arm_com_fraction,
+                reason: "must be in [0, 1]",
+            });
+        }
+        Ok(())
+    }
+
+    /// The values that must be finite and >= 0, with their names.
+    fn non_negative_values(&self) -> [(&'static str, f64); 17] {
+        [
             ("com_kp_nm_per_m", self.com_kp_nm_per_m),
             ("com_ki_nm_per_ms", self.com_ki_nm_per_ms),
             ("com_kd_nms_per_m", self.com_kd_nms_per_m),
@@ -262,17 +299,12 @@ impl BalancerConfig {
                 "arm_nominal_com_below_shoulder_m",
                 self.com_model.arm_nominal_com_below_shoulder_m,
             ),
-        ];
-        for (name, value) in non_negative {
-            if !(value.is_finite() && value >= 0.0) {
-                return Err(BalancerError::InvalidConfig {
-                    name,
-                    value,
-                    reason: "must be finite and >= 0",
-                });
-            }
-        }
-        let positive = [
+        ]
+    }
+
+    /// The values that must be finite and > 0, with their names.
+    fn positive_values(&self) -> [(&'static str, f64); 12] {
+        [
             ("ball_vel_filter_hz", self.ball_vel_filter_hz),
             ("ball_radius_m", self.ball_radius_m),
             (
@@ -294,31 +326,7 @@ impl BalancerConfig {
             ),
             ("body_com_height_m", self.com_model.body_com_height_m),
             ("max_dt_s", self.max_dt_s),
-        ];
-        for (name, value) in positive {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(BalancerError::InvalidConfig {
-                    name,
-                    value,
-                    reason: "must be finite and > 0",
-                });
-            }
-        }
-        if self.command_lean_limit_rad > 20.0_f64.to_radians() {
-            return Err(BalancerError::InvalidConfig {
-                name: "command_lean_limit_rad",
-                value: self.command_lean_limit_rad,
-                reason: "must stay below the 20 deg fall limit",
-            });
-        }
-        if !(0.0..=1.0).contains(&self.com_model.arm_com_fraction) {
-            return Err(BalancerError::InvalidConfig {
-                name: "arm_com_fraction",
-                value: self.com_model.arm_com_fraction,
-                reason: "must be in [0, 1]",
-            });
-        }
-        Ok(())
+        ]
     }
 }
 
@@ -524,7 +532,8 @@ impl Balancer {
         Ok(())
     }
 
-    /// One control step of length `dt_s`.
+    /// One control step of length `dt_s`: ball-velocity filter, CoM estimate, outer PD (the
+    /// desired lean), CoM lean bias, inner PID on the CoM offset, yaw PD.
     pub fn step(
         &mut self,
         input: &BalancerInput,
@@ -540,183 +549,272 @@ impl Balancer {
         }
         let cfg = &self.config;
         let st = &mut self.state;
-        let ball_pos = [input.ball_pos_x_m, input.ball_pos_y_m];
-        let ball_vel = [input.ball_vel_x_mps, input.ball_vel_y_mps];
-        let lean = [input.lean_x_rad, input.lean_y_rad];
-        let lean_rate = [input.lean_rate_x_radps, input.lean_rate_y_radps];
+        let m = PlaneMeasurement::of(input);
         if !st.initialized {
-            st.initialized = true;
-            st.mode = BalancerMode::Standing;
-            st.hold_ball_pos_world_m = ball_pos;
-            st.hold_yaw_rad = input.yaw_rad;
-            st.ball_vel_filtered_world_mps = ball_vel;
-            st.com_lean_des_world_rad = [0.0; 2];
-            st.upright_blend_world_rad = [0.0; 2];
-            st.integral_world_ms = [0.0; 2];
+            st.initialize(&m);
         }
+        st.filter_ball_velocity(cfg, m.ball_vel, dt_s);
+        let com = ComEstimate::of(cfg, input, &m);
+        st.track_desired_lean(cfg, command, &m, dt_s);
+        let bias_world = st.learn_com_bias(cfg, input, &m, &com, dt_s);
+        let (torque, ball_saturated) = st.inner_pid(cfg, &m, &com, bias_world, dt_s);
+        let (yaw_torque, yaw_saturated) = st.yaw_pd(cfg, command, input);
+        let saturated = ball_saturated | yaw_saturated;
 
-        // Ball velocity low-pass (exact discretisation of a first-order lag).
-        let a = 1.0 - (-std::f64::consts::TAU * cfg.ball_vel_filter_hz * dt_s).exp();
-        for k in 0..2 {
-            st.ball_vel_filtered_world_mps[k] +=
-                a * (ball_vel[k] - st.ball_vel_filtered_world_mps[k]);
+        Ok(BalancerOutput {
+            ball_torque_x_nm: torque[0],
+            ball_torque_y_nm: torque[1],
+            yaw_torque_nm: yaw_torque,
+            com_lean_x_rad: com.lean_rad[0],
+            com_lean_y_rad: com.lean_rad[1],
+            com_lean_des_x_rad: st.com_lean_des_world_rad[0],
+            com_lean_des_y_rad: st.com_lean_des_world_rad[1],
+            mode: st.mode,
+            saturated,
+        })
+    }
+}
+
+/// One step's measurements per world plane.
+#[derive(Debug, Clone, Copy)]
+struct PlaneMeasurement {
+    ball_pos: [f64; 2],
+    ball_vel: [f64; 2],
+    lean: [f64; 2],
+    lean_rate: [f64; 2],
+    yaw_rad: f64,
+}
+
+impl PlaneMeasurement {
+    fn of(input: &BalancerInput) -> Self {
+        Self {
+            ball_pos: [input.ball_pos_x_m, input.ball_pos_y_m],
+            ball_vel: [input.ball_vel_x_mps, input.ball_vel_y_mps],
+            lean: [input.lean_x_rad, input.lean_y_rad],
+            lean_rate: [input.lean_rate_x_radps, input.lean_rate_y_radps],
+            yaw_rad: input.yaw_rad,
         }
+    }
+}
 
-        // CoM lean estimate.
+/// The whole robot's CoM as the controller estimates it, per world plane.
+#[derive(Debug, Clone, Copy)]
+struct ComEstimate {
+    /// Its lean from the ball centre [rad].
+    lean_rad: [f64; 2],
+    /// Its distance from the ball centre in that plane [m].
+    len_m: [f64; 2],
+}
+
+impl ComEstimate {
+    /// From the body lean and (when compensated) the arms' CoM shift.
+    fn of(cfg: &BalancerConfig, input: &BalancerInput, m: &PlaneMeasurement) -> Self {
+        let lean = m.lean;
         let com = match (cfg.compensate_arm_com, input.hand_pos_body_m) {
-            (true, Some(h)) => com_offset_body_m(&cfg.com_model, &h, lean, input.yaw_rad),
+            (true, Some(h)) => com_offset_body_m(&cfg.com_model, &h, lean, m.yaw_rad),
             _ => [0.0, 0.0, cfg.com_model.body_com_height_m],
         };
-        let com_h_world = rotate_z(input.yaw_rad, [com[0], com[1]]);
-        let com_lean = [
-            lean[0] + com_h_world[0].atan2(com[2]),
-            lean[1] + com_h_world[1].atan2(com[2]),
-        ];
-        let com_len = [com_h_world[0].hypot(com[2]), com_h_world[1].hypot(com[2])];
+        let com_h_world = rotate_z(m.yaw_rad, [com[0], com[1]]);
+        Self {
+            lean_rad: [
+                lean[0] + com_h_world[0].atan2(com[2]),
+                lean[1] + com_h_world[1].atan2(com[2]),
+            ],
+            len_m: [com_h_world[0].hypot(com[2]), com_h_world[1].hypot(com[2])],
+        }
+    }
+}
 
-        // Desired lean.
-        let standing_pd = |k: usize, st: &BalancerState| -> f64 {
-            (-cfg.pos_kp_rad_per_m * (ball_pos[k] - st.hold_ball_pos_world_m[k])
-                - cfg.pos_kd_rad_per_mps * st.ball_vel_filtered_world_mps[k])
-                .clamp(-cfg.standing_lean_limit_rad, cfg.standing_lean_limit_rad)
-        };
+/// The standing outer PD: the lean that brings the ball back to the hold point, in plane `k`.
+fn standing_pd(cfg: &BalancerConfig, st: &BalancerState, ball_pos: [f64; 2], k: usize) -> f64 {
+    (-cfg.pos_kp_rad_per_m * (ball_pos[k] - st.hold_ball_pos_world_m[k])
+        - cfg.pos_kd_rad_per_mps * st.ball_vel_filtered_world_mps[k])
+        .clamp(-cfg.standing_lean_limit_rad, cfg.standing_lean_limit_rad)
+}
+
+impl BalancerState {
+    /// First step: latch the hold point and yaw, start at rest.
+    fn initialize(&mut self, m: &PlaneMeasurement) {
+        self.initialized = true;
+        self.mode = BalancerMode::Standing;
+        self.hold_ball_pos_world_m = m.ball_pos;
+        self.hold_yaw_rad = m.yaw_rad;
+        self.ball_vel_filtered_world_mps = m.ball_vel;
+        self.com_lean_des_world_rad = [0.0; 2];
+        self.upright_blend_world_rad = [0.0; 2];
+        self.integral_world_ms = [0.0; 2];
+    }
+
+    /// Ball velocity low-pass (exact discretisation of a first-order lag).
+    fn filter_ball_velocity(&mut self, cfg: &BalancerConfig, ball_vel: [f64; 2], dt_s: f64) {
+        let a = 1.0 - (-std::f64::consts::TAU * cfg.ball_vel_filter_hz * dt_s).exp();
+        for k in 0..2 {
+            self.ball_vel_filtered_world_mps[k] +=
+                a * (ball_vel[k] - self.ball_vel_filtered_world_mps[k]);
+        }
+    }
+
+    /// Desired lean: the command's, rate limited; without one, the standing PD plus a blend that
+    /// fades from the last commanded lean.
+    fn track_desired_lean(
+        &mut self,
+        cfg: &BalancerConfig,
+        command: &BalancerCommand,
+        m: &PlaneMeasurement,
+        dt_s: f64,
+    ) {
         match command.lean {
             Some(cmd) => {
                 let lim = cfg.command_lean_limit_rad;
                 let target = rotate_z(
-                    input.yaw_rad,
+                    m.yaw_rad,
                     [
                         cmd.com_lean_x_rad.clamp(-lim, lim),
                         cmd.com_lean_y_rad.clamp(-lim, lim),
                     ],
                 );
-                st.mode = BalancerMode::Commanded;
-                st.upright_blend_world_rad = [0.0; 2];
+                self.mode = BalancerMode::Commanded;
+                self.upright_blend_world_rad = [0.0; 2];
                 let max_step = cfg.lean_command_rate_limit_radps * dt_s;
                 for (k, t) in target.iter().enumerate() {
-                    st.com_lean_des_world_rad[k] =
-                        step_towards(st.com_lean_des_world_rad[k], t.clamp(-lim, lim), max_step);
+                    self.com_lean_des_world_rad[k] =
+                        step_towards(self.com_lean_des_world_rad[k], t.clamp(-lim, lim), max_step);
                 }
             }
             None => {
-                if st.mode == BalancerMode::Commanded {
+                if self.mode == BalancerMode::Commanded {
                     // Command lost: hold where we are and fade from the last desired lean.
-                    st.mode = BalancerMode::Standing;
-                    st.hold_ball_pos_world_m = ball_pos;
+                    self.mode = BalancerMode::Standing;
+                    self.hold_ball_pos_world_m = m.ball_pos;
                     for k in 0..2 {
-                        st.upright_blend_world_rad[k] =
-                            st.com_lean_des_world_rad[k] - standing_pd(k, st);
+                        self.upright_blend_world_rad[k] =
+                            self.com_lean_des_world_rad[k] - standing_pd(cfg, self, m.ball_pos, k);
                     }
                 }
                 let max_step = cfg.upright_return_rate_radps * dt_s;
                 for k in 0..2 {
-                    st.upright_blend_world_rad[k] =
-                        step_towards(st.upright_blend_world_rad[k], 0.0, max_step);
-                    st.com_lean_des_world_rad[k] =
-                        standing_pd(k, st) + st.upright_blend_world_rad[k];
+                    self.upright_blend_world_rad[k] =
+                        step_towards(self.upright_blend_world_rad[k], 0.0, max_step);
+                    self.com_lean_des_world_rad[k] =
+                        standing_pd(cfg, self, m.ball_pos, k) + self.upright_blend_world_rad[k];
                 }
             }
         }
+    }
 
-        // CoM lean bias: learnt while standing at the hold point's PD (not while a command or
-        // the fade after one moves the ball on purpose).
+    /// CoM lean bias: learnt while standing at the hold point's PD (not while a command or the
+    /// fade after one moves the ball on purpose). Returns it in world axes.
+    fn learn_com_bias(
+        &mut self,
+        cfg: &BalancerConfig,
+        input: &BalancerInput,
+        m: &PlaneMeasurement,
+        com: &ComEstimate,
+        dt_s: f64,
+    ) -> [f64; 2] {
         // The first state with the whole CoM model (hand positions in) calibrates, or nothing.
         let model_complete = !cfg.compensate_arm_com || input.hand_pos_body_m.is_some();
-        if cfg.com_bias_calibrate_at_start && !st.com_bias_calibrated && model_complete {
-            st.com_bias_calibrated = true;
-            let at_rest =
-                ball_vel.iter().all(|v| v.abs() < 0.05) && lean_rate.iter().all(|r| r.abs() < 0.03);
+        if cfg.com_bias_calibrate_at_start && !self.com_bias_calibrated && model_complete {
+            self.com_bias_calibrated = true;
+            let at_rest = m.ball_vel.iter().all(|v| v.abs() < 0.05)
+                && m.lean_rate.iter().all(|r| r.abs() < 0.03);
             if at_rest {
                 let lim = cfg.com_bias_limit_rad;
-                let body = rotate_z(-input.yaw_rad, com_lean);
-                st.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
+                let body = rotate_z(-m.yaw_rad, com.lean_rad);
+                self.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
             }
         }
-        let mut bias_world = rotate_z(input.yaw_rad, st.com_bias_body_rad);
+        let mut bias_world = rotate_z(m.yaw_rad, self.com_bias_body_rad);
         // Only while the ball creeps: a CoM error shows as a slow creep off the hold point, a
         // ball rolling faster is the PD's transient (after a push, a stale command), which would
         // wind the bias up.
-        let creeping = st
+        let creeping = self
             .ball_vel_filtered_world_mps
             .iter()
             .all(|v| v.abs() < BIAS_LEARNING_MAX_SPEED_MPS);
-        if st.mode == BalancerMode::Standing
-            && st.upright_blend_world_rad == [0.0; 2]
+        if self.mode == BalancerMode::Standing
+            && self.upright_blend_world_rad == [0.0; 2]
             && creeping
             && cfg.com_bias_learning_rad_per_ms > 0.0
         {
             for (k, b) in bias_world.iter_mut().enumerate() {
-                let e = ball_pos[k] - st.hold_ball_pos_world_m[k];
+                let e = m.ball_pos[k] - self.hold_ball_pos_world_m[k];
                 let e = e.signum() * (e.abs() - cfg.com_bias_deadband_m).max(0.0);
                 *b -= cfg.com_bias_learning_rad_per_ms * e * dt_s;
             }
-            let body = rotate_z(-input.yaw_rad, bias_world);
+            let body = rotate_z(-m.yaw_rad, bias_world);
             let lim = cfg.com_bias_limit_rad;
-            st.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
-            bias_world = rotate_z(input.yaw_rad, st.com_bias_body_rad);
+            self.com_bias_body_rad = [body[0].clamp(-lim, lim), body[1].clamp(-lim, lim)];
+            bias_world = rotate_z(m.yaw_rad, self.com_bias_body_rad);
         }
+        bias_world
+    }
 
-        // Inner PID on the CoM offset.
+    /// Inner PID on the CoM offset: the ball torques per world plane and whether one saturated.
+    fn inner_pid(
+        &mut self,
+        cfg: &BalancerConfig,
+        m: &PlaneMeasurement,
+        com: &ComEstimate,
+        bias_world: [f64; 2],
+        dt_s: f64,
+    ) -> ([f64; 2], bool) {
         let mut torque = [0.0; 2];
         let mut saturated = false;
         for k in 0..2 {
-            let des = st.com_lean_des_world_rad[k] + bias_world[k];
-            let e = com_len[k] * (com_lean[k].sin() - des.sin());
-            let e_rate = com_len[k] * com_lean[k].cos() * lean_rate[k];
+            let des = self.com_lean_des_world_rad[k] + bias_world[k];
+            let e = com.len_m[k] * (com.lean_rad[k].sin() - des.sin());
+            let e_rate = com.len_m[k] * com.lean_rad[k].cos() * m.lean_rate[k];
             // Drive friction acts on the motor angle; cancel the modelled part so that it does not act
             // as negative ball-velocity feedback (which destabilises the slow position mode).
-            let motor_rate = ball_vel[k] / cfg.ball_radius_m - lean_rate[k];
+            let motor_rate = m.ball_vel[k] / cfg.ball_radius_m - m.lean_rate[k];
             let friction_comp = cfg.friction_comp_viscous_nms_per_rad * motor_rate
                 + cfg.friction_comp_coulomb_nm
                     * (motor_rate / cfg.friction_comp_smoothing_radps).tanh();
             let unsat = friction_comp
                 + cfg.com_kp_nm_per_m * e
-                + cfg.com_ki_nm_per_ms * st.integral_world_ms[k]
+                + cfg.com_ki_nm_per_ms * self.integral_world_ms[k]
                 + cfg.com_kd_nms_per_m * e_rate
                 // The torque that holds a lean: the commanded one; the bias is the model's
                 // error, not a lean of the true CoM.
-                + cfg.lean_feedforward_nm_per_rad * st.com_lean_des_world_rad[k].sin();
+                + cfg.lean_feedforward_nm_per_rad * self.com_lean_des_world_rad[k].sin();
             let lim = cfg.torque_limit_nm;
             torque[k] = unsat.clamp(-lim, lim);
             let sat = unsat.abs() > lim;
             saturated |= sat;
             // Conditional integration: do not wind up into the limit.
             if !sat || unsat.signum() != e.signum() {
-                st.integral_world_ms[k] += e * dt_s;
+                self.integral_world_ms[k] += e * dt_s;
             }
             if cfg.com_ki_nm_per_ms > 0.0 {
                 let i_lim = cfg.com_integral_limit_nm / cfg.com_ki_nm_per_ms;
-                st.integral_world_ms[k] = st.integral_world_ms[k].clamp(-i_lim, i_lim);
+                self.integral_world_ms[k] = self.integral_world_ms[k].clamp(-i_lim, i_lim);
             } else {
-                st.integral_world_ms[k] = 0.0;
+                self.integral_world_ms[k] = 0.0;
             }
         }
+        (torque, saturated)
+    }
 
-        // Yaw PD.
+    /// Yaw PD on the setpoint (held when none is given): the yaw torque and whether it saturated.
+    fn yaw_pd(
+        &mut self,
+        cfg: &BalancerConfig,
+        command: &BalancerCommand,
+        input: &BalancerInput,
+    ) -> (f64, bool) {
         let (yaw_sp, yaw_rate_sp) = match command.yaw_setpoint_rad {
             Some(y) => {
-                st.hold_yaw_rad = y;
+                self.hold_yaw_rad = y;
                 (y, command.yaw_rate_setpoint_radps)
             }
-            None => (st.hold_yaw_rad, 0.0),
+            None => (self.hold_yaw_rad, 0.0),
         };
         let yaw_err = wrap_angle(yaw_sp - input.yaw_rad);
         let yaw_unsat = cfg.yaw_kp_nm_per_rad * yaw_err
             + cfg.yaw_kd_nms_per_rad * (yaw_rate_sp - input.yaw_rate_radps);
         let yaw_torque = yaw_unsat.clamp(-cfg.yaw_torque_limit_nm, cfg.yaw_torque_limit_nm);
-        saturated |= yaw_unsat.abs() > cfg.yaw_torque_limit_nm;
-
-        Ok(BalancerOutput {
-            ball_torque_x_nm: torque[0],
-            ball_torque_y_nm: torque[1],
-            yaw_torque_nm: yaw_torque,
-            com_lean_x_rad: com_lean[0],
-            com_lean_y_rad: com_lean[1],
-            com_lean_des_x_rad: st.com_lean_des_world_rad[0],
-            com_lean_des_y_rad: st.com_lean_des_world_rad[1],
-            mode: st.mode,
-            saturated,
-        })
+        (yaw_torque, yaw_unsat.abs() > cfg.yaw_torque_limit_nm)
     }
 }
 
