@@ -151,6 +151,39 @@ fn naive_law(
     j.transpose() * f + nt * tau0
 }
 
+/// What the benchmarks run on: both arms, their laws at a hand-on-handle pose, and inputs that
+/// vary from call to call (small joint motions about the pose).
+struct Rig<'a> {
+    models: [&'a ArmModel; 2],
+    laws: Vec<ImpedanceLaw>,
+    inputs: Vec<[ImpedanceInput; 2]>,
+}
+
+/// One benchmark: its name, this crate's function and the naive baseline, each called with the
+/// call's index.
+type Bench<'a> = (
+    &'static str,
+    Box<dyn FnMut(usize) + 'a>,
+    Box<dyn FnMut(usize) + 'a>,
+);
+
+/// One row of the table: (name, ours (median, p99), baseline (median, p99)), us.
+type Row<'a> = (&'a str, (f64, f64), (f64, f64));
+
+/// The law's ticks timed one by one.
+struct TickTimes {
+    /// Per tick, both arms, sorted (us).
+    sorted_us: Vec<f64>,
+    /// Heap allocations during those ticks.
+    allocs: usize,
+}
+
+impl TickTimes {
+    fn quantile(&self, x: f64) -> f64 {
+        self.sorted_us[((self.sorted_us.len() as f64 - 1.0) * x) as usize]
+    }
+}
+
 fn main() {
     let arms = match load_arms(Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -162,188 +195,227 @@ fn main() {
             std::process::exit(1);
         }
     };
-    let targets = [
-        Vector3::new(0.30, 0.25, 0.95),
-        Vector3::new(0.30, -0.25, 0.95),
-    ];
-    let models = [&arms.left, &arms.right];
-    let mut laws = Vec::new();
-    let mut states = Vec::new();
-    for (arm, target) in models.iter().zip(targets) {
-        let (q, err) = arm.inverse_kinematics_position(&target, &arm.mid_range(), 200);
-        if err > 1e-6 {
-            eprintln!("cost: IK failed ({err} m)");
+    let rig = Rig::at_handles([&arms.left, &arms.right]);
+    rig.check_naive_law_agrees();
+    let rows = rig.compare_with_baselines(1000, 20);
+    let ticks = rig.time_law_ticks(100_000);
+    print_report(&rows, &ticks, (1000, 20));
+}
+
+impl<'a> Rig<'a> {
+    fn at_handles(models: [&'a ArmModel; 2]) -> Self {
+        let targets = [
+            Vector3::new(0.30, 0.25, 0.95),
+            Vector3::new(0.30, -0.25, 0.95),
+        ];
+        let mut laws = Vec::new();
+        let mut states = Vec::new();
+        for (arm, target) in models.iter().zip(targets) {
+            let (q, err) = arm.inverse_kinematics_position(&target, &arm.mid_range(), 200);
+            if err > 1e-6 {
+                eprintln!("cost: IK failed ({err} m)");
+                std::process::exit(1);
+            }
+            let cfg = ImpedanceLawConfig {
+                posture_rad: Some(q.into()),
+                ..ImpedanceLawConfig::default()
+            };
+            laws.push(ImpedanceLaw::new((*arm).clone(), cfg).expect("law"));
+            states.push((q, target));
+        }
+        let inputs = (0..256)
+            .map(|i| {
+                let s = (i as f64 * 0.37).sin();
+                std::array::from_fn(|a| {
+                    let (q, target) = states[a];
+                    let mut inp = ImpedanceInput::hold(
+                        q + JointVector::from_element(0.01 * s),
+                        JointVector::from_element(0.2 * (i as f64 * 0.11).cos()),
+                        target,
+                        9.81,
+                    );
+                    inp.target_vel_mps = Vector3::new(0.05 * s, 0.0, 0.0);
+                    inp
+                })
+            })
+            .collect();
+        Self {
+            models,
+            laws,
+            inputs,
+        }
+    }
+
+    fn input(&self, i: usize, a: usize) -> &ImpedanceInput {
+        &self.inputs[i % self.inputs.len()][a]
+    }
+
+    /// The naive law must compute the same torques (exits if not).
+    fn check_naive_law_agrees(&self) {
+        let mut worst = 0.0f64;
+        for inp in self.inputs.iter().take(32) {
+            for a in 0..2 {
+                let law = &self.laws[a];
+                let o = law.torque(&inp[a]).expect("law");
+                let naive = naive_law(self.models[a], law.config(), law.posture(), &inp[a]);
+                if o.saturated.iter().any(|x| *x) || o.limit_active.iter().any(|x| *x) {
+                    continue;
+                }
+                worst = worst.max((o.torque_nm - naive).amax());
+            }
+        }
+        if worst > 1e-6 {
+            eprintln!("cost: the naive law disagrees with the library by {worst:.3e} N m");
             std::process::exit(1);
         }
-        let cfg = ImpedanceLawConfig {
-            posture_rad: Some(q.into()),
-            ..ImpedanceLawConfig::default()
-        };
-        laws.push(ImpedanceLaw::new((*arm).clone(), cfg).expect("law"));
-        states.push((q, target));
+        println!("naive and library Eq. 4 torques agree to {worst:.1e} N m");
     }
-    // Inputs that vary from call to call (small joint motions about the pose).
-    let n_inputs = 256;
-    let inputs: Vec<[ImpedanceInput; 2]> = (0..n_inputs)
-        .map(|i| {
-            let s = (i as f64 * 0.37).sin();
-            std::array::from_fn(|a| {
-                let (q, target) = states[a];
-                let mut inp = ImpedanceInput::hold(
-                    q + JointVector::from_element(0.01 * s),
-                    JointVector::from_element(0.2 * (i as f64 * 0.11).cos()),
-                    target,
-                    9.81,
-                );
-                inp.target_vel_mps = Vector3::new(0.05 * s, 0.0, 0.0);
-                inp
-            })
-        })
-        .collect();
 
-    // The naive law must compute the same torques.
-    let mut worst = 0.0f64;
-    for inp in inputs.iter().take(32) {
-        for a in 0..2 {
-            let o = laws[a].torque(&inp[a]).expect("law");
-            let naive = naive_law(models[a], laws[a].config(), laws[a].posture(), &inp[a]);
-            if o.saturated.iter().any(|x| *x) || o.limit_active.iter().any(|x| *x) {
-                continue;
-            }
-            worst = worst.max((o.torque_nm - naive).amax());
-        }
-    }
-    if worst > 1e-6 {
-        eprintln!("cost: the naive law disagrees with the library by {worst:.3e} N m");
-        std::process::exit(1);
-    }
-    println!("naive and library Eq. 4 torques agree to {worst:.1e} N m");
-
-    let (batches, per) = (1000, 20);
-    let q_of = |i: usize, a: usize| inputs[i % n_inputs][a].q_rad;
-    let qd_of = |i: usize, a: usize| inputs[i % n_inputs][a].qd_radps;
-    let base = BaseMotion::upright(9.81);
-    let qdd = JointVector::from_element(0.5);
-    type Bench<'a> = (
-        &'static str,
-        Box<dyn FnMut(usize) + 'a>,
-        Box<dyn FnMut(usize) + 'a>,
-    );
-    let mut benches: Vec<Bench> = vec![
+    fn kinematics_bench(&self) -> Bench<'_> {
         (
             "FK + Jacobian",
             Box::new(|i| {
                 for a in 0..2 {
-                    black_box(models[a].kinematics(&q_of(i, a)).tool_jacobian());
+                    black_box(
+                        self.models[a]
+                            .kinematics(&self.input(i, a).q_rad)
+                            .tool_jacobian(),
+                    );
                 }
             }),
             Box::new(|i| {
                 for a in 0..2 {
-                    black_box(jacobian_fd(models[a], &q_of(i, a)));
+                    black_box(jacobian_fd(self.models[a], &self.input(i, a).q_rad));
                 }
             }),
-        ),
+        )
+    }
+
+    fn mass_matrix_bench(&self) -> Bench<'_> {
         (
             "M(q) (incl. FK)",
             Box::new(|i| {
                 for a in 0..2 {
-                    let k = models[a].kinematics(&q_of(i, a));
-                    black_box(models[a].mass_matrix(&k));
+                    let k = self.models[a].kinematics(&self.input(i, a).q_rad);
+                    black_box(self.models[a].mass_matrix(&k));
                 }
             }),
             Box::new(|i| {
                 for a in 0..2 {
-                    black_box(mass_matrix_by_rnea(models[a], &q_of(i, a)));
+                    black_box(mass_matrix_by_rnea(self.models[a], &self.input(i, a).q_rad));
                 }
             }),
-        ),
+        )
+    }
+
+    fn inverse_dynamics_bench(&self) -> Bench<'_> {
+        let base = BaseMotion::upright(9.81);
+        let qdd = JointVector::from_element(0.5);
         (
             "inverse dynamics (incl. FK)",
-            Box::new(|i| {
+            Box::new(move |i| {
                 for a in 0..2 {
-                    let k = models[a].kinematics(&q_of(i, a));
-                    black_box(models[a].inverse_dynamics(
+                    let inp = self.input(i, a);
+                    let k = self.models[a].kinematics(&inp.q_rad);
+                    black_box(self.models[a].inverse_dynamics(
                         &k,
-                        &qd_of(i, a),
+                        &inp.qd_radps,
                         &qdd,
                         &base,
                         &Wrench::ZERO,
                     ));
                 }
             }),
-            Box::new(|i| {
+            Box::new(move |i| {
                 for a in 0..2 {
-                    let k = models[a].kinematics(&q_of(i, a));
-                    let m = models[a].mass_matrix(&k);
-                    black_box(m * qdd + models[a].bias_torque(&k, &qd_of(i, a), &base));
+                    let inp = self.input(i, a);
+                    let k = self.models[a].kinematics(&inp.q_rad);
+                    let m = self.models[a].mass_matrix(&k);
+                    black_box(m * qdd + self.models[a].bias_torque(&k, &inp.qd_radps, &base));
                 }
             }),
-        ),
+        )
+    }
+
+    fn law_bench(&self) -> Bench<'_> {
         (
             "Eq. 4 law",
             Box::new(|i| {
-                let inp = &inputs[i % n_inputs];
                 for a in 0..2 {
-                    black_box(laws[a].torque(&inp[a]).expect("law"));
+                    black_box(self.laws[a].torque(self.input(i, a)).expect("law"));
                 }
             }),
             Box::new(|i| {
-                let inp = &inputs[i % n_inputs];
                 for a in 0..2 {
+                    let law = &self.laws[a];
                     black_box(naive_law(
-                        models[a],
-                        laws[a].config(),
-                        laws[a].posture(),
-                        &inp[a],
+                        self.models[a],
+                        law.config(),
+                        law.posture(),
+                        self.input(i, a),
                     ));
                 }
             }),
-        ),
-    ];
-    // Three rounds, ours and the baseline alternating; the best median of each is kept (the
-    // machine is shared: a round that was preempted only loses).
-    // (name, ours (median, p99), baseline (median, p99))
-    type Row<'a> = (&'a str, (f64, f64), (f64, f64));
-    let mut rows: Vec<Row> = benches
-        .iter()
-        .map(|b| (b.0, (f64::INFINITY, 0.0), (f64::INFINITY, 0.0)))
-        .collect();
-    for _ in 0..3 {
-        for (row, (_, ours, naive)) in rows.iter_mut().zip(benches.iter_mut()) {
-            let o = time_per_call(batches, per, ours);
-            let n = time_per_call(batches, per, naive);
-            if o.0 < row.1.0 {
-                row.1 = o;
-            }
-            if n.0 < row.2.0 {
-                row.2 = n;
-            }
-        }
+        )
     }
 
-    // The law: every tick timed on its own for the p99 (a tick is long enough to time), heap
-    // allocations counted after a warm-up.
-    for i in 0..1000 {
-        for a in 0..2 {
-            black_box(laws[a].torque(&inputs[i % n_inputs][a]).expect("law"));
+    /// Three rounds, ours and the baseline alternating; the best median of each is kept (the
+    /// machine is shared: a round that was preempted only loses).
+    fn compare_with_baselines(&self, batches: usize, per: usize) -> Vec<Row<'static>> {
+        let mut benches = [
+            self.kinematics_bench(),
+            self.mass_matrix_bench(),
+            self.inverse_dynamics_bench(),
+            self.law_bench(),
+        ];
+        let mut rows: Vec<Row> = benches
+            .iter()
+            .map(|b| (b.0, (f64::INFINITY, 0.0), (f64::INFINITY, 0.0)))
+            .collect();
+        for _ in 0..3 {
+            for (row, (_, ours, naive)) in rows.iter_mut().zip(benches.iter_mut()) {
+                let o = time_per_call(batches, per, ours);
+                let n = time_per_call(batches, per, naive);
+                if o.0 < row.1.0 {
+                    row.1 = o;
+                }
+                if n.0 < row.2.0 {
+                    row.2 = n;
+                }
+            }
+        }
+        rows
+    }
+
+    /// The law: every tick timed on its own for the p99 (a tick is long enough to time), heap
+    /// allocations counted after a warm-up.
+    fn time_law_ticks(&self, ticks: usize) -> TickTimes {
+        let both_arms = |i: usize| {
+            for a in 0..2 {
+                black_box(self.laws[a].torque(self.input(i, a)).expect("law"));
+            }
+        };
+        for i in 0..1000 {
+            both_arms(i);
+        }
+        let mut tick_us: Vec<f64> = Vec::with_capacity(ticks);
+        let allocs_before = ALLOCS.load(Ordering::Relaxed);
+        for i in 0..ticks {
+            let t0 = Instant::now();
+            both_arms(i);
+            tick_us.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+        let allocs = ALLOCS.load(Ordering::Relaxed) - allocs_before;
+        tick_us.sort_by(f64::total_cmp);
+        TickTimes {
+            sorted_us: tick_us,
+            allocs,
         }
     }
-    let ticks = 100_000;
-    let mut tick_us: Vec<f64> = Vec::with_capacity(ticks);
-    let allocs_before = ALLOCS.load(Ordering::Relaxed);
-    for i in 0..ticks {
-        let inp = &inputs[i % n_inputs];
-        let t0 = Instant::now();
-        for a in 0..2 {
-            black_box(laws[a].torque(&inp[a]).expect("law"));
-        }
-        tick_us.push(t0.elapsed().as_secs_f64() * 1e6);
-    }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - allocs_before;
-    tick_us.sort_by(f64::total_cmp);
-    let p = |x: f64| tick_us[((tick_us.len() as f64 - 1.0) * x) as usize];
+}
+
+fn print_report(rows: &[Row], ticks: &TickTimes, (batches, per): (usize, usize)) {
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-
     println!(
         "\nper call, both arms (us): median / p99 of {batches} batches of {per} calls, best of 3 rounds (load average {})",
         load.split_whitespace()
@@ -355,17 +427,19 @@ fn main() {
         "{:<30} {:>16} {:>16} {:>8}",
         "", "this crate", "naive baseline", "ratio"
     );
-    for (name, (m, p99), (bm, bp99)) in &rows {
+    for (name, (m, p99), (bm, bp99)) in rows {
         println!(
             "{name:<30} {m:>7.2} / {p99:>6.2} {bm:>7.2} / {bp99:>6.2} {:>8.2}",
             bm / m
         );
     }
     println!(
-        "\nEq. 4 law, both arms, {ticks} ticks timed one by one: median {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us (target p99 <= 100 us); {allocs} heap allocations in those ticks",
-        p(0.5),
-        p(0.99),
-        p(0.999),
-        p(1.0)
+        "\nEq. 4 law, both arms, {} ticks timed one by one: median {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us (target p99 <= 100 us); {} heap allocations in those ticks",
+        ticks.sorted_us.len(),
+        ticks.quantile(0.5),
+        ticks.quantile(0.99),
+        ticks.quantile(0.999),
+        ticks.quantile(1.0),
+        ticks.allocs
     );
 }

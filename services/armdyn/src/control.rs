@@ -54,9 +54,9 @@
 //! A nominal friction above the true one would make the wrist unstable: estimate it low.
 
 use crate::dynamics::BaseMotion;
-use crate::model::ArmModel;
-use crate::{DOF, JointVector, TaskMatrix, TaskVector};
-use nalgebra::{Cholesky, Const, Matrix3, SymmetricEigen, Vector3};
+use crate::model::{ArmModel, Kinematics};
+use crate::{DOF, JointMatrix, JointVector, TaskJacobian, TaskMatrix, TaskVector};
+use nalgebra::{Cholesky, Const, Matrix3, SMatrix, SymmetricEigen, Vector3};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -327,41 +327,45 @@ impl ImpedanceLaw {
         &self.posture
     }
 
-    /// The joint torques of one tick.
+    /// The joint torques of one tick (Eq. 4): the task-space quantities, the translational
+    /// impedance force, the rotation's damping, the task force, the posture in the null space and
+    /// the joint limits.
     pub fn torque(&self, inp: &ImpedanceInput) -> Result<ImpedanceOutput, ControlError> {
-        let nf = |field| Err(ControlError::NonFinite { field });
-        if !finite(&inp.q_rad) {
-            return nf("q_rad");
-        }
-        if !finite(&inp.qd_radps) {
-            return nf("qd_radps");
-        }
-        if !inp.base.is_finite() {
-            return nf("base");
-        }
-        if !(finite(&inp.target_pos_m)
-            && finite(&inp.target_vel_mps)
-            && finite(&inp.target_acc_mps2))
-        {
-            return nf("target");
-        }
-        if inp.impedance_frame.iter().any(|x| !x.is_finite()) {
-            return nf("impedance_frame");
-        }
-        if inp
-            .target_rot
-            .is_some_and(|r| r.iter().any(|x| !x.is_finite()))
-        {
-            return nf("target_rot");
-        }
-        if let Some(f) = inp.external_force_on_hand_n
-            && !finite(&f)
-        {
-            return nf("external_force_on_hand_n");
-        }
+        check_input(inp)?;
+        let (q, qd) = (&inp.q_rad, &inp.qd_radps);
+        let ts = self.task_space(q, qd, &inp.base)?;
+        let imp = self.impedance_force(inp, &ts);
+        let acc_rot = self.rotation_acceleration(inp, &ts);
+        let task_force = self.task_force(inp, &ts, &imp, acc_rot);
+        let tau_task = ts.j.transpose() * task_force;
+        let tau_null = self.null_space_posture(q, qd, &ts);
+        let (acc_lim, limit_active) = self.limit_acceleration(q, qd);
+        let tau_lim = ts.mass * acc_lim;
+
+        let (torque_nm, saturated) = self.model.clamp_torque(&(tau_task + tau_null + tau_lim));
+        Ok(ImpedanceOutput {
+            torque_nm,
+            saturated,
+            limit_active,
+            hand_pos_m: ts.x,
+            hand_vel_mps: ts.v,
+            impedance_force_n: imp.f_imp,
+            force_limited: imp.force_limited,
+            task_force,
+            lambda_translational_kg: ts.lambda_v,
+        })
+    }
+
+    /// The model's quantities at (q, qd): Jacobian, mass matrix, operational-space inertia, bias,
+    /// and the hand's pose and velocity.
+    fn task_space(
+        &self,
+        q: &JointVector,
+        qd: &JointVector,
+        base: &BaseMotion,
+    ) -> Result<TaskSpace, ControlError> {
         let cfg = &self.config;
         let m = &self.model;
-        let (q, qd) = (&inp.q_rad, &inp.qd_radps);
         let k = m.kinematics(q);
         let j = k.tool_jacobian();
         let mass = m.mass_matrix(&k);
@@ -384,7 +388,7 @@ impl ImpedanceLaw {
             .ok_or(ControlError::Singular {
                 what: "J_v M^-1 J_v^T",
             })?;
-        let h = m.bias_torque(&k, qd, &inp.base);
+        let h = m.bias_torque(&k, qd, base);
         let tau_f = m.friction_torque(qd);
         let bias = h + tau_f;
         let jdqd = k.tool_jdot_qdot(qd);
@@ -392,15 +396,31 @@ impl ImpedanceLaw {
         let x = k.tool_pos_m;
         let v = xd.fixed_rows::<3>(0).into_owned();
         let w = xd.fixed_rows::<3>(3).into_owned();
+        Ok(TaskSpace {
+            k,
+            j,
+            mass,
+            y,
+            lambda,
+            lambda_v,
+            bias,
+            jdqd,
+            x,
+            v,
+            w,
+        })
+    }
 
-        // Translational spring-damper in the impedance frame.
+    /// Translational spring-damper in the impedance frame, force limited per axis.
+    fn impedance_force(&self, inp: &ImpedanceInput, ts: &TaskSpace) -> ImpedanceForce {
+        let cfg = &self.config;
         let r = inp.impedance_frame;
-        let e = r.transpose() * (x - inp.target_pos_m);
-        let ed = r.transpose() * (v - inp.target_vel_mps);
+        let e = r.transpose() * (ts.x - inp.target_pos_m);
+        let ed = r.transpose() * (ts.v - inp.target_vel_mps);
         let kdiag = Vector3::from(cfg.stiffness_n_per_m);
         let mut f_local = match cfg.desired_inertia_kg {
             None => {
-                let sl = sqrt_spd(&(r.transpose() * lambda_v * r));
+                let sl = sqrt_spd(&(r.transpose() * ts.lambda_v * r));
                 let sk = Matrix3::from_diagonal(&kdiag.map(f64::sqrt));
                 let d = (sl * sk + sk * sl) * cfg.damping_ratio;
                 -kdiag.component_mul(&e) - d * ed
@@ -420,48 +440,68 @@ impl ImpedanceLaw {
                 force_limited = true;
             }
         }
-        let f_imp = r * f_local;
+        ImpedanceForce {
+            f_local,
+            f_imp: r * f_local,
+            force_limited,
+        }
+    }
 
-        // Rotation: zero stiffness by default, the angular velocity decays at kappa.
-        let mut acc_rot = -w * cfg.rotational_damping_per_s;
+    /// Rotation: zero stiffness by default, the angular velocity decays at kappa.
+    fn rotation_acceleration(&self, inp: &ImpedanceInput, ts: &TaskSpace) -> Vector3<f64> {
+        let cfg = &self.config;
+        let mut acc_rot = -ts.w * cfg.rotational_damping_per_s;
         if cfg.rotational_stiffness_per_s2 > 0.0
             && let Some(rd) = inp.target_rot
         {
-            let err = nalgebra::Rotation3::from_matrix(&(rd * k.tool_rot.transpose()));
+            let err = nalgebra::Rotation3::from_matrix(&(rd * ts.k.tool_rot.transpose()));
             acc_rot += err.scaled_axis() * cfg.rotational_stiffness_per_s2;
         }
+        acc_rot
+    }
 
+    /// The task-space force: Lambda (xdd_d - Jdot qd) + mu + p + the translational force.
+    fn task_force(
+        &self,
+        inp: &ImpedanceInput,
+        ts: &TaskSpace,
+        imp: &ImpedanceForce,
+        acc_rot: Vector3<f64>,
+    ) -> TaskVector {
         // mu + p: the bias seen in the task space, Lambda J M^-1 (h + tau_f).
-        let mu_p = lambda * (y.transpose() * bias);
-        let task_force = match cfg.desired_inertia_kg {
-            None => {
-                let acc = stack(&inp.target_acc_mps2, &acc_rot) - jdqd;
-                lambda * acc + mu_p + stack(&f_imp, &Vector3::zeros())
-            }
+        let mu_p = ts.lambda * (ts.y.transpose() * ts.bias);
+        let translational = match self.config.desired_inertia_kg {
+            None => imp.f_imp,
             Some(md) => {
                 // The translational force Lambda_v M_d^-1 (F_imp + F_ext_hat) - F_ext_hat closes
                 // the translation to M_d e_dd + D e_d + K e = F_ext + M_d Lambda_v^-1 (F_ext -
                 // F_ext_hat), and vanishes with F_imp + F_ext at rest, so that it never drives
                 // the free rotation (shaping the 6-D acceleration instead would).
+                let r = inp.impedance_frame;
                 let fe = inp.external_force_on_hand_n.unwrap_or_else(Vector3::zeros);
-                let shaped = lambda_v
-                    * (r * (f_local + r.transpose() * fe).component_div(&Vector3::from(md)))
-                    - fe;
-                let acc = stack(&inp.target_acc_mps2, &acc_rot) - jdqd;
-                lambda * acc + mu_p + stack(&shaped, &Vector3::zeros())
+                ts.lambda_v
+                    * (r * (imp.f_local + r.transpose() * fe).component_div(&Vector3::from(md)))
+                    - fe
             }
         };
-        let tau_task = j.transpose() * task_force;
+        let acc = stack(&inp.target_acc_mps2, &acc_rot) - ts.jdqd;
+        ts.lambda * acc + mu_p + stack(&translational, &Vector3::zeros())
+    }
 
-        // Posture in the null space, with the bias's null-space part.
+    /// Posture in the null space, with the bias's null-space part.
+    fn null_space_posture(&self, q: &JointVector, qd: &JointVector, ts: &TaskSpace) -> JointVector {
+        let cfg = &self.config;
         let (wp, zp) = (cfg.posture_frequency_radps, cfg.posture_damping_ratio);
-        let tau0 = mass * ((self.posture - q) * (wp * wp) - qd * (2.0 * zp * wp)) + bias;
-        let tau_null = tau0 - j.transpose() * (lambda * (y.transpose() * tau0));
+        let tau0 = ts.mass * ((self.posture - q) * (wp * wp) - qd * (2.0 * zp * wp)) + ts.bias;
+        tau0 - ts.j.transpose() * (ts.lambda * (ts.y.transpose() * tau0))
+    }
 
-        // Limits, as joint accelerations, unprojected.
+    /// Limits, as joint accelerations (to be applied unprojected), and which joints they hold.
+    fn limit_acceleration(&self, q: &JointVector, qd: &JointVector) -> (JointVector, [bool; DOF]) {
+        let cfg = &self.config;
         let mut acc_lim = JointVector::zeros();
         let mut limit_active = [false; DOF];
-        let lim = &m.limits;
+        let lim = &self.model.limits;
         let (wl, zl) = (cfg.limit_frequency_radps, cfg.limit_damping_ratio);
         for i in 0..DOF {
             let lo = lim.lower_rad[i] + cfg.limit_margin_rad;
@@ -483,19 +523,70 @@ impl ImpedanceLaw {
                 limit_active[i] = true;
             }
         }
-        let tau_lim = mass * acc_lim;
-
-        let (torque_nm, saturated) = m.clamp_torque(&(tau_task + tau_null + tau_lim));
-        Ok(ImpedanceOutput {
-            torque_nm,
-            saturated,
-            limit_active,
-            hand_pos_m: x,
-            hand_vel_mps: v,
-            impedance_force_n: f_imp,
-            force_limited,
-            task_force,
-            lambda_translational_kg: lambda_v,
-        })
+        (acc_lim, limit_active)
     }
+}
+
+/// Checks that every input is finite, naming the first that is not.
+fn check_input(inp: &ImpedanceInput) -> Result<(), ControlError> {
+    let nf = |field| Err(ControlError::NonFinite { field });
+    if !finite(&inp.q_rad) {
+        return nf("q_rad");
+    }
+    if !finite(&inp.qd_radps) {
+        return nf("qd_radps");
+    }
+    if !inp.base.is_finite() {
+        return nf("base");
+    }
+    if !(finite(&inp.target_pos_m) && finite(&inp.target_vel_mps) && finite(&inp.target_acc_mps2)) {
+        return nf("target");
+    }
+    if inp.impedance_frame.iter().any(|x| !x.is_finite()) {
+        return nf("impedance_frame");
+    }
+    if inp
+        .target_rot
+        .is_some_and(|r| r.iter().any(|x| !x.is_finite()))
+    {
+        return nf("target_rot");
+    }
+    if let Some(f) = inp.external_force_on_hand_n
+        && !finite(&f)
+    {
+        return nf("external_force_on_hand_n");
+    }
+    Ok(())
+}
+
+/// The nominal model's quantities at one tick's state.
+struct TaskSpace {
+    k: Kinematics,
+    /// Tool Jacobian [linear; angular].
+    j: TaskJacobian,
+    /// Mass matrix M.
+    mass: JointMatrix,
+    /// M^-1 J^T.
+    y: SMatrix<f64, DOF, 6>,
+    /// Lambda = (J M^-1 J^T)^-1 (regularised).
+    lambda: TaskMatrix,
+    /// Lambda_v = (J_v M^-1 J_v^T)^-1.
+    lambda_v: Matrix3<f64>,
+    /// h + tau_f (Coriolis, gravity, base motion and friction).
+    bias: JointVector,
+    /// Jdot qd.
+    jdqd: TaskVector,
+    /// Hand position, linear and angular velocity.
+    x: Vector3<f64>,
+    v: Vector3<f64>,
+    w: Vector3<f64>,
+}
+
+/// The translational impedance force.
+struct ImpedanceForce {
+    /// In the impedance frame, after the force limit.
+    f_local: Vector3<f64>,
+    /// In {A}.
+    f_imp: Vector3<f64>,
+    force_limited: bool,
 }

@@ -179,7 +179,7 @@ pub struct LinkDescription {
 }
 
 /// Joint limits and friction of a revolute joint, once checked.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub(crate) struct RevoluteFigures {
     pub lower_rad: f64,
     pub upper_rad: f64,
@@ -279,6 +279,15 @@ impl ArmDescription {
                 format!("{} must be finite and > 0", self.coulomb_smoothing_radps),
             ));
         }
+        self.validate_links()?;
+        self.validate_joints()?;
+        let order = self.chain_order()?;
+        self.validate_chain_covers_all(&order)?;
+        Ok(order)
+    }
+
+    /// Each link: a unique name, a positive mass, a finite CoM and a physical inertia.
+    fn validate_links(&self) -> Result<(), Invalid> {
         for (i, l) in self.links.iter().enumerate() {
             if self.links[..i].iter().any(|o| o.name == l.name) {
                 return Err(invalid(
@@ -317,6 +326,12 @@ impl ArmDescription {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// Each joint: a unique name, a finite origin, a revolute axis and figures (none on a fixed
+    /// joint), and a described child link.
+    fn validate_joints(&self) -> Result<(), Invalid> {
         for (i, j) in self.joints.iter().enumerate() {
             if self.joints[..i].iter().any(|o| o.name == j.name) {
                 return Err(invalid(
@@ -366,7 +381,11 @@ impl ArmDescription {
                 ));
             }
         }
-        // Walk the chain from the base.
+        Ok(())
+    }
+
+    /// Walks the chain from the base to the tool: the joint indices in chain order.
+    fn chain_order(&self) -> Result<Vec<usize>, Invalid> {
         let mut order = Vec::with_capacity(self.joints.len());
         let mut at = self.base_link.as_str();
         while at != self.tool_link {
@@ -399,6 +418,11 @@ impl ArmDescription {
             order.push(i);
             at = j.child.as_str();
         }
+        Ok(order)
+    }
+
+    /// Every joint and link is on the chain, which has [`DOF`] revolute joints.
+    fn validate_chain_covers_all(&self, order: &[usize]) -> Result<(), Invalid> {
         if let Some(i) = (0..self.joints.len()).find(|i| !order.contains(i)) {
             return Err(invalid(
                 Location::Joint(i, "parent"),
@@ -428,7 +452,7 @@ impl ArmDescription {
                 format!("the chain has {revolute} revolute joints; this model needs {DOF}"),
             ));
         }
-        Ok(order)
+        Ok(())
     }
 
     /// The mirror image about the sagittal x-z plane (y -> -y), as a right-handed description.

@@ -3,7 +3,7 @@
 //! joint limits and friction; and its kinematics: link poses, the tool Jacobian and J-dot q-dot.
 
 use crate::description::{
-    ArmDescription, Invalid, JointKind, Mount, mirror_name, mirror_y, rpy_matrix,
+    ArmDescription, Invalid, JointKind, Mount, RevoluteFigures, mirror_name, mirror_y, rpy_matrix,
 };
 use crate::{DOF, JointVector, TaskJacobian, TaskVector};
 use nalgebra::{Matrix3, Vector3};
@@ -130,21 +130,24 @@ fn axis_rotation(a: &Vector3<f64>, q: f64) -> Matrix3<f64> {
     Matrix3::identity() + k * s + k * k * (1.0 - c)
 }
 
+/// The rigid body of the named link (none described: a massless one).
+fn link_body(d: &ArmDescription, name: &str) -> RigidBody {
+    d.links
+        .iter()
+        .find(|l| l.name == name)
+        .map(|l| RigidBody {
+            mass_kg: l.mass_kg,
+            com_m: Vector3::from(l.com_m),
+            inertia_com_kgm2: l.inertia_kgm2.matrix(),
+        })
+        .unwrap_or(RigidBody::ZERO)
+}
+
 impl ArmModel {
     /// Builds the model of a checked description (`description.validate()` is run again here).
     pub fn new(d: &ArmDescription, mount: &Mount) -> Result<Self, Invalid> {
         let order = d.validate()?;
-        let link = |name: &str| {
-            d.links
-                .iter()
-                .find(|l| l.name == name)
-                .map(|l| RigidBody {
-                    mass_kg: l.mass_kg,
-                    com_m: Vector3::from(l.com_m),
-                    inertia_com_kgm2: l.inertia_kgm2.matrix(),
-                })
-                .unwrap_or(RigidBody::ZERO)
-        };
+        let link = |name: &str| link_body(d, name);
         let mut bodies = [Body {
             origin_rot: Matrix3::identity(),
             origin_pos_m: Vector3::zeros(),
@@ -152,12 +155,7 @@ impl ArmModel {
             inertia: RigidBody::ZERO,
         }; DOF];
         let mut mounted = RigidBody::ZERO;
-        let mut lower = JointVector::zeros();
-        let mut upper = JointVector::zeros();
-        let mut effort = JointVector::zeros();
-        let mut velocity = JointVector::zeros();
-        let mut viscous = JointVector::zeros();
-        let mut coulomb = JointVector::zeros();
+        let mut figures = [RevoluteFigures::default(); DOF];
         let mut joint_names = Vec::with_capacity(DOF);
         // Frame of the link last reached, in the frame of the current body (None: the base {A}).
         let mut acc_rot = Matrix3::identity();
@@ -189,12 +187,7 @@ impl ArmModel {
                         axis: Vector3::from(j.axis).normalize(),
                         inertia: link(&j.child),
                     };
-                    lower[b] = f.lower_rad;
-                    upper[b] = f.upper_rad;
-                    effort[b] = f.effort_nm;
-                    velocity[b] = f.velocity_radps;
-                    viscous[b] = f.damping_nms_per_rad;
-                    coulomb[b] = f.friction_nm;
+                    figures[b] = f;
                     joint_names.push(j.name.clone());
                     acc_rot = Matrix3::identity();
                     acc_pos = Vector3::zeros();
@@ -202,20 +195,22 @@ impl ArmModel {
                 }
             }
         }
+        let per_joint =
+            |figure: fn(&RevoluteFigures) -> f64| JointVector::from_fn(|b, _| figure(&figures[b]));
         Ok(Self {
             bodies,
             mounted,
             tool_rot: acc_rot,
             tool_pos_m: acc_pos,
             limits: JointLimits {
-                lower_rad: lower,
-                upper_rad: upper,
-                effort_nm: effort,
-                velocity_radps: velocity,
+                lower_rad: per_joint(|f| f.lower_rad),
+                upper_rad: per_joint(|f| f.upper_rad),
+                effort_nm: per_joint(|f| f.effort_nm),
+                velocity_radps: per_joint(|f| f.velocity_radps),
             },
             friction: JointFriction {
-                viscous_nms_per_rad: viscous,
-                coulomb_nm: coulomb,
+                viscous_nms_per_rad: per_joint(|f| f.damping_nms_per_rad),
+                coulomb_nm: per_joint(|f| f.friction_nm),
                 smoothing_radps: d.coulomb_smoothing_radps,
             },
             joint_names,
