@@ -425,136 +425,170 @@ fn run() -> Result<(), String> {
     }
     let mut rows = vec![];
     for (n, file) in files.iter().enumerate() {
-        let run_dir = file.parent().unwrap_or(Path::new("."));
-        let chair = args.chair.clone().unwrap_or_else(|| {
-            let measured = run_dir.join("chair_measured.toml");
-            if measured.is_file() {
-                measured
-            } else {
-                PathBuf::from("config/chair.toml")
-            }
-        });
-        let (_, mut wcfg) = wrench::config::load(Some(&args.robot), Some(&chair), 500.0)
-            .map_err(|e| e.to_string())?;
-        wcfg.window = 1;
-        let cfg = EkfConfig {
-            geometry: wcfg.geometry,
-            ..cfg
-        };
-        let rec = match load(file) {
-            Ok(r) => r,
-            Err(e) => {
-                // An invalid run (a service hung) is no figure of the filter: said, not counted.
-                println!("skipped: {e}");
-                continue;
-            }
-        };
-        let trace = replay(
-            &rec,
-            cfg,
-            wcfg,
-            args.truth_input,
-            (args.arm_lead_ms * 1e6) as i64,
-        );
-        if let Some(path) = &args.csv {
-            let p = path.with_extension(format!("{n}.csv"));
-            let mut w = std::io::BufWriter::new(
-                std::fs::File::create(&p).map_err(|e| format!("{}: {e}", p.display()))?,
-            );
-            let _ = writeln!(
-                w,
-                "t,m,sigma,fc,taus,px,inertia,excited,m_upd,gx,gt,zv,zw,m_std,fc_std,za"
-            );
-            for (t, e, g, z, za) in &trace.points {
-                let _ = writeln!(
-                    w,
-                    "{t:.2},{:.3},{:.3},{:.3},{:.3},{:.4},{:.3},{},{},{:.4},{:.4},{:.5},{:.5},{:.3},{:.3},{za:.5}",
-                    e.physical.mass_kg,
-                    e.physical.sigma_v_nspm,
-                    e.coulomb[0],
-                    e.coulomb[1],
-                    e.physical.com_x_m,
-                    e.physical.inertia_com_kgm2,
-                    e.gate.excited as u8,
-                    e.gate.phi_updated[0] as u8,
-                    g.force_x_n,
-                    g.torque_z_nm,
-                    z.v_mps,
-                    z.omega_radps,
-                    e.phi_std[0],
-                    e.coulomb_std[0],
-                );
-            }
+        if let Some(row) = replay_file(&args, cfg, n, file)? {
+            rows.push(row);
         }
-        let m_hat: Vec<(f64, f64)> = trace
-            .points
-            .iter()
-            .map(|(t, e, ..)| (*t, e.physical.mass_kg))
-            .collect();
-        let ev = first_edge(&rec.cmd.iter().map(|c| (c.0, c.1)).collect::<Vec<_>>());
-        let ew = first_edge(&rec.cmd.iter().map(|c| (c.0, c.2)).collect::<Vec<_>>());
-        let first_motion = match (ev, ew) {
-            (Some(a), Some(b)) => a.min(b),
-            (a, b) => a.or(b).unwrap_or(0.0),
-        };
-        let (m_est, err, conv) = mass_figures(&m_hat, first_motion, rec.end_s, rec.m_true);
-        let (_, rec_err, rec_conv) = mass_figures(&rec.params, first_motion, rec.end_s, rec.m_true);
-        // Fidelity: with the recorded run's own config the replay retraces chair/params.
-        let mut dev = 0.0_f64;
-        let mut j = 0;
-        for (t, m) in &rec.params {
-            while j + 1 < m_hat.len() && m_hat[j].0 < *t - 1e-6 {
-                j += 1;
-            }
-            if let Some((s, r)) = m_hat.get(j)
-                && (s - t).abs() < 1e-6
-            {
-                dev = dev.max((r - m).abs());
-            }
-        }
-        let name = run_dir
-            .file_name()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default();
-        let mut line = format!(
-            "{name:22} m {:6.1} est {m_est:6.1}  err {err:5.2} %  conv {:>6}  | recorded err {rec_err:5.2} % conv {:>6}  |dev| {dev:5.2}",
-            rec.m_true,
-            fmt_conv(conv),
-            fmt_conv(rec_conv),
-        );
-        if args.samples {
-            let at = |tq: f64| {
-                m_hat
-                    .iter()
-                    .min_by(|a, b| (a.0 - tq).abs().total_cmp(&(b.0 - tq).abs()))
-                    .map_or(f64::NAN, |x| x.1)
-            };
-            let s: Vec<String> = [1.9, 3.0, 4.0, 6.0, 12.0, 14.0, 18.0, 22.0, 24.0]
-                .iter()
-                .map(|&t| format!("{:.1}", at(t)))
-                .collect();
-            line += &format!("  m@1.9,3,4,6,12,14,18,22,24 [{}]", s.join(", "));
-        }
-        println!("{line}");
-        rows.push((err, conv));
     }
     if rows.len() > 1 {
-        let errs: Vec<f64> = rows.iter().map(|r| r.0).collect();
-        let convs: Vec<f64> = rows.iter().map(|r| r.1).collect();
-        let failed = rows
-            .iter()
-            .filter(|r| !r.0.is_finite() || !r.1.is_finite())
-            .count();
-        println!(
-            "{} runs: mass_err_pct median {:.2} p90 {:.2} | mass_conv_s median {} p90 {} | failed {failed}",
-            rows.len(),
-            quantile_with_failures(&errs, 0.5),
-            quantile_with_failures(&errs, 0.9),
-            fmt_conv(quantile_with_failures(&convs, 0.5)),
-            fmt_conv(quantile_with_failures(&convs, 0.9)),
+        print_summary(&rows);
+    }
+    Ok(())
+}
+
+/// Replays one recording and prints its line; its (mass error %, convergence s), or None when
+/// the run is invalid (said, not counted).
+fn replay_file(
+    args: &Args,
+    cfg: EkfConfig,
+    n: usize,
+    file: &Path,
+) -> Result<Option<(f64, f64)>, String> {
+    let run_dir = file.parent().unwrap_or(Path::new("."));
+    let chair = args.chair.clone().unwrap_or_else(|| {
+        let measured = run_dir.join("chair_measured.toml");
+        if measured.is_file() {
+            measured
+        } else {
+            PathBuf::from("config/chair.toml")
+        }
+    });
+    let (_, mut wcfg) =
+        wrench::config::load(Some(&args.robot), Some(&chair), 500.0).map_err(|e| e.to_string())?;
+    wcfg.window = 1;
+    let cfg = EkfConfig {
+        geometry: wcfg.geometry,
+        ..cfg
+    };
+    let rec = match load(file) {
+        Ok(r) => r,
+        Err(e) => {
+            // An invalid run (a service hung) is no figure of the filter: said, not counted.
+            println!("skipped: {e}");
+            return Ok(None);
+        }
+    };
+    let trace = replay(
+        &rec,
+        cfg,
+        wcfg,
+        args.truth_input,
+        (args.arm_lead_ms * 1e6) as i64,
+    );
+    if let Some(path) = &args.csv {
+        write_csv(&path.with_extension(format!("{n}.csv")), &trace)?;
+    }
+    let m_hat: Vec<(f64, f64)> = trace
+        .points
+        .iter()
+        .map(|(t, e, ..)| (*t, e.physical.mass_kg))
+        .collect();
+    let ev = first_edge(&rec.cmd.iter().map(|c| (c.0, c.1)).collect::<Vec<_>>());
+    let ew = first_edge(&rec.cmd.iter().map(|c| (c.0, c.2)).collect::<Vec<_>>());
+    let first_motion = match (ev, ew) {
+        (Some(a), Some(b)) => a.min(b),
+        (a, b) => a.or(b).unwrap_or(0.0),
+    };
+    let (m_est, err, conv) = mass_figures(&m_hat, first_motion, rec.end_s, rec.m_true);
+    let (_, rec_err, rec_conv) = mass_figures(&rec.params, first_motion, rec.end_s, rec.m_true);
+    let dev = deviation_from_recorded(&rec.params, &m_hat);
+    let name = run_dir
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let mut line = format!(
+        "{name:22} m {:6.1} est {m_est:6.1}  err {err:5.2} %  conv {:>6}  | recorded err {rec_err:5.2} % conv {:>6}  |dev| {dev:5.2}",
+        rec.m_true,
+        fmt_conv(conv),
+        fmt_conv(rec_conv),
+    );
+    if args.samples {
+        line += &mass_samples(&m_hat);
+    }
+    println!("{line}");
+    Ok(Some((err, conv)))
+}
+
+/// The replay's estimate per tick, one CSV row each.
+fn write_csv(p: &Path, trace: &Trace) -> Result<(), String> {
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?,
+    );
+    let _ = writeln!(
+        w,
+        "t,m,sigma,fc,taus,px,inertia,excited,m_upd,gx,gt,zv,zw,m_std,fc_std,za"
+    );
+    for (t, e, g, z, za) in &trace.points {
+        let _ = writeln!(
+            w,
+            "{t:.2},{:.3},{:.3},{:.3},{:.3},{:.4},{:.3},{},{},{:.4},{:.4},{:.5},{:.5},{:.3},{:.3},{za:.5}",
+            e.physical.mass_kg,
+            e.physical.sigma_v_nspm,
+            e.coulomb[0],
+            e.coulomb[1],
+            e.physical.com_x_m,
+            e.physical.inertia_com_kgm2,
+            e.gate.excited as u8,
+            e.gate.phi_updated[0] as u8,
+            g.force_x_n,
+            g.torque_z_nm,
+            z.v_mps,
+            z.omega_radps,
+            e.phi_std[0],
+            e.coulomb_std[0],
         );
     }
     Ok(())
+}
+
+/// Fidelity: with the recorded run's own config the replay retraces chair/params; the largest
+/// |replayed - recorded| mass at the recorded samples, kg.
+fn deviation_from_recorded(recorded: &[(f64, f64)], m_hat: &[(f64, f64)]) -> f64 {
+    let mut dev = 0.0_f64;
+    let mut j = 0;
+    for (t, m) in recorded {
+        while j + 1 < m_hat.len() && m_hat[j].0 < *t - 1e-6 {
+            j += 1;
+        }
+        if let Some((s, r)) = m_hat.get(j)
+            && (s - t).abs() < 1e-6
+        {
+            dev = dev.max((r - m).abs());
+        }
+    }
+    dev
+}
+
+/// The mass estimate at a few times, for the line.
+fn mass_samples(m_hat: &[(f64, f64)]) -> String {
+    let at = |tq: f64| {
+        m_hat
+            .iter()
+            .min_by(|a, b| (a.0 - tq).abs().total_cmp(&(b.0 - tq).abs()))
+            .map_or(f64::NAN, |x| x.1)
+    };
+    let s: Vec<String> = [1.9, 3.0, 4.0, 6.0, 12.0, 14.0, 18.0, 22.0, 24.0]
+        .iter()
+        .map(|&t| format!("{:.1}", at(t)))
+        .collect();
+    format!("  m@1.9,3,4,6,12,14,18,22,24 [{}]", s.join(", "))
+}
+
+/// Median and p90 over the runs (a failed figure counts as the worst).
+fn print_summary(rows: &[(f64, f64)]) {
+    let errs: Vec<f64> = rows.iter().map(|r| r.0).collect();
+    let convs: Vec<f64> = rows.iter().map(|r| r.1).collect();
+    let failed = rows
+        .iter()
+        .filter(|r| !r.0.is_finite() || !r.1.is_finite())
+        .count();
+    println!(
+        "{} runs: mass_err_pct median {:.2} p90 {:.2} | mass_conv_s median {} p90 {} | failed {failed}",
+        rows.len(),
+        quantile_with_failures(&errs, 0.5),
+        quantile_with_failures(&errs, 0.9),
+        fmt_conv(quantile_with_failures(&convs, 0.5)),
+        fmt_conv(quantile_with_failures(&convs, 0.9)),
+    );
 }
 
 fn fmt_conv(c: f64) -> String {

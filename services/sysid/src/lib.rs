@@ -456,8 +456,18 @@ impl EkfConfig {
         (n.max(1) - 1) as f64 / 2.0
     }
 
+    /// Checks every value, group by group; the first bad one is named.
     pub fn validate(&self) -> Result<(), SysidError> {
         self.geometry.validate()?;
+        self.validate_filter()?;
+        self.validate_friction_model()?;
+        self.validate_improved_overrides()?;
+        self.validate_mass_and_breakaway()?;
+        self.validate_gating()
+    }
+
+    /// The EKF's initial state, its noise and the moving-average windows.
+    fn validate_filter(&self) -> Result<(), SysidError> {
         finite("initial_phi", &self.initial_phi)?;
         for s in self
             .initial_phi_std
@@ -486,6 +496,11 @@ impl EkfConfig {
                 });
             }
         }
+        Ok(())
+    }
+
+    /// The friction model of the paper and the improved EKF.
+    fn validate_friction_model(&self) -> Result<(), SysidError> {
         non_negative("rolling_resistance_coeff", self.rolling_resistance_coeff)?;
         positive("rolling_smoothing_mps", self.rolling_smoothing_mps)?;
         non_negative("scrub_torque_nm", self.scrub_torque_nm)?;
@@ -501,6 +516,11 @@ impl EkfConfig {
         }
         positive("yaw_viscous_initial_std", self.yaw_viscous_initial_std)?;
         non_negative("forward_min_speed_mps", self.forward_min_speed_mps)?;
+        Ok(())
+    }
+
+    /// The improved EKF's overrides of the windows and noise.
+    fn validate_improved_overrides(&self) -> Result<(), SysidError> {
         let o = &self.improved;
         for (what, n) in [
             ("improved.gamma_window", o.gamma_window),
@@ -520,6 +540,11 @@ impl EkfConfig {
         for s in o.measurement_std.iter().flatten() {
             positive("improved.measurement_std", *s)?;
         }
+        Ok(())
+    }
+
+    /// The online mass estimate and the breakaway (Coulomb) states.
+    fn validate_mass_and_breakaway(&self) -> Result<(), SysidError> {
         non_negative("mass_min_accel_mps2", self.mass_min_accel_mps2)?;
         positive("breakaway_speed_mps", self.breakaway_speed_mps)?;
         positive("breakaway_initial_std", self.breakaway_initial_std)?;
@@ -540,6 +565,11 @@ impl EkfConfig {
         {
             positive("coulomb_initial_std / coulomb_smoothing", *v)?;
         }
+        Ok(())
+    }
+
+    /// The excitation gating of the updates.
+    fn validate_gating(&self) -> Result<(), SysidError> {
         let g = &self.gating;
         for (what, v) in [
             ("gating.min_speed_mps", g.min_speed_mps),
@@ -691,43 +721,11 @@ pub fn dynamics_and_jacobian(
     let (v, w) = (x[0], x[1]);
     let phi = Phi([x[2], x[3], x[4], x[5], x[6]]);
     let s = geometry.track_width_m * geometry.track_width_m / 4.0;
-    let th_v = if known.rolling_coeff_g_mps2 != 0.0 {
-        (v / known.rolling_smoothing_mps).tanh()
-    } else {
-        0.0
-    };
-    let th_w = if known.scrub_torque_nm != 0.0 {
-        (w / known.scrub_smoothing_radps).tanh()
-    } else {
-        0.0
-    };
-    let (f_c, tau_s) = (x[COULOMB_FORCE], x[SCRUB_TORQUE]);
-    let [eps_ev, eps_ew] = known.estimated_smoothing;
-    let th_ev = if eps_ev > 0.0 {
-        (v / eps_ev).tanh()
-    } else {
-        0.0
-    };
-    let th_ew = if eps_ew > 0.0 {
-        (w / eps_ew).tanh()
-    } else {
-        0.0
-    };
-    // Breakaway excess F_s exp(-(v/v_s)^2) tanh(v/eps_v) and its derivative in v.
-    let f_s = x[BREAKAWAY_FORCE];
-    let v_s = known.estimated_breakaway_speed_mps;
-    let (st, dst_dv) = if v_s > 0.0 && eps_ev > 0.0 {
-        let e = (-(v / v_s).powi(2)).exp();
-        (
-            e * th_ev,
-            e * ((1.0 - th_ev * th_ev) / eps_ev - 2.0 * v / (v_s * v_s) * th_ev),
-        )
-    } else {
-        (0.0, 0.0)
-    };
+    let sw = FrictionSwitches::at(v, w, known);
+    let (f_c, tau_s, f_s) = (x[COULOMB_FORCE], x[SCRUB_TORQUE], x[BREAKAWAY_FORCE]);
     let coulomb = Vector2::new(
-        known.rolling_coeff_g_mps2 * phi.0[0] * th_v + f_c * th_ev + f_s * st,
-        known.scrub_torque_nm * th_w + tau_s * th_ew,
+        known.rolling_coeff_g_mps2 * phi.0[0] * sw.th_v + f_c * sw.th_ev + f_s * sw.st,
+        known.scrub_torque_nm * sw.th_w + tau_s * sw.th_ew,
     );
     let (sigma_w, viscous) = if known.estimated_yaw_viscous {
         (
@@ -746,47 +744,153 @@ pub fn dynamics_and_jacobian(
             phi1: phi.0[0],
         },
     ))?;
-    let (p2, p5) = (phi.0[1], phi.0[4]);
-    // dr/d[v, omega]
-    let dcoulomb_dv = if known.rolling_coeff_g_mps2 != 0.0 {
-        known.rolling_coeff_g_mps2 * phi.0[0] * (1.0 - th_v * th_v) / known.rolling_smoothing_mps
-    } else {
-        0.0
-    };
-    let dscrub_dw = if known.scrub_torque_nm != 0.0 {
-        known.scrub_torque_nm * (1.0 - th_w * th_w) / known.scrub_smoothing_radps
-    } else {
-        0.0
-    };
-    let dest_dv = if eps_ev > 0.0 {
-        f_c * (1.0 - th_ev * th_ev) / eps_ev + f_s * dst_dv
-    } else {
-        0.0
-    };
-    let dest_dw = if eps_ew > 0.0 {
-        tau_s * (1.0 - th_ew * th_ew) / eps_ew
-    } else {
-        0.0
-    };
-    // dr/d[v, omega]
-    let dr_dqd = Matrix2::new(
-        -p5 - dcoulomb_dv - dest_dv,
-        2.0 * p2 * w,
-        -p2 * w,
-        -p2 * v - sigma_w - dscrub_dw - dest_dw,
-    );
-    // dr/dphi_i and dM/dphi_i
-    let dr_dphi = [
-        Vector2::new(-known.rolling_coeff_g_mps2 * th_v, 0.0),
-        Vector2::new(w * w, -w * v),
-        Vector2::zeros(),
-        Vector2::zeros(),
-        if known.estimated_yaw_viscous {
-            Vector2::new(-v, 0.0)
+    let dr = ResidualJacobian::at(x, &phi, s, sigma_w, &sw, known);
+    let mut f = StateVector::zeros();
+    f[0] = a.x;
+    f[1] = a.y;
+    Ok((f, acceleration_jacobian(&m_inv, a, &dr, w, &sw, known)))
+}
+
+/// The smoothed switches of the friction terms at (v, omega): tanh(v / eps) per term, the
+/// breakaway's exp(-(v/v_s)^2) tanh(v/eps_v) and its derivative in v (0 where disabled).
+#[derive(Debug, Clone, Copy)]
+struct FrictionSwitches {
+    /// Known rolling and scrub terms.
+    th_v: f64,
+    th_w: f64,
+    /// Estimated Coulomb and scrub states.
+    th_ev: f64,
+    th_ew: f64,
+    /// Breakaway excess, per unit F_s, and d/dv of it.
+    st: f64,
+    dst_dv: f64,
+}
+
+impl FrictionSwitches {
+    fn at(v: f64, w: f64, known: &KnownFriction) -> Self {
+        let th_v = if known.rolling_coeff_g_mps2 != 0.0 {
+            (v / known.rolling_smoothing_mps).tanh()
         } else {
-            Vector2::new(-v, -s * w)
-        },
-    ];
+            0.0
+        };
+        let th_w = if known.scrub_torque_nm != 0.0 {
+            (w / known.scrub_smoothing_radps).tanh()
+        } else {
+            0.0
+        };
+        let [eps_ev, eps_ew] = known.estimated_smoothing;
+        let th_ev = if eps_ev > 0.0 {
+            (v / eps_ev).tanh()
+        } else {
+            0.0
+        };
+        let th_ew = if eps_ew > 0.0 {
+            (w / eps_ew).tanh()
+        } else {
+            0.0
+        };
+        // Breakaway excess F_s exp(-(v/v_s)^2) tanh(v/eps_v) and its derivative in v.
+        let v_s = known.estimated_breakaway_speed_mps;
+        let (st, dst_dv) = if v_s > 0.0 && eps_ev > 0.0 {
+            let e = (-(v / v_s).powi(2)).exp();
+            (
+                e * th_ev,
+                e * ((1.0 - th_ev * th_ev) / eps_ev - 2.0 * v / (v_s * v_s) * th_ev),
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        Self {
+            th_v,
+            th_w,
+            th_ev,
+            th_ew,
+            st,
+            dst_dv,
+        }
+    }
+}
+
+/// Derivatives of the residual r = Gamma - C qd - N: by [v, omega], and by each phi_i.
+#[derive(Debug, Clone, Copy)]
+struct ResidualJacobian {
+    dqd: Matrix2<f64>,
+    dphi: [Vector2<f64>; 5],
+}
+
+impl ResidualJacobian {
+    fn at(
+        x: &StateVector,
+        phi: &Phi,
+        s: f64,
+        sigma_w: f64,
+        sw: &FrictionSwitches,
+        known: &KnownFriction,
+    ) -> Self {
+        let (v, w) = (x[0], x[1]);
+        let (f_c, tau_s, f_s) = (x[COULOMB_FORCE], x[SCRUB_TORQUE], x[BREAKAWAY_FORCE]);
+        let [eps_ev, eps_ew] = known.estimated_smoothing;
+        let FrictionSwitches {
+            th_v,
+            th_w,
+            th_ev,
+            th_ew,
+            ..
+        } = *sw;
+        let (p2, p5) = (phi.0[1], phi.0[4]);
+        let dcoulomb_dv = if known.rolling_coeff_g_mps2 != 0.0 {
+            known.rolling_coeff_g_mps2 * phi.0[0] * (1.0 - th_v * th_v)
+                / known.rolling_smoothing_mps
+        } else {
+            0.0
+        };
+        let dscrub_dw = if known.scrub_torque_nm != 0.0 {
+            known.scrub_torque_nm * (1.0 - th_w * th_w) / known.scrub_smoothing_radps
+        } else {
+            0.0
+        };
+        let dest_dv = if eps_ev > 0.0 {
+            f_c * (1.0 - th_ev * th_ev) / eps_ev + f_s * sw.dst_dv
+        } else {
+            0.0
+        };
+        let dest_dw = if eps_ew > 0.0 {
+            tau_s * (1.0 - th_ew * th_ew) / eps_ew
+        } else {
+            0.0
+        };
+        Self {
+            dqd: Matrix2::new(
+                -p5 - dcoulomb_dv - dest_dv,
+                2.0 * p2 * w,
+                -p2 * w,
+                -p2 * v - sigma_w - dscrub_dw - dest_dw,
+            ),
+            dphi: [
+                Vector2::new(-known.rolling_coeff_g_mps2 * th_v, 0.0),
+                Vector2::new(w * w, -w * v),
+                Vector2::zeros(),
+                Vector2::zeros(),
+                if known.estimated_yaw_viscous {
+                    Vector2::new(-v, 0.0)
+                } else {
+                    Vector2::new(-v, -s * w)
+                },
+            ],
+        }
+    }
+}
+
+/// df/dx of the accelerations a = M^-1 r (the rows of v and omega; the parameters' rows are 0).
+fn acceleration_jacobian(
+    m_inv: &Matrix2<f64>,
+    a: Vector2<f64>,
+    dr: &ResidualJacobian,
+    w: f64,
+    sw: &FrictionSwitches,
+    known: &KnownFriction,
+) -> StateMatrix {
+    // dM/dphi_i
     let dm_dphi = [
         Matrix2::new(1.0, 0.0, 0.0, 0.0),
         Matrix2::zeros(),
@@ -794,26 +898,23 @@ pub fn dynamics_and_jacobian(
         Matrix2::new(0.0, 0.0, 0.0, 1.0),
         Matrix2::zeros(),
     ];
-    let mut f = StateVector::zeros();
-    f[0] = a.x;
-    f[1] = a.y;
     let mut jac = StateMatrix::zeros();
-    let da_dqd = m_inv * dr_dqd;
+    let da_dqd = m_inv * dr.dqd;
     jac.fixed_view_mut::<2, 2>(0, 0).copy_from(&da_dqd);
     for i in 0..5 {
         // d(M^-1 r)/dphi = M^-1 (dr/dphi - dM/dphi M^-1 r)
-        let col = m_inv * (dr_dphi[i] - dm_dphi[i] * a);
+        let col = m_inv * (dr.dphi[i] - dm_dphi[i] * a);
         jac[(0, 2 + i)] = col.x;
         jac[(1, 2 + i)] = col.y;
     }
     // d(M^-1 r)/d[F_c, tau_s] = M^-1 dr/d[.], M does not depend on them.
-    let col_fc = m_inv * Vector2::new(-th_ev, 0.0);
-    let col_ts = m_inv * Vector2::new(0.0, -th_ew);
+    let col_fc = m_inv * Vector2::new(-sw.th_ev, 0.0);
+    let col_ts = m_inv * Vector2::new(0.0, -sw.th_ew);
     jac[(0, COULOMB_FORCE)] = col_fc.x;
     jac[(1, COULOMB_FORCE)] = col_fc.y;
     jac[(0, SCRUB_TORQUE)] = col_ts.x;
     jac[(1, SCRUB_TORQUE)] = col_ts.y;
-    let col_fs = m_inv * Vector2::new(-st, 0.0);
+    let col_fs = m_inv * Vector2::new(-sw.st, 0.0);
     jac[(0, BREAKAWAY_FORCE)] = col_fs.x;
     jac[(1, BREAKAWAY_FORCE)] = col_fs.y;
     if known.estimated_yaw_viscous {
@@ -821,7 +922,7 @@ pub fn dynamics_and_jacobian(
         jac[(0, YAW_VISCOUS)] = col_sw.x;
         jac[(1, YAW_VISCOUS)] = col_sw.y;
     }
-    Ok((f, jac))
+    jac
 }
 
 /// States that the inverse-mass coordinates hold per unit mass: sigma_v, F_c, F_s.
