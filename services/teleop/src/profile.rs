@@ -82,6 +82,137 @@ pub struct Profile {
     segments: Vec<Segment>,
 }
 
+/// What is wrong with a segment, before the file's name is added.
+struct SegmentFault {
+    index: usize,
+    field: &'static str,
+    reason: String,
+}
+
+fn fault(index: usize, field: &'static str, reason: String) -> SegmentFault {
+    SegmentFault {
+        index,
+        field,
+        reason,
+    }
+}
+
+/// Segment `i` of the spec on the time line, after the previous one ended at `t` with the command
+/// `current`.
+fn timed_segment(
+    spec: &ProfileSpec,
+    i: usize,
+    t: f64,
+    current: Command,
+) -> Result<Segment, SegmentFault> {
+    let s = &spec.segment[i];
+    let finite = |field: &'static str, v: Option<f64>| match v {
+        Some(x) if !x.is_finite() => Err(fault(i, field, format!("{x} is not finite"))),
+        _ => Ok(()),
+    };
+    finite("t_s", s.t_s)?;
+    finite("duration_s", s.duration_s)?;
+    finite("v_mps", s.v_mps)?;
+    finite("omega_radps", s.omega_radps)?;
+    let start = segment_start(s, i, t)?;
+    let duration = segment_duration(spec, i, start)?;
+    let target = Command::new(
+        s.v_mps.unwrap_or(current.v_mps),
+        s.omega_radps.unwrap_or(current.omega_radps),
+    );
+    check_kind(s, i, duration)?;
+    Ok(Segment {
+        kind: s.kind,
+        start_s: start,
+        end_s: start + duration,
+        from: current,
+        to: target,
+    })
+}
+
+/// Its `t_s`, or where the previous segment ended (`t`).
+fn segment_start(s: &SegmentSpec, i: usize, t: f64) -> Result<f64, SegmentFault> {
+    match s.t_s {
+        Some(ts) if ts < 0.0 => Err(fault(i, "t_s", format!("{ts} s is negative"))),
+        Some(ts) if ts < t - 1e-9 => Err(fault(
+            i,
+            "t_s",
+            format!(
+                "{ts} s is before the end of segment {} at {t} s",
+                i.wrapping_sub(1)
+            ),
+        )),
+        Some(ts) => Ok(ts),
+        None => Ok(t),
+    }
+}
+
+/// Its `duration_s`, or (with `t_s` only) up to the next segment's start.
+fn segment_duration(spec: &ProfileSpec, i: usize, start: f64) -> Result<f64, SegmentFault> {
+    let s = &spec.segment[i];
+    match (s.duration_s, s.t_s) {
+        (Some(d), _) if d < 0.0 => Err(fault(i, "duration_s", format!("{d} s is negative"))),
+        (Some(d), _) => Ok(d),
+        (None, Some(_)) => {
+            // Lasts until the next segment's t_s (which must then exist) or is zero-length.
+            match spec.segment.get(i + 1).map(|n| n.t_s) {
+                Some(Some(next)) if next >= start => Ok(next - start),
+                Some(Some(next)) => Err(fault(
+                    i + 1,
+                    "t_s",
+                    format!("{next} s is before the previous segment's start {start} s"),
+                )),
+                Some(None) => Err(fault(
+                    i,
+                    "duration_s",
+                    "missing (needed when the next segment has no t_s)".into(),
+                )),
+                None => Ok(0.0),
+            }
+        }
+        (None, None) => Err(fault(
+            i,
+            "duration_s",
+            "missing (give duration_s or t_s)".into(),
+        )),
+    }
+}
+
+/// A hold gives no values; a step or ramp gives at least one, a ramp a duration.
+fn check_kind(s: &SegmentSpec, i: usize, duration: f64) -> Result<(), SegmentFault> {
+    match s.kind {
+        SegmentKind::Hold => {
+            if s.v_mps.is_some() {
+                return Err(fault(
+                    i,
+                    "v_mps",
+                    "a hold keeps the current value; use a step".into(),
+                ));
+            }
+            if s.omega_radps.is_some() {
+                return Err(fault(
+                    i,
+                    "omega_radps",
+                    "a hold keeps the current value; use a step".into(),
+                ));
+            }
+        }
+        SegmentKind::Ramp if duration <= 0.0 => {
+            return Err(fault(i, "duration_s", "a ramp needs a duration > 0".into()));
+        }
+        SegmentKind::Step | SegmentKind::Ramp => {
+            if s.v_mps.is_none() && s.omega_radps.is_none() {
+                return Err(fault(
+                    i,
+                    "v_mps",
+                    "a step or ramp needs v_mps and/or omega_radps".into(),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 impl Profile {
     /// Parses and validates a profile; `file` labels errors.
     pub fn from_toml_str(text: &str, file: &str) -> Result<Self, TeleopError> {
@@ -102,130 +233,26 @@ impl Profile {
     }
 
     pub fn from_spec(spec: &ProfileSpec, file: &str) -> Result<Self, TeleopError> {
-        let seg_err = |index: usize, field: &'static str, reason: String| TeleopError::Segment {
-            file: file.to_string(),
-            index,
-            field,
-            reason,
-        };
         if spec.segment.is_empty() {
             return Err(TeleopError::Profile {
                 file: file.to_string(),
                 reason: "no [[segment]] entries".into(),
             });
         }
-        let finite = |index: usize, field: &'static str, v: Option<f64>| match v {
-            Some(x) if !x.is_finite() => Err(seg_err(index, field, format!("{x} is not finite"))),
-            _ => Ok(()),
+        let seg_err = |f: SegmentFault| TeleopError::Segment {
+            file: file.to_string(),
+            index: f.index,
+            field: f.field,
+            reason: f.reason,
         };
         let mut segments: Vec<Segment> = Vec::with_capacity(spec.segment.len());
         let mut t = 0.0_f64;
         let mut current = Command::ZERO;
-        for (i, s) in spec.segment.iter().enumerate() {
-            finite(i, "t_s", s.t_s)?;
-            finite(i, "duration_s", s.duration_s)?;
-            finite(i, "v_mps", s.v_mps)?;
-            finite(i, "omega_radps", s.omega_radps)?;
-            let start = match s.t_s {
-                Some(ts) if ts < 0.0 => {
-                    return Err(seg_err(i, "t_s", format!("{ts} s is negative")));
-                }
-                Some(ts) if ts < t - 1e-9 => {
-                    return Err(seg_err(
-                        i,
-                        "t_s",
-                        format!(
-                            "{ts} s is before the end of segment {} at {t} s",
-                            i.wrapping_sub(1)
-                        ),
-                    ));
-                }
-                Some(ts) => ts,
-                None => t,
-            };
-            let duration = match (s.duration_s, s.t_s) {
-                (Some(d), _) if d < 0.0 => {
-                    return Err(seg_err(i, "duration_s", format!("{d} s is negative")));
-                }
-                (Some(d), _) => d,
-                (None, Some(_)) => {
-                    // Lasts until the next segment's t_s (which must then exist) or is zero-length.
-                    match spec.segment.get(i + 1).map(|n| n.t_s) {
-                        Some(Some(next)) if next >= start => next - start,
-                        Some(Some(next)) => {
-                            return Err(seg_err(
-                                i + 1,
-                                "t_s",
-                                format!(
-                                    "{next} s is before the previous segment's start {start} s"
-                                ),
-                            ));
-                        }
-                        Some(None) => {
-                            return Err(seg_err(
-                                i,
-                                "duration_s",
-                                "missing (needed when the next segment has no t_s)".into(),
-                            ));
-                        }
-                        None => 0.0,
-                    }
-                }
-                (None, None) => {
-                    return Err(seg_err(
-                        i,
-                        "duration_s",
-                        "missing (give duration_s or t_s)".into(),
-                    ));
-                }
-            };
-            let target = Command::new(
-                s.v_mps.unwrap_or(current.v_mps),
-                s.omega_radps.unwrap_or(current.omega_radps),
-            );
-            match s.kind {
-                SegmentKind::Hold => {
-                    if s.v_mps.is_some() {
-                        return Err(seg_err(
-                            i,
-                            "v_mps",
-                            "a hold keeps the current value; use a step".into(),
-                        ));
-                    }
-                    if s.omega_radps.is_some() {
-                        return Err(seg_err(
-                            i,
-                            "omega_radps",
-                            "a hold keeps the current value; use a step".into(),
-                        ));
-                    }
-                }
-                SegmentKind::Ramp if duration <= 0.0 => {
-                    return Err(seg_err(
-                        i,
-                        "duration_s",
-                        "a ramp needs a duration > 0".into(),
-                    ));
-                }
-                SegmentKind::Step | SegmentKind::Ramp => {
-                    if s.v_mps.is_none() && s.omega_radps.is_none() {
-                        return Err(seg_err(
-                            i,
-                            "v_mps",
-                            "a step or ramp needs v_mps and/or omega_radps".into(),
-                        ));
-                    }
-                }
-            }
-            segments.push(Segment {
-                kind: s.kind,
-                start_s: start,
-                end_s: start + duration,
-                from: current,
-                to: target,
-            });
-            current = target;
-            t = start + duration;
+        for i in 0..spec.segment.len() {
+            let segment = timed_segment(spec, i, t, current).map_err(seg_err)?;
+            segments.push(segment);
+            current = segment.to;
+            t = segment.end_s;
         }
         if !spec.allow_nonzero_end && current != Command::ZERO {
             return Err(TeleopError::Profile {
