@@ -145,6 +145,53 @@ fn quad_distance(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> f64 {
     best
 }
 
+/// Pose2::transform with the heading's sin/cos computed once: the clearance bound runs ~1400 times
+/// per planner tick with up to ~70 points each.
+struct BodyToWorld {
+    x_m: f64,
+    y_m: f64,
+    sin: f64,
+    cos: f64,
+}
+
+impl BodyToWorld {
+    fn new(pose: &Pose2) -> Self {
+        let (sin, cos) = pose.heading_rad.sin_cos();
+        Self {
+            x_m: pose.x_m,
+            y_m: pose.y_m,
+            sin,
+            cos,
+        }
+    }
+
+    #[inline]
+    fn apply(&self, bx: f64, by: f64) -> [f64; 2] {
+        [
+            self.x_m + self.cos * bx - self.sin * by,
+            self.y_m + self.sin * bx + self.cos * by,
+        ]
+    }
+}
+
+/// The rectangle's edges (by their first corner), nearest an obstacle first with the distance bound
+/// at their midpoints: the running minimum is then low early and the sample skipping has most effect.
+fn edges_nearest_first(
+    df: &DistanceField,
+    to_world: &BodyToWorld,
+    corners: &[(f64, f64); 4],
+) -> [(f64, usize); 4] {
+    let mut edges = [(0.0, 0usize); 4];
+    for (i, e) in edges.iter_mut().enumerate() {
+        let (ax, ay) = corners[i];
+        let (bx, by) = corners[(i + 1) % 4];
+        let m = to_world.apply(0.5 * (ax + bx), 0.5 * (ay + by));
+        *e = (df.distance_lower_bound_m(m[0], m[1]), i);
+    }
+    edges.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    edges
+}
+
 impl Footprint {
     pub fn new(cfg: FootprintConfig) -> Result<Self, PlanError> {
         cfg.validate()?;
@@ -178,14 +225,8 @@ impl Footprint {
 
     /// Chair rectangle corners in the world, counter-clockwise.
     pub fn chair_corners(&self, pose: &Pose2) -> [[f64; 2]; 4] {
-        let c = &self.cfg;
-        let hw = c.chair_width_m / 2.0;
-        [
-            pose.transform(c.chair_rear_x_m, -hw),
-            pose.transform(c.chair_front_x_m, -hw),
-            pose.transform(c.chair_front_x_m, hw),
-            pose.transform(c.chair_rear_x_m, hw),
-        ]
+        self.chair_corners_body()
+            .map(|(bx, by)| pose.transform(bx, by))
     }
 
     /// Robot disc centre in the world.
@@ -203,49 +244,62 @@ impl Footprint {
         saturate_m: f64,
     ) -> f64 {
         let c = &self.cfg;
-        // Pose2::transform with the heading's sin/cos computed once: this runs ~1400 times per planner
-        // tick with up to ~70 points each.
-        let (sn, cs) = pose.heading_rad.sin_cos();
-        let to_world =
-            |bx: f64, by: f64| [pose.x_m + cs * bx - sn * by, pose.y_m + sn * bx + cs * by];
-        let rc = to_world(-c.robot_offset_m, 0.0);
+        let to_world = BodyToWorld::new(pose);
+        let rc = to_world.apply(-c.robot_offset_m, 0.0);
         let disc = df.distance_lower_bound_m(rc[0], rc[1]) - c.robot_radius_m;
+        let coarse = self.three_disc_bound(df, &to_world);
+        if coarse >= saturate_m {
+            return coarse.min(disc);
+        }
+        let rect = self.boundary_bound(df, &to_world, saturate_m);
 
+        // An obstacle entirely inside the rectangle is within the inradius of its boundary: only then can
+        // the boundary samples miss it, so only then look at the cells inside.
         let length = c.chair_front_x_m - c.chair_rear_x_m;
         let hw = c.chair_width_m / 2.0;
-        // Cheap bound first: the rectangle is covered by three discs along its axis.
+        if rect <= hw.min(length / 2.0)
+            && df.blocking_centre_in_convex_polygon(&self.chair_corners(pose))
+        {
+            return -df.grid().resolution_m();
+        }
+        rect.min(disc)
+    }
+
+    /// Cheap bound first: the chair rectangle is covered by three discs along its axis.
+    fn three_disc_bound(&self, df: &DistanceField, to_world: &BodyToWorld) -> f64 {
+        let c = &self.cfg;
+        let length = c.chair_front_x_m - c.chair_rear_x_m;
+        let hw = c.chair_width_m / 2.0;
         let third = length / 3.0;
         let cover_r = ((third / 2.0).powi(2) + hw * hw).sqrt();
         let mut coarse = f64::INFINITY;
         for k in 0..3 {
-            let p = to_world(c.chair_rear_x_m + third * (k as f64 + 0.5), 0.0);
+            let p = to_world.apply(c.chair_rear_x_m + third * (k as f64 + 0.5), 0.0);
             coarse = coarse.min(df.distance_lower_bound_m(p[0], p[1]) - cover_r);
         }
-        if coarse >= saturate_m {
-            return coarse.min(disc);
-        }
+        coarse
+    }
 
-        // Boundary samples at spacing <= one cell; between samples the distance can drop by at most s/2.
-        let res = df.grid().resolution_m();
-        let mut rect = f64::INFINITY;
-        let mut spacing: f64 = 0.0;
-        let corners = [
+    /// The chair rectangle's corners in the body frame, counter-clockwise from rear right.
+    fn chair_corners_body(&self) -> [(f64, f64); 4] {
+        let c = &self.cfg;
+        let hw = c.chair_width_m / 2.0;
+        [
             (c.chair_rear_x_m, -hw),
             (c.chair_front_x_m, -hw),
             (c.chair_front_x_m, hw),
             (c.chair_rear_x_m, hw),
-        ];
-        // Edges nearest an obstacle first, so that the running minimum is low early and the skipping
-        // below has most effect.
-        let mut edges = [(0.0, 0usize); 4];
-        for (i, e) in edges.iter_mut().enumerate() {
-            let (ax, ay) = corners[i];
-            let (bx, by) = corners[(i + 1) % 4];
-            let m = to_world(0.5 * (ax + bx), 0.5 * (ay + by));
-            *e = (df.distance_lower_bound_m(m[0], m[1]), i);
-        }
-        edges.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        for (mid_bound, i) in edges {
+        ]
+    }
+
+    /// Bound from samples of the rectangle's boundary at spacing <= one cell; between samples the
+    /// distance can drop by at most s/2.
+    fn boundary_bound(&self, df: &DistanceField, to_world: &BodyToWorld, saturate_m: f64) -> f64 {
+        let res = df.grid().resolution_m();
+        let mut rect = f64::INFINITY;
+        let mut spacing: f64 = 0.0;
+        let corners = self.chair_corners_body();
+        for (mid_bound, i) in edges_nearest_first(df, to_world, &corners) {
             let (ax, ay) = corners[i];
             let (bx, by) = corners[(i + 1) % 4];
             let len = ((bx - ax).powi(2) + (by - ay).powi(2)).sqrt();
@@ -262,7 +316,7 @@ impl Footprint {
             let mut k = 0;
             while k < n {
                 let t = k as f64 / n as f64;
-                let p = to_world(ax + t * (bx - ax), ay + t * (by - ay));
+                let p = to_world.apply(ax + t * (bx - ax), ay + t * (by - ay));
                 let d = df.distance_lower_bound_m(p[0], p[1]);
                 rect = rect.min(d);
                 // The true distance is 1-Lipschitz, so d - j * step bounds it at the sample j steps on:
@@ -277,16 +331,7 @@ impl Footprint {
                 k += 1;
             }
         }
-        rect -= spacing / 2.0;
-
-        // An obstacle entirely inside the rectangle is within the inradius of its boundary: only then can
-        // the boundary samples miss it, so only then look at the cells inside.
-        if rect <= hw.min(length / 2.0)
-            && df.blocking_centre_in_convex_polygon(&self.chair_corners(pose))
-        {
-            return -res;
-        }
-        rect.min(disc)
+        rect - spacing / 2.0
     }
 
     /// True if a blocking cell's centre lies inside the chair rectangle: the cell-by-cell reference for

@@ -132,92 +132,128 @@ pub fn parse_pgm(data: &[u8], file: &str) -> Result<PgmImage, MapError> {
             ));
         }
     };
-    let width = r.number(file, "width", MAX_SIDE)? as usize;
-    let height = r.number(file, "height", MAX_SIDE)? as usize;
-    let maxval = r.number(file, "maxval", 65535)?;
-    let n = width * height;
-    let scale = |v: u64| -> u8 { ((v * 255 + maxval / 2) / maxval) as u8 };
-    let mut pixels = Vec::with_capacity(n);
-    if binary {
-        // Exactly one whitespace byte separates maxval from the raster (a comment is not allowed there).
-        match data.get(r.pos) {
-            Some(b) if b.is_ascii_whitespace() => r.pos += 1,
-            Some(_) => return Err(pgm_err(file, "no whitespace between maxval and raster")),
-            None => {
-                return Err(pgm_err(
-                    file,
-                    format!("truncated: header ends, raster of {n} samples missing"),
-                ));
-            }
-        }
-        let bytes_per = if maxval > 255 { 2 } else { 1 };
-        let raster = &data[r.pos..];
-        let need = n * bytes_per;
-        if raster.len() < need {
-            return Err(pgm_err(
-                file,
-                format!(
-                    "truncated raster: {width} x {height} needs {need} bytes, found {}",
-                    raster.len()
-                ),
-            ));
-        }
-        if raster.len() > need {
-            return Err(pgm_err(
-                file,
-                format!(
-                    "size mismatch: {width} x {height} needs {need} raster bytes, found {} ({} extra)",
-                    raster.len(),
-                    raster.len() - need
-                ),
-            ));
-        }
-        for i in 0..n {
-            let v = if bytes_per == 2 {
-                u64::from(raster[2 * i]) << 8 | u64::from(raster[2 * i + 1])
-            } else {
-                u64::from(raster[i])
-            };
-            if v > maxval {
-                return Err(pgm_err(
-                    file,
-                    format!("sample {v} at pixel {i} exceeds maxval {maxval}"),
-                ));
-            }
-            pixels.push(scale(v));
-        }
+    let header = PgmHeader {
+        width: r.number(file, "width", MAX_SIDE)? as usize,
+        height: r.number(file, "height", MAX_SIDE)? as usize,
+        maxval: r.number(file, "maxval", 65535)?,
+    };
+    let pixels = if binary {
+        binary_raster(&mut r, &header, file)?
     } else {
-        for i in 0..n {
-            let tok = r.token().ok_or_else(|| {
-                pgm_err(
-                    file,
-                    format!("truncated: {width} x {height} needs {n} samples, found {i}"),
-                )
-            })?;
-            let text = String::from_utf8_lossy(tok);
-            let v: u64 = text
-                .parse()
-                .map_err(|_| pgm_err(file, format!("sample {i} `{text}` is not a number")))?;
-            if v > maxval {
-                return Err(pgm_err(
-                    file,
-                    format!("sample {v} at pixel {i} exceeds maxval {maxval}"),
-                ));
-            }
-            pixels.push(scale(v));
-        }
-        if r.token().is_some() {
+        ascii_raster(&mut r, &header, file)?
+    };
+    Ok(PgmImage {
+        width: header.width,
+        height: header.height,
+        pixels,
+    })
+}
+
+/// The PGM header's size and sample range.
+struct PgmHeader {
+    width: usize,
+    height: usize,
+    maxval: u64,
+}
+
+impl PgmHeader {
+    fn samples(&self) -> usize {
+        self.width * self.height
+    }
+
+    /// Sample `v` at pixel `i`, checked against maxval and scaled to 0..=255.
+    fn scaled(&self, v: u64, i: usize, file: &str) -> Result<u8, MapError> {
+        let maxval = self.maxval;
+        if v > maxval {
             return Err(pgm_err(
                 file,
-                format!("size mismatch: more than {n} samples for {width} x {height}"),
+                format!("sample {v} at pixel {i} exceeds maxval {maxval}"),
+            ));
+        }
+        Ok(((v * 255 + maxval / 2) / maxval) as u8)
+    }
+}
+
+/// The P5 raster: one or two bytes per sample (big-endian), exactly the header's size.
+fn binary_raster(
+    r: &mut HeaderReader<'_>,
+    header: &PgmHeader,
+    file: &str,
+) -> Result<Vec<u8>, MapError> {
+    let (width, height, n) = (header.width, header.height, header.samples());
+    // Exactly one whitespace byte separates maxval from the raster (a comment is not allowed there).
+    match r.data.get(r.pos) {
+        Some(b) if b.is_ascii_whitespace() => r.pos += 1,
+        Some(_) => return Err(pgm_err(file, "no whitespace between maxval and raster")),
+        None => {
+            return Err(pgm_err(
+                file,
+                format!("truncated: header ends, raster of {n} samples missing"),
             ));
         }
     }
-    Ok(PgmImage {
-        width,
-        height,
-        pixels,
-    })
+    let bytes_per = if header.maxval > 255 { 2 } else { 1 };
+    let raster = &r.data[r.pos..];
+    let need = n * bytes_per;
+    if raster.len() < need {
+        return Err(pgm_err(
+            file,
+            format!(
+                "truncated raster: {width} x {height} needs {need} bytes, found {}",
+                raster.len()
+            ),
+        ));
+    }
+    if raster.len() > need {
+        return Err(pgm_err(
+            file,
+            format!(
+                "size mismatch: {width} x {height} needs {need} raster bytes, found {} ({} extra)",
+                raster.len(),
+                raster.len() - need
+            ),
+        ));
+    }
+    let mut pixels = Vec::with_capacity(n);
+    for i in 0..n {
+        let v = if bytes_per == 2 {
+            u64::from(raster[2 * i]) << 8 | u64::from(raster[2 * i + 1])
+        } else {
+            u64::from(raster[i])
+        };
+        pixels.push(header.scaled(v, i, file)?);
+    }
+    Ok(pixels)
+}
+
+/// The P2 raster: whitespace-separated decimal samples, exactly the header's count.
+fn ascii_raster(
+    r: &mut HeaderReader<'_>,
+    header: &PgmHeader,
+    file: &str,
+) -> Result<Vec<u8>, MapError> {
+    let (width, height, n) = (header.width, header.height, header.samples());
+    let mut pixels = Vec::with_capacity(n);
+    for i in 0..n {
+        let tok = r.token().ok_or_else(|| {
+            pgm_err(
+                file,
+                format!("truncated: {width} x {height} needs {n} samples, found {i}"),
+            )
+        })?;
+        let text = String::from_utf8_lossy(tok);
+        let v: u64 = text
+            .parse()
+            .map_err(|_| pgm_err(file, format!("sample {i} `{text}` is not a number")))?;
+        pixels.push(header.scaled(v, i, file)?);
+    }
+    if r.token().is_some() {
+        return Err(pgm_err(
+            file,
+            format!("size mismatch: more than {n} samples for {width} x {height}"),
+        ));
+    }
+    Ok(pixels)
 }
 
 /// Encodes a P5 (binary) PGM with maxval 255.
@@ -339,93 +375,37 @@ fn parse_yaml_subset(text: &str, file: &str) -> Result<Vec<(String, YamlValue, u
 /// Parses a map_server YAML sidecar. Unknown keys are ignored (map_server ignores them too), except that
 /// `mode` must be `trinary` if present because only that interpretation is implemented.
 pub fn parse_map_yaml(text: &str, file: &str) -> Result<MapMeta, MapError> {
-    let entries = parse_yaml_subset(text, file)?;
-    let get = |key: &'static str| entries.iter().find(|(k, _, _)| k == key).map(|(_, v, _)| v);
-    let bad = |key: &str, reason: String| MapError::BadValue {
-        file: file.to_string(),
-        key: key.to_string(),
-        reason,
+    let keys = MapKeys {
+        entries: parse_yaml_subset(text, file)?,
+        file,
     };
-    let scalar = |key: &'static str| -> Result<Option<&str>, MapError> {
-        match get(key) {
-            None => Ok(None),
-            Some(YamlValue::Scalar(s)) => Ok(Some(s.as_str())),
-            Some(YamlValue::List(_)) => Err(bad(key, "expected a scalar, found a list".into())),
-        }
-    };
-    let number = |key: &'static str| -> Result<Option<f64>, MapError> {
-        match scalar(key)? {
-            None => Ok(None),
-            Some(s) => match s.parse::<f64>() {
-                Ok(v) if v.is_finite() => Ok(Some(v)),
-                _ => Err(bad(key, format!("`{s}` is not a finite number"))),
-            },
-        }
-    };
-    let missing = |key: &'static str| MapError::MissingKey {
-        file: file.to_string(),
-        key,
-    };
-
-    let image = scalar("image")?
-        .ok_or_else(|| missing("image"))?
+    let image = keys
+        .scalar("image")?
+        .ok_or_else(|| keys.missing("image"))?
         .to_string();
     if image.is_empty() {
-        return Err(bad("image", "empty path".into()));
+        return Err(keys.bad("image", "empty path".into()));
     }
-    let resolution_m = number("resolution")?.ok_or_else(|| missing("resolution"))?;
+    let resolution_m = keys
+        .number("resolution")?
+        .ok_or_else(|| keys.missing("resolution"))?;
     if resolution_m <= 0.0 {
-        return Err(bad("resolution", format!("{resolution_m} must be > 0")));
+        return Err(keys.bad("resolution", format!("{resolution_m} must be > 0")));
     }
-    let origin = match get("origin") {
-        None => return Err(missing("origin")),
-        Some(YamlValue::Scalar(s)) => {
-            return Err(bad("origin", format!("expected [x, y, yaw], found `{s}`")));
-        }
-        Some(YamlValue::List(items)) => {
-            if items.len() != 3 {
-                return Err(bad(
-                    "origin",
-                    format!("expected 3 numbers [x, y, yaw], found {}", items.len()),
-                ));
-            }
-            let mut o = [0.0; 3];
-            for (slot, item) in o.iter_mut().zip(items) {
-                *slot = item
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| bad("origin", format!("`{item}` is not a finite number")))?;
-            }
-            o
-        }
-    };
-    let occupied_thresh = number("occupied_thresh")?.unwrap_or(0.65);
-    let free_thresh = number("free_thresh")?.unwrap_or(0.196);
-    if !(0.0..=1.0).contains(&occupied_thresh) || !(0.0..=1.0).contains(&free_thresh) {
-        return Err(bad(
-            "occupied_thresh",
-            format!(
-                "thresholds must lie in [0, 1] (occupied {occupied_thresh}, free {free_thresh})"
-            ),
-        ));
-    }
-    if free_thresh > occupied_thresh {
-        return Err(bad(
-            "free_thresh",
-            format!("{free_thresh} is above occupied_thresh {occupied_thresh}"),
-        ));
-    }
-    let negate = match scalar("negate")? {
+    let origin = keys.origin()?;
+    let (occupied_thresh, free_thresh) = keys.thresholds()?;
+    let negate = match keys.scalar("negate")? {
         None => false,
         Some("0") | Some("false") | Some("False") => false,
         Some("1") | Some("true") | Some("True") => true,
-        Some(other) => return Err(bad("negate", format!("`{other}` is not 0/1/true/false"))),
+        Some(other) => {
+            return Err(keys.bad("negate", format!("`{other}` is not 0/1/true/false")));
+        }
     };
-    if let Some(mode) = scalar("mode")?
+    if let Some(mode) = keys.scalar("mode")?
         && mode != "trinary"
     {
-        return Err(bad(
+        return Err(keys.bad(
             "mode",
             format!("`{mode}` is not supported (only `trinary`)"),
         ));
@@ -438,6 +418,106 @@ pub fn parse_map_yaml(text: &str, file: &str) -> Result<MapMeta, MapError> {
         free_thresh,
         negate,
     })
+}
+
+/// The sidecar's parsed keys, read by type with errors naming the file and key.
+struct MapKeys<'a> {
+    entries: Vec<(String, YamlValue, usize)>,
+    file: &'a str,
+}
+
+impl MapKeys<'_> {
+    fn get(&self, key: &'static str) -> Option<&YamlValue> {
+        self.entries
+            .iter()
+            .find(|(k, _, _)| k == key)
+            .map(|(_, v, _)| v)
+    }
+
+    fn bad(&self, key: &str, reason: String) -> MapError {
+        MapError::BadValue {
+            file: self.file.to_string(),
+            key: key.to_string(),
+            reason,
+        }
+    }
+
+    fn missing(&self, key: &'static str) -> MapError {
+        MapError::MissingKey {
+            file: self.file.to_string(),
+            key,
+        }
+    }
+
+    fn scalar(&self, key: &'static str) -> Result<Option<&str>, MapError> {
+        match self.get(key) {
+            None => Ok(None),
+            Some(YamlValue::Scalar(s)) => Ok(Some(s.as_str())),
+            Some(YamlValue::List(_)) => {
+                Err(self.bad(key, "expected a scalar, found a list".into()))
+            }
+        }
+    }
+
+    fn number(&self, key: &'static str) -> Result<Option<f64>, MapError> {
+        match self.scalar(key)? {
+            None => Ok(None),
+            Some(s) => match s.parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(Some(v)),
+                _ => Err(self.bad(key, format!("`{s}` is not a finite number"))),
+            },
+        }
+    }
+
+    /// `origin: [x, y, yaw]`, three finite numbers.
+    fn origin(&self) -> Result<[f64; 3], MapError> {
+        match self.get("origin") {
+            None => Err(self.missing("origin")),
+            Some(YamlValue::Scalar(s)) => {
+                Err(self.bad("origin", format!("expected [x, y, yaw], found `{s}`")))
+            }
+            Some(YamlValue::List(items)) => {
+                if items.len() != 3 {
+                    return Err(self.bad(
+                        "origin",
+                        format!("expected 3 numbers [x, y, yaw], found {}", items.len()),
+                    ));
+                }
+                let mut o = [0.0; 3];
+                for (slot, item) in o.iter_mut().zip(items) {
+                    *slot = item
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|v| v.is_finite())
+                        .ok_or_else(|| {
+                            self.bad("origin", format!("`{item}` is not a finite number"))
+                        })?;
+                }
+                Ok(o)
+            }
+        }
+    }
+
+    /// (occupied_thresh, free_thresh), map_server's defaults when absent, in [0, 1] and ordered.
+    fn thresholds(&self) -> Result<(f64, f64), MapError> {
+        let occupied_thresh = self.number("occupied_thresh")?.unwrap_or(0.65);
+        let free_thresh = self.number("free_thresh")?.unwrap_or(0.196);
+        if !(0.0..=1.0).contains(&occupied_thresh) || !(0.0..=1.0).contains(&free_thresh) {
+            return Err(self.bad(
+                "occupied_thresh",
+                format!(
+                    "thresholds must lie in [0, 1] (occupied {occupied_thresh}, free {free_thresh})"
+                ),
+            ));
+        }
+        if free_thresh > occupied_thresh {
+            return Err(self.bad(
+                "free_thresh",
+                format!("{free_thresh} is above occupied_thresh {occupied_thresh}"),
+            ));
+        }
+        Ok((occupied_thresh, free_thresh))
+    }
 }
 
 /// Serialises the sidecar in map_saver's layout.

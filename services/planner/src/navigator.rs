@@ -150,6 +150,16 @@ enum Phase {
     Arrive,
 }
 
+/// Where the robot stands relative to the goal this tick (carried into every output).
+#[derive(Debug, Clone, Copy)]
+struct GoalError {
+    /// Conservative footprint clearance at the pose (m), saturated at 1 m.
+    clearance: f64,
+    /// Distance to the goal (m) and heading error to its heading (rad).
+    dist: f64,
+    yaw_err: f64,
+}
+
 /// The navigation stack for one robot on a known map.
 #[derive(Debug, Clone)]
 pub struct Navigator {
@@ -295,7 +305,8 @@ impl Navigator {
         }
     }
 
-    /// One control tick. `pose` is O's pose, `velocity` the measured (v, omega) of the chair.
+    /// One control tick. `pose` is O's pose, `velocity` the measured (v, omega) of the chair:
+    /// checks, replanning, the phase (follow, rotate in place, arrive) and its command.
     pub fn step(&mut self, pose: Pose2, velocity: Twist2) -> NavOutput {
         let cfg = self.cfg;
         let dt = cfg.local.dt_s();
@@ -316,15 +327,46 @@ impl Navigator {
         let Some(goal) = self.goal else {
             return self.finish(Twist2::ZERO, NavState::Idle, clearance, f64::NAN, f64::NAN);
         };
-        let dist = pose.distance_to(&goal);
-        let yaw_err = wrap_angle(goal.heading_rad - pose.heading_rad);
+        let at = GoalError {
+            clearance,
+            dist: pose.distance_to(&goal),
+            yaw_err: wrap_angle(goal.heading_rad - pose.heading_rad),
+        };
         if let Some(state) = self.latched {
-            return self.finish(Twist2::ZERO, state, clearance, dist, yaw_err);
+            return self.finish_at(Twist2::ZERO, state, &at);
         }
+        let track = match self.track_to(&pose, &goal, &at, dt) {
+            Ok(track) => track,
+            Err(out) => return out,
+        };
 
+        let (s_now, _, k) = self.project(&track, &pose);
+        self.progress = k;
+        let remaining = track.length_m() - s_now;
+        let path_err = self.update_phase(&track, &pose, s_now, remaining, at.dist);
+        match self.phase {
+            Phase::Arrive => self.arrive(pose, velocity, &at, dt),
+            Phase::Rotate => match self.turn_in_place(pose, velocity, path_err, clearance) {
+                Some(cmd) => self.finish_at(cmd, NavState::Driving, &at),
+                None => self.blocked(clearance, at.dist, at.yaw_err, dt),
+            },
+            Phase::Follow => self.follow(pose, velocity, &track, remaining, &at, dt),
+        }
+    }
+
+    /// The path to follow, replanned when the robot left it, was blocked too long or has none;
+    /// or the tick's output when there is none.
+    fn track_to(
+        &mut self,
+        pose: &Pose2,
+        goal: &Pose2,
+        at: &GoalError,
+        dt: f64,
+    ) -> Result<TrackPath, NavOutput> {
+        let cfg = self.cfg;
         // Deviation from the current path triggers a replan.
         if let Some(track) = &self.track {
-            let (_, d, _) = self.project(track, &pose);
+            let (_, d, _) = self.project(track, pose);
             if d > cfg.replan_deviation_m && self.phase != Phase::Arrive {
                 self.need_replan = true;
             }
@@ -334,33 +376,34 @@ impl Navigator {
         }
         if (self.need_replan || self.track.is_none())
             && self.phase != Phase::Arrive
-            && let Err(e) = self.replan(&pose, &goal)
+            && let Err(e) = self.replan(pose, goal)
         {
             match e {
                 PlanError::StartInvalid { .. } => {
-                    return self.blocked(clearance, dist, yaw_err, dt);
+                    return Err(self.blocked(at.clearance, at.dist, at.yaw_err, dt));
                 }
                 _ => {
                     self.latched = Some(NavState::Unreachable);
-                    return self.finish(
-                        Twist2::ZERO,
-                        NavState::Unreachable,
-                        clearance,
-                        dist,
-                        yaw_err,
-                    );
+                    return Err(self.finish_at(Twist2::ZERO, NavState::Unreachable, at));
                 }
             }
         }
-        let Some(track) = self.track.clone() else {
-            return self.blocked(clearance, dist, yaw_err, dt);
-        };
+        match self.track.clone() {
+            Some(track) => Ok(track),
+            None => Err(self.blocked(at.clearance, at.dist, at.yaw_err, dt)),
+        }
+    }
 
-        let (s_now, _, k) = self.project(&track, &pose);
-        self.progress = k;
-
-        // Phase transitions.
-        let remaining = track.length_m() - s_now;
+    /// Phase transitions; returns the heading error to the carrot on the path.
+    fn update_phase(
+        &mut self,
+        track: &TrackPath,
+        pose: &Pose2,
+        s_now: f64,
+        remaining: f64,
+        dist: f64,
+    ) -> f64 {
+        let cfg = self.cfg;
         let near_end = remaining < 0.05 && dist <= 0.8 * cfg.xy_goal_tolerance_m;
         if self.phase != Phase::Arrive && (dist <= cfg.arrive_xy_m || near_end) {
             self.phase = Phase::Arrive;
@@ -381,53 +424,64 @@ impl Navigator {
             Phase::Rotate if path_err.abs() < cfg.rotate_exit_rad => self.phase = Phase::Follow,
             _ => {}
         }
+        path_err
+    }
 
-        match self.phase {
-            Phase::Arrive => {
-                let within =
-                    dist <= cfg.xy_goal_tolerance_m && yaw_err.abs() <= cfg.yaw_goal_tolerance_rad;
-                if yaw_err.abs() <= cfg.arrive_yaw_rad {
-                    self.latched = Some(NavState::Reached);
-                    return self.finish(Twist2::ZERO, NavState::Reached, clearance, dist, yaw_err);
-                }
-                match self.turn_in_place(pose, velocity, yaw_err, clearance) {
-                    Some(cmd) => self.finish(cmd, NavState::Driving, clearance, dist, yaw_err),
-                    // Cannot turn further, but already within the tolerances: good enough.
-                    None if within => {
-                        self.latched = Some(NavState::Reached);
-                        self.finish(Twist2::ZERO, NavState::Reached, clearance, dist, yaw_err)
-                    }
-                    None => self.blocked(clearance, dist, yaw_err, dt),
-                }
-            }
-            Phase::Rotate => match self.turn_in_place(pose, velocity, path_err, clearance) {
-                Some(cmd) => self.finish(cmd, NavState::Driving, clearance, dist, yaw_err),
-                None => self.blocked(clearance, dist, yaw_err, dt),
-            },
-            Phase::Follow => {
-                let to_stop = remaining.max(dist) - 0.5 * cfg.arrive_xy_m;
-                let v_cap = local::stopping_speed(
-                    to_stop,
-                    cfg.slowdown_decel_fraction * cfg.local.accel_v_mps2,
-                    cfg.local.plant_tau_s,
-                );
-                let input = DwaInput {
-                    pose,
-                    measured: velocity,
-                    last_cmd: self.last_cmd,
-                    path: &track,
-                    progress: self.progress,
-                    v_cap_mps: v_cap,
-                    clearance_now_m: clearance,
-                };
-                match local::choose(self.planner.distance_field(), &fp, &cfg.local, &input) {
-                    Some(choice) => {
-                        self.finish(choice.cmd, NavState::Driving, clearance, dist, yaw_err)
-                    }
-                    None => self.blocked(clearance, dist, yaw_err, dt),
-                }
-            }
+    /// Arrive: turn in place to the goal's heading, then latch `Reached`.
+    fn arrive(&mut self, pose: Pose2, velocity: Twist2, at: &GoalError, dt: f64) -> NavOutput {
+        let cfg = self.cfg;
+        let within =
+            at.dist <= cfg.xy_goal_tolerance_m && at.yaw_err.abs() <= cfg.yaw_goal_tolerance_rad;
+        if at.yaw_err.abs() <= cfg.arrive_yaw_rad {
+            self.latched = Some(NavState::Reached);
+            return self.finish_at(Twist2::ZERO, NavState::Reached, at);
         }
+        match self.turn_in_place(pose, velocity, at.yaw_err, at.clearance) {
+            Some(cmd) => self.finish_at(cmd, NavState::Driving, at),
+            // Cannot turn further, but already within the tolerances: good enough.
+            None if within => {
+                self.latched = Some(NavState::Reached);
+                self.finish_at(Twist2::ZERO, NavState::Reached, at)
+            }
+            None => self.blocked(at.clearance, at.dist, at.yaw_err, dt),
+        }
+    }
+
+    /// Follow: the local planner's command along the path, capped to stop at the goal.
+    fn follow(
+        &mut self,
+        pose: Pose2,
+        velocity: Twist2,
+        track: &TrackPath,
+        remaining: f64,
+        at: &GoalError,
+        dt: f64,
+    ) -> NavOutput {
+        let cfg = self.cfg;
+        let fp = *self.planner.footprint();
+        let to_stop = remaining.max(at.dist) - 0.5 * cfg.arrive_xy_m;
+        let v_cap = local::stopping_speed(
+            to_stop,
+            cfg.slowdown_decel_fraction * cfg.local.accel_v_mps2,
+            cfg.local.plant_tau_s,
+        );
+        let input = DwaInput {
+            pose,
+            measured: velocity,
+            last_cmd: self.last_cmd,
+            path: track,
+            progress: self.progress,
+            v_cap_mps: v_cap,
+            clearance_now_m: at.clearance,
+        };
+        match local::choose(self.planner.distance_field(), &fp, &cfg.local, &input) {
+            Some(choice) => self.finish_at(choice.cmd, NavState::Driving, at),
+            None => self.blocked(at.clearance, at.dist, at.yaw_err, dt),
+        }
+    }
+
+    fn finish_at(&mut self, desired: Twist2, state: NavState, at: &GoalError) -> NavOutput {
+        self.finish(desired, state, at.clearance, at.dist, at.yaw_err)
     }
 
     /// Projection of the pose on the path near the current progress (so loops are not short-cut).

@@ -106,39 +106,12 @@ pub fn simulate(
     let fp = Footprint::new(nav_cfg.footprint)?;
     let df = DistanceField::new(grid);
     let control_dt = nav_cfg.local.dt_s();
-    let substeps = (control_dt / sim.physics_dt_s).round().max(1.0) as usize;
-    let h = control_dt / substeps as f64;
-    let alpha = if sim.plant_tau_s > 0.0 {
-        1.0 - (-h / sim.plant_tau_s).exp()
-    } else {
-        1.0
-    };
+    let plant = ChairPlant::new(control_dt, sim);
     nav.set_goal(goal);
     let mut pose = start;
     let mut vel = Twist2::ZERO;
     let mut t = 0.0;
-    let mut rep = SimReport {
-        success: false,
-        final_state: NavState::Idle,
-        time_to_goal_s: None,
-        travelled_m: 0.0,
-        astar_length_m: f64::NAN,
-        path_ratio: f64::NAN,
-        plan_length_m: f64::NAN,
-        plan_ratio: f64::NAN,
-        min_clearance_m: 1.0,
-        collision_ticks: 0,
-        peak_accel_v_mps2: 0.0,
-        peak_accel_omega_radps2: 0.0,
-        peak_accel_mps2: 0.0,
-        max_cmd_dv_mps: 0.0,
-        max_cmd_domega_radps: 0.0,
-        min_cmd_v_mps: f64::INFINITY,
-        final_xy_error_m: f64::NAN,
-        final_yaw_error_rad: f64::NAN,
-        replans: 0,
-        samples: Vec::new(),
-    };
+    let mut rep = SimReport::empty();
     let mut last_cmd = Twist2::ZERO;
     let mut end_time = sim.timeout_s;
     while t < end_time {
@@ -150,23 +123,9 @@ pub fn simulate(
             rep.plan_length_m = p.length_m;
         }
         let cmd = Twist2::new(out.cmd_v_mps, out.cmd_omega_radps);
-        rep.max_cmd_dv_mps = rep.max_cmd_dv_mps.max((cmd.v_mps - last_cmd.v_mps).abs());
-        rep.max_cmd_domega_radps = rep
-            .max_cmd_domega_radps
-            .max((cmd.omega_radps - last_cmd.omega_radps).abs());
-        rep.min_cmd_v_mps = rep.min_cmd_v_mps.min(cmd.v_mps);
+        rep.note_command(cmd, last_cmd);
         last_cmd = cmd;
-        // The exact check is costly; the conservative bound tells when it cannot lower the minimum.
-        let bound = fp.clearance_lower_bound_m(&df, &pose, 1.0);
-        let clearance = if bound >= rep.min_clearance_m {
-            bound.min(1.0)
-        } else {
-            fp.exact_clearance_m(grid, &pose, 1.0)
-        };
-        rep.min_clearance_m = rep.min_clearance_m.min(clearance);
-        if clearance <= 0.0 {
-            rep.collision_ticks += 1;
-        }
+        let clearance = rep.note_clearance(&fp, &df, grid, &pose);
         rep.samples.push(SimSample {
             t_s: t,
             pose,
@@ -187,22 +146,7 @@ pub fn simulate(
             }
             _ => {}
         }
-        for _ in 0..substeps {
-            let v0 = vel;
-            vel.v_mps += alpha * (cmd.v_mps - vel.v_mps);
-            vel.omega_radps += alpha * (cmd.omega_radps - vel.omega_radps);
-            let (vdot, wdot) = (
-                (vel.v_mps - v0.v_mps) / h,
-                (vel.omega_radps - v0.omega_radps) / h,
-            );
-            let vm = 0.5 * (v0.v_mps + vel.v_mps);
-            let wm = 0.5 * (v0.omega_radps + vel.omega_radps);
-            pose = pose.integrate(vm, wm, h);
-            rep.travelled_m += vm.abs() * h;
-            rep.peak_accel_v_mps2 = rep.peak_accel_v_mps2.max(vdot.abs());
-            rep.peak_accel_omega_radps2 = rep.peak_accel_omega_radps2.max(wdot.abs());
-            rep.peak_accel_mps2 = rep.peak_accel_mps2.max(vdot.hypot(vm * wm));
-        }
+        (pose, vel) = rep.drive(&plant, pose, vel, cmd);
         t += control_dt;
     }
     rep.final_xy_error_m = pose.distance_to(&goal);
@@ -215,4 +159,116 @@ pub fn simulate(
         && rep.final_xy_error_m <= nav_cfg.xy_goal_tolerance_m
         && rep.final_yaw_error_rad <= nav_cfg.yaw_goal_tolerance_rad;
     Ok(rep)
+}
+
+/// The chair's velocity response: a first-order lag of the command, integrated in substeps.
+#[derive(Debug, Clone, Copy)]
+struct ChairPlant {
+    substeps: usize,
+    /// Substep length, s.
+    h: f64,
+    /// The lag's exact-discretisation gain per substep.
+    alpha: f64,
+}
+
+impl ChairPlant {
+    fn new(control_dt: f64, sim: &SimConfig) -> Self {
+        let substeps = (control_dt / sim.physics_dt_s).round().max(1.0) as usize;
+        let h = control_dt / substeps as f64;
+        let alpha = if sim.plant_tau_s > 0.0 {
+            1.0 - (-h / sim.plant_tau_s).exp()
+        } else {
+            1.0
+        };
+        Self { substeps, h, alpha }
+    }
+}
+
+impl SimReport {
+    /// Before the run: nothing measured yet.
+    fn empty() -> Self {
+        Self {
+            success: false,
+            final_state: NavState::Idle,
+            time_to_goal_s: None,
+            travelled_m: 0.0,
+            astar_length_m: f64::NAN,
+            path_ratio: f64::NAN,
+            plan_length_m: f64::NAN,
+            plan_ratio: f64::NAN,
+            min_clearance_m: 1.0,
+            collision_ticks: 0,
+            peak_accel_v_mps2: 0.0,
+            peak_accel_omega_radps2: 0.0,
+            peak_accel_mps2: 0.0,
+            max_cmd_dv_mps: 0.0,
+            max_cmd_domega_radps: 0.0,
+            min_cmd_v_mps: f64::INFINITY,
+            final_xy_error_m: f64::NAN,
+            final_yaw_error_rad: f64::NAN,
+            replans: 0,
+            samples: Vec::new(),
+        }
+    }
+
+    /// The command's jumps and its smallest v.
+    fn note_command(&mut self, cmd: Twist2, last_cmd: Twist2) {
+        self.max_cmd_dv_mps = self.max_cmd_dv_mps.max((cmd.v_mps - last_cmd.v_mps).abs());
+        self.max_cmd_domega_radps = self
+            .max_cmd_domega_radps
+            .max((cmd.omega_radps - last_cmd.omega_radps).abs());
+        self.min_cmd_v_mps = self.min_cmd_v_mps.min(cmd.v_mps);
+    }
+
+    /// The footprint's clearance at `pose` (saturated at 1 m), counted into the minimum and the
+    /// collisions.
+    fn note_clearance(
+        &mut self,
+        fp: &Footprint,
+        df: &DistanceField,
+        grid: &Grid,
+        pose: &Pose2,
+    ) -> f64 {
+        // The exact check is costly; the conservative bound tells when it cannot lower the minimum.
+        let bound = fp.clearance_lower_bound_m(df, pose, 1.0);
+        let clearance = if bound >= self.min_clearance_m {
+            bound.min(1.0)
+        } else {
+            fp.exact_clearance_m(grid, pose, 1.0)
+        };
+        self.min_clearance_m = self.min_clearance_m.min(clearance);
+        if clearance <= 0.0 {
+            self.collision_ticks += 1;
+        }
+        clearance
+    }
+
+    /// One control period of the plant under `cmd`, counting the distance and peak
+    /// accelerations; the pose and velocity after it.
+    fn drive(
+        &mut self,
+        plant: &ChairPlant,
+        mut pose: Pose2,
+        mut vel: Twist2,
+        cmd: Twist2,
+    ) -> (Pose2, Twist2) {
+        let (h, alpha) = (plant.h, plant.alpha);
+        for _ in 0..plant.substeps {
+            let v0 = vel;
+            vel.v_mps += alpha * (cmd.v_mps - vel.v_mps);
+            vel.omega_radps += alpha * (cmd.omega_radps - vel.omega_radps);
+            let (vdot, wdot) = (
+                (vel.v_mps - v0.v_mps) / h,
+                (vel.omega_radps - v0.omega_radps) / h,
+            );
+            let vm = 0.5 * (v0.v_mps + vel.v_mps);
+            let wm = 0.5 * (v0.omega_radps + vel.omega_radps);
+            pose = pose.integrate(vm, wm, h);
+            self.travelled_m += vm.abs() * h;
+            self.peak_accel_v_mps2 = self.peak_accel_v_mps2.max(vdot.abs());
+            self.peak_accel_omega_radps2 = self.peak_accel_omega_radps2.max(wdot.abs());
+            self.peak_accel_mps2 = self.peak_accel_mps2.max(vdot.hypot(vm * wm));
+        }
+        (pose, vel)
+    }
 }
