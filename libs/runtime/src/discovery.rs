@@ -89,6 +89,32 @@ pub(crate) fn service_name(topic: &str) -> Result<ServiceName> {
 
 /// Opens an existing publish-subscribe service whatever its payload type, with the type details
 /// of its own static config (so iceoryx2's name/size/alignment check passes by construction).
+/// A topic's publishers and its subscribers with their buffer sizes.
+type PortLists = (Vec<Participant>, Vec<(Participant, usize)>);
+
+/// The participant of a node id, `?` for a node the table does not know.
+fn participant(table: &HashMap<u128, Participant>, id: u128) -> Participant {
+    table.get(&id).cloned().unwrap_or(Participant {
+        node: "?".into(),
+        pid: 0,
+        alive: false,
+    })
+}
+
+impl QosInfo {
+    fn of(ps: &iceoryx2::service::static_config::publish_subscribe::StaticConfig) -> Self {
+        QosInfo {
+            history: ps.history_size(),
+            max_buffer: ps.subscriber_max_buffer_size(),
+            max_borrowed: ps.subscriber_max_borrowed_samples(),
+            max_publishers: ps.max_publishers(),
+            max_subscribers: ps.max_subscribers(),
+            max_nodes: ps.max_nodes(),
+            safe_overflow: ps.has_safe_overflow(),
+        }
+    }
+}
+
 pub(crate) fn open_custom(
     node: &Node<ipc::Service>,
     topic: &str,
@@ -235,44 +261,15 @@ impl Probe {
         for (name, sc, nodes) in raw {
             let ps = sc.publish_subscribe();
             let details = ps.message_type_details();
-            let lookup = |id: u128| {
-                table.get(&id).cloned().unwrap_or(Participant {
-                    node: "?".into(),
-                    pid: 0,
-                    alive: false,
-                })
-            };
-            let (publishers, subscribers) = match open_custom(&self.node, &name, details) {
-                Ok(f) => {
-                    let mut pubs = Vec::new();
-                    let mut subs = Vec::new();
-                    f.dynamic_config().list_publishers(|p| {
-                        pubs.push(lookup(p.node_id.value()));
-                        CallbackProgression::Continue
-                    });
-                    f.dynamic_config().list_subscribers(|s| {
-                        subs.push((lookup(s.node_id.value()), s.buffer_size));
-                        CallbackProgression::Continue
-                    });
-                    (Some(pubs), Some(subs))
-                }
-                Err(e) => {
-                    tracing::debug!("cannot open '{name}' to count its ports: {e}");
-                    (None, None)
-                }
+            let lookup = |id: u128| participant(&table, id);
+            let (publishers, subscribers) = match self.ports_of(&name, details, &table) {
+                Some((p, s)) => (Some(p), Some(s)),
+                None => (None, None),
             };
             out.push(TopicInfo {
                 has_event: events.contains(&name),
                 payload: TypeInfo::from_detail(&details.payload),
-                qos: QosInfo {
-                    history: ps.history_size(),
-                    max_buffer: ps.subscriber_max_buffer_size(),
-                    max_borrowed: ps.subscriber_max_borrowed_samples(),
-                    max_publishers: ps.max_publishers(),
-                    max_subscribers: ps.max_subscribers(),
-                    max_nodes: ps.max_nodes(),
-                    safe_overflow: ps.has_safe_overflow(),
-                },
+                qos: QosInfo::of(ps),
                 nodes: nodes
                     .into_iter()
                     .filter(|id| *id != own)
@@ -285,6 +282,30 @@ impl Probe {
         }
         out.sort_by(|a, b| a.name.cmp(&b.name));
         Ok(out)
+    }
+
+    /// The publishers and the subscribers (with their buffer sizes) of a topic; `None` when it
+    /// cannot be opened to count them.
+    fn ports_of(
+        &self,
+        name: &str,
+        details: &MessageTypeDetails,
+        table: &HashMap<u128, Participant>,
+    ) -> Option<PortLists> {
+        let f = open_custom(&self.node, name, details)
+            .map_err(|e| tracing::debug!("cannot open '{name}' to count its ports: {e}"))
+            .ok()?;
+        let mut pubs = Vec::new();
+        let mut subs = Vec::new();
+        f.dynamic_config().list_publishers(|p| {
+            pubs.push(participant(table, p.node_id.value()));
+            CallbackProgression::Continue
+        });
+        f.dynamic_config().list_subscribers(|s| {
+            subs.push((participant(table, s.node_id.value()), s.buffer_size));
+            CallbackProgression::Continue
+        });
+        Some((pubs, subs))
     }
 
     /// One topic, if it exists.
