@@ -237,7 +237,8 @@ messages! {
     }
 
     /// Health of one service, published about 10 times a second.
-    Health = "ballbot/Health/v1" {
+    /// (v2: cumulative compute and lockstep wait times, for `pipeline-bench`.)
+    Health = "ballbot/Health/v2" {
         service: FixedStr<32>, "", "Service name";
         pid: u32, "", "Process id";
         state: u32, "", "0 starting, 1 running, 2 standby, 3 stopping";
@@ -251,6 +252,8 @@ messages! {
         latency_p50_ns: u64, "ns", "Service-specific latency median (sim: sensor to torque)";
         latency_p99_ns: u64, "ns", "Service-specific latency p99";
         latency_count: u64, "", "Samples behind the latency figures";
+        busy_ns: u64, "ns", "Sum of the compute times of all cycles";
+        lockstep_wait_ns: u64, "ns", "Lockstep: time spent in the protocol (master: announcing ticks and waiting for acknowledgements; participant: waiting for its tick)";
     }
 
     /// Lockstep clock: tick announced by the clock master.

@@ -777,7 +777,10 @@ impl Context {
             }
             let tick = self.tick(k, stamp, 1, k);
             body(&tick, cyc)?;
+            let t0 = monotonic_ns();
             master.run_tick(&self.node, k, stamp, &mut || cyc.idle(stamp))?;
+            cyc.health
+                .add_lockstep_wait((monotonic_ns() - t0).max(0) as u64);
             k += 1;
         }
     }
@@ -799,6 +802,7 @@ impl Context {
             &participant,
             period_ticks,
             self.lockstep.spin,
+            self.lockstep.economy,
             self.stamping(),
         )?;
         cyc.running();
@@ -808,7 +812,10 @@ impl Context {
                 let _ = port.leave();
                 return Ok(RunOutcome::Shutdown);
             }
+            let t0 = monotonic_ns();
             let wake = port.wait(Duration::from_millis(100))?;
+            cyc.health
+                .add_lockstep_wait((monotonic_ns() - t0).max(0) as u64);
             self.lockstep_dropped.set(port.master_dropped());
             match wake {
                 Wake::End => return Ok(RunOutcome::Completed),

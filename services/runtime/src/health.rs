@@ -35,6 +35,12 @@ impl HealthState {
         self.msg.loop_count += 1;
         self.msg.last_cycle_ns = cycle_ns;
         self.msg.max_cycle_ns = self.msg.max_cycle_ns.max(cycle_ns);
+        self.msg.busy_ns += cycle_ns;
+    }
+
+    /// Lockstep: time spent in the protocol rather than in the step.
+    pub fn add_lockstep_wait(&mut self, ns: u64) {
+        self.msg.lockstep_wait_ns += ns;
     }
 
     pub fn add_overruns(&mut self, n: u64) {

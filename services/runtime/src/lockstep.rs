@@ -8,6 +8,12 @@
 //! acknowledged k, or after the wall-clock timeout, when it drops the silent participant with a
 //! warning so a dead process cannot freeze the run. Participants (re)join at any time; a
 //! participant that has not seen a tick yet repeats its join, so the start order does not matter.
+//!
+//! Savings ([`Economy`], all on by default; `BALLBOT_LOCKSTEP_PLAIN=1` is the plain protocol the
+//! benchmark and `tests/tests/lockstep_economy.rs` compare with): a tick no participant is due
+//! at is not announced (the master only runs its own step: the plant sub-steps), and a
+//! participant that found its tick by polling leaves the wake-up notification pending, so the
+//! master's next notification costs no syscall. Neither changes what any step sees.
 
 use crate::clock::wall_ns;
 use crate::error::{Error, Result};
@@ -18,7 +24,6 @@ use iceoryx2::prelude::*;
 use shared_types::messages::ack_kind;
 use shared_types::topics::{LOCKSTEP_ACK, LOCKSTEP_CLOCK, LOCKSTEP_WAKE_PREFIX};
 use shared_types::{FixedStr, LockstepAck, LockstepClock, Qos};
-use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 const WAKE_QOS: Qos = Qos {
@@ -46,18 +51,58 @@ pub struct LockstepSettings {
     /// before blocking. Waking a process on an idle vCPU costs tens of microseconds on a VM,
     /// and every tick has two such wake-ups in series; polling for a moment avoids most.
     pub spin: Duration,
+    /// The ways this protocol saves work over the plain one (each only changes how fast a run
+    /// goes, never what it computes: recordings stay byte-identical).
+    pub economy: Economy,
+}
+
+/// Savings of the lockstep protocol, each switchable so that the benchmark and the identity
+/// test can compare against the plain protocol (`BALLBOT_LOCKSTEP_PLAIN=1` turns all off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Economy {
+    /// The master does not announce a tick at which no participant is due: it runs its own
+    /// step for it (the plant's physics sub-step) and goes on. Nobody could observe it: a
+    /// participant only acts on ticks it is due at, and inputs are judged by their stamps.
+    pub skip_idle_ticks: bool,
+    /// A participant that found its tick by polling leaves the wake-up notification pending
+    /// instead of consuming it (two receive syscalls), so that the master's next notification
+    /// finds it pending and costs nothing (no send syscall); pending notifications are consumed
+    /// only right before the participant blocks.
+    pub lazy_wake: bool,
+    /// Polling yields the core between looks (`sched_yield`); without it, a pure spin.
+    pub yield_while_polling: bool,
+}
+
+impl Economy {
+    pub const ALL: Economy = Economy {
+        skip_idle_ticks: true,
+        lazy_wake: true,
+        yield_while_polling: true,
+    };
+    pub const PLAIN: Economy = Economy {
+        skip_idle_ticks: false,
+        lazy_wake: false,
+        yield_while_polling: true,
+    };
 }
 
 /// One pass of a bounded poll: let a runnable process on this core go first (the pipeline has
 /// more processes than cores), then look again.
-fn spin_pause() {
+fn spin_pause(yield_core: bool) {
     std::hint::spin_loop();
-    // SAFETY: sched_yield takes no arguments and only affects scheduling.
-    unsafe { libc::sched_yield() };
+    if yield_core {
+        // SAFETY: sched_yield takes no arguments and only affects scheduling.
+        unsafe { libc::sched_yield() };
+    }
 }
 
 struct Participant {
+    name: String,
     period: u64,
+    /// Due at the tick being run, and acknowledged it (kept here, not in per-tick sets: the
+    /// master's bookkeeping is on the critical path of every tick and allocates nothing).
+    due: bool,
+    done: bool,
     /// Its process (0: unknown): a participant whose process is gone is dropped at once rather
     /// than after the ack timeout, so a crashing service does not stall the run.
     pid: u32,
@@ -69,10 +114,13 @@ pub(crate) struct Master {
     clock: Publisher<LockstepClock>,
     acks: Subscriber<LockstepAck>,
     ack_listener: std::rc::Rc<Listener<ipc::Service>>,
-    parts: BTreeMap<String, Participant>,
+    parts: Vec<Participant>,
     settings: LockstepSettings,
     /// Participants dropped so far (announced with every tick).
     dropped: u32,
+    /// Ticks run and ticks announced (fewer with `skip_idle_ticks`), logged at the end.
+    ticks_run: u64,
+    ticks_announced: u64,
 }
 
 impl Master {
@@ -99,14 +147,20 @@ impl Master {
             clock,
             acks,
             ack_listener,
-            parts: BTreeMap::new(),
+            parts: Vec::new(),
             settings,
             dropped: 0,
+            ticks_run: 0,
+            ticks_announced: 0,
         })
     }
 
+    fn find(&self, name: &str) -> Option<usize> {
+        self.parts.iter().position(|p| p.name == name)
+    }
+
     fn add(&mut self, node: &Node<ipc::Service>, name: &str, period: u64, pid: u32) -> Result<()> {
-        if self.parts.contains_key(name) {
+        if self.find(name).is_some() {
             return Ok(());
         }
         let ev = open_event(node, &format!("{LOCKSTEP_WAKE_PREFIX}{name}"), &WAKE_QOS)?;
@@ -117,47 +171,48 @@ impl Master {
                 "creating the wake notifier of '{name}'"
             )))?;
         tracing::info!("lockstep: participant '{name}' joined (period {period} ticks)");
-        self.parts.insert(
-            name.to_string(),
-            Participant {
-                period: period.max(1),
-                pid,
-                notifier,
-                _ev: ev,
-            },
-        );
+        self.parts.push(Participant {
+            name: name.to_string(),
+            period: period.max(1),
+            // Joined while a tick runs: not due at it.
+            due: false,
+            done: false,
+            pid,
+            notifier,
+            _ev: ev,
+        });
         Ok(())
     }
 
-    /// Processes queued acknowledgements; returns the names that completed `tick`.
-    fn drain(
-        &mut self,
-        node: &Node<ipc::Service>,
-        tick: Option<u64>,
-        done: &mut BTreeSet<String>,
-    ) -> Result<()> {
-        let mut joins = Vec::new();
+    /// Processes queued acknowledgements: marks the participants that completed `tick`, adds
+    /// the ones that joined, removes the ones that left.
+    fn drain(&mut self, node: &Node<ipc::Service>, tick: Option<u64>) -> Result<()> {
         while let Some(s) = self.acks.receive()? {
             let a = *s.payload();
-            let name = a.participant.as_str().to_string();
+            drop(s);
+            let name = a.participant.as_str();
             match a.kind {
-                ack_kind::JOIN => joins.push((name, a.period_ticks, a.pid)),
+                ack_kind::JOIN => self.add(node, name, a.period_ticks, a.pid)?,
                 ack_kind::DONE if Some(a.tick) == tick => {
-                    done.insert(name);
+                    if let Some(i) = self.find(name) {
+                        self.parts[i].done = true;
+                    }
                 }
                 ack_kind::LEAVE => {
-                    if self.parts.remove(&name).is_some() {
+                    if let Some(i) = self.find(name) {
+                        self.parts.remove(i);
                         tracing::info!("lockstep: participant '{name}' left");
                     }
-                    done.insert(name);
                 }
                 _ => {}
             }
         }
-        for (n, p, pid) in joins {
-            self.add(node, &n, p, pid)?;
-        }
         Ok(())
+    }
+
+    /// Whether a due participant has not acknowledged the tick yet.
+    fn waiting(&self) -> bool {
+        self.parts.iter().any(|p| p.due && !p.done)
     }
 
     fn wait_acks(&self, timeout: Duration) {
@@ -175,9 +230,8 @@ impl Master {
         keepalive: &mut dyn FnMut() -> Result<()>,
     ) -> Result<()> {
         let start = Instant::now();
-        let mut scratch = BTreeSet::new();
         loop {
-            self.drain(node, None, &mut scratch)?;
+            self.drain(node, None)?;
             let missing: Vec<_> = self
                 .settings
                 .expected
@@ -186,8 +240,8 @@ impl Master {
                 .filter(|e| {
                     !self
                         .parts
-                        .keys()
-                        .any(|k| k == *e || k.split('@').next() == Some(e.as_str()))
+                        .iter()
+                        .any(|p| p.name == **e || p.name.split('@').next() == Some(e.as_str()))
                 })
                 .cloned()
                 .collect();
@@ -212,20 +266,29 @@ impl Master {
 
     /// Announces `tick` to the due participants and waits for all of them; `keepalive` runs
     /// between blocking waits (see [`Master::wait_for_joins`]): waiting up to the ack timeout
-    /// for a dead participant is not a hang of the master.
+    /// for a dead participant is not a hang of the master. Returns whether the tick was
+    /// announced (with `skip_idle_ticks`, a tick nobody is due at is not).
     pub fn run_tick(
         &mut self,
         node: &Node<ipc::Service>,
         tick: u64,
         stamp_ns: i64,
         keepalive: &mut dyn FnMut() -> Result<()>,
-    ) -> Result<()> {
-        let due: BTreeSet<String> = self
-            .parts
-            .iter()
-            .filter(|(_, p)| tick.is_multiple_of(p.period))
-            .map(|(n, _)| n.clone())
-            .collect();
+    ) -> Result<bool> {
+        self.ticks_run += 1;
+        let mut any_due = false;
+        for p in &mut self.parts {
+            p.due = tick.is_multiple_of(p.period);
+            p.done = false;
+            any_due |= p.due;
+        }
+        if !any_due && self.settings.economy.skip_idle_ticks {
+            // Joins and leaves are still taken, so a participant that joins now is due from the
+            // next tick on, as with an announced tick.
+            self.drain(node, None)?;
+            return Ok(false);
+        }
+        self.ticks_announced += 1;
         self.clock.publish_at(
             stamp_ns,
             LockstepClock {
@@ -235,69 +298,78 @@ impl Master {
                 ..Default::default()
             },
         )?;
-        for n in &due {
-            if let Some(p) = self.parts.get(n) {
-                let _ = p.notifier.notify();
-            }
+        for p in self.parts.iter().filter(|p| p.due) {
+            let _ = p.notifier.notify();
         }
-        let mut done = BTreeSet::new();
         let mut last_progress = Instant::now();
         let spin_until = last_progress + self.settings.spin;
+        let yield_core = self.settings.economy.yield_while_polling;
         loop {
-            self.drain(node, Some(tick), &mut done)?;
-            // Checked on every pass of the poll: no allocation here.
-            let waiting = |n: &&String| !done.contains(*n) && self.parts.contains_key(*n);
-            if !due.iter().any(|n| waiting(&n)) {
-                return Ok(());
+            self.drain(node, Some(tick))?;
+            if !self.waiting() {
+                return Ok(true);
             }
             if last_progress.elapsed() > self.settings.ack_timeout {
-                let names: Vec<String> = due.iter().filter(waiting).cloned().collect();
-                for n in &names {
-                    tracing::warn!(
-                        "lockstep: '{n}' did not finish tick {tick} within {:?}; continuing without it",
-                        self.settings.ack_timeout
-                    );
-                    self.parts.remove(n);
-                    self.dropped += 1;
-                }
-                return Ok(());
+                let timeout = self.settings.ack_timeout;
+                let before = self.parts.len();
+                self.parts.retain(|p| {
+                    let silent = p.due && !p.done;
+                    if silent {
+                        tracing::warn!(
+                            "lockstep: '{}' did not finish tick {tick} within {timeout:?}; continuing without it",
+                            p.name
+                        );
+                    }
+                    !silent
+                });
+                self.dropped += (before - self.parts.len()) as u32;
+                return Ok(true);
             }
             if Instant::now() < spin_until {
-                spin_pause();
+                spin_pause(yield_core);
                 continue;
             }
-            let before = done.len();
+            let before = self.parts.iter().filter(|p| p.done).count();
             self.wait_acks(Duration::from_millis(50));
-            if done.len() != before {
+            self.drain(node, Some(tick))?;
+            if self.parts.iter().filter(|p| p.done).count() != before {
                 last_progress = Instant::now();
             }
             // Off the spinning path: one syscall per waiting participant per blocking wait.
-            self.drop_exited(&due, &done);
+            self.drop_exited();
             keepalive()?;
         }
     }
 
     /// Drops the due participants not done whose process no longer exists.
-    fn drop_exited(&mut self, due: &BTreeSet<String>, done: &BTreeSet<String>) {
-        for n in due {
-            let Some(p) = self.parts.get(n) else { continue };
+    fn drop_exited(&mut self) {
+        let before = self.parts.len();
+        self.parts.retain(|p| {
             // SAFETY: kill with signal 0 sends nothing; it only checks that the pid exists.
-            if done.contains(n) || p.pid == 0 || unsafe { libc::kill(p.pid as i32, 0) } == 0 {
-                continue;
+            if !p.due || p.done || p.pid == 0 || unsafe { libc::kill(p.pid as i32, 0) } == 0 {
+                return true;
             }
             if std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH) {
                 tracing::warn!(
-                    "lockstep: '{n}' exited (pid {}); continuing without it",
+                    "lockstep: '{}' exited (pid {}); continuing without it",
+                    p.name,
                     p.pid
                 );
-                self.parts.remove(n);
-                self.dropped += 1;
+                return false;
             }
-        }
+            true
+        });
+        self.dropped += (before - self.parts.len()) as u32;
     }
 
     /// Tells every participant the run is over.
     pub fn finish(&mut self, stamp_ns: i64, tick: u64) -> Result<()> {
+        tracing::info!(
+            "lockstep: {} ticks run, {} announced ({:?})",
+            self.ticks_run,
+            self.ticks_announced,
+            self.settings.economy
+        );
         self.clock.publish_at(
             stamp_ns,
             LockstepClock {
@@ -307,7 +379,7 @@ impl Master {
                 ..Default::default()
             },
         )?;
-        for p in self.parts.values() {
+        for p in &self.parts {
             let _ = p.notifier.notify();
         }
         Ok(())
@@ -327,6 +399,7 @@ pub(crate) struct ParticipantPort {
     last_clock_wall: u64,
     last_tick: Option<u64>,
     spin: Duration,
+    economy: Economy,
     /// Wall time at which `last_tick` arrived, and the moving average of the wall time per tick:
     /// together they predict when this participant's next tick comes.
     last_tick_wall: Option<Instant>,
@@ -348,6 +421,7 @@ impl ParticipantPort {
         name: &str,
         period: u64,
         spin: Duration,
+        economy: Economy,
         stamping: Stamping,
     ) -> Result<Self> {
         let clock = Subscriber::new(
@@ -377,6 +451,7 @@ impl ParticipantPort {
             last_clock_wall: 0,
             last_tick: None,
             spin,
+            economy,
             last_tick_wall: None,
             wall_per_tick_s: 0.0,
             master_dropped: 0,
@@ -431,33 +506,63 @@ impl ParticipantPort {
         // (a 100 Hz or 20 Hz service between its ticks) first sleeps until shortly before it is
         // expected: spinning all the while would take the cores from the processes that have work,
         // and the pipeline has more processes than cores.
+        let lazy = self.economy.lazy_wake;
+        let yield_core = self.economy.yield_while_polling;
         if let Some(early) = self
             .time_until_expected()
             .and_then(|t| t.checked_sub(self.spin))
         {
+            if lazy && let Some(w) = self.consume_then_poll()? {
+                return Ok(w);
+            }
             let _ = self.wake.timed_wait(|_| {}, early);
-            match self.poll_clock()? {
-                Wake::Nothing => {}
-                w => {
-                    let _ = self.wake.try_wait(|_| {});
-                    return Ok(w);
-                }
+            let w = self.poll_clock()?;
+            if let Some(w) = self.found(w, lazy) {
+                return Ok(w);
             }
         }
         let spin_until = Instant::now() + self.spin;
         loop {
             match self.poll_clock()? {
-                Wake::Nothing if Instant::now() < spin_until => spin_pause(),
+                Wake::Nothing if Instant::now() < spin_until => spin_pause(yield_core),
                 Wake::Nothing => break,
-                w => {
-                    let _ = self.wake.try_wait(|_| {});
-                    return Ok(w);
-                }
+                w => return Ok(self.found(w, lazy).unwrap_or(Wake::Nothing)),
             }
         }
+        if lazy && let Some(w) = self.consume_then_poll()? {
+            return Ok(w);
+        }
         let _ = self.wake.timed_wait(|_| {}, timeout);
-        let _ = self.wake.try_wait(|_| {});
+        if !lazy {
+            let _ = self.wake.try_wait(|_| {});
+        }
         self.poll_clock()
+    }
+
+    /// A tick or the end found by polling (None: nothing); without `lazy_wake` its notification
+    /// is consumed at once.
+    fn found(&mut self, w: Wake, lazy: bool) -> Option<Wake> {
+        match w {
+            Wake::Nothing => None,
+            w => {
+                if !lazy {
+                    let _ = self.wake.try_wait(|_| {});
+                }
+                Some(w)
+            }
+        }
+    }
+
+    /// Before blocking (`lazy_wake`): consumes the notifications left pending, then looks at the
+    /// clock once more. The master publishes before it notifies, so a tick announced before the
+    /// consumption is seen by this look, and one announced after it notifies anew: no wake-up is
+    /// lost.
+    fn consume_then_poll(&mut self) -> Result<Option<Wake>> {
+        let _ = self.wake.try_wait(|_| {});
+        Ok(match self.poll_clock()? {
+            Wake::Nothing => None,
+            w => Some(w),
+        })
     }
 
     /// Wall time left until this participant's next tick is expected (None: no estimate yet).
@@ -576,5 +681,29 @@ pub fn settings_from_env(base_period_ns: i64) -> Result<LockstepSettings> {
             })?,
             Err(_) => DEFAULT_SPIN_US,
         }),
+        economy: economy_from_env()?,
+    })
+}
+
+/// `BALLBOT_LOCKSTEP_PLAIN=1`: the plain protocol (the benchmark's and the identity test's
+/// baseline); `BALLBOT_LOCKSTEP_{SKIP_IDLE,LAZY_WAKE,YIELD}=0|1` switch one saving each.
+fn economy_from_env() -> Result<Economy> {
+    let flag = |var: &str, default: bool| -> Result<bool> {
+        match std::env::var(var).as_deref() {
+            Ok("1") => Ok(true),
+            Ok("0") => Ok(false),
+            Ok(v) => Err(Error::Setting(format!("{var}='{v}' must be 0 or 1"))),
+            Err(_) => Ok(default),
+        }
+    };
+    let base = if flag("BALLBOT_LOCKSTEP_PLAIN", false)? {
+        Economy::PLAIN
+    } else {
+        Economy::ALL
+    };
+    Ok(Economy {
+        skip_idle_ticks: flag("BALLBOT_LOCKSTEP_SKIP_IDLE", base.skip_idle_ticks)?,
+        lazy_wake: flag("BALLBOT_LOCKSTEP_LAZY_WAKE", base.lazy_wake)?,
+        yield_while_polling: flag("BALLBOT_LOCKSTEP_YIELD", base.yield_while_polling)?,
     })
 }
