@@ -8,6 +8,7 @@ pub mod config;
 pub mod experiment;
 pub mod launch;
 pub mod metrics;
+pub mod pipeline_bench;
 pub mod plot;
 pub mod randomize;
 pub mod recorder;

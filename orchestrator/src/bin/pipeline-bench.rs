@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    orchestrator::pipeline_bench::pipeline_main()
+}

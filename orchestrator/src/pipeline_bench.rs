@@ -1,0 +1,912 @@
+//! `pipeline-bench`: what the pipeline costs, in both clocks, in one invocation (issue 19).
+//!
+//! (a) The navigate pipeline (`config/pipelines/navigate.toml`) in lockstep for 60 simulated
+//!     seconds: realtime factor, wake-ups per simulated second and the wall time per tick by
+//!     participant, alternately with the plain protocol (`BALLBOT_LOCKSTEP_PLAIN=1`, the
+//!     baseline, same binaries) and with the protocol's savings (`runtime::lockstep::Economy`),
+//!     `--repeat` times each; the figures are the median run's. (b) The main job (`config/pipeline.toml`) in real time for 30 s: CPU per
+//!     service from `/proc/<pid>/stat` (utime + stime over the window, % of one core, the
+//!     orchestrator included) and resident memory (`VmRSS`, `VmHWM`). With `--pairs N` it also
+//!     runs N navigate pipelines side by side on distinct domains (the cost of N simulated robots).
+//!     Writes `target/bench/pipeline.json`.
+//!
+//! Everything is measured from outside the pipeline: a probe in the pipeline's domain reads the
+//! services' health topics (their pids, ticks run, compute and lockstep wait times) and the
+//! clock master's `lockstep/clock` (its sequence number counts the clock rounds), and the
+//! kernel's per-process counters in `/proc`. Each pipeline runs in its own domain, removed at the
+//! end; only the orchestrators this bench started are signalled, by pid.
+
+use runtime::context::RuntimeArgs;
+use runtime::signals::ShutdownFlag;
+use runtime::{Context, Domain, Subscriber};
+use shared_types::messages::health_state;
+use shared_types::topics::LOCKSTEP_CLOCK;
+use shared_types::{Health, LockstepClock};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const LOCKSTEP_PIPELINE: &str = "config/pipelines/navigate.toml";
+const REALTIME_PIPELINE: &str = "config/pipeline.toml";
+/// Simulated time before the lockstep window opens (processes started, clock running).
+const LOCKSTEP_WARMUP_S: f64 = 2.0;
+/// Real time after every service runs before the CPU window opens.
+const REALTIME_WARMUP_S: f64 = 3.0;
+const RECORDER: &str = crate::recorder::RECORDER_NAME;
+
+/// Command line of `pipeline-bench`.
+#[derive(Debug, Clone)]
+struct Options {
+    lockstep_s: f64,
+    realtime_s: f64,
+    pairs: Vec<usize>,
+    /// Lockstep runs per protocol (plain and with savings), alternating.
+    repeat: usize,
+    lockstep: bool,
+    realtime: bool,
+    out: PathBuf,
+}
+
+const USAGE: &str = "usage: pipeline-bench [--lockstep-s S (60)] [--realtime-s S (30)] [--repeat N (3)] [--pairs N[,N..]] [--no-lockstep] [--no-realtime] [--out FILE (target/bench/pipeline.json)]
+Run from the repository root after `cargo build --release`.";
+
+fn parse_args(args: &[String]) -> Result<Options, String> {
+    let mut o = Options {
+        lockstep_s: 60.0,
+        realtime_s: 30.0,
+        pairs: Vec::new(),
+        repeat: 3,
+        lockstep: true,
+        realtime: true,
+        out: PathBuf::from("target/bench/pipeline.json"),
+    };
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut value = |name: &str| {
+            it.next()
+                .cloned()
+                .ok_or_else(|| format!("{name} needs a value\n{USAGE}"))
+        };
+        let seconds = |name: &str, v: String| -> Result<f64, String> {
+            match v.parse::<f64>() {
+                Ok(s) if s.is_finite() && s >= 5.0 => Ok(s),
+                _ => Err(format!("{name} '{v}' must be a number of seconds >= 5")),
+            }
+        };
+        match a.as_str() {
+            "--lockstep-s" => o.lockstep_s = seconds(a, value(a)?)?,
+            "--realtime-s" => o.realtime_s = seconds(a, value(a)?)?,
+            "--pairs" => {
+                for p in value(a)?.split(',') {
+                    match p.trim().parse::<usize>() {
+                        Ok(n) if (1..=8).contains(&n) => o.pairs.push(n),
+                        _ => return Err(format!("--pairs: '{p}' is not a count from 1 to 8")),
+                    }
+                }
+            }
+            "--repeat" => {
+                let v = value(a)?;
+                o.repeat = match v.parse::<usize>() {
+                    Ok(n) if (1..=20).contains(&n) => n,
+                    _ => return Err(format!("--repeat '{v}' must be a count from 1 to 20")),
+                }
+            }
+            "--no-lockstep" => o.lockstep = false,
+            "--no-realtime" => o.realtime = false,
+            "--out" => o.out = PathBuf::from(value(a)?),
+            "-h" | "--help" => return Err(USAGE.into()),
+            other => return Err(format!("unknown argument '{other}'\n{USAGE}")),
+        }
+    }
+    Ok(o)
+}
+
+pub fn pipeline_main() -> std::process::ExitCode {
+    runtime::logging::init("pipeline-bench");
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = parse_args(&args).and_then(|o| run(&o));
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("pipeline-bench: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Kernel counters of one process (all its threads).
+#[derive(Debug, Clone, Copy, Default)]
+struct ProcSample {
+    /// utime + stime in clock ticks (`/proc/<pid>/stat`; includes exited threads).
+    cpu_ticks: u64,
+    /// Time runnable but not running, ns (`/proc/<pid>/task/*/schedstat`, live threads).
+    runq_ns: u64,
+    /// Voluntary context switches (blocked, then woken) of the live threads.
+    voluntary: u64,
+    involuntary: u64,
+    rss_kb: u64,
+    hwm_kb: u64,
+}
+
+fn clock_ticks_per_s() -> f64 {
+    // SAFETY: sysconf takes an integer name and returns a value.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if t > 0 { t as f64 } else { 100.0 }
+}
+
+fn status_kb(status: &str, key: &str) -> u64 {
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(key))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Reads the counters of `pid`; None once the process is gone.
+fn read_proc(pid: u32) -> Option<ProcSample> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Fields after the command name (which may contain spaces) start at "state" (field 3);
+    // utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let utime: u64 = f.get(11)?.parse().ok()?;
+    let stime: u64 = f.get(12)?.parse().ok()?;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let mut s = ProcSample {
+        cpu_ticks: utime + stime,
+        rss_kb: status_kb(&status, "VmRSS:"),
+        hwm_kb: status_kb(&status, "VmHWM:"),
+        ..Default::default()
+    };
+    if let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) {
+        for t in tasks.flatten() {
+            let dir = t.path();
+            if let Ok(ss) = std::fs::read_to_string(dir.join("schedstat")) {
+                s.runq_ns += ss
+                    .split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<u64>().ok())
+                    .unwrap_or(0);
+            }
+            if let Ok(st) = std::fs::read_to_string(dir.join("status")) {
+                s.voluntary += status_kb(&st, "voluntary_ctxt_switches:");
+                s.involuntary += status_kb(&st, "nonvoluntary_ctxt_switches:");
+            }
+        }
+    }
+    Some(s)
+}
+
+/// One pipeline started by the bench: its orchestrator, domain and the probe watching it.
+struct Pipeline {
+    child: Child,
+    domain: Domain,
+    services: Vec<String>,
+    master: String,
+    probe: Probe,
+}
+
+impl Pipeline {
+    fn start(
+        config: &str,
+        mode: &str,
+        duration_s: f64,
+        tag: &str,
+        out: &Path,
+        env: &[(&str, &str)],
+    ) -> Result<Self, String> {
+        let cfg = crate::config::PipelineConfig::load(Path::new(config))
+            .map_err(|e| format!("{config}: {e} (run pipeline-bench from the repository root)"))?;
+        for s in &cfg.services {
+            crate::launch::resolve_bin(&s.bin)?;
+        }
+        let exe = crate::launch::bin_dir().join("orchestrator");
+        if !exe.is_file() {
+            return Err(format!(
+                "{} is missing: build the workspace (cargo build --release)",
+                exe.display()
+            ));
+        }
+        let name = format!("pb{}{tag}", std::process::id());
+        let domain = Domain::new(&name).map_err(|e| e.to_string())?;
+        crate::run::check_domain_free(&domain)?;
+        std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+        let mut services: Vec<String> = cfg.services.iter().map(|s| s.name.clone()).collect();
+        if !cfg.record.is_empty() {
+            services.push(RECORDER.into());
+        }
+        // The probe subscribes before anything starts, so it sees the first health messages.
+        let probe = Probe::new(&domain, &services)?;
+        let log = std::fs::File::create(out.join("orchestrator.log"))
+            .map_err(|e| format!("{}: {e}", out.display()))?;
+        let child = Command::new(&exe)
+            .args([
+                "run",
+                config,
+                mode,
+                "--duration",
+                &duration_s.to_string(),
+                "--quiet",
+                "--domain",
+                &name,
+                "--out",
+                &out.to_string_lossy(),
+            ])
+            .envs(env.iter().copied())
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().map_err(|e| e.to_string())?)
+            .stderr(log)
+            .spawn()
+            .map_err(|e| format!("starting {}: {e}", exe.display()))?;
+        Ok(Self {
+            child,
+            domain,
+            services,
+            master: cfg.clock_master.clone(),
+            probe,
+        })
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn exited(&mut self) -> Result<Option<std::process::ExitStatus>, String> {
+        self.child.try_wait().map_err(|e| e.to_string())
+    }
+
+    /// SIGTERM (the orchestrator stops its services in order), then waits; SIGKILL after 20 s.
+    fn stop(mut self) -> Result<std::process::ExitStatus, String> {
+        if self.exited()?.is_none() {
+            // SAFETY: our own child's pid; SIGTERM asks it to stop the pipeline.
+            unsafe { libc::kill(self.pid() as i32, libc::SIGTERM) };
+        }
+        let t0 = Instant::now();
+        let status = loop {
+            if let Some(s) = self.exited()? {
+                break s;
+            }
+            if t0.elapsed() > Duration::from_secs(20) {
+                // SAFETY: as above; it did not stop in time.
+                unsafe { libc::kill(self.pid() as i32, libc::SIGKILL) };
+                break self.child.wait().map_err(|e| e.to_string())?;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        drop(self.probe);
+        let _ = self.domain.remove_all();
+        Ok(status)
+    }
+}
+
+/// Reads the health of every service and the lockstep clock, from outside the pipeline.
+struct Probe {
+    _ctx: Context,
+    health: Vec<(String, Subscriber<Health>)>,
+    clock: Subscriber<LockstepClock>,
+    /// Latest health per service, and the first one seen after the window opened.
+    latest: BTreeMap<String, Health>,
+    at_open: BTreeMap<String, Health>,
+    /// Latest clock message: tick, sequence number (= clock rounds so far), end flag.
+    clock_tick: Option<u64>,
+    clock_seq: u64,
+    clock_end: bool,
+}
+
+impl Probe {
+    fn new(domain: &Domain, services: &[String]) -> Result<Self, String> {
+        let args = RuntimeArgs {
+            domain: Some(domain.name().into()),
+            // A tool's node name: the orchestrator's "domain in use" check ignores it.
+            name: Some("probe".into()),
+            ..Default::default()
+        };
+        let ctx = Context::with_shutdown("probe", &args, ShutdownFlag::manual())
+            .map_err(|e| e.to_string())?;
+        let mut health = Vec::new();
+        for s in services {
+            let (topic, qos) = shared_types::topics::health_topic(s);
+            let sub = ctx
+                .subscriber_named::<Health>(&topic, &qos, qos.max_buffer)
+                .map_err(|e| e.to_string())?;
+            health.push((s.clone(), sub));
+        }
+        let clock = ctx
+            .subscriber(&LOCKSTEP_CLOCK, LOCKSTEP_CLOCK.spec.qos.max_buffer)
+            .map_err(|e| e.to_string())?;
+        Ok(Self {
+            _ctx: ctx,
+            health,
+            clock,
+            latest: BTreeMap::new(),
+            at_open: BTreeMap::new(),
+            clock_tick: None,
+            clock_seq: 0,
+            clock_end: false,
+        })
+    }
+
+    /// Takes what arrived; `window_open` marks the first health of each service from now on as
+    /// the start of its window.
+    fn poll(&mut self, window_open: bool) -> Result<(), String> {
+        for (name, sub) in &self.health {
+            while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+                let h = *s.payload();
+                if window_open && h.state == health_state::RUNNING {
+                    self.at_open.entry(name.clone()).or_insert(h);
+                }
+                self.latest.insert(name.clone(), h);
+            }
+        }
+        while let Some(s) = self.clock.receive().map_err(|e| e.to_string())? {
+            let c = *s.payload();
+            self.clock_seq = c.header.seq;
+            if c.end == 1 {
+                self.clock_end = true;
+            } else {
+                self.clock_tick = Some(c.tick);
+            }
+        }
+        Ok(())
+    }
+
+    fn pids(&self) -> BTreeMap<String, u32> {
+        self.latest
+            .iter()
+            .map(|(n, h)| (n.clone(), h.pid))
+            .collect()
+    }
+
+    fn all_running(&self, services: &[String]) -> bool {
+        services.iter().all(|s| {
+            self.latest
+                .get(s)
+                .is_some_and(|h| h.state == health_state::RUNNING)
+        })
+    }
+}
+
+/// A moment of a lockstep run as seen from outside.
+#[derive(Clone)]
+struct Mark {
+    wall: Instant,
+    tick: u64,
+    rounds: u64,
+    procs: BTreeMap<String, ProcSample>,
+}
+
+fn mark(p: &Probe, pids: &BTreeMap<String, u32>) -> Option<Mark> {
+    let mut procs = BTreeMap::new();
+    for (n, pid) in pids {
+        procs.insert(n.clone(), read_proc(*pid)?);
+    }
+    Some(Mark {
+        wall: Instant::now(),
+        tick: p.clock_tick?,
+        rounds: p.clock_seq,
+        procs,
+    })
+}
+
+/// Per participant over the window of a lockstep run.
+#[derive(Debug, Clone, serde::Serialize)]
+struct ParticipantCost {
+    /// Ticks it ran over the whole run, per simulated second.
+    ticks_per_sim_s: f64,
+    /// Its step (compute) per tick it ran, us.
+    step_us: f64,
+    /// In the lockstep protocol per tick it ran, us (master: announcing the tick and waiting for
+    /// the acknowledgements; participant: waiting for its tick, including while others compute).
+    protocol_us: f64,
+    /// CPU (utime + stime) per base tick of the run, us, and per tick it ran.
+    cpu_us_per_base_tick: f64,
+    cpu_us_per_own_tick: f64,
+    /// Runnable but waiting for a core, per base tick, us (contention for the two cores).
+    runq_us_per_base_tick: f64,
+    /// Times it blocked and was woken, per simulated second (voluntary context switches).
+    os_wakeups_per_sim_s: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+struct LockstepResult {
+    realtime_factor: f64,
+    sim_s: f64,
+    wall_s: f64,
+    clock_rounds_per_sim_s: f64,
+    participant_ticks_per_sim_s: f64,
+    /// Clock rounds plus the ticks every participant ran, per simulated second.
+    wakeups_per_sim_s: f64,
+    os_wakeups_per_sim_s: f64,
+    /// Mean wall time per base tick, us.
+    wall_us_per_tick: f64,
+    by_participant: BTreeMap<String, ParticipantCost>,
+}
+
+/// The plain lockstep protocol, the baseline of the same binaries (runtime::lockstep::Economy).
+const PLAIN: &[(&str, &str)] = &[("BALLBOT_LOCKSTEP_PLAIN", "1")];
+
+/// Runs `n` navigate pipelines side by side; returns each one's figures over its window.
+fn lockstep_runs(
+    opts: &Options,
+    n: usize,
+    env: &[(&str, &str)],
+) -> Result<Vec<LockstepResult>, String> {
+    let mut runs = Vec::new();
+    let kind = if env.is_empty() { "" } else { "plain-" };
+    for i in 0..n {
+        let out = PathBuf::from(format!("target/bench/pipeline-run/lockstep-{kind}{n}x-{i}"));
+        let p = Pipeline::start(
+            LOCKSTEP_PIPELINE,
+            "--lockstep",
+            opts.lockstep_s,
+            &format!("l{n}{i}"),
+            &out,
+            env,
+        );
+        match p {
+            Ok(p) => runs.push(p),
+            Err(e) => {
+                for r in runs {
+                    let _ = r.stop();
+                }
+                return Err(e);
+            }
+        }
+    }
+    let measured = measure_lockstep(opts, &mut runs);
+    let mut statuses = Vec::new();
+    for r in runs {
+        statuses.push(r.stop());
+    }
+    let results = measured?;
+    for s in statuses {
+        let s = s?;
+        if !s.success() {
+            return Err(format!(
+                "a lockstep run's orchestrator exited with {s} (logs in target/bench/pipeline-run/)"
+            ));
+        }
+    }
+    Ok(results)
+}
+
+fn measure_lockstep(opts: &Options, runs: &mut [Pipeline]) -> Result<Vec<LockstepResult>, String> {
+    let base_s = 1e-3;
+    let open_tick = (LOCKSTEP_WARMUP_S / base_s) as u64;
+    let t0 = Instant::now();
+    let mut first: Vec<Option<Mark>> = vec![None; runs.len()];
+    let mut last: Vec<Option<Mark>> = vec![None; runs.len()];
+    let mut done = vec![false; runs.len()];
+    while done.iter().any(|d| !d) {
+        if t0.elapsed() > Duration::from_secs_f64(60.0 + opts.lockstep_s * 2.0) {
+            return Err("the lockstep runs did not finish in time".into());
+        }
+        for (i, r) in runs.iter_mut().enumerate() {
+            if done[i] {
+                continue;
+            }
+            let open = r.probe.clock_tick.is_some_and(|t| t >= open_tick);
+            r.probe.poll(open)?;
+            if r.exited()?.is_some() || r.probe.clock_end {
+                done[i] = true;
+                continue;
+            }
+            if !open || !r.probe.all_running(&r.services) {
+                continue;
+            }
+            // Every process must still be there for a mark to count.
+            if let Some(m) = mark(&r.probe, &r.probe.pids()) {
+                if first[i].is_none() {
+                    first[i] = Some(m);
+                } else {
+                    last[i] = Some(m);
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // The final health (state stopping) of every service carries its totals.
+    std::thread::sleep(Duration::from_millis(300));
+    let mut results = Vec::new();
+    for (i, r) in runs.iter_mut().enumerate() {
+        r.probe.poll(true)?;
+        let (Some(a), Some(b)) = (&first[i], &last[i]) else {
+            return Err(format!(
+                "lockstep run {i}: no measurement window (did the pipeline start? logs in target/bench/pipeline-run/)"
+            ));
+        };
+        results.push(lockstep_figures(&r.probe, &r.services, &r.master, a, b)?);
+    }
+    Ok(results)
+}
+
+fn lockstep_figures(
+    probe: &Probe,
+    services: &[String],
+    master: &str,
+    a: &Mark,
+    b: &Mark,
+) -> Result<LockstepResult, String> {
+    let ticks = b.tick.saturating_sub(a.tick);
+    let sim_s = ticks as f64 * 1e-3;
+    let wall_s = (b.wall - a.wall).as_secs_f64();
+    if ticks == 0 || wall_s <= 0.0 {
+        return Err("empty measurement window".into());
+    }
+    let hz = clock_ticks_per_s();
+    // The run's simulated time from the master's total ticks: each participant's count of
+    // ticks run over it is a measurement (a participant dropped or late shows fewer).
+    let run_sim_s = probe
+        .latest
+        .get(master)
+        .map(|h| h.loop_count as f64 * h.period_ns as f64 * 1e-9)
+        .filter(|s| *s > 0.0)
+        .ok_or("no final health from the clock master")?;
+    let mut by = BTreeMap::new();
+    let mut participant_ticks = 0.0;
+    let mut os_wakeups = 0.0;
+    for s in services {
+        let (Some(h0), Some(h1)) = (probe.at_open.get(s), probe.latest.get(s)) else {
+            return Err(format!("no health from '{s}' over the window"));
+        };
+        let (Some(p0), Some(p1)) = (a.procs.get(s), b.procs.get(s)) else {
+            return Err(format!("no /proc counters of '{s}'"));
+        };
+        // Health totals between the first message of the window and the final one.
+        let loops = h1.loop_count.saturating_sub(h0.loop_count).max(1) as f64;
+        let cpu_ns = p1.cpu_ticks.saturating_sub(p0.cpu_ticks) as f64 * 1e9 / hz;
+        let own_ticks = sim_s * 1e9 / h1.period_ns.max(1) as f64;
+        let cost = ParticipantCost {
+            ticks_per_sim_s: h1.loop_count as f64 / run_sim_s,
+            step_us: h1.busy_ns.saturating_sub(h0.busy_ns) as f64 / loops * 1e-3,
+            protocol_us: h1.lockstep_wait_ns.saturating_sub(h0.lockstep_wait_ns) as f64 / loops
+                * 1e-3,
+            cpu_us_per_base_tick: cpu_ns / ticks as f64 * 1e-3,
+            cpu_us_per_own_tick: cpu_ns / own_ticks * 1e-3,
+            runq_us_per_base_tick: p1.runq_ns.saturating_sub(p0.runq_ns) as f64 / ticks as f64
+                * 1e-3,
+            os_wakeups_per_sim_s: p1.voluntary.saturating_sub(p0.voluntary) as f64 / sim_s,
+        };
+        // The recorder is a thread of the orchestrator: its /proc counters are the
+        // orchestrator's, counted once.
+        if s != RECORDER {
+            os_wakeups += cost.os_wakeups_per_sim_s;
+        }
+        // The clock master's own ticks are its clock rounds, counted below.
+        if s != master {
+            participant_ticks += cost.ticks_per_sim_s;
+        }
+        by.insert(s.clone(), cost);
+    }
+    let rounds = b.rounds.saturating_sub(a.rounds) as f64 / sim_s;
+    Ok(LockstepResult {
+        realtime_factor: sim_s / wall_s,
+        sim_s,
+        wall_s,
+        clock_rounds_per_sim_s: rounds,
+        participant_ticks_per_sim_s: participant_ticks,
+        wakeups_per_sim_s: rounds + participant_ticks,
+        os_wakeups_per_sim_s: os_wakeups,
+        wall_us_per_tick: wall_s / ticks as f64 * 1e6,
+        by_participant: by,
+    })
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+struct RealtimeResult {
+    window_s: f64,
+    cpu_pct: BTreeMap<String, f64>,
+    cpu_pct_total: f64,
+    rss_mb: BTreeMap<String, f64>,
+    hwm_mb: BTreeMap<String, f64>,
+    rate_hz: BTreeMap<String, f64>,
+    overruns: BTreeMap<String, u64>,
+    sensor_to_torque_p50_us: f64,
+    sensor_to_torque_p99_us: f64,
+}
+
+fn realtime_run(opts: &Options) -> Result<RealtimeResult, String> {
+    let out = PathBuf::from("target/bench/pipeline-run/realtime");
+    // Long enough for start-up, the warm-up and the window; stopped by the bench after it.
+    let duration = opts.realtime_s + REALTIME_WARMUP_S + 30.0;
+    let mut p = Pipeline::start(REALTIME_PIPELINE, "--realtime", duration, "rt", &out, &[])?;
+    let measured = measure_realtime(opts, &mut p);
+    let status = p.stop()?;
+    let r = measured?;
+    if !status.success() {
+        return Err(format!(
+            "the real-time run's orchestrator exited with {status} (log in {})",
+            out.display()
+        ));
+    }
+    Ok(r)
+}
+
+fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult, String> {
+    let t0 = Instant::now();
+    while !p.probe.all_running(&p.services) {
+        p.probe.poll(false)?;
+        if p.exited()?.is_some() {
+            return Err("the real-time pipeline exited during start-up (log in target/bench/pipeline-run/realtime)".into());
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            return Err("the real-time pipeline did not come up within 30 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs_f64(REALTIME_WARMUP_S));
+    p.probe.poll(false)?;
+    // The orchestrator itself (and its recorder thread) under its own name.
+    let mut pids = p.probe.pids();
+    pids.remove(RECORDER);
+    pids.insert("orchestrator".into(), p.pid());
+    let read_all = |pids: &BTreeMap<String, u32>| -> Result<BTreeMap<String, ProcSample>, String> {
+        pids.iter()
+            .map(|(n, pid)| {
+                read_proc(*pid)
+                    .map(|s| (n.clone(), s))
+                    .ok_or_else(|| format!("'{n}' (pid {pid}) exited during the window"))
+            })
+            .collect()
+    };
+    let a = read_all(&pids)?;
+    let wa = Instant::now();
+    let mut hwm: BTreeMap<String, u64> = BTreeMap::new();
+    while wa.elapsed() < Duration::from_secs_f64(opts.realtime_s) {
+        std::thread::sleep(Duration::from_millis(500));
+        p.probe.poll(false)?;
+        if p.exited()?.is_some() {
+            return Err("the real-time pipeline stopped during the window".into());
+        }
+    }
+    let b = read_all(&pids)?;
+    let window = wa.elapsed().as_secs_f64();
+    p.probe.poll(false)?;
+    let hz = clock_ticks_per_s();
+    let mut cpu = BTreeMap::new();
+    let mut rss = BTreeMap::new();
+    for (n, s1) in &b {
+        let s0 = &a[n];
+        let pct = s1.cpu_ticks.saturating_sub(s0.cpu_ticks) as f64 / hz / window * 100.0;
+        cpu.insert(n.clone(), pct);
+        rss.insert(n.clone(), s1.rss_kb as f64 / 1024.0);
+        hwm.insert(n.clone(), s1.hwm_kb);
+    }
+    let total = cpu.values().sum();
+    let mut rate = BTreeMap::new();
+    let mut overruns = BTreeMap::new();
+    for (n, h) in &p.probe.latest {
+        rate.insert(n.clone(), h.rate_hz);
+        overruns.insert(n.clone(), h.overruns);
+    }
+    let sim = p.probe.latest.get(&p.master).copied().unwrap_or_default();
+    Ok(RealtimeResult {
+        window_s: window,
+        cpu_pct: cpu,
+        cpu_pct_total: total,
+        rss_mb: rss,
+        hwm_mb: hwm
+            .into_iter()
+            .map(|(n, kb)| (n, kb as f64 / 1024.0))
+            .collect(),
+        rate_hz: rate,
+        overruns,
+        sensor_to_torque_p50_us: sim.latency_p50_ns as f64 * 1e-3,
+        sensor_to_torque_p99_us: sim.latency_p99_ns as f64 * 1e-3,
+    })
+}
+
+/// The run with the median realtime factor (runs sorted by it).
+fn median_run(runs: &mut [LockstepResult]) -> LockstepResult {
+    runs.sort_by(|a, b| a.realtime_factor.total_cmp(&b.realtime_factor));
+    runs[runs.len() / 2].clone()
+}
+
+fn print_lockstep(r: &LockstepResult) {
+    println!(
+        "lockstep {LOCKSTEP_PIPELINE}: x{:.1} real time ({:.1} s simulated in {:.2} s wall, {:.1} us per base tick)",
+        r.realtime_factor, r.sim_s, r.wall_s, r.wall_us_per_tick
+    );
+    println!(
+        "  wake-ups per simulated s: {:.0} = {:.0} clock rounds + {:.0} participant ticks; {:.0} OS wake-ups (voluntary context switches)",
+        r.wakeups_per_sim_s,
+        r.clock_rounds_per_sim_s,
+        r.participant_ticks_per_sim_s,
+        r.os_wakeups_per_sim_s
+    );
+    println!(
+        "  {:<13} {:>9} {:>9} {:>11} {:>10} {:>10} {:>11} {:>11}",
+        "participant",
+        "ticks/s",
+        "step us",
+        "protocol us",
+        "cpu us/bt",
+        "cpu us/ot",
+        "runq us/bt",
+        "OS wake/s"
+    );
+    for (n, c) in &r.by_participant {
+        println!(
+            "  {:<13} {:>9.0} {:>9.1} {:>11.1} {:>10.2} {:>10.1} {:>11.2} {:>11.0}",
+            n,
+            c.ticks_per_sim_s,
+            c.step_us,
+            c.protocol_us,
+            c.cpu_us_per_base_tick,
+            c.cpu_us_per_own_tick,
+            c.runq_us_per_base_tick,
+            c.os_wakeups_per_sim_s
+        );
+    }
+    println!(
+        "  (bt: per base tick of the run, ot: per tick the participant ran; protocol: master announcing + waiting for acks, participant waiting for its tick)"
+    );
+}
+
+fn print_realtime(r: &RealtimeResult) {
+    println!(
+        "real time {REALTIME_PIPELINE}: {:.1} s window, CPU {:.1} % of one core in total (target <= 15 %)",
+        r.window_s, r.cpu_pct_total
+    );
+    println!(
+        "  {:<13} {:>7} {:>8} {:>8} {:>9} {:>9}",
+        "service", "cpu %", "RSS MB", "HWM MB", "rate Hz", "overruns"
+    );
+    for (n, c) in &r.cpu_pct {
+        println!(
+            "  {:<13} {:>7.2} {:>8.1} {:>8.1} {:>9.1} {:>9}",
+            n,
+            c,
+            r.rss_mb.get(n).copied().unwrap_or(0.0),
+            r.hwm_mb.get(n).copied().unwrap_or(0.0),
+            r.rate_hz.get(n).copied().unwrap_or(f64::NAN),
+            r.overruns
+                .get(n)
+                .map(|o| o.to_string())
+                .unwrap_or_else(|| "-".into())
+        );
+    }
+    println!(
+        "  sensor-to-torque latency (sim's health): p50 {:.1} us, p99 {:.1} us (target p99 <= 50 us on a quiet machine)",
+        r.sensor_to_torque_p50_us, r.sensor_to_torque_p99_us
+    );
+}
+
+fn run(opts: &Options) -> Result<(), String> {
+    if !Path::new(LOCKSTEP_PIPELINE).is_file() || !Path::new(REALTIME_PIPELINE).is_file() {
+        return Err(format!(
+            "{LOCKSTEP_PIPELINE} or {REALTIME_PIPELINE} not found: run pipeline-bench from the repository root"
+        ));
+    }
+    let mut json = serde_json::Map::new();
+    let mut ls = None;
+    if opts.lockstep {
+        // Alternating, so that load from elsewhere on the machine hits both alike.
+        let (mut fast, mut plain) = (Vec::new(), Vec::new());
+        for _ in 0..opts.repeat {
+            fast.push(lockstep_runs(opts, 1, &[])?.remove(0));
+            plain.push(lockstep_runs(opts, 1, PLAIN)?.remove(0));
+        }
+        let r = median_run(&mut fast);
+        let p = median_run(&mut plain);
+        println!(
+            "-- plain protocol (BALLBOT_LOCKSTEP_PLAIN=1), the median of {} runs:",
+            opts.repeat
+        );
+        print_lockstep(&p);
+        println!(
+            "-- with the protocol's savings (default), the median of {} runs:",
+            opts.repeat
+        );
+        print_lockstep(&r);
+        let ratio = r.realtime_factor / p.realtime_factor;
+        println!(
+            "lockstep realtime factor: x{:.1} vs x{:.1} plain, ratio {ratio:.2} (runs: {:?} vs {:?}); target x50",
+            r.realtime_factor,
+            p.realtime_factor,
+            fast.iter()
+                .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
+                .collect::<Vec<_>>(),
+            plain
+                .iter()
+                .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
+                .collect::<Vec<_>>()
+        );
+        json.insert(
+            "lockstep_realtime_factor".into(),
+            serde_json::json!(r.realtime_factor),
+        );
+        json.insert(
+            "lockstep_wakeups_per_sim_s".into(),
+            serde_json::json!(r.wakeups_per_sim_s),
+        );
+        json.insert(
+            "lockstep_plain_realtime_factor".into(),
+            serde_json::json!(p.realtime_factor),
+        );
+        json.insert(
+            "lockstep_plain_wakeups_per_sim_s".into(),
+            serde_json::json!(p.wakeups_per_sim_s),
+        );
+        json.insert("lockstep_speedup_vs_plain".into(), serde_json::json!(ratio));
+        json.insert("lockstep_plain".into(), serde_json::json!(p));
+        ls = Some(r);
+    }
+    if opts.realtime {
+        let r = realtime_run(opts)?;
+        print_realtime(&r);
+        let max = r.rss_mb.values().cloned().fold(0.0, f64::max);
+        json.insert(
+            "realtime_cpu_pct_total".into(),
+            serde_json::json!(r.cpu_pct_total),
+        );
+        json.insert("realtime_cpu_pct".into(), serde_json::json!(r.cpu_pct));
+        json.insert("rss_mb".into(), serde_json::json!(r.rss_mb));
+        json.insert("rss_mb_max".into(), serde_json::json!(max));
+        json.insert("realtime".into(), serde_json::json!(r));
+    }
+    if let Some(r) = ls {
+        json.insert("lockstep".into(), serde_json::json!(r));
+    }
+    let mut pairs = Vec::new();
+    for &n in &opts.pairs {
+        let rs = lockstep_runs(opts, n, &[])?;
+        let factors: Vec<f64> = rs.iter().map(|r| r.realtime_factor).collect();
+        let min = factors.iter().cloned().fold(f64::INFINITY, f64::min);
+        println!(
+            "{n} navigate pipeline(s) side by side: realtime factor each {:?}, slowest x{min:.1}, {:.1} simulated robot-seconds per wall second in total",
+            factors
+                .iter()
+                .map(|f| format!("x{f:.1}"))
+                .collect::<Vec<_>>(),
+            factors.iter().sum::<f64>()
+        );
+        pairs.push(serde_json::json!({
+            "pipelines": n,
+            "realtime_factor_each": factors,
+            "realtime_factor_min": min,
+            "robot_sim_s_per_wall_s": factors.iter().sum::<f64>(),
+        }));
+    }
+    if !pairs.is_empty() {
+        json.insert("lockstep_pairs".into(), serde_json::Value::Array(pairs));
+    }
+    if let Some(dir) = opts.out.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    std::fs::write(
+        &opts.out,
+        serde_json::to_string_pretty(&serde_json::Value::Object(json)).expect("json"),
+    )
+    .map_err(|e| format!("writing {}: {e}", opts.out.display()))?;
+    println!("wrote {}", opts.out.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(a: &[&str]) -> Vec<String> {
+        a.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn parses_options_and_rejects_bad_ones() {
+        let o = parse_args(&args(&["--pairs", "1,2,4", "--realtime-s", "10"])).unwrap();
+        assert_eq!(o.pairs, vec![1, 2, 4]);
+        assert_eq!(o.realtime_s, 10.0);
+        assert!(parse_args(&args(&["--pairs", "0"])).is_err());
+        assert!(parse_args(&args(&["--lockstep-s", "x"])).is_err());
+        assert!(parse_args(&args(&["--bogus"])).is_err());
+    }
+
+    #[test]
+    fn reads_this_process_counters() {
+        let s = read_proc(std::process::id()).expect("own /proc entry");
+        assert!(s.rss_kb > 0 && s.hwm_kb >= s.rss_kb);
+        assert!(read_proc(u32::MAX).is_none());
+    }
+}
