@@ -9,6 +9,7 @@ pub mod error;
 pub mod experiment;
 pub mod launch;
 pub mod metrics;
+pub mod pipeline_bench;
 pub mod plot;
 pub mod randomize;
 pub mod recorder;
