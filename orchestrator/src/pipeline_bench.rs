@@ -16,6 +16,7 @@
 //! kernel's per-process counters in `/proc`. Each pipeline runs in its own domain, removed at the
 //! end; only the orchestrators this bench started are signalled, by pid.
 
+use crate::error::{Error, Result};
 use runtime::context::RuntimeArgs;
 use runtime::signals::ShutdownFlag;
 use runtime::{Context, Domain, Subscriber};
@@ -51,7 +52,7 @@ struct Options {
 const USAGE: &str = "usage: pipeline-bench [--lockstep-s S (60)] [--realtime-s S (30)] [--repeat N (3)] [--pairs N[,N..]] [--no-lockstep] [--no-realtime] [--out FILE (target/bench/pipeline.json)]
 Run from the repository root after `cargo build --release`.";
 
-fn parse_args(args: &[String]) -> Result<Options, String> {
+fn parse_args(args: &[String]) -> std::result::Result<Options, String> {
     let mut o = Options {
         lockstep_s: 60.0,
         realtime_s: 30.0,
@@ -68,7 +69,7 @@ fn parse_args(args: &[String]) -> Result<Options, String> {
                 .cloned()
                 .ok_or_else(|| format!("{name} needs a value\n{USAGE}"))
         };
-        let seconds = |name: &str, v: String| -> Result<f64, String> {
+        let seconds = |name: &str, v: String| -> std::result::Result<f64, String> {
             match v.parse::<f64>() {
                 Ok(s) if s.is_finite() && s >= 5.0 => Ok(s),
                 _ => Err(format!("{name} '{v}' must be a number of seconds >= 5")),
@@ -105,7 +106,9 @@ fn parse_args(args: &[String]) -> Result<Options, String> {
 pub fn pipeline_main() -> std::process::ExitCode {
     runtime::logging::init("pipeline-bench");
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = parse_args(&args).and_then(|o| run(&o));
+    let result = parse_args(&args)
+        .map_err(Error::Invalid)
+        .and_then(|o| run(&o));
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -196,31 +199,30 @@ impl Pipeline {
         tag: &str,
         out: &Path,
         env: &[(&str, &str)],
-    ) -> Result<Self, String> {
-        let cfg = crate::config::PipelineConfig::load(Path::new(config))
-            .map_err(|e| format!("{config}: {e} (run pipeline-bench from the repository root)"))?;
+    ) -> Result<Self> {
+        let cfg = crate::config::PipelineConfig::load(Path::new(config)).map_err(Error::from)?;
         for s in &cfg.services {
             crate::launch::resolve_bin(&s.bin)?;
         }
         let exe = crate::launch::bin_dir().join("orchestrator");
         if !exe.is_file() {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "{} is missing: build the workspace (cargo build --release)",
                 exe.display()
-            ));
+            )));
         }
         let name = format!("pb{}{tag}", std::process::id());
-        let domain = Domain::new(&name).map_err(|e| e.to_string())?;
+        let domain = Domain::new(&name).map_err(Error::runtime("the bench's domain"))?;
         crate::run::check_domain_free(&domain)?;
-        std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+        std::fs::create_dir_all(out).map_err(Error::io("creating", out))?;
         let mut services: Vec<String> = cfg.services.iter().map(|s| s.name.clone()).collect();
         if !cfg.record.is_empty() {
             services.push(RECORDER.into());
         }
         // The probe subscribes before anything starts, so it sees the first health messages.
         let probe = Probe::new(&domain, &services)?;
-        let log = std::fs::File::create(out.join("orchestrator.log"))
-            .map_err(|e| format!("{}: {e}", out.display()))?;
+        let log_path = out.join("orchestrator.log");
+        let log = std::fs::File::create(&log_path).map_err(Error::io("creating", &log_path))?;
         let child = Command::new(&exe)
             .args([
                 "run",
@@ -236,10 +238,13 @@ impl Pipeline {
             ])
             .envs(env.iter().copied())
             .stdin(Stdio::null())
-            .stdout(log.try_clone().map_err(|e| e.to_string())?)
+            .stdout(log.try_clone().map_err(Error::io("sharing", &log_path))?)
             .stderr(log)
             .spawn()
-            .map_err(|e| format!("starting {}: {e}", exe.display()))?;
+            .map_err(Error::service(
+                "orchestrator",
+                format!("starting {}", exe.display()),
+            ))?;
         Ok(Self {
             child,
             domain,
@@ -253,12 +258,14 @@ impl Pipeline {
         self.child.id()
     }
 
-    fn exited(&mut self) -> Result<Option<std::process::ExitStatus>, String> {
-        self.child.try_wait().map_err(|e| e.to_string())
+    fn exited(&mut self) -> Result<Option<std::process::ExitStatus>> {
+        self.child
+            .try_wait()
+            .map_err(Error::service("orchestrator", "waiting for it"))
     }
 
     /// SIGTERM (the orchestrator stops its services in order), then waits; SIGKILL after 20 s.
-    fn stop(mut self) -> Result<std::process::ExitStatus, String> {
+    fn stop(mut self) -> Result<std::process::ExitStatus> {
         if self.exited()?.is_none() {
             // SAFETY: our own child's pid; SIGTERM asks it to stop the pipeline.
             unsafe { libc::kill(self.pid() as i32, libc::SIGTERM) };
@@ -271,7 +278,10 @@ impl Pipeline {
             if t0.elapsed() > Duration::from_secs(20) {
                 // SAFETY: as above; it did not stop in time.
                 unsafe { libc::kill(self.pid() as i32, libc::SIGKILL) };
-                break self.child.wait().map_err(|e| e.to_string())?;
+                break self
+                    .child
+                    .wait()
+                    .map_err(Error::service("orchestrator", "waiting for it"))?;
             }
             std::thread::sleep(Duration::from_millis(20));
         };
@@ -296,7 +306,7 @@ struct Probe {
 }
 
 impl Probe {
-    fn new(domain: &Domain, services: &[String]) -> Result<Self, String> {
+    fn new(domain: &Domain, services: &[String]) -> Result<Self> {
         let args = RuntimeArgs {
             domain: Some(domain.name().into()),
             // A tool's node name: the orchestrator's "domain in use" check ignores it.
@@ -304,18 +314,18 @@ impl Probe {
             ..Default::default()
         };
         let ctx = Context::with_shutdown("probe", &args, ShutdownFlag::manual())
-            .map_err(|e| e.to_string())?;
+            .map_err(Error::runtime("the bench's probe node"))?;
         let mut health = Vec::new();
         for s in services {
             let (topic, qos) = shared_types::topics::health_topic(s);
             let sub = ctx
                 .subscriber_named::<Health>(&topic, &qos, qos.max_buffer)
-                .map_err(|e| e.to_string())?;
+                .map_err(Error::runtime(format!("subscribing to {topic}")))?;
             health.push((s.clone(), sub));
         }
         let clock = ctx
             .subscriber(&LOCKSTEP_CLOCK, LOCKSTEP_CLOCK.spec.qos.max_buffer)
-            .map_err(|e| e.to_string())?;
+            .map_err(Error::runtime("subscribing to lockstep/clock"))?;
         Ok(Self {
             _ctx: ctx,
             health,
@@ -330,9 +340,12 @@ impl Probe {
 
     /// Takes what arrived; `window_open` marks the first health of each service from now on as
     /// the start of its window.
-    fn poll(&mut self, window_open: bool) -> Result<(), String> {
+    fn poll(&mut self, window_open: bool) -> Result<()> {
         for (name, sub) in &self.health {
-            while let Some(s) = sub.receive().map_err(|e| e.to_string())? {
+            while let Some(s) = sub
+                .receive()
+                .map_err(Error::runtime(format!("receiving the health of '{name}'")))?
+            {
                 let h = *s.payload();
                 if window_open && h.state == health_state::RUNNING {
                     self.at_open.entry(name.clone()).or_insert(h);
@@ -340,7 +353,11 @@ impl Probe {
                 self.latest.insert(name.clone(), h);
             }
         }
-        while let Some(s) = self.clock.receive().map_err(|e| e.to_string())? {
+        while let Some(s) = self
+            .clock
+            .receive()
+            .map_err(Error::runtime("receiving lockstep/clock"))?
+        {
             let c = *s.payload();
             self.clock_seq = c.header.seq;
             if c.end == 1 {
@@ -428,11 +445,7 @@ struct LockstepResult {
 const PLAIN: &[(&str, &str)] = &[("BALLBOT_LOCKSTEP_PLAIN", "1")];
 
 /// Runs `n` navigate pipelines side by side; returns each one's figures over its window.
-fn lockstep_runs(
-    opts: &Options,
-    n: usize,
-    env: &[(&str, &str)],
-) -> Result<Vec<LockstepResult>, String> {
+fn lockstep_runs(opts: &Options, n: usize, env: &[(&str, &str)]) -> Result<Vec<LockstepResult>> {
     let mut runs = Vec::new();
     let kind = if env.is_empty() { "" } else { "plain-" };
     for i in 0..n {
@@ -464,15 +477,15 @@ fn lockstep_runs(
     for s in statuses {
         let s = s?;
         if !s.success() {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "a lockstep run's orchestrator exited with {s} (logs in target/bench/pipeline-run/)"
-            ));
+            )));
         }
     }
     Ok(results)
 }
 
-fn measure_lockstep(opts: &Options, runs: &mut [Pipeline]) -> Result<Vec<LockstepResult>, String> {
+fn measure_lockstep(opts: &Options, runs: &mut [Pipeline]) -> Result<Vec<LockstepResult>> {
     let base_s = 1e-3;
     let open_tick = (LOCKSTEP_WARMUP_S / base_s) as u64;
     let t0 = Instant::now();
@@ -481,7 +494,7 @@ fn measure_lockstep(opts: &Options, runs: &mut [Pipeline]) -> Result<Vec<Lockste
     let mut done = vec![false; runs.len()];
     while done.iter().any(|d| !d) {
         if t0.elapsed() > Duration::from_secs_f64(60.0 + opts.lockstep_s * 2.0) {
-            return Err("the lockstep runs did not finish in time".into());
+            return Err(Error::invalid("the lockstep runs did not finish in time"));
         }
         for (i, r) in runs.iter_mut().enumerate() {
             if done[i] {
@@ -513,9 +526,9 @@ fn measure_lockstep(opts: &Options, runs: &mut [Pipeline]) -> Result<Vec<Lockste
     for (i, r) in runs.iter_mut().enumerate() {
         r.probe.poll(true)?;
         let (Some(a), Some(b)) = (&first[i], &last[i]) else {
-            return Err(format!(
+            return Err(Error::invalid(format!(
                 "lockstep run {i}: no measurement window (did the pipeline start? logs in target/bench/pipeline-run/)"
-            ));
+            )));
         };
         results.push(lockstep_figures(&r.probe, &r.services, &r.master, a, b)?);
     }
@@ -528,12 +541,12 @@ fn lockstep_figures(
     master: &str,
     a: &Mark,
     b: &Mark,
-) -> Result<LockstepResult, String> {
+) -> Result<LockstepResult> {
     let ticks = b.tick.saturating_sub(a.tick);
     let sim_s = ticks as f64 * 1e-3;
     let wall_s = (b.wall - a.wall).as_secs_f64();
     if ticks == 0 || wall_s <= 0.0 {
-        return Err("empty measurement window".into());
+        return Err(Error::invalid("empty measurement window"));
     }
     let hz = clock_ticks_per_s();
     // The run's simulated time from the master's total ticks: each participant's count of
@@ -543,16 +556,18 @@ fn lockstep_figures(
         .get(master)
         .map(|h| h.loop_count as f64 * h.period_ns as f64 * 1e-9)
         .filter(|s| *s > 0.0)
-        .ok_or("no final health from the clock master")?;
+        .ok_or_else(|| Error::invalid("no final health from the clock master"))?;
     let mut by = BTreeMap::new();
     let mut participant_ticks = 0.0;
     let mut os_wakeups = 0.0;
     for s in services {
         let (Some(h0), Some(h1)) = (probe.at_open.get(s), probe.latest.get(s)) else {
-            return Err(format!("no health from '{s}' over the window"));
+            return Err(Error::invalid(format!(
+                "no health from '{s}' over the window"
+            )));
         };
         let (Some(p0), Some(p1)) = (a.procs.get(s), b.procs.get(s)) else {
-            return Err(format!("no /proc counters of '{s}'"));
+            return Err(Error::invalid(format!("no /proc counters of '{s}'")));
         };
         // Health totals between the first message of the window and the final one.
         let loops = h1.loop_count.saturating_sub(h0.loop_count).max(1) as f64;
@@ -607,7 +622,7 @@ struct RealtimeResult {
     sensor_to_torque_p99_us: f64,
 }
 
-fn realtime_run(opts: &Options) -> Result<RealtimeResult, String> {
+fn realtime_run(opts: &Options) -> Result<RealtimeResult> {
     let out = PathBuf::from("target/bench/pipeline-run/realtime");
     // Long enough for start-up, the warm-up and the window; stopped by the bench after it.
     let duration = opts.realtime_s + REALTIME_WARMUP_S + 30.0;
@@ -616,23 +631,27 @@ fn realtime_run(opts: &Options) -> Result<RealtimeResult, String> {
     let status = p.stop()?;
     let r = measured?;
     if !status.success() {
-        return Err(format!(
+        return Err(Error::invalid(format!(
             "the real-time run's orchestrator exited with {status} (log in {})",
             out.display()
-        ));
+        )));
     }
     Ok(r)
 }
 
-fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult, String> {
+fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> {
     let t0 = Instant::now();
     while !p.probe.all_running(&p.services) {
         p.probe.poll(false)?;
         if p.exited()?.is_some() {
-            return Err("the real-time pipeline exited during start-up (log in target/bench/pipeline-run/realtime)".into());
+            return Err(Error::invalid(
+                "the real-time pipeline exited during start-up (log in target/bench/pipeline-run/realtime)",
+            ));
         }
         if t0.elapsed() > Duration::from_secs(30) {
-            return Err("the real-time pipeline did not come up within 30 s".into());
+            return Err(Error::invalid(
+                "the real-time pipeline did not come up within 30 s",
+            ));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -642,12 +661,12 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult, 
     let mut pids = p.probe.pids();
     pids.remove(RECORDER);
     pids.insert("orchestrator".into(), p.pid());
-    let read_all = |pids: &BTreeMap<String, u32>| -> Result<BTreeMap<String, ProcSample>, String> {
+    let read_all = |pids: &BTreeMap<String, u32>| -> Result<BTreeMap<String, ProcSample>> {
         pids.iter()
             .map(|(n, pid)| {
-                read_proc(*pid)
-                    .map(|s| (n.clone(), s))
-                    .ok_or_else(|| format!("'{n}' (pid {pid}) exited during the window"))
+                read_proc(*pid).map(|s| (n.clone(), s)).ok_or_else(|| {
+                    Error::invalid(format!("'{n}' (pid {pid}) exited during the window"))
+                })
             })
             .collect()
     };
@@ -658,7 +677,9 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult, 
         std::thread::sleep(Duration::from_millis(500));
         p.probe.poll(false)?;
         if p.exited()?.is_some() {
-            return Err("the real-time pipeline stopped during the window".into());
+            return Err(Error::invalid(
+                "the real-time pipeline stopped during the window",
+            ));
         }
     }
     let b = read_all(&pids)?;
@@ -774,66 +795,18 @@ fn print_realtime(r: &RealtimeResult) {
     );
 }
 
-fn run(opts: &Options) -> Result<(), String> {
+fn run(opts: &Options) -> Result<()> {
     if !Path::new(LOCKSTEP_PIPELINE).is_file() || !Path::new(REALTIME_PIPELINE).is_file() {
-        return Err(format!(
+        return Err(Error::invalid(format!(
             "{LOCKSTEP_PIPELINE} or {REALTIME_PIPELINE} not found: run pipeline-bench from the repository root"
-        ));
+        )));
     }
     let mut json = serde_json::Map::new();
-    let mut ls = None;
-    if opts.lockstep {
-        // Alternating, so that load from elsewhere on the machine hits both alike.
-        let (mut fast, mut plain) = (Vec::new(), Vec::new());
-        for _ in 0..opts.repeat {
-            fast.push(lockstep_runs(opts, 1, &[])?.remove(0));
-            plain.push(lockstep_runs(opts, 1, PLAIN)?.remove(0));
-        }
-        let r = median_run(&mut fast);
-        let p = median_run(&mut plain);
-        println!(
-            "-- plain protocol (BALLBOT_LOCKSTEP_PLAIN=1), the median of {} runs:",
-            opts.repeat
-        );
-        print_lockstep(&p);
-        println!(
-            "-- with the protocol's savings (default), the median of {} runs:",
-            opts.repeat
-        );
-        print_lockstep(&r);
-        let ratio = r.realtime_factor / p.realtime_factor;
-        println!(
-            "lockstep realtime factor: x{:.1} vs x{:.1} plain, ratio {ratio:.2} (runs: {:?} vs {:?}); target x50",
-            r.realtime_factor,
-            p.realtime_factor,
-            fast.iter()
-                .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
-                .collect::<Vec<_>>(),
-            plain
-                .iter()
-                .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
-                .collect::<Vec<_>>()
-        );
-        json.insert(
-            "lockstep_realtime_factor".into(),
-            serde_json::json!(r.realtime_factor),
-        );
-        json.insert(
-            "lockstep_wakeups_per_sim_s".into(),
-            serde_json::json!(r.wakeups_per_sim_s),
-        );
-        json.insert(
-            "lockstep_plain_realtime_factor".into(),
-            serde_json::json!(p.realtime_factor),
-        );
-        json.insert(
-            "lockstep_plain_wakeups_per_sim_s".into(),
-            serde_json::json!(p.wakeups_per_sim_s),
-        );
-        json.insert("lockstep_speedup_vs_plain".into(), serde_json::json!(ratio));
-        json.insert("lockstep_plain".into(), serde_json::json!(p));
-        ls = Some(r);
-    }
+    let ls = if opts.lockstep {
+        Some(lockstep_part(opts, &mut json)?)
+    } else {
+        None
+    };
     if opts.realtime {
         let r = realtime_run(opts)?;
         print_realtime(&r);
@@ -850,6 +823,81 @@ fn run(opts: &Options) -> Result<(), String> {
     if let Some(r) = ls {
         json.insert("lockstep".into(), serde_json::json!(r));
     }
+    let pairs = pairs_part(opts)?;
+    if !pairs.is_empty() {
+        json.insert("lockstep_pairs".into(), serde_json::Value::Array(pairs));
+    }
+    if let Some(dir) = opts.out.parent() {
+        std::fs::create_dir_all(dir).map_err(Error::io("creating", dir))?;
+    }
+    std::fs::write(
+        &opts.out,
+        serde_json::to_string_pretty(&serde_json::Value::Object(json)).expect("json"),
+    )
+    .map_err(Error::io("writing", &opts.out))?;
+    println!("wrote {}", opts.out.display());
+    Ok(())
+}
+
+/// Navigate in lockstep, plain protocol and savings alternating; their figures into `json`.
+fn lockstep_part(
+    opts: &Options,
+    json: &mut serde_json::Map<String, serde_json::Value>,
+) -> Result<LockstepResult> {
+    // Alternating, so that load from elsewhere on the machine hits both alike.
+    let (mut fast, mut plain) = (Vec::new(), Vec::new());
+    for _ in 0..opts.repeat {
+        fast.push(lockstep_runs(opts, 1, &[])?.remove(0));
+        plain.push(lockstep_runs(opts, 1, PLAIN)?.remove(0));
+    }
+    let r = median_run(&mut fast);
+    let p = median_run(&mut plain);
+    println!(
+        "-- plain protocol (BALLBOT_LOCKSTEP_PLAIN=1), the median of {} runs:",
+        opts.repeat
+    );
+    print_lockstep(&p);
+    println!(
+        "-- with the protocol's savings (default), the median of {} runs:",
+        opts.repeat
+    );
+    print_lockstep(&r);
+    let ratio = r.realtime_factor / p.realtime_factor;
+    println!(
+        "lockstep realtime factor: x{:.1} vs x{:.1} plain, ratio {ratio:.2} (runs: {:?} vs {:?}); target x50",
+        r.realtime_factor,
+        p.realtime_factor,
+        fast.iter()
+            .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
+            .collect::<Vec<_>>(),
+        plain
+            .iter()
+            .map(|r| (r.realtime_factor * 10.0).round() / 10.0)
+            .collect::<Vec<_>>()
+    );
+    json.insert(
+        "lockstep_realtime_factor".into(),
+        serde_json::json!(r.realtime_factor),
+    );
+    json.insert(
+        "lockstep_wakeups_per_sim_s".into(),
+        serde_json::json!(r.wakeups_per_sim_s),
+    );
+    json.insert(
+        "lockstep_plain_realtime_factor".into(),
+        serde_json::json!(p.realtime_factor),
+    );
+    json.insert(
+        "lockstep_plain_wakeups_per_sim_s".into(),
+        serde_json::json!(p.wakeups_per_sim_s),
+    );
+    json.insert("lockstep_speedup_vs_plain".into(), serde_json::json!(ratio));
+    json.insert("lockstep_plain".into(), serde_json::json!(p));
+    Ok(r)
+}
+
+/// 1, 2, 4 ... navigate pipelines side by side.
+fn pairs_part(opts: &Options) -> Result<Vec<serde_json::Value>> {
     let mut pairs = Vec::new();
     for &n in &opts.pairs {
         let rs = lockstep_runs(opts, n, &[])?;
@@ -870,19 +918,7 @@ fn run(opts: &Options) -> Result<(), String> {
             "robot_sim_s_per_wall_s": factors.iter().sum::<f64>(),
         }));
     }
-    if !pairs.is_empty() {
-        json.insert("lockstep_pairs".into(), serde_json::Value::Array(pairs));
-    }
-    if let Some(dir) = opts.out.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    std::fs::write(
-        &opts.out,
-        serde_json::to_string_pretty(&serde_json::Value::Object(json)).expect("json"),
-    )
-    .map_err(|e| format!("writing {}: {e}", opts.out.display()))?;
-    println!("wrote {}", opts.out.display());
-    Ok(())
+    Ok(pairs)
 }
 
 #[cfg(test)]

@@ -551,6 +551,9 @@ impl Context {
         }
     }
 
+    // Long: one real-time loop. The waitset's attachment guards borrow the waitset and the
+    // trigger's spin-window state lives across passes; split up, they would travel as a dozen
+    // borrowed arguments through the path the sensor-to-torque latency budget is measured on.
     fn run_realtime(
         &self,
         spec: &LoopSpec,
