@@ -19,6 +19,12 @@ pub fn encode<T: Serialize>(value: &T) -> Result<Vec<u8>, CodecError> {
     bincode::serialize(value).map_err(|e| CodecError(e.to_string()))
 }
 
+/// As [`encode`], into `buf` (cleared first): a loop that encodes every tick keeps its buffer.
+pub fn encode_into<T: Serialize>(value: &T, buf: &mut Vec<u8>) -> Result<(), CodecError> {
+    buf.clear();
+    bincode::serialize_into(&mut *buf, value).map_err(|e| CodecError(e.to_string()))
+}
+
 /// Decoding bounds the allocation by the input length, so a corrupt length prefix cannot make
 /// us allocate gigabytes.
 pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {

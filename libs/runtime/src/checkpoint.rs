@@ -54,6 +54,8 @@ pub struct Checkpoint {
     file: File,
     path: PathBuf,
     seq: u64,
+    /// The slot being written (kept: a checkpoint is written every tick).
+    buf: Vec<u8>,
 }
 
 impl Checkpoint {
@@ -71,7 +73,12 @@ impl Checkpoint {
                 "opening the checkpoint {}",
                 path.display()
             )))?;
-        let mut c = Self { file, path, seq: 0 };
+        let mut c = Self {
+            file,
+            path,
+            seq: 0,
+            buf: Vec::with_capacity(HEADER_LEN + 4096),
+        };
         // Writes continue the previous instance's sequence, so they are read as newer.
         c.seq = c.newest().map_or(0, |(seq, _)| seq);
         Ok(c)
@@ -91,7 +98,8 @@ impl Checkpoint {
             )));
         }
         self.seq += 1;
-        let mut buf = Vec::with_capacity(HEADER_LEN + state.len());
+        let buf = &mut self.buf;
+        buf.clear();
         buf.extend_from_slice(&MAGIC.to_le_bytes());
         buf.extend_from_slice(&self.seq.to_le_bytes());
         buf.extend_from_slice(&(state.len() as u64).to_le_bytes());
@@ -99,7 +107,7 @@ impl Checkpoint {
         buf.extend_from_slice(state);
         let offset = (self.seq % 2) * SLOT_LEN;
         self.file
-            .write_all_at(&buf, offset)
+            .write_all_at(&self.buf, offset)
             .map_err(Error::io(format!(
                 "writing the checkpoint {}",
                 self.path.display()

@@ -28,7 +28,7 @@
 
 use crate::ballbot::rotate_z;
 use crate::latency::SensorToTorque;
-use crate::resume::{CHECKPOINT_VERSION, SimCheckpoint};
+use crate::resume::{CHECKPOINT_VERSION, SimCheckpoint, SimCheckpointRef};
 use crate::settings::{SimSection, SimSettings, TruthFiles};
 use crate::{ExternalBodyForce, Plant, PlantConfig, PlantInputs, PlantTruth, TorqueCommand};
 use clap::Parser;
@@ -144,6 +144,8 @@ pub struct SimNode {
     checkpoint: Option<Checkpoint>,
     /// Of the run's resolved plant settings: a checkpoint of another plant is not resumed.
     fingerprint: u64,
+    /// The encoded checkpoint, kept between ticks.
+    checkpoint_buf: Vec<u8>,
     /// Most base ticks the next tick integrates (more after a resume: the outage elapses).
     catch_up_steps: i64,
 }
@@ -155,8 +157,8 @@ const MAX_OUTAGE_S: f64 = 5.0;
 
 impl SimNode {
     /// The state between two ticks (the checkpoint and the hot-swap snapshot).
-    fn checkpoint_state(&self) -> SimCheckpoint {
-        SimCheckpoint {
+    fn checkpoint_state(&self) -> SimCheckpointRef<'_> {
+        SimCheckpointRef {
             version: CHECKPOINT_VERSION,
             fingerprint: self.fingerprint,
             t0_ns: self.t0_ns,
@@ -199,22 +201,21 @@ impl SimNode {
         }
     }
 
-    /// Real time: the world's state after this tick, for a successor.
+    /// Real time: the world's state after this tick, for a successor (encoded into a kept
+    /// buffer, borrowed from the plant: no allocation per tick).
     fn write_checkpoint(&mut self) {
-        let Some(bytes) = self
-            .checkpoint
-            .is_some()
-            .then(|| self.checkpoint_state().encode())
-        else {
+        if self.checkpoint.is_none() {
             return;
-        };
-        let written = bytes.and_then(|b| {
-            self.checkpoint
-                .as_mut()
-                .expect("checked")
-                .write(&b)
-                .map_err(|e| e.to_string())
-        });
+        }
+        let mut buf = std::mem::take(&mut self.checkpoint_buf);
+        let written = self
+            .checkpoint_state()
+            .encode_into(&mut buf)
+            .and_then(|()| {
+                let c = self.checkpoint.as_mut().expect("checked above");
+                c.write(&buf).map_err(|e| e.to_string())
+            });
+        self.checkpoint_buf = buf;
         if let Err(e) = written {
             self.warn
                 .checkpoint
@@ -556,6 +557,7 @@ impl nodekit::Node for SimNode {
             checkpoint,
             fingerprint,
             catch_up_steps: MAX_CATCH_UP_STEPS,
+            checkpoint_buf: Vec::new(),
         };
         if ctx.generation() > 0 {
             node.resume_after_restart();
@@ -597,7 +599,9 @@ impl nodekit::Node for SimNode {
     }
 
     fn snapshot(&self) -> Result<Vec<u8>, String> {
-        self.checkpoint_state().encode()
+        let mut buf = Vec::new();
+        self.checkpoint_state().encode_into(&mut buf)?;
+        Ok(buf)
     }
 
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {

@@ -137,6 +137,18 @@ pub struct PlantSnapshot {
     pub chair_accel_w_mps2: [f64; 2],
 }
 
+/// [`PlantSnapshot`] borrowed from the plant, to encode without copying (the checkpoint is
+/// written every tick): it serializes to the same bytes, and decodes as a `PlantSnapshot`.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct PlantSnapshotRef<'a> {
+    pub state: &'a [f64],
+    pub time_s: f64,
+    pub watchdog: &'a MotorWatchdog,
+    pub arm_force_body_n: [[f64; 3]; 2],
+    pub sensors: &'a Sensors,
+    pub chair_accel_w_mps2: [f64; 2],
+}
+
 /// The coupled simulator.
 #[derive(Debug, Clone)]
 pub struct Plant {
@@ -429,13 +441,13 @@ impl Plant {
 
     /// The plant's evolving state (what a restarted simulator resumes from); the configuration
     /// and the chair model are rebuilt from the run's settings.
-    pub fn snapshot(&self) -> PlantSnapshot {
-        PlantSnapshot {
-            state: self.state.to_vec(),
+    pub fn snapshot(&self) -> PlantSnapshotRef<'_> {
+        PlantSnapshotRef {
+            state: &self.state,
             time_s: self.time_s,
-            watchdog: self.watchdog.clone(),
+            watchdog: &self.watchdog,
             arm_force_body_n: self.arm_force_body_n,
-            sensors: self.sensors.clone(),
+            sensors: &self.sensors,
             chair_accel_w_mps2: self.chair_accel_w_mps2,
         }
     }

@@ -3,7 +3,7 @@
 //! successor uses it. A checkpoint of another run's plant (other truth files, load, seed) or of
 //! another version of this code is refused, and the successor starts the world afresh.
 
-use crate::plant::{PlantInputs, PlantSnapshot};
+use crate::plant::{PlantInputs, PlantSnapshot, PlantSnapshotRef};
 use serde::{Deserialize, Serialize};
 
 /// Bumped when [`SimCheckpoint`]'s layout changes.
@@ -24,6 +24,25 @@ pub struct SimCheckpoint {
     pub plant: PlantSnapshot,
 }
 
+/// [`SimCheckpoint`] as the running sim writes it: borrowed, the same bytes.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct SimCheckpointRef<'a> {
+    pub version: u32,
+    pub fingerprint: u64,
+    pub t0_ns: Option<i64>,
+    pub last_stamp_ns: Option<i64>,
+    pub carry: PlantInputs,
+    pub arm_was_fresh: bool,
+    pub plant: PlantSnapshotRef<'a>,
+}
+
+impl SimCheckpointRef<'_> {
+    /// Into `buf` (cleared first).
+    pub fn encode_into(&self, buf: &mut Vec<u8>) -> Result<(), String> {
+        shared_types::codec::encode_into(self, buf).map_err(|e| e.to_string())
+    }
+}
+
 /// FNV-1a of the resolved settings as JSON: equal settings, equal fingerprint.
 pub fn fingerprint<T: Serialize>(settings: &T) -> u64 {
     let json = serde_json::to_vec(settings).unwrap_or_default();
@@ -36,10 +55,6 @@ pub fn fingerprint<T: Serialize>(settings: &T) -> u64 {
 }
 
 impl SimCheckpoint {
-    pub fn encode(&self) -> Result<Vec<u8>, String> {
-        shared_types::codec::encode(self).map_err(|e| e.to_string())
-    }
-
     /// Decodes and checks a checkpoint for a plant with settings fingerprint `expected`.
     pub fn decode(bytes: &[u8], expected: u64) -> Result<Self, String> {
         let c: Self = shared_types::codec::decode(bytes)
@@ -65,7 +80,7 @@ mod tests {
     #[test]
     fn a_checkpoint_round_trips_and_another_plants_is_refused() {
         let plant = Plant::new(PlantConfig::default()).unwrap();
-        let c = SimCheckpoint {
+        let written = SimCheckpointRef {
             version: CHECKPOINT_VERSION,
             fingerprint: fingerprint(&"plant a"),
             t0_ns: Some(5),
@@ -74,8 +89,17 @@ mod tests {
             arm_was_fresh: true,
             plant: plant.snapshot(),
         };
-        let bytes = c.encode().unwrap();
-        assert_eq!(SimCheckpoint::decode(&bytes, c.fingerprint).unwrap(), c);
+        let mut bytes = vec![1, 2, 3];
+        written.encode_into(&mut bytes).unwrap();
+        let c = SimCheckpoint::decode(&bytes, written.fingerprint).unwrap();
+        // The borrowed form decodes as the owned one, field for field.
+        assert_eq!(c.plant.state.as_slice(), written.plant.state);
+        assert_eq!(&c.plant.sensors, written.plant.sensors);
+        assert_eq!(&c.plant.watchdog, written.plant.watchdog);
+        assert_eq!(
+            (c.t0_ns, c.last_stamp_ns, c.arm_was_fresh),
+            (Some(5), Some(1_000_005), true)
+        );
         let e = SimCheckpoint::decode(&bytes, fingerprint(&"plant b")).unwrap_err();
         assert!(e.contains("another plant"), "{e}");
         assert!(SimCheckpoint::decode(&bytes[..bytes.len() / 2], c.fingerprint).is_err());
