@@ -12,7 +12,6 @@ use shared_types::BallTorque;
 use shared_types::control::{ControlReply, ControlRequest, PipelineStatus};
 use shared_types::topics::BALL_TORQUE;
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const KILLS: usize = 20;
@@ -82,11 +81,8 @@ fn run() -> Result<()> {
     let dir = PathBuf::from("target/bench/restart-run");
     std::fs::create_dir_all(&dir).map_err(Error::io("creating", &dir))?;
     let cfg_path = bench_pipeline(&dir)?;
-    let exe = crate::launch::bin_dir().join("orchestrator");
-    let log_path = dir.join("orchestrator.log");
-    let log = std::fs::File::create(&log_path).map_err(Error::io("creating", &log_path))?;
-    let mut orch = Command::new(&exe)
-        .args([
+    let mut orch = crate::launch::spawn_orchestrator(
+        &[
             "run",
             &cfg_path.to_string_lossy(),
             "--quiet",
@@ -94,15 +90,10 @@ fn run() -> Result<()> {
             &domain_name,
             "--out",
             &dir.to_string_lossy(),
-        ])
-        .stdin(Stdio::null())
-        .stdout(log.try_clone().map_err(Error::io("sharing", &log_path))?)
-        .stderr(log)
-        .spawn()
-        .map_err(Error::service(
-            "orchestrator",
-            format!("starting {}", exe.display()),
-        ))?;
+        ],
+        &[],
+        &dir.join("orchestrator.log"),
+    )?;
     let result = measure(&domain);
     // SAFETY: our own child; SIGTERM stops the pipeline in order.
     unsafe { libc::kill(orch.id() as i32, libc::SIGTERM) };

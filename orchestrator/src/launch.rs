@@ -47,6 +47,24 @@ pub fn resolve_bin(bin: &str) -> Result<PathBuf> {
     )))
 }
 
+/// Starts this build's `orchestrator` with `args` (a bench's own pipeline), its output in
+/// `log_path`; the caller stops it by pid.
+pub fn spawn_orchestrator(args: &[&str], env: &[(&str, &str)], log_path: &Path) -> Result<Child> {
+    let exe = bin_dir().join("orchestrator");
+    let log = File::create(log_path).map_err(Error::io("creating", log_path))?;
+    Command::new(&exe)
+        .args(args)
+        .envs(env.iter().copied())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().map_err(Error::io("sharing", log_path))?)
+        .stderr(log)
+        .spawn()
+        .map_err(Error::service(
+            "orchestrator",
+            format!("starting {}", exe.display()),
+        ))
+}
+
 /// Environment for one service process.
 pub fn service_env(
     cfg: &PipelineConfig,

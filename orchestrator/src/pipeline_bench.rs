@@ -25,7 +25,7 @@ use shared_types::topics::LOCKSTEP_CLOCK;
 use shared_types::{Health, LockstepClock};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 const LOCKSTEP_PIPELINE: &str = "config/pipelines/navigate.toml";
@@ -221,10 +221,8 @@ impl Pipeline {
         }
         // The probe subscribes before anything starts, so it sees the first health messages.
         let probe = Probe::new(&domain, &services)?;
-        let log_path = out.join("orchestrator.log");
-        let log = std::fs::File::create(&log_path).map_err(Error::io("creating", &log_path))?;
-        let child = Command::new(&exe)
-            .args([
+        let child = crate::launch::spawn_orchestrator(
+            &[
                 "run",
                 config,
                 mode,
@@ -235,16 +233,10 @@ impl Pipeline {
                 &name,
                 "--out",
                 &out.to_string_lossy(),
-            ])
-            .envs(env.iter().copied())
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().map_err(Error::io("sharing", &log_path))?)
-            .stderr(log)
-            .spawn()
-            .map_err(Error::service(
-                "orchestrator",
-                format!("starting {}", exe.display()),
-            ))?;
+            ],
+            env,
+            &out.join("orchestrator.log"),
+        )?;
         Ok(Self {
             child,
             domain,
