@@ -107,8 +107,9 @@ pub struct ServiceSection {
     /// non-critical one is marked failed and the rest runs on.
     #[serde(default = "default_true")]
     pub critical: bool,
-    /// No health message for this long means a hang: kill and restart (0 disables).
-    /// Omitted: 1000 ms in real time, 5000 ms in lockstep (see [`Policy::health_deadline_ms`]).
+    /// No health message for this long means a hang: kill and restart (0 disables). Below
+    /// 500 ms the service is asked for health messages at a fifth of it. Omitted: 1000 ms in
+    /// real time, 5000 ms in lockstep (never less there; see [`Policy::health_deadline_ms`]).
     #[serde(default)]
     pub health_deadline_ms: Option<u64>,
     /// "one_for_one" (default) or "rest_for_one": restarting this service also restarts the
@@ -161,11 +162,17 @@ pub const LOCKSTEP_HEALTH_DEADLINE_MS: u64 = 5000;
 
 impl Policy {
     /// The deadline in force for a pipeline in `mode` (0: hang detection off).
+    /// A configured deadline holds in real time; in lockstep it is never shorter than the
+    /// lockstep default, since there a participant waits for its tick as long as the slowest
+    /// one takes (a 50 ms real-time deadline would kill a healthy balancer there).
     pub fn health_deadline_ms(&self, mode: Mode) -> u64 {
-        self.health_deadline.unwrap_or(match mode {
-            Mode::Realtime => REALTIME_HEALTH_DEADLINE_MS,
-            Mode::Lockstep => LOCKSTEP_HEALTH_DEADLINE_MS,
-        })
+        match (self.health_deadline, mode) {
+            (Some(0), _) => 0,
+            (Some(d), Mode::Realtime) => d,
+            (Some(d), Mode::Lockstep) => d.max(LOCKSTEP_HEALTH_DEADLINE_MS),
+            (None, Mode::Realtime) => REALTIME_HEALTH_DEADLINE_MS,
+            (None, Mode::Lockstep) => LOCKSTEP_HEALTH_DEADLINE_MS,
+        }
     }
 }
 
@@ -549,6 +556,30 @@ after = ["plant"]
 bin = "stub-plant"
 rate_hz = 1000
 "#;
+
+    #[test]
+    fn a_short_health_deadline_holds_in_real_time_and_is_floored_in_lockstep() {
+        let cfg = parse(&OK.replace(
+            "rate_hz = 500\n",
+            "rate_hz = 500\nhealth_deadline_ms = 50\n",
+        ))
+        .expect("parses");
+        let ctl = cfg.services.iter().find(|s| s.name == "ctl").expect("ctl");
+        assert_eq!(ctl.policy.health_deadline_ms(Mode::Realtime), 50);
+        assert_eq!(
+            ctl.policy.health_deadline_ms(Mode::Lockstep),
+            LOCKSTEP_HEALTH_DEADLINE_MS
+        );
+        let plant = cfg
+            .services
+            .iter()
+            .find(|s| s.name == "plant")
+            .expect("plant");
+        assert_eq!(
+            plant.policy.health_deadline_ms(Mode::Realtime),
+            REALTIME_HEALTH_DEADLINE_MS
+        );
+    }
 
     fn parse(s: &str) -> Result<PipelineConfig, ConfigError> {
         PipelineConfig::parse(Path::new("p.toml"), s)

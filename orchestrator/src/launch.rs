@@ -4,6 +4,7 @@ use crate::config::{Mode, PipelineConfig, ServiceConfig};
 use crate::error::{Error, Result};
 use std::fs::File;
 use std::io::{BufRead, BufReader, Write};
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -107,39 +108,101 @@ pub fn service_env(
     env
 }
 
-/// A running service process.
+/// A running service process: our own child, or one a predecessor orchestrator started and this
+/// one adopted (watched through a pidfd, since only its parent could reap it).
 pub struct Managed {
     pub name: String,
-    pub child: Child,
+    process: Process,
     pub started: Instant,
     pub generation: u32,
     pub exit: Option<ExitStatus>,
     threads: Vec<std::thread::JoinHandle<()>>,
 }
 
+enum Process {
+    Child(Child),
+    Adopted { pid: u32, pidfd: OwnedFd },
+}
+
+/// The wait status an adopted process is given when it ends: its real one went to its new parent.
+/// Reported as a failure (exit code 1), since nothing says it ended cleanly.
+fn unknown_exit() -> ExitStatus {
+    use std::os::unix::process::ExitStatusExt;
+    ExitStatus::from_raw(1 << 8)
+}
+
 impl Managed {
+    /// Takes over a live service process another orchestrator started (it was reparented when
+    /// that one died). Its logs are not ours: they went to the dead orchestrator's pipes.
+    pub fn adopt(name: &str, pid: u32, generation: u32) -> Result<Self> {
+        // SAFETY: pidfd_open(2) takes a pid and flags and returns a new descriptor or -1.
+        let fd = unsafe { libc::syscall(libc::SYS_pidfd_open, pid as libc::pid_t, 0) };
+        if fd < 0 {
+            return Err(Error::Service {
+                service: name.to_string(),
+                what: format!("adopting its live process {pid}"),
+                source: Some(Box::new(std::io::Error::last_os_error())),
+            });
+        }
+        // SAFETY: a descriptor pidfd_open just returned, owned by nobody else.
+        let pidfd = unsafe { OwnedFd::from_raw_fd(fd as i32) };
+        Ok(Self {
+            name: name.to_string(),
+            process: Process::Adopted { pid, pidfd },
+            started: Instant::now(),
+            generation,
+            exit: None,
+            threads: Vec::new(),
+        })
+    }
+
     pub fn pid(&self) -> u32 {
-        self.child.id()
+        match &self.process {
+            Process::Child(c) => c.id(),
+            Process::Adopted { pid, .. } => *pid,
+        }
+    }
+
+    /// Whether this instance was adopted from a predecessor orchestrator.
+    pub fn adopted(&self) -> bool {
+        matches!(self.process, Process::Adopted { .. })
     }
 
     /// Non-blocking: records and returns the exit status once the process ended.
     pub fn poll(&mut self) -> Option<ExitStatus> {
-        if self.exit.is_none()
-            && let Ok(Some(s)) = self.child.try_wait()
-        {
-            self.exit = Some(s);
+        if self.exit.is_none() {
+            self.exit = match &mut self.process {
+                Process::Child(c) => c.try_wait().ok().flatten(),
+                Process::Adopted { pidfd, .. } => pidfd_ended(pidfd).then(unknown_exit),
+            };
         }
         self.exit
     }
 
     pub fn signal(&self, sig: i32) {
-        if self.exit.is_none() {
+        if self.exit.is_some() {
+            return;
+        }
+        match &self.process {
             // SAFETY: kill(2) on the pid of our own un-reaped child.
-            unsafe { libc::kill(self.child.id() as i32, sig) };
+            Process::Child(c) => unsafe {
+                libc::kill(c.id() as i32, sig);
+            },
+            // SAFETY: pidfd_send_signal(2) reaches exactly the process the pidfd was opened on,
+            // never a later process that reused its pid.
+            Process::Adopted { pidfd, .. } => unsafe {
+                libc::syscall(
+                    libc::SYS_pidfd_send_signal,
+                    pidfd.as_raw_fd(),
+                    sig,
+                    std::ptr::null::<libc::siginfo_t>(),
+                    0,
+                );
+            },
         }
     }
 
-    /// SIGTERM, then SIGKILL after `grace`; always reaps.
+    /// SIGTERM, then SIGKILL after `grace`; always reaps (our own children).
     pub fn stop(&mut self, grace: Duration) -> ExitStatus {
         if let Some(s) = self.poll() {
             return s;
@@ -148,13 +211,28 @@ impl Managed {
         let t0 = Instant::now();
         while t0.elapsed() < grace {
             if let Some(s) = self.poll() {
+                if self.adopted() {
+                    // It ended on our SIGTERM, within the grace: as a clean stop does.
+                    use std::os::unix::process::ExitStatusExt;
+                    self.exit = Some(ExitStatus::from_raw(0));
+                    return ExitStatus::from_raw(0);
+                }
                 return s;
             }
             std::thread::sleep(Duration::from_millis(2));
         }
         tracing::warn!("{} did not stop within {grace:?}: killing it", self.name);
         self.signal(libc::SIGKILL);
-        let s = self.child.wait().expect("waiting for a killed child");
+        let s = match &mut self.process {
+            Process::Child(c) => c.wait().expect("waiting for a killed child"),
+            Process::Adopted { pidfd, .. } => {
+                while !pidfd_ended(pidfd) && t0.elapsed() < grace * 2 + Duration::from_secs(1) {
+                    std::thread::sleep(Duration::from_millis(2));
+                }
+                use std::os::unix::process::ExitStatusExt;
+                ExitStatus::from_raw(libc::SIGKILL)
+            }
+        };
         self.exit = Some(s);
         s
     }
@@ -247,12 +325,55 @@ pub fn spawn(
     ];
     Ok(Managed {
         name: svc.name.clone(),
-        child,
+        process: Process::Child(child),
         started: Instant::now(),
         generation,
         exit: None,
         threads,
     })
+}
+
+/// SIGKILLs every process still alive on `domain` but this one (services an orchestrator left
+/// behind when it died and nobody adopted), through pidfds, so only those very processes are
+/// hit; returns how many.
+pub fn kill_orphans(domain: &runtime::Domain) -> usize {
+    let _ = domain.cleanup_dead_nodes();
+    let Ok(alive) = domain.alive_nodes() else {
+        return 0;
+    };
+    let mut n = 0;
+    for (name, pid) in alive {
+        if pid as u32 == std::process::id() {
+            continue;
+        }
+        if let Ok(m) = Managed::adopt(&name, pid as u32, 0) {
+            m.signal(libc::SIGKILL);
+            n += 1;
+        }
+    }
+    let t0 = Instant::now();
+    while n > 0
+        && t0.elapsed() < Duration::from_secs(3)
+        && domain
+            .alive_nodes()
+            .is_ok_and(|a| a.iter().any(|(_, p)| *p as u32 != std::process::id()))
+    {
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = domain.cleanup_dead_nodes();
+    }
+    n
+}
+
+/// Whether the process behind `pidfd` has ended (its pidfd is readable).
+fn pidfd_ended(pidfd: &OwnedFd) -> bool {
+    let mut p = libc::pollfd {
+        fd: pidfd.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd, zero timeout.
+    let n = unsafe { libc::poll(&mut p, 1, 0) };
+    n > 0 && p.revents != 0
 }
 
 /// Describes an exit status for people.

@@ -3,6 +3,7 @@
 //! each service lives in its own crate under `services/`).
 
 pub mod bench;
+pub mod chaos;
 pub mod cli;
 pub mod config;
 pub mod error;

@@ -84,36 +84,85 @@ const TOOL_NODES: &[&str] = &["tap", "orchestrator-client", "probe"];
 /// Refuses a domain that another pipeline uses: two pipelines on one domain would mix their
 /// topics. Tools (tap, status queries) do not count.
 pub fn check_domain_free(domain: &Domain) -> Result<()> {
+    let alive = live_nodes(domain)?;
+    refuse_other_orchestrator(domain, &alive)?;
+    if alive.is_empty() {
+        return Ok(());
+    }
+    Err(in_use(
+        domain,
+        &alive,
+        "stop that pipeline or pick another --domain",
+    ))
+}
+
+/// The live services of a domain that this pipeline can adopt: left running by an orchestrator
+/// that died (SIGKILL, crash), each named as one of this pipeline's services. Refuses a domain
+/// another orchestrator still supervises, one used by processes that are not this pipeline's
+/// services, and adoption in lockstep (a lockstep run does not outlive its clock's pacing).
+pub fn adoptable_services(domain: &Domain, cfg: &PipelineConfig) -> Result<Vec<(String, i32)>> {
+    let alive = live_nodes(domain)?;
+    refuse_other_orchestrator(domain, &alive)?;
+    if alive.is_empty() {
+        return Ok(alive);
+    }
+    let strangers: Vec<(String, i32)> = alive
+        .iter()
+        .filter(|(n, _)| !cfg.services.iter().any(|s| &s.name == n))
+        .cloned()
+        .collect();
+    if !strangers.is_empty() {
+        return Err(in_use(
+            domain,
+            &strangers,
+            "they are not services of this pipeline, so they cannot be adopted; stop that pipeline or pick another --domain",
+        ));
+    }
+    if cfg.mode != Mode::Realtime {
+        return Err(in_use(
+            domain,
+            &alive,
+            "a lockstep pipeline does not adopt running services; stop them (orchestrator clean --domain, after they exit) or pick another --domain",
+        ));
+    }
+    Ok(alive)
+}
+
+fn live_nodes(domain: &Domain) -> Result<Vec<(String, i32)>> {
     let listing = || format!("listing the nodes of domain '{}'", domain.name());
     domain
         .cleanup_dead_nodes()
         .map_err(Error::runtime(listing()))?;
-    let alive: Vec<(String, i32)> = domain
+    Ok(domain
         .alive_nodes()
         .map_err(Error::runtime(listing()))?
         .into_iter()
         .filter(|(n, _)| !TOOL_NODES.contains(&n.as_str()))
-        .collect();
-    if let Some((_, pid)) = alive.iter().find(|(n, _)| n.starts_with("orchestrator")) {
-        return Err(Error::invalid(format!(
+        .collect())
+}
+
+fn refuse_other_orchestrator(domain: &Domain, alive: &[(String, i32)]) -> Result<()> {
+    match alive.iter().find(|(n, _)| n.starts_with("orchestrator")) {
+        Some((_, pid)) => Err(Error::invalid(format!(
             "domain '{}' is already in use by another orchestrator (pid {pid}); stop it (orchestrator stop --domain {}) or pick another --domain",
             domain.name(),
             domain.name()
-        )));
+        ))),
+        None => Ok(()),
     }
-    if alive.is_empty() {
-        return Ok(());
-    }
+}
+
+fn in_use(domain: &Domain, alive: &[(String, i32)], advice: &str) -> Error {
     let who: Vec<String> = alive
         .iter()
         .map(|(n, p)| format!("{n} (pid {p})"))
         .collect();
-    Err(Error::invalid(format!(
-        "domain '{}' is already in use by {} live process(es): {}; stop that pipeline or pick another --domain",
+    Error::invalid(format!(
+        "domain '{}' is already in use by {} live process(es): {}; {advice}",
         domain.name(),
         alive.len(),
         who.join(", ")
-    )))
+    ))
 }
 
 // Long (about 100 lines): the run's resources are made and released in one order (control
@@ -127,13 +176,17 @@ pub fn run(
     let domain = Domain::resolve(cfg.domain.as_deref())
         .map_err(Error::runtime("resolving the pipeline's domain"))?;
     check_wiring(cfg)?;
-    check_domain_free(&domain)?;
+    let adoptable = adoptable_services(&domain, cfg)?;
     std::fs::create_dir_all(&opts.out_dir).map_err(Error::io("creating", &opts.out_dir))?;
     let logs = LogSink {
         dir: opts.out_dir.join("logs"),
         echo: opts.echo_logs,
     };
-    let recording = (!cfg.record.is_empty()).then(|| opts.out_dir.join("record.jsonl"));
+    // A successor never writes over its predecessor's recording.
+    let recording = (!cfg.record.is_empty()).then(|| match adoptable.is_empty() {
+        true => opts.out_dir.join("record.jsonl"),
+        false => free_recording_path(&opts.out_dir),
+    });
     // The control channel doubles as the "one orchestrator per domain" lock.
     let control = ControlServer::new(&domain).map_err(Error::runtime(format!(
         "opening the control channel of domain '{}'",
@@ -143,7 +196,9 @@ pub fn run(
     // Each service writes its resolved settings here, for the metrics; none of an earlier run
     // may pass for this run's.
     let settings_dir = opts.out_dir.join(crate::recording::SETTINGS_DIR);
-    let _ = std::fs::remove_dir_all(&settings_dir);
+    if adoptable.is_empty() {
+        let _ = std::fs::remove_dir_all(&settings_dir);
+    }
     let mut sup = Supervisor::new(
         cfg,
         domain.clone(),
@@ -161,6 +216,9 @@ pub fn run(
     let rec_thread = recording
         .as_ref()
         .map(|path| spawn_recorder(cfg, &domain, path, &rec_shutdown, &progress));
+    if !adoptable.is_empty() {
+        sup.adopt(&adoptable);
+    }
     let start_error = sup.start_all().err();
     let reason = match start_error {
         None => {
@@ -226,6 +284,19 @@ pub fn run(
             .lockstep_dropped
             .load(std::sync::atomic::Ordering::Relaxed),
     })
+}
+
+/// `record.jsonl` in `dir`, or, when an earlier run (a predecessor this run adopts from) left
+/// one there, the first free `record-N.jsonl`.
+fn free_recording_path(dir: &std::path::Path) -> std::path::PathBuf {
+    let first = dir.join("record.jsonl");
+    if !first.exists() {
+        return first;
+    }
+    (1..)
+        .map(|n| dir.join(format!("record-{n}.jsonl")))
+        .find(|p| !p.exists())
+        .expect("a free recording name")
 }
 
 /// What every service reads and writes, from its binary, checked before anything starts.

@@ -14,9 +14,12 @@ use shared_types::control::{
 };
 use shared_types::messages::{control_command, health_state};
 use shared_types::topics::{
-    CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, SWAP_QOS, health_topic,
+    CHAIR_ODOMETRY, SAFETY_COMMAND, SERVICE_CONTROL_PREFIX, SUPERVISOR_HEARTBEAT, SWAP_QOS,
+    health_topic,
 };
-use shared_types::{ChairOdometry, FixedStr, Health, SafetyCommand, ServiceControl};
+use shared_types::{
+    ChairOdometry, FixedStr, Health, SafetyCommand, ServiceControl, SupervisorHeartbeat,
+};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -72,6 +75,8 @@ pub struct Slot {
     last_health: Option<(Instant, Health)>,
     spawned_at: Instant,
     killed_for_hang: bool,
+    /// The instance that just exited was adopted (its exit status is unknown).
+    instance_was_adopted: bool,
     pub last_exit: Option<String>,
 }
 
@@ -115,6 +120,10 @@ pub struct Supervisor<'a> {
     health: Vec<runtime::Subscriber<Health>>,
     ctl: Vec<runtime::Publisher<ServiceControl>>,
     safety: runtime::Publisher<SafetyCommand>,
+    heartbeat: runtime::Publisher<SupervisorHeartbeat>,
+    last_heartbeat: Option<Instant>,
+    /// This supervisor took over services a predecessor started.
+    pub adopted: bool,
     odom: runtime::Subscriber<ChairOdometry>,
     logs: LogSink,
     /// Where the services write their resolved settings (the run folder's `settings/`).
@@ -189,12 +198,16 @@ impl<'a> Supervisor<'a> {
                 last_health: None,
                 spawned_at: Instant::now(),
                 killed_for_hang: false,
+                instance_was_adopted: false,
                 last_exit: None,
             });
         }
         let safety = ctx
             .publisher(&SAFETY_COMMAND)
             .map_err(Error::runtime("opening the safety stop"))?;
+        let heartbeat = ctx
+            .publisher(&SUPERVISOR_HEARTBEAT)
+            .map_err(Error::runtime("opening the supervisor heartbeat"))?;
         let odom = ctx
             .subscriber(&CHAIR_ODOMETRY, 8)
             .map_err(Error::runtime("subscribing to the chair odometry"))?;
@@ -206,6 +219,9 @@ impl<'a> Supervisor<'a> {
             health,
             ctl,
             safety,
+            heartbeat,
+            last_heartbeat: None,
+            adopted: false,
             odom,
             logs,
             settings_dir,
@@ -232,6 +248,24 @@ impl<'a> Supervisor<'a> {
             nodekit::node::SETTINGS_DIR_ENV.into(),
             self.settings_dir.display().to_string(),
         ));
+        // A short hang deadline needs health messages more often than the default 10 Hz.
+        let deadline_ms = svc.policy.health_deadline_ms(self.cfg.mode);
+        if deadline_ms > 0 && deadline_ms < 500 {
+            env.push((
+                runtime::health::HEALTH_INTERVAL_ENV.into(),
+                (deadline_ms / 5).clamp(5, 100).to_string(),
+            ));
+        }
+        // It will hear this supervisor's heartbeat, and know when it stops; and it logs into its
+        // log file itself once our pipes are gone with us.
+        env.push(("BALLBOT_SUPERVISED".into(), "1".into()));
+        env.push((
+            runtime::logging::LOG_FILE_ENV.into(),
+            std::path::absolute(self.logs.dir.join(format!("{}.log", svc.name)))
+                .unwrap_or_default()
+                .display()
+                .to_string(),
+        ));
         env
     }
 
@@ -255,12 +289,86 @@ impl<'a> Supervisor<'a> {
         Ok(())
     }
 
-    /// Starts every service in order.
+    /// Starts every service in order (but those adopted from a predecessor).
     pub fn start_all(&mut self) -> Result<()> {
         for i in 0..self.slots.len() {
-            self.spawn_slot(i)?;
+            if self.slots[i].instance.is_none() {
+                self.spawn_slot(i)?;
+            }
         }
         Ok(())
+    }
+
+    /// Takes over the live services a dead predecessor left on the domain, as if this supervisor
+    /// had started them: their pids (through pidfds), generations and health from their health
+    /// messages (up to 1 s to hear each). Of two live instances of one service (a swap or a
+    /// standby caught mid-way) the one that says it is running is kept, the other stopped. A
+    /// service found dead is started afterwards by `start_all`, one generation past any seen, so
+    /// that it knows it is a restart (the simulator then resumes its world).
+    pub fn adopt(&mut self, alive: &[(String, i32)]) {
+        self.adopted = true;
+        let t0 = Instant::now();
+        let mut heard: Vec<Option<Health>> = vec![None; alive.len()];
+        while t0.elapsed() < Duration::from_secs(1) && heard.iter().any(Option::is_none) {
+            for sub in &self.health {
+                while let Ok(Some(h)) = sub.receive() {
+                    let h = *h.payload();
+                    if let Some(k) = alive.iter().position(|(_, p)| *p as u32 == h.pid) {
+                        heard[k] = Some(h);
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let max_gen = heard
+            .iter()
+            .flatten()
+            .map(|h| h.header.generation)
+            .max()
+            .unwrap_or(0);
+        for i in 0..self.slots.len() {
+            let name = self.slots[i].cfg.name.clone();
+            let mut mine: Vec<(u32, Option<Health>)> = alive
+                .iter()
+                .zip(&heard)
+                .filter(|((n, _), _)| *n == name)
+                .map(|((_, p), h)| (*p as u32, *h))
+                .collect();
+            // The running instance first, then the most recently heard.
+            mine.sort_by_key(|(_, h)| {
+                std::cmp::Reverse(h.map(|h| (h.state == health_state::RUNNING, h.header.stamp_ns)))
+            });
+            self.slots[i].generation = max_gen + 1;
+            for (k, (pid, h)) in mine.into_iter().enumerate() {
+                let generation = h.map_or(max_gen + 1, |h| h.header.generation);
+                let m = match Managed::adopt(&name, pid, generation) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        tracing::warn!("{e}: it is started anew");
+                        continue;
+                    }
+                };
+                if k > 0 {
+                    tracing::warn!(
+                        "adoption: a second live instance of {name} (pid {pid}): stopping it"
+                    );
+                    let mut m = m;
+                    m.stop(Duration::from_secs(1));
+                    continue;
+                }
+                tracing::info!(
+                    "adopted {name} (pid {pid}, generation {generation}{})",
+                    if h.is_none() { ", not heard yet" } else { "" }
+                );
+                let slot = &mut self.slots[i];
+                slot.generation = generation;
+                slot.instance = Some(m);
+                slot.state = SlotState::Running;
+                slot.spawned_at = Instant::now();
+                slot.last_health = h.map(|h| (Instant::now(), h));
+                slot.killed_for_hang = false;
+            }
+        }
     }
 
     fn drain_health(&mut self) {
@@ -289,6 +397,26 @@ impl<'a> Supervisor<'a> {
         }
     }
 
+    /// The heartbeat, at its topic's rate: the services' proof that they are supervised.
+    fn beat(&mut self) {
+        let due = self
+            .last_heartbeat
+            .is_none_or(|t| t.elapsed() >= Duration::from_millis(100));
+        if !due || self.cfg.mode != Mode::Realtime {
+            return;
+        }
+        self.last_heartbeat = Some(Instant::now());
+        let msg = SupervisorHeartbeat {
+            orchestrator_pid: std::process::id(),
+            adopted: self.adopted as u32,
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            ..Default::default()
+        };
+        if let Err(e) = self.heartbeat.publish_at(now_stamp(self.cfg.mode), msg) {
+            tracing::warn!("publishing the supervisor heartbeat: {e}");
+        }
+    }
+
     /// Dependents of slot `i` (transitively), for rest_for_one restarts.
     fn dependents(&self, i: usize) -> Vec<usize> {
         let mut out = Vec::new();
@@ -306,7 +434,10 @@ impl<'a> Supervisor<'a> {
 
     /// Decides what to do after slot `i`'s instance exited (or was killed).
     fn on_exit(&mut self, i: usize, status: std::process::ExitStatus) -> Option<StopReason> {
-        let desc = launch::describe(&status);
+        let mut desc = launch::describe(&status);
+        if self.slots[i].instance_was_adopted {
+            desc = "ended (adopted from a predecessor orchestrator: its exit status went to its new parent)".into();
+        }
         let name = self.slots[i].cfg.name.clone();
         let hang = self.slots[i].killed_for_hang;
         let desc = if hang {
@@ -419,6 +550,7 @@ impl<'a> Supervisor<'a> {
 
     /// One supervision step: exits, hangs, restarts, swaps. Returns a reason to stop, if any.
     pub fn poll(&mut self) -> Option<StopReason> {
+        self.beat();
         self.drain_health();
         let mut stop = None;
         for i in 0..self.slots.len() {
@@ -429,6 +561,7 @@ impl<'a> Supervisor<'a> {
             if let Some(status) = exited {
                 let mut m = self.slots[i].instance.take().expect("instance");
                 m.join_logs();
+                self.slots[i].instance_was_adopted = m.adopted();
                 if let Some(r) = self.on_exit(i, status) {
                     stop.get_or_insert(r);
                 }

@@ -236,6 +236,15 @@ messages! {
         reason: FixedStr<64>, "", "Why";
     }
 
+    /// The supervisor's heartbeat (real time, 10 Hz): a service started by an orchestrator that
+    /// stops hearing it for its grace period knows it is unsupervised (the pusher brings the chair
+    /// to rest and waits); a restarted orchestrator that adopts the services resumes it.
+    SupervisorHeartbeat = "ballbot/SupervisorHeartbeat/v1" {
+        orchestrator_pid: u32, "", "Process id of the supervising orchestrator";
+        adopted: u32, "", "1: this orchestrator adopted services a predecessor started";
+        uptime_s: f64, "s", "Time since this orchestrator started supervising";
+    }
+
     /// Health of one service, published about 10 times a second.
     /// (v2: cumulative compute and lockstep wait times, for `pipeline-bench`.)
     Health = "ballbot/Health/v2" {

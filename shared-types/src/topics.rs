@@ -122,6 +122,7 @@ catalogue! {
     NAV_STATUS: NavStatus = ("nav/status", Qos::CONTROL, 20.0, "planner", false);
     BODY_DISTURBANCE: BodyDisturbance = ("sim/disturbance", Qos::CONTROL, 0.0, "experiment|tap", false);
     SAFETY_COMMAND: SafetyCommand = ("safety/stop", Qos::CONTROL, 0.0, "orchestrator", false);
+    SUPERVISOR_HEARTBEAT: SupervisorHeartbeat = ("supervisor/heartbeat", Qos::CONTROL, 10.0, "orchestrator", false);
     LOCKSTEP_CLOCK: LockstepClock = ("lockstep/clock", Qos::INFRA, 0.0, "clock master", false);
     LOCKSTEP_ACK: LockstepAck = ("lockstep/ack", Qos::INFRA, 0.0, "participants", false);
     BENCH_SMALL: BenchSmall = ("bench/small", Qos::BULK, 0.0, "hop-bench", false);

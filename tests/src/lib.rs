@@ -217,7 +217,46 @@ impl TestDomain {
             }
         }
         self.children.clear();
+        self.kill_orphans();
         let _ = self.domain().remove_all();
+    }
+
+    /// SIGKILLs every process still alive on the domain but this one: services an orchestrator
+    /// this test killed left running (they are not our children). By pid, through a pidfd.
+    pub fn kill_orphans(&self) {
+        let d = self.domain();
+        let _ = d.cleanup_dead_nodes();
+        let Ok(alive) = d.alive_nodes() else {
+            return;
+        };
+        for (_, pid) in alive {
+            if pid as u32 == std::process::id() {
+                continue;
+            }
+            // SAFETY: pidfd_open / pidfd_send_signal on a pid the domain lists; the pidfd makes
+            // sure the signal reaches that process and no later one with its pid.
+            unsafe {
+                let fd = libc::syscall(libc::SYS_pidfd_open, pid, 0);
+                if fd >= 0 {
+                    libc::syscall(
+                        libc::SYS_pidfd_send_signal,
+                        fd as i32,
+                        libc::SIGKILL,
+                        std::ptr::null::<libc::siginfo_t>(),
+                        0,
+                    );
+                    libc::close(fd as i32);
+                }
+            }
+        }
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(3)
+            && d.alive_nodes()
+                .is_ok_and(|a| a.iter().any(|(_, p)| *p as u32 != std::process::id()))
+        {
+            std::thread::sleep(Duration::from_millis(20));
+            let _ = d.cleanup_dead_nodes();
+        }
     }
 
     /// Files of this domain still present in /dev/shm or /tmp/iceoryx2.

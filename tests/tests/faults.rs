@@ -89,3 +89,136 @@ fn a_killed_simulator_resumes_the_world_where_it_was() {
     // The checkpoint is gone with the pipeline.
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
+
+/// |v| of the chair in the truth/chair messages of a recording, in order.
+fn chair_speeds(rec: &str) -> Vec<f64> {
+    rec.lines()
+        .filter(|l| l.contains("\"topic\":\"truth/chair\""))
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+            v["msg"]["v_mps"].as_f64().map(f64::abs)
+        })
+        .collect()
+}
+
+fn pids(st: &serde_json::Value) -> Vec<(String, u64)> {
+    st["services"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|s| {
+            (
+                s["name"].as_str().unwrap_or("").to_string(),
+                s["pid"].as_u64().unwrap_or(0),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_killed_orchestrator_leaves_the_chair_at_rest_and_its_successor_adopts_the_services() {
+    let mut d = TestDomain::new("orchkill");
+    let s = Scratch::new("orchkill");
+    let out = s.0.to_string_lossy().to_string();
+    let args = [
+        "run",
+        "config/pipelines/push.toml",
+        "--realtime",
+        "--quiet",
+        "--out",
+        &out,
+    ];
+    let all_running = |st: &serde_json::Value| {
+        st["services"]
+            .as_array()
+            .is_some_and(|a| a.len() >= 7 && a.iter().all(|s| s["state"] == "running"))
+    };
+    let orch = d.spawn_orchestrator(&args, &s.0.join("orch.log"));
+    let before = pids(&d.wait_status(Duration::from_secs(30), all_running));
+    // The profile drives the chair at 0.2 m/s from its second 2: kill the supervisor while it rolls.
+    std::thread::sleep(Duration::from_secs(7));
+    d.signal(orch, libc::SIGKILL);
+    assert!(d.wait(orch, Duration::from_secs(5)).is_some());
+    // Unsupervised past the pusher's 1 s grace: the chair is brought to rest and held.
+    std::thread::sleep(Duration::from_secs(3));
+    let t0 = Instant::now();
+    let succ = d.spawn_orchestrator(&args, &s.0.join("orch2.log"));
+    let after = pids(&d.wait_status(Duration::from_secs(10), all_running));
+    let adopted_in = t0.elapsed();
+    let log2 = std::fs::read_to_string(s.0.join("orch2.log")).unwrap_or_default();
+    assert_eq!(
+        before, after,
+        "the successor adopted the same processes:\n{log2}"
+    );
+    eprintln!("successor supervising every service {adopted_in:?} after its start");
+    assert!(adopted_in < Duration::from_secs(5), "{adopted_in:?}");
+    std::thread::sleep(Duration::from_secs(1));
+    d.signal(succ, libc::SIGTERM);
+    let status = d.wait(succ, Duration::from_secs(30));
+    let log2 = std::fs::read_to_string(s.0.join("orch2.log")).unwrap_or_default();
+    assert!(status.is_some_and(|s| s.success()), "successor:\n{log2}");
+
+    let first = std::fs::read_to_string(s.0.join("record.jsonl")).expect("first recording");
+    let moving = chair_speeds(&first).into_iter().fold(0.0, f64::max);
+    assert!(moving > 0.15, "the chair rolled before the kill: {moving}");
+    // The successor recorded beside, not over, its predecessor's recording.
+    let second =
+        std::fs::read_to_string(s.0.join("record-1.jsonl")).expect("successor's recording");
+    let v = chair_speeds(&second);
+    assert!(v.len() > 10, "{} samples", v.len());
+    assert!(
+        v[..5].iter().all(|v| *v < 0.03),
+        "the chair was at rest when the successor took over: {:?}",
+        &v[..5]
+    );
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
+#[test]
+fn chaos_for_30_s_no_fall_no_reset_no_leftover_and_every_fault_recovered() {
+    let s = Scratch::new("chaos30");
+    let out = s.0.join("chaos");
+    let status = std::process::Command::new(e2e_tests::bin("orchestrator"))
+        .current_dir(e2e_tests::workspace_root())
+        .args([
+            "experiment",
+            "chaos",
+            "--duration",
+            "30",
+            "--seed",
+            "1001",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(s.0.join("chaos.log")).expect("log"))
+        .status()
+        .expect("running the chaos experiment");
+    let log = std::fs::read_to_string(s.0.join("chaos.log")).unwrap_or_default();
+    assert!(status.success(), "{log}");
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("metrics.json")).expect("metrics.json"),
+    )
+    .expect("metrics parse");
+    eprintln!(
+        "{}",
+        std::fs::read_to_string(out.join("report.md")).unwrap_or_default()
+    );
+    assert_eq!(m["faults"], 15, "{m}");
+    assert_eq!(
+        m["services_not_hit"].as_array().map(Vec::len),
+        Some(0),
+        "{m}"
+    );
+    assert_eq!(m["falls"], 0, "{m}");
+    assert_eq!(m["world_resets"], 0, "{m}");
+    assert_eq!(m["leftover_files"], 0, "{m}");
+    assert_eq!(m["unrecovered_faults"], 0, "{m}");
+    assert!(
+        m["orchestrator_adoption_s"]
+            .as_f64()
+            .is_some_and(|s| s < 3.0),
+        "{m}"
+    );
+    assert!(out.join("timeline.png").is_file());
+}

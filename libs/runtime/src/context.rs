@@ -125,6 +125,9 @@ pub struct Launch {
     rt_priority: Option<i32>,
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
+    /// Started by an orchestrator that supervises it (`BALLBOT_SUPERVISED=1`): it expects the
+    /// supervisor's heartbeat and knows when it lost it.
+    pub supervised: bool,
 }
 
 impl Launch {
@@ -171,6 +174,9 @@ impl Launch {
             lockstep: lockstep::settings_from_env(base_period_ns)?,
             rt_priority: env_parse::<i32>("BALLBOT_RT_PRIORITY")?,
             standby: std::env::var("BALLBOT_STANDBY")
+                .map(|v| v == "1")
+                .unwrap_or(false),
+            supervised: std::env::var("BALLBOT_SUPERVISED")
                 .map(|v| v == "1")
                 .unwrap_or(false),
         })
@@ -233,6 +239,8 @@ pub struct Context {
     latency: LatencyReport,
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
+    /// Started by a supervising orchestrator (`BALLBOT_SUPERVISED=1`).
+    supervised: bool,
     mute: MuteSwitch,
     /// Lockstep: the master's count of dropped participants, as last announced.
     lockstep_dropped: std::cell::Cell<u32>,
@@ -292,6 +300,7 @@ impl Context {
             stale: Rc::new(RefCell::new(Vec::new())),
             latency: LatencyReport::default(),
             standby: l.standby,
+            supervised: l.supervised,
             mute: Rc::new(std::cell::Cell::new(false)),
             lockstep_dropped: std::cell::Cell::new(0),
             opened: RefCell::new(Vec::new()),
@@ -319,6 +328,11 @@ impl Context {
     }
     pub fn mode(&self) -> ClockMode {
         self.mode
+    }
+    /// Whether an orchestrator started this instance and supervises it (it then publishes
+    /// `supervisor/heartbeat`; a service that stops hearing it knows it lost its supervisor).
+    pub fn supervised(&self) -> bool {
+        self.supervised
     }
     pub fn generation(&self) -> u32 {
         self.generation
@@ -502,6 +516,7 @@ impl Context {
                 msg: health::initial(&self.service, period_ns as u64),
                 last_pub_wall: 0,
                 loops_at_last_pub: 0,
+                interval_ns: health::interval_ns_from_env()?,
                 stale: self.stale.clone(),
                 latency: self.latency.clone(),
             },

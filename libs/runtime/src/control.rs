@@ -48,11 +48,15 @@ pub struct ControlServer {
 impl ControlServer {
     pub fn new(domain: &Domain) -> Result<Self> {
         let node = domain.node("orchestrator-control")?;
-        let f = factory(&node, true)?;
-        let server = f
-            .server_builder()
-            .create()
-            .map_err(ipc("creating the control server"))?;
+        // A dead orchestrator's channel may outlive it while a client still holds it open: a
+        // successor opens it instead. The single server port (max_servers 1) stays the lock.
+        let f = match factory(&node, true) {
+            Ok(f) => f,
+            Err(e) => factory(&node, false).map_err(|_| e)?,
+        };
+        let server = f.server_builder().create().map_err(ipc(
+            "creating the control server (is another orchestrator running on this domain?)",
+        ))?;
         Ok(Self {
             _node: node,
             _factory: f,

@@ -9,7 +9,23 @@ use shared_types::{FixedStr, Health};
 use std::cell::{Cell, RefCell};
 use std::rc::Rc;
 
+/// Default health interval.
 pub const HEALTH_INTERVAL_NS: u64 = 100_000_000;
+/// Set by the orchestrator for a service with a short health deadline (a fifth of it), ms.
+pub const HEALTH_INTERVAL_ENV: &str = "BALLBOT_HEALTH_INTERVAL_MS";
+
+/// The health interval the orchestrator asked for (5-1000 ms), else the default.
+pub fn interval_ns_from_env() -> Result<u64> {
+    match std::env::var(HEALTH_INTERVAL_ENV) {
+        Err(_) => Ok(HEALTH_INTERVAL_NS),
+        Ok(v) => match v.parse::<u64>() {
+            Ok(ms) if (5..=1000).contains(&ms) => Ok(ms * 1_000_000),
+            _ => Err(crate::Error::Setting(format!(
+                "{HEALTH_INTERVAL_ENV}='{v}' must be a whole number of ms within [5, 1000]"
+            ))),
+        },
+    }
+}
 
 /// Latency figures a service reports itself (the sim: sensor-to-torque).
 #[derive(Clone, Default)]
@@ -26,6 +42,7 @@ pub(crate) struct HealthState {
     pub msg: Health,
     pub last_pub_wall: u64,
     pub loops_at_last_pub: u64,
+    pub interval_ns: u64,
     pub stale: Rc<RefCell<Vec<bool>>>,
     pub latency: LatencyReport,
 }
@@ -55,7 +72,7 @@ impl HealthState {
     pub fn maybe_publish(&mut self, stamp_ns: i64, force: bool) -> Result<()> {
         let now = wall_ns();
         let dt = now.saturating_sub(self.last_pub_wall);
-        if !force && dt < HEALTH_INTERVAL_NS {
+        if !force && dt < self.interval_ns {
             return Ok(());
         }
         if self.last_pub_wall != 0 && dt > 0 {

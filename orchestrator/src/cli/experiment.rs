@@ -41,6 +41,54 @@ pub struct Args {
     /// With --map: goal pose x,y,heading of O [default: the map's scenario TOML]
     #[arg(long, requires = "map", allow_hyphen_values = true)]
     pub goal: Option<String>,
+    /// chaos: seconds of faults (real time) [default: 120]
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// chaos: seconds between faults [default: 2]
+    #[arg(long)]
+    pub fault_period: Option<f64>,
+    /// chaos: how many of the faults are SIGSTOP hangs [default: 2]
+    #[arg(long)]
+    pub hangs: Option<usize>,
+    /// chaos: do not kill the orchestrator
+    #[arg(long)]
+    pub keep_orchestrator: bool,
+    /// chaos: the pipeline [default: the main job's, config/pipeline.toml]
+    #[arg(long)]
+    pub pipeline: Option<PathBuf>,
+}
+
+/// `experiment chaos`: real time, its own options.
+fn chaos(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from("target/experiments/chaos"));
+    let mut o = crate::chaos::ChaosOptions::new(out);
+    if let Some(d) = args.duration {
+        o.duration_s = d;
+    }
+    if let Some(p) = args.fault_period {
+        o.fault_period_s = p;
+    }
+    if let Some(h) = args.hangs {
+        o.hangs = h;
+    }
+    if let Some(p) = args.pipeline {
+        o.pipeline = p;
+    }
+    o.kill_orchestrator = !args.keep_orchestrator;
+    o.seed = args.seed.unwrap_or(if args.tuning { 1 } else { 1001 });
+    match crate::chaos::run(&o, shutdown) {
+        Ok(_) => {
+            println!(
+                "{}",
+                std::fs::read_to_string(o.out.join("report.md")).unwrap_or_default()
+            );
+            println!("orchestrator: results in {}", o.out.display());
+            ExitCode::SUCCESS
+        }
+        Err(e) => super::fail(e),
+    }
 }
 
 pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
@@ -50,10 +98,22 @@ pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
                 for (n, d) in l {
                     println!("{n:<18} {d}");
                 }
+                println!(
+                    "{:<18} real time: the main job with a random service SIGKILLed every 2 s, hangs and an orchestrator kill",
+                    "chaos"
+                );
                 ExitCode::SUCCESS
             }
             Err(e) => super::fail(e),
         };
+    }
+    if args.name.as_deref() == Some("chaos") {
+        return chaos(args, shutdown);
+    }
+    if args.duration.is_some() || args.fault_period.is_some() || args.hangs.is_some() {
+        return super::fail(
+            "--duration, --fault-period and --hangs are options of `experiment chaos`",
+        );
     }
     if args.seeds == Some(0) {
         return super::fail("--seeds must be at least 1");

@@ -30,11 +30,11 @@ use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
 use shared_types::topics::{
     CHAIR_ODOMETRY, CHAIR_PARAMS, EE_TARGETS, HANDLE_WRENCH, LEAN_COMMAND, PUSHER_STATUS,
-    SAFETY_COMMAND, VELOCITY_COMMAND,
+    SAFETY_COMMAND, SUPERVISOR_HEARTBEAT, VELOCITY_COMMAND,
 };
 use shared_types::{
     ChairOdometry, ChairParams, EeTargets, HandleWrench, LeanCommand, PusherStatus, SafetyCommand,
-    VelocityCommand,
+    SupervisorHeartbeat, VelocityCommand,
 };
 use std::path::PathBuf;
 use std::time::Duration;
@@ -133,6 +133,11 @@ pub struct NodeConfig {
     /// ... but never less scrub torque than this, N m: the casters of every chair resist a turn
     /// (model notes: 1-5 N m), and before its first turn the EKF knows nothing of it.
     pub scrub_torque_floor_nm: f64,
+    /// Real time, when started by an orchestrator: without its heartbeat for this long the pusher
+    /// brings the chair to rest (the robot upright) and holds it until a supervisor is back, ms.
+    /// Long enough for a restarted orchestrator to adopt the services (about 0.3 s), short
+    /// enough that the chair is not driven unsupervised for long.
+    pub supervisor_grace_ms: u64,
 }
 
 impl Default for NodeConfig {
@@ -147,6 +152,7 @@ impl Default for NodeConfig {
             coulomb_feedforward: true,
             coulomb_feedforward_sigmas: 0.0,
             scrub_torque_floor_nm: 0.0,
+            supervisor_grace_ms: 1000,
         }
     }
 }
@@ -165,6 +171,9 @@ impl NodeConfig {
             .all(|s| s.is_finite() && (0.0..=5.0).contains(s))
         {
             return Err("pusher_node.feedforward_inertia_sigmas must be within [0, 5]".into());
+        }
+        if !(100..=60_000).contains(&self.supervisor_grace_ms) {
+            return Err("pusher_node.supervisor_grace_ms must be within [100, 60000]".into());
         }
         if !(self.scrub_torque_floor_nm.is_finite()
             && (0.0..=20.0).contains(&self.scrub_torque_floor_nm))
@@ -359,6 +368,51 @@ pub struct PusherSettings {
     pub node: NodeConfig,
 }
 
+/// Whether the orchestrator that started this instance still supervises it, from the age of its
+/// heartbeat. Never lost for an instance nobody supervises (started by hand, lockstep).
+#[derive(Debug, Clone)]
+pub struct Supervision {
+    supervised: bool,
+    grace_ns: i64,
+    first_tick_ns: Option<i64>,
+    lost: bool,
+}
+
+impl Supervision {
+    pub fn new(supervised: bool, grace_ms: u64) -> Self {
+        Self {
+            supervised,
+            grace_ns: grace_ms as i64 * 1_000_000,
+            first_tick_ns: None,
+            lost: false,
+        }
+    }
+
+    /// At tick `now_ns`, with the heartbeat last heard `heartbeat_age_ns` ago (None: never).
+    /// A heartbeat never heard counts from the first tick: the orchestrator may have died
+    /// before it beat once.
+    pub fn lost(&mut self, now_ns: i64, heartbeat_age_ns: Option<i64>) -> bool {
+        if !self.supervised {
+            return false;
+        }
+        let first = *self.first_tick_ns.get_or_insert(now_ns);
+        let silent_ns = heartbeat_age_ns.unwrap_or(now_ns - first);
+        let lost = silent_ns > self.grace_ns;
+        if lost != self.lost {
+            if lost {
+                tracing::error!(
+                    "no supervisor heartbeat for {:.1} s: bringing the chair to rest and waiting for a supervisor",
+                    silent_ns as f64 * 1e-9
+                );
+            } else {
+                tracing::info!("supervisor heartbeat back: resuming");
+            }
+            self.lost = lost;
+        }
+        lost
+    }
+}
+
 /// The pusher service.
 pub struct PusherNode {
     pub live: PusherLive,
@@ -368,6 +422,8 @@ pub struct PusherNode {
     params_in: Input<ChairParams>,
     odom_in: Input<ChairOdometry>,
     safety_in: Input<SafetyCommand>,
+    heartbeat_in: Input<SupervisorHeartbeat>,
+    supervision: Supervision,
     wrench_in: Input<HandleWrench>,
     lean_out: Publisher<LeanCommand>,
     ee_out: Publisher<EeTargets>,
@@ -385,7 +441,13 @@ impl PusherNode {
             Freshness::Stale { msg, age_ns } => (Some(msg), age_ns as f64 * 1e-9),
             Freshness::Missing => (None, 0.0),
         };
-        let safety_stop = self.safety_in.get(tick)?.any().is_some_and(|s| s.stop != 0);
+        let heartbeat_age_ns = match self.heartbeat_in.get(tick)? {
+            Freshness::Fresh(m) => Some((tick.stamp_ns - m.header.stamp_ns).max(0)),
+            Freshness::Stale { age_ns, .. } => Some(age_ns),
+            Freshness::Missing => None,
+        };
+        let lost = self.supervision.lost(tick.stamp_ns, heartbeat_age_ns);
+        let safety_stop = lost || self.safety_in.get(tick)?.any().is_some_and(|s| s.stop != 0);
         if safety_stop {
             command = None;
         }
@@ -518,6 +580,7 @@ impl nodekit::Node for PusherNode {
             .optional_input(&CHAIR_PARAMS)
             .input(&CHAIR_ODOMETRY)
             .optional_input(&SAFETY_COMMAND)
+            .optional_input(&SUPERVISOR_HEARTBEAT)
             .optional_input(&HANDLE_WRENCH)
             .output(&LEAN_COMMAND)
             .output(&EE_TARGETS)
@@ -538,6 +601,15 @@ impl nodekit::Node for PusherNode {
             odom_in: ctx.input(&CHAIR_ODOMETRY, odometry_age)?,
             // The safety command is event-like: its latest value holds whatever its age.
             safety_in: ctx.input(&SAFETY_COMMAND, Duration::from_secs(3600))?,
+            heartbeat_in: ctx.input(
+                &SUPERVISOR_HEARTBEAT,
+                Duration::from_millis(node_cfg.supervisor_grace_ms),
+            )?,
+            // Lockstep has no heartbeat: its clock stops with the pipeline.
+            supervision: Supervision::new(
+                ctx.supervised() && ctx.mode() == runtime::ClockMode::Realtime,
+                node_cfg.supervisor_grace_ms,
+            ),
             // The force loop closes on the measured handle wrench (the arms' torque sensing).
             wrench_in: ctx.input(&HANDLE_WRENCH, odometry_age)?,
             lean_out: ctx.publisher(&LEAN_COMMAND)?,
@@ -636,6 +708,29 @@ impl nodekit::Node for PusherNode {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_supervised_pusher_stops_after_the_grace_without_heartbeat_and_resumes_with_it() {
+        let ms = 1_000_000;
+        let mut s = Supervision::new(true, 1000);
+        assert!(
+            !s.lost(0, None),
+            "never heard yet, within the grace from the start"
+        );
+        assert!(!s.lost(900 * ms, None));
+        assert!(s.lost(1100 * ms, None), "an orchestrator that never beat");
+        assert!(!s.lost(1200 * ms, Some(50 * ms)), "heartbeat back");
+        assert!(!s.lost(2000 * ms, Some(999 * ms)));
+        assert!(
+            s.lost(2100 * ms, Some(1001 * ms)),
+            "heartbeat gone past the grace"
+        );
+        let mut alone = Supervision::new(false, 1000);
+        assert!(
+            !alone.lost(60_000 * ms, None),
+            "nobody supervises it: never lost"
+        );
+    }
 
     #[test]
     fn handover_continues_the_controller_under_the_successors_config() {

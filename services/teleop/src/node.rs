@@ -381,7 +381,11 @@ mod keyboard_io {
         fn drop(&mut self) {
             let _ = crossterm::terminal::disable_raw_mode();
             // The last line on screen may say "driving": say that it ended.
-            println!("\r\nteleop stopped: no more commands (the chair is brought to rest)");
+            // Not println!: it panics once the orchestrator (our stdout) is gone.
+            let _ = writeln!(
+                std::io::stdout(),
+                "\r\nteleop stopped: no more commands (the chair is brought to rest)"
+            );
         }
     }
 }
