@@ -222,6 +222,39 @@ impl ComOffset {
         }
     }
 
+    /// CoM of body + arms for the arms' own CoMs (`[left, right]`, relative to the ball centre in
+    /// the body-fixed frame, from the multibody arms), each of mass `arm_mass_kg`: as
+    /// [`ComOffset::from_hands`], the lumped L is defined with the arm CoMs at their nominal
+    /// hanging point.
+    pub fn from_arm_coms(
+        params: &BallbotParams,
+        arm_coms_body_m: &[[f64; 3]; 2],
+        arm_mass_kg: f64,
+    ) -> Self {
+        let w = arm_mass_kg / params.body_mass_kg();
+        let mut d = [0.0; 3];
+        for (i, com) in arm_coms_body_m.iter().enumerate() {
+            let shoulder_y = if i == 0 {
+                params.shoulder_lateral_m
+            } else {
+                -params.shoulder_lateral_m
+            };
+            let nominal = [
+                0.0,
+                shoulder_y,
+                params.shoulder_height_m - params.arm_nominal_com_below_shoulder_m,
+            ];
+            for k in 0..3 {
+                d[k] += w * (com[k] - nominal[k]);
+            }
+        }
+        Self {
+            forward_m: d[0],
+            lateral_m: d[1],
+            height_m: params.body_com_height_m + d[2],
+        }
+    }
+
     /// Horizontal offset rotated into world axes for body yaw `yaw_rad`.
     pub fn world_horizontal_m(&self, yaw_rad: f64) -> [f64; 2] {
         rotate_z(yaw_rad, [self.forward_m, self.lateral_m])
@@ -361,14 +394,28 @@ pub fn ballbot_derivative(
     com: &ComOffset,
     forces: &[PointForce],
 ) -> [f64; BALLBOT_STATE_LEN] {
+    ballbot_derivative_with_moment(params, s, inputs, com, forces, [0.0; 3])
+}
+
+/// [`ballbot_derivative`] with a pure moment on the body as well (world axes): it drives the lean
+/// of the x-z plane by its y component, the y-z plane's by minus its x component (that lean turns
+/// the body about -x) and the yaw by its z component.
+pub fn ballbot_derivative_with_moment(
+    params: &BallbotParams,
+    s: &BallbotState,
+    inputs: &BallbotInputs,
+    com: &ComOffset,
+    forces: &[PointForce],
+    moment_world_nm: [f64; 3],
+) -> [f64; BALLBOT_STATE_LEN] {
     let r = params.ball_radius_m;
     let [cx, cy] = com.world_horizontal_m(s.yaw_rad);
     let mx = PlaneModel::new(params, cx, com.height_m);
     let my = PlaneModel::new(params, cy, com.height_m);
     let ball = s.ball_centre_m(r);
-    let mut qx = [0.0; 2];
-    let mut qy = [0.0; 2];
-    let mut yaw_torque = inputs.yaw_torque_nm;
+    let mut qx = [0.0, moment_world_nm[1]];
+    let mut qy = [0.0, -moment_world_nm[0]];
+    let mut yaw_torque = inputs.yaw_torque_nm + moment_world_nm[2];
     for f in forces {
         let p = force_point_world_m(params, s, &f.point);
         let [fx, fy, fz] = f.force_world_n;

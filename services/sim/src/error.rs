@@ -19,6 +19,8 @@ pub enum SimError {
     Diverged { time_s: f64 },
     /// The wheelchair model rejected an input or parameter.
     Wheelchair(String),
+    /// The multibody arms: their description, reach or integration.
+    Arms(String),
 }
 
 impl fmt::Display for SimError {
@@ -37,6 +39,7 @@ impl fmt::Display for SimError {
                 write!(f, "simulation state became non-finite at t = {time_s} s")
             }
             SimError::Wheelchair(msg) => write!(f, "wheelchair model: {msg}"),
+            SimError::Arms(msg) => write!(f, "arms: {msg}"),
         }
     }
 }

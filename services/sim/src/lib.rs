@@ -9,6 +9,7 @@
 // iterator chains.
 #![allow(clippy::needless_range_loop)]
 
+pub mod arms;
 pub mod ballbot;
 pub mod error;
 pub mod latency;
@@ -22,6 +23,7 @@ pub mod sensors;
 pub mod settings;
 pub mod watchdog;
 
+pub use arms::{ArmJointMeasurement, ArmModelKind, ArmPlantConfig, Arms};
 pub use ballbot::{
     Ballbot, BallbotInputs, BallbotState, BallbotTruth, ComOffset, ForcePoint, PlaneState,
     PointForce,

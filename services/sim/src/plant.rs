@@ -15,10 +15,13 @@ use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 use wheelchair::{ChairGeometry, ChairState, TruthModel, TruthParams};
 
+use crate::arms::{
+    ArmJointMeasurement, ArmModelKind, ArmPlantConfig, Arms, ArmsSnapshot, HandleInA,
+};
 use crate::ballbot::{
     BALLBOT_STATE_LEN, BallbotInputs, BallbotState, BallbotTruth, ComOffset, ForcePoint,
-    MAX_STEP_S, PlaneState, PointForce, ballbot_derivative, body_fixed_to_world, rk4_step,
-    rotate_z, world_to_body_fixed,
+    MAX_STEP_S, PlaneState, PointForce, ballbot_derivative_with_moment, body_fixed_to_world,
+    rk4_step, rotate_z, world_to_body_fixed,
 };
 use crate::error::{SimError, check_finite};
 use crate::params::BallbotParams;
@@ -26,6 +29,8 @@ use crate::sensors::{
     ArmMeasurement, ArmTruth, BallbotMeasurement, ChairOdometry, SensorNoiseConfig, Sensors,
 };
 use crate::watchdog::{MotorWatchdog, WatchdogConfig};
+use armdyn::{BaseMotion, DOF};
+use nalgebra::{Matrix3, Vector3};
 
 /// Length of the plant state vector.
 pub const PLANT_STATE_LEN: usize = BALLBOT_STATE_LEN + 5;
@@ -70,6 +75,8 @@ pub struct PlantConfig {
     pub watchdog: WatchdogConfig,
     /// Per-axis saturation of the commanded arm force ({B} axes), as the arm drivers would limit it.
     pub arm_force_limit_n: [f64; 3],
+    /// The arm model (force sources or multibody chains) and the multibody arms' truth.
+    pub arms: ArmPlantConfig,
 }
 
 impl Default for PlantConfig {
@@ -82,6 +89,7 @@ impl Default for PlantConfig {
             noise: SensorNoiseConfig::default(),
             watchdog: WatchdogConfig::default(),
             arm_force_limit_n: [80.0, 80.0, 100.0],
+            arms: ArmPlantConfig::default(),
         }
     }
 }
@@ -108,8 +116,11 @@ pub struct TorqueCommand {
 pub struct PlantInputs {
     /// New torque command (goes through the motor-driver watchdog).
     pub torque: Option<TorqueCommand>,
-    /// New arm force commands in {B}, `[left, right]`, force each hand exerts on its handle.
+    /// New arm force commands in {B}, `[left, right]`, force each hand exerts on its handle
+    /// (force-source arms).
     pub arm_force_body_n: Option<[[f64; 3]; 2]>,
+    /// New joint torque commands `[left, right]` (multibody arms).
+    pub arm_torque_nm: Option<[[f64; DOF]; 2]>,
     /// Disturbance on the body during this step.
     pub external_force: Option<ExternalBodyForce>,
 }
@@ -135,6 +146,8 @@ pub struct PlantSnapshot {
     pub arm_force_body_n: [[f64; 3]; 2],
     pub sensors: Sensors,
     pub chair_accel_w_mps2: [f64; 2],
+    /// The multibody arms (None with force-source arms).
+    pub arms: Option<ArmsSnapshot>,
 }
 
 /// [`PlantSnapshot`] borrowed from the plant, to encode without copying (the checkpoint is
@@ -147,6 +160,7 @@ pub struct PlantSnapshotRef<'a> {
     pub arm_force_body_n: [[f64; 3]; 2],
     pub sensors: &'a Sensors,
     pub chair_accel_w_mps2: [f64; 2],
+    pub arms: Option<ArmsSnapshot>,
 }
 
 /// The coupled simulator.
@@ -161,6 +175,44 @@ pub struct Plant {
     sensors: Sensors,
     /// Acceleration of O in {W} over the last step [forward, lateral (v omega)].
     chair_accel_w_mps2: [f64; 2],
+    /// The multibody arms (`arms.model = "multibody"`).
+    arms: Option<Arms>,
+}
+
+/// How the arms act on the body and the chair over one step (world axes).
+struct ArmLoads {
+    /// Force each hand exerts on its handle.
+    on_handles_n: [[f64; 3]; 2],
+    /// Force-source arms: the handles' reaction acts on the body at the handle points.
+    reaction_at_handles: bool,
+    /// Multibody arms: what they add to the body's lumped model, at the ball centre.
+    body_force_n: [f64; 3],
+    body_moment_nm: [f64; 3],
+}
+
+/// The body frame {A} in world axes: body-fixed to world, as [`body_fixed_to_world`] maps.
+fn body_rotation(lean: [f64; 2], yaw: f64) -> Matrix3<f64> {
+    let c = |e: [f64; 3]| Vector3::from(body_fixed_to_world(e, lean, yaw));
+    Matrix3::from_columns(&[c([1.0, 0.0, 0.0]), c([0.0, 1.0, 0.0]), c([0.0, 0.0, 1.0])])
+}
+
+/// Angular velocity of the body in world axes: the x-z lean turns it about +y, the y-z lean
+/// about -x.
+fn body_rate_world(robot: &BallbotState) -> Vector3<f64> {
+    Vector3::new(
+        -robot.y.lean_rate_radps,
+        robot.x.lean_rate_radps,
+        robot.yaw_rate_radps,
+    )
+}
+
+/// {A} in the world at one instant.
+struct BodyFrame {
+    r: Matrix3<f64>,
+    r_inv: Matrix3<f64>,
+    ball_m: Vector3<f64>,
+    ball_vel_mps: Vector3<f64>,
+    omega_world: Vector3<f64>,
 }
 
 fn chair_err(e: wheelchair::ModelError) -> SimError {
@@ -193,7 +245,12 @@ impl Plant {
         }
         let watchdog = MotorWatchdog::new(config.watchdog)?;
         let sensors = Sensors::new(config.noise.clone());
+        let arms = match config.arms.model {
+            ArmModelKind::ForceSource => None,
+            ArmModelKind::Multibody => Some(Arms::new(config.arms.clone(), config.noise.seed)?),
+        };
         let mut plant = Self {
+            arms,
             chair_model,
             state: [0.0; PLANT_STATE_LEN],
             time_s: 0.0,
@@ -227,6 +284,10 @@ impl Plant {
         for _ in 0..20 {
             let robot = self.robot_at(shoulder, lean, ip.chair_heading_rad);
             self.set_state(&robot, &chair);
+            if self.arms.is_some() {
+                let handles = self.handles_in_a(&self.state).map(|h| h.pos_m);
+                self.arms.as_mut().expect("checked").place_on(&handles)?;
+            }
             if !ip.start_at_equilibrium_lean {
                 break;
             }
@@ -288,8 +349,16 @@ impl Plant {
         [c[0] + d[0], c[1] + d[1], c[2] + d[2]]
     }
 
-    /// Lumped CoM for the hands at the handles.
+    /// Lumped CoM: the multibody arms' CoMs, or the hands at the handles.
     fn com_offset(&self, x: &[f64; PLANT_STATE_LEN]) -> ComOffset {
+        if let Some(arms) = &self.arms {
+            let (coms, mass) = arms.com_a();
+            return ComOffset::from_arm_coms(
+                &self.config.robot,
+                &coms.map(|c| [c.x, c.y, c.z]),
+                mass,
+            );
+        }
         let (robot, chair) = Self::split(x);
         let sh = self.shoulder_world(&robot);
         let hands = self.handles_world(&chair).map(|h| {
@@ -306,17 +375,25 @@ impl Plant {
         &self,
         x: &[f64; PLANT_STATE_LEN],
         torque: &BallbotInputs,
-        arm_world: &[[f64; 3]; 2],
+        loads: &ArmLoads,
         com: &ComOffset,
         external: Option<&ExternalBodyForce>,
     ) -> Result<[f64; PLANT_STATE_LEN], SimError> {
+        let arm_world = &loads.on_handles_n;
         let (robot, chair) = Self::split(x);
         let handles = self.handles_world(&chair);
         let mut forces = Vec::with_capacity(3);
-        for (h, f) in handles.iter().zip(arm_world) {
+        if loads.reaction_at_handles {
+            for (h, f) in handles.iter().zip(arm_world) {
+                forces.push(PointForce {
+                    point: ForcePoint::World(*h),
+                    force_world_n: [-f[0], -f[1], -f[2]],
+                });
+            }
+        } else {
             forces.push(PointForce {
-                point: ForcePoint::World(*h),
-                force_world_n: [-f[0], -f[1], -f[2]],
+                point: ForcePoint::BodyFixed([0.0; 3]),
+                force_world_n: loads.body_force_n,
             });
         }
         if let Some(e) = external {
@@ -329,7 +406,14 @@ impl Plant {
                 force_world_n: e.force_world_n,
             });
         }
-        let rd = ballbot_derivative(&self.config.robot, &robot, torque, com, &forces);
+        let rd = ballbot_derivative_with_moment(
+            &self.config.robot,
+            &robot,
+            torque,
+            com,
+            &forces,
+            loads.body_moment_nm,
+        );
         // Handle forces into {W}.
         let (s, c) = chair.heading_rad.sin_cos();
         let to_chair = |f: &[f64; 3]| Vector2::new(c * f[0] + s * f[1], -s * f[0] + c * f[1]);
@@ -379,6 +463,9 @@ impl Plant {
             check_finite("arm force command", &f.concat())?;
             self.arm_force_body_n = f;
         }
+        if let (Some(t), Some(arms)) = (inputs.arm_torque_nm, self.arms.as_mut()) {
+            arms.command(&t)?;
+        }
         if let Some(e) = &inputs.external_force {
             check_finite("external force", &e.force_world_n)?;
             check_finite("external force height", &[e.height_above_floor_m])?;
@@ -391,11 +478,20 @@ impl Plant {
         };
         // Arm forces are body-frame commands: use the yaw at the start of the step (held, like the
         // command itself); the CoM offset is held too.
-        let arm_world = self.arm_forces_world(self.state[8]);
+        let loads = match self.arms.is_some() {
+            false => ArmLoads {
+                on_handles_n: self.arm_forces_world(self.state[8]),
+                reaction_at_handles: true,
+                body_force_n: [0.0; 3],
+                body_moment_nm: [0.0; 3],
+            },
+            true => self.step_arms(dt_s)?,
+        };
         let com = self.com_offset(&self.state);
+        let x0 = self.state;
         let mut err = None;
         let next = rk4_step(&self.state, dt_s, |x| {
-            match self.derivative(x, &torque, &arm_world, &com, inputs.external_force.as_ref()) {
+            match self.derivative(x, &torque, &loads, &com, inputs.external_force.as_ref()) {
                 Ok(d) => d,
                 Err(e) => {
                     err.get_or_insert(e);
@@ -419,8 +515,93 @@ impl Plant {
             self.state[BALLBOT_STATE_LEN + 4],
         );
         self.chair_accel_w_mps2 = [(v - v0) / dt_s, v * w];
+        if let Some(arms) = self.arms.as_mut() {
+            let (r0, _) = Self::split(&x0);
+            let (r1, _) = Self::split(&self.state);
+            let rb = self.config.robot.ball_radius_m;
+            let w = (body_rate_world(&r1) - body_rate_world(&r0)) / dt_s;
+            arms.set_base_accel_world([
+                [w.x, w.y, w.z],
+                [
+                    (r1.x.ball_vel_mps(rb) - r0.x.ball_vel_mps(rb)) / dt_s,
+                    (r1.y.ball_vel_mps(rb) - r0.y.ball_vel_mps(rb)) / dt_s,
+                    0.0,
+                ],
+            ]);
+        }
         self.advance_sensors();
         Ok(())
+    }
+
+    /// The body's frame {A}: rotation to world, its inverse, the ball centre and its velocity,
+    /// the body's angular velocity (world axes).
+    fn body_frame(&self, x: &[f64; PLANT_STATE_LEN]) -> BodyFrame {
+        let (robot, _) = Self::split(x);
+        let rb = self.config.robot.ball_radius_m;
+        let r = body_rotation(robot.lean_world_rad(), robot.yaw_rad);
+        BodyFrame {
+            r,
+            r_inv: r.try_inverse().unwrap_or_else(|| r.transpose()),
+            ball_m: Vector3::from(robot.ball_centre_m(rb)),
+            ball_vel_mps: Vector3::new(robot.x.ball_vel_mps(rb), robot.y.ball_vel_mps(rb), 0.0),
+            omega_world: body_rate_world(&robot),
+        }
+    }
+
+    /// The handles relative to {A}, in {A}.
+    fn handles_in_a(&self, x: &[f64; PLANT_STATE_LEN]) -> [HandleInA; 2] {
+        let (_, chair) = Self::split(x);
+        let f = self.body_frame(x);
+        let omega_a = f.r_inv * f.omega_world;
+        let vel = self.handle_velocities_world(&chair);
+        let pos = self.handles_world(&chair);
+        [0, 1].map(|i| {
+            let p = f.r_inv * (Vector3::from(pos[i]) - f.ball_m);
+            HandleInA {
+                pos_m: p,
+                vel_mps: f.r_inv * (Vector3::from(vel[i]) - f.ball_vel_mps) - omega_a.cross(&p),
+            }
+        })
+    }
+
+    /// World velocities of the handles (rigid on the chair).
+    fn handle_velocities_world(&self, chair: &ChairState) -> [[f64; 3]; 2] {
+        let (s, c) = chair.heading_rad.sin_cos();
+        self.handles_world(chair).map(|hw| {
+            let rel = [hw[0] - chair.x_m, hw[1] - chair.y_m];
+            [
+                chair.v_mps * c - chair.omega_radps * rel[1],
+                chair.v_mps * s + chair.omega_radps * rel[0],
+                0.0,
+            ]
+        })
+    }
+
+    /// One step of the multibody arms on the body as it is at the start of the step; their loads
+    /// in world axes.
+    fn step_arms(&mut self, dt_s: f64) -> Result<ArmLoads, SimError> {
+        let f = self.body_frame(&self.state);
+        let handles = self.handles_in_a(&self.state);
+        let g = self.config.robot.gravity_mps2;
+        let arms = self.arms.as_mut().expect("multibody arms");
+        let [alpha_w, acc_w] = arms.base_accel_world();
+        let base = BaseMotion {
+            angular_velocity_radps: f.r_inv * f.omega_world,
+            angular_acceleration_radps2: f.r_inv * Vector3::from(alpha_w),
+            linear_acceleration_mps2: f.r_inv * Vector3::from(acc_w),
+            gravity_mps2: f.r_inv * Vector3::new(0.0, 0.0, -g),
+        };
+        let out = arms.step(dt_s, &base, &handles)?;
+        let w = |v: Vector3<f64>| {
+            let u = f.r * v;
+            [u.x, u.y, u.z]
+        };
+        Ok(ArmLoads {
+            on_handles_n: out.force_on_handle_n.map(w),
+            reaction_at_handles: false,
+            body_force_n: w(out.wrench_on_body.force_n),
+            body_moment_nm: w(out.wrench_on_body.moment_nm),
+        })
     }
 
     /// The sensors' own dynamics (drift, lag, camera samples) follow the plant's time.
@@ -449,6 +630,7 @@ impl Plant {
             arm_force_body_n: self.arm_force_body_n,
             sensors: &self.sensors,
             chair_accel_w_mps2: self.chair_accel_w_mps2,
+            arms: self.arms.as_ref().map(Arms::snapshot),
         }
     }
 
@@ -471,6 +653,17 @@ impl Plant {
             snap.arm_force_body_n.as_flattened(),
         )?;
         check_finite("checkpoint chair acceleration", &snap.chair_accel_w_mps2)?;
+        match (self.arms.as_mut(), snap.arms) {
+            (None, None) => {}
+            (Some(arms), Some(a)) => arms.restore(a)?,
+            _ => {
+                return Err(SimError::InvalidParameter {
+                    name: "checkpoint arms",
+                    value: 0.0,
+                    reason: "is of another arm model than this plant's",
+                });
+            }
+        }
         self.state = state;
         self.time_s = snap.time_s;
         self.watchdog = snap.watchdog;
@@ -521,6 +714,9 @@ impl Plant {
     }
 
     fn arm_truth(&self) -> ArmTruth {
+        if let Some(arms) = &self.arms {
+            return self.arm_truth_multibody(arms);
+        }
         let (robot, chair) = Self::split(&self.state);
         let p = &self.config.robot;
         let yaw = robot.yaw_rad;
@@ -565,6 +761,54 @@ impl Plant {
             ];
         }
         t
+    }
+
+    /// The multibody arms' tool points and grasp forces in {B}.
+    fn arm_truth_multibody(&self, arms: &Arms) -> ArmTruth {
+        let (robot, _) = Self::split(&self.state);
+        let f = self.body_frame(&self.state);
+        let sh = Vector3::from(self.shoulder_world(&robot));
+        let omega_a = f.r_inv * f.omega_world;
+        let (pos, vel, force) = (
+            arms.tool_pos_a(),
+            arms.tool_vel_a(),
+            arms.force_on_handle_a(),
+        );
+        let yaw = robot.yaw_rad;
+        let to_b = |v: Vector3<f64>| {
+            let [x, y] = rotate_z(-yaw, [v.x, v.y]);
+            [x, y, v.z]
+        };
+        let mut t = ArmTruth::default();
+        for i in 0..2 {
+            let w = f.ball_m + f.r * pos[i] - sh;
+            // World velocity of the tool point minus the shoulder's (on the body).
+            let v_tool = f.ball_vel_mps + f.r * (vel[i] + omega_a.cross(&pos[i]));
+            let sh_a = f.r_inv * (sh - f.ball_m);
+            let v_sh = f.ball_vel_mps + f.r * omega_a.cross(&sh_a);
+            let wd = v_tool - v_sh;
+            t.hand_pos_body_m[i] = to_b(w);
+            // d/dt (R_z^T w) = R_z^T w_dot - yaw_rate R_z^T J w, J w = (-w_y, w_x).
+            let [dx, dy] = rotate_z(-yaw, [wd.x, wd.y]);
+            let [jx, jy] = rotate_z(-yaw, [-w.y, w.x]);
+            t.hand_vel_body_mps[i] = [
+                dx - robot.yaw_rate_radps * jx,
+                dy - robot.yaw_rate_radps * jy,
+                wd.z,
+            ];
+            t.hand_force_body_n[i] = to_b(f.r * force[i]);
+        }
+        t
+    }
+
+    /// The multibody arms' encoders and joint torque sensors (None with force-source arms).
+    pub fn measure_arm_joints(&mut self) -> Option<ArmJointMeasurement> {
+        self.arms.as_mut().map(Arms::measure)
+    }
+
+    /// The multibody arms (None with force-source arms).
+    pub fn arms(&self) -> Option<&Arms> {
+        self.arms.as_ref()
     }
 
     /// Noisy IMU/encoder measurement of the robot.

@@ -7,7 +7,7 @@ use crate::plant::{PlantInputs, PlantSnapshot, PlantSnapshotRef};
 use serde::{Deserialize, Serialize};
 
 /// Bumped when [`SimCheckpoint`]'s layout changes.
-pub const CHECKPOINT_VERSION: u32 = 1;
+pub const CHECKPOINT_VERSION: u32 = 2;
 
 /// The simulator's state between two ticks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -14,7 +14,7 @@ fn splitmix64(state: &mut u64) -> u64 {
 }
 
 /// xoshiro256** generator (Blackman and Vigna 2018). Serializable so a run can be resumed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Rng {
     s: [u64; 4],
     /// Second Box-Muller deviate, kept for the next call.

@@ -13,14 +13,15 @@ use std::path::Path;
 
 /// Tables of the truth robot file (`config/truth/robot.toml`). The robot's nominal file
 /// (`config/robot.toml`) is refused: the world is not what the robot thinks it is.
-pub const ROBOT_TABLES: &[&str] = &["ballbot", "noise", "watchdog", "sim"];
+pub const ROBOT_TABLES: &[&str] = &["ballbot", "noise", "watchdog", "sim", "arms"];
 /// Tables of the truth chair file (`config/truth/chair.toml`) and of a floor file
 /// (`config/floors/*.toml`).
 pub const CHAIR_TABLES: &[&str] = &["geometry", "friction"];
 /// Tables of a load file (`config/loads/*.toml`).
 pub const LOAD_TABLES: &[&str] = &["load"];
 /// Tables of a plant overlay (`--plant`, written per seed by the experiment runner).
-pub const PLANT_OVERLAY_TABLES: &[&str] = &["ballbot", "noise", "geometry", "friction", "load"];
+pub const PLANT_OVERLAY_TABLES: &[&str] =
+    &["ballbot", "noise", "geometry", "friction", "load", "arms"];
 
 /// `[sim]`: the service's own settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -315,7 +316,11 @@ pub fn load_settings(files: TruthFiles<'_>, seed: u64) -> Result<SimSettings, Co
     check_range(r, "watchdog", "hold_s", watchdog.hold_s, 0.0, 1.0)?;
     let sim = sim_section(r)?;
     let (geometry, chair) = chair_truth(&l, ballbot.gravity_mps2)?;
+    let arms: crate::ArmPlantConfig = overlay(section_or_default(r, "arms")?, over, "arms")?;
+    arms.validate()
+        .map_err(|e| sim_error(over.filter(|f| f.has_table("arms")).or(r), "arms", &e))?;
     let plant = PlantConfig {
+        arms,
         robot: ballbot,
         chair,
         geometry,
