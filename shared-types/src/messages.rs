@@ -122,9 +122,20 @@ messages! {
         grasping: u32, "", "1 while both hands hold the handles";
     }
 
-    /// Task-space force commands of the arm impedance controller.
-    ArmCommand = "ballbot/ArmCommand/v1" {
+    /// The arms' joint encoders and link-side joint torque sensors, noisy (multibody arms only).
+    ArmJoints = "ballbot/ArmJoints/v1" {
+        q_rad: [[f64; 7]; 2], "rad", "Joint angles JRA1..JRA7 [left, right] (encoders)";
+        qd_radps: [[f64; 7]; 2], "rad/s", "Joint velocities";
+        tau_sensed_nm: [[f64; 7]; 2], "N m", "Joint torques on the link side of the joint friction (torque sensors)";
+    }
+
+    /// Commands of the arm impedance controller: a task-space force per hand (force-source arms)
+    /// or joint torques (multibody arms), as `joint_torques` says.
+    /// (v2: joint torques.)
+    ArmCommand = "ballbot/ArmCommand/v2" {
         force_body_n: [[f64; 3]; 2], "N", "Commanded hand force in {B} [left, right]";
+        joint_torque_nm: [[f64; 7]; 2], "N m", "Commanded joint torques JRA1..JRA7 [left, right]";
+        joint_torques: u32, "", "1: the joint torques are the command; 0: the hand forces are";
     }
 
     /// End-effector targets of the pushing controller.

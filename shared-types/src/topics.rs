@@ -109,6 +109,7 @@ catalogue! {
     BALL_TORQUE: BallTorque = ("robot/ball_torque", Qos::CONTROL, 500.0, "balancer", false);
     LEAN_COMMAND: LeanCommand = ("robot/lean_cmd", Qos::CONTROL, 100.0, "pusher", false);
     ARM_STATE: ArmState = ("robot/arm_state", Qos::CONTROL, 500.0, "sim", false);
+    ARM_JOINTS: ArmJoints = ("robot/arm_joints", Qos::CONTROL, 500.0, "sim", false);
     ARM_COMMAND: ArmCommand = ("robot/arm_cmd", Qos::CONTROL, 500.0, "arm", false);
     EE_TARGETS: EeTargets = ("robot/ee_targets", Qos::CONTROL, 100.0, "pusher", false);
     HANDLE_WRENCH: HandleWrench = ("chair/handle_wrench", Qos::CONTROL, 500.0, "wrench", false);

@@ -42,6 +42,7 @@
 pub mod control;
 pub mod description;
 pub mod dynamics;
+pub mod frames;
 pub mod model;
 pub mod wrench;
 

@@ -13,6 +13,7 @@
 // iterator chains.
 #![allow(clippy::needless_range_loop)]
 
+pub mod joint;
 pub mod node;
 
 use std::fmt;

@@ -8,13 +8,14 @@
 //! keeps holding the chair where it is, and a pusher that dies stops pushing (the arm springs
 //! relax to where the hands are). A target outside the workspace is rejected the same way.
 
+use crate::joint::{BodyPose, Frames, JointController, law_config, nominal_model};
 use crate::{ArmError, ArmInput, ArmOutput, ArmTarget, ImpedanceConfig, ImpedanceController};
 use clap::Parser;
 use nodekit::{ConfigError, NodeArgs, Ports, Throttle, check_range};
 use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::{Deserialize, Serialize};
-use shared_types::topics::{ARM_COMMAND, ARM_STATE, EE_TARGETS};
-use shared_types::{ArmCommand, ArmState, EeTargets};
+use shared_types::topics::{ARM_COMMAND, ARM_JOINTS, ARM_STATE, EE_TARGETS, ROBOT_STATE};
+use shared_types::{ArmCommand, ArmJoints, ArmState, BallbotState, EeTargets};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -29,6 +30,24 @@ pub struct Args {
     /// Robot file; this service reads its [arm] table [default: built-in values]
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The law, replacing `[arm] law`: `task` (hand forces, for force-source arms) or `joint`
+    /// (Eq. 4 in joint torques, for multibody arms)
+    #[arg(long, value_enum)]
+    pub law: Option<Law>,
+    /// The arm description of the nominal model [default: config/arms.toml]
+    #[arg(long)]
+    pub arms: Option<PathBuf>,
+}
+
+/// Which command the service computes.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Law {
+    /// Task-space hand forces from `robot/arm_state` (force-source arms).
+    #[default]
+    Task,
+    /// Eq. 4: joint torques from `robot/arm_joints` and `robot/state` (multibody arms).
+    Joint,
 }
 
 /// `[arm]` of the robot file.
@@ -42,6 +61,12 @@ pub struct ArmSection {
     pub targets_max_age_s: f64,
     /// Gains (`[arm.impedance]`): stiffness per {B} axis, damping ratio, zero rotational stiffness.
     pub impedance: ImpedanceConfig,
+    /// `task` (hand forces) or `joint` (Eq. 4 in joint torques).
+    pub law: Law,
+    /// Joint law: the nominal joint friction relative to the description's (estimated low).
+    pub nominal_friction_scale: f64,
+    /// Joint law: older body lean measurements are not acted on.
+    pub robot_state_max_age_s: f64,
 }
 
 impl Default for ArmSection {
@@ -50,6 +75,9 @@ impl Default for ArmSection {
             arm_state_max_age_s: 0.01,
             targets_max_age_s: 0.05,
             impedance: ImpedanceConfig::default(),
+            law: Law::Task,
+            nominal_friction_scale: 0.7,
+            robot_state_max_age_s: 0.01,
         }
     }
 }
@@ -61,9 +89,18 @@ pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
     for (k, v) in [
         ("arm_state_max_age_s", s.arm_state_max_age_s),
         ("targets_max_age_s", s.targets_max_age_s),
+        ("robot_state_max_age_s", s.robot_state_max_age_s),
     ] {
         check_range(file.as_ref(), "arm", k, v, 0.0, 10.0)?;
     }
+    check_range(
+        file.as_ref(),
+        "arm",
+        "nominal_friction_scale",
+        s.nominal_friction_scale,
+        0.0,
+        1.0,
+    )?;
     s.impedance.validate().map_err(|e| {
         let key = match &e {
             ArmError::InvalidConfig { name, .. } => *name,
@@ -117,13 +154,37 @@ pub fn choose_target(
 pub struct ArmSettings {
     pub rate_hz: f64,
     pub section: ArmSection,
+    /// Joint law: the description of the nominal model, the shoulder height and gravity.
+    pub arms_description: PathBuf,
+    pub shoulder_height_m: f64,
+    pub gravity_mps2: f64,
+}
+
+/// The default arm description.
+pub fn default_arms_description() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/arms.toml"
+    ))
+}
+
+/// The joint law's inputs and controller.
+struct JointMode {
+    ctl: JointController,
+    joints_in: Input<ArmJoints>,
+    state_in: Input<BallbotState>,
+    shoulder_height_m: f64,
+    gravity_mps2: f64,
 }
 
 /// The arm service.
 pub struct ArmNode {
     rate_hz: f64,
     ctl: ImpedanceController,
-    arm_in: Input<ArmState>,
+    /// Task law only.
+    arm_in: Option<Input<ArmState>>,
+    /// Joint law only.
+    joint: Option<JointMode>,
     targets_in: Input<EeTargets>,
     cmd_out: Publisher<ArmCommand>,
     /// Starts "tracking" with nothing latched: the first measurement without targets is latched.
@@ -183,29 +244,65 @@ impl nodekit::Node for ArmNode {
     }
 
     fn settings(args: Args, launch: &Launch) -> runtime::Result<ArmSettings> {
+        let mut section = load_section(args.config.as_deref())?;
+        if let Some(l) = args.law {
+            section.law = l;
+        }
+        let (_, robot) = nodekit::nominal::load_robot(args.config.as_deref())?;
+        let arms_description = args.arms.unwrap_or_else(default_arms_description);
+        if section.law == Law::Joint {
+            armdyn::load_arms(&arms_description)
+                .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?;
+        }
         Ok(ArmSettings {
             rate_hz: launch.rate_hz(500.0),
-            section: load_section(args.config.as_deref())?,
+            section,
+            arms_description,
+            shoulder_height_m: robot.shoulder_height_m,
+            gravity_mps2: robot.gravity_mps2,
         })
     }
 
     fn ports(s: &ArmSettings) -> Ports {
-        Ports::new(s.rate_hz)
-            .input(&ARM_STATE)
-            .optional_input(&EE_TARGETS)
-            .output(&ARM_COMMAND)
+        let p = Ports::new(s.rate_hz);
+        let p = match s.section.law {
+            Law::Task => p.input(&ARM_STATE),
+            Law::Joint => p.input(&ARM_JOINTS).input(&ROBOT_STATE),
+        };
+        p.optional_input(&EE_TARGETS).output(&ARM_COMMAND)
     }
 
     fn open(ctx: &Context, s: ArmSettings) -> runtime::Result<Self> {
         let ctl = ImpedanceController::new(s.section.impedance.clone())
             .map_err(runtime::Error::config)?;
+        let max_age = Duration::from_secs_f64(s.section.arm_state_max_age_s);
+        let (arm_in, joint) = match s.section.law {
+            Law::Task => (Some(ctx.trigger_input(&ARM_STATE, max_age)?), None),
+            Law::Joint => {
+                let pair = armdyn::load_arms(&s.arms_description)
+                    .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?;
+                let f = s.section.nominal_friction_scale;
+                let nominal = [nominal_model(&pair.left, f), nominal_model(&pair.right, f)];
+                let ctl = JointController::new(nominal, law_config(&s.section.impedance))
+                    .map_err(runtime::Error::config)?;
+                let joint = JointMode {
+                    ctl,
+                    joints_in: ctx.trigger_input(&ARM_JOINTS, max_age)?,
+                    state_in: ctx.input(
+                        &ROBOT_STATE,
+                        Duration::from_secs_f64(s.section.robot_state_max_age_s),
+                    )?,
+                    shoulder_height_m: s.shoulder_height_m,
+                    gravity_mps2: s.gravity_mps2,
+                };
+                (None, Some(joint))
+            }
+        };
         let node = Self {
             rate_hz: s.rate_hz,
             ctl,
-            arm_in: ctx.trigger_input(
-                &ARM_STATE,
-                Duration::from_secs_f64(s.section.arm_state_max_age_s),
-            )?,
+            arm_in,
+            joint,
             targets_in: ctx.input(
                 &EE_TARGETS,
                 Duration::from_secs_f64(s.section.targets_max_age_s),
@@ -224,11 +321,22 @@ impl nodekit::Node for ArmNode {
     }
 
     fn loop_spec(&self) -> runtime::Result<LoopSpec> {
-        LoopSpec::periodic(self.rate_hz).trigger_on(&self.arm_in)
+        let l = LoopSpec::periodic(self.rate_hz);
+        match (&self.arm_in, &self.joint) {
+            (Some(a), _) => l.trigger_on(a),
+            (None, Some(j)) => l.trigger_on(&j.joints_in),
+            (None, None) => Ok(l),
+        }
     }
 
     fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
-        let Some(a) = self.arm_in.fresh(tick)? else {
+        if self.joint.is_some() {
+            return self.step_joint(tick);
+        }
+        let Some(arm_in) = self.arm_in.as_mut() else {
+            return Ok(());
+        };
+        let Some(a) = arm_in.fresh(tick)? else {
             return Ok(());
         };
         let input = ArmInput {
@@ -255,6 +363,77 @@ impl nodekit::Node for ArmNode {
             tick,
             ArmCommand {
                 force_body_n: out.force_body_n,
+                ..Default::default()
+            },
+        )
+    }
+}
+
+impl ArmNode {
+    /// The joint law's tick: joints and lean fresh, the targets (or the held hands), Eq. 4.
+    fn step_joint(&mut self, tick: &Tick) -> runtime::Result<()> {
+        let Some(j) = self.joint.as_mut() else {
+            return Ok(());
+        };
+        let Some(joints) = j.joints_in.fresh(tick)? else {
+            return Ok(());
+        };
+        let Some(state) = j.state_in.fresh(tick)? else {
+            self.warn
+                .warn(|| "no fresh robot/state (body lean): no arm torque".to_string());
+            return Ok(());
+        };
+        let frames = Frames::new(
+            &BodyPose {
+                lean_rad: state.lean_rad,
+                lean_rate_radps: state.lean_rate_radps,
+                yaw_rad: state.yaw_rad,
+                yaw_rate_radps: state.yaw_rate_radps,
+            },
+            j.shoulder_height_m,
+            j.gravity_mps2,
+        );
+        let hands = j.ctl.hands_body_m(&joints.q_rad, &frames);
+        let fresh = self.targets_in.fresh(tick)?;
+        let before = self.mode;
+        let mut target = choose_target(&mut self.mode, fresh.as_ref(), hands);
+        if let (TargetMode::Holding(p), TargetMode::Tracking) = (self.mode, before) {
+            tracing::info!("no fresh end-effector targets: holding the hands at {p:?} m");
+        }
+        self.started = true;
+        let radius = self.ctl.config().workspace_radius_m;
+        let bad = target.pos_body_m.iter().flatten().any(|v| !v.is_finite())
+            || target
+                .pos_body_m
+                .iter()
+                .any(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() > radius);
+        if bad {
+            self.warn.warn(|| {
+                format!(
+                    "end-effector target {:?} rejected (non-finite or beyond {radius} m): holding the hands",
+                    target.pos_body_m
+                )
+            });
+            target = ArmTarget {
+                pos_body_m: hands,
+                vel_body_mps: None,
+            };
+        }
+        let out = match j
+            .ctl
+            .step(&joints.q_rad, &joints.qd_radps, &frames, &target)
+        {
+            Ok(o) => o,
+            Err(e) => {
+                self.warn.warn(|| format!("joint state rejected: {e}"));
+                return Ok(());
+            }
+        };
+        self.cmd_out.publish(
+            tick,
+            ArmCommand {
+                joint_torque_nm: out.torque_nm,
+                joint_torques: 1,
                 ..Default::default()
             },
         )

@@ -30,19 +30,21 @@ use crate::ballbot::rotate_z;
 use crate::latency::SensorToTorque;
 use crate::resume::{CHECKPOINT_VERSION, SimCheckpoint, SimCheckpointRef};
 use crate::settings::{SimSection, SimSettings, TruthFiles};
-use crate::{ExternalBodyForce, Plant, PlantConfig, PlantInputs, PlantTruth, TorqueCommand};
+use crate::{
+    ArmModelKind, ExternalBodyForce, Plant, PlantConfig, PlantInputs, PlantTruth, TorqueCommand,
+};
 use clap::Parser;
 use nalgebra::Vector2;
 use nodekit::{NodeArgs, Ports, Throttle};
 use runtime::checkpoint::Checkpoint;
 use runtime::{ClockMode, Context, Input, Launch, LoopSpec, Publisher, Tick};
 use shared_types::topics::{
-    ARM_COMMAND, ARM_STATE, BALL_TORQUE, BODY_DISTURBANCE, CHAIR_ODOMETRY, CHAIR_TRUTH,
+    ARM_COMMAND, ARM_JOINTS, ARM_STATE, BALL_TORQUE, BODY_DISTURBANCE, CHAIR_ODOMETRY, CHAIR_TRUTH,
     ROBOT_STATE, ROBOT_TRUTH,
 };
 use shared_types::{
-    ArmCommand, ArmState, BallTorque, BallbotState, BallbotTruth, BodyDisturbance, ChairOdometry,
-    ChairTruth,
+    ArmCommand, ArmJoints, ArmState, BallTorque, BallbotState, BallbotTruth, BodyDisturbance,
+    ChairOdometry, ChairTruth,
 };
 use std::path::PathBuf;
 use std::time::Duration;
@@ -67,10 +69,25 @@ pub struct Args {
     /// Load file: table [load] (mass, CoM, inertia of chair + occupant) [default: 79.4 kg]
     #[arg(long)]
     pub load: Option<PathBuf>,
-    /// Plant overlay: any of [ballbot], [noise], [geometry], [friction], [load], whose keys replace
-    /// those of the files above (the experiment runner's randomized plant)
+    /// Plant overlay: any of [ballbot], [noise], [geometry], [friction], [load], [arms], whose keys
+    /// replace those of the files above (the experiment runner's randomized plant)
     #[arg(long)]
     pub plant: Option<PathBuf>,
+    /// The arm model, replacing the robot file's `[arms] model`: `force-source` (massless, the
+    /// task force at the handle) or `multibody` (7-DoF chains driven by joint torques)
+    #[arg(long, value_enum)]
+    pub arm_model: Option<ArmModelArg>,
+    /// The arm description for the multibody arms [default: the robot file's `[arms] description`,
+    /// else config/arms.toml]
+    #[arg(long)]
+    pub arms: Option<PathBuf>,
+}
+
+/// `--arm-model`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ArmModelArg {
+    ForceSource,
+    Multibody,
 }
 
 impl Args {
@@ -100,6 +117,8 @@ fn ticks_per(launch: &Launch, rate_hz: f64, what: &str) -> runtime::Result<u64> 
 struct Outputs {
     state: Publisher<BallbotState>,
     arm: Publisher<ArmState>,
+    /// Multibody arms only.
+    arm_joints: Option<Publisher<ArmJoints>>,
     odom: Publisher<ChairOdometry>,
     robot_truth: Publisher<BallbotTruth>,
     chair_truth: Publisher<ChairTruth>,
@@ -112,6 +131,7 @@ struct Warnings {
     disturbance: Throttle,
     gap: Throttle,
     checkpoint: Throttle,
+    arm_command: Throttle,
 }
 
 /// The simulator service: the plant, its inputs and outputs.
@@ -251,14 +271,32 @@ impl SimNode {
             }
             inputs.torque = Some(self.torque_command(&t, t0));
         }
+        let multibody = self.cfg.arms.model == ArmModelKind::Multibody;
         match self.arm_cmd_in.fresh(tick)? {
             Some(c) => {
-                inputs.arm_force_body_n = Some(c.force_body_n);
+                match (multibody, c.joint_torques == 1) {
+                    (false, false) => inputs.arm_force_body_n = Some(c.force_body_n),
+                    (true, true) => inputs.arm_torque_nm = Some(c.joint_torque_nm),
+                    // The arm drivers cannot execute a command of the other kind: none.
+                    (true, false) => {
+                        self.warn.arm_command.warn(|| {
+                            "arm command of hand forces, but the arms are multibody (joint torques): zero torque; run the arm service with --law joint".to_string()
+                        });
+                        inputs.arm_torque_nm = Some([[0.0; 7]; 2]);
+                    }
+                    (false, true) => {
+                        self.warn.arm_command.warn(|| {
+                            "arm command of joint torques, but the arms are force sources: zero force; run the sim with --arm-model multibody".to_string()
+                        });
+                        inputs.arm_force_body_n = Some([[0.0; 3]; 2]);
+                    }
+                }
                 self.arm_was_fresh = true;
             }
             None if self.arm_was_fresh => {
                 tracing::warn!("arm command stale: the arm drivers stop applying force");
                 inputs.arm_force_body_n = Some([[0.0; 3]; 2]);
+                inputs.arm_torque_nm = Some([[0.0; 7]; 2]);
                 self.arm_was_fresh = false;
             }
             None => {}
@@ -307,6 +345,7 @@ impl SimNode {
     fn integrate(&mut self, mut inputs: PlantInputs, steps: i64) -> runtime::Result<()> {
         inputs.torque = inputs.torque.or(self.carry.torque);
         inputs.arm_force_body_n = inputs.arm_force_body_n.or(self.carry.arm_force_body_n);
+        inputs.arm_torque_nm = inputs.arm_torque_nm.or(self.carry.arm_torque_nm);
         self.carry = if steps == 0 {
             inputs
         } else {
@@ -411,11 +450,23 @@ impl SimNode {
                 hand_pos_body_m: arms.hand_pos_body_m,
                 hand_vel_body_mps: arms.hand_vel_body_mps,
                 hand_force_body_n: arms.hand_force_body_n,
-                // The model's grasp is rigid: the hands never let go.
+                // The model's grasp holds: the hands never let go.
                 grasping: 1,
                 ..Default::default()
             },
-        )
+        )?;
+        if let (Some(j), Some(out)) = (self.plant.measure_arm_joints(), &mut self.out.arm_joints) {
+            out.publish(
+                tick,
+                ArmJoints {
+                    q_rad: j.q_rad,
+                    qd_radps: j.qd_radps,
+                    tau_sensed_nm: j.tau_sensed_nm,
+                    ..Default::default()
+                },
+            )?;
+        }
+        Ok(())
     }
 
     /// `robot/state`: the IMU and the ball encoders; then (real time) poll for the torque.
@@ -464,7 +515,21 @@ impl nodekit::Node for SimNode {
     }
 
     fn settings(args: Args, launch: &Launch) -> runtime::Result<SimRun> {
-        let truth = crate::settings::load_settings(args.truth_files(), launch.seed)?;
+        let mut truth = crate::settings::load_settings(args.truth_files(), launch.seed)?;
+        if let Some(m) = args.arm_model {
+            truth.plant.arms.model = match m {
+                ArmModelArg::ForceSource => ArmModelKind::ForceSource,
+                ArmModelArg::Multibody => ArmModelKind::Multibody,
+            };
+        }
+        if let Some(p) = &args.arms {
+            truth.plant.arms.description = Some(p.clone());
+        }
+        if truth.plant.arms.model == ArmModelKind::Multibody {
+            // The arms' description and reach are checked here, before any port opens.
+            Plant::new(truth.plant.clone())
+                .map_err(|e| runtime::Error::Setting(format!("multibody arms: {e}")))?;
+        }
         let base = launch.base_rate_hz();
         let rate = launch.rate_hz(base);
         if (rate * launch.base_period_ns as f64 - 1e9).abs() > 1e-3 {
@@ -484,7 +549,7 @@ impl nodekit::Node for SimNode {
 
     fn ports(run: &SimRun) -> Ports {
         let s = &run.truth.sim;
-        Ports::new(run.rate_hz)
+        let p = Ports::new(run.rate_hz)
             .input(&BALL_TORQUE)
             .optional_input(&ARM_COMMAND)
             .optional_input(&BODY_DISTURBANCE)
@@ -492,7 +557,11 @@ impl nodekit::Node for SimNode {
             .output_at(&ARM_STATE, s.state_rate_hz)
             .output_at(&CHAIR_ODOMETRY, s.odometry_rate_hz)
             .output_at(&ROBOT_TRUTH, s.truth_rate_hz)
-            .output_at(&CHAIR_TRUTH, s.truth_rate_hz)
+            .output_at(&CHAIR_TRUTH, s.truth_rate_hz);
+        match run.truth.plant.arms.model {
+            ArmModelKind::Multibody => p.output_at(&ARM_JOINTS, s.state_rate_hz),
+            ArmModelKind::ForceSource => p,
+        }
     }
 
     fn open(ctx: &Context, run: SimRun) -> runtime::Result<Self> {
@@ -502,6 +571,10 @@ impl nodekit::Node for SimNode {
         let out = Outputs {
             state: ctx.publisher(&ROBOT_STATE)?,
             arm: ctx.publisher(&ARM_STATE)?,
+            arm_joints: match cfg.arms.model {
+                ArmModelKind::Multibody => Some(ctx.publisher(&ARM_JOINTS)?),
+                ArmModelKind::ForceSource => None,
+            },
             odom: ctx.publisher(&CHAIR_ODOMETRY)?,
             robot_truth: ctx.publisher(&ROBOT_TRUTH)?,
             chair_truth: ctx.publisher(&CHAIR_TRUTH)?,

@@ -18,6 +18,7 @@
 //! The raw chair wrench is also returned so that the EKF can apply its own, aligned filter.
 
 pub mod config;
+pub mod joints;
 pub mod node;
 
 use nalgebra::{Matrix2, Vector2, Vector3};

@@ -15,13 +15,15 @@
 //! the mass estimate is biased (model notes section 3).
 
 use crate::config::WrenchSection;
+use crate::joints::JointWrench;
 use crate::{HandSample, WrenchConfig, WrenchEstimator};
+use armdyn::frames::BodyPose;
 use clap::Parser;
 use nodekit::{NodeArgs, Ports, Throttle};
 use runtime::{Context, Input, Launch, LoopSpec, Publisher, Tick};
 use serde::Serialize;
-use shared_types::topics::{ARM_STATE, HANDLE_WRENCH};
-use shared_types::{ArmState, HandleWrench};
+use shared_types::topics::{ARM_JOINTS, ARM_STATE, HANDLE_WRENCH, ROBOT_STATE};
+use shared_types::{ArmJoints, ArmState, BallbotState, HandleWrench};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -39,6 +41,21 @@ pub struct Args {
     /// Nominal chair file (the chair as measured): its [geometry] table [default: built-in values]
     #[arg(long)]
     pub chair: Option<PathBuf>,
+    /// Where the hand forces come from: `arm-state` (the forces of `robot/arm_state`) or `joints`
+    /// (the joint torque sensors of `robot/arm_joints`, through the nominal arm model)
+    #[arg(long, value_enum, default_value = "arm-state")]
+    pub source: Source,
+    /// The arm description of the nominal model (`--source joints`) [default: config/arms.toml]
+    #[arg(long)]
+    pub arms: Option<PathBuf>,
+}
+
+/// `--source`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Source {
+    ArmState,
+    Joints,
 }
 
 /// What the wrench service runs with.
@@ -46,6 +63,21 @@ pub struct Args {
 pub struct WrenchSettings {
     pub section: WrenchSection,
     pub estimator: WrenchConfig,
+    pub source: Source,
+    /// `--source joints`: the nominal arm description, the shoulder height and gravity.
+    pub arms_description: PathBuf,
+    pub shoulder_height_m: f64,
+    pub gravity_mps2: f64,
+}
+
+/// Where the samples come from.
+enum Sensing {
+    ArmState(Input<ArmState>),
+    Joints {
+        joints_in: Input<ArmJoints>,
+        state_in: Input<BallbotState>,
+        model: Box<JointWrench>,
+    },
 }
 
 /// The message for one estimate.
@@ -65,7 +97,7 @@ pub fn message(e: &crate::WrenchEstimate, delay_s: f64) -> HandleWrench {
 pub struct WrenchNode {
     est: WrenchEstimator,
     delay_s: f64,
-    arm_in: Input<ArmState>,
+    sensing: Sensing,
     out: Publisher<HandleWrench>,
     /// (generation, seq) of the last arm sample filtered in.
     last: Option<(u32, u64)>,
@@ -85,25 +117,59 @@ impl nodekit::Node for WrenchNode {
         let rate = launch.rate_hz(500.0);
         let (section, estimator) =
             crate::config::load(args.config.as_deref(), args.chair.as_deref(), rate)?;
-        Ok(WrenchSettings { section, estimator })
+        let (_, robot) = nodekit::nominal::load_robot(args.config.as_deref())?;
+        let arms_description = args.arms.unwrap_or_else(|| {
+            PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../../config/arms.toml"
+            ))
+        });
+        if args.source == Source::Joints {
+            armdyn::load_arms(&arms_description)
+                .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?;
+        }
+        Ok(WrenchSettings {
+            section,
+            estimator,
+            source: args.source,
+            arms_description,
+            shoulder_height_m: robot.shoulder_height_m,
+            gravity_mps2: robot.gravity_mps2,
+        })
     }
 
     fn ports(s: &WrenchSettings) -> Ports {
-        Ports::new(s.estimator.rate_hz)
-            .input(&ARM_STATE)
-            .output(&HANDLE_WRENCH)
+        let p = Ports::new(s.estimator.rate_hz);
+        let p = match s.source {
+            Source::ArmState => p.input(&ARM_STATE),
+            Source::Joints => p.input(&ARM_JOINTS).input(&ROBOT_STATE),
+        };
+        p.output(&HANDLE_WRENCH)
     }
 
     fn open(ctx: &Context, s: WrenchSettings) -> runtime::Result<Self> {
         let est = WrenchEstimator::new(s.estimator).map_err(runtime::Error::config)?;
         let delay_s = est.group_delay_s();
+        let max_age = Duration::from_secs_f64(s.section.arm_state_max_age_s);
+        let sensing = match s.source {
+            Source::ArmState => Sensing::ArmState(ctx.trigger_input(&ARM_STATE, max_age)?),
+            Source::Joints => {
+                let pair = armdyn::load_arms(&s.arms_description)
+                    .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?;
+                let model =
+                    JointWrench::new([pair.left, pair.right], s.shoulder_height_m, s.gravity_mps2)
+                        .map_err(runtime::Error::Setting)?;
+                Sensing::Joints {
+                    joints_in: ctx.trigger_input(&ARM_JOINTS, max_age)?,
+                    state_in: ctx.input(&ROBOT_STATE, max_age)?,
+                    model: Box::new(model),
+                }
+            }
+        };
         let node = Self {
             est,
             delay_s,
-            arm_in: ctx.trigger_input(
-                &ARM_STATE,
-                Duration::from_secs_f64(s.section.arm_state_max_age_s),
-            )?,
+            sensing,
             out: ctx.publisher(&HANDLE_WRENCH)?,
             last: None,
             warn: Throttle::default(),
@@ -119,33 +185,78 @@ impl nodekit::Node for WrenchNode {
     }
 
     fn loop_spec(&self) -> runtime::Result<LoopSpec> {
-        LoopSpec::periodic(self.est.config().rate_hz).trigger_on(&self.arm_in)
+        let l = LoopSpec::periodic(self.est.config().rate_hz);
+        match &self.sensing {
+            Sensing::ArmState(a) => l.trigger_on(a),
+            Sensing::Joints { joints_in, .. } => l.trigger_on(joints_in),
+        }
     }
 
     fn step(&mut self, tick: &Tick) -> runtime::Result<()> {
-        let Some(a) = self.arm_in.fresh(tick)? else {
+        let Some((header, sample)) = self.sample(tick)? else {
             return Ok(());
         };
         // Each sample once: the average's delay is only (N - 1) / 2 samples if none repeats.
-        let id = (a.header.generation, a.header.seq);
+        let id = (header.generation, header.seq);
         if self.last == Some(id) {
             return Ok(());
         }
         self.last = Some(id);
-        let sample = HandSample {
-            left_force_n: a.hand_force_body_n[0],
-            right_force_n: a.hand_force_body_n[1],
-            left_position_m: a.hand_pos_body_m[0],
-            right_position_m: a.hand_pos_body_m[1],
-        };
         // The estimate describes the data (N - 1) / 2 samples before the newest sample, which is
         // itself older than this tick's stamp (lockstep: by one base tick).
-        let age_s = ((tick.stamp_ns - a.header.stamp_ns).max(0)) as f64 * 1e-9;
+        let age_s = ((tick.stamp_ns - header.stamp_ns).max(0)) as f64 * 1e-9;
         match self.est.update(&sample) {
             Ok(e) => self.out.publish(tick, message(&e, self.delay_s + age_s)),
             Err(e) => {
                 self.warn.warn(|| format!("arm sample not used: {e}"));
                 Ok(())
+            }
+        }
+    }
+}
+
+impl WrenchNode {
+    /// This tick's hand sample and the header of the message it came from.
+    fn sample(
+        &mut self,
+        tick: &Tick,
+    ) -> runtime::Result<Option<(shared_types::Header, HandSample)>> {
+        match &mut self.sensing {
+            Sensing::ArmState(arm_in) => Ok(arm_in.fresh(tick)?.map(|a| {
+                let s = HandSample {
+                    left_force_n: a.hand_force_body_n[0],
+                    right_force_n: a.hand_force_body_n[1],
+                    left_position_m: a.hand_pos_body_m[0],
+                    right_position_m: a.hand_pos_body_m[1],
+                };
+                (a.header, s)
+            })),
+            Sensing::Joints {
+                joints_in,
+                state_in,
+                model,
+            } => {
+                let Some(j) = joints_in.fresh(tick)? else {
+                    return Ok(None);
+                };
+                let Some(st) = state_in.fresh(tick)? else {
+                    self.warn
+                        .warn(|| "no fresh robot/state (body lean): no wrench".to_string());
+                    return Ok(None);
+                };
+                let pose = BodyPose {
+                    lean_rad: st.lean_rad,
+                    lean_rate_radps: st.lean_rate_radps,
+                    yaw_rad: st.yaw_rad,
+                    yaw_rate_radps: st.yaw_rate_radps,
+                };
+                match model.sample(&j.q_rad, &j.qd_radps, &j.tau_sensed_nm, &pose) {
+                    Ok(s) => Ok(Some((j.header, s))),
+                    Err(e) => {
+                        self.warn.warn(|| format!("joint sample not used: {e}"));
+                        Ok(None)
+                    }
+                }
             }
         }
     }
