@@ -2,6 +2,7 @@
 //! rows (our figure beside the paper's, with the definition used) and plots. One file per family
 //! of experiments; `all()` is the registry the runner looks names up in.
 
+pub mod arms;
 pub mod comfort;
 pub mod navigation;
 pub mod pushing;
@@ -78,6 +79,7 @@ pub fn all() -> impl Iterator<Item = &'static MetricSet> {
         .chain(pushing::SETS)
         .chain(navigation::SETS)
         .chain(comfort::SETS)
+        .chain(arms::SETS)
 }
 
 impl MetricSet {

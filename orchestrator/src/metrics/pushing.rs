@@ -420,6 +420,7 @@ fn step(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let first_motion = ev_v.t_s.min(ev_w.t_s);
     let (m_true, m_est, conv, err, m_hat, truth_line) = mass_figures(rec, first_motion, c.end_s)?;
     let mut ev = Evaluated::default();
+    super::arms::insert_wrench_figures(rec, &mut ev.metrics);
     for (k, v) in [
         ("t90_v_s", t90_v),
         ("t90_w_s", t90_w),
@@ -487,6 +488,7 @@ fn max_speed(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
     let tx = rec.series("truth/robot", "/ball_torque_nm/0");
     let ty = rec.series("truth/robot", "/ball_torque_nm/1");
     let mut ev = Evaluated::default();
+    super::arms::insert_wrench_figures(rec, &mut ev.metrics);
     for (k, v) in [
         ("ss_err_v_pct", ss_over(&c.v, s_v, e_v, ev_v.to)),
         ("ss_err_w_pct", ss_over(&c.w, s_w, e_w, ev_w.to)),
@@ -544,6 +546,7 @@ fn turn_in_place(rec: &Recording, _duration_s: f64) -> Result<Evaluated> {
         turn += wrap(w[1].1 - w[0].1);
     }
     let mut ev = Evaluated::default();
+    super::arms::insert_wrench_figures(rec, &mut ev.metrics);
     for (k, v) in [
         ("yaw_rate_rms_err", rms),
         ("yaw_rate_mean", w_mean),

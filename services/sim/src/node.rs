@@ -4,13 +4,16 @@
 //! - `robot/ball_torque` through the motor-driver watchdog ([`crate::MotorWatchdog`]: a command is
 //!   held while at most `watchdog.hold_s` (20 ms) old, then the drive applies zero), saturated at
 //!   `sim.ball_torque_limit_nm`;
-//! - `robot/arm_cmd` (held; zero force once older than `sim.arm_command_max_age_s`, the arm
-//!   drivers' own watchdog);
+//! - `robot/arm_cmd` (held; zero force or torque once older than `sim.arm_command_max_age_s`, the
+//!   arm drivers' own watchdog): hand forces for the force-source arms, joint torques for the
+//!   multibody arms (`--arm-model multibody`); a command of the other kind is not executed (zero,
+//!   with a warning): the arm drivers of one robot take one kind;
 //! - `sim/disturbance`, applied while fresher than `sim.disturbance_max_age_s`.
 //!
 //! It publishes what the robot's own sensors measure (noisy, seeded by the run's seed):
 //! `robot/state` and `robot/arm_state` at `sim.state_rate_hz` (500 Hz; the arm state half a
-//! period later, so the balancer and the arm services wake in different base ticks), `chair/odom` at
+//! period later, so the balancer and the arm services wake in different base ticks; with the
+//! multibody arms `robot/arm_joints` beside it, the encoders and joint torque sensors), `chair/odom` at
 //! `sim.odometry_rate_hz` (a T265 on the chair), and the ground truth on `truth/robot` and
 //! `truth/chair` at `sim.truth_rate_hz`, which no controller reads (tests/tests/plant.rs checks
 //! the subscribers of the truth topics at run time).
@@ -77,6 +80,11 @@ pub struct Args {
     /// task force at the handle) or `multibody` (7-DoF chains driven by joint torques)
     #[arg(long, value_enum)]
     pub arm_model: Option<ArmModelArg>,
+    /// D: the shoulder centre's start behind the chair's rear axle, replacing the robot file's
+    /// `[sim.initial] shoulder_behind_axle_m` (the multibody arms reach about 0.31 m ahead of the
+    /// shoulder at handle height: 0.40 with them)
+    #[arg(long)]
+    pub shoulder_behind_axle_m: Option<f64>,
     /// The arm description for the multibody arms [default: the robot file's `[arms] description`,
     /// else config/arms.toml]
     #[arg(long)]
@@ -524,6 +532,15 @@ impl nodekit::Node for SimNode {
         }
         if let Some(p) = &args.arms {
             truth.plant.arms.description = Some(p.clone());
+        }
+        if let Some(d) = args.shoulder_behind_axle_m {
+            if !(d.is_finite() && (0.0..=2.0).contains(&d)) {
+                return Err(runtime::Error::Setting(format!(
+                    "--shoulder-behind-axle-m {d}: must be within [0, 2] m"
+                )));
+            }
+            truth.plant.initial.shoulder_behind_axle_m = d;
+            truth.sim.initial.shoulder_behind_axle_m = d;
         }
         if truth.plant.arms.model == ArmModelKind::Multibody {
             // The arms' description and reach are checked here, before any port opens.

@@ -138,6 +138,24 @@ fn run_right_arm(
     target_offset_m: Vector3<f64>,
     seconds: f64,
 ) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>, ImpedanceLawConfig) {
+    let r = run_right_arm_with(k_grasp, handle_offset_m, target_offset_m, seconds, false);
+    (r.0, r.1, r.2)
+}
+
+/// [`run_right_arm`], the law on the truth model itself when `exact`; also returns
+/// Lambda_v at the start (the law's).
+fn run_right_arm_with(
+    k_grasp: f64,
+    handle_offset_m: Vector3<f64>,
+    target_offset_m: Vector3<f64>,
+    seconds: f64,
+    exact: bool,
+) -> (
+    Vec<Vector3<f64>>,
+    Vec<Vector3<f64>>,
+    ImpedanceLawConfig,
+    Matrix3<f64>,
+) {
     let cfg = ArmPlantConfig {
         model: ArmModelKind::Multibody,
         grasp_stiffness_n_per_m: k_grasp,
@@ -153,15 +171,25 @@ fn run_right_arm(
     ];
     arms.place_on(&start).unwrap();
     let law_cfg = ImpedanceLawConfig::default();
-    let mut law = ImpedanceLaw::new(nominal_of(&arms.models()[1]), law_cfg.clone()).unwrap();
+    let model = |m: &ArmModel| if exact { m.clone() } else { nominal_of(m) };
+    let mut law = ImpedanceLaw::new(model(&arms.models()[1]), law_cfg.clone()).unwrap();
     law.set_posture(arms.q(1)).unwrap();
     let base = BaseMotion::upright(9.81);
     let handles = start.map(|p| HandleInA {
         pos_m: p + handle_offset_m,
         vel_mps: Vector3::zeros(),
     });
-    let mut left_law = ImpedanceLaw::new(nominal_of(&arms.models()[0]), law_cfg.clone()).unwrap();
+    let mut left_law = ImpedanceLaw::new(model(&arms.models()[0]), law_cfg.clone()).unwrap();
     left_law.set_posture(arms.q(0)).unwrap();
+    let lambda_v = law
+        .torque(&ImpedanceInput::hold(
+            arms.q(1),
+            JointVector::zeros(),
+            start[1],
+            9.81,
+        ))
+        .unwrap()
+        .lambda_translational_kg;
     let (mut disp, mut force) = (Vec::new(), Vec::new());
     let steps = (seconds * 1000.0) as usize;
     for k in 0..steps {
@@ -181,7 +209,7 @@ fn run_right_arm(
         disp.push(arms.tool_pos_a()[1] - start[1]);
         force.push(-out.force_on_handle_n[1]);
     }
-    (disp, force, law_cfg)
+    (disp, force, law_cfg, lambda_v)
 }
 
 #[test]
@@ -221,4 +249,95 @@ fn a_stiff_grasp_holds_the_hand_and_carries_the_impedance_force() {
         "{f} N vs {expected} N"
     );
     assert!(disp.last().unwrap().norm() < 1e-3);
+}
+
+/// Unit-step response of a second-order system with damping ratio z < 1 or >= 1 and frequency w.
+fn second_order_step(z: f64, w: f64, t: f64) -> f64 {
+    if z < 1.0 {
+        let wd = w * (1.0 - z * z).sqrt();
+        1.0 - (-z * w * t).exp() * ((wd * t).cos() + z / (1.0 - z * z).sqrt() * (wd * t).sin())
+    } else if (z - 1.0).abs() < 1e-9 {
+        1.0 - (-w * t).exp() * (1.0 + w * t)
+    } else {
+        let s = (z * z - 1.0).sqrt();
+        let (p1, p2) = (-w * (z - s), -w * (z + s));
+        1.0 + (p2 * (p1 * t).exp() - p1 * (p2 * t).exp()) / (p1 - p2)
+    }
+}
+
+/// Least-squares (z, w) by a coarse then a fine grid.
+fn fit_second_order(t: &[f64], y: &[f64]) -> (f64, f64, f64) {
+    let sse = |z: f64, w: f64| -> f64 {
+        t.iter()
+            .zip(y)
+            .map(|(t, y)| (y - second_order_step(z, w, *t)).powi(2))
+            .sum()
+    };
+    let (mut best, mut bz, mut bw) = (f64::INFINITY, 0.0, 0.0);
+    let mut search = |z0: f64, z1: f64, nz: usize, w0: f64, w1: f64, nw: usize| {
+        for i in 0..=nz {
+            let z = z0 + (z1 - z0) * i as f64 / nz as f64;
+            for k in 0..=nw {
+                let w = w0 + (w1 - w0) * k as f64 / nw as f64;
+                let e = sse(z, w);
+                if e < best {
+                    (best, bz, bw) = (e, z, w);
+                }
+            }
+        }
+        (bz, bw)
+    };
+    let (z, w) = search(0.2, 2.0, 90, 1.0, 60.0, 118);
+    let (z, w) = search(z - 0.03, z + 0.03, 60, w - 0.6, w + 0.6, 60);
+    (z, w, (sse(z, w) / t.len() as f64).sqrt())
+}
+
+/// The closed loop's modes `Lambda_v phi'' + D phi' + K phi = F`: (designed frequency, phi) by
+/// increasing frequency, from the generalised eigenproblem of K on Lambda_v.
+fn modes(lambda_v: &Matrix3<f64>, k: [f64; 3]) -> Vec<(f64, Vector3<f64>)> {
+    let e = lambda_v.symmetric_eigen();
+    let isq = e.eigenvectors
+        * Matrix3::from_diagonal(&e.eigenvalues.map(|x| 1.0 / x.sqrt()))
+        * e.eigenvectors.transpose();
+    let m = (isq * Matrix3::from_diagonal(&Vector3::from(k)) * isq).symmetric_eigen();
+    let mut out: Vec<_> = (0..3)
+        .map(|i| (m.eigenvalues[i].sqrt(), isq * m.eigenvectors.column(i)))
+        .collect();
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    out
+}
+
+/// Fitted zeta of the dominant (slowest) mode: a 10 N step along Lambda_v phi (a 1 N/m spring
+/// stretched 10 m, on from t = 0), the response's modal coordinate fitted as a second-order step.
+fn dominant_mode_zeta(exact: bool) -> (f64, f64, f64, f64) {
+    let (_, _, cfg, lv) = run_right_arm_with(1.0, Vector3::zeros(), Vector3::zeros(), 0.01, exact);
+    let (w_design, phi) = modes(&lv, cfg.stiffness_n_per_m)[0];
+    let dir = (lv * phi).normalize();
+    let (disp, _, _, _) = run_right_arm_with(1.0, dir * 10.0, Vector3::zeros(), 2.0, exact);
+    let coord = |x: &Vector3<f64>| phi.dot(&(lv * x)) / phi.dot(&(lv * phi));
+    let fin = coord(disp.last().unwrap());
+    let t: Vec<f64> = (1..=disp.len()).map(|k| k as f64 * 1e-3).collect();
+    let y: Vec<f64> = disp.iter().map(|d| coord(d) / fin).collect();
+    let (z, w, rms) = fit_second_order(&t, &y);
+    (z, w, w_design, rms)
+}
+
+#[test]
+fn impedance_on_the_plant_arm_has_the_configured_damping_ratio() {
+    let zeta = ImpedanceLawConfig::default().damping_ratio;
+    // The law on the plant arm's own model (its friction compensated at 500 Hz): the dominant
+    // mode as configured.
+    let (z, w, wd, rms) = dominant_mode_zeta(true);
+    println!(
+        "nominal = truth: dominant mode zeta {z:.3} (configured {zeta}), wn {w:.1} rad/s (designed {wd:.1}), fit rms {rms:.4}"
+    );
+    assert!((z - zeta).abs() <= 0.1, "zeta {z} vs {zeta}");
+    assert!(rms < 0.02, "not a second-order response: rms {rms}");
+    // On the nominal model (12.9 kg, friction 30 % low) the residual Coulomb friction damps it
+    // more, never less.
+    let (z, w, wd, rms) = dominant_mode_zeta(false);
+    println!(
+        "nominal != truth: dominant mode zeta {z:.3}, wn {w:.1} rad/s (designed {wd:.1}), fit rms {rms:.4}"
+    );
+    assert!(z >= zeta - 0.1, "underdamped: zeta {z} vs {zeta}");
 }
