@@ -13,7 +13,8 @@ use crate::error::{Error, Result};
 use crate::plot::{Panel, Series};
 use crate::recording::Recording;
 
-const DISP: &str = "hand position in {B} (robot/arm_state, from the joint encoders) minus its value at the start of the run, per arm";
+const DISP: &str =
+    "max norm of the hand's x-y displacement in {B} (robot/arm_state) from its start";
 
 /// The arms' metric sets.
 pub const SETS: &[MetricSet] = &[MetricSet {
@@ -42,7 +43,7 @@ pub const SETS: &[MetricSet] = &[MetricSet {
             "norm of the mean (estimated - true) total hand force (target <= 1 N)",
         ),
     ],
-    notes: "Paper Fig. 6: the end-effector displacement of both arms during a 1-minute push, and their mismatch. Our arms are the sim's multibody 7-DoF chains under the Eq. 4 joint law; the displacements are what the encoders report through the nominal forward kinematics.",
+    notes: "Paper Fig. 6: the end-effector displacement of both arms during a 1-minute push, and their mismatch. Our arms are the sim's multibody 7-DoF chains under the Eq. 4 joint law; the displacements are the hand positions of robot/arm_state (the tool points with the sensors' noise).",
     senses: &[],
     why_nan: &[
         ("max_mismatch_x_m", "no robot/arm_state in the recording"),

@@ -25,7 +25,7 @@ fn main() {
             nominal_model(&pair.left, 0.7),
             nominal_model(&pair.right, 0.7),
         ],
-        law_config(&imp),
+        law_config(&imp, 100.0),
     )
     .unwrap();
     let task = ImpedanceController::new(imp).unwrap();

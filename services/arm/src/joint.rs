@@ -14,7 +14,7 @@ pub use armdyn::frames::{BodyPose, Frames};
 use armdyn::{
     ArmModel, ControlError, DOF, ImpedanceInput, ImpedanceLaw, ImpedanceLawConfig, JointVector,
 };
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 use crate::{ArmTarget, ImpedanceConfig};
 
@@ -23,6 +23,8 @@ use crate::{ArmTarget, ImpedanceConfig};
 pub struct JointController {
     laws: [ImpedanceLaw; 2],
     postured: bool,
+    /// Each hand's orientation in {B} when the law took over: the rotational target.
+    hand_rot_b: [Matrix3<f64>; 2],
 }
 
 /// One tick's torques and the hands as the nominal model sees them ({B}).
@@ -34,12 +36,20 @@ pub struct JointOutput {
 }
 
 /// The law's configuration from the task-space gains of `[arm.impedance]`: the same K, zeta and
-/// force limits per {B} axis; M_d = Lambda (Eq. 4 as printed).
-pub fn law_config(imp: &ImpedanceConfig) -> ImpedanceLawConfig {
+/// force limits per {B} axis; M_d = Lambda (Eq. 4 as printed); the hand's orientation held at
+/// `orientation_stiffness_per_s2` (an angular acceleration per rad).
+///
+/// Why an orientation stiffness where the model notes have none: the grasp is a point (the sim's
+/// spring at the tool point), so nothing else holds the hand's orientation, and the handle force's
+/// moment about the wrist turns the light wrist until a joint limit (seen in the 1-minute push:
+/// JRA5 from 0.03 rad to its -1.57 rad limit within 2 s of the first turn, then the arms beat the
+/// chair sideways at +-50 N). It does not touch the translation's impedance.
+pub fn law_config(imp: &ImpedanceConfig, orientation_stiffness_per_s2: f64) -> ImpedanceLawConfig {
     ImpedanceLawConfig {
         stiffness_n_per_m: imp.stiffness_n_per_m,
         damping_ratio: imp.damping_ratio,
         force_limit_n: imp.force_limit_n,
+        rotational_stiffness_per_s2: orientation_stiffness_per_s2,
         ..Default::default()
     }
 }
@@ -63,6 +73,7 @@ impl JointController {
                 ImpedanceLaw::new(r, config)?,
             ],
             postured: false,
+            hand_rot_b: [Matrix3::identity(); 2],
         })
     }
 
@@ -94,6 +105,8 @@ impl JointController {
                 if self.laws[i].model().check_limits(&qi).is_ok() {
                     self.laws[i].set_posture(qi)?;
                 }
+                let k = self.laws[i].model().kinematics(&qi);
+                self.hand_rot_b[i] = frames.b_from_a * k.tool_rot;
             }
             self.postured = true;
         }
@@ -112,7 +125,7 @@ impl JointController {
                 target_vel_mps: frames.a_from_b * Vector3::from(vel),
                 target_acc_mps2: Vector3::zeros(),
                 impedance_frame: frames.a_from_b,
-                target_rot: None,
+                target_rot: Some(frames.a_from_b * self.hand_rot_b[i]),
                 external_force_on_hand_n: None,
             };
             let o = self.laws[i].torque(&inp)?;

@@ -67,6 +67,9 @@ pub struct ArmSection {
     pub nominal_friction_scale: f64,
     /// Joint law: older body lean measurements are not acted on.
     pub robot_state_max_age_s: f64,
+    /// Joint law: the hand's orientation is held at its start with this angular acceleration per
+    /// rad (`joint::law_config`: why, where the model notes have none).
+    pub hand_orientation_stiffness_per_s2: f64,
 }
 
 impl Default for ArmSection {
@@ -78,6 +81,7 @@ impl Default for ArmSection {
             law: Law::Task,
             nominal_friction_scale: 0.7,
             robot_state_max_age_s: 0.01,
+            hand_orientation_stiffness_per_s2: 100.0,
         }
     }
 }
@@ -93,6 +97,14 @@ pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
     ] {
         check_range(file.as_ref(), "arm", k, v, 0.0, 10.0)?;
     }
+    check_range(
+        file.as_ref(),
+        "arm",
+        "hand_orientation_stiffness_per_s2",
+        s.hand_orientation_stiffness_per_s2,
+        0.0,
+        10_000.0,
+    )?;
     check_range(
         file.as_ref(),
         "arm",
@@ -283,8 +295,14 @@ impl nodekit::Node for ArmNode {
                     .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?;
                 let f = s.section.nominal_friction_scale;
                 let nominal = [nominal_model(&pair.left, f), nominal_model(&pair.right, f)];
-                let ctl = JointController::new(nominal, law_config(&s.section.impedance))
-                    .map_err(runtime::Error::config)?;
+                let ctl = JointController::new(
+                    nominal,
+                    law_config(
+                        &s.section.impedance,
+                        s.section.hand_orientation_stiffness_per_s2,
+                    ),
+                )
+                .map_err(runtime::Error::config)?;
                 let joint = JointMode {
                     ctl,
                     joints_in: ctx.trigger_input(&ARM_JOINTS, max_age)?,
