@@ -284,9 +284,9 @@ impl Plant {
         for _ in 0..20 {
             let robot = self.robot_at(shoulder, lean, ip.chair_heading_rad);
             self.set_state(&robot, &chair);
-            if self.arms.is_some() {
-                let handles = self.handles_in_a(&self.state).map(|h| h.pos_m);
-                self.arms.as_mut().expect("checked").place_on(&handles)?;
+            let handles = self.handles_in_a(&self.state).map(|h| h.pos_m);
+            if let Some(arms) = self.arms.as_mut() {
+                arms.place_on(&handles)?;
             }
             if !ip.start_at_equilibrium_lean {
                 break;

@@ -142,6 +142,14 @@ fn run_right_arm(
     (r.0, r.1, r.2)
 }
 
+/// Hand displacements, forces on the hand, the law's configuration and Lambda_v at the start.
+type ArmRun = (
+    Vec<Vector3<f64>>,
+    Vec<Vector3<f64>>,
+    ImpedanceLawConfig,
+    Matrix3<f64>,
+);
+
 /// [`run_right_arm`], the law on the truth model itself when `exact`; also returns
 /// Lambda_v at the start (the law's).
 fn run_right_arm_with(
@@ -150,12 +158,7 @@ fn run_right_arm_with(
     target_offset_m: Vector3<f64>,
     seconds: f64,
     exact: bool,
-) -> (
-    Vec<Vector3<f64>>,
-    Vec<Vector3<f64>>,
-    ImpedanceLawConfig,
-    Matrix3<f64>,
-) {
+) -> ArmRun {
     let cfg = ArmPlantConfig {
         model: ArmModelKind::Multibody,
         grasp_stiffness_n_per_m: k_grasp,
