@@ -1,7 +1,9 @@
 //! `restart-bench`: SIGKILL a service 20 times in a running real-time pipeline and measure the
 //! time from the kill to the new instance's first published message; then hot-swap it and measure
-//! the largest gap between consecutive outputs and the missed / duplicated ticks. Writes
-//! `target/bench/restart.json`.
+//! the largest gap between consecutive outputs and the missed / duplicated ticks; then, in a second
+//! pipeline where the same service has a hot standby (`standby = true`), SIGKILL its primary 30
+//! times and measure the time from the kill to the standby's first output and the ticks missed
+//! across each takeover. Writes `target/bench/restart.json`.
 
 use crate::error::{Error, Result};
 use crate::recording::quantile;
@@ -15,6 +17,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 const KILLS: usize = 20;
+const TAKEOVERS: usize = 30;
 /// The swapped service runs on a fixed 500 Hz grid, so a missed tick is a missing 2 ms stamp.
 const PERIOD_NS: i64 = 2_000_000;
 
@@ -47,7 +50,7 @@ pub fn restart_main() -> std::process::ExitCode {
 
 /// The stub pipeline with a periodic 500 Hz controller, room for the 20 restarts and the control
 /// loops under SCHED_FIFO, written into `dir`.
-fn bench_pipeline(dir: &std::path::Path) -> Result<PathBuf> {
+fn bench_pipeline(dir: &std::path::Path, standby: bool) -> Result<PathBuf> {
     let stub = std::path::Path::new("config/stub.toml");
     let mut cfg = std::fs::read_to_string(stub)
         .map_err(Error::io("reading (run from the repository root)", stub))?;
@@ -70,17 +73,31 @@ fn bench_pipeline(dir: &std::path::Path) -> Result<PathBuf> {
             "config/stub.toml changed: update restart-bench's edits of it",
         ));
     }
+    if standby {
+        cfg = cfg.replace("rt_priority = 60\n", "rt_priority = 60\nstandby = true\n");
+        if !cfg.contains("standby = true") {
+            return Err(Error::invalid(
+                "config/stub.toml changed: update restart-bench's edits of it",
+            ));
+        }
+    }
     let cfg_path = dir.join("pipeline.toml");
     std::fs::write(&cfg_path, cfg).map_err(Error::io("writing", &cfg_path))?;
     Ok(cfg_path)
 }
 
-fn run() -> Result<()> {
-    let domain_name = format!("rbench{}", std::process::id());
+/// Runs the bench's pipeline (with a hot standby for the controller or not) in its own domain
+/// and folder while `f` measures it; stops it by pid and removes the domain.
+fn with_pipeline<R>(
+    tag: &str,
+    standby: bool,
+    f: impl FnOnce(&Domain) -> Result<R>,
+) -> Result<R> {
+    let domain_name = format!("rbench{}{tag}", std::process::id());
     let domain = Domain::new(&domain_name).map_err(Error::runtime("the bench's domain"))?;
-    let dir = PathBuf::from("target/bench/restart-run");
+    let dir = PathBuf::from(format!("target/bench/restart-run{tag}"));
     std::fs::create_dir_all(&dir).map_err(Error::io("creating", &dir))?;
-    let cfg_path = bench_pipeline(&dir)?;
+    let cfg_path = bench_pipeline(&dir, standby)?;
     let mut orch = crate::launch::spawn_orchestrator(
         &[
             "run",
@@ -94,13 +111,23 @@ fn run() -> Result<()> {
         &[],
         &dir.join("orchestrator.log"),
     )?;
-    let result = measure(&domain);
+    let result = f(&domain);
     // SAFETY: our own child; SIGTERM stops the pipeline in order.
     unsafe { libc::kill(orch.id() as i32, libc::SIGTERM) };
     let _ = orch.wait();
     let _ = domain.remove_all();
-    let (restarts, gap_ms, missed, duplicated, missed_elsewhere) = result?;
+    result
+}
+
+fn run() -> Result<()> {
+    let (restarts, gap_ms, missed, duplicated, missed_elsewhere) =
+        with_pipeline("", false, measure)?;
+    let takeovers = with_pipeline("s", true, measure_takeovers)?;
     let ms: Vec<f64> = restarts.iter().map(|d| d * 1e3).collect();
+    let take_ms: Vec<f64> = takeovers.iter().map(|t| t.0).collect();
+    let take_missed_max = takeovers.iter().map(|t| t.1).max().unwrap_or(0);
+    let take_missed_total: u64 = takeovers.iter().map(|t| t.1).sum();
+    let take_dup: u64 = takeovers.iter().map(|t| t.2).sum();
     let json = serde_json::json!({
         "restart_p50_ms": quantile(&ms, 0.5),
         "restart_p99_ms": quantile(&ms, 0.99),
@@ -111,6 +138,13 @@ fn run() -> Result<()> {
         "swap_duplicated_ticks": duplicated,
         "missed_ticks_elsewhere": missed_elsewhere,
         "nominal_period_ms": PERIOD_NS as f64 * 1e-6,
+        "standby_takeover_p50_ms": quantile(&take_ms, 0.5),
+        "standby_takeover_p99_ms": quantile(&take_ms, 0.99),
+        "standby_takeover_max_ms": take_ms.iter().cloned().fold(0.0, f64::max),
+        "standby_takeover_samples": take_ms.len(),
+        "standby_missed_ticks": take_missed_max,
+        "standby_missed_ticks_total": take_missed_total,
+        "standby_duplicated_ticks": take_dup,
     });
     println!(
         "restart after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 <= 50 ms)",
@@ -122,6 +156,13 @@ fn run() -> Result<()> {
     println!(
         "hot-swap: largest gap between outputs {gap_ms:.2} ms (nominal {:.1} ms), missed ticks at the switch {missed}, duplicated ticks {duplicated} (target 0 / 0); ticks missed elsewhere in the window (overruns, not the swap) {missed_elsewhere}",
         PERIOD_NS as f64 * 1e-6
+    );
+    println!(
+        "hot standby takeover after SIGKILL of the primary ({} kills): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (target p99 <= 2 ms); missed ticks per takeover at most {take_missed_max} (target <= 1), {take_missed_total} in all; ticks published by both {take_dup}",
+        take_ms.len(),
+        json["standby_takeover_p50_ms"].as_f64().unwrap_or(0.0),
+        json["standby_takeover_p99_ms"].as_f64().unwrap_or(0.0),
+        json["standby_takeover_max_ms"].as_f64().unwrap_or(0.0),
     );
     let out = PathBuf::from("target/bench/restart.json");
     std::fs::write(&out, serde_json::to_string_pretty(&json).expect("json"))
@@ -304,4 +345,150 @@ fn swap_ticks(outputs: &[(i64, u64, u32)]) -> Result<(f64, u64, u64, u64)> {
         ));
     }
     Ok((gap_ns as f64 * 1e-6, missed, duplicated, missed_elsewhere))
+}
+
+/// The controller's primary and hot standby pids and the primary's generation.
+fn primary_and_standby(st: &PipelineStatus) -> (u64, Option<u32>, u64) {
+    st.service("stub-controller")
+        .map(|s| {
+            (
+                s.pid.unwrap_or(0) as u64,
+                s.standby_pid,
+                s.generation as u64,
+            )
+        })
+        .unwrap_or((0, None, 0))
+}
+
+/// Waits until the controller runs with a hot standby: (primary pid, its generation).
+fn wait_for_standby(domain: &Domain) -> Result<(u64, u64)> {
+    let t0 = Instant::now();
+    loop {
+        if let Ok(st) = status(domain)
+            && let (pid, Some(_), generation) = primary_and_standby(&st)
+            && pid != 0
+        {
+            return Ok((pid, generation));
+        }
+        if t0.elapsed() > Duration::from_secs(20) {
+            return Err(Error::service_msg(
+                "stub-controller",
+                "no hot standby came up within 20 s",
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// SIGKILLs the controller's primary TAKEOVERS times, each once its (new) standby has run for a
+/// while: per takeover the time from the kill to the standby's first output [ms], the ticks
+/// missing between the primary's last output and the standby's first, and ticks both published.
+fn measure_takeovers(domain: &Domain) -> Result<Vec<(f64, u64, u64)>> {
+    let args = RuntimeArgs {
+        domain: Some(domain.name().into()),
+        name: Some("probe".into()),
+        ..Default::default()
+    };
+    wait_for_standby(domain)?;
+    let ctx = Context::with_shutdown("probe", &args, ShutdownFlag::manual())
+        .map_err(Error::runtime("the bench's probe node"))?;
+    let sub = ctx
+        .subscriber(&BALL_TORQUE, 256)
+        .map_err(Error::runtime("subscribing to robot/ball_torque"))?;
+    let mut out = Vec::new();
+    for _ in 0..TAKEOVERS {
+        let (pid, generation) = wait_for_standby(domain)?;
+        // The standby's start-up (a process on a 2-core machine) and first syncs are over.
+        std::thread::sleep(Duration::from_millis(400));
+        let mut outputs: Vec<(i64, u64, u32)> = Vec::new();
+        while let Some(s) = sub.receive().map_err(probe())? {
+            let h = s.payload().header;
+            outputs.push((h.stamp_ns, h.wall_ns, h.generation));
+        }
+        let kill_wall = runtime::clock::wall_ns();
+        // SAFETY: a pid the orchestrator reported for its own child.
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let mut first: Option<Instant> = None;
+        while first.is_none_or(|t| t.elapsed() < Duration::from_millis(20)) {
+            if Instant::now() > deadline {
+                return Err(Error::service_msg(
+                    "stub-controller",
+                    "no output from the hot standby within 5 s of the kill",
+                ));
+            }
+            sub.wait(Duration::from_millis(5)).map_err(probe())?;
+            while let Some(s) = sub.receive().map_err(probe())? {
+                let h = s.payload().header;
+                outputs.push((h.stamp_ns, h.wall_ns, h.generation));
+                if u64::from(h.generation) > generation && first.is_none() {
+                    first = Some(Instant::now());
+                }
+            }
+        }
+        out.push(takeover_ticks(&outputs, generation as u32, kill_wall)?);
+    }
+    Ok(out)
+}
+
+/// One takeover from its outputs (stamp, wall time, generation): the time from the kill to the
+/// first output of a newer generation [ms], the ticks missing between the old generation's last
+/// output and that one, and the ticks published by both.
+fn takeover_ticks(
+    outputs: &[(i64, u64, u32)],
+    old: u32,
+    kill_wall: u64,
+) -> Result<(f64, u64, u64)> {
+    let last_old = outputs.iter().filter(|o| o.2 == old).map(|o| o.0).max();
+    let first_new = outputs
+        .iter()
+        .filter(|o| o.2 > old)
+        .min_by_key(|o| o.1)
+        .copied();
+    let (Some(last_old), Some(first_new)) = (last_old, first_new) else {
+        return Err(Error::service_msg(
+            "stub-controller",
+            "a takeover without outputs of both the primary and the standby",
+        ));
+    };
+    let d = first_new.0 - last_old;
+    let missed = if d > PERIOD_NS {
+        (d / PERIOD_NS - 1) as u64
+    } else {
+        0
+    };
+    let new_stamps: std::collections::BTreeSet<i64> = outputs
+        .iter()
+        .filter(|o| o.2 > old)
+        .map(|o| o.0)
+        .collect();
+    let duplicated = outputs
+        .iter()
+        .filter(|o| o.2 == old && new_stamps.contains(&o.0))
+        .count() as u64;
+    let ms = first_new.1.saturating_sub(kill_wall) as f64 * 1e-6;
+    Ok((ms, missed, duplicated))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_takeover_counts_the_ticks_between_the_two_instances() {
+        let p = PERIOD_NS;
+        // Primary (generation 3) up to tick 10, standby (4) from tick 12: tick 11 missed.
+        let mut o: Vec<(i64, u64, u32)> = (5..=10).map(|k| (k * p, (k * p) as u64, 3)).collect();
+        o.extend((12..=14).map(|k| (k * p, (k * p + 50_000) as u64, 4)));
+        let (ms, missed, dup) = takeover_ticks(&o, 3, (10 * p + 500_000) as u64).unwrap();
+        assert_eq!((missed, dup), (1, 0));
+        assert!((ms - (2.0 * p as f64 * 1e-6 - 0.45)).abs() < 1e-9, "{ms}");
+        // The standby repeats the primary's last tick: no miss, one duplicate.
+        let mut o: Vec<(i64, u64, u32)> = (5..=10).map(|k| (k * p, (k * p) as u64, 3)).collect();
+        o.extend((10..=12).map(|k| (k * p, (k * p + 10) as u64, 4)));
+        let (_, missed, dup) = takeover_ticks(&o, 3, 0).unwrap();
+        assert_eq!((missed, dup), (0, 1));
+        // Only the primary published: an error, not a figure.
+        assert!(takeover_ticks(&o[..6], 3, 0).is_err());
+    }
 }

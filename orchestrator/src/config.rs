@@ -119,7 +119,24 @@ pub struct ServiceSection {
     /// load on the machine cannot delay its loop; omitted = normal scheduling.
     #[serde(default)]
     pub rt_priority: Option<Spanned<i64>>,
+    /// Real time only: keep a hot standby instance of this service (`true` / `false`); it runs
+    /// muted on the same inputs, restores the primary's snapshot every `standby_sync_ticks`
+    /// cycles and takes over at the next tick once the primary is gone. A value, so that a
+    /// wrong type gets this key's own error.
+    #[serde(default)]
+    pub standby: Option<Spanned<toml::Value>>,
+    /// Cycles between the primary's snapshots to its hot standby (default
+    /// [`DEFAULT_STANDBY_SYNC_TICKS`]).
+    #[serde(default)]
+    pub standby_sync_ticks: Option<Spanned<i64>>,
 }
+
+/// Default cycles between a primary's snapshots to its hot standby: 10 (20 ms at 500 Hz). The
+/// standby steps on the same inputs, so its state departs from the primary's only where it saw
+/// another latest value of a non-trigger input (it ran late under load); a sync every 10 cycles
+/// bounds such a difference to 20 ms of it, for a few microseconds of the primary's time per sync
+/// after its outputs are out.
+pub const DEFAULT_STANDBY_SYNC_TICKS: u64 = 10;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -205,6 +222,10 @@ pub struct ServiceConfig {
     pub policy: Policy,
     /// SCHED_FIFO priority in real time (1-99), if any.
     pub rt_priority: Option<u8>,
+    /// Keep a hot standby (real time; in lockstep nothing is started, see ARCHITECTURE.md).
+    pub standby: bool,
+    /// Cycles between the primary's snapshots to its standby.
+    pub standby_sync_ticks: u64,
 }
 
 /// A validated pipeline, services in start order.
@@ -251,7 +272,7 @@ impl PipelineConfig {
         let mut services = Vec::new();
         let mut after_spans = Vec::new();
         for (name, s) in raw.services.iter().filter(|(_, s)| s.enabled) {
-            let (svc, spans) = parse_service(name, s, base, &at)?;
+            let (svc, spans) = parse_service(name, s, base, p.clock_master.get_ref(), &at)?;
             services.push(svc);
             after_spans.push(spans);
         }
@@ -332,6 +353,7 @@ fn parse_service(
     name: &str,
     s: &ServiceSection,
     base: f64,
+    clock_master: &str,
     at: &Located<'_>,
 ) -> Result<(ServiceConfig, AfterSpans), ConfigError> {
     let key = format!("services.{name}");
@@ -393,6 +415,7 @@ fn parse_service(
             Some(v as u8)
         }
     };
+    let (standby, standby_sync_ticks) = parse_standby(name, s, clock_master, &span_or, at)?;
     let env = service_env(&s.env, &key, header_span.clone(), at)?;
     let spans = s
         .after
@@ -407,6 +430,8 @@ fn parse_service(
         after: s.after.iter().map(|a| a.get_ref().clone()).collect(),
         env,
         rt_priority,
+        standby,
+        standby_sync_ticks,
         policy: Policy {
             restart: s.restart,
             backoff_initial_ms: s.backoff_initial_ms,
@@ -419,6 +444,55 @@ fn parse_service(
         },
     };
     Ok((svc, spans))
+}
+
+/// `standby` and `standby_sync_ticks` of `[services.NAME]`, checked.
+fn parse_standby(
+    name: &str,
+    s: &ServiceSection,
+    clock_master: &str,
+    span_or: &dyn Fn(Span) -> Option<Span>,
+    at: &Located<'_>,
+) -> Result<(bool, u64), ConfigError> {
+    let key = format!("services.{name}.standby");
+    let standby = match &s.standby {
+        None => false,
+        Some(v) => match v.get_ref() {
+            toml::Value::Boolean(b) => *b,
+            other => {
+                return Err(at.err(
+                    span_or(v.span()),
+                    &key,
+                    format!("must be true or false, not {other}"),
+                ));
+            }
+        },
+    };
+    if standby && name == clock_master {
+        let span = s.standby.as_ref().and_then(|v| span_or(v.span()));
+        return Err(at.err(
+            span,
+            &key,
+            format!(
+                "'{name}' is the clock master, the world: it cannot have a hot standby (a second world would not stay in step; a restarted simulator resumes from its checkpoint)"
+            ),
+        ));
+    }
+    let sync = match &s.standby_sync_ticks {
+        None => DEFAULT_STANDBY_SYNC_TICKS,
+        Some(t) => {
+            let v = *t.get_ref();
+            if !(1..=10_000).contains(&v) {
+                return Err(at.err(
+                    span_or(t.span()),
+                    &format!("services.{name}.standby_sync_ticks"),
+                    format!("{v} must be a whole number of cycles in 1-10000"),
+                ));
+            }
+            v as u64
+        }
+    };
+    Ok((standby, sync))
 }
 
 /// A service's `env` table as strings (numbers and bools written out).
@@ -552,6 +626,34 @@ rate_hz = 1000
 
     fn parse(s: &str) -> Result<PipelineConfig, ConfigError> {
         PipelineConfig::parse(Path::new("p.toml"), s)
+    }
+
+    #[test]
+    fn standby_is_a_bool_off_by_default_and_refused_for_the_clock_master() {
+        let c = parse(OK).unwrap();
+        let ctl = c.service("ctl").unwrap();
+        assert!(!ctl.standby);
+        assert_eq!(ctl.standby_sync_ticks, DEFAULT_STANDBY_SYNC_TICKS);
+        let on = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = true\nstandby_sync_ticks = 5");
+        let c = parse(&on).unwrap();
+        let ctl = c.service("ctl").unwrap();
+        assert!(ctl.standby);
+        assert_eq!(ctl.standby_sync_ticks, 5);
+        let bad = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = \"yes\"");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("p.toml:11: services.ctl.standby") && e.contains("true or false"),
+            "{e}"
+        );
+        let zero = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby_sync_ticks = 0");
+        let e = parse(&zero).unwrap_err().to_string();
+        assert!(e.contains("services.ctl.standby_sync_ticks"), "{e}");
+        let master = OK.replace("rate_hz = 1000", "rate_hz = 1000\nstandby = true");
+        let e = parse(&master).unwrap_err().to_string();
+        assert!(
+            e.contains("services.plant.standby") && e.contains("clock master"),
+            "{e}"
+        );
     }
 
     #[test]

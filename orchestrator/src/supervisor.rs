@@ -73,7 +73,32 @@ pub struct Slot {
     spawned_at: Instant,
     killed_for_hang: bool,
     pub last_exit: Option<String>,
+    /// The hot standby (`standby = true`, real time).
+    pub standby: Option<Managed>,
+    standby_generation: u32,
+    /// When to start a (new) standby; None: one runs, or none is wanted now.
+    standby_due: Option<Instant>,
+    /// Delay before restarting a standby that died: doubles per death, reset by a takeover.
+    standby_backoff: Duration,
+    /// The standby's last health message (a hung standby is killed and restarted).
+    standby_health: Option<Instant>,
+    /// Highest generation handed to any instance of this slot (primary, standby, swap).
+    max_generation: u32,
+    /// How often a hot standby took over.
+    pub takeovers: u32,
 }
+
+impl Slot {
+    /// A generation no instance of this service has had.
+    fn next_generation(&mut self) -> u32 {
+        self.max_generation += 1;
+        self.max_generation
+    }
+}
+
+/// First delay before restarting a hot standby that died; doubles up to the maximum.
+const STANDBY_BACKOFF_INITIAL: Duration = Duration::from_millis(100);
+const STANDBY_BACKOFF_MAX: Duration = Duration::from_secs(5);
 
 /// A hot-swap in progress.
 struct Swap {
@@ -190,6 +215,13 @@ impl<'a> Supervisor<'a> {
                 spawned_at: Instant::now(),
                 killed_for_hang: false,
                 last_exit: None,
+                standby: None,
+                standby_generation: 0,
+                standby_due: None,
+                standby_backoff: STANDBY_BACKOFF_INITIAL,
+                standby_health: None,
+                max_generation: 0,
+                takeovers: 0,
             });
         }
         let safety = ctx
@@ -232,12 +264,175 @@ impl<'a> Supervisor<'a> {
             nodekit::node::SETTINGS_DIR_ENV.into(),
             self.settings_dir.display().to_string(),
         ));
+        if self.wants_standby(svc) {
+            // Every instance of the service syncs its standby while it is the primary.
+            env.push((
+                "BALLBOT_STANDBY_SYNC_TICKS".into(),
+                svc.standby_sync_ticks.to_string(),
+            ));
+        }
         env
+    }
+
+    /// Does this service run with a hot standby? In lockstep never: the clock waits for a
+    /// restarted participant's step, so there is no physical outage to bridge (ARCHITECTURE.md).
+    fn wants_standby(&self, svc: &ServiceConfig) -> bool {
+        svc.standby && self.cfg.mode == Mode::Realtime
+    }
+
+    /// Starts slot `i`'s hot standby for its running primary: muted, on the primary's pid.
+    fn spawn_standby(&mut self, i: usize) -> Result<()> {
+        let Some(primary) = self.slots[i].instance.as_ref() else {
+            return Ok(());
+        };
+        let (pid, of) = (primary.pid(), self.slots[i].generation);
+        let generation = self.slots[i].next_generation();
+        let mut env = self.service_env(&self.slots[i].cfg, generation);
+        env.push(("BALLBOT_HOT_STANDBY_PID".into(), pid.to_string()));
+        env.push(("BALLBOT_HOT_STANDBY_OF".into(), of.to_string()));
+        let slot = &mut self.slots[i];
+        let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, generation)?;
+        tracing::info!(
+            "started {}'s hot standby (pid {}, generation {generation}) for its primary (pid {pid}, generation {of})",
+            slot.cfg.name,
+            m.pid()
+        );
+        slot.standby = Some(m);
+        slot.standby_generation = generation;
+        slot.standby_due = None;
+        slot.standby_health = None;
+        Ok(())
+    }
+
+    /// Stops slot `i`'s standby (before its primary, so it does not take over).
+    fn stop_standby(&mut self, i: usize) {
+        if let Some(mut m) = self.slots[i].standby.take() {
+            m.stop(Duration::from_secs(2));
+            m.join_logs();
+        }
+        self.slots[i].standby_due = None;
+    }
+
+    /// The primary of slot `i` exited and its standby still runs: the standby has taken over by
+    /// itself at its next tick (it watches the primary's pidfd); make it the primary (generation,
+    /// health, pid) and start a new standby. False when the restart intensity forbids it (the
+    /// caller then handles the exit as without a standby).
+    fn promote_standby(&mut self, i: usize, status: std::process::ExitStatus) -> bool {
+        let now = Instant::now();
+        let policy = self.slots[i].cfg.policy.clone();
+        let window = Duration::from_secs_f64(policy.restart_window_s);
+        let slot = &mut self.slots[i];
+        while slot
+            .restart_times
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > window)
+        {
+            slot.restart_times.pop_front();
+        }
+        if slot.restart_times.len() as u32 >= policy.max_restarts {
+            return false;
+        }
+        slot.restart_times.push_back(now);
+        let Some(standby) = slot.standby.take() else {
+            return false;
+        };
+        let desc = launch::describe(&status);
+        let desc = if slot.killed_for_hang {
+            format!("hung (missed its health deadline), {desc}")
+        } else {
+            desc
+        };
+        tracing::warn!(
+            "{} failed ({desc}): its hot standby (pid {}, generation {}) took over",
+            slot.cfg.name,
+            standby.pid(),
+            slot.standby_generation
+        );
+        slot.last_exit = Some(format!("{desc}; the hot standby took over"));
+        slot.instance = Some(standby);
+        slot.generation = slot.standby_generation;
+        slot.restarts += 1;
+        slot.takeovers += 1;
+        slot.state = SlotState::Running;
+        slot.spawned_at = now;
+        slot.last_health = None;
+        slot.killed_for_hang = false;
+        slot.standby_backoff = STANDBY_BACKOFF_INITIAL;
+        // Off the critical path: the standby already publishes.
+        if let Err(e) = self.domain.cleanup_dead_nodes() {
+            tracing::warn!("cleaning dead nodes: {e}");
+        }
+        if let Err(e) = self.spawn_standby(i) {
+            tracing::warn!("{}: no new hot standby: {e}", self.slots[i].cfg.name);
+            self.slots[i].standby_due = Some(now + STANDBY_BACKOFF_MAX);
+        }
+        true
+    }
+
+    /// Standby upkeep of slot `i`: a dead or hung standby is restarted (with backoff), a due one
+    /// started.
+    fn poll_standby(&mut self, i: usize) {
+        if !self.wants_standby(&self.slots[i].cfg) {
+            return;
+        }
+        let now = Instant::now();
+        let dl = Duration::from_millis(self.slots[i].cfg.policy.health_deadline_ms(self.cfg.mode));
+        let slot = &mut self.slots[i];
+        if let Some(m) = slot.standby.as_mut() {
+            if let Some(status) = m.poll() {
+                m.join_logs();
+                let delay = slot.standby_backoff;
+                tracing::warn!(
+                    "{}'s hot standby (generation {}) ended ({}): restarting it as standby in {delay:?}",
+                    slot.cfg.name,
+                    slot.standby_generation,
+                    launch::describe(&status)
+                );
+                slot.standby = None;
+                slot.standby_due = Some(now + delay);
+                slot.standby_backoff = (delay * 2).min(STANDBY_BACKOFF_MAX);
+            } else {
+                let silent = match slot.standby_health {
+                    Some(t) => t.elapsed() > dl,
+                    None => m.started.elapsed() > dl * 2 + Duration::from_secs(2),
+                };
+                if !dl.is_zero() && silent {
+                    tracing::error!(
+                        "{}'s hot standby missed its health deadline: killing it",
+                        slot.cfg.name
+                    );
+                    m.signal(libc::SIGKILL);
+                    // Seen as ended on a later pass.
+                    slot.standby_health = Some(now + Duration::from_secs(3600));
+                }
+            }
+        } else if slot.standby_due.is_none()
+            && slot.state == SlotState::Running
+            && slot.instance.is_some()
+            && !self.swaps.iter().any(|sw| sw.slot == i)
+        {
+            // A primary without a standby and none scheduled (it was cold-restarted).
+            slot.standby_due = Some(now);
+        }
+        let slot = &self.slots[i];
+        if slot.standby.is_none()
+            && slot.standby_due.is_some_and(|t| now >= t)
+            && slot.state == SlotState::Running
+            && slot.instance.is_some()
+            && !self.swaps.iter().any(|sw| sw.slot == i)
+            && let Err(e) = self.spawn_standby(i)
+        {
+            tracing::warn!("{}: hot standby failed to start: {e}", self.slots[i].cfg.name);
+            let slot = &mut self.slots[i];
+            slot.standby_due = Some(now + slot.standby_backoff);
+            slot.standby_backoff = (slot.standby_backoff * 2).min(STANDBY_BACKOFF_MAX);
+        }
     }
 
     fn spawn_slot(&mut self, i: usize) -> Result<()> {
         let env = self.service_env(&self.slots[i].cfg, self.slots[i].generation);
         let slot = &mut self.slots[i];
+        slot.max_generation = slot.max_generation.max(slot.generation);
         let t0 = Instant::now();
         let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, slot.generation)?;
         tracing::debug!("spawned {} in {:?}", slot.cfg.name, t0.elapsed());
@@ -260,6 +455,12 @@ impl<'a> Supervisor<'a> {
         for i in 0..self.slots.len() {
             self.spawn_slot(i)?;
         }
+        // The standbys last: the primaries' start-up is not slowed by them.
+        for i in 0..self.slots.len() {
+            if self.wants_standby(&self.slots[i].cfg) {
+                self.spawn_standby(i)?;
+            }
+        }
         Ok(())
     }
 
@@ -270,6 +471,9 @@ impl<'a> Supervisor<'a> {
                 let slot = &mut self.slots[i];
                 if h.header.generation == slot.generation {
                     slot.last_health = Some((Instant::now(), h));
+                } else if slot.standby.is_some() && h.header.generation == slot.standby_generation
+                {
+                    slot.standby_health = Some(Instant::now());
                 }
                 for sw in self
                     .swaps
@@ -407,6 +611,8 @@ impl<'a> Supervisor<'a> {
         let name = self.slots[i].cfg.name.clone();
         for j in self.dependents(i) {
             let dep = self.slots[j].cfg.name.clone();
+            // Its standby's state derives from the same inputs: it restarts too.
+            self.stop_standby(j);
             if let Some(m) = self.slots[j].instance.as_mut() {
                 tracing::warn!("rest_for_one: restarting {dep} with {name}");
                 m.stop(Duration::from_secs(2));
@@ -429,11 +635,21 @@ impl<'a> Supervisor<'a> {
             if let Some(status) = exited {
                 let mut m = self.slots[i].instance.take().expect("instance");
                 m.join_logs();
+                let standby_alive = self.slots[i]
+                    .standby
+                    .as_mut()
+                    .is_some_and(|s| s.poll().is_none());
+                if standby_alive && self.promote_standby(i, status) {
+                    continue;
+                }
+                // Without a (living) standby, or past the restart intensity: as a cold restart.
+                self.stop_standby(i);
                 if let Some(r) = self.on_exit(i, status) {
                     stop.get_or_insert(r);
                 }
                 continue;
             }
+            self.poll_standby(i);
             // Hang: no health within the deadline (a grace period covers start-up).
             let dl = self.slots[i].cfg.policy.health_deadline_ms(self.cfg.mode);
             if dl > 0 && self.slots[i].state == SlotState::Running && !self.slots[i].killed_for_hang
@@ -464,7 +680,7 @@ impl<'a> Supervisor<'a> {
                     Ok(n) => tracing::debug!("cleaned {n} dead node(s) in {:?}", t0.elapsed()),
                     Err(e) => tracing::warn!("cleaning dead nodes: {e}"),
                 }
-                self.slots[i].generation += 1;
+                self.slots[i].generation = self.slots[i].next_generation();
                 self.slots[i].restarts += 1;
                 if let Err(e) = self.spawn_slot(i) {
                     let name = self.slots[i].cfg.name.clone();
@@ -538,6 +754,10 @@ impl<'a> Supervisor<'a> {
                 std::thread::sleep(Duration::from_millis(5));
             }
         }
+        // The standbys first, so that none takes over from a primary being stopped.
+        for i in 0..self.slots.len() {
+            self.stop_standby(i);
+        }
         for slot in self.slots.iter_mut().rev() {
             if let Some(mut m) = slot.instance.take() {
                 let s = m.stop(Duration::from_secs(3));
@@ -588,6 +808,7 @@ impl<'a> Supervisor<'a> {
                         SlotState::Failed(w) => Some(w.clone()),
                         _ => None,
                     },
+                    standby_pid: s.standby.as_ref().map(|m| m.pid()),
                 }
             })
             .collect();
@@ -678,7 +899,14 @@ impl<'a> Supervisor<'a> {
             new_cfg.args.push(format!("--{k}"));
             new_cfg.args.push(v.to_string());
         }
-        let generation = self.slots[i].generation + 1;
+        // A swap of a service with a hot standby: the standby goes first (it would otherwise take
+        // over when the old instance is stopped) and a new one is started for whichever instance
+        // is the primary once the swap is over.
+        if self.slots[i].standby.is_some() {
+            tracing::info!("swap of '{name}': stopping its hot standby for the swap");
+        }
+        self.stop_standby(i);
+        let generation = self.slots[i].next_generation();
         let mut env = self.service_env(&new_cfg, generation);
         env.push(("BALLBOT_STANDBY".into(), "1".into()));
         let new = launch::spawn(&new_cfg, &new_bin, &env, &self.logs, generation)

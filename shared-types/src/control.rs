@@ -85,6 +85,9 @@ pub struct ServiceStatus {
     pub last_exit: Option<String>,
     /// Why it was marked failed, if it was.
     pub failure: Option<String>,
+    /// Its hot standby's pid, while one runs (`standby = true` in the pipeline).
+    #[serde(default)]
+    pub standby_pid: Option<u32>,
 }
 
 /// What the supervisor knows of a service.
@@ -176,6 +179,7 @@ mod tests {
                 critical: true,
                 last_exit: Some("killed by signal 9".into()),
                 failure: None,
+                standby_pid: Some(42),
             }],
         };
         for r in [

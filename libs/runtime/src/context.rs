@@ -7,7 +7,7 @@ use crate::health::{self, HealthState, LatencyReport};
 use crate::lockstep::{self, LockstepSettings, Master, ParticipantPort, Wake};
 use crate::pubsub::{Input, MuteSwitch, Publisher, StaleSlot, Stamping, Subscriber, WakeHandle};
 use crate::signals::ShutdownFlag;
-use crate::swap::SwapPort;
+use crate::swap::{HotStandbyOf, SwapPort};
 use iceoryx2::prelude::*;
 use serde::{Serialize, de::DeserializeOwned};
 use shared_types::header::FLAG_CLOCK_SOURCE;
@@ -125,6 +125,37 @@ pub struct Launch {
     rt_priority: Option<i32>,
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
+    /// Started as a hot standby of this primary (`BALLBOT_HOT_STANDBY_PID` / `_OF`).
+    hot_standby: Option<HotStandbyOf>,
+    /// A service with a hot standby: the primary's snapshot every this many cycles
+    /// (`BALLBOT_STANDBY_SYNC_TICKS`; 0 or unset: none).
+    standby_sync_ticks: u64,
+}
+
+/// The hot standby's primary from the environment: both variables or neither.
+fn hot_standby_from_env(mode: ClockMode) -> Result<Option<HotStandbyOf>> {
+    let pid = env_parse::<i32>("BALLBOT_HOT_STANDBY_PID")?;
+    let of = env_parse::<u32>("BALLBOT_HOT_STANDBY_OF")?;
+    match (pid, of) {
+        (None, None) => Ok(None),
+        (Some(pid), Some(g)) if pid > 0 => {
+            if mode != ClockMode::Realtime {
+                return Err(Error::Setting(
+                    "a hot standby (BALLBOT_HOT_STANDBY_PID) runs in real time only".into(),
+                ));
+            }
+            Ok(Some(HotStandbyOf {
+                primary_pid: pid,
+                primary_generation: g,
+            }))
+        }
+        (Some(pid), Some(_)) => Err(Error::Setting(format!(
+            "BALLBOT_HOT_STANDBY_PID={pid} is not a process id"
+        ))),
+        _ => Err(Error::Setting(
+            "a hot standby needs both BALLBOT_HOT_STANDBY_PID and BALLBOT_HOT_STANDBY_OF".into(),
+        )),
+    }
 }
 
 impl Launch {
@@ -173,7 +204,14 @@ impl Launch {
             standby: std::env::var("BALLBOT_STANDBY")
                 .map(|v| v == "1")
                 .unwrap_or(false),
+            hot_standby: hot_standby_from_env(mode)?,
+            standby_sync_ticks: env_parse("BALLBOT_STANDBY_SYNC_TICKS")?.unwrap_or(0),
         })
+    }
+
+    /// Started as a hot standby (muted until its primary is gone).
+    pub fn is_hot_standby(&self) -> bool {
+        self.hot_standby.is_some()
     }
 
     /// The loop rate the orchestrator configured, else `default`.
@@ -233,6 +271,8 @@ pub struct Context {
     latency: LatencyReport,
     /// Started as the standby half of a hot-swap (`BALLBOT_STANDBY=1`).
     standby: bool,
+    hot_standby: Option<HotStandbyOf>,
+    standby_sync_ticks: u64,
     mute: MuteSwitch,
     /// Lockstep: the master's count of dropped participants, as last announced.
     lockstep_dropped: std::cell::Cell<u32>,
@@ -292,7 +332,9 @@ impl Context {
             stale: Rc::new(RefCell::new(Vec::new())),
             latency: LatencyReport::default(),
             standby: l.standby,
-            mute: Rc::new(std::cell::Cell::new(false)),
+            mute: Rc::new(std::cell::Cell::new(l.standby || l.hot_standby.is_some())),
+            hot_standby: l.hot_standby,
+            standby_sync_ticks: l.standby_sync_ticks,
             lockstep_dropped: std::cell::Cell::new(0),
             opened: RefCell::new(Vec::new()),
         })
@@ -510,13 +552,17 @@ impl Context {
                 &self.service,
                 self.generation,
                 self.standby,
+                self.hot_standby,
+                self.standby_sync_ticks,
                 self.mute.clone(),
             )?,
             publish_after: None,
             realtime: self.mode == ClockMode::Realtime,
             pending: Vec::new(),
+            last_stepped_stamp: None,
+            since_sync: 0,
         };
-        cycler.health.set_state(if self.standby {
+        cycler.health.set_state(if self.standby || self.hot_standby.is_some() {
             health_state::STANDBY
         } else {
             health_state::STARTING
@@ -896,11 +942,15 @@ struct Cycler {
     publish_after: Option<i64>,
     realtime: bool,
     pending: Vec<crate::swap::Event>,
+    /// Stamp of the last tick stepped (a hot standby restores no snapshot older than that).
+    last_stepped_stamp: Option<i64>,
+    /// Cycles since the last periodic snapshot (primary of a service with a hot standby).
+    since_sync: u64,
 }
 
 impl Cycler {
     fn running(&mut self) {
-        if !self.swap.standby {
+        if !self.swap.standby && self.swap.hot.is_none() {
             self.health.set_state(health_state::RUNNING);
         }
     }
@@ -916,11 +966,66 @@ impl Cycler {
         Ok(())
     }
 
+    /// Hot standby, at a tick boundary: restore the primary's newest snapshot (unless it is older
+    /// than the tick stepped last: that one is already in our state), then take over if the
+    /// primary is gone.
+    fn hot_standby<S: Handover>(&mut self, state: &mut S) -> Result<()> {
+        if let Some(stamp) = self.swap.poll_sync()?
+            && self.last_stepped_stamp.is_none_or(|l| stamp >= l)
+        {
+            state
+                .restore(&self.swap.sync_buf)
+                .map_err(|e| Error::step("restoring the primary's periodic snapshot", e))?;
+        }
+        if let Some(hot) = &self.swap.hot
+            && hot.watch.gone()
+        {
+            let of = hot.of;
+            self.swap.hot = None;
+            self.swap.mute.set(false);
+            self.health.set_state(health_state::RUNNING);
+            tracing::warn!(
+                "hot standby: primary (pid {}, generation {}) is gone, taking over at tick stamp {}",
+                of.primary_pid,
+                of.primary_generation,
+                self.last_stepped_stamp.unwrap_or(0)
+            );
+        }
+        Ok(())
+    }
+
+    /// Primary of a service with a hot standby: the periodic snapshot, right after a published
+    /// tick (off the input-to-output path).
+    fn sync_standby<S: Handover>(&mut self, tick: &Tick, state: &S) -> Result<()> {
+        if self.swap.sync_every == 0
+            || self.swap.standby
+            || self.swap.shadow
+            || self.swap.hot.is_some()
+        {
+            return Ok(());
+        }
+        self.since_sync += 1;
+        if self.since_sync < self.swap.sync_every {
+            return Ok(());
+        }
+        self.since_sync = 0;
+        let bytes = state
+            .snapshot()
+            .map_err(|e| Error::step("serializing the state for the hot standby", e))?;
+        self.swap
+            .send_snapshot(tick.stamp_ns, crate::swap::STANDBY_SYNC_GENERATION, &bytes)
+    }
+
+    // Long: the one per-tick sequence of a hot-swap's and a hot standby's both halves, kept in
+    // one place so their order (restore, take over, skip, step, hand over) reads top to bottom.
     fn cycle<S, F>(&mut self, tick: &Tick, state: &mut S, step: &mut F) -> Result<()>
     where
         S: Handover,
         F: FnMut(&mut S, &Tick) -> Result<()>,
     {
+        if self.swap.hot.is_some() {
+            self.hot_standby(state)?;
+        }
         // New instance: take over before this tick if the snapshot is here.
         if self.swap.standby
             && let Some((last, bytes)) = self.swap.poll_snapshot()?
@@ -944,10 +1049,12 @@ impl Cycler {
         let t0 = monotonic_ns();
         step(state, tick)?;
         let dt = (monotonic_ns() - t0).max(0) as u64;
+        self.last_stepped_stamp = Some(tick.stamp_ns);
         self.health.record_cycle(dt);
         if self.realtime && dt as i64 > tick.period_ns {
             self.health.add_overruns(1);
         }
+        self.sync_standby(tick, state)?;
         // Old instance: hand over right after a finished tick, so the new one has the snapshot
         // well before the next tick.
         self.commands()?;

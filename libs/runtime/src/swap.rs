@@ -6,6 +6,14 @@
 //! tick and mutes itself (it keeps computing, so it can resume if the swap is rolled back). The
 //! new instance restores the snapshot before its next tick, skips any tick the old one already
 //! published, and unmutes: every tick gets exactly one output on each topic.
+//!
+//! Hot standby (`standby = true` in the pipeline, real time): a second instance runs its loop
+//! muted on the same inputs, told its primary's pid and generation (`BALLBOT_HOT_STANDBY_PID`,
+//! `BALLBOT_HOT_STANDBY_OF`). The primary publishes its snapshot every `BALLBOT_STANDBY_SYNC_TICKS`
+//! cycles on the same `handover/<svc>` topic, addressed to [`STANDBY_SYNC_GENERATION`]; the
+//! standby restores it before its next tick, and at every tick boundary looks at a pidfd of its
+//! primary (one non-blocking poll(2)): once the primary is gone it unmutes before that tick's
+//! step, with no word from the orchestrator.
 
 use crate::error::Result;
 use crate::pubsub::{MuteSwitch, Publisher, Stamping, Subscriber};
@@ -13,6 +21,61 @@ use iceoryx2::prelude::*;
 use shared_types::messages::{HANDOVER_CAPACITY, control_command};
 use shared_types::topics::{HANDOVER_PREFIX, SERVICE_CONTROL_PREFIX, SWAP_QOS};
 use shared_types::{HandoverState, ServiceControl};
+
+/// `to_generation` of a periodic snapshot for the hot standby (no instance has this generation).
+pub const STANDBY_SYNC_GENERATION: u32 = u32::MAX;
+
+/// Who a hot standby stands in for (from its environment).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HotStandbyOf {
+    pub primary_pid: i32,
+    pub primary_generation: u32,
+}
+
+/// A pidfd of the primary: readable once the process has exited (even before it is reaped, so a
+/// zombie counts as gone, unlike `kill(pid, 0)`), and immune to the pid being reused.
+pub(crate) struct PrimaryWatch {
+    /// None: the primary was already gone when the standby started.
+    fd: Option<std::os::fd::OwnedFd>,
+}
+
+impl PrimaryWatch {
+    pub fn open(pid: i32) -> Result<Self> {
+        // SAFETY: pidfd_open takes a pid and flags and returns a new fd or -1.
+        let r = unsafe { libc::syscall(libc::SYS_pidfd_open, pid, 0) };
+        if r < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() == Some(libc::ESRCH) {
+                return Ok(Self { fd: None });
+            }
+            return Err(crate::Error::io(format!(
+                "watching the primary (pid {pid}) with pidfd_open"
+            ))(e));
+        }
+        // SAFETY: a fresh fd that nothing else owns.
+        let fd = unsafe { <std::os::fd::OwnedFd as std::os::fd::FromRawFd>::from_raw_fd(r as i32) };
+        Ok(Self { fd: Some(fd) })
+    }
+
+    /// Has the primary exited? One poll(2) with a zero timeout.
+    pub fn gone(&self) -> bool {
+        let Some(fd) = &self.fd else { return true };
+        let mut p = libc::pollfd {
+            fd: std::os::fd::AsRawFd::as_raw_fd(fd),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, zero timeout.
+        let n = unsafe { libc::poll(&mut p, 1, 0) };
+        n > 0 && p.revents != 0
+    }
+}
+
+/// A running hot standby.
+pub(crate) struct HotStandby {
+    pub of: HotStandbyOf,
+    pub watch: PrimaryWatch,
+}
 
 pub(crate) enum Event {
     /// Old instance: hand the state over to this generation now.
@@ -31,6 +94,12 @@ pub(crate) struct SwapPort {
     pub standby: bool,
     /// Handed over, computing without publishing (old instance).
     pub shadow: bool,
+    /// Hot standby: muted until the primary is gone.
+    pub hot: Option<HotStandby>,
+    /// As the primary of a service with a hot standby: a snapshot every this many cycles (0: none).
+    pub sync_every: u64,
+    /// The bytes of the newest periodic snapshot received (kept: no allocation per sync).
+    pub sync_buf: Vec<u8>,
 }
 
 impl SwapPort {
@@ -39,6 +108,8 @@ impl SwapPort {
         service: &str,
         generation: u32,
         standby: bool,
+        hot: Option<HotStandbyOf>,
+        sync_every: u64,
         mute: MuteSwitch,
     ) -> Result<Self> {
         let stamping = Stamping {
@@ -55,7 +126,14 @@ impl SwapPort {
         let topic = format!("{HANDOVER_PREFIX}{service}");
         let handover_pub = Publisher::new(node, &topic, &SWAP_QOS, stamping)?;
         let handover_sub = Subscriber::new(node, &topic, &SWAP_QOS, SWAP_QOS.buffer, false)?;
-        mute.set(standby);
+        let hot = match hot {
+            Some(of) => Some(HotStandby {
+                of,
+                watch: PrimaryWatch::open(of.primary_pid)?,
+            }),
+            None => None,
+        };
+        mute.set(standby || hot.is_some());
         Ok(Self {
             generation,
             ctl,
@@ -64,6 +142,9 @@ impl SwapPort {
             mute,
             standby,
             shadow: false,
+            hot,
+            sync_every,
+            sync_buf: Vec::new(),
         })
     }
 
@@ -72,6 +153,10 @@ impl SwapPort {
         let mut out = Vec::new();
         while let Some(s) = self.ctl.receive()? {
             let c = *s.payload();
+            if self.hot.is_some() {
+                // A hot standby takes no part in a swap (the supervisor stops it first).
+                continue;
+            }
             match c.command {
                 control_command::HANDOVER
                     if !self.standby && !self.shadow && c.generation != self.generation =>
@@ -100,6 +185,26 @@ impl SwapPort {
         Ok(found)
     }
 
+    /// Hot standby: the stamp of the newest periodic snapshot of its primary since the last call
+    /// (its bytes in `sync_buf`), if any.
+    pub fn poll_sync(&mut self) -> Result<Option<i64>> {
+        let Some(hot) = &self.hot else {
+            return Ok(None);
+        };
+        let from = hot.of.primary_generation;
+        let mut found = None;
+        while let Some(s) = self.handover_sub.receive()? {
+            let h = s.payload();
+            if h.to_generation == STANDBY_SYNC_GENERATION && h.from_generation == from {
+                let n = (h.len as usize).min(HANDOVER_CAPACITY);
+                self.sync_buf.clear();
+                self.sync_buf.extend_from_slice(&h.state[..n]);
+                found = Some(h.last_tick_stamp_ns);
+            }
+        }
+        Ok(found)
+    }
+
     pub fn send_snapshot(
         &mut self,
         last_tick_stamp_ns: i64,
@@ -115,14 +220,26 @@ impl SwapPort {
                 ),
             ));
         }
-        let mut msg = HandoverState {
-            last_tick_stamp_ns,
-            from_generation: self.generation,
-            to_generation,
-            len: bytes.len() as u32,
-            ..Default::default()
-        };
-        msg.state[..bytes.len()].copy_from_slice(bytes);
-        self.handover_pub.publish_at(last_tick_stamp_ns, msg)
+        let from_generation = self.generation;
+        // Written in shared memory: a periodic sync then costs a copy of the snapshot's bytes and
+        // a memset of the rest, not three passes over 64 KiB through the stack.
+        // SAFETY: every field but the header is written below (the unused tail zeroed).
+        unsafe {
+            self.handover_pub
+                .publish_in_place(last_tick_stamp_ns, |m| {
+                    let p = m.as_mut_ptr();
+                    std::ptr::addr_of_mut!((*p).last_tick_stamp_ns).write(last_tick_stamp_ns);
+                    std::ptr::addr_of_mut!((*p).from_generation).write(from_generation);
+                    std::ptr::addr_of_mut!((*p).to_generation).write(to_generation);
+                    std::ptr::addr_of_mut!((*p).len).write(bytes.len() as u32);
+                    let state = std::ptr::addr_of_mut!((*p).state) as *mut u8;
+                    std::ptr::copy_nonoverlapping(bytes.as_ptr(), state, bytes.len());
+                    std::ptr::write_bytes(
+                        state.add(bytes.len()),
+                        0,
+                        HANDOVER_CAPACITY - bytes.len(),
+                    );
+                })
+        }
     }
 }
