@@ -50,7 +50,7 @@ pub fn restart_main() -> std::process::ExitCode {
 
 /// The stub pipeline with a periodic 500 Hz controller, room for the 20 restarts and the control
 /// loops under SCHED_FIFO, written into `dir`.
-fn bench_pipeline(dir: &std::path::Path, standby: bool) -> Result<PathBuf> {
+fn bench_pipeline(dir: &std::path::Path, standby: &str) -> Result<PathBuf> {
     let stub = std::path::Path::new("config/stub.toml");
     let mut cfg = std::fs::read_to_string(stub)
         .map_err(Error::io("reading (run from the repository root)", stub))?;
@@ -73,9 +73,12 @@ fn bench_pipeline(dir: &std::path::Path, standby: bool) -> Result<PathBuf> {
             "config/stub.toml changed: update restart-bench's edits of it",
         ));
     }
-    if standby {
-        cfg = cfg.replace("rt_priority = 60\n", "rt_priority = 60\nstandby = true\n");
-        if !cfg.contains("standby = true") {
+    if !standby.is_empty() {
+        cfg = cfg.replace(
+            "backoff_max_ms = 0\nrt_priority = 60",
+            &format!("backoff_max_ms = 0\nrt_priority = 60\nstandby = {standby}"),
+        );
+        if !cfg.contains("standby = ") {
             return Err(Error::invalid(
                 "config/stub.toml changed: update restart-bench's edits of it",
             ));
@@ -90,7 +93,7 @@ fn bench_pipeline(dir: &std::path::Path, standby: bool) -> Result<PathBuf> {
 /// and folder while `f` measures it; stops it by pid and removes the domain.
 fn with_pipeline<R>(
     tag: &str,
-    standby: bool,
+    standby: &str,
     f: impl FnOnce(&Domain) -> Result<R>,
 ) -> Result<R> {
     let domain_name = format!("rbench{}{tag}", std::process::id());
@@ -120,10 +123,12 @@ fn with_pipeline<R>(
 }
 
 fn run() -> Result<()> {
-    let (restarts, gap_ms, missed, duplicated, missed_elsewhere) =
-        with_pipeline("", false, measure)?;
-    let takeovers = with_pipeline("s", true, measure_takeovers)?;
+    let (respawns, gap_ms, missed, duplicated, missed_elsewhere) =
+        with_pipeline("", "", |d| measure(d, false))?;
+    let (restarts, ..) = with_pipeline("p", "\"spare\"", |d| measure(d, true))?;
+    let takeovers = with_pipeline("s", "true", measure_takeovers)?;
     let ms: Vec<f64> = restarts.iter().map(|d| d * 1e3).collect();
+    let respawn_ms: Vec<f64> = respawns.iter().map(|d| d * 1e3).collect();
     let take_ms: Vec<f64> = takeovers.iter().map(|t| t.0).collect();
     let take_missed_max = takeovers.iter().map(|t| t.1).max().unwrap_or(0);
     let take_missed_total: u64 = takeovers.iter().map(|t| t.1).sum();
@@ -133,6 +138,10 @@ fn run() -> Result<()> {
         "restart_p99_ms": quantile(&ms, 0.99),
         "restart_max_ms": ms.iter().cloned().fold(0.0, f64::max),
         "restart_samples": ms.len(),
+        "restart_mode": "pre-started spare (standby = \"spare\")",
+        "respawn_p50_ms": quantile(&respawn_ms, 0.5),
+        "respawn_p99_ms": quantile(&respawn_ms, 0.99),
+        "respawn_max_ms": respawn_ms.iter().cloned().fold(0.0, f64::max),
         "swap_gap_max_ms": gap_ms,
         "swap_missed_ticks": missed,
         "swap_duplicated_ticks": duplicated,
@@ -147,7 +156,14 @@ fn run() -> Result<()> {
         "standby_duplicated_ticks": take_dup,
     });
     println!(
-        "restart after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 <= 50 ms)",
+        "cold restart by a new process after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        respawn_ms.len(),
+        json["respawn_p50_ms"].as_f64().unwrap_or(0.0),
+        json["respawn_p99_ms"].as_f64().unwrap_or(0.0),
+        json["respawn_max_ms"].as_f64().unwrap_or(0.0)
+    );
+    println!(
+        "cold restart by a pre-started spare after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 <= 20 ms)",
         ms.len(),
         json["restart_p50_ms"].as_f64().unwrap_or(0.0),
         json["restart_p99_ms"].as_f64().unwrap_or(0.0),
@@ -176,7 +192,7 @@ fn run() -> Result<()> {
 /// elsewhere in the recorded window.
 type Measured = (Vec<f64>, f64, u64, u64, u64);
 
-fn measure(domain: &Domain) -> Result<Measured> {
+fn measure(domain: &Domain, spare: bool) -> Result<Measured> {
     let args = RuntimeArgs {
         domain: Some(domain.name().into()),
         name: Some("probe".into()),
@@ -207,7 +223,11 @@ fn measure(domain: &Domain) -> Result<Measured> {
         .subscriber_named::<shared_types::Health>(&hname, &hqos, 64)
         .map_err(Error::runtime(format!("subscribing to {hname}")))?;
     std::thread::sleep(Duration::from_millis(500));
-    let (restarts, ready) = measure_restarts(domain, &st, &sub, &health)?;
+    let (restarts, ready) = measure_restarts(domain, &st, &sub, &health, spare)?;
+    if spare {
+        // The swap is measured once, in the pipeline without a spare.
+        return Ok((restarts, 0.0, 0, 0, 0));
+    }
     let outputs = record_swap(domain, &sub)?;
     let (gap_ms, missed, duplicated, missed_elsewhere) = swap_ticks(&outputs)?;
     if !ready.is_empty() {
@@ -232,10 +252,16 @@ fn measure_restarts(
     st: &PipelineStatus,
     sub: &runtime::Subscriber<BallTorque>,
     health: &runtime::Subscriber<shared_types::Health>,
+    spare: bool,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
     let (mut pid, mut generation) = controller(st);
     let (mut restarts, mut ready) = (Vec::new(), Vec::new());
     for _ in 0..KILLS {
+        if spare {
+            (pid, generation) = wait_for_standby(domain)?;
+            std::thread::sleep(Duration::from_millis(300));
+        }
+        random_phase();
         while sub.receive().map_err(probe())?.is_some() {}
         let kill_wall = runtime::clock::wall_ns();
         // SAFETY: a pid the orchestrator reported for its own child.
@@ -347,6 +373,13 @@ fn swap_ticks(outputs: &[(i64, u64, u32)]) -> Result<(f64, u64, u64, u64)> {
     Ok((gap_ns as f64 * 1e-6, missed, duplicated, missed_elsewhere))
 }
 
+/// Sleeps 0-2 ms (one controller period), drawn from the clock: the probe wakes in step with the
+/// controller's outputs, and a kill always right after a tick would measure one phase only.
+fn random_phase() {
+    let x = runtime::clock::wall_ns().wrapping_mul(6_364_136_223_846_793_005) >> 33;
+    std::thread::sleep(Duration::from_nanos(x % PERIOD_NS as u64));
+}
+
 /// The controller's primary and hot standby pids and the primary's generation.
 fn primary_and_standby(st: &PipelineStatus) -> (u64, Option<u32>, u64) {
     st.service("stub-controller")
@@ -400,6 +433,7 @@ fn measure_takeovers(domain: &Domain) -> Result<Vec<(f64, u64, u64)>> {
         let (pid, generation) = wait_for_standby(domain)?;
         // The standby's start-up (a process on a 2-core machine) and first syncs are over.
         std::thread::sleep(Duration::from_millis(400));
+        random_phase();
         let mut outputs: Vec<(i64, u64, u32)> = Vec::new();
         while let Some(s) = sub.receive().map_err(probe())? {
             let h = s.payload().header;

@@ -138,6 +138,30 @@ pub struct ServiceSection {
 /// after its outputs are out.
 pub const DEFAULT_STANDBY_SYNC_TICKS: u64 = 10;
 
+/// `standby` of a service: what waits beside its primary to replace it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Standby {
+    /// `false` (default): a failed instance is restarted by spawning a new process.
+    #[default]
+    Off,
+    /// `true` or `"hot"`: a second instance steps muted on the same inputs, synced with the
+    /// primary's snapshot, and takes over at the next tick.
+    Hot,
+    /// `"spare"`: a pre-started process, ports open, blocked until the primary is gone; it then
+    /// starts from its own fresh state, as a cold restart would, without the start-up.
+    Spare,
+}
+
+impl Standby {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Standby::Off => "none",
+            Standby::Hot => "hot standby",
+            Standby::Spare => "spare",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Restart {
@@ -222,8 +246,9 @@ pub struct ServiceConfig {
     pub policy: Policy,
     /// SCHED_FIFO priority in real time (1-99), if any.
     pub rt_priority: Option<u8>,
-    /// Keep a hot standby (real time; in lockstep nothing is started, see ARCHITECTURE.md).
-    pub standby: bool,
+    /// Keep a hot standby or a pre-started spare (real time; in lockstep nothing is started,
+    /// see ARCHITECTURE.md).
+    pub standby: Standby,
     /// Cycles between the primary's snapshots to its standby.
     pub standby_sync_ticks: u64,
 }
@@ -453,28 +478,32 @@ fn parse_standby(
     clock_master: &str,
     span_or: &dyn Fn(Span) -> Option<Span>,
     at: &Located<'_>,
-) -> Result<(bool, u64), ConfigError> {
+) -> Result<(Standby, u64), ConfigError> {
     let key = format!("services.{name}.standby");
     let standby = match &s.standby {
-        None => false,
+        None => Standby::Off,
         Some(v) => match v.get_ref() {
-            toml::Value::Boolean(b) => *b,
+            toml::Value::Boolean(true) => Standby::Hot,
+            toml::Value::Boolean(false) => Standby::Off,
+            toml::Value::String(k) if k == "hot" => Standby::Hot,
+            toml::Value::String(k) if k == "spare" => Standby::Spare,
             other => {
                 return Err(at.err(
                     span_or(v.span()),
                     &key,
-                    format!("must be true or false, not {other}"),
+                    format!("must be true, false, \"hot\" or \"spare\", not {other}"),
                 ));
             }
         },
     };
-    if standby && name == clock_master {
+    if standby != Standby::Off && name == clock_master {
         let span = s.standby.as_ref().and_then(|v| span_or(v.span()));
         return Err(at.err(
             span,
             &key,
             format!(
-                "'{name}' is the clock master, the world: it cannot have a hot standby (a second world would not stay in step; a restarted simulator resumes from its checkpoint)"
+                "'{name}' is the clock master, the world: it cannot have a {} (a second world would not stay in step; a restarted simulator resumes from its checkpoint)",
+                standby.as_str()
             ),
         ));
     }
@@ -632,17 +661,22 @@ rate_hz = 1000
     fn standby_is_a_bool_off_by_default_and_refused_for_the_clock_master() {
         let c = parse(OK).unwrap();
         let ctl = c.service("ctl").unwrap();
-        assert!(!ctl.standby);
+        assert_eq!(ctl.standby, Standby::Off);
         assert_eq!(ctl.standby_sync_ticks, DEFAULT_STANDBY_SYNC_TICKS);
         let on = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = true\nstandby_sync_ticks = 5");
         let c = parse(&on).unwrap();
         let ctl = c.service("ctl").unwrap();
-        assert!(ctl.standby);
+        assert_eq!(ctl.standby, Standby::Hot);
         assert_eq!(ctl.standby_sync_ticks, 5);
+        let spare = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = \"spare\"");
+        assert_eq!(
+            parse(&spare).unwrap().service("ctl").unwrap().standby,
+            Standby::Spare
+        );
         let bad = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = \"yes\"");
         let e = parse(&bad).unwrap_err().to_string();
         assert!(
-            e.contains("p.toml:11: services.ctl.standby") && e.contains("true or false"),
+            e.contains("p.toml:11: services.ctl.standby") && e.contains("\"spare\", not \"yes\""),
             "{e}"
         );
         let zero = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby_sync_ticks = 0");

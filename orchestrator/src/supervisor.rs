@@ -3,7 +3,7 @@
 //! the pipeline; non-critical: marked failed, the rest runs on), serves the control channel
 //! (status, stop, swap) and performs hot-swaps, make-before-break.
 
-use crate::config::{Group, Mode, PipelineConfig, Restart, ServiceConfig};
+use crate::config::{Group, Mode, PipelineConfig, Restart, ServiceConfig, Standby};
 use crate::error::{Error, Result};
 use crate::launch::{self, LogSink, Managed};
 use runtime::context::RuntimeArgs;
@@ -264,7 +264,7 @@ impl<'a> Supervisor<'a> {
             nodekit::node::SETTINGS_DIR_ENV.into(),
             self.settings_dir.display().to_string(),
         ));
-        if self.wants_standby(svc) {
+        if self.wants_standby(svc) && svc.standby == Standby::Hot {
             // Every instance of the service syncs its standby while it is the primary.
             env.push((
                 "BALLBOT_STANDBY_SYNC_TICKS".into(),
@@ -277,7 +277,7 @@ impl<'a> Supervisor<'a> {
     /// Does this service run with a hot standby? In lockstep never: the clock waits for a
     /// restarted participant's step, so there is no physical outage to bridge (ARCHITECTURE.md).
     fn wants_standby(&self, svc: &ServiceConfig) -> bool {
-        svc.standby && self.cfg.mode == Mode::Realtime
+        svc.standby != Standby::Off && self.cfg.mode == Mode::Realtime
     }
 
     /// Starts slot `i`'s hot standby for its running primary: muted, on the primary's pid.
@@ -290,11 +290,15 @@ impl<'a> Supervisor<'a> {
         let mut env = self.service_env(&self.slots[i].cfg, generation);
         env.push(("BALLBOT_HOT_STANDBY_PID".into(), pid.to_string()));
         env.push(("BALLBOT_HOT_STANDBY_OF".into(), of.to_string()));
+        if self.slots[i].cfg.standby == Standby::Spare {
+            env.push(("BALLBOT_HOT_STANDBY_SPARE".into(), "1".into()));
+        }
         let slot = &mut self.slots[i];
         let m = launch::spawn(&slot.cfg, &slot.bin, &env, &self.logs, generation)?;
         tracing::info!(
-            "started {}'s hot standby (pid {}, generation {generation}) for its primary (pid {pid}, generation {of})",
+            "started {}'s {} (pid {}, generation {generation}) for its primary (pid {pid}, generation {of})",
             slot.cfg.name,
+            slot.cfg.standby.as_str(),
             m.pid()
         );
         slot.standby = Some(m);
@@ -343,12 +347,13 @@ impl<'a> Supervisor<'a> {
             desc
         };
         tracing::warn!(
-            "{} failed ({desc}): its hot standby (pid {}, generation {}) took over",
+            "{} failed ({desc}): its {} (pid {}, generation {}) took over",
             slot.cfg.name,
+            slot.cfg.standby.as_str(),
             standby.pid(),
             slot.standby_generation
         );
-        slot.last_exit = Some(format!("{desc}; the hot standby took over"));
+        slot.last_exit = Some(format!("{desc}; its {} took over", slot.cfg.standby.as_str()));
         slot.instance = Some(standby);
         slot.generation = slot.standby_generation;
         slot.restarts += 1;
@@ -674,15 +679,18 @@ impl<'a> Supervisor<'a> {
             if let SlotState::Restarting { at } = self.slots[i].state
                 && Instant::now() >= at
             {
-                // Resources of the dead instance are cleaned through the API first.
+                self.slots[i].generation = self.slots[i].next_generation();
+                self.slots[i].restarts += 1;
+                let spawned = self.spawn_slot(i);
+                // The dead instance's resources are removed through the API while the new one
+                // starts (10-35 ms here: off the critical path). Its ports keep a slot until then;
+                // the catalogue gives every topic room for two publishers.
                 let t0 = Instant::now();
                 match self.domain.cleanup_dead_nodes() {
                     Ok(n) => tracing::debug!("cleaned {n} dead node(s) in {:?}", t0.elapsed()),
                     Err(e) => tracing::warn!("cleaning dead nodes: {e}"),
                 }
-                self.slots[i].generation = self.slots[i].next_generation();
-                self.slots[i].restarts += 1;
-                if let Err(e) = self.spawn_slot(i) {
+                if let Err(e) = spawned {
                     let name = self.slots[i].cfg.name.clone();
                     self.failures.push((name.clone(), e.to_string()));
                     self.slots[i].state = SlotState::Failed(e.to_string());

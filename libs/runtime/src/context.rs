@@ -147,6 +147,7 @@ fn hot_standby_from_env(mode: ClockMode) -> Result<Option<HotStandbyOf>> {
             Ok(Some(HotStandbyOf {
                 primary_pid: pid,
                 primary_generation: g,
+                spare: std::env::var("BALLBOT_HOT_STANDBY_SPARE").is_ok_and(|v| v == "1"),
             }))
         }
         (Some(pid), Some(_)) => Err(Error::Setting(format!(
@@ -568,6 +569,9 @@ impl Context {
             health_state::STARTING
         });
         cycler.health.maybe_publish(0, true)?;
+        if cycler.swap.hot.as_ref().is_some_and(|h| h.of.spare) && !self.wait_as_spare(&mut cycler)? {
+            return Ok(RunOutcome::Shutdown);
+        }
         let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);
         let outcome = match self.mode {
             ClockMode::Realtime => self.run_realtime(&spec, period_ticks, &mut cycler, &mut body),
@@ -579,6 +583,24 @@ impl Context {
         cycler.health.set_state(health_state::STOPPING);
         let _ = cycler.health.maybe_publish(0, true);
         outcome
+    }
+
+    /// A pre-started spare: ports open, no loop, blocked on its primary's pidfd (health at 10 Hz)
+    /// until the primary is gone; then it runs as a fresh instance. False on shutdown.
+    fn wait_as_spare(&self, cyc: &mut Cycler) -> Result<bool> {
+        loop {
+            if self.shutdown.requested() {
+                return Ok(false);
+            }
+            let gone = cyc.swap.hot.as_ref().is_none_or(|h| h.watch.wait(100));
+            if gone {
+                let of = cyc.swap.hot.take().map(|h| h.of);
+                cyc.swap.mute.set(false);
+                tracing::warn!("spare: primary {of:?} is gone, taking over as a fresh instance");
+                return Ok(true);
+            }
+            cyc.health.maybe_publish(0, false)?;
+        }
     }
 
     /// Lockstep participants: how many participants the clock master has dropped so far (a run

@@ -30,6 +30,9 @@ pub const STANDBY_SYNC_GENERATION: u32 = u32::MAX;
 pub struct HotStandbyOf {
     pub primary_pid: i32,
     pub primary_generation: u32,
+    /// A pre-started spare (`BALLBOT_HOT_STANDBY_SPARE=1`): blocks on the pidfd before its loop
+    /// and starts from its own fresh state, as a cold restart would, minus the start-up.
+    pub spare: bool,
 }
 
 /// A pidfd of the primary: readable once the process has exited (even before it is reaped, so a
@@ -59,14 +62,19 @@ impl PrimaryWatch {
 
     /// Has the primary exited? One poll(2) with a zero timeout.
     pub fn gone(&self) -> bool {
+        self.wait(0)
+    }
+
+    /// Waits up to `timeout_ms` for the primary to exit; whether it has.
+    pub fn wait(&self, timeout_ms: i32) -> bool {
         let Some(fd) = &self.fd else { return true };
         let mut p = libc::pollfd {
             fd: std::os::fd::AsRawFd::as_raw_fd(fd),
             events: libc::POLLIN,
             revents: 0,
         };
-        // SAFETY: one valid pollfd, zero timeout.
-        let n = unsafe { libc::poll(&mut p, 1, 0) };
+        // SAFETY: one valid pollfd.
+        let n = unsafe { libc::poll(&mut p, 1, timeout_ms) };
         n > 0 && p.revents != 0
     }
 }
