@@ -36,10 +36,30 @@ pub struct HotStandbyOf {
 }
 
 /// A pidfd of the primary: readable once the process has exited (even before it is reaped, so a
-/// zombie counts as gone, unlike `kill(pid, 0)`), and immune to the pid being reused.
+/// zombie counts as gone, unlike `kill(pid, 0)`), and immune to the pid being reused. The pidfd
+/// only fires at the end of the process's teardown, 0.7-4.4 ms after a SIGKILL here (unmapping
+/// its shared memory): too late for a 2 ms tick. So the watch also reads the primary's
+/// `/proc/<pid>/stat`, whose flags carry PF_EXITING from the first instant of its exit.
 pub(crate) struct PrimaryWatch {
     /// None: the primary was already gone when the standby started.
     fd: Option<std::os::fd::OwnedFd>,
+    /// `/proc/<pid>/stat`, kept open and re-read in place (no allocation per tick).
+    stat: Option<std::fs::File>,
+}
+
+/// PF_EXITING of the kernel's task flags (include/linux/sched.h): set as the exit begins.
+const PF_EXITING: u64 = 0x4;
+
+/// Whether a `/proc/<pid>/stat` line says the process is exiting (PF_EXITING in its flags, the
+/// 9th field, or state Z / X); None when it cannot be parsed.
+pub(crate) fn stat_says_exiting(stat: &[u8]) -> Option<bool> {
+    // The command name (field 2) is in parentheses and may hold spaces: fields after the last ')'.
+    let close = stat.iter().rposition(|&b| b == b')')?;
+    let rest = std::str::from_utf8(&stat[close + 1..]).ok()?;
+    let mut f = rest.split_ascii_whitespace();
+    let state = f.next()?;
+    let flags: u64 = f.nth(5)?.parse().ok()?;
+    Some(flags & PF_EXITING != 0 || state == "Z" || state == "X")
 }
 
 impl PrimaryWatch {
@@ -49,7 +69,10 @@ impl PrimaryWatch {
         if r < 0 {
             let e = std::io::Error::last_os_error();
             if e.raw_os_error() == Some(libc::ESRCH) {
-                return Ok(Self { fd: None });
+                return Ok(Self {
+                    fd: None,
+                    stat: None,
+                });
             }
             return Err(crate::Error::io(format!(
                 "watching the primary (pid {pid}) with pidfd_open"
@@ -57,12 +80,26 @@ impl PrimaryWatch {
         }
         // SAFETY: a fresh fd that nothing else owns.
         let fd = unsafe { <std::os::fd::OwnedFd as std::os::fd::FromRawFd>::from_raw_fd(r as i32) };
-        Ok(Self { fd: Some(fd) })
+        // Opened after the pidfd: if the pid was reused in between, the pidfd has fired already.
+        let stat = std::fs::File::open(format!("/proc/{pid}/stat")).ok();
+        Ok(Self {
+            fd: Some(fd),
+            stat,
+        })
     }
 
-    /// Has the primary exited? One poll(2) with a zero timeout.
+    /// Has the primary exited, or begun to? One poll(2) with a zero timeout and one pread(2).
     pub fn gone(&self) -> bool {
-        self.wait(0)
+        if self.wait(0) {
+            return true;
+        }
+        let Some(f) = &self.stat else { return false };
+        let mut buf = [0u8; 1024];
+        match std::os::unix::fs::FileExt::read_at(f, &mut buf, 0) {
+            Ok(n) => stat_says_exiting(&buf[..n]).unwrap_or(false),
+            // Reaped between the two looks.
+            Err(_) => true,
+        }
     }
 
     /// Waits up to `timeout_ms` for the primary to exit; whether it has.
@@ -249,5 +286,38 @@ impl SwapPort {
                     );
                 })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stat_line_says_whether_the_process_exits() {
+        // state R, flags 0x400140 (no PF_EXITING); a name with spaces and parentheses.
+        let running = b"4242 (stub (x) y) R 1 4242 4242 0 -1 4194624 10 0 0 0 5 1 0 0 20 0 1 0";
+        assert_eq!(stat_says_exiting(running), Some(false));
+        // The same with PF_EXITING (0x4) set: the exit has begun.
+        let exiting = b"4242 (stub (x) y) R 1 4242 4242 0 -1 4194628 10 0 0 0 5 1 0 0 20 0 1 0";
+        assert_eq!(stat_says_exiting(exiting), Some(true));
+        let zombie = b"4242 (stub) Z 1 4242 4242 0 -1 4194624 10 0 0 0 5 1 0 0 20 0 1 0";
+        assert_eq!(stat_says_exiting(zombie), Some(true));
+        assert_eq!(stat_says_exiting(b"garbage"), None);
+        assert_eq!(stat_says_exiting(b"1 (x) R 1 2"), None);
+    }
+
+    #[test]
+    fn this_process_is_not_exiting_and_a_reaped_child_is_gone() {
+        let me = std::fs::read(format!("/proc/{}/stat", std::process::id())).unwrap();
+        assert_eq!(stat_says_exiting(&me), Some(false));
+        let mut child = std::process::Command::new("sleep").arg("5").spawn().unwrap();
+        let w = PrimaryWatch::open(child.id() as i32).unwrap();
+        assert!(!w.gone());
+        child.kill().unwrap();
+        child.wait().unwrap();
+        assert!(w.gone());
+        // A pid that does not exist: gone from the start.
+        assert!(PrimaryWatch::open(i32::MAX - 1).unwrap().gone());
     }
 }
