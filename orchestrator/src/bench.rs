@@ -91,11 +91,7 @@ fn bench_pipeline(dir: &std::path::Path, standby: &str) -> Result<PathBuf> {
 
 /// Runs the bench's pipeline (with a hot standby for the controller or not) in its own domain
 /// and folder while `f` measures it; stops it by pid and removes the domain.
-fn with_pipeline<R>(
-    tag: &str,
-    standby: &str,
-    f: impl FnOnce(&Domain) -> Result<R>,
-) -> Result<R> {
+fn with_pipeline<R>(tag: &str, standby: &str, f: impl FnOnce(&Domain) -> Result<R>) -> Result<R> {
     let domain_name = format!("rbench{}{tag}", std::process::id());
     let domain = Domain::new(&domain_name).map_err(Error::runtime("the bench's domain"))?;
     let dir = PathBuf::from(format!("target/bench/restart-run{tag}"));
@@ -491,11 +487,8 @@ fn takeover_ticks(
     } else {
         0
     };
-    let new_stamps: std::collections::BTreeSet<i64> = outputs
-        .iter()
-        .filter(|o| o.2 > old)
-        .map(|o| o.0)
-        .collect();
+    let new_stamps: std::collections::BTreeSet<i64> =
+        outputs.iter().filter(|o| o.2 > old).map(|o| o.0).collect();
     let duplicated = outputs
         .iter()
         .filter(|o| o.2 == old && new_stamps.contains(&o.0))

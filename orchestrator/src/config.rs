@@ -663,23 +663,35 @@ rate_hz = 1000
         let ctl = c.service("ctl").unwrap();
         assert_eq!(ctl.standby, Standby::Off);
         assert_eq!(ctl.standby_sync_ticks, DEFAULT_STANDBY_SYNC_TICKS);
-        let on = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = true\nstandby_sync_ticks = 5");
+        let on = OK.replace(
+            "after = [\"plant\"]",
+            "after = [\"plant\"]\nstandby = true\nstandby_sync_ticks = 5",
+        );
         let c = parse(&on).unwrap();
         let ctl = c.service("ctl").unwrap();
         assert_eq!(ctl.standby, Standby::Hot);
         assert_eq!(ctl.standby_sync_ticks, 5);
-        let spare = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = \"spare\"");
+        let spare = OK.replace(
+            "after = [\"plant\"]",
+            "after = [\"plant\"]\nstandby = \"spare\"",
+        );
         assert_eq!(
             parse(&spare).unwrap().service("ctl").unwrap().standby,
             Standby::Spare
         );
-        let bad = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby = \"yes\"");
+        let bad = OK.replace(
+            "after = [\"plant\"]",
+            "after = [\"plant\"]\nstandby = \"yes\"",
+        );
         let e = parse(&bad).unwrap_err().to_string();
         assert!(
             e.contains("p.toml:11: services.ctl.standby") && e.contains("\"spare\", not \"yes\""),
             "{e}"
         );
-        let zero = OK.replace("after = [\"plant\"]", "after = [\"plant\"]\nstandby_sync_ticks = 0");
+        let zero = OK.replace(
+            "after = [\"plant\"]",
+            "after = [\"plant\"]\nstandby_sync_ticks = 0",
+        );
         let e = parse(&zero).unwrap_err().to_string();
         assert!(e.contains("services.ctl.standby_sync_ticks"), "{e}");
         let master = OK.replace("rate_hz = 1000", "rate_hz = 1000\nstandby = true");

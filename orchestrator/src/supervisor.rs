@@ -353,7 +353,10 @@ impl<'a> Supervisor<'a> {
             standby.pid(),
             slot.standby_generation
         );
-        slot.last_exit = Some(format!("{desc}; its {} took over", slot.cfg.standby.as_str()));
+        slot.last_exit = Some(format!(
+            "{desc}; its {} took over",
+            slot.cfg.standby.as_str()
+        ));
         slot.instance = Some(standby);
         slot.generation = slot.standby_generation;
         slot.restarts += 1;
@@ -427,7 +430,10 @@ impl<'a> Supervisor<'a> {
             && !self.swaps.iter().any(|sw| sw.slot == i)
             && let Err(e) = self.spawn_standby(i)
         {
-            tracing::warn!("{}: hot standby failed to start: {e}", self.slots[i].cfg.name);
+            tracing::warn!(
+                "{}: hot standby failed to start: {e}",
+                self.slots[i].cfg.name
+            );
             let slot = &mut self.slots[i];
             slot.standby_due = Some(now + slot.standby_backoff);
             slot.standby_backoff = (slot.standby_backoff * 2).min(STANDBY_BACKOFF_MAX);
@@ -476,8 +482,7 @@ impl<'a> Supervisor<'a> {
                 let slot = &mut self.slots[i];
                 if h.header.generation == slot.generation {
                     slot.last_health = Some((Instant::now(), h));
-                } else if slot.standby.is_some() && h.header.generation == slot.standby_generation
-                {
+                } else if slot.standby.is_some() && h.header.generation == slot.standby_generation {
                     slot.standby_health = Some(Instant::now());
                 }
                 for sw in self

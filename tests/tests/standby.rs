@@ -128,14 +128,18 @@ fn a_killed_balancer_is_replaced_by_its_hot_standby_within_a_tick() {
     );
     // Nothing published by the standby before the primary was gone.
     assert!(
-        t.iter().all(|x| x.1 != promoted || x.0 > last_old - 2_000_000),
+        t.iter()
+            .all(|x| x.1 != promoted || x.0 > last_old - 2_000_000),
         "the standby published while muted"
     );
     // The lean moves by at most 0.2 deg over the second after the kill.
     let l = leans(&rec);
     let before = max_lean(&l, first_new - 1_000_000_000, first_new);
     let after = max_lean(&l, first_new, first_new + 1_000_000_000);
-    assert!(before.is_finite() && after.is_finite(), "no lean around the kill");
+    assert!(
+        before.is_finite() && after.is_finite(),
+        "no lean around the kill"
+    );
     assert!(
         after - before <= 0.2,
         "lean excursion {:.3} deg (max {after:.3} after vs {before:.3} before)",

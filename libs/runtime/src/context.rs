@@ -563,13 +563,17 @@ impl Context {
             last_stepped_stamp: None,
             since_sync: 0,
         };
-        cycler.health.set_state(if self.standby || self.hot_standby.is_some() {
-            health_state::STANDBY
-        } else {
-            health_state::STARTING
-        });
+        cycler
+            .health
+            .set_state(if self.standby || self.hot_standby.is_some() {
+                health_state::STANDBY
+            } else {
+                health_state::STARTING
+            });
         cycler.health.maybe_publish(0, true)?;
-        if cycler.swap.hot.as_ref().is_some_and(|h| h.of.spare) && !self.wait_as_spare(&mut cycler)? {
+        if cycler.swap.hot.as_ref().is_some_and(|h| h.of.spare)
+            && !self.wait_as_spare(&mut cycler)?
+        {
             return Ok(RunOutcome::Shutdown);
         }
         let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);

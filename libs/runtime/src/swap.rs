@@ -82,10 +82,7 @@ impl PrimaryWatch {
         let fd = unsafe { <std::os::fd::OwnedFd as std::os::fd::FromRawFd>::from_raw_fd(r as i32) };
         // Opened after the pidfd: if the pid was reused in between, the pidfd has fired already.
         let stat = std::fs::File::open(format!("/proc/{pid}/stat")).ok();
-        Ok(Self {
-            fd: Some(fd),
-            stat,
-        })
+        Ok(Self { fd: Some(fd), stat })
     }
 
     /// Has the primary exited, or begun to? One poll(2) with a zero timeout and one pread(2).
@@ -270,21 +267,16 @@ impl SwapPort {
         // a memset of the rest, not three passes over 64 KiB through the stack.
         // SAFETY: every field but the header is written below (the unused tail zeroed).
         unsafe {
-            self.handover_pub
-                .publish_in_place(last_tick_stamp_ns, |m| {
-                    let p = m.as_mut_ptr();
-                    std::ptr::addr_of_mut!((*p).last_tick_stamp_ns).write(last_tick_stamp_ns);
-                    std::ptr::addr_of_mut!((*p).from_generation).write(from_generation);
-                    std::ptr::addr_of_mut!((*p).to_generation).write(to_generation);
-                    std::ptr::addr_of_mut!((*p).len).write(bytes.len() as u32);
-                    let state = std::ptr::addr_of_mut!((*p).state) as *mut u8;
-                    std::ptr::copy_nonoverlapping(bytes.as_ptr(), state, bytes.len());
-                    std::ptr::write_bytes(
-                        state.add(bytes.len()),
-                        0,
-                        HANDOVER_CAPACITY - bytes.len(),
-                    );
-                })
+            self.handover_pub.publish_in_place(last_tick_stamp_ns, |m| {
+                let p = m.as_mut_ptr();
+                std::ptr::addr_of_mut!((*p).last_tick_stamp_ns).write(last_tick_stamp_ns);
+                std::ptr::addr_of_mut!((*p).from_generation).write(from_generation);
+                std::ptr::addr_of_mut!((*p).to_generation).write(to_generation);
+                std::ptr::addr_of_mut!((*p).len).write(bytes.len() as u32);
+                let state = std::ptr::addr_of_mut!((*p).state) as *mut u8;
+                std::ptr::copy_nonoverlapping(bytes.as_ptr(), state, bytes.len());
+                std::ptr::write_bytes(state.add(bytes.len()), 0, HANDOVER_CAPACITY - bytes.len());
+            })
         }
     }
 }
@@ -311,7 +303,10 @@ mod tests {
     fn this_process_is_not_exiting_and_a_reaped_child_is_gone() {
         let me = std::fs::read(format!("/proc/{}/stat", std::process::id())).unwrap();
         assert_eq!(stat_says_exiting(&me), Some(false));
-        let mut child = std::process::Command::new("sleep").arg("5").spawn().unwrap();
+        let mut child = std::process::Command::new("sleep")
+            .arg("5")
+            .spawn()
+            .unwrap();
         let w = PrimaryWatch::open(child.id() as i32).unwrap();
         assert!(!w.gone());
         child.kill().unwrap();
