@@ -118,6 +118,20 @@ pub fn adoptable_services(domain: &Domain, cfg: &PipelineConfig) -> Result<Vec<(
             "they are not services of this pipeline, so they cannot be adopted; stop that pipeline or pick another --domain",
         ));
     }
+    // Only what an orchestrator started (it tells each instance so in its environment): a
+    // process started by hand under a service's name is not ours to adopt.
+    let by_hand: Vec<(String, i32)> = alive
+        .iter()
+        .filter(|(_, pid)| !started_by_an_orchestrator(*pid, domain.name()))
+        .cloned()
+        .collect();
+    if !by_hand.is_empty() {
+        return Err(in_use(
+            domain,
+            &by_hand,
+            "no orchestrator started them, so they cannot be adopted; stop them or pick another --domain",
+        ));
+    }
     if cfg.mode != Mode::Realtime {
         return Err(in_use(
             domain,
@@ -126,6 +140,17 @@ pub fn adoptable_services(domain: &Domain, cfg: &PipelineConfig) -> Result<Vec<(
         ));
     }
     Ok(alive)
+}
+
+/// Whether process `pid` was started by an orchestrator on `domain` (its environment says
+/// `BALLBOT_SUPERVISED=1` and `BALLBOT_DOMAIN=<domain>`).
+fn started_by_an_orchestrator(pid: i32, domain: &str) -> bool {
+    let Ok(env) = std::fs::read(format!("/proc/{pid}/environ")) else {
+        return false;
+    };
+    let vars: Vec<&[u8]> = env.split(|b| *b == 0).collect();
+    let domain_var = format!("BALLBOT_DOMAIN={domain}");
+    vars.contains(&&b"BALLBOT_SUPERVISED=1"[..]) && vars.contains(&domain_var.as_bytes())
 }
 
 fn live_nodes(domain: &Domain) -> Result<Vec<(String, i32)>> {
