@@ -82,9 +82,11 @@ fn a_killed_simulator_resumes_the_world_where_it_was() {
     // ... and the new simulator's world starts where the old one ended: no teleport (the chair
     // moves at most 0.2 m/s for the outage, well under 0.1 m).
     let jump = (first.2 - last.2).hypot(first.3 - last.3);
+    // The chair rolls on (at most ~0.25 m/s) while the sim is down: that much, and no teleport.
+    let outage_s = (first.0 - last.0) * 1e-9;
     assert!(
-        jump < 0.1,
-        "the chair jumped {jump:.3} m across the restart: {last:?} -> {first:?}"
+        jump < 0.05 + 0.25 * outage_s,
+        "the chair jumped {jump:.3} m across a {outage_s:.3} s restart: {last:?} -> {first:?}"
     );
     // The checkpoint is gone with the pipeline.
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
@@ -134,9 +136,11 @@ fn a_killed_orchestrator_leaves_the_chair_at_rest_and_its_successor_adopts_the_s
             .is_some_and(|a| a.len() >= 7 && a.iter().all(|s| s["state"] == "running"))
     };
     let orch = d.spawn_orchestrator(&args, &s.0.join("orch.log"));
-    let before = pids(&d.wait_status(Duration::from_secs(30), all_running));
+    d.wait_status(Duration::from_secs(30), all_running);
     // The profile drives the chair at 0.2 m/s from its second 2: kill the supervisor while it rolls.
     std::thread::sleep(Duration::from_secs(7));
+    // The instances at the kill (a loaded machine may have restarted one since the start).
+    let before = pids(&d.wait_status(Duration::from_secs(10), all_running));
     d.signal(orch, libc::SIGKILL);
     assert!(d.wait(orch, Duration::from_secs(5)).is_some());
     // Unsupervised past the pusher's 1 s grace: the chair is brought to rest and held.
