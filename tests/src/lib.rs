@@ -222,62 +222,14 @@ impl TestDomain {
     }
 
     /// SIGKILLs every process still alive on the domain but this one: services an orchestrator
-    /// this test killed left running (they are not our children). By pid, through a pidfd.
+    /// this test killed left running (they are not our children). By pid, through pidfds.
     pub fn kill_orphans(&self) {
-        let d = self.domain();
-        let _ = d.cleanup_dead_nodes();
-        let Ok(alive) = d.alive_nodes() else {
-            return;
-        };
-        for (_, pid) in alive {
-            if pid as u32 == std::process::id() {
-                continue;
-            }
-            // SAFETY: pidfd_open / pidfd_send_signal on a pid the domain lists; the pidfd makes
-            // sure the signal reaches that process and no later one with its pid.
-            unsafe {
-                let fd = libc::syscall(libc::SYS_pidfd_open, pid, 0);
-                if fd >= 0 {
-                    libc::syscall(
-                        libc::SYS_pidfd_send_signal,
-                        fd as i32,
-                        libc::SIGKILL,
-                        std::ptr::null::<libc::siginfo_t>(),
-                        0,
-                    );
-                    libc::close(fd as i32);
-                }
-            }
-        }
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_secs(3)
-            && d.alive_nodes()
-                .is_ok_and(|a| a.iter().any(|(_, p)| *p as u32 != std::process::id()))
-        {
-            std::thread::sleep(Duration::from_millis(20));
-            let _ = d.cleanup_dead_nodes();
-        }
+        orchestrator::launch::kill_orphans(&self.domain());
     }
 
     /// Files of this domain still present in /dev/shm or /tmp/iceoryx2.
     pub fn leftovers(&self) -> Vec<PathBuf> {
-        let prefix = format!("bb_{}_", self.name);
-        let mut out = Vec::new();
-        let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
-        while let Some(dir) = stack.pop() {
-            let Ok(rd) = std::fs::read_dir(&dir) else {
-                continue;
-            };
-            for e in rd.flatten() {
-                let p = e.path();
-                if p.is_dir() {
-                    stack.push(p);
-                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
-                    out.push(p);
-                }
-            }
-        }
-        out
+        self.domain().leftover_files()
     }
 }
 

@@ -62,6 +62,31 @@ impl Domain {
         format!("bb_{}_", self.name)
     }
 
+    /// Files of this domain still present in /dev/shm or /tmp/iceoryx2 (what a pipeline that
+    /// cleaned up after itself leaves: nothing).
+    pub fn leftover_files(&self) -> Vec<std::path::PathBuf> {
+        let prefix = self.prefix();
+        let mut out = Vec::new();
+        let mut stack = vec![
+            std::path::PathBuf::from("/dev/shm"),
+            std::path::PathBuf::from("/tmp/iceoryx2"),
+        ];
+        while let Some(dir) = stack.pop() {
+            let Ok(rd) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            for e in rd.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    out.push(p);
+                }
+            }
+        }
+        out
+    }
+
     pub fn iceoryx_config(&self) -> &Config {
         &self.config
     }
