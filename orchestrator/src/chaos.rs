@@ -31,6 +31,8 @@ use std::time::{Duration, Instant};
 pub const FALL_LEAN_DEG: f64 = 15.0;
 /// The planner's speed limit plus 10 %: the chair speed target.
 pub const CHAIR_SPEED_LIMIT_MPS: f64 = 0.44;
+/// How often the supervisor's status is asked for while a fault is open, s.
+const STATUS_POLL_S: f64 = 0.01;
 /// A jump of the chair's truth pose larger than this between two 10 ms samples is a world reset.
 const WORLD_RESET_JUMP_M: f64 = 0.1;
 /// The lab scenario's two ends (config/maps/lab.toml), map frame: the chair drives between them.
@@ -204,7 +206,7 @@ struct Observed {
 struct FaultResult {
     at_s: f64,
     target: String,
-    kind: &'static str,
+    kind: Option<FaultKind>,
     old_pid: Option<u32>,
     injected: bool,
     detection_ms: Option<f64>,
@@ -225,6 +227,8 @@ struct Phase {
     leftover_files: usize,
     /// Processes still alive on the domain after its orchestrator stopped.
     orphans: usize,
+    /// When the supervisor's status was last asked for [s].
+    last_status_s: f64,
     adoption_s: Option<f64>,
 }
 
@@ -369,6 +373,7 @@ fn run_phase(
         faults: Vec::new(),
         leftover_files: 0,
         orphans: 0,
+        last_status_s: f64::NEG_INFINITY,
         adoption_s: None,
     };
     let mut probe = Probe::open(&domain, services, shutdown)?;
@@ -407,7 +412,7 @@ fn run_phase(
         if next_fault < plan.len() && now >= plan[next_fault].at_s {
             let f = &plan[next_fault];
             let r = inject(&mut phase, f, &running, now);
-            if r.kind == "sigkill" && f.kind == FaultKind::KillOrchestrator && r.injected {
+            if f.kind == FaultKind::KillOrchestrator && r.injected {
                 pending_successor = Some(now + 0.1);
             }
             phase.faults.push(r);
@@ -442,7 +447,7 @@ fn run_phase(
         phase.orphans = orphans;
         let _ = domain.remove_all();
     }
-    phase.leftover_files = leftover_files(domain_name).len();
+    phase.leftover_files = domain.leftover_files().len();
     Ok(phase)
 }
 
@@ -526,12 +531,9 @@ fn inject(phase: &mut Phase, f: &Fault, running: &Running, now: f64) -> FaultRes
     let mut r = FaultResult {
         at_s: now,
         target: f.target.clone(),
-        kind: f.kind.as_str(),
+        kind: Some(f.kind),
         ..Default::default()
     };
-    if f.kind == FaultKind::Hang {
-        r.kind = "sigstop";
-    }
     let pid = if f.kind == FaultKind::KillOrchestrator {
         // The one supervising now: the latest successor, else the first.
         Some(phase.successors.last().unwrap_or(&phase.orchestrator).id())
@@ -569,8 +571,15 @@ fn follow_faults(phase: &mut Phase, running: &Running, now: f64) {
     if open.is_empty() {
         return;
     }
+    // Every 10 ms, not every 2 ms loop: each request opens a node, and the harness must not load
+    // the machine whose recovery it measures. Restarts are seen from health in between.
     let status_started = Instant::now();
-    let status = status_of(&phase.domain);
+    let status = if now - phase.last_status_s >= STATUS_POLL_S {
+        phase.last_status_s = now;
+        status_of(&phase.domain)
+    } else {
+        None
+    };
     // When the answer came: the supervisor had noticed by then.
     let answered = now + status_started.elapsed().as_secs_f64();
     for k in open {
@@ -648,27 +657,6 @@ fn stop_orchestrators(phase: &mut Phase) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// Files of domain `name` still in /dev/shm or /tmp/iceoryx2.
-pub fn leftover_files(name: &str) -> Vec<PathBuf> {
-    let prefix = format!("bb_{name}_");
-    let mut out = Vec::new();
-    let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
-    while let Some(dir) = stack.pop() {
-        let Ok(rd) = std::fs::read_dir(&dir) else {
-            continue;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
-                out.push(p);
-            }
-        }
-    }
-    out
 }
 
 fn max_in(series: &[(f64, f64)], from: f64, to: f64) -> f64 {
@@ -756,7 +744,7 @@ fn evaluate(opts: &ChaosOptions, base: &Phase, chaos: &Phase) -> Result<Value> {
         per_fault.push(json!({
             "at_s": f.at_s,
             "service": f.target,
-            "signal": f.kind,
+            "signal": f.kind.map(FaultKind::as_str),
             "pid": f.old_pid,
             "injected": f.injected,
             "detection_ms": f.detection_ms,
@@ -783,7 +771,7 @@ fn evaluate(opts: &ChaosOptions, base: &Phase, chaos: &Phase) -> Result<Value> {
     let restart_ms: Vec<f64> = chaos
         .faults
         .iter()
-        .filter(|f| f.kind == "sigkill" && f.target != "orchestrator")
+        .filter(|f| f.kind == Some(FaultKind::Kill))
         .filter_map(|f| f.restart_ms)
         .collect();
     let detection_ms: Vec<f64> = chaos.faults.iter().filter_map(|f| f.detection_ms).collect();
@@ -889,8 +877,8 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
         );
     }
     s += "\nDefinitions: lean = body lean (truth), a fall above 15 deg; detection = the supervisor's \
-          status no longer reports the faulted pid as running (asked while a fault is open; the time \
-          its answer came, so an upper bound); back = the first health message of the new instance (sent on its first \
+          status no longer reports the faulted pid as running (asked every 10 ms while a fault is open; \
+          the time its answer came, so an upper bound); back = the first health message of the new instance (sent on its first \
           loop); recovery = until the service is back and, for the rest of the fault's window, the \
           lean is within the unperturbed run's maximum and the chair within 0.44 m/s; a world reset = \
           a jump of the chair's truth pose over 0.1 m between 10 ms samples. Plot: `timeline.png`.\n";

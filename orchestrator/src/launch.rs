@@ -253,6 +253,14 @@ pub struct LogSink {
     pub echo: bool,
 }
 
+impl LogSink {
+    /// The log file of `service` (its instances append to it, and so does the service itself
+    /// once its stderr pipe is gone).
+    pub fn path_of(&self, service: &str) -> PathBuf {
+        self.dir.join(format!("{service}.log"))
+    }
+}
+
 fn forward(
     name: String,
     stream: impl std::io::Read + Send + 'static,
@@ -291,7 +299,7 @@ pub fn spawn(
     generation: u32,
 ) -> Result<Managed> {
     std::fs::create_dir_all(&logs.dir).map_err(Error::io("creating", &logs.dir))?;
-    let log_path = logs.dir.join(format!("{}.log", svc.name));
+    let log_path = logs.path_of(&svc.name);
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)

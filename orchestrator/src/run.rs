@@ -208,9 +208,12 @@ pub fn run(
         echo: opts.echo_logs,
     };
     // A successor never writes over its predecessor's recording.
-    let recording = (!cfg.record.is_empty()).then(|| match adoptable.is_empty() {
-        true => opts.out_dir.join("record.jsonl"),
-        false => free_recording_path(&opts.out_dir),
+    let recording = (!cfg.record.is_empty()).then(|| {
+        if adoptable.is_empty() {
+            opts.out_dir.join("record.jsonl")
+        } else {
+            free_recording_path(&opts.out_dir)
+        }
     });
     // The control channel doubles as the "one orchestrator per domain" lock.
     let control = ControlServer::new(&domain).map_err(Error::runtime(format!(

@@ -95,6 +95,17 @@ pub struct Slot {
 
 impl Slot {
     /// A generation no instance of this service has had.
+    /// Drops the restarts older than the intensity window.
+    fn forget_restarts_before(&mut self, now: Instant, window: Duration) {
+        while self
+            .restart_times
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > window)
+        {
+            self.restart_times.pop_front();
+        }
+    }
+
     fn next_generation(&mut self) -> u32 {
         self.max_generation += 1;
         self.max_generation
@@ -293,7 +304,7 @@ impl<'a> Supervisor<'a> {
         env.push(("BALLBOT_SUPERVISED".into(), "1".into()));
         env.push((
             runtime::logging::LOG_FILE_ENV.into(),
-            std::path::absolute(self.logs.dir.join(format!("{}.log", svc.name)))
+            std::path::absolute(self.logs.path_of(&svc.name))
                 .unwrap_or_default()
                 .display()
                 .to_string(),
@@ -360,13 +371,7 @@ impl<'a> Supervisor<'a> {
         let policy = self.slots[i].cfg.policy.clone();
         let window = Duration::from_secs_f64(policy.restart_window_s);
         let slot = &mut self.slots[i];
-        while slot
-            .restart_times
-            .front()
-            .is_some_and(|t| now.duration_since(*t) > window)
-        {
-            slot.restart_times.pop_front();
-        }
+        slot.forget_restarts_before(now, window);
         if slot.restart_times.len() as u32 >= policy.max_restarts {
             return false;
         }
@@ -552,6 +557,7 @@ impl<'a> Supervisor<'a> {
                 std::cmp::Reverse(h.map(|h| (h.state == health_state::RUNNING, h.header.stamp_ns)))
             });
             self.slots[i].generation = max_gen + 1;
+            self.slots[i].max_generation = self.slots[i].max_generation.max(max_gen + 1);
             for (k, (pid, h)) in mine.into_iter().enumerate() {
                 let generation = h.map_or(max_gen + 1, |h| h.header.generation);
                 let m = match Managed::adopt(&name, pid, generation) {
@@ -561,7 +567,6 @@ impl<'a> Supervisor<'a> {
                         continue;
                     }
                 };
-                self.slots[i].max_generation = self.slots[i].max_generation.max(max_gen + 1);
                 if k > 0 {
                     let is_standby = h.is_some_and(|h| h.state == health_state::STANDBY);
                     if k == 1 && is_standby && self.wants_standby(&self.slots[i].cfg) {
@@ -720,13 +725,7 @@ impl<'a> Supervisor<'a> {
         let now = Instant::now();
         let window = Duration::from_secs_f64(policy.restart_window_s);
         let slot = &mut self.slots[i];
-        while slot
-            .restart_times
-            .front()
-            .is_some_and(|t| now.duration_since(*t) > window)
-        {
-            slot.restart_times.pop_front();
-        }
+        slot.forget_restarts_before(now, window);
         if slot.restart_times.len() as u32 >= policy.max_restarts {
             let why = format!(
                 "'{name}' exceeded its restart intensity ({} restarts within {:.1} s); last failure: {desc}",
