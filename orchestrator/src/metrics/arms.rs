@@ -194,11 +194,16 @@ pub fn wrench_figures(rec: &Recording) -> Option<(f64, f64)> {
     Some(((sum_sq / nf).sqrt(), bias))
 }
 
-/// Adds the wrench figures to a pushing run's metrics (NaN when the topics were not recorded).
+/// Adds the wrench figures to a pushing run's metrics: absent when the experiment did not record
+/// both topics (a choice of the experiment file, not a failure of the run), NaN (a failed
+/// figure) when they were recorded but no sample could be compared.
 pub fn insert_wrench_figures(
     rec: &Recording,
     metrics: &mut std::collections::BTreeMap<String, f64>,
 ) {
+    if rec.topic("chair/handle_wrench").is_empty() || rec.topic("truth/robot").is_empty() {
+        return;
+    }
     let (rms, bias) = wrench_figures(rec).unwrap_or((f64::NAN, f64::NAN));
     metrics.insert("wrench_rms_err_n".into(), rms);
     metrics.insert("wrench_bias_n".into(), bias);
@@ -255,5 +260,23 @@ mod tests {
         assert!((rms - 0.5).abs() < 1e-6, "{rms}");
         assert!((bias - 0.5).abs() < 1e-6, "{bias}");
         assert!(wrench_figures(&Recording::default()).is_none());
+        let mut m = std::collections::BTreeMap::new();
+        insert_wrench_figures(&rec, &mut m);
+        assert!((m["wrench_rms_err_n"] - 0.5).abs() < 1e-6, "{m:?}");
+    }
+
+    /// An experiment that does not record the estimate gets no wrench keys, so its seeds are not
+    /// counted as failed for a figure it never asked for.
+    #[test]
+    fn unrecorded_topics_give_no_keys() {
+        use serde_json::json;
+        let mut rec = Recording::default();
+        rec.topics.insert(
+            "truth/robot".into(),
+            vec![(0.0, json!({"yaw_rad": 0.0, "hand_force_n": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]}))],
+        );
+        let mut m = std::collections::BTreeMap::new();
+        insert_wrench_figures(&rec, &mut m);
+        assert!(m.is_empty(), "{m:?}");
     }
 }
