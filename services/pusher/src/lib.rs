@@ -522,6 +522,7 @@ pub struct FeedbackConfig {
     pub force_loop_lag: [f64; 2],
 }
 
+
 fn default_force_loop_lag() -> [f64; 2] {
     [4.3, 0.8]
 }
@@ -896,6 +897,25 @@ impl Pusher {
         cfg.validate()?;
         self.cfg = cfg;
         Ok(self)
+    }
+
+    /// A restarted controller takes over a chair in motion: the reference (rate-limited, smooth
+    /// and model) starts at the measured velocity, so the command is approached from there. From
+    /// rest, a restart under a chair rolling at 0.4 m/s braked it towards zero and then pushed
+    /// it back up, and the robot's lean swung with it. Non-finite measurements are ignored.
+    pub fn start_at(&mut self, measured: ChairVelocity) {
+        let r = &self.cfg.reference;
+        if !(measured.v_mps.is_finite() && measured.omega_radps.is_finite()) {
+            return;
+        }
+        let v = measured.v_mps.clamp(-r.max_speed_mps, r.max_speed_mps);
+        let w = measured
+            .omega_radps
+            .clamp(-r.max_yaw_rate_radps, r.max_yaw_rate_radps);
+        self.reference = ChairVelocity::new(v, w);
+        self.smooth_reference = [[v, 0.0], [w, 0.0]];
+        self.model_reference = self.reference;
+        self.model_reference_rate = [0.0; 2];
     }
 
     /// Current reference velocity.
@@ -1573,6 +1593,39 @@ mod tests {
             let max_lean = improved.iter().map(|s| s.2.abs()).fold(0.0, f64::max);
             assert!(max_lean <= 10f64.to_radians() + 1e-12);
         }
+    }
+
+    /// A restarted controller under a chair rolling at the commanded 0.4 m/s keeps pushing it;
+    /// one started from rest brakes it (its reference ramps up from zero).
+    #[test]
+    fn a_restart_starts_the_reference_at_the_measured_velocity() {
+        let cfg = PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                extra_forward_mass_kg: 90.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let rolling = ChairVelocity::new(0.4, 0.1);
+        let input = PusherInput {
+            command: Some(rolling),
+            measured: Some(rolling),
+            phi: loaded_phi(),
+            ..Default::default()
+        };
+        let mut from_rest = Pusher::new(cfg).unwrap();
+        let mut resumed = Pusher::new(cfg).unwrap();
+        resumed.start_at(ChairVelocity::new(f64::NAN, 0.0));
+        assert_eq!(resumed, from_rest, "a NaN measurement is ignored");
+        resumed.start_at(rolling);
+        let (a, b) = (from_rest.step(&input).unwrap(), resumed.step(&input).unwrap());
+        assert!(a.reference.v_mps < 0.05, "{:?}", a.reference);
+        assert!((b.reference.v_mps - 0.4).abs() < 1e-9, "{:?}", b.reference);
+        assert!((b.reference.omega_radps - 0.1).abs() < 1e-9, "{:?}", b.reference);
+        // From rest the feedback pulls the rolling chair back; resumed, it pushes it on.
+        assert!(a.demanded.force_x_n < 0.0, "{:?}", a.demanded);
+        assert!(b.demanded.force_x_n > 0.0, "{:?}", b.demanded);
     }
 
     #[test]

@@ -416,6 +416,9 @@ impl Supervision {
 /// The pusher service.
 pub struct PusherNode {
     pub live: PusherLive,
+    /// A restarted instance (generation > 0) without a predecessor's snapshot: its reference
+    /// starts at the chair's measured velocity on the first odometry (`Pusher::start_at`).
+    bumpless_start: bool,
     rate_hz: f64,
     node_cfg: NodeConfig,
     cmd_in: Input<VelocityCommand>,
@@ -593,6 +596,7 @@ impl nodekit::Node for PusherNode {
         let timeout = Duration::from_secs_f64(cfg.reference.command_timeout_s);
         let odometry_age = Duration::from_millis(node_cfg.odometry_max_age_ms);
         let node = Self {
+            bumpless_start: ctx.generation() > 0,
             cmd_in: ctx.input(&VELOCITY_COMMAND, timeout)?,
             params_in: ctx.input(
                 &CHAIR_PARAMS,
@@ -652,8 +656,19 @@ impl nodekit::Node for PusherNode {
         let dt_s = tick.dt_s();
         let (command, command_age_s, safety_stop) = self.command(tick)?;
         let odom = self.estimates(tick)?;
-        let live = &self.live;
         let measured = odom.map(|o| ChairVelocity::new(o.v_mps, o.omega_radps));
+        if self.bumpless_start
+            && let Some(m) = measured
+        {
+            self.bumpless_start = false;
+            self.live.pusher.start_at(m);
+            tracing::info!(
+                "restarted: the reference starts at the chair's measured {:.3} m/s, {:.3} rad/s",
+                m.v_mps,
+                m.omega_radps
+            );
+        }
+        let live = &self.live;
         let mut input = PusherInput {
             command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
             command_age_s: command_age_s.max(0.0),
@@ -701,7 +716,10 @@ impl nodekit::Node for PusherNode {
     }
 
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
-        self.live.restore(snapshot)
+        self.live.restore(snapshot)?;
+        // The predecessor's reference is better than a measurement.
+        self.bumpless_start = false;
+        Ok(())
     }
 }
 
