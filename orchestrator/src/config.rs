@@ -503,14 +503,15 @@ fn parse_standby(
             }
         },
     };
-    if standby != Standby::Off && name == clock_master {
+    // A spare of the world is fine: it does nothing until the primary is gone, then resumes
+    // the world's checkpoint. A hot standby would be a second world running beside the first.
+    if standby == Standby::Hot && name == clock_master {
         let span = s.standby.as_ref().and_then(|v| span_or(v.span()));
         return Err(at.err(
             span,
             &key,
             format!(
-                "'{name}' is the clock master, the world: it cannot have a {} (a second world would not stay in step; a restarted simulator resumes from its checkpoint)",
-                standby.as_str()
+                "'{name}' is the clock master, the world: it cannot have a hot standby (a second world would not stay in step); use standby = \"spare\", which resumes the world's checkpoint when it takes over"
             ),
         ));
     }
@@ -689,7 +690,7 @@ rate_hz = 1000
     }
 
     #[test]
-    fn standby_is_a_bool_off_by_default_and_refused_for_the_clock_master() {
+    fn standby_is_a_bool_off_by_default_and_hot_is_refused_for_the_clock_master() {
         let c = parse(OK).unwrap();
         let ctl = c.service("ctl").unwrap();
         assert_eq!(ctl.standby, Standby::Off);
@@ -730,6 +731,12 @@ rate_hz = 1000
         assert!(
             e.contains("services.plant.standby") && e.contains("clock master"),
             "{e}"
+        );
+        // ... but a spare of the world is allowed: it resumes the checkpoint when it takes over.
+        let master_spare = OK.replace("rate_hz = 1000", "rate_hz = 1000\nstandby = \"spare\"");
+        assert_eq!(
+            parse(&master_spare).unwrap().service("plant").unwrap().standby,
+            Standby::Spare
         );
     }
 

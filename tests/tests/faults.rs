@@ -22,12 +22,36 @@ fn chair_track(rec: &str) -> Vec<(f64, u64, f64, f64)> {
 
 #[test]
 fn a_killed_simulator_resumes_the_world_where_it_was() {
-    let mut d = TestDomain::new("simkill");
-    let s = Scratch::new("simkill");
+    sim_kill("simkill", "config/pipelines/push.toml", false);
+}
+
+/// The same with a pre-started spare of the simulator (`standby = "spare"`, as the main job has
+/// it): the spare, not a new process, takes over, and it resumes the world of its takeover, not
+/// the one of its start 8 s earlier.
+#[test]
+fn a_killed_simulator_is_replaced_by_its_spare_where_the_world_was() {
+    let s = Scratch::new("simspare-cfg");
+    let src = std::fs::read_to_string("config/pipelines/push.toml").expect("push.toml");
+    let with_spare = src.replacen(
+        "[services.sim]\n",
+        "[services.sim]\nstandby = \"spare\"\n",
+        1,
+    );
+    assert_ne!(src, with_spare);
+    let file = s.0.join("push-sim-spare.toml");
+    std::fs::write(&file, with_spare).expect("pipeline");
+    sim_kill("simspare", &file.to_string_lossy(), true);
+}
+
+/// Kills the simulator of a real-time push run 8 s in (the chair rolling) and checks that the
+/// world continues where it was; with `spare`, that the pre-started spare took over.
+fn sim_kill(name: &str, pipeline: &str, spare: bool) {
+    let mut d = TestDomain::new(name);
+    let s = Scratch::new(name);
     let orch = d.spawn_orchestrator(
         &[
             "run",
-            "config/pipelines/push.toml",
+            pipeline,
             "--realtime",
             "--duration",
             "16",
@@ -38,22 +62,32 @@ fn a_killed_simulator_resumes_the_world_where_it_was() {
         &s.0.join("orch.log"),
     );
     let st = d.wait_status(Duration::from_secs(30), |st| {
-        st["services"]
-            .as_array()
-            .is_some_and(|a| a.len() >= 7 && a.iter().all(|s| s["state"] == "running"))
+        st["services"].as_array().is_some_and(|a| {
+            a.len() >= 7
+                && a.iter().all(|s| s["state"] == "running")
+                && (!spare || service(st, "sim")["standby_pid"].as_u64().is_some_and(|p| p > 0))
+        })
     });
     let sim_pid = service(&st, "sim")["pid"].as_u64().unwrap_or(0);
     assert!(sim_pid > 0, "{st}");
+    let spare_pid = service(&st, "sim")["standby_pid"].as_u64().unwrap_or(0);
     // The step-empty profile drives the chair forward from 2 s: kill the sim while it rolls.
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(8) {
         std::thread::sleep(Duration::from_millis(100));
     }
     unsafe { libc::kill(sim_pid as i32, libc::SIGKILL) };
-    d.wait_status(Duration::from_secs(10), |st| {
+    let after_kill = d.wait_status(Duration::from_secs(10), |st| {
         let c = service(st, "sim");
         c["restarts"] == 1 && c["state"] == "running"
     });
+    if spare {
+        assert_eq!(
+            service(&after_kill, "sim")["pid"].as_u64(),
+            Some(spare_pid),
+            "the spare (pid {spare_pid}) did not take over: {after_kill}"
+        );
+    }
     let status = d.wait(orch, Duration::from_secs(60));
     let log = std::fs::read_to_string(s.0.join("orch.log")).unwrap_or_default();
     assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
@@ -62,6 +96,12 @@ fn a_killed_simulator_resumes_the_world_where_it_was() {
         sim_log.contains("resumed the world from the checkpoint"),
         "sim log:\n{sim_log}"
     );
+    if spare {
+        assert!(
+            sim_log.contains("spare: primary"),
+            "no spare takeover in the sim log:\n{sim_log}"
+        );
+    }
 
     let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
     let track = chair_track(&rec);

@@ -167,6 +167,10 @@ pub trait Node: Sized {
         Ok(())
     }
 
+    /// A pre-started spare takes over: its primary is gone and its loop starts now (default:
+    /// nothing; the simulator resumes the world's checkpoint here).
+    fn took_over(&mut self) {}
+
     /// After the loop ended (a last summary in the log).
     fn stopped(&mut self) {}
 }
@@ -287,6 +291,9 @@ impl<N: Node> Handover for Running<'_, N> {
     }
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
         self.0.restore(snapshot)
+    }
+    fn took_over(&mut self) {
+        self.0.took_over()
     }
 }
 

@@ -84,6 +84,12 @@ impl Checkpoint {
         Ok(c)
     }
 
+    /// Continues the newest writer's sequence (a spare opened the file long before it writes):
+    /// its next write is read as newer than what the dead instance left.
+    pub fn continue_sequence(&mut self) {
+        self.seq = self.newest().map_or(0, |(seq, _)| seq);
+    }
+
     pub fn path(&self) -> &std::path::Path {
         &self.path
     }

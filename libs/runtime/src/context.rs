@@ -380,6 +380,11 @@ impl Context {
     pub fn generation(&self) -> u32 {
         self.generation
     }
+    /// Started as a pre-started spare (`standby = "spare"`): it runs only once its primary is
+    /// gone, and [`Handover::took_over`] tells its state when that was.
+    pub fn is_spare(&self) -> bool {
+        self.hot_standby.as_ref().is_some_and(|h| h.spare)
+    }
     pub fn seed(&self) -> u64 {
         self.seed
     }
@@ -586,10 +591,11 @@ impl Context {
                 health_state::STARTING
             });
         cycler.health.maybe_publish(0, true)?;
-        if cycler.swap.hot.as_ref().is_some_and(|h| h.of.spare)
-            && !self.wait_as_spare(&mut cycler)?
-        {
-            return Ok(RunOutcome::Shutdown);
+        if cycler.swap.hot.as_ref().is_some_and(|h| h.of.spare) {
+            if !self.wait_as_spare(&mut cycler)? {
+                return Ok(RunOutcome::Shutdown);
+            }
+            state.took_over();
         }
         let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);
         let outcome = match self.mode {
@@ -611,7 +617,10 @@ impl Context {
             if self.shutdown.requested() {
                 return Ok(false);
             }
-            let gone = cyc.swap.hot.as_ref().is_none_or(|h| h.watch.wait(100));
+            // Wake at least as often as its health is due: a spare of a service with a short
+            // health deadline (the sim's 50 ms) that reported at 10 Hz was killed as hung.
+            let wait_ms = (cyc.health.interval_ns / 1_000_000).clamp(1, 100) as i32;
+            let gone = cyc.swap.hot.as_ref().is_none_or(|h| h.watch.wait(wait_ms));
             if gone {
                 let of = cyc.swap.hot.take().map(|h| h.of);
                 cyc.swap.mute.set(false);
@@ -950,6 +959,9 @@ pub trait Handover {
     /// Continue from a predecessor's snapshot. An error leaves `self` as it was; the new
     /// instance then fails and the swap is rolled back.
     fn restore(&mut self, snapshot: &[u8]) -> std::result::Result<(), String>;
+    /// A pre-started spare's primary is gone and it runs from now on: state that lives outside
+    /// the process (the simulator's world checkpoint) is read now, not when the spare started.
+    fn took_over(&mut self) {}
 }
 
 /// Encodes `value` for a snapshot (the pipeline's one codec).

@@ -649,7 +649,8 @@ impl nodekit::Node for SimNode {
             catch_up_steps: MAX_CATCH_UP_STEPS,
             checkpoint_buf: Vec::new(),
         };
-        if ctx.generation() > 0 {
+        // A spare resumes when it takes over: the checkpoint of now is stale by then.
+        if ctx.generation() > 0 && !ctx.is_spare() {
             node.resume_after_restart();
         }
         Ok(node)
@@ -696,6 +697,14 @@ impl nodekit::Node for SimNode {
 
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
         self.resume_from(snapshot)
+    }
+
+    /// A spare sim whose primary died: the world where the primary left it, as a restarted sim.
+    fn took_over(&mut self) {
+        if let Some(c) = self.checkpoint.as_mut() {
+            c.continue_sequence();
+        }
+        self.resume_after_restart();
     }
 
     fn stopped(&mut self) {
