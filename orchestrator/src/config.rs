@@ -735,7 +735,11 @@ rate_hz = 1000
         // ... but a spare of the world is allowed: it resumes the checkpoint when it takes over.
         let master_spare = OK.replace("rate_hz = 1000", "rate_hz = 1000\nstandby = \"spare\"");
         assert_eq!(
-            parse(&master_spare).unwrap().service("plant").unwrap().standby,
+            parse(&master_spare)
+                .unwrap()
+                .service("plant")
+                .unwrap()
+                .standby,
             Standby::Spare
         );
     }

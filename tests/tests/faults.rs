@@ -31,7 +31,9 @@ fn a_killed_simulator_resumes_the_world_where_it_was() {
 #[test]
 fn a_killed_simulator_is_replaced_by_its_spare_where_the_world_was() {
     let s = Scratch::new("simspare-cfg");
-    let src = std::fs::read_to_string("config/pipelines/push.toml").expect("push.toml");
+    let src =
+        std::fs::read_to_string(e2e_tests::workspace_root().join("config/pipelines/push.toml"))
+            .expect("push.toml");
     let with_spare = src.replacen(
         "[services.sim]\n",
         "[services.sim]\nstandby = \"spare\"\n",
@@ -65,7 +67,10 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
         st["services"].as_array().is_some_and(|a| {
             a.len() >= 7
                 && a.iter().all(|s| s["state"] == "running")
-                && (!spare || service(st, "sim")["standby_pid"].as_u64().is_some_and(|p| p > 0))
+                && (!spare
+                    || service(st, "sim")["standby_pid"]
+                        .as_u64()
+                        .is_some_and(|p| p > 0))
         })
     });
     let sim_pid = service(&st, "sim")["pid"].as_u64().unwrap_or(0);

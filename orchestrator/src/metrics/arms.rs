@@ -273,7 +273,10 @@ mod tests {
         let mut rec = Recording::default();
         rec.topics.insert(
             "truth/robot".into(),
-            vec![(0.0, json!({"yaw_rad": 0.0, "hand_force_n": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]}))],
+            vec![(
+                0.0,
+                json!({"yaw_rad": 0.0, "hand_force_n": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]}),
+            )],
         );
         let mut m = std::collections::BTreeMap::new();
         insert_wrench_figures(&rec, &mut m);

@@ -522,7 +522,6 @@ pub struct FeedbackConfig {
     pub force_loop_lag: [f64; 2],
 }
 
-
 fn default_force_loop_lag() -> [f64; 2] {
     [4.3, 0.8]
 }
@@ -1619,10 +1618,17 @@ mod tests {
         resumed.start_at(ChairVelocity::new(f64::NAN, 0.0));
         assert_eq!(resumed, from_rest, "a NaN measurement is ignored");
         resumed.start_at(rolling);
-        let (a, b) = (from_rest.step(&input).unwrap(), resumed.step(&input).unwrap());
+        let (a, b) = (
+            from_rest.step(&input).unwrap(),
+            resumed.step(&input).unwrap(),
+        );
         assert!(a.reference.v_mps < 0.05, "{:?}", a.reference);
         assert!((b.reference.v_mps - 0.4).abs() < 1e-9, "{:?}", b.reference);
-        assert!((b.reference.omega_radps - 0.1).abs() < 1e-9, "{:?}", b.reference);
+        assert!(
+            (b.reference.omega_radps - 0.1).abs() < 1e-9,
+            "{:?}",
+            b.reference
+        );
         // From rest the feedback pulls the rolling chair back; resumed, it pushes it on.
         assert!(a.demanded.force_x_n < 0.0, "{:?}", a.demanded);
         assert!(b.demanded.force_x_n > 0.0, "{:?}", b.demanded);
