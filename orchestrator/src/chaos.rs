@@ -338,7 +338,7 @@ pub fn run(opts: &ChaosOptions, shutdown: &ShutdownFlag) -> Result<Value> {
     if shutdown.requested() {
         return Err(Error::Interrupted);
     }
-    let metrics = evaluate(opts, &base, &chaos)?;
+    let metrics = evaluate(opts, &cfg.clock_master, &base, &chaos)?;
     let text = serde_json::to_string_pretty(&metrics).expect("metrics serialize");
     let path = opts.out.join("metrics.json");
     std::fs::write(&path, text).map_err(Error::io("writing", &path))?;
@@ -726,17 +726,39 @@ fn recovery_s(
 
 // Long (about 90 lines): the experiment's figures, each computed in place from the two phases'
 // observations; a JSON object is their natural shape.
-fn evaluate(opts: &ChaosOptions, base: &Phase, chaos: &Phase) -> Result<Value> {
+/// Largest gap between consecutive truth/robot stamps among the samples received in
+/// [from_s, to_s) of the run's wall clock, ms: the world's outage as its own clock shows it
+/// (resolution: the truth topic's period). The supervisor's view (`restart_ms`) is bounded below
+/// by how often its status is asked; this is not.
+fn world_gap_ms(o: &Observed, from_s: f64, to_s: f64) -> Option<f64> {
+    let stamps: Vec<f64> = o
+        .truth_robot
+        .iter()
+        .filter(|(t, _)| *t >= from_s && *t < to_s)
+        .filter_map(|(_, v)| v["header"]["stamp_ns"].as_f64())
+        .collect();
+    stamps
+        .windows(2)
+        .map(|w| (w[1] - w[0]) * 1e-6)
+        .reduce(f64::max)
+}
+
+fn evaluate(opts: &ChaosOptions, world: &str, base: &Phase, chaos: &Phase) -> Result<Value> {
     let base_max_lean = max_of(&base.observed.lean_deg);
     let period = opts.fault_period_s;
     let mut per_fault = Vec::new();
     let mut max_recovery = 0.0f64;
     let mut unrecovered = 0usize;
+    let mut sim_gaps = Vec::new();
     for (k, f) in chaos.faults.iter().enumerate() {
         let window_end = chaos.faults.get(k + 1).map_or(f.at_s + period, |n| n.at_s);
         let lean = max_in(&chaos.observed.lean_deg, f.at_s, window_end);
         let speed = max_in(&chaos.observed.chair_speed, f.at_s, window_end);
         let rec = recovery_s(f, &chaos.observed, base_max_lean, window_end);
+        let gap = world_gap_ms(&chaos.observed, f.at_s, window_end);
+        if f.injected && f.target == world {
+            sim_gaps.extend(gap);
+        }
         match rec {
             Some(r) => max_recovery = max_recovery.max(r),
             None => unrecovered += 1,
@@ -753,6 +775,7 @@ fn evaluate(opts: &ChaosOptions, base: &Phase, chaos: &Phase) -> Result<Value> {
             "lean_excess_deg": (lean - base_max_lean).max(0.0),
             "max_chair_speed_mps": speed,
             "recovery_s": rec,
+            "world_gap_ms": gap,
             "note": f.note,
         }));
     }
@@ -796,6 +819,8 @@ fn evaluate(opts: &ChaosOptions, base: &Phase, chaos: &Phase) -> Result<Value> {
         "restart_p99_ms": q(&restart_ms, 0.99),
         "detection_p50_ms": q(&detection_ms, 0.5),
         "detection_max_ms": detection_ms.iter().copied().fold(0.0, f64::max),
+        "sim_kill_world_gap_p50_ms": q(&sim_gaps, 0.5),
+        "sim_kill_world_gap_max_ms": sim_gaps.iter().copied().reduce(f64::max),
         "orchestrator_adoption_s": chaos.adoption_s,
         "goals_reached": chaos.observed.reached,
         "unperturbed_goals_reached": base.observed.reached,
@@ -855,6 +880,8 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
         ("restart_p50_ms", ""),
         ("restart_p99_ms", ""),
         ("detection_p50_ms", ""),
+        ("sim_kill_world_gap_p50_ms", ""),
+        ("sim_kill_world_gap_max_ms", ""),
         ("orchestrator_adoption_s", "<= 1"),
         ("goals_reached", ""),
     ] {
@@ -1018,5 +1045,23 @@ mod tests {
             None,
             "never back: not recovered"
         );
+    }
+
+    #[test]
+    fn the_world_gap_is_the_largest_step_of_the_truth_stamps_in_the_window() {
+        let at = |t: f64, stamp_ms: f64| (t, json!({"header": {"stamp_ns": stamp_ms * 1e6}}));
+        let o = Observed {
+            truth_robot: vec![
+                at(9.9, 0.0),
+                at(10.0, 10.0),
+                at(10.01, 20.0),
+                at(10.2, 210.0),
+                at(10.21, 220.0),
+                at(12.5, 2500.0),
+            ],
+            ..Default::default()
+        };
+        assert_eq!(world_gap_ms(&o, 10.0, 12.0), Some(190.0));
+        assert_eq!(world_gap_ms(&o, 12.0, 13.0), None, "one sample: no gap");
     }
 }
