@@ -286,6 +286,8 @@ pub struct Context {
     /// Lockstep: the master's count of dropped participants, as last announced.
     lockstep_dropped: std::cell::Cell<u32>,
     opened: RefCell<Vec<OpenedPort>>,
+    /// Real time: the SCHED_FIFO priority the loop runs at (`BALLBOT_RT_PRIORITY`).
+    rt_priority: Option<i32>,
 }
 
 fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
@@ -321,11 +323,11 @@ impl Context {
     }
 
     fn launch_with_shutdown(l: Launch, shutdown: ShutdownFlag) -> Result<Self> {
-        if l.mode == ClockMode::Realtime
-            && let Some(p) = l.rt_priority
-        {
-            set_fifo_priority(p)?;
-        }
+        // Checked now, applied when the loop starts (`run_handover`).
+        let rt_priority = match (l.mode, l.rt_priority) {
+            (ClockMode::Realtime, Some(p)) => Some(check_fifo_priority(p)?),
+            _ => None,
+        };
         let node = l.domain.node(&l.service)?;
         Ok(Self {
             service: l.service,
@@ -347,6 +349,7 @@ impl Context {
             standby_sync_ticks: l.standby_sync_ticks,
             lockstep_dropped: std::cell::Cell::new(0),
             opened: RefCell::new(Vec::new()),
+            rt_priority,
         })
     }
 
@@ -597,6 +600,13 @@ impl Context {
             }
             state.took_over();
         }
+        // SCHED_FIFO from the loop on. Start-up (exec, files, ports, the state) runs at normal
+        // priority: a spare started right after a takeover did it under SCHED_FIFO next to the
+        // running loops, and on 2 cores the balancer, its standby and the arm then all missed
+        // their 50 ms health deadlines at once (chaos, a sim kill; the robot fell).
+        if let Some(p) = self.rt_priority {
+            set_fifo_priority(p);
+        }
         let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);
         let outcome = match self.mode {
             ClockMode::Realtime => self.run_realtime(&spec, period_ticks, &mut cycler, &mut body),
@@ -710,6 +720,10 @@ impl Context {
         // not shift the next window past the next message.
         let mut last_seen_stamp: Option<i64> = None;
         let mut arrival_offset_ns: Option<i64> = None;
+        // A loop waiting for its trigger still reports that it lives, at its health interval:
+        // with a 100 ms wait the balancer and the arm (50 ms deadlines) waiting for a sim that
+        // was starting or being replaced were killed as hung, primary and standby together.
+        let idle_wait = Duration::from_nanos(cyc.health.interval_ns.clamp(1_000_000, 100_000_000));
         loop {
             if self.shutdown.requested() {
                 return Ok(RunOutcome::Shutdown);
@@ -719,7 +733,7 @@ impl Context {
             let mut err = None;
             let now = monotonic_ns();
             let timeout = if spec.trigger.is_some() {
-                Duration::from_millis(100)
+                idle_wait
             } else {
                 Duration::from_nanos((next_deadline - now).clamp(0, 100_000_000) as u64)
             };
@@ -759,7 +773,7 @@ impl Context {
                 std::thread::sleep(timeout);
             } else {
                 let timeout = if deadline_timer.is_some() {
-                    Duration::from_millis(100)
+                    idle_wait
                 } else {
                     timeout
                 };
@@ -932,12 +946,17 @@ impl Context {
 
 /// SCHED_FIFO at `priority` for this (single-threaded) service. Without the privilege the
 /// service runs on with normal scheduling and says so: a laptop without CAP_SYS_NICE still runs.
-fn set_fifo_priority(priority: i32) -> Result<()> {
+fn check_fifo_priority(priority: i32) -> Result<i32> {
     if !(1..=99).contains(&priority) {
         return Err(Error::Setting(format!(
             "BALLBOT_RT_PRIORITY={priority} is not a SCHED_FIFO priority (1-99)"
         )));
     }
+    Ok(priority)
+}
+
+/// Applies a checked priority to this thread (a warning if not permitted).
+fn set_fifo_priority(priority: i32) {
     let param = libc::sched_param {
         sched_priority: priority,
     };
@@ -949,7 +968,6 @@ fn set_fifo_priority(priority: i32) -> Result<()> {
             std::io::Error::last_os_error()
         );
     }
-    Ok(())
 }
 
 /// What a hot-swapped service hands its successor, and how the successor takes it.
