@@ -805,6 +805,11 @@ impl<'a> Supervisor<'a> {
                 }
                 continue;
             }
+            // Health again before judging silence: promoting a standby or restarting a slot
+            // above (the dead node's cleanup after a sim kill takes 100-300 ms) leaves the first
+            // drain stale, and the balancer and the arm, primary and standby, were then killed
+            // for a silence that was ours.
+            self.drain_health();
             self.poll_standby(i);
             // Hang: no health within the deadline (a grace period covers start-up).
             let dl = self.slots[i].cfg.policy.health_deadline_ms(self.cfg.mode);
