@@ -323,11 +323,14 @@ impl Context {
     }
 
     fn launch_with_shutdown(l: Launch, shutdown: ShutdownFlag) -> Result<Self> {
-        // Checked now, applied when the loop starts (`run_handover`).
+        // Start-up under SCHED_FIFO as before (see `run_handover` for a spare).
         let rt_priority = match (l.mode, l.rt_priority) {
             (ClockMode::Realtime, Some(p)) => Some(check_fifo_priority(p)?),
             _ => None,
         };
+        if let Some(p) = rt_priority {
+            set_fifo_priority(p);
+        }
         let node = l.domain.node(&l.service)?;
         Ok(Self {
             service: l.service,
@@ -600,10 +603,9 @@ impl Context {
             }
             state.took_over();
         }
-        // SCHED_FIFO from the loop on. Start-up (exec, files, ports, the state) runs at normal
-        // priority: a spare started right after a takeover did it under SCHED_FIFO next to the
-        // running loops, and on 2 cores the balancer, its standby and the arm then all missed
-        // their 50 ms health deadlines at once (chaos, a sim kill; the robot fell).
+        // Deferring SCHED_FIFO to here for every service (start-up at normal priority) slowed
+        // the debug main job's start-up under CI load until the unperturbed robot fell; it is
+        // applied at start-up again, and only re-applied here (a no-op).
         if let Some(p) = self.rt_priority {
             set_fifo_priority(p);
         }
