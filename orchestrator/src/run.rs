@@ -96,6 +96,21 @@ pub fn check_domain_free(domain: &Domain) -> Result<()> {
     ))
 }
 
+/// The domain's live processes that `refused` picks, as an error naming them and `why`.
+fn refuse_those(
+    domain: &Domain,
+    alive: &[(String, i32)],
+    refused: impl Fn(&(String, i32)) -> bool,
+    why: &str,
+) -> Result<()> {
+    let those: Vec<(String, i32)> = alive.iter().filter(|p| refused(p)).cloned().collect();
+    if those.is_empty() {
+        Ok(())
+    } else {
+        Err(in_use(domain, &those, why))
+    }
+}
+
 /// The live services of a domain that this pipeline can adopt: left running by an orchestrator
 /// that died (SIGKILL, crash), each named as one of this pipeline's services. Refuses a domain
 /// another orchestrator still supervises, one used by processes that are not this pipeline's
@@ -106,32 +121,20 @@ pub fn adoptable_services(domain: &Domain, cfg: &PipelineConfig) -> Result<Vec<(
     if alive.is_empty() {
         return Ok(alive);
     }
-    let strangers: Vec<(String, i32)> = alive
-        .iter()
-        .filter(|(n, _)| !cfg.services.iter().any(|s| &s.name == n))
-        .cloned()
-        .collect();
-    if !strangers.is_empty() {
-        return Err(in_use(
-            domain,
-            &strangers,
-            "they are not services of this pipeline, so they cannot be adopted; stop that pipeline or pick another --domain",
-        ));
-    }
+    refuse_those(
+        domain,
+        &alive,
+        |(n, _)| !cfg.services.iter().any(|s| &s.name == n),
+        "they are not services of this pipeline, so they cannot be adopted; stop that pipeline or pick another --domain",
+    )?;
     // Only what an orchestrator started (it tells each instance so in its environment): a
     // process started by hand under a service's name is not ours to adopt.
-    let by_hand: Vec<(String, i32)> = alive
-        .iter()
-        .filter(|(_, pid)| !started_by_an_orchestrator(*pid, domain.name()))
-        .cloned()
-        .collect();
-    if !by_hand.is_empty() {
-        return Err(in_use(
-            domain,
-            &by_hand,
-            "no orchestrator started them, so they cannot be adopted; stop them or pick another --domain",
-        ));
-    }
+    refuse_those(
+        domain,
+        &alive,
+        |(_, pid)| !started_by_an_orchestrator(*pid, domain.name()),
+        "no orchestrator started them, so they cannot be adopted; stop them or pick another --domain",
+    )?;
     if cfg.mode != Mode::Realtime {
         return Err(in_use(
             domain,
