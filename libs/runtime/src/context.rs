@@ -286,8 +286,6 @@ pub struct Context {
     /// Lockstep: the master's count of dropped participants, as last announced.
     lockstep_dropped: std::cell::Cell<u32>,
     opened: RefCell<Vec<OpenedPort>>,
-    /// Real time: the SCHED_FIFO priority the loop runs at (`BALLBOT_RT_PRIORITY`).
-    rt_priority: Option<i32>,
 }
 
 fn env_parse<T: std::str::FromStr>(var: &str) -> Result<Option<T>> {
@@ -323,13 +321,10 @@ impl Context {
     }
 
     fn launch_with_shutdown(l: Launch, shutdown: ShutdownFlag) -> Result<Self> {
-        // Start-up under SCHED_FIFO as before (see `run_handover` for a spare).
-        let rt_priority = match (l.mode, l.rt_priority) {
-            (ClockMode::Realtime, Some(p)) => Some(check_fifo_priority(p)?),
-            _ => None,
-        };
-        if let Some(p) = rt_priority {
-            set_fifo_priority(p);
+        if l.mode == ClockMode::Realtime
+            && let Some(p) = l.rt_priority
+        {
+            set_fifo_priority(check_fifo_priority(p)?);
         }
         let node = l.domain.node(&l.service)?;
         Ok(Self {
@@ -352,7 +347,6 @@ impl Context {
             standby_sync_ticks: l.standby_sync_ticks,
             lockstep_dropped: std::cell::Cell::new(0),
             opened: RefCell::new(Vec::new()),
-            rt_priority,
         })
     }
 
@@ -602,12 +596,6 @@ impl Context {
                 return Ok(RunOutcome::Shutdown);
             }
             state.took_over();
-        }
-        // Deferring SCHED_FIFO to here for every service (start-up at normal priority) slowed
-        // the debug main job's start-up under CI load until the unperturbed robot fell; it is
-        // applied at start-up again, and only re-applied here (a no-op).
-        if let Some(p) = self.rt_priority {
-            set_fifo_priority(p);
         }
         let mut body = |t: &Tick, c: &mut Cycler| c.cycle(t, state, &mut step);
         let outcome = match self.mode {
