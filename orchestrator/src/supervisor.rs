@@ -94,7 +94,6 @@ pub struct Slot {
 }
 
 impl Slot {
-    /// A generation no instance of this service has had.
     /// Drops the restarts older than the intensity window.
     fn forget_restarts_before(&mut self, now: Instant, window: Duration) {
         while self
@@ -106,6 +105,7 @@ impl Slot {
         }
     }
 
+    /// A generation no instance of this service has had.
     fn next_generation(&mut self) -> u32 {
         self.max_generation += 1;
         self.max_generation
