@@ -224,7 +224,8 @@ struct Phase {
     successors: Vec<Child>,
     observed: Observed,
     faults: Vec<FaultResult>,
-    leftover_files: usize,
+    /// Paths of this domain's iceoryx2 files still present after the phase (should be none).
+    leftover_files: Vec<String>,
     /// Processes still alive on the domain after its orchestrator stopped.
     orphans: usize,
     /// When the supervisor's status was last asked for [s].
@@ -371,7 +372,7 @@ fn run_phase(
         successors: Vec::new(),
         observed: Observed::default(),
         faults: Vec::new(),
-        leftover_files: 0,
+        leftover_files: Vec::new(),
         orphans: 0,
         last_status_s: f64::NEG_INFINITY,
         adoption_s: None,
@@ -447,7 +448,18 @@ fn run_phase(
         phase.orphans = orphans;
         let _ = domain.remove_all();
     }
-    phase.leftover_files = domain.leftover_files().len();
+    phase.leftover_files = domain
+        .leftover_files()
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect();
+    if !phase.leftover_files.is_empty() {
+        tracing::error!(
+            "chaos {name}: {} file(s) of the domain left: {:?}",
+            phase.leftover_files.len(),
+            phase.leftover_files
+        );
+    }
     Ok(phase)
 }
 
@@ -806,7 +818,8 @@ fn evaluate(opts: &ChaosOptions, world: &str, base: &Phase, chaos: &Phase) -> Re
         "falls": falls(&chaos.observed.lean_deg),
         "collisions": collisions(&chaos.observed)?,
         "world_resets": chaos.observed.world_resets,
-        "leftover_files": chaos.leftover_files + base.leftover_files,
+        "leftover_files": chaos.leftover_files.len() + base.leftover_files.len(),
+        "leftover_file_names": {"unperturbed": &base.leftover_files, "faults": &chaos.leftover_files},
         "leftover_processes": chaos.orphans + base.orphans,
         "max_lean_deg": chaos_max_lean,
         "unperturbed_max_lean_deg": base_max_lean,

@@ -267,7 +267,13 @@ fn chaos_for_30_s_no_fall_no_reset_no_leftover_and_every_fault_recovered() {
     );
     assert_eq!(m["falls"], 0, "{m}");
     assert_eq!(m["world_resets"], 0, "{m}");
-    assert_eq!(m["leftover_files"], 0, "{m}");
+    assert_eq!(
+        m["leftover_files"],
+        0,
+        "files left: {}\nthe orchestrators' warnings:\n{}",
+        m["leftover_file_names"],
+        orchestrator_warnings(&out)
+    );
     assert_eq!(m["unrecovered_faults"], 0, "{m}");
     assert!(
         m["orchestrator_adoption_s"]
@@ -276,4 +282,34 @@ fn chaos_for_30_s_no_fall_no_reset_no_leftover_and_every_fault_recovered() {
         "{m}"
     );
     assert!(out.join("timeline.png").is_file());
+}
+
+/// The WARN and ERROR lines of every orchestrator log of a chaos run (both phases): what a failed
+/// cleanup or a refused adoption said.
+fn orchestrator_warnings(out: &std::path::Path) -> String {
+    let mut lines = Vec::new();
+    for phase in ["unperturbed", "faults"] {
+        let Ok(rd) = std::fs::read_dir(out.join(phase)) else {
+            continue;
+        };
+        let mut logs: Vec<_> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("orchestrator"))
+            })
+            .collect();
+        logs.sort();
+        for log in logs {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            for l in text
+                .lines()
+                .filter(|l| l.contains("WARN") || l.contains("ERROR"))
+            {
+                lines.push(format!("{}: {l}", log.display()));
+            }
+        }
+    }
+    lines.join("\n")
 }

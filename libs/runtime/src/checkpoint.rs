@@ -31,8 +31,12 @@ pub fn files(domain: &Domain) -> Vec<PathBuf> {
                 .map(|e| e.path())
                 .filter(|p| {
                     p.file_name().is_some_and(|n| {
+                        // "<service>.checkpoint" right after the prefix: not domain "a_b"'s
+                        // files, which start with domain "a"'s prefix too.
                         let n = n.to_string_lossy();
-                        n.starts_with(&prefix) && n.ends_with(".checkpoint")
+                        n.strip_prefix(&prefix)
+                            .and_then(|r| r.strip_suffix(".checkpoint"))
+                            .is_some_and(|s| !s.is_empty() && !s.contains(['_', '.']))
                     })
                 })
                 .collect()

@@ -79,12 +79,31 @@ impl Domain {
                 let p = e.path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                } else if self.owns_file_name(&e.file_name().to_string_lossy(), &prefix) {
                     out.push(p);
                 }
             }
         }
         out
+    }
+
+    /// Whether a file name is one of this domain's, not another domain's whose name merely starts
+    /// with ours ("a" and "a_b" share the prefix "bb_a_"). After the prefix iceoryx2 writes a
+    /// 40-digit hex hash or a decimal id (a u128 holding pid and time: 16 digits or more in
+    /// practice), or `node.details`; our checkpoints are `<service>.checkpoint`.
+    fn owns_file_name(&self, name: &str, prefix: &str) -> bool {
+        let Some(rest) = name.strip_prefix(prefix) else {
+            return false;
+        };
+        if rest == "node.details" {
+            return true;
+        }
+        if let Some(service) = rest.strip_suffix(".checkpoint") {
+            return !service.is_empty() && !service.contains(['_', '.']);
+        }
+        let token = rest.split(['_', '.']).next().unwrap_or_default();
+        (token.len() == 40 && token.bytes().all(|b| b.is_ascii_hexdigit()))
+            || (token.len() >= 16 && token.bytes().all(|b| b.is_ascii_digit()))
     }
 
     pub fn iceoryx_config(&self) -> &Config {
@@ -118,14 +137,29 @@ impl Domain {
         .map_err(crate::error::ipc("listing nodes"))?;
         let mut cleaned = 0;
         for view in dead {
-            if view
-                .blocking_remove_stale_resources(std::time::Duration::from_millis(200))
-                .is_ok()
-            {
-                cleaned += 1;
+            let id = format!("{:?}", view.id());
+            match view.blocking_remove_stale_resources(std::time::Duration::from_millis(200)) {
+                Ok(()) => cleaned += 1,
+                // Left for a later call (the supervisor's next round, or remove_all's retries).
+                Err(e) => {
+                    tracing::debug!("dead node {id} of '{}' not cleaned yet: {e:?}", self.name)
+                }
             }
         }
         Ok(cleaned)
+    }
+
+    /// How many dead nodes of this domain still wait for their cleanup.
+    fn dead_node_count(&self) -> Result<usize> {
+        let mut dead = 0;
+        Node::<ipc::Service>::list(&self.config, |state| {
+            if let NodeState::Dead(_) = state {
+                dead += 1;
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(crate::error::ipc("listing nodes"))?;
+        Ok(dead)
     }
 
     /// Alive nodes of the domain: (node name, pid).
@@ -147,12 +181,35 @@ impl Domain {
     /// management segment iceoryx2 keeps per prefix. Only call this once every process of the
     /// domain has exited (the orchestrator after reaping its children, tests at the end).
     pub fn remove_all(&self) -> Result<()> {
-        self.cleanup_dead_nodes()?;
-        if !self.alive_nodes()?.is_empty() {
-            return Err(Error::Setting(format!(
-                "domain '{}' still has live nodes; not removing it",
-                self.name
-            )));
+        // A dead node's cleanup can fail for a moment (a process exiting while it runs, another
+        // cleaner holding the node's lock): retry for a while before leaving files behind.
+        // A process that has just exited may still be listed alive for a moment, too.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(3);
+        loop {
+            self.cleanup_dead_nodes()?;
+            let dead = self.dead_node_count()?;
+            let alive = self.alive_nodes()?;
+            if dead == 0 && alive.is_empty() {
+                break;
+            }
+            // Our own nodes will not go away by waiting.
+            let ours = alive
+                .iter()
+                .any(|(_, pid)| *pid == std::process::id() as i32);
+            if ours || std::time::Instant::now() > deadline {
+                if !alive.is_empty() {
+                    return Err(Error::Setting(format!(
+                        "domain '{}' still has live nodes {alive:?}; not removing it",
+                        self.name
+                    )));
+                }
+                tracing::warn!(
+                    "domain '{}': {dead} dead node(s) could not be cleaned up",
+                    self.name
+                );
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
         }
         // SAFETY: checked just above that no process uses the domain any more.
         unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&self.config) }
@@ -161,13 +218,113 @@ impl Domain {
         for f in crate::checkpoint::files(self) {
             let _ = std::fs::remove_file(f);
         }
+        self.sweep_unreachable_files();
         Ok(())
+    }
+
+    /// Deletes what iceoryx2's API cannot reach. A process killed while it created its node
+    /// leaves the node's monitor in its "starting" state forever: such a node is never listed,
+    /// so never cleaned (a chaos run's SIGKILL can land in that window). Only for
+    /// [`Self::remove_all`], once no node of the domain is alive.
+    fn sweep_unreachable_files(&self) {
+        let left = self.leftover_files();
+        if left.is_empty() {
+            return;
+        }
+        tracing::warn!(
+            "domain '{}': removing {} file(s) iceoryx2 could not clean (a process killed while it \
+             created its node or a service): {left:?}",
+            self.name,
+            left.len()
+        );
+        for f in &left {
+            let _ = std::fs::remove_file(f);
+            // A node's own directory (/tmp/iceoryx2/nodes/<id>/) goes once empty.
+            if let Some(dir) = f.parent()
+                && dir.parent().is_some_and(|p| p.ends_with("nodes"))
+            {
+                let _ = std::fs::remove_dir(dir);
+            }
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn file_names_of_a_domain_are_told_from_a_longer_domains() {
+        let d = Domain::new("a").unwrap();
+        let p = d.prefix();
+        let hash = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5";
+        let id = "158456729566074452897219740610";
+        for ours in [
+            format!("bb_a_{hash}.service"),
+            format!("bb_a_{hash}_node.0_10_0.global_mgmt"),
+            format!("bb_a_{id}.node_monitor"),
+            "bb_a_node.details".to_string(),
+            "bb_a_sim.checkpoint".to_string(),
+        ] {
+            assert!(d.owns_file_name(&ours, &p), "{ours}");
+        }
+        // Domain "a_b" and domain "a_1234": their files start with "bb_a_" too.
+        for theirs in [
+            format!("bb_a_b_{hash}.service"),
+            format!("bb_a_1234_{id}.node_monitor"),
+            "bb_a_b_node.details".to_string(),
+            "bb_a_b_sim.checkpoint".to_string(),
+            format!("bb_ab_{hash}.service"),
+        ] {
+            assert!(!d.owns_file_name(&theirs, &p), "{theirs}");
+        }
+    }
+
+    /// Run by the test below in a process of its own: creates a node, puts its monitor back into
+    /// the "starting" state (what a SIGKILL during `Node` creation leaves) and exits without
+    /// dropping anything.
+    #[test]
+    #[ignore = "a helper process of remove_all_sweeps_a_node_killed_while_it_was_created"]
+    fn helper_half_created_node() {
+        use std::os::unix::fs::PermissionsExt;
+        let Ok(name) = std::env::var("BB_TEST_HALF_NODE_DOMAIN") else {
+            return;
+        };
+        let d = Domain::new(&name).unwrap();
+        let node = d.node("half").unwrap();
+        let context = d
+            .leftover_files()
+            .into_iter()
+            .find(|p| p.to_string_lossy().ends_with(".node_monitor_context"))
+            .expect("the node's monitor context file");
+        // iceoryx2's "still initializing" mark: write-only for the owner.
+        std::fs::set_permissions(&context, std::fs::Permissions::from_mode(0o200)).unwrap();
+        std::mem::forget(node);
+        std::process::exit(0);
+    }
+
+    #[test]
+    fn remove_all_sweeps_a_node_killed_while_it_was_created() {
+        let name = format!("halfnode-{}", std::process::id());
+        let d = Domain::new(&name).unwrap();
+        let status = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "domain::tests::helper_half_created_node",
+                "--ignored",
+            ])
+            .env("BB_TEST_HALF_NODE_DOMAIN", &name)
+            .stdout(std::process::Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success());
+        // The scenario: files are there, yet iceoryx2 lists no node, alive or dead.
+        assert!(!d.leftover_files().is_empty());
+        assert!(d.alive_nodes().unwrap().is_empty());
+        assert_eq!(d.dead_node_count().unwrap(), 0);
+        d.remove_all().unwrap();
+        assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
+    }
 
     #[test]
     fn rejects_bad_names() {
