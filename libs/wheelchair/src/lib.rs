@@ -222,6 +222,27 @@ pub struct ProjectionLimits {
     pub min_inertia_com_kgm2: f64,
     /// phi5 >= this (model notes: 0).
     pub min_sigma_v_nspm: f64,
+    /// p_x = phi2 / phi1 within [rear, front], m: a load's CoM lies on the chair, whose footprint
+    /// the robot knows (unbounded by default). Without it an EKF that turned overconfident in a
+    /// navigation run walked p_x to 9 m and the yaw inertia to 390 kg m^2, and the pusher,
+    /// fed that model, wagged the chair at +-0.8 rad/s.
+    #[serde(default = "unbounded_range")]
+    pub com_x_range_m: [f64; 2],
+    /// |p_y| = |phi3 / phi1| <= this, m (unbounded by default).
+    #[serde(default = "unbounded")]
+    pub max_abs_com_y_m: f64,
+    /// The yaw inertia about the CoM at most phi1 r^2 for this radius of gyration r, m: a chair
+    /// with its load is no wider than its footprint (unbounded by default).
+    #[serde(default = "unbounded")]
+    pub max_gyration_radius_m: f64,
+}
+
+fn unbounded() -> f64 {
+    f64::INFINITY
+}
+
+fn unbounded_range() -> [f64; 2] {
+    [f64::NEG_INFINITY, f64::INFINITY]
 }
 
 impl Default for ProjectionLimits {
@@ -230,6 +251,40 @@ impl Default for ProjectionLimits {
             min_mass_kg: 1.0,
             min_inertia_com_kgm2: 0.01,
             min_sigma_v_nspm: 0.0,
+            com_x_range_m: unbounded_range(),
+            max_abs_com_y_m: unbounded(),
+            max_gyration_radius_m: unbounded(),
+        }
+    }
+}
+
+impl ProjectionLimits {
+    /// The CoM box must not be empty (NaN is refused) and the radius must be positive.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let [lo, hi] = self.com_x_range_m;
+        let checks = [
+            (
+                lo <= hi,
+                "projection com_x_range_m[0]",
+                lo,
+                "<= com_x_range_m[1]",
+            ),
+            (
+                self.max_abs_com_y_m >= 0.0,
+                "projection max_abs_com_y_m",
+                self.max_abs_com_y_m,
+                ">= 0",
+            ),
+            (
+                self.max_gyration_radius_m > 0.0,
+                "projection max_gyration_radius_m",
+                self.max_gyration_radius_m,
+                "> 0",
+            ),
+        ];
+        match checks.into_iter().find(|c| !c.0) {
+            None => Ok(()),
+            Some((_, what, value, limit)) => Err(ModelError::OutOfRange { what, value, limit }),
         }
     }
 }
@@ -309,8 +364,14 @@ impl Phi {
         let mut p = self.0;
         p[0] = p[0].max(limits.min_mass_kg);
         p[4] = p[4].max(limits.min_sigma_v_nspm);
-        let i_min = (p[1] * p[1] + p[2] * p[2]) / p[0] + limits.min_inertia_com_kgm2;
-        p[3] = p[3].max(i_min);
+        let [x_lo, x_hi] = limits.com_x_range_m;
+        p[1] = p[1].clamp(x_lo * p[0], x_hi * p[0]);
+        let y_max = limits.max_abs_com_y_m * p[0];
+        p[2] = p[2].clamp(-y_max, y_max);
+        let steiner = (p[1] * p[1] + p[2] * p[2]) / p[0];
+        let i_min = steiner + limits.min_inertia_com_kgm2;
+        let i_max = (steiner + p[0] * limits.max_gyration_radius_m.powi(2)).max(i_min);
+        p[3] = p[3].clamp(i_min, i_max);
         Ok(Phi(p))
     }
 
@@ -318,11 +379,20 @@ impl Phi {
     pub fn is_physical(&self, limits: &ProjectionLimits) -> bool {
         let p = self.0;
         let tol = 1e-12;
+        let eps = tol * p[0].abs().max(1.0);
         p.iter().all(|x| x.is_finite())
             && p[0] >= limits.min_mass_kg * (1.0 - tol)
             && p[4] >= limits.min_sigma_v_nspm - tol
             && p[3]
                 >= ((p[1] * p[1] + p[2] * p[2]) / p[0] + limits.min_inertia_com_kgm2) * (1.0 - tol)
+            && p[1] >= limits.com_x_range_m[0] * p[0] - eps
+            && p[1] <= limits.com_x_range_m[1] * p[0] + eps
+            && p[2].abs() <= limits.max_abs_com_y_m * p[0] + eps
+            && p[3]
+                <= ((p[1] * p[1] + p[2] * p[2]) / p[0]
+                    + (p[0] * limits.max_gyration_radius_m.powi(2))
+                        .max(limits.min_inertia_com_kgm2))
+                    * (1.0 + tol)
     }
 
     pub fn check_finite(&self) -> Result<(), ModelError> {
@@ -812,6 +882,65 @@ mod tests {
             Phi([f64::NAN, 0.0, 0.0, 1.0, 0.0])
                 .project(&limits)
                 .is_err()
+        );
+    }
+
+    #[test]
+    fn projection_keeps_the_com_on_the_chair_and_bounds_the_inertia() {
+        let limits = ProjectionLimits {
+            com_x_range_m: [-0.35, 0.70],
+            max_abs_com_y_m: 0.32,
+            max_gyration_radius_m: 0.75,
+            ..ProjectionLimits::default()
+        };
+        limits.validate().unwrap();
+        // A runaway like the navigation run's: 25 kg with p_x 9.6 m, p_y 0.2 m, I_O 390 kg m^2.
+        let runaway = Phi([25.0, 240.0, 5.0, 390.0, 30.0]);
+        assert!(!runaway.is_physical(&limits));
+        let p = runaway.project(&limits).unwrap();
+        assert!(p.is_physical(&limits), "{p:?}");
+        assert_eq!(p.0[0], 25.0);
+        assert!((p.0[1] / p.0[0] - 0.70).abs() < 1e-12);
+        assert!((p.0[2] / p.0[0] - 0.2).abs() < 1e-12);
+        let steiner = (p.0[1].powi(2) + p.0[2].powi(2)) / p.0[0];
+        assert!((p.0[3] - steiner - 25.0 * 0.75 * 0.75).abs() < 1e-9);
+        // Behind the chair and to the right: the other two faces of the box.
+        let q = Phi([20.0, -20.0, -20.0, 50.0, 10.0])
+            .project(&limits)
+            .unwrap();
+        assert!((q.0[1] / q.0[0] + 0.35).abs() < 1e-12);
+        assert!((q.0[2] / q.0[0] + 0.32).abs() < 1e-12);
+        // A real chair is left alone, and the defaults bound nothing.
+        let good = Phi::from_physical(&TruthParams::loaded_chair().physical()).unwrap();
+        assert_eq!(good.project(&limits).unwrap(), good);
+        let wild_but_positive = Phi([25.0, 240.0, 5.0, 2400.0, 30.0]);
+        assert_eq!(
+            wild_but_positive
+                .project(&ProjectionLimits::default())
+                .unwrap(),
+            wild_but_positive
+        );
+        // An empty box or a zero radius is refused by name.
+        let empty = ProjectionLimits {
+            com_x_range_m: [0.5, 0.1],
+            ..limits
+        };
+        assert!(
+            empty
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("com_x_range_m")
+        );
+        let flat = ProjectionLimits {
+            max_gyration_radius_m: 0.0,
+            ..limits
+        };
+        assert!(
+            flat.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("gyration")
         );
     }
 

@@ -550,6 +550,7 @@ impl EkfConfig {
         positive("breakaway_initial_std", self.breakaway_initial_std)?;
         positive("inverse_mass_initial_std", self.inverse_mass_initial_std)?;
         positive("max_mass_kg", self.max_mass_kg)?;
+        self.projection.validate().map_err(SysidError::Model)?;
         if self.max_mass_kg <= self.projection.min_mass_kg {
             return Err(SysidError::OutOfRange {
                 what: "max_mass_kg",
