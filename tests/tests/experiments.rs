@@ -7,9 +7,10 @@ use e2e_tests::{Scratch, orchestrator, workspace_root};
 use std::path::Path;
 use std::time::Duration;
 
-/// An experiment file on the stub pipeline whose controller crashes `crash_ms` after it starts
-/// (every instance: the supervisor's restarts crash too).
-fn write_experiment(dir: &Path, faults: bool, crash_ms: u64) -> std::path::PathBuf {
+/// An experiment file on the stub pipeline whose controller crashes after `crash_cycles` of its
+/// own 500 Hz cycles (every instance: the supervisor's restarts crash too). Cycles, not wall
+/// time: a fast machine ran the 6 s in 0.18 s, before a 300 ms crash was due.
+fn write_experiment(dir: &Path, faults: bool, crash_cycles: u64) -> std::path::PathBuf {
     let p = dir.join(format!("crashing-{faults}.toml"));
     std::fs::write(
         &p,
@@ -17,7 +18,7 @@ fn write_experiment(dir: &Path, faults: bool, crash_ms: u64) -> std::path::PathB
             "[experiment]\nname = \"crashing\"\ndescription = \"stub controller crashes mid-run\"\n\
              pipeline = \"config/stub.toml\"\nduration_s = 6.0\nmetrics = \"stub_balance\"\n\
              seeds = 2\nfaults = {faults}\n\n\
-             [experiment.services.stub-controller]\nextra_args = [\"--crash-after-ms\", \"{crash_ms}\"]\n"
+             [experiment.services.stub-controller]\nextra_args = [\"--crash-after-cycles\", \"{crash_cycles}\"]\n"
         ),
     )
     .unwrap();
@@ -32,7 +33,7 @@ fn metrics(dir: &Path) -> serde_json::Value {
 fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
     std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
     let scratch = Scratch::new("exp-restart");
-    let file = write_experiment(&scratch.0, false, 300);
+    let file = write_experiment(&scratch.0, false, 1000);
     let out = scratch.0.join("out");
     let (status, stdout, stderr) = orchestrator(
         &[
@@ -78,7 +79,7 @@ fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
     assert!(report.contains("**invalid run**"), "{report}");
 
     // The same file about faults: the runs are still marked, the experiment does not fail.
-    let file = write_experiment(&scratch.0, true, 300);
+    let file = write_experiment(&scratch.0, true, 1000);
     let out = scratch.0.join("out-faults");
     let (status, _, stderr) = orchestrator(
         &[
@@ -96,7 +97,7 @@ fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
     assert_eq!(metrics(&out)["n_invalid"], 1);
 
     // Without the fault the same experiment passes: the test is about the restart, not the plant.
-    let file = write_experiment(&scratch.0, false, 3_600_000);
+    let file = write_experiment(&scratch.0, false, 1_000_000);
     let out = scratch.0.join("out-clean");
     let (status, _, stderr) = orchestrator(
         &[

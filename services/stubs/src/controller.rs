@@ -33,6 +33,10 @@ pub struct Args {
     /// Fault injection: exit with status 3 after this many milliseconds
     #[arg(long)]
     pub crash_after_ms: Option<u64>,
+    /// Fault injection: exit with status 3 after this many of this instance's own cycles (in
+    /// lockstep a simulated time, however fast the machine runs the pipeline)
+    #[arg(long)]
+    pub crash_after_cycles: Option<u64>,
     /// Fault injection: stop cycling (hang) after this many milliseconds
     #[arg(long)]
     pub hang_after_ms: Option<u64>,
@@ -57,6 +61,7 @@ pub struct ControllerSettings {
     pub rate_hz: f64,
     pub periodic: bool,
     pub crash_after_ms: Option<u64>,
+    pub crash_after_cycles: Option<u64>,
     pub hang_after_ms: Option<u64>,
     pub wrong_type: bool,
 }
@@ -68,6 +73,8 @@ pub struct StubController {
     torque_out: Publisher<BallTorque>,
     t0: Instant,
     st: ControllerState,
+    /// Cycles of this instance (not handed over: a restarted instance counts from 0).
+    own_cycles: u64,
 }
 
 impl StubController {
@@ -75,7 +82,11 @@ impl StubController {
     fn inject_faults(&self) {
         let after =
             |ms: Option<u64>| ms.is_some_and(|ms| self.t0.elapsed() > Duration::from_millis(ms));
-        if after(self.s.crash_after_ms) {
+        let cycles_done = self
+            .s
+            .crash_after_cycles
+            .is_some_and(|n| self.own_cycles >= n);
+        if after(self.s.crash_after_ms) || cycles_done {
             eprintln!("stub-controller: injected crash");
             std::process::exit(3);
         }
@@ -105,6 +116,7 @@ impl nodekit::Node for StubController {
             rate_hz: launch.rate_hz(a.rate_hz),
             periodic: a.periodic,
             crash_after_ms: a.crash_after_ms,
+            crash_after_cycles: a.crash_after_cycles,
             hang_after_ms: a.hang_after_ms,
             wrong_type: a.wrong_type,
         })
@@ -126,6 +138,7 @@ impl nodekit::Node for StubController {
             torque_out: ctx.publisher(&BALL_TORQUE)?,
             t0: Instant::now(),
             st: ControllerState::default(),
+            own_cycles: 0,
             s,
         };
         tracing::info!(
@@ -153,6 +166,7 @@ impl nodekit::Node for StubController {
         let st = &mut self.st;
         st.integral += s.lean_rad[0] * tick.dt_s();
         st.cycles += 1;
+        self.own_cycles += 1;
         let a = &self.s;
         let t = BallTorque {
             torque_nm: [
