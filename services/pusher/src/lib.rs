@@ -456,6 +456,13 @@ pub struct FeedbackConfig {
     pub kp_per_s: [f64; 2],
     /// [v, omega] integral gains, 1/s^2.
     pub ki_per_s2: [f64; 2],
+    /// Rate gain of v, s: on the reference model's acceleration minus the camera's measured one
+    /// (omega has no measured acceleration, so no such term). The lean reaches the handles through the
+    /// balancer's lag (-43 deg at 2 rad/s), which left the PI loop about 25 deg of phase margin:
+    /// the chair rang at about 2.5 rad/s even in steady tracking, and after a push for 4 s. The
+    /// rate term is the phase lead the loop lacks.
+    #[serde(default)]
+    pub kd_v_s: f64,
     /// |integral of the velocity error| limit, [m, rad].
     pub integral_limit: [f64; 2],
     /// Time constant with which the integral decays while stopped on a stale command, s.
@@ -539,6 +546,7 @@ impl Default for FeedbackConfig {
         Self {
             kp_per_s: [2.0, 2.0],
             ki_per_s2: [1.0, 1.0],
+            kd_v_s: 0.0,
             integral_limit: [0.2, 0.3],
             stopped_integral_decay_s: 1.0,
             extra_forward_mass_kg: 0.0,
@@ -660,6 +668,7 @@ impl FeedbackConfig {
             "feedback.stopped_integral_decay_s",
             self.stopped_integral_decay_s,
         )?;
+        non_negative("feedback.kd_v_s", self.kd_v_s)?;
         non_negative("feedback.extra_forward_mass_kg", self.extra_forward_mass_kg)?;
         non_negative(
             "feedback.extra_yaw_inertia_kgm2",
@@ -745,6 +754,9 @@ pub struct PusherInput {
     /// Improved mode, force loop: the measured chair wrench (the wrench estimator's filtered
     /// output, in {W}) and the delay of its filter, s. None: the loop holds its correction.
     pub measured_wrench: Option<(ChairWrench, f64)>,
+    /// Improved mode: the chair's measured forward acceleration (the camera's, in {W}), m/s^2,
+    /// for the feedback's rate term; `None`: no rate term this tick.
+    pub measured_accel_mps2: Option<f64>,
 }
 
 impl Default for PusherInput {
@@ -759,6 +771,7 @@ impl Default for PusherInput {
             friction: ExtraFriction::default(),
             feedforward_phi: None,
             measured_wrench: None,
+            measured_accel_mps2: None,
         }
     }
 }
@@ -1187,8 +1200,15 @@ impl Pusher {
             None => [0.0; 2],
         };
         let integral = self.handed_over_integral(m, phi, &input.friction, reference.smooth);
+        // The rate term: the model's acceleration this tick against the camera's.
+        let rate_error = match (input.measured, input.measured_accel_mps2) {
+            (Some(_), Some(a)) if input.dt_s > 0.0 => {
+                (model_reference.v_mps - self.model_reference.v_mps) / input.dt_s - a
+            }
+            _ => 0.0,
+        };
         let correction = Vector2::new(
-            fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0],
+            fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0] + fb.kd_v_s * rate_error,
             fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * integral[1],
         );
         demanded += m * correction;
@@ -1632,6 +1652,54 @@ mod tests {
         // From rest the feedback pulls the rolling chair back; resumed, it pushes it on.
         assert!(a.demanded.force_x_n < 0.0, "{:?}", a.demanded);
         assert!(b.demanded.force_x_n > 0.0, "{:?}", b.demanded);
+    }
+
+    /// The rate term: a chair measured to accelerate faster than the reference model gets less
+    /// force, one lagging it more, by kd M (a_model - a_measured); without a measured
+    /// acceleration (or with kd 0) there is no such term.
+    #[test]
+    fn the_rate_term_feeds_back_the_acceleration_error_through_the_inertia() {
+        let cfg = |kd| PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                extra_forward_mass_kg: 90.0,
+                kd_v_s: kd,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let cruising = ChairVelocity::new(0.2, 0.0);
+        let force = |kd: f64, accel: Option<f64>| {
+            let mut p = Pusher::new(cfg(kd)).unwrap();
+            p.start_at(cruising);
+            let input = PusherInput {
+                command: Some(cruising),
+                measured: Some(cruising),
+                measured_accel_mps2: accel,
+                phi: loaded_phi(),
+                ..Default::default()
+            };
+            p.step(&input).unwrap().demanded.force_x_n
+        };
+        let base = force(0.3, None);
+        assert_eq!(force(0.0, Some(0.5)), base, "kd 0: no rate term");
+        let surging = force(0.3, Some(0.5));
+        let lagging = force(0.3, Some(-0.5));
+        // At a steady reference the model's acceleration is 0: the term is -kd M a.
+        let m = mass_matrix(&loaded_phi())[(0, 0)] + 90.0;
+        assert!(
+            (base - surging - 0.3 * m * 0.5).abs() < 1e-6,
+            "{base} {surging}"
+        );
+        assert!(
+            (lagging - base - 0.3 * m * 0.5).abs() < 1e-6,
+            "{base} {lagging}"
+        );
+        let bad = FeedbackConfig {
+            kd_v_s: -0.1,
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().to_string().contains("kd_v_s"));
     }
 
     #[test]

@@ -687,6 +687,7 @@ impl nodekit::Node for PusherNode {
                     w.filter_delay_s,
                 )
             }),
+            measured_accel_mps2: odom.map(|o| o.accel_w_mps2[0]),
         };
         let Some(out) = self.output(&mut input) else {
             return Ok(());
