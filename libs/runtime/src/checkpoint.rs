@@ -24,19 +24,15 @@ pub fn path(domain: &Domain, name: &str) -> PathBuf {
 
 /// Every checkpoint file of `domain` (for its removal at the end of a pipeline).
 pub fn files(domain: &Domain) -> Vec<PathBuf> {
-    let prefix = format!("bb_{}_", domain.name());
     std::fs::read_dir("/dev/shm")
         .map(|rd| {
             rd.flatten()
                 .map(|e| e.path())
                 .filter(|p| {
                     p.file_name().is_some_and(|n| {
-                        // "<service>.checkpoint" right after the prefix: not domain "a_b"'s
-                        // files, which start with domain "a"'s prefix too.
+                        // The domain's own, not domain "a_b"'s when this is "a".
                         let n = n.to_string_lossy();
-                        n.strip_prefix(&prefix)
-                            .and_then(|r| r.strip_suffix(".checkpoint"))
-                            .is_some_and(|s| !s.is_empty() && !s.contains(['_', '.']))
+                        n.ends_with(".checkpoint") && domain.owns_file_name(&n)
                     })
                 })
                 .collect()

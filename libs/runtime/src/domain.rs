@@ -65,7 +65,6 @@ impl Domain {
     /// Files of this domain still present in /dev/shm or /tmp/iceoryx2 (what a pipeline that
     /// cleaned up after itself leaves: nothing).
     pub fn leftover_files(&self) -> Vec<std::path::PathBuf> {
-        let prefix = self.prefix();
         let mut out = Vec::new();
         let mut stack = vec![
             std::path::PathBuf::from("/dev/shm"),
@@ -79,7 +78,7 @@ impl Domain {
                 let p = e.path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if self.owns_file_name(&e.file_name().to_string_lossy(), &prefix) {
+                } else if self.owns_file_name(&e.file_name().to_string_lossy()) {
                     out.push(p);
                 }
             }
@@ -91,8 +90,8 @@ impl Domain {
     /// with ours ("a" and "a_b" share the prefix "bb_a_"). After the prefix iceoryx2 writes a
     /// 40-digit hex hash or a decimal id (a u128 holding pid and time: 16 digits or more in
     /// practice), or `node.details`; our checkpoints are `<service>.checkpoint`.
-    fn owns_file_name(&self, name: &str, prefix: &str) -> bool {
-        let Some(rest) = name.strip_prefix(prefix) else {
+    pub(crate) fn owns_file_name(&self, name: &str) -> bool {
+        let Some(rest) = name.strip_prefix(&self.prefix()) else {
             return false;
         };
         if rest == "node.details" {
@@ -127,6 +126,12 @@ impl Domain {
     /// Removes the resources of dead nodes of this domain through the iceoryx2 API (never by
     /// deleting files). Returns how many dead nodes were cleaned.
     pub fn cleanup_dead_nodes(&self) -> Result<usize> {
+        Ok(self.clean_dead_nodes()?.0)
+    }
+
+    /// [`Self::cleanup_dead_nodes`], also counting the dead nodes whose cleanup failed this time:
+    /// (cleaned, still dead).
+    fn clean_dead_nodes(&self) -> Result<(usize, usize)> {
         let mut dead = Vec::new();
         Node::<ipc::Service>::list(&self.config, |state| {
             if let NodeState::Dead(view) = state {
@@ -135,6 +140,7 @@ impl Domain {
             CallbackProgression::Continue
         })
         .map_err(crate::error::ipc("listing nodes"))?;
+        let listed = dead.len();
         let mut cleaned = 0;
         for view in dead {
             let id = format!("{:?}", view.id());
@@ -146,20 +152,7 @@ impl Domain {
                 }
             }
         }
-        Ok(cleaned)
-    }
-
-    /// How many dead nodes of this domain still wait for their cleanup.
-    fn dead_node_count(&self) -> Result<usize> {
-        let mut dead = 0;
-        Node::<ipc::Service>::list(&self.config, |state| {
-            if let NodeState::Dead(_) = state {
-                dead += 1;
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(crate::error::ipc("listing nodes"))?;
-        Ok(dead)
+        Ok((cleaned, listed - cleaned))
     }
 
     /// Alive nodes of the domain: (node name, pid).
@@ -186,8 +179,7 @@ impl Domain {
         // A process that has just exited may still be listed alive for a moment, too.
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(3);
         loop {
-            self.cleanup_dead_nodes()?;
-            let dead = self.dead_node_count()?;
+            let (_, dead) = self.clean_dead_nodes()?;
             let alive = self.alive_nodes()?;
             if dead == 0 && alive.is_empty() {
                 break;
@@ -256,7 +248,6 @@ mod tests {
     #[test]
     fn file_names_of_a_domain_are_told_from_a_longer_domains() {
         let d = Domain::new("a").unwrap();
-        let p = d.prefix();
         let hash = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5";
         let id = "158456729566074452897219740610";
         for ours in [
@@ -266,7 +257,7 @@ mod tests {
             "bb_a_node.details".to_string(),
             "bb_a_sim.checkpoint".to_string(),
         ] {
-            assert!(d.owns_file_name(&ours, &p), "{ours}");
+            assert!(d.owns_file_name(&ours), "{ours}");
         }
         // Domain "a_b" and domain "a_1234": their files start with "bb_a_" too.
         for theirs in [
@@ -276,7 +267,7 @@ mod tests {
             "bb_a_b_sim.checkpoint".to_string(),
             format!("bb_ab_{hash}.service"),
         ] {
-            assert!(!d.owns_file_name(&theirs, &p), "{theirs}");
+            assert!(!d.owns_file_name(&theirs), "{theirs}");
         }
     }
 
@@ -321,7 +312,7 @@ mod tests {
         // The scenario: files are there, yet iceoryx2 lists no node, alive or dead.
         assert!(!d.leftover_files().is_empty());
         assert!(d.alive_nodes().unwrap().is_empty());
-        assert_eq!(d.dead_node_count().unwrap(), 0);
+        assert_eq!(d.clean_dead_nodes().unwrap(), (0, 0));
         d.remove_all().unwrap();
         assert!(d.leftover_files().is_empty(), "{:?}", d.leftover_files());
     }
