@@ -155,12 +155,13 @@ messages! {
     }
 
     /// Chair odometry as a tracking camera (T265) on the chair measures it: noisy, drifting with
-    /// distance, and some milliseconds old (v2: the sample's own time).
-    ChairOdometry = "ballbot/ChairOdometry/v2" {
+    /// distance, and some milliseconds old (v2: the sample's own time; v3: yaw acceleration).
+    ChairOdometry = "ballbot/ChairOdometry/v3" {
         pose: [f64; 3], "m, m, rad", "Rear-axle centre O in {I}: [x, y, heading]";
         v_mps: f64, "m/s", "Forward velocity in {W}";
         omega_radps: f64, "rad/s", "Yaw rate";
         accel_w_mps2: [f64; 2], "m/s^2", "Acceleration of O in {W} [x, y]";
+        yaw_accel_radps2: f64, "rad/s^2", "Yaw acceleration (the T265 reports angular acceleration)";
         sample_stamp_ns: i64, "ns", "When the camera took this sample (its device timestamp, in the pipeline's clock); the header stamp is when it was published";
     }
 

@@ -456,13 +456,25 @@ pub struct FeedbackConfig {
     pub kp_per_s: [f64; 2],
     /// [v, omega] integral gains, 1/s^2.
     pub ki_per_s2: [f64; 2],
-    /// Rate gain of v, s: on the reference model's acceleration minus the camera's measured one
-    /// (omega has no measured acceleration, so no such term). The lean reaches the handles through the
+    /// Rate gain of v, s: on the reference model's acceleration minus the camera's measured one.
+    /// The lean reaches the handles through the
     /// balancer's lag (-43 deg at 2 rad/s), which left the PI loop about 25 deg of phase margin:
     /// the chair rang at about 2.5 rad/s even in steady tracking, and after a push for 4 s. The
     /// rate term is the phase lead the loop lacks.
     #[serde(default)]
     pub kd_v_s: f64,
+    /// Rate gain of omega, s: the same on the yaw acceleration. The lateral lean turns the chair
+    /// only once the robot behind it has been pushed sideways, a further lag: a heavy chair on a
+    /// slippery floor rang at ~2.5 rad/s around a yaw-rate step, its torque 0.7 s behind the
+    /// demand.
+    #[serde(default)]
+    pub kd_omega_s: f64,
+    /// Time constants [v s, omega s] of a first-order low-pass on the rate terms' acceleration
+    /// error (0: unfiltered). The camera's yaw acceleration is a differenced gyro rate: fed back
+    /// raw through kd_omega, its noise shook the lateral lean and the hand forces the EKF reads,
+    /// and the empty chair's mass estimate wandered by 10-20 % while it turned.
+    #[serde(default)]
+    pub rate_filter_time_constant_s: [f64; 2],
     /// |integral of the velocity error| limit, [m, rad].
     pub integral_limit: [f64; 2],
     /// Time constant with which the integral decays while stopped on a stale command, s.
@@ -547,6 +559,8 @@ impl Default for FeedbackConfig {
             kp_per_s: [2.0, 2.0],
             ki_per_s2: [1.0, 1.0],
             kd_v_s: 0.0,
+            kd_omega_s: 0.0,
+            rate_filter_time_constant_s: [0.0, 0.0],
             integral_limit: [0.2, 0.3],
             stopped_integral_decay_s: 1.0,
             extra_forward_mass_kg: 0.0,
@@ -669,6 +683,10 @@ impl FeedbackConfig {
             self.stopped_integral_decay_s,
         )?;
         non_negative("feedback.kd_v_s", self.kd_v_s)?;
+        non_negative("feedback.kd_omega_s", self.kd_omega_s)?;
+        for tau in self.rate_filter_time_constant_s {
+            non_negative("feedback.rate_filter_time_constant_s", tau)?;
+        }
         non_negative("feedback.extra_forward_mass_kg", self.extra_forward_mass_kg)?;
         non_negative(
             "feedback.extra_yaw_inertia_kgm2",
@@ -757,6 +775,9 @@ pub struct PusherInput {
     /// Improved mode: the chair's measured forward acceleration (the camera's, in {W}), m/s^2,
     /// for the feedback's rate term; `None`: no rate term this tick.
     pub measured_accel_mps2: Option<f64>,
+    /// Improved mode: the chair's measured yaw acceleration (the camera's), rad/s^2; `None`: no
+    /// omega rate term this tick.
+    pub measured_yaw_accel_radps2: Option<f64>,
 }
 
 impl Default for PusherInput {
@@ -772,6 +793,7 @@ impl Default for PusherInput {
             feedforward_phi: None,
             measured_wrench: None,
             measured_accel_mps2: None,
+            measured_yaw_accel_radps2: None,
         }
     }
 }
@@ -847,6 +869,8 @@ struct WrenchStage {
     integral: [f64; 2],
     /// What the chair itself should receive (improved mode), for the force loop.
     chair_demand: Option<Vector2<f64>>,
+    /// The rate terms' filtered acceleration error [m/s^2, rad/s^2].
+    rate_error: [f64; 2],
 }
 
 /// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
@@ -879,6 +903,9 @@ pub struct Pusher {
     /// The smooth reference: [velocity, acceleration] per channel.
     #[serde(default)]
     smooth_reference: [[f64; 2]; 2],
+    /// The rate terms' low-passed acceleration error [m/s^2, rad/s^2].
+    #[serde(default)]
+    rate_error: [f64; 2],
 }
 
 impl Pusher {
@@ -896,6 +923,7 @@ impl Pusher {
             chair_demand_history: std::collections::VecDeque::new(),
             expected_wrench: [[0.0; 2]; 2],
             smooth_reference: [[0.0; 2]; 2],
+            rate_error: [0.0; 2],
         })
     }
 
@@ -928,6 +956,7 @@ impl Pusher {
         self.smooth_reference = [[v, 0.0], [w, 0.0]];
         self.model_reference = self.reference;
         self.model_reference_rate = [0.0; 2];
+        self.rate_error = [0.0; 2];
     }
 
     /// Current reference velocity.
@@ -1020,6 +1049,7 @@ impl Pusher {
         self.smooth_reference = reference.filter;
         self.model_reference = wrench.model_reference;
         self.model_reference_rate = wrench.model_rate;
+        self.rate_error = wrench.rate_error;
         if cfg.mode == PushMode::Improved {
             self.last_model = Some((phi, input.friction));
             if let Some(d) = wrench.chair_demand {
@@ -1157,6 +1187,7 @@ impl Pusher {
                 model_rate: [0.0; 2],
                 integral: self.integral,
                 chair_demand: None,
+                rate_error: [0.0; 2],
             });
         }
         finite(
@@ -1200,16 +1231,34 @@ impl Pusher {
             None => [0.0; 2],
         };
         let integral = self.handed_over_integral(m, phi, &input.friction, reference.smooth);
-        // The rate term: the model's acceleration this tick against the camera's.
-        let rate_error = match (input.measured, input.measured_accel_mps2) {
-            (Some(_), Some(a)) if input.dt_s > 0.0 => {
-                (model_reference.v_mps - self.model_reference.v_mps) / input.dt_s - a
-            }
-            _ => 0.0,
-        };
+        // The rate terms: the model's acceleration this tick against the camera's.
+        let rate_error =
+            |model: f64, previous: f64, measured: Option<f64>| match (input.measured, measured) {
+                (Some(_), Some(a)) if input.dt_s > 0.0 => (model - previous) / input.dt_s - a,
+                _ => 0.0,
+            };
+        let raw = [
+            rate_error(
+                model_reference.v_mps,
+                self.model_reference.v_mps,
+                input.measured_accel_mps2,
+            ),
+            rate_error(
+                model_reference.omega_radps,
+                self.model_reference.omega_radps,
+                input.measured_yaw_accel_radps2,
+            ),
+        ];
+        let mut rate_error = [0.0; 2];
+        for i in 0..2 {
+            let tau = fb.rate_filter_time_constant_s[i];
+            rate_error[i] = first_order_lag(self.rate_error[i], raw[i], tau, input.dt_s);
+        }
         let correction = Vector2::new(
-            fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0] + fb.kd_v_s * rate_error,
-            fb.kp_per_s[1] * error[1] + fb.ki_per_s2[1] * integral[1],
+            fb.kp_per_s[0] * error[0] + fb.ki_per_s2[0] * integral[0] + fb.kd_v_s * rate_error[0],
+            fb.kp_per_s[1] * error[1]
+                + fb.ki_per_s2[1] * integral[1]
+                + fb.kd_omega_s * rate_error[1],
         );
         demanded += m * correction;
         // What the chair itself should receive: the demand without the robot's own share.
@@ -1222,6 +1271,7 @@ impl Pusher {
             model_rate,
             integral,
             chair_demand,
+            rate_error,
         })
     }
 
@@ -1700,6 +1750,79 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().to_string().contains("kd_v_s"));
+    }
+
+    /// The omega rate term: the same law on the yaw acceleration through the yaw row of the
+    /// inertia (and the coupling m p_y into the force), independent of the v term's gain.
+    #[test]
+    fn the_omega_rate_term_feeds_back_the_yaw_acceleration_error() {
+        let cfg = |kd_omega| PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                extra_yaw_inertia_kgm2: 4.0,
+                kd_v_s: 0.3,
+                kd_omega_s: kd_omega,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let turning = ChairVelocity::new(0.2, 0.1);
+        let wrench = |kd_omega: f64, yaw_accel: Option<f64>| {
+            let mut p = Pusher::new(cfg(kd_omega)).unwrap();
+            p.start_at(turning);
+            let input = PusherInput {
+                command: Some(turning),
+                measured: Some(turning),
+                measured_accel_mps2: Some(0.0),
+                measured_yaw_accel_radps2: yaw_accel,
+                phi: loaded_phi(),
+                ..Default::default()
+            };
+            p.step(&input).unwrap().demanded
+        };
+        let base = wrench(1.0, None);
+        assert_eq!(
+            wrench(0.0, Some(0.4)),
+            base,
+            "kd_omega 0: no omega rate term"
+        );
+        let spinning_up = wrench(1.0, Some(0.4));
+        let mut m = mass_matrix(&loaded_phi());
+        m[(1, 1)] += 4.0;
+        let d_torque = base.torque_z_nm - spinning_up.torque_z_nm;
+        let d_force = base.force_x_n - spinning_up.force_x_n;
+        assert!((d_torque - m[(1, 1)] * 0.4).abs() < 1e-6, "{d_torque}");
+        assert!((d_force - m[(0, 1)] * 0.4).abs() < 1e-6, "{d_force}");
+        // Low-passed, the first tick passes the step's share 1 - exp(-dt / tau) of it.
+        let mut filtered = cfg(1.0);
+        filtered.feedback.rate_filter_time_constant_s = [0.0, 0.05];
+        let mut p = Pusher::new(filtered).unwrap();
+        p.start_at(turning);
+        let input = PusherInput {
+            command: Some(turning),
+            measured: Some(turning),
+            measured_accel_mps2: Some(0.0),
+            measured_yaw_accel_radps2: Some(0.4),
+            phi: loaded_phi(),
+            ..Default::default()
+        };
+        let first = p.step(&input).unwrap().demanded;
+        let share = 1.0 - (-0.01_f64 / 0.05).exp();
+        let d_first = base.torque_z_nm - first.torque_z_nm;
+        assert!(
+            (d_first - m[(1, 1)] * 0.4 * share).abs() < 1e-6,
+            "{d_first}"
+        );
+        let bad = FeedbackConfig {
+            kd_omega_s: -0.1,
+            ..Default::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("kd_omega_s")
+        );
     }
 
     #[test]

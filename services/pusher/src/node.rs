@@ -688,6 +688,7 @@ impl nodekit::Node for PusherNode {
                 )
             }),
             measured_accel_mps2: odom.map(|o| o.accel_w_mps2[0]),
+            measured_yaw_accel_radps2: odom.map(|o| o.yaw_accel_radps2),
         };
         let Some(out) = self.output(&mut input) else {
             return Ok(());

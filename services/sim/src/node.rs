@@ -390,6 +390,7 @@ impl SimNode {
                 v_mps: o.v_mps,
                 omega_radps: o.omega_radps,
                 accel_w_mps2: o.accel_w_mps2,
+                yaw_accel_radps2: o.yaw_accel_radps2,
                 sample_stamp_ns: tick.stamp_ns - age_ns.max(0),
                 ..Default::default()
             },

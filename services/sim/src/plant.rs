@@ -146,6 +146,7 @@ pub struct PlantSnapshot {
     pub arm_force_body_n: [[f64; 3]; 2],
     pub sensors: Sensors,
     pub chair_accel_w_mps2: [f64; 2],
+    pub chair_yaw_accel_radps2: f64,
     /// The multibody arms (None with force-source arms).
     pub arms: Option<ArmsSnapshot>,
 }
@@ -160,6 +161,7 @@ pub struct PlantSnapshotRef<'a> {
     pub arm_force_body_n: [[f64; 3]; 2],
     pub sensors: &'a Sensors,
     pub chair_accel_w_mps2: [f64; 2],
+    pub chair_yaw_accel_radps2: f64,
     pub arms: Option<ArmsSnapshot>,
 }
 
@@ -175,6 +177,8 @@ pub struct Plant {
     sensors: Sensors,
     /// Acceleration of O in {W} over the last step [forward, lateral (v omega)].
     chair_accel_w_mps2: [f64; 2],
+    /// Yaw acceleration of the chair over the last step.
+    chair_yaw_accel_radps2: f64,
     /// The multibody arms (`arms.model = "multibody"`).
     arms: Option<Arms>,
 }
@@ -258,6 +262,7 @@ impl Plant {
             arm_force_body_n: [[0.0; 3]; 2],
             sensors,
             chair_accel_w_mps2: [0.0; 2],
+            chair_yaw_accel_radps2: 0.0,
             config,
         };
         plant.place_initial()?;
@@ -507,7 +512,10 @@ impl Plant {
                 time_s: self.time_s,
             });
         }
-        let v0 = self.state[BALLBOT_STATE_LEN + 3];
+        let (v0, w0) = (
+            self.state[BALLBOT_STATE_LEN + 3],
+            self.state[BALLBOT_STATE_LEN + 4],
+        );
         self.state = next;
         self.time_s += dt_s;
         let (v, w) = (
@@ -515,6 +523,7 @@ impl Plant {
             self.state[BALLBOT_STATE_LEN + 4],
         );
         self.chair_accel_w_mps2 = [(v - v0) / dt_s, v * w];
+        self.chair_yaw_accel_radps2 = (w - w0) / dt_s;
         if let Some(arms) = self.arms.as_mut() {
             let (r0, _) = Self::split(&x0);
             let (r1, _) = Self::split(&self.state);
@@ -630,6 +639,7 @@ impl Plant {
             arm_force_body_n: self.arm_force_body_n,
             sensors: &self.sensors,
             chair_accel_w_mps2: self.chair_accel_w_mps2,
+            chair_yaw_accel_radps2: self.chair_yaw_accel_radps2,
             arms: self.arms.as_ref().map(Arms::snapshot),
         }
     }
@@ -653,6 +663,10 @@ impl Plant {
             snap.arm_force_body_n.as_flattened(),
         )?;
         check_finite("checkpoint chair acceleration", &snap.chair_accel_w_mps2)?;
+        check_finite(
+            "checkpoint chair yaw acceleration",
+            &[snap.chair_yaw_accel_radps2],
+        )?;
         match (self.arms.as_mut(), snap.arms) {
             (None, None) => {}
             (Some(arms), Some(a)) => arms.restore(a)?,
@@ -670,6 +684,7 @@ impl Plant {
         self.arm_force_body_n = snap.arm_force_body_n;
         self.sensors = snap.sensors;
         self.chair_accel_w_mps2 = snap.chair_accel_w_mps2;
+        self.chair_yaw_accel_radps2 = snap.chair_yaw_accel_radps2;
         Ok(())
     }
 
@@ -707,6 +722,7 @@ impl Plant {
                 v_mps: chair.v_mps,
                 omega_radps: chair.omega_radps,
                 accel_w_mps2: self.chair_accel_w_mps2,
+                yaw_accel_radps2: self.chair_yaw_accel_radps2,
                 sample_time_s: self.time_s,
             },
             applied_torque_nm: self.watchdog.output(self.time_s),

@@ -84,6 +84,11 @@ pub struct SensorNoiseConfig {
     pub odom_omega_std_radps: f64,
     /// Chair odometry: acceleration (the camera's accelerometer), white.
     pub odom_accel_std_mps2: f64,
+    /// Chair odometry: yaw acceleration, white. The T265 reports angular acceleration beside the
+    /// pose; Intel publishes no noise figure for it. It is the gyro's rate differenced inside the
+    /// device: 0.01 rad/s of rate noise over a ~10 ms difference window, smoothed, gives about
+    /// 0.1 rad/s^2 (estimate).
+    pub odom_yaw_accel_std_radps2: f64,
     /// Camera pose rate: the T265 reports 6-DoF pose at 200 Hz (Intel's T265 documentation).
     pub odom_sample_rate_hz: f64,
     /// Sample-to-robot latency (USB, driver, host), s (estimate: 10 ms).
@@ -124,6 +129,7 @@ impl Default for SensorNoiseConfig {
             odom_v_std_mps: 0.01,
             odom_omega_std_radps: 0.01,
             odom_accel_std_mps2: 0.05,
+            odom_yaw_accel_std_radps2: 0.1,
             odom_sample_rate_hz: 200.0,
             odom_latency_s: 0.010,
             odom_jitter_s: 0.002,
@@ -160,6 +166,7 @@ impl SensorNoiseConfig {
             odom_v_std_mps: 0.0,
             odom_omega_std_radps: 0.0,
             odom_accel_std_mps2: 0.0,
+            odom_yaw_accel_std_radps2: 0.0,
             odom_sample_rate_hz: 1000.0,
             odom_latency_s: 0.0,
             odom_jitter_s: 0.0,
@@ -169,7 +176,7 @@ impl SensorNoiseConfig {
     }
 
     /// Every level as (key, value), for range checks that name the key.
-    pub fn levels(&self) -> [(&'static str, f64); 27] {
+    pub fn levels(&self) -> [(&'static str, f64); 28] {
         [
             ("lean_std_rad", self.lean_std_rad),
             ("lean_rate_std_radps", self.lean_rate_std_radps),
@@ -196,6 +203,7 @@ impl SensorNoiseConfig {
             ("odom_v_std_mps", self.odom_v_std_mps),
             ("odom_omega_std_radps", self.odom_omega_std_radps),
             ("odom_accel_std_mps2", self.odom_accel_std_mps2),
+            ("odom_yaw_accel_std_radps2", self.odom_yaw_accel_std_radps2),
             ("odom_sample_rate_hz", self.odom_sample_rate_hz),
             ("odom_latency_s", self.odom_latency_s),
             ("odom_jitter_s", self.odom_jitter_s),
@@ -281,6 +289,8 @@ pub struct ChairOdometry {
     pub omega_radps: f64,
     /// Acceleration of O in {W} [forward, lateral].
     pub accel_w_mps2: [f64; 2],
+    /// Yaw acceleration.
+    pub yaw_accel_radps2: f64,
     /// Simulated time the sample describes (the camera's timestamp).
     pub sample_time_s: f64,
 }
@@ -443,6 +453,7 @@ impl Sensors {
                     cam.scale * truth.accel_w_mps2[0] + r.normal(c.odom_accel_std_mps2),
                     cam.scale * truth.accel_w_mps2[1] + r.normal(c.odom_accel_std_mps2),
                 ],
+                yaw_accel_radps2: truth.yaw_accel_radps2 + r.normal(c.odom_yaw_accel_std_radps2),
                 sample_time_s: t,
             };
             let arrival = t + c.odom_latency_s + c.odom_jitter_s * r.uniform();
