@@ -85,6 +85,13 @@ fn arm_forces_push_chair_and_react_on_robot() {
         plant.step(&left_only, 0.001).unwrap();
     }
     assert!(plant.truth().chair.omega_radps < 0.0);
+    // The yaw acceleration the camera reports is the last step's change of the yaw rate.
+    let w0 = plant.truth().chair.omega_radps;
+    plant.step(&left_only, 0.001).unwrap();
+    let t = plant.truth().chair;
+    let expected = (t.omega_radps - w0) / 0.001;
+    assert!(expected < 0.0);
+    assert!((t.yaw_accel_radps2 - expected).abs() < 1e-9, "{t:?}");
     // Forces held between commands and saturated at the configured limit.
     let mut plant = Plant::new(quiet()).unwrap();
     let huge = PlantInputs {
