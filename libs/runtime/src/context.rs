@@ -567,6 +567,7 @@ impl Context {
                 interval_ns: health::interval_ns_from_env()?,
                 stale: self.stale.clone(),
                 latency: self.latency.clone(),
+                state_changed: false,
             },
             swap: SwapPort::new(
                 &self.node,
@@ -696,6 +697,10 @@ impl Context {
         // SAFETY: PR_SET_TIMERSLACK takes a plain integer argument.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
         cyc.running();
+        // Running is announced as the loop starts, not at its first tick: a spare of a 20 Hz
+        // service that took over waited up to 50 ms for that tick, and its supervisor with it.
+        cyc.health
+            .maybe_publish(crate::clock::monotonic_ns(), false)?;
         let base = self.base_period_ns;
         let period_ns = period_ticks as i64 * base;
         let mut last_index: Option<u64> = None;

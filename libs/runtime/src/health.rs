@@ -45,6 +45,10 @@ pub(crate) struct HealthState {
     pub interval_ns: u64,
     pub stale: Rc<RefCell<Vec<bool>>>,
     pub latency: LatencyReport,
+    /// The state changed since the last message: the next one goes out at once, not at the
+    /// interval. A spare that took over reported it up to 100 ms late, and the supervisor and
+    /// every tool read that as the restart's duration.
+    pub state_changed: bool,
 }
 
 impl HealthState {
@@ -65,6 +69,7 @@ impl HealthState {
     }
 
     pub fn set_state(&mut self, state: u32) {
+        self.state_changed |= self.msg.state != state;
         self.msg.state = state;
     }
 
@@ -72,9 +77,10 @@ impl HealthState {
     pub fn maybe_publish(&mut self, stamp_ns: i64, force: bool) -> Result<()> {
         let now = wall_ns();
         let dt = now.saturating_sub(self.last_pub_wall);
-        if !force && dt < self.interval_ns {
+        if !force && !self.state_changed && dt < self.interval_ns {
             return Ok(());
         }
+        self.state_changed = false;
         if self.last_pub_wall != 0 && dt > 0 {
             self.msg.rate_hz =
                 (self.msg.loop_count - self.loops_at_last_pub) as f64 * 1e9 / dt as f64;
@@ -97,5 +103,59 @@ pub(crate) fn initial(service: &str, period_ns: u64) -> Health {
         pid: std::process::id(),
         period_ns,
         ..Default::default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Domain;
+    use crate::pubsub::{Stamping, Subscriber};
+    use shared_types::health_state;
+
+    /// A state change (a spare taking over, a cold start's first loop) is published at once;
+    /// otherwise health keeps to its interval.
+    #[test]
+    fn a_state_change_is_published_at_once_and_the_rest_at_the_interval() {
+        let d = Domain::new(&format!("health{}", std::process::id())).unwrap();
+        let node = d.node("health-test").unwrap();
+        let (topic, qos) = shared_types::topics::health_topic("svc");
+        let stamping = Stamping {
+            generation: 0,
+            flags: 0,
+        };
+        let sub = Subscriber::<Health>::new(&node, &topic, &qos, 8, false).unwrap();
+        let mut h = HealthState {
+            publisher: Publisher::new(&node, &topic, &qos, stamping).unwrap(),
+            msg: initial("svc", 1_000_000),
+            last_pub_wall: 0,
+            loops_at_last_pub: 0,
+            interval_ns: 10_000_000_000,
+            stale: Rc::default(),
+            latency: LatencyReport::default(),
+            state_changed: false,
+        };
+        h.set_state(health_state::STANDBY);
+        h.maybe_publish(0, true).unwrap();
+        let states = || {
+            let mut v = Vec::new();
+            while let Some(s) = sub.receive().unwrap() {
+                v.push(s.payload().state);
+            }
+            v
+        };
+        assert_eq!(states(), vec![health_state::STANDBY]);
+        h.maybe_publish(1, false).unwrap();
+        assert!(states().is_empty(), "within the interval: nothing");
+        h.set_state(health_state::RUNNING);
+        h.maybe_publish(2, false).unwrap();
+        assert_eq!(states(), vec![health_state::RUNNING], "the change at once");
+        h.set_state(health_state::RUNNING);
+        h.maybe_publish(3, false).unwrap();
+        assert!(states().is_empty(), "the same state again is no change");
+        drop(sub);
+        drop(h);
+        drop(node);
+        d.remove_all().unwrap();
     }
 }
