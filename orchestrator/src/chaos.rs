@@ -299,7 +299,9 @@ impl Probe {
     }
 }
 
-/// The latest instance of each service that says it runs: (pid, first time heard [s]).
+/// The latest instance of each service that says it runs: (pid, the run time [s] at which that
+/// instance published its first running health message (its header's wall clock), not when this
+/// harness, which also polls the supervisor, got round to reading it).
 type Running = Vec<Option<(u32, f64)>>;
 
 /// Runs both phases and writes metrics.json, report.md and timeline.png into `opts.out`.
@@ -389,10 +391,13 @@ fn run_phase(
                 phase.out.join("orchestrator.log").display()
             )));
         }
-        drain_health(&probe, &mut running, 0.0);
+        drain_health(&probe, &mut running, None);
         std::thread::sleep(Duration::from_millis(10));
     }
     let t0 = Instant::now();
+    // The run's start on the wall clock that every header's `wall_ns` is taken on (not the
+    // stamp: a service may stamp its health with its input's time).
+    let t0_wall_ns = runtime::clock::wall_ns();
     let end_s = opts.duration_s + opts.tail_s;
     let mut next_fault = 0usize;
     let mut goal = GOAL_A;
@@ -402,7 +407,7 @@ fn run_phase(
     while secs(t0) < end_s && !shutdown.requested() {
         let now = secs(t0);
         drain_observed(&probe, &mut phase.observed, now);
-        drain_health(&probe, &mut running, now);
+        drain_health(&probe, &mut running, Some(t0_wall_ns));
         steer_goals(
             &mut probe,
             &mut phase.observed,
@@ -492,12 +497,15 @@ fn drain_observed(p: &Probe, o: &mut Observed, now: f64) {
     }
 }
 
-fn drain_health(p: &Probe, running: &mut Running, now: f64) {
+/// `t0_wall_ns`: the run's start on the headers' wall clock (None before it: times are 0).
+fn drain_health(p: &Probe, running: &mut Running, t0_wall_ns: Option<u64>) {
     for (i, sub) in p.health.iter().enumerate() {
         while let Ok(Some(s)) = sub.receive() {
             let h = s.payload();
             if h.state == health_state::RUNNING && running[i].is_none_or(|(pid, _)| pid != h.pid) {
-                running[i] = Some((h.pid, now));
+                let published_s =
+                    t0_wall_ns.map_or(0.0, |t0| (h.header.wall_ns as f64 - t0 as f64) * 1e-9);
+                running[i] = Some((h.pid, published_s));
             }
         }
     }
@@ -919,7 +927,7 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
     s += "\nDefinitions: lean = body lean (truth), a fall above 15 deg; detection = the supervisor's \
           status no longer reports the faulted pid as running (asked every 10 ms while a fault is open; \
           the time its answer came, so an upper bound); back = the first health message of the new instance (sent on its first \
-          loop); recovery = until the service is back and, for the rest of the fault's window, the \
+          loop), at the wall-clock time in its header (when it was published); recovery = until the service is back and, for the rest of the fault's window, the \
           lean is within the unperturbed run's maximum and the chair within 0.44 m/s; a world reset = \
           a jump of the chair's truth pose over 0.1 m between 10 ms samples. Plot: `timeline.png`.\n";
     s
