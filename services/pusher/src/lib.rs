@@ -1756,19 +1756,21 @@ mod tests {
     /// inertia (and the coupling m p_y into the force), independent of the v term's gain.
     #[test]
     fn the_omega_rate_term_feeds_back_the_yaw_acceleration_error() {
-        let cfg = |kd_omega| PusherConfig {
+        let cfg = |kd_omega, filter_tau_s| PusherConfig {
             mode: PushMode::Improved,
             feedback: FeedbackConfig {
                 extra_yaw_inertia_kgm2: 4.0,
                 kd_v_s: 0.3,
                 kd_omega_s: kd_omega,
+                rate_filter_time_constant_s: [0.0, filter_tau_s],
                 ..Default::default()
             },
             ..Default::default()
         };
         let turning = ChairVelocity::new(0.2, 0.1);
-        let wrench = |kd_omega: f64, yaw_accel: Option<f64>| {
-            let mut p = Pusher::new(cfg(kd_omega)).unwrap();
+        // The first tick's demand (filter state at rest).
+        let wrench_filtered = |kd_omega: f64, filter_tau_s: f64, yaw_accel: Option<f64>| {
+            let mut p = Pusher::new(cfg(kd_omega, filter_tau_s)).unwrap();
             p.start_at(turning);
             let input = PusherInput {
                 command: Some(turning),
@@ -1780,6 +1782,8 @@ mod tests {
             };
             p.step(&input).unwrap().demanded
         };
+        let wrench =
+            |kd_omega: f64, yaw_accel: Option<f64>| wrench_filtered(kd_omega, 0.0, yaw_accel);
         let base = wrench(1.0, None);
         assert_eq!(
             wrench(0.0, Some(0.4)),
@@ -1794,19 +1798,7 @@ mod tests {
         assert!((d_torque - m[(1, 1)] * 0.4).abs() < 1e-6, "{d_torque}");
         assert!((d_force - m[(0, 1)] * 0.4).abs() < 1e-6, "{d_force}");
         // Low-passed, the first tick passes the step's share 1 - exp(-dt / tau) of it.
-        let mut filtered = cfg(1.0);
-        filtered.feedback.rate_filter_time_constant_s = [0.0, 0.05];
-        let mut p = Pusher::new(filtered).unwrap();
-        p.start_at(turning);
-        let input = PusherInput {
-            command: Some(turning),
-            measured: Some(turning),
-            measured_accel_mps2: Some(0.0),
-            measured_yaw_accel_radps2: Some(0.4),
-            phi: loaded_phi(),
-            ..Default::default()
-        };
-        let first = p.step(&input).unwrap().demanded;
+        let first = wrench_filtered(1.0, 0.05, Some(0.4));
         let share = 1.0 - (-0.01_f64 / 0.05).exp();
         let d_first = base.torque_z_nm - first.torque_z_nm;
         assert!(
