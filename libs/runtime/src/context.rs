@@ -583,6 +583,7 @@ impl Context {
             pending: Vec::new(),
             last_stepped_stamp: None,
             since_sync: 0,
+            took_over: None,
         };
         cycler
             .health
@@ -1012,6 +1013,8 @@ struct Cycler {
     last_stepped_stamp: Option<i64>,
     /// Cycles since the last periodic snapshot (primary of a service with a hot standby).
     since_sync: u64,
+    /// A hot standby that took over at this tick boundary, to be logged after the tick.
+    took_over: Option<(HotStandbyOf, i64)>,
 }
 
 impl Cycler {
@@ -1050,12 +1053,9 @@ impl Cycler {
             self.swap.hot = None;
             self.swap.mute.set(false);
             self.health.set_state(health_state::RUNNING);
-            tracing::warn!(
-                "hot standby: primary (pid {}, generation {}) is gone, taking over at tick stamp {}",
-                of.primary_pid,
-                of.primary_generation,
-                self.last_stepped_stamp.unwrap_or(0)
-            );
+            // Logged after this tick's output: formatting and writing the line cost 30-80 us,
+            // which put the first output of a takeover that much later than the next ones.
+            self.took_over = Some((of, self.last_stepped_stamp.unwrap_or(0)));
         }
         Ok(())
     }
@@ -1119,6 +1119,13 @@ impl Cycler {
         self.health.record_cycle(dt);
         if self.realtime && dt as i64 > tick.period_ns {
             self.health.add_overruns(1);
+        }
+        if let Some((of, stamp)) = self.took_over.take() {
+            tracing::warn!(
+                "hot standby: primary (pid {}, generation {}) is gone, took over after tick stamp {stamp}",
+                of.primary_pid,
+                of.primary_generation,
+            );
         }
         self.sync_standby(tick, state)?;
         // Old instance: hand over right after a finished tick, so the new one has the snapshot
