@@ -288,8 +288,11 @@ struct Probe {
     _ctx: Context,
     health: Vec<(String, Subscriber<Health>)>,
     clock: Subscriber<LockstepClock>,
-    /// Latest health per service, and the first one seen after the window opened.
+    /// Latest health per service (its running instance's, once one runs), and the first one
+    /// seen after the window opened. A hot standby or spare publishes on the same topic.
     latest: BTreeMap<String, Health>,
+    /// Latest health per instance (pid) of each service: primary, hot standby, spare.
+    instances: BTreeMap<String, BTreeMap<u32, Health>>,
     at_open: BTreeMap<String, Health>,
     /// Latest clock message: tick, sequence number (= clock rounds so far), end flag.
     clock_tick: Option<u64>,
@@ -323,6 +326,7 @@ impl Probe {
             health,
             clock,
             latest: BTreeMap::new(),
+            instances: BTreeMap::new(),
             at_open: BTreeMap::new(),
             clock_tick: None,
             clock_seq: 0,
@@ -342,7 +346,18 @@ impl Probe {
                 if window_open && h.state == health_state::RUNNING {
                     self.at_open.entry(name.clone()).or_insert(h);
                 }
-                self.latest.insert(name.clone(), h);
+                self.instances
+                    .entry(name.clone())
+                    .or_default()
+                    .insert(h.pid, h);
+                let running = self
+                    .latest
+                    .get(name)
+                    .is_some_and(|l| l.state == health_state::RUNNING);
+                // A standby's or spare's health does not stand for the service once one runs.
+                if h.state == health_state::RUNNING || !running {
+                    self.latest.insert(name.clone(), h);
+                }
             }
         }
         while let Some(s) = self
@@ -361,11 +376,21 @@ impl Probe {
         Ok(())
     }
 
+    /// Every instance's pid under the service's name, a hot standby or spare as "NAME (standby)":
+    /// they cost CPU and memory too.
     fn pids(&self) -> BTreeMap<String, u32> {
-        self.latest
-            .iter()
-            .map(|(n, h)| (n.clone(), h.pid))
-            .collect()
+        let mut out = BTreeMap::new();
+        for (n, by_pid) in &self.instances {
+            let primary = self.latest.get(n).map(|h| h.pid);
+            for (pid, h) in by_pid {
+                if Some(*pid) == primary {
+                    out.insert(n.clone(), *pid);
+                } else if h.state == health_state::STANDBY {
+                    out.insert(format!("{n} (standby)"), *pid);
+                }
+            }
+        }
+        out
     }
 
     fn all_running(&self, services: &[String]) -> bool {

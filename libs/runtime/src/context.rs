@@ -739,8 +739,12 @@ impl Context {
             let mut polled = false;
             // Found by polling: its event is consumed after the step, off the critical path.
             let mut clear_trigger_event = false;
+            // A muted instance (hot standby, swap standby) waits on the event: its output is not
+            // published, and a spinning standby of the balancer cost 11 % of a core. It spins
+            // again from the tick it unmutes.
+            let spin_now = spin_ns.filter(|_| !cyc.swap.mute.get());
             if let (Some(lead), Some(last), Some((d, _))) =
-                (spin_ns, last_seen_stamp, &spec.trigger)
+                (spin_now, last_seen_stamp, &spec.trigger)
             {
                 let expected = last + period_ns + arrival_offset_ns.unwrap_or(0);
                 if now < expected - lead {
