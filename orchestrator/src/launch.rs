@@ -266,8 +266,24 @@ fn forward(
     stream: impl std::io::Read + Send + 'static,
     file: Arc<Mutex<File>>,
     echo: bool,
-) -> std::thread::JoinHandle<()> {
-    std::thread::spawn(move || {
+) -> Option<std::thread::JoinHandle<()>> {
+    // Two per service instance (stdout, stderr), about 30 in the main job: a small stack each
+    // (a line buffer and a write; the 2 MiB default is address space, but touched pages add up).
+    let spawned = std::thread::Builder::new()
+        .name(format!("log-{name}"))
+        .stack_size(128 * 1024)
+        .spawn(move || forward_lines(&name, stream, &file, echo));
+    match spawned {
+        Ok(h) => Some(h),
+        Err(e) => {
+            tracing::warn!("no log forwarder ({e}): that instance's output is lost");
+            None
+        }
+    }
+}
+
+fn forward_lines(name: &str, stream: impl std::io::Read, file: &Mutex<File>, echo: bool) {
+    {
         let mut r = BufReader::new(stream);
         let mut buf = Vec::new();
         loop {
@@ -286,7 +302,7 @@ fn forward(
                 }
             }
         }
-    })
+    }
 }
 
 /// Starts one service process in its own process group (so a terminal Ctrl-C reaches only the
@@ -327,10 +343,13 @@ pub fn spawn(
     ))?;
     let out = child.stdout.take().expect("piped stdout");
     let err = child.stderr.take().expect("piped stderr");
-    let threads = vec![
+    let threads = [
         forward(svc.name.clone(), out, file.clone(), logs.echo),
         forward(svc.name.clone(), err, file, logs.echo),
-    ];
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
     Ok(Managed {
         name: svc.name.clone(),
         process: Process::Child(child),

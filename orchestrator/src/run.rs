@@ -259,6 +259,7 @@ pub fn run(
                 progress: &progress,
                 status_line: status_line.as_mut(),
                 on_progress: opts.on_progress.as_mut(),
+                child_exit: ChildExitWake::new(),
             };
             let deadline = (cfg.mode == Mode::Realtime && cfg.duration_s > 0.0)
                 .then(|| t0 + Duration::from_secs_f64(cfg.duration_s));
@@ -410,6 +411,7 @@ struct Watch<'a> {
     progress: &'a Progress,
     status_line: Option<&'a mut crate::status_line::StatusLine>,
     on_progress: Option<&'a mut Box<dyn FnMut(f64)>>,
+    child_exit: ChildExitWake,
 }
 
 impl Watch<'_> {
@@ -438,8 +440,61 @@ impl Watch<'_> {
             if let Some(l) = self.status_line.as_mut() {
                 l.poll(&sup.slots);
             }
-            // Short: the restart latency budget is tens of milliseconds.
-            std::thread::sleep(Duration::from_millis(1));
+            // A child's exit wakes the loop at once (SIGCHLD); the rest (health deadlines, control
+            // requests, the status line) is fine at 5 ms. Polling every 1 ms cost the orchestrator
+            // 2.3 % of a core in the main job.
+            self.child_exit.wait(Duration::from_millis(5));
+        }
+    }
+}
+
+/// Wakes the supervisor's loop when a child exits: SIGCHLD written into a socket pair by
+/// signal-hook, read with a timeout. Without it (registration failed) the wait is a plain sleep.
+pub(crate) struct ChildExitWake {
+    rx: Option<std::os::unix::net::UnixStream>,
+    id: Option<signal_hook::SigId>,
+}
+
+impl ChildExitWake {
+    pub(crate) fn new() -> Self {
+        let registered = std::os::unix::net::UnixStream::pair().and_then(|(rx, tx)| {
+            let id = signal_hook::low_level::pipe::register(signal_hook::consts::SIGCHLD, tx)?;
+            Ok((rx, id))
+        });
+        match registered {
+            Ok((rx, id)) => Self {
+                rx: Some(rx),
+                id: Some(id),
+            },
+            Err(e) => {
+                tracing::warn!(
+                    "SIGCHLD wake-up unavailable ({e}): the supervisor polls every 5 ms instead"
+                );
+                Self { rx: None, id: None }
+            }
+        }
+    }
+
+    /// Returns after `timeout` or as soon as a child has exited since the last call.
+    pub(crate) fn wait(&self, timeout: Duration) {
+        let Some(rx) = &self.rx else {
+            std::thread::sleep(timeout);
+            return;
+        };
+        if rx.set_read_timeout(Some(timeout)).is_err() {
+            std::thread::sleep(timeout);
+            return;
+        }
+        let mut buf = [0u8; 64];
+        // Data: one or more exits (drained in one read); an error: the timeout.
+        let _ = std::io::Read::read(&mut &*rx, &mut buf);
+    }
+}
+
+impl Drop for ChildExitWake {
+    fn drop(&mut self) {
+        if let Some(id) = self.id.take() {
+            signal_hook::low_level::unregister(id);
         }
     }
 }
