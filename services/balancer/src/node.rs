@@ -54,7 +54,8 @@ pub struct BalancerSection {
     pub lean_command_max_age_s: f64,
     /// Real time: poll for the next `robot/state` from this long [us] before it is due (one
     /// period after the last) instead of sleeping until its event (0: sleep). Saves the event
-    /// wake-up on the sensor-to-torque path for about lead / period of a core.
+    /// wake-up on the sensor-to-torque path for up to 3 lead / period of a core (config/robot.toml:
+    /// the measured trade).
     pub state_poll_lead_us: f64,
     /// The controller's gains (`[balancer.controller]`); its CoM model and ball radius come from the
     /// nominal `[robot]` table.
@@ -67,7 +68,7 @@ impl Default for BalancerSection {
             state_max_age_s: 0.01,
             arm_state_max_age_s: 0.02,
             lean_command_max_age_s: 0.05,
-            state_poll_lead_us: 150.0,
+            state_poll_lead_us: 50.0,
             controller: BalancerConfig::default(),
         }
     }
