@@ -103,7 +103,7 @@ fn a_killed_balancer_is_replaced_by_its_hot_standby_within_a_tick() {
     assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
     assert!(log.contains("its hot standby"), "{log}");
     let blog = std::fs::read_to_string(s.0.join("logs/balancer.log")).unwrap_or_default();
-    assert!(blog.contains("taking over"), "balancer log:\n{blog}");
+    assert!(blog.contains("is gone, took over"), "balancer log:\n{blog}");
 
     let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
     let t = torques(&rec);
