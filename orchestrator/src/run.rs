@@ -418,6 +418,7 @@ impl Watch<'_> {
     /// Supervises until a signal, the deadline, the end of the run or an escalation.
     fn until_stop(&mut self, sup: &mut Supervisor, deadline: Option<Instant>) -> StopReason {
         let mut last_progress = Instant::now();
+        let mut last_child_exit: Option<Instant> = None;
         loop {
             if self.shutdown.requested() {
                 return StopReason::Signal;
@@ -440,13 +441,22 @@ impl Watch<'_> {
             if let Some(l) = self.status_line.as_mut() {
                 l.poll(&sup.slots);
             }
-            // A child's exit wakes the loop at once (SIGCHLD); the rest (health deadlines, control
-            // requests, the status line) is fine at 5 ms. Polling every 1 ms cost the orchestrator
-            // 2.3 % of a core in the main job.
-            self.child_exit.wait(Duration::from_millis(5));
+            // A child's exit wakes the loop at once (SIGCHLD), and the restart that follows (a
+            // few loop passes: schedule, spawn, watch it come up) runs at 1 ms for half a second;
+            // otherwise (health deadlines, control requests, the status line) 5 ms is enough.
+            // Polling every 1 ms all the time cost the orchestrator 2.3 % of a core in the main
+            // job; 5 ms throughout put 10 ms on a cold restart (restart-bench p50 17 -> 30 ms).
+            let restarting = last_child_exit.is_some_and(|t| t.elapsed() < FAST_POLL_AFTER_EXIT);
+            let period = if restarting { 1 } else { 5 };
+            if self.child_exit.wait(Duration::from_millis(period)) {
+                last_child_exit = Some(Instant::now());
+            }
         }
     }
 }
+
+/// After a child's exit the supervisor polls at 1 ms this long (its restart's few steps).
+const FAST_POLL_AFTER_EXIT: Duration = Duration::from_millis(500);
 
 /// Wakes the supervisor's loop when a child exits: SIGCHLD written into a socket pair by
 /// signal-hook, read with a timeout. Without it (registration failed) the wait is a plain sleep.
@@ -475,19 +485,19 @@ impl ChildExitWake {
         }
     }
 
-    /// Returns after `timeout` or as soon as a child has exited since the last call.
-    pub(crate) fn wait(&self, timeout: Duration) {
+    /// Returns after `timeout`, or as soon as a child has exited since the last call (true).
+    pub(crate) fn wait(&self, timeout: Duration) -> bool {
         let Some(rx) = &self.rx else {
             std::thread::sleep(timeout);
-            return;
+            return false;
         };
         if rx.set_read_timeout(Some(timeout)).is_err() {
             std::thread::sleep(timeout);
-            return;
+            return false;
         }
         let mut buf = [0u8; 64];
         // Data: one or more exits (drained in one read); an error: the timeout.
-        let _ = std::io::Read::read(&mut &*rx, &mut buf);
+        matches!(std::io::Read::read(&mut &*rx, &mut buf), Ok(n) if n > 0)
     }
 }
 
