@@ -96,15 +96,24 @@ impl Env {
         loop {
             let o = self.tap(&["list"]);
             let s = String::from_utf8_lossy(&o.stdout).to_string();
-            // Both topics with their publisher: the plant's subscriber alone already creates
-            // robot/ball_torque, before a slow-starting controller has opened its side.
-            let published = |t: &str| {
+            // Both topics with their publisher and subscriber, and both health topics: the plant's
+            // subscriber alone already creates robot/ball_torque, before a slow-starting controller
+            // has opened its side, and under load (CI) the plant had published robot/state before
+            // opening its torque subscriber and its health.
+            let count = |t: &str, column: usize| {
                 s.lines()
                     .find(|l| l.starts_with(t))
-                    .and_then(|l| l.split_whitespace().nth(3)?.parse::<u32>().ok())
-                    .is_some_and(|n| n > 0)
+                    .and_then(|l| l.split_whitespace().nth(column)?.parse::<u32>().ok())
+                    .unwrap_or(0)
             };
-            if published("robot/state ") && published("robot/ball_torque ") {
+            let (pubs, subs) = (3, 4);
+            if count("robot/state ", pubs) > 0
+                && count("robot/state ", subs) > 0
+                && count("robot/ball_torque ", pubs) > 0
+                && count("robot/ball_torque ", subs) > 0
+                && s.contains("health/stub-plant")
+                && s.contains("health/stub-controller")
+            {
                 break;
             }
             assert!(
