@@ -283,22 +283,20 @@ fn forward(
 }
 
 fn forward_lines(name: &str, stream: impl std::io::Read, file: &Mutex<File>, echo: bool) {
-    {
-        let mut r = BufReader::new(stream);
-        let mut buf = Vec::new();
-        loop {
-            buf.clear();
-            match r.read_until(b'\n', &mut buf) {
-                Ok(0) | Err(_) => break,
-                Ok(_) => {
-                    let line = String::from_utf8_lossy(&buf);
-                    let line = line.trim_end();
-                    if let Ok(mut f) = file.lock() {
-                        let _ = writeln!(f, "{line}");
-                    }
-                    if echo {
-                        println!("[{name}] {line}");
-                    }
+    let mut r = BufReader::new(stream);
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        match r.read_until(b'\n', &mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(_) => {
+                let line = String::from_utf8_lossy(&buf);
+                let line = line.trim_end();
+                if let Ok(mut f) = file.lock() {
+                    let _ = writeln!(f, "{line}");
+                }
+                if echo {
+                    println!("[{name}] {line}");
                 }
             }
         }

@@ -445,7 +445,7 @@ impl Watch<'_> {
             // few loop passes: schedule, spawn, watch it come up) runs at 1 ms for half a second;
             // otherwise (health deadlines, control requests, the status line) 5 ms is enough.
             // Polling every 1 ms all the time cost the orchestrator 2.3 % of a core in the main
-            // job; 5 ms throughout put 10 ms on a cold restart (restart-bench p50 17 -> 30 ms).
+            // job; a restart takes a few passes, each up to one period late at 5 ms.
             let restarting = last_child_exit.is_some_and(|t| t.elapsed() < FAST_POLL_AFTER_EXIT);
             let period = if restarting { 1 } else { 5 };
             if self.child_exit.wait(Duration::from_millis(period)) {
@@ -460,34 +460,30 @@ const FAST_POLL_AFTER_EXIT: Duration = Duration::from_millis(500);
 
 /// Wakes the supervisor's loop when a child exits: SIGCHLD written into a socket pair by
 /// signal-hook, read with a timeout. Without it (registration failed) the wait is a plain sleep.
-pub(crate) struct ChildExitWake {
-    rx: Option<std::os::unix::net::UnixStream>,
-    id: Option<signal_hook::SigId>,
+struct ChildExitWake {
+    /// The socket's read end and the handler's id; None if registration failed.
+    registered: Option<(std::os::unix::net::UnixStream, signal_hook::SigId)>,
 }
 
 impl ChildExitWake {
-    pub(crate) fn new() -> Self {
+    fn new() -> Self {
         let registered = std::os::unix::net::UnixStream::pair().and_then(|(rx, tx)| {
             let id = signal_hook::low_level::pipe::register(signal_hook::consts::SIGCHLD, tx)?;
             Ok((rx, id))
         });
-        match registered {
-            Ok((rx, id)) => Self {
-                rx: Some(rx),
-                id: Some(id),
-            },
-            Err(e) => {
-                tracing::warn!(
-                    "SIGCHLD wake-up unavailable ({e}): the supervisor polls every 5 ms instead"
-                );
-                Self { rx: None, id: None }
-            }
+        if let Err(e) = &registered {
+            tracing::warn!(
+                "SIGCHLD wake-up unavailable ({e}): the supervisor polls every 5 ms instead"
+            );
+        }
+        Self {
+            registered: registered.ok(),
         }
     }
 
     /// Returns after `timeout`, or as soon as a child has exited since the last call (true).
-    pub(crate) fn wait(&self, timeout: Duration) -> bool {
-        let Some(rx) = &self.rx else {
+    fn wait(&self, timeout: Duration) -> bool {
+        let Some((rx, _)) = &self.registered else {
             std::thread::sleep(timeout);
             return false;
         };
@@ -503,7 +499,7 @@ impl ChildExitWake {
 
 impl Drop for ChildExitWake {
     fn drop(&mut self) {
-        if let Some(id) = self.id.take() {
+        if let Some((_, id)) = self.registered.take() {
             signal_hook::low_level::unregister(id);
         }
     }
