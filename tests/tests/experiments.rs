@@ -186,3 +186,54 @@ fn each_seed_draws_its_plant_and_the_robot_gets_only_the_measured_geometry() {
     }
     assert_ne!(masses[0], masses[1], "each seed draws its own plant");
 }
+
+/// The multibody arms (7-DoF chains under the Eq. 4 joint law, the wrench from the joint torque
+/// sensors) through step-loaded's yaw-rate step: before the joint law damped the arms' light
+/// directions (libs/armdyn/src/control.rs, `damping_design_inertia`), the turn set the robot
+/// ringing sideways on the arms' lateral spring: the hands beat the chair at +-50-170 N (wrench
+/// error 224 N RMS) and the hands' x mismatch reached 0.12-0.20 m.
+#[test]
+fn the_multibody_arms_turn_the_loaded_chair_without_ringing() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let scratch = Scratch::new("exp-multibody-turn");
+    let file = scratch.0.join("multibody-turn.toml");
+    std::fs::write(
+        &file,
+        "[experiment]\nname = \"multibody-turn\"\ndescription = \"step-loaded on the multibody arms\"\n\
+         pipeline = \"config/pipelines/push-multibody.toml\"\nduration_s = 27.0\nmetrics = \"arm_mismatch\"\n\
+         seeds = 1\n\n[experiment.services.sim]\nargs = [\"--config\", \"config/truth/robot.toml\", \
+         \"--chair\", \"config/truth/chair.toml\", \"--load\", \"config/loads/loaded.toml\", \
+         \"--arm-model\", \"multibody\", \"--shoulder-behind-axle-m\", \"0.40\"]\n\
+         [experiment.services.teleop]\nargs = [\"--profile\", \"config/profiles/step-loaded.toml\"]\n\
+         [experiment.services.pusher]\nextra_args = [\"--mode\", \"improved\"]\n\
+         [experiment.services.sysid]\nextra_args = [\"--model\", \"coulomb\"]\n\n\
+         [[variant]]\nname = \"multibody\"\n",
+    )
+    .unwrap();
+    let out = scratch.0.join("out");
+    let (status, stdout, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        Duration::from_secs(600),
+    );
+    assert!(status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    let m = metrics(&out);
+    let v = if m.get("multibody").is_some() {
+        &m["multibody"]
+    } else {
+        &m
+    };
+    assert_eq!(v["n_failed"], 0, "{v}");
+    let rms = v["wrench_rms_err_n"].as_f64().unwrap();
+    let mismatch_x = v["max_mismatch_x_m"].as_f64().unwrap();
+    assert!(
+        rms <= 2.0,
+        "handle wrench error {rms} N RMS (target <= 2 N): {v}"
+    );
+    assert!(mismatch_x <= 0.03, "hands' x mismatch {mismatch_x} m: {v}");
+}

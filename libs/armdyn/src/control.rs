@@ -20,7 +20,9 @@
 //! with `Lambda_v = (J_v M^-1 J_v^T)^-1`: the law is Eq. 3 with M_d = Lambda, the only case in
 //! which Eq. 4 as printed is exact (model notes, erratum 7). D is designed on Lambda_v for the
 //! configured damping ratio, `D = zeta (Lambda_v^1/2 K^1/2 + K^1/2 Lambda_v^1/2)` (exact per axis
-//! when Lambda_v and K commute). With a configured M_d != Lambda
+//! when Lambda_v and K commute), with Lambda_v's eigenvalues raised to
+//! [`ImpedanceLawConfig::damping_inertia_floor_kg`] (0 by default; see
+//! [`damping_design_inertia`]). With a configured M_d != Lambda
 //! ([`ImpedanceLawConfig::desired_inertia_kg`]) the law takes the general form, with Lambda_v for
 //! the translation: `F = Lambda (xdd_d - Jdot qd) + [Lambda_v M_d^-1 F_imp + (Lambda_v M_d^-1 - I)
 //! F_ext_hat; 0] + mu + p`, which needs an estimate of F_ext (the wrench estimator's); without one
@@ -93,6 +95,9 @@ pub struct ImpedanceLawConfig {
     /// Added to J M^-1 J^T (times its largest diagonal entry) before inverting: bounds Lambda
     /// near singular configurations.
     pub lambda_regularization: f64,
+    /// With M_d = Lambda: the inertia the damping is designed on is Lambda_v with its eigenvalues
+    /// raised to at least this, kg (0: Lambda_v itself). See [`damping_design_inertia`] for why.
+    pub damping_inertia_floor_kg: f64,
 }
 
 impl Default for ImpedanceLawConfig {
@@ -112,6 +117,7 @@ impl Default for ImpedanceLawConfig {
             limit_damping_ratio: 1.0,
             velocity_limit_rate_per_s: 50.0,
             lambda_regularization: 1e-6,
+            damping_inertia_floor_kg: 0.0,
         }
     }
 }
@@ -221,10 +227,19 @@ fn check_nonneg(field: &'static str, v: f64) -> Result<(), ControlError> {
     }
 }
 
-/// Square root of a symmetric positive semi-definite 3x3 matrix.
-fn sqrt_spd(m: &Matrix3<f64>) -> Matrix3<f64> {
-    let e = SymmetricEigen::new(*m);
-    let d = Matrix3::from_diagonal(&e.eigenvalues.map(|x| x.max(0.0).sqrt()));
+/// The square root of the inertia the damping is designed on: Lambda_v (symmetric positive
+/// semi-definite) with its eigenvalues raised to at least `floor_kg`.
+///
+/// Why a floor: the URDF arm's Lambda_v has light directions (0.15 and 0.55 kg at the handles,
+/// 6-8 kg along the third), so a damper designed on it is 12-24 N s/m there, while the hand drives
+/// a handle that the whole robot (about 93 kg, on the arms' 2 x 400 N/m lateral spring: a 2.9 rad/s
+/// mode) pushes through it. That mode then had far less damping than with the force-source arms'
+/// law (64 N s/m from a 4 kg effective mass) and, with the multibody arms, the pushing loop grew a
+/// sideways lean oscillation in every turn. The floor leaves the arm's heavy modes at the
+/// configured zeta and overdamps its light, fast ones (their rate D / lambda stays below 1/dt).
+pub fn damping_design_inertia(lambda_v: &Matrix3<f64>, floor_kg: f64) -> Matrix3<f64> {
+    let e = SymmetricEigen::new(*lambda_v);
+    let d = Matrix3::from_diagonal(&e.eigenvalues.map(|x| x.max(floor_kg).max(0.0).sqrt()));
     e.eigenvectors * d * e.eigenvectors.transpose()
 }
 
@@ -272,6 +287,7 @@ impl ImpedanceLaw {
                 config.velocity_limit_rate_per_s,
             ),
             ("lambda_regularization", config.lambda_regularization),
+            ("damping_inertia_floor_kg", config.damping_inertia_floor_kg),
         ] {
             check_nonneg(field, v)?;
         }
@@ -420,7 +436,10 @@ impl ImpedanceLaw {
         let kdiag = Vector3::from(cfg.stiffness_n_per_m);
         let mut f_local = match cfg.desired_inertia_kg {
             None => {
-                let sl = sqrt_spd(&(r.transpose() * ts.lambda_v * r));
+                let sl = damping_design_inertia(
+                    &(r.transpose() * ts.lambda_v * r),
+                    cfg.damping_inertia_floor_kg,
+                );
                 let sk = Matrix3::from_diagonal(&kdiag.map(f64::sqrt));
                 let d = (sl * sk + sk * sl) * cfg.damping_ratio;
                 -kdiag.component_mul(&e) - d * ed

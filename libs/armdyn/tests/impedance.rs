@@ -565,3 +565,68 @@ fn bad_inputs_and_configs_are_refused_by_name() {
         .to_string();
     assert!(e.contains("posture_rad") && e.contains("joint 3"), "{e}");
 }
+
+/// The damping floor (`damping_inertia_floor_kg`): along each eigen-direction of Lambda_v the
+/// damper is 2 zeta sqrt(K max(lambda_i, floor)) (isotropic K), so the arm's heavy direction keeps
+/// the configured zeta and only its light ones (0.15 and 0.55 kg here) are damped as a 4 kg mass.
+#[test]
+fn the_damping_floor_raises_only_the_light_directions() {
+    let a = arms();
+    let arm = &a.right;
+    let q = start_pose(arm);
+    let k = 400.0;
+    let zeta = 0.8;
+    let floor = 4.0;
+    let law = |floor_kg: f64| {
+        let cfg = ImpedanceLawConfig {
+            stiffness_n_per_m: [k; 3],
+            damping_ratio: zeta,
+            damping_inertia_floor_kg: floor_kg,
+            ..ImpedanceLawConfig::default()
+        };
+        ImpedanceLaw::new(arm.clone(), cfg).unwrap()
+    };
+    let (plain, floored) = (law(0.0), law(floor));
+    let kin = arm.kinematics(&q);
+    let jv: SMatrix<f64, 3, DOF> = kin.tool_jacobian().fixed_rows::<3>(0).into_owned();
+    let at_rest = ImpedanceInput::hold(q, JointVector::zeros(), kin.tool_pos_m, G);
+    let lambda_v = plain.torque(&at_rest).unwrap().lambda_translational_kg;
+    let eig = nalgebra::SymmetricEigen::new(lambda_v);
+    let (mut light, mut heavy) = (0, 0);
+    for i in 0..3 {
+        let u: Vector3<f64> = eig.eigenvectors.column(i).into_owned();
+        let lam = eig.eigenvalues[i];
+        // Joint rates that move the hand at 1 cm/s along u (target held at the hand: e = 0).
+        let qd = jv.transpose() * (jv * jv.transpose()).try_inverse().unwrap() * (u * 0.01);
+        let inp = ImpedanceInput {
+            qd_radps: qd,
+            ..at_rest
+        };
+        let f_plain = plain.torque(&inp).unwrap().impedance_force_n.dot(&u);
+        let f_floor = floored.torque(&inp).unwrap().impedance_force_n.dot(&u);
+        let want = |m: f64| -2.0 * zeta * (k * m).sqrt() * 0.01;
+        assert!(
+            (f_plain - want(lam)).abs() < 1e-6 * (1.0 + f_plain.abs()),
+            "{f_plain} vs {}",
+            want(lam)
+        );
+        assert!(
+            (f_floor - want(lam.max(floor))).abs() < 1e-6 * (1.0 + f_floor.abs()),
+            "lambda {lam:.3} kg: {f_floor} vs {}",
+            want(lam.max(floor))
+        );
+        if lam < floor {
+            light += 1;
+            assert!(
+                f_floor.abs() > f_plain.abs() * 1.5,
+                "lambda {lam:.3}: {f_floor} vs {f_plain}"
+            );
+        } else {
+            heavy += 1;
+        }
+    }
+    assert!(
+        light >= 1 && heavy >= 1,
+        "the pose has light {light} and heavy {heavy} directions"
+    );
+}

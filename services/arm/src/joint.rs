@@ -36,7 +36,10 @@ pub struct JointOutput {
 }
 
 /// The law's configuration from the task-space gains of `[arm.impedance]`: the same K, zeta and
-/// force limits per {B} axis; M_d = Lambda (Eq. 4 as printed); the hand's orientation held at
+/// force limits per {B} axis; M_d = Lambda (Eq. 4 as printed), its damping designed on Lambda_v
+/// but never on less than the task law's effective mass (the smallest of `effective_mass_kg`),
+/// so that in the arm's light directions the hand damps what it pushes as the task law does
+/// (`armdyn::control::damping_design_inertia`: why); the hand's orientation held at
 /// `orientation_stiffness_per_s2` (an angular acceleration per rad).
 ///
 /// Why an orientation stiffness where the model notes have none: the grasp is a point (the sim's
@@ -49,6 +52,11 @@ pub fn law_config(imp: &ImpedanceConfig, orientation_stiffness_per_s2: f64) -> I
         stiffness_n_per_m: imp.stiffness_n_per_m,
         damping_ratio: imp.damping_ratio,
         force_limit_n: imp.force_limit_n,
+        damping_inertia_floor_kg: imp
+            .effective_mass_kg
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min),
         rotational_stiffness_per_s2: orientation_stiffness_per_s2,
         ..Default::default()
     }

@@ -606,13 +606,11 @@ impl PusherConfig {
         positive("robot.gravity_mps2", self.robot.gravity_mps2)?;
         self.optimizer.validate()?;
         self.steering.validate()?;
-        finite(
-            "targets",
-            &[
-                self.targets.shoulder_to_axle_m,
-                self.targets.shoulder_height_m,
-            ],
+        positive(
+            "targets.shoulder_to_axle_m",
+            self.targets.shoulder_to_axle_m,
         )?;
+        finite("targets", &[self.targets.shoulder_height_m])?;
         self.reference.validate()?;
         self.feedback.validate()
     }

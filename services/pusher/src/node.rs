@@ -91,6 +91,11 @@ pub struct Args {
     /// `steering.limit_rad`)
     #[arg(long, value_enum)]
     pub steering: Option<SteeringArg>,
+    /// Standing distance D, shoulder centre to the chair's rear axle along x_B, m (overrides
+    /// `[pusher.targets] shoulder_to_axle_m`): the multibody arms reach 0.40 m, not the 0.5 m
+    /// the force-source arms are placed at
+    #[arg(long)]
+    pub shoulder_to_axle_m: Option<f64>,
     /// Loop rate [Hz] (the orchestrator's rate_hz wins)
     #[arg(long, default_value_t = 100.0)]
     pub rate_hz: f64,
@@ -570,6 +575,12 @@ impl nodekit::Node for PusherNode {
             args.chair.as_deref(),
         )?;
         apply_steering(&mut controller, args.steering);
+        if let Some(d) = args.shoulder_to_axle_m {
+            controller.targets.shoulder_to_axle_m = d;
+            controller
+                .validate()
+                .map_err(|e| runtime::Error::config(format!("--shoulder-to-axle-m {d}: {e}")))?;
+        }
         Ok(PusherSettings {
             rate_hz: launch.rate_hz(args.rate_hz),
             controller,
