@@ -22,7 +22,7 @@
 
 use crate::error::SimError;
 use crate::rng::Rng;
-use armdyn::{ArmModel, ArmPair, BaseMotion, DOF, JointMatrix, JointVector, Wrench};
+use armdyn::{ArmModel, ArmPair, BaseMotion, DOF, JointMatrix, JointVector, Kinematics, Wrench};
 use nalgebra::{Cholesky, Const, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -202,6 +202,9 @@ pub struct Arms {
     config: ArmPlantConfig,
     models: [ArmModel; 2],
     joints: ArmJointState,
+    /// The kinematics at `joints` (kept with them): the step, the CoM, the truth and the sensors
+    /// all read it, and recomputing it per reader was a third of the sim's time.
+    kin: [Kinematics; 2],
     tau_cmd_nm: [JointVector; 2],
     tau_applied_nm: [JointVector; 2],
     grasp_force_on_handle_a_n: [Vector3<f64>; 2],
@@ -230,12 +233,14 @@ impl Arms {
             }
         }
         let mid = [models[0].mid_range(), models[1].mid_range()];
+        let kin = [models[0].kinematics(&mid[0]), models[1].kinematics(&mid[1])];
         Ok(Self {
             joints: ArmJointState {
                 q_rad: [arr(&mid[0]), arr(&mid[1])],
                 qd_radps: [[0.0; DOF]; 2],
             },
             models,
+            kin,
             config,
             tau_cmd_nm: [JointVector::zeros(); 2],
             tau_applied_nm: [JointVector::zeros(); 2],
@@ -260,6 +265,11 @@ impl Arms {
 
     pub fn qd(&self, arm: usize) -> JointVector {
         JointVector::from(self.joints.qd_radps[arm])
+    }
+
+    /// After every change of `joints`.
+    fn refresh_kinematics(&mut self) {
+        self.kin = [0, 1].map(|i| self.models[i].kinematics(&self.q(i)));
     }
 
     /// Places each tool point on its handle (inverse kinematics from the middle of the joint
@@ -288,6 +298,7 @@ impl Arms {
             self.joints.q_rad[i] = arr(&q);
             self.joints.qd_radps[i] = [0.0; DOF];
         }
+        self.refresh_kinematics();
         Ok(())
     }
 
@@ -303,14 +314,13 @@ impl Arms {
 
     /// Tool positions in {A}.
     pub fn tool_pos_a(&self) -> [Vector3<f64>; 2] {
-        [0, 1].map(|i| self.models[i].kinematics(&self.q(i)).tool_pos_m)
+        [0, 1].map(|i| self.kin[i].tool_pos_m)
     }
 
     /// Tool velocities relative to {A}.
     pub fn tool_vel_a(&self) -> [Vector3<f64>; 2] {
         [0, 1].map(|i| {
-            let k = self.models[i].kinematics(&self.q(i));
-            (k.tool_jacobian() * self.qd(i))
+            (self.kin[i].tool_jacobian() * self.qd(i))
                 .fixed_rows::<3>(0)
                 .into_owned()
         })
@@ -318,7 +328,7 @@ impl Arms {
 
     /// CoM of each whole arm in {A}, and its mass.
     pub fn com_a(&self) -> ([Vector3<f64>; 2], f64) {
-        let c = [0, 1].map(|i| self.models[i].arm_com_m(&self.models[i].kinematics(&self.q(i))));
+        let c = [0, 1].map(|i| self.models[i].arm_com_m(&self.kin[i]));
         (c, self.models[0].total_mass_kg())
     }
 
@@ -389,8 +399,11 @@ impl Arms {
             let (mut q, mut qd) = (self.q(i), self.qd(i));
             let mut handle = handles[i].pos_m;
             let vh = handles[i].vel_mps;
-            for _ in 0..n {
-                let k = m.kinematics(&q);
+            let mut k = self.kin[i];
+            for sub in 0..n {
+                if sub > 0 {
+                    k = m.kinematics(&q);
+                }
                 let jv = k.tool_jacobian().fixed_rows::<3>(0).into_owned();
                 let handle_next = handle + vh * h;
                 // Grasp force ON the hand at the end of the substep, linearised in dqd.
@@ -447,6 +460,7 @@ impl Arms {
             }
             self.joints.q_rad[i] = arr(&q);
             self.joints.qd_radps[i] = arr(&qd);
+            self.kin[i] = m.kinematics(&q);
         }
         self.grasp_force_on_handle_a_n = out.force_on_handle_n;
         Ok(out)
@@ -508,6 +522,7 @@ impl Arms {
         self.base_accel = s.base_accel;
         self.torque_bias_nm = s.torque_bias_nm.map(JointVector::from);
         self.rng = s.rng;
+        self.refresh_kinematics();
         Ok(())
     }
 }
