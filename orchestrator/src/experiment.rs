@@ -926,15 +926,24 @@ fn figure_table(
     }
     s.push_str("---|\n");
     let mut rows: Vec<(&str, &str, &str)> = metric.rows.to_vec();
+    let obj_of = |v: &Option<String>| match v {
+        Some(n) => json.get(n),
+        None => Some(json),
+    };
+    // Figures a set adds when its run recorded their topics (the wrench estimate's).
+    for row in crate::metrics::arms::WRENCH_ROWS {
+        let recorded = variants
+            .iter()
+            .any(|v| obj_of(v).and_then(|o| o.get(row.0)).is_some());
+        if recorded && !rows.iter().any(|r| r.0 == row.0) {
+            rows.push(row);
+        }
+    }
     rows.push((
         "realtime_factor",
         "-",
         "simulated seconds per wall-clock second of the whole pipeline",
     ));
-    let obj_of = |v: &Option<String>| match v {
-        Some(n) => json.get(n),
-        None => Some(json),
-    };
     for (key, paper, def) in rows {
         s.push_str(&format!("| `{key}` | {paper} |"));
         for v in &variants {
@@ -1041,6 +1050,23 @@ mod tests {
             figures: figures.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn the_wrench_rows_are_in_a_pushing_table_only_when_the_run_recorded_them() {
+        let (p, exp) = file_with("wrench-rows", "");
+        let exp = exp.unwrap();
+        let metric = metrics::lookup("push_step_loaded").unwrap();
+        let with = json!({"t90_v_s": 1.1, "wrench_rms_err_n": 1.25, "wrench_bias_n": 0.5});
+        let table = figure_table(&exp, metric, &with, &[1]);
+        assert!(
+            table.contains("| `wrench_rms_err_n` | - | 1.250 |"),
+            "{table}"
+        );
+        assert!(table.contains("| `wrench_bias_n` | - | 0.500 |"), "{table}");
+        let without = figure_table(&exp, metric, &json!({"t90_v_s": 1.1}), &[1]);
+        assert!(!without.contains("wrench_"), "{without}");
+        std::fs::remove_dir_all(p.parent().unwrap()).ok();
     }
 
     #[test]

@@ -16,6 +16,21 @@ use crate::recording::Recording;
 const DISP: &str =
     "max norm of the hand's x-y displacement in {B} (robot/arm_state) from its start";
 
+/// The handle wrench estimate's rows: in `arm_mismatch`, and in every pushing report whose run
+/// recorded `chair/handle_wrench` ([`insert_wrench_figures`]).
+pub const WRENCH_ROWS: [(&str, &str, &str); 2] = [
+    (
+        "wrench_rms_err_n",
+        "-",
+        "RMS norm of (estimated - true) total hand force in {B}, truth delayed by the filter's delay (target <= 2 N)",
+    ),
+    (
+        "wrench_bias_n",
+        "-",
+        "norm of the mean (estimated - true) total hand force (target <= 1 N)",
+    ),
+];
+
 /// The arms' metric sets.
 pub const SETS: &[MetricSet] = &[MetricSet {
     name: "arm_mismatch",
@@ -32,16 +47,8 @@ pub const SETS: &[MetricSet] = &[MetricSet {
         ),
         ("max_disp_left_m", "-", DISP),
         ("max_disp_right_m", "-", DISP),
-        (
-            "wrench_rms_err_n",
-            "-",
-            "RMS norm of (estimated - true) total hand force in {B}, truth delayed by the filter's delay (target <= 2 N)",
-        ),
-        (
-            "wrench_bias_n",
-            "-",
-            "norm of the mean (estimated - true) total hand force (target <= 1 N)",
-        ),
+        WRENCH_ROWS[0],
+        WRENCH_ROWS[1],
     ],
     notes: "Paper Fig. 6: the end-effector displacement of both arms during a 1-minute push, and their mismatch. Our arms are the sim's multibody 7-DoF chains under the Eq. 4 joint law; the displacements are the hand positions of robot/arm_state (the tool points with the sensors' noise).",
     senses: &[],
