@@ -42,8 +42,45 @@ pub struct ServiceOverride {
     /// Appended to the service's args.
     #[serde(default)]
     pub extra_args: Vec<String>,
+    /// Flag -> value: replaces the value after the flag where the args have it, else appends
+    /// both (so an overlay can set `--arm-model` whether or not the experiment gave one).
+    #[serde(default)]
+    pub set: IndexMap<String, String>,
     #[serde(default)]
     pub env: BTreeMap<String, String>,
+}
+
+/// `experiment --overlay FILE`: per-service overrides applied to every run after the experiment
+/// file's and the variant's (`config/overlays/multibody-arms.toml` puts an experiment on the
+/// multibody arms). A service the pipeline does not have is skipped; an overlay none of whose
+/// services the pipeline has is an error.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Overlay {
+    /// What the overlay is, for the report.
+    pub description: String,
+    pub services: IndexMap<String, ServiceOverride>,
+}
+
+impl Overlay {
+    pub fn load(path: &Path) -> std::result::Result<Self, ConfigError> {
+        let err = |line: Option<usize>, message: String| ConfigError {
+            file: path.to_path_buf(),
+            line,
+            key: String::new(),
+            message,
+        };
+        let src =
+            std::fs::read_to_string(path).map_err(|e| err(None, format!("cannot read: {e}")))?;
+        let o: Overlay = toml::from_str(&src).map_err(|e| {
+            let line = e.span().map(|s| src[..s.start].lines().count().max(1));
+            err(line, e.message().to_string())
+        })?;
+        if o.services.is_empty() {
+            return Err(err(None, "no [services.NAME] table".into()));
+        }
+        Ok(o)
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -194,6 +231,8 @@ pub struct ExperimentOptions {
     /// An experiment file of the user's (instead of config/experiments/NAME.toml).
     pub file: Option<PathBuf>,
     pub hook: Option<RunHook>,
+    /// `--overlay`: the file and its overrides, applied to every run.
+    pub overlay: Option<(PathBuf, Overlay)>,
 }
 
 impl ExperimentOptions {
@@ -260,13 +299,51 @@ fn apply(
                     message: "the pipeline has no such service".into(),
                 })
             })?;
-        if let Some(a) = &o.args {
-            svc.args = a.clone();
+        override_service(svc, o);
+    }
+    Ok(())
+}
+
+fn override_service(svc: &mut crate::config::ServiceConfig, o: &ServiceOverride) {
+    if let Some(a) = &o.args {
+        svc.args = a.clone();
+    }
+    svc.args.extend(o.extra_args.iter().cloned());
+    for (flag, value) in &o.set {
+        match svc.args.iter().position(|a| a == flag) {
+            Some(i) if i + 1 < svc.args.len() => svc.args[i + 1] = value.clone(),
+            _ => svc.args.extend([flag.clone(), value.clone()]),
         }
-        svc.args.extend(o.extra_args.iter().cloned());
-        for (k, v) in &o.env {
-            svc.env.push((k.clone(), v.clone()));
+    }
+    for (k, v) in &o.env {
+        svc.env.push((k.clone(), v.clone()));
+    }
+}
+
+/// The overlay on one run's pipeline: the services it names that the pipeline has.
+fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay, file: &Path) -> Result<()> {
+    let mut matched = 0;
+    for (name, o) in &overlay.services {
+        if let Some(svc) = cfg.services.iter_mut().find(|s| &s.name == name) {
+            override_service(svc, o);
+            matched += 1;
         }
+    }
+    if matched == 0 {
+        return Err(Error::Config(ConfigError {
+            file: file.to_path_buf(),
+            line: None,
+            key: "services".into(),
+            message: format!(
+                "the pipeline has none of the overlay's services ({})",
+                overlay
+                    .services
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }));
     }
     Ok(())
 }
@@ -363,6 +440,7 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
                 file: &file,
                 metric,
                 hook: opts.hook.as_ref(),
+                overlay: opts.overlay.as_ref(),
             };
             let (r, ev) = run_seed(
                 &place,
@@ -389,7 +467,7 @@ pub fn run(name: &str, opts: &ExperimentOptions, shutdown: &ShutdownFlag) -> Res
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    write_outputs(&out, &exp, metric, &seeds, &results)?;
+    write_outputs(&out, &exp, metric, &seeds, &results, opts.overlay.as_ref())?;
     let n_failed = results.values().flatten().filter(|r| r.failed()).count();
     Ok(Outcome {
         dir: out,
@@ -427,6 +505,7 @@ fn write_outputs(
     metric: &MetricSet,
     seeds: &[u64],
     results: &BTreeMap<String, Vec<SeedRun>>,
+    overlay: Option<&(PathBuf, Overlay)>,
 ) -> Result<()> {
     let json = aggregate(results, metric, &exp.experiment.aggregate);
     let metrics_json = out.join("metrics.json");
@@ -438,7 +517,7 @@ fn write_outputs(
     if seeds.len() >= 5 || exp.randomize.is_some() {
         write_distribution_plot(out, metric, results);
     }
-    let md = report_md(exp, metric, &json, seeds, results);
+    let md = report_md(exp, metric, &json, seeds, results, overlay);
     let report = out.join("report.md");
     std::fs::write(&report, md).map_err(Error::io("writing", &report))
 }
@@ -487,6 +566,9 @@ fn run_config(
     }
     apply(&mut cfg, &exp.experiment.services, file)?;
     apply(&mut cfg, &v.services, file)?;
+    if let Some((path, o)) = place.overlay {
+        apply_overlay(&mut cfg, o, path)?;
+    }
     if let Some(h) = place.hook {
         for svc in &mut cfg.services {
             svc.args = (h.rewrite_args)(&svc.name, &svc.args);
@@ -559,6 +641,7 @@ struct RunPlace<'a> {
     file: &'a Path,
     metric: &'static MetricSet,
     hook: Option<&'a RunHook>,
+    overlay: Option<&'a (PathBuf, Overlay)>,
 }
 
 /// Runs one seed of one variant and evaluates it. Errors are the experiment's (it cannot go on);
@@ -866,8 +949,17 @@ fn report_md(
     json: &Value,
     seeds: &[u64],
     results: &BTreeMap<String, Vec<SeedRun>>,
+    overlay: Option<&(PathBuf, Overlay)>,
 ) -> String {
     let mut s = report_intro(exp, seeds);
+    if let Some((path, o)) = overlay {
+        s.push_str(&format!(
+            "With the overlay `{}` on every run: {} (services {}).\n\n",
+            path.display(),
+            o.description,
+            o.services.keys().cloned().collect::<Vec<_>>().join(", ")
+        ));
+    }
     s.push_str(&figure_table(exp, metric, json, seeds));
     s.push_str(&format!("\n{}\n", metric.notes));
     s.push_str(&failures_md(results));
@@ -1053,6 +1145,70 @@ mod tests {
     }
 
     #[test]
+    fn an_overlay_sets_flags_on_the_services_the_pipeline_has() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let overlay_path = root.join("config/overlays/multibody-arms.toml");
+        let overlay = Overlay::load(&overlay_path).unwrap();
+        let args_of = |cfg: &PipelineConfig, name: &str| {
+            cfg.services
+                .iter()
+                .find(|s| s.name == name)
+                .unwrap()
+                .args
+                .clone()
+        };
+        let mut push = PipelineConfig::load(&root.join("config/pipelines/push.toml")).unwrap();
+        // A value the experiment already gave is replaced, not repeated.
+        push.services
+            .iter_mut()
+            .find(|s| s.name == "sim")
+            .unwrap()
+            .args
+            .extend(["--shoulder-behind-axle-m".to_string(), "0.5".to_string()]);
+        apply_overlay(&mut push, &overlay, &overlay_path).unwrap();
+        let sim = args_of(&push, "sim");
+        assert_eq!(arg_value(&sim, "--arm-model").as_deref(), Some("multibody"));
+        assert_eq!(
+            arg_value(&sim, "--shoulder-behind-axle-m").as_deref(),
+            Some("0.40")
+        );
+        assert_eq!(
+            sim.iter()
+                .filter(|a| *a == "--shoulder-behind-axle-m")
+                .count(),
+            1,
+            "{sim:?}"
+        );
+        assert_eq!(
+            arg_value(&args_of(&push, "arm"), "--law").as_deref(),
+            Some("joint")
+        );
+        assert_eq!(
+            arg_value(&args_of(&push, "wrench"), "--source").as_deref(),
+            Some("joints")
+        );
+        assert_eq!(
+            arg_value(&args_of(&push, "pusher"), "--shoulder-to-axle-m").as_deref(),
+            Some("0.40")
+        );
+        // The balance pipeline has no pusher: skipped. A pipeline with none of them: an error.
+        let mut balance =
+            PipelineConfig::load(&root.join("config/pipelines/balance.toml")).unwrap();
+        apply_overlay(&mut balance, &overlay, &overlay_path).unwrap();
+        let only_teleop = Overlay {
+            description: "x".into(),
+            services: [("no-such-service".to_string(), ServiceOverride::default())]
+                .into_iter()
+                .collect(),
+        };
+        let e = apply_overlay(&mut balance, &only_teleop, &overlay_path).unwrap_err();
+        assert!(
+            e.to_string().contains("none of the overlay's services"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn the_wrench_rows_are_in_a_pushing_table_only_when_the_run_recorded_them() {
         let (p, exp) = file_with("wrench-rows", "");
         let exp = exp.unwrap();
@@ -1139,6 +1295,7 @@ mod tests {
             progress: false,
             file: None,
             hook: None,
+            overlay: None,
         };
         assert_eq!(opts(None, false).seeds_of(&exp), vec![1001, 1002, 1003]);
         assert_eq!(opts(None, true).seeds_of(&exp), vec![1, 2, 3]);

@@ -29,6 +29,10 @@ pub struct Args {
     /// An experiment file of your own instead of config/experiments/NAME.toml
     #[arg(long)]
     pub file: Option<PathBuf>,
+    /// Per-service overrides applied to every run after the experiment's (e.g.
+    /// config/overlays/multibody-arms.toml: the 7-DoF multibody arms instead of the force sources)
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
     /// Output directory [default: target/experiments/NAME]
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -107,6 +111,11 @@ pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
             Err(e) => super::fail(e),
         };
     }
+    if args.overlay.is_some() && args.name.as_deref() == Some("chaos") {
+        return super::fail(
+            "--overlay is not an option of `experiment chaos` (it runs config/pipeline.toml)",
+        );
+    }
     if args.name.as_deref() == Some("chaos") {
         return chaos(args, shutdown);
     }
@@ -132,7 +141,15 @@ pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
         },
         None => None,
     };
+    let overlay = match &args.overlay {
+        Some(p) => match experiment::Overlay::load(p) {
+            Ok(o) => Some((p.clone(), o)),
+            Err(e) => return super::fail(e),
+        },
+        None => None,
+    };
     let opts = ExperimentOptions {
+        overlay,
         seed: args.seed,
         seeds: args.seeds,
         tuning: args.tuning,
