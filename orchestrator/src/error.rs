@@ -34,6 +34,10 @@ pub enum Error {
         what: String,
         source: Option<BoxError>,
     },
+    /// A service refused the configuration it would run with (`--describe` failed): `reason` is
+    /// what it said. An experiment on drawn plants counts it as that seed's failure (a plant the
+    /// robot cannot hold), any other run stops.
+    RefusedConfig { service: String, reason: String },
     /// A library the orchestrator evaluates with (planner maps and footprints, the truth chair
     /// model, the plots) refused its input: `what` it was asked to do.
     Model { what: String, source: BoxError },
@@ -136,6 +140,12 @@ impl fmt::Display for Error {
                     Some(s) => write!(f, ": {s}"),
                     None => Ok(()),
                 }
+            }
+            Error::RefusedConfig { service, reason } => {
+                write!(
+                    f,
+                    "service '{service}': refuses its configuration: {reason}"
+                )
             }
             Error::Model { what, source } => write!(f, "{what}: {source}"),
             Error::Wiring { file, problems } => write!(

@@ -659,7 +659,7 @@ fn run_seed(
 ) -> Result<(SeedRun, Option<Evaluated>)> {
     let (exp, metric) = (place.exp, place.metric);
     let (cfg, plant) = run_config(place, v, seed, run_index, run_dir)?;
-    let report = run::run(
+    let report = match run::run(
         &cfg,
         shutdown,
         RunOptions {
@@ -671,7 +671,27 @@ fn run_seed(
                 }
             })),
         },
-    )?;
+    ) {
+        Ok(r) => r,
+        // A drawn plant the robot cannot hold (the multibody arms out of reach of its handles)
+        // is this seed's failure, not the experiment's: the seeds after it still run.
+        Err(Error::RefusedConfig { service, reason }) if plant.is_some() => {
+            tracing::warn!("seed {seed}: the drawn plant was refused by {service}: {reason}");
+            return Ok((
+                SeedRun {
+                    seed,
+                    plant,
+                    failures: vec![format!(
+                        "the drawn plant was refused by {service}: {}",
+                        reason.lines().last().unwrap_or("")
+                    )],
+                    ..Default::default()
+                },
+                None,
+            ));
+        }
+        Err(e) => return Err(e),
+    };
     if report.interrupted {
         return Err(Error::Interrupted);
     }

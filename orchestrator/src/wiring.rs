@@ -89,10 +89,10 @@ pub fn describe_service(
         .map_err(Error::service(&svc.name, waiting()))?;
     let stderr = String::from_utf8_lossy(&out.stderr);
     if !out.status.success() {
-        return Err(Error::service_msg(
-            &svc.name,
-            format!("refuses its configuration: {}", stderr.trim()),
-        ));
+        return Err(Error::RefusedConfig {
+            service: svc.name.clone(),
+            reason: stderr.trim().to_string(),
+        });
     }
     let text = String::from_utf8_lossy(&out.stdout);
     serde_json::from_str(text.trim()).map_err(Error::service(

@@ -237,3 +237,47 @@ fn the_multibody_arms_turn_the_loaded_chair_without_ringing() {
     );
     assert!(mismatch_x <= 0.03, "hands' x mismatch {mismatch_x} m: {v}");
 }
+
+/// A drawn plant the robot cannot hold is that seed's failure, with the simulator's reason, and
+/// the other seeds still run: the multibody arms do not reach handles 0.80 m above the floor.
+#[test]
+fn a_drawn_plant_out_of_the_arms_reach_fails_its_seed_not_the_experiment() {
+    std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
+    let scratch = Scratch::new("exp-unreachable");
+    let file = scratch.0.join("unreachable.toml");
+    std::fs::write(
+        &file,
+        "[experiment]\nname = \"unreachable\"\ndescription = \"handles out of reach\"\n\
+         pipeline = \"config/pipelines/balance.toml\"\nduration_s = 1.0\nmetrics = \"balance_hold\"\n\
+         seeds = 2\n\n[randomize]\n[randomize.draw]\n\
+         \"geometry.handle_height_m\" = { uniform = [0.78, 0.80] }\n",
+    )
+    .unwrap();
+    let out = scratch.0.join("out");
+    let (_, stdout, stderr) = orchestrator(
+        &[
+            "experiment",
+            "--file",
+            file.to_str().unwrap(),
+            "--overlay",
+            "config/overlays/multibody-arms.toml",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        Duration::from_secs(300),
+    );
+    assert!(
+        out.join("metrics.json").exists(),
+        "the experiment stopped instead of failing its seeds\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    let m = metrics(&out);
+    assert_eq!(m["n_seeds"], 2, "{m}");
+    assert_eq!(m["n_failed"], 2, "{m}");
+    for f in m["failures"].as_array().unwrap() {
+        let reason = f["reason"].as_str().unwrap_or("");
+        assert!(
+            reason.contains("refused by sim") && reason.contains("cannot reach"),
+            "{reason}"
+        );
+    }
+}
