@@ -321,7 +321,7 @@ fn override_service(svc: &mut crate::config::ServiceConfig, o: &ServiceOverride)
 }
 
 /// The overlay on one run's pipeline: the services it names that the pipeline has.
-fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay, file: &Path) -> Result<()> {
+pub fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay, file: &Path) -> Result<()> {
     let mut matched = 0;
     for (name, o) in &overlay.services {
         if let Some(svc) = cfg.services.iter_mut().find(|s| &s.name == name) {

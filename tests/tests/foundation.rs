@@ -181,6 +181,66 @@ fn config_errors_name_file_line_and_key() {
     );
 }
 
+/// `run --overlay`: the overlay's flags reach the services of the run (the sim resolves the
+/// multibody arms), and a broken overlay file is refused with its name before anything starts.
+#[test]
+fn a_run_takes_an_overlay_and_refuses_a_broken_one() {
+    let d = TestDomain::new("overlay");
+    let s = Scratch::new("overlay");
+    let out = s.0.join("out");
+    let (status, stdout, stderr) = orchestrator(
+        &[
+            "run",
+            "config/pipelines/balance.toml",
+            "--lockstep",
+            "--duration",
+            "0.5",
+            "--quiet",
+            "--overlay",
+            "config/overlays/multibody-arms.toml",
+            "--domain",
+            &d.name,
+            "--out",
+            &out.to_string_lossy(),
+        ],
+        Duration::from_secs(120),
+    );
+    assert!(status.success(), "{stdout}\n{stderr}");
+    let sim: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("settings/sim.json")).expect("sim settings"),
+    )
+    .unwrap();
+    assert_eq!(sim["plant"]["arms"]["model"], "multibody", "{sim}");
+    let arm_log = std::fs::read_to_string(out.join("logs/arm.log")).unwrap_or_default();
+    assert!(
+        arm_log.lines().next().unwrap_or("").contains("--law joint"),
+        "{arm_log}"
+    );
+    let bad = s.0.join("bad-overlay.toml");
+    std::fs::write(
+        &bad,
+        "description = \"x\"\n[services.sim]\nextra_argz = [\"--x\"]\n",
+    )
+    .unwrap();
+    let (status, _out, err) = orchestrator(
+        &[
+            "run",
+            "config/pipelines/balance.toml",
+            "--overlay",
+            &bad.to_string_lossy(),
+            "--domain",
+            &d.name,
+        ],
+        Duration::from_secs(20),
+    );
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("bad-overlay.toml") && err.contains("extra_argz"),
+        "{err}"
+    );
+    assert!(d.leftovers().is_empty(), "leftovers: {:?}", d.leftovers());
+}
+
 #[test]
 fn second_pipeline_on_a_busy_domain_is_refused() {
     let mut d = TestDomain::new("busy");

@@ -29,6 +29,10 @@ pub struct Args {
     /// Do not echo service logs (they are still stored)
     #[arg(long)]
     pub quiet: bool,
+    /// Per-service overrides on the pipeline (as `experiment --overlay`), e.g.
+    /// config/overlays/multibody-arms.toml: the 7-DoF multibody arms instead of the force sources
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
 }
 
 impl Default for Args {
@@ -41,6 +45,7 @@ impl Default for Args {
             seed: None,
             out: None,
             quiet: false,
+            overlay: None,
         }
     }
 }
@@ -50,6 +55,14 @@ pub fn main(args: Args, cli_domain: Option<&str>, shutdown: &ShutdownFlag) -> Ex
         Ok(c) => c,
         Err(e) => return super::fail(e),
     };
+    if let Some(p) = &args.overlay {
+        let applied = crate::experiment::Overlay::load(p)
+            .map_err(crate::error::Error::from)
+            .and_then(|o| crate::experiment::apply_overlay(&mut cfg, &o, p));
+        if let Err(e) = applied {
+            return super::fail(e);
+        }
+    }
     if args.duration.is_some_and(|d| !(d.is_finite() && d >= 0.0)) {
         return super::fail("--duration must be a non-negative number of seconds");
     }
