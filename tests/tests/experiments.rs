@@ -29,22 +29,31 @@ fn metrics(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap()
 }
 
+/// `orchestrator experiment --file FILE --out OUT EXTRA...`: (status, stdout, stderr).
+fn run_experiment(
+    file: &Path,
+    out: &Path,
+    extra: &[&str],
+    timeout: Duration,
+) -> (std::process::ExitStatus, String, String) {
+    let mut args = vec![
+        "experiment",
+        "--file",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    orchestrator(&args, timeout)
+}
+
 #[test]
 fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
     std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
     let scratch = Scratch::new("exp-restart");
     let file = write_experiment(&scratch.0, false, 1000);
     let out = scratch.0.join("out");
-    let (status, stdout, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        Duration::from_secs(300),
-    );
+    let (status, stdout, stderr) = run_experiment(&file, &out, &[], Duration::from_secs(300));
     assert!(
         !status.success(),
         "a run that lost its controller must fail the experiment\nstdout:\n{stdout}\nstderr:\n{stderr}"
@@ -81,35 +90,18 @@ fn a_restart_mid_run_fails_the_experiment_unless_it_is_about_faults() {
     // The same file about faults: the runs are still marked, the experiment does not fail.
     let file = write_experiment(&scratch.0, true, 1000);
     let out = scratch.0.join("out-faults");
-    let (status, _, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--seeds",
-            "1",
-        ],
-        Duration::from_secs(300),
-    );
+    let (status, _, stderr) =
+        run_experiment(&file, &out, &["--seeds", "1"], Duration::from_secs(300));
     assert!(status.success(), "{stderr}");
     assert_eq!(metrics(&out)["n_invalid"], 1);
 
     // Without the fault the same experiment passes: the test is about the restart, not the plant.
     let file = write_experiment(&scratch.0, false, 1_000_000);
     let out = scratch.0.join("out-clean");
-    let (status, _, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--seeds",
-            "1",
-            "--tuning",
-        ],
+    let (status, _, stderr) = run_experiment(
+        &file,
+        &out,
+        &["--seeds", "1", "--tuning"],
         Duration::from_secs(300),
     );
     assert!(status.success(), "{stderr}");
@@ -139,16 +131,7 @@ fn each_seed_draws_its_plant_and_the_robot_gets_only_the_measured_geometry() {
     )
     .unwrap();
     let out = scratch.0.join("out");
-    let (status, stdout, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        Duration::from_secs(300),
-    );
+    let (status, stdout, stderr) = run_experiment(&file, &out, &[], Duration::from_secs(300));
     assert!(status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
     let m = metrics(&out);
     let mut masses = Vec::new();
@@ -211,16 +194,7 @@ fn the_multibody_arms_turn_the_loaded_chair_without_ringing() {
     )
     .unwrap();
     let out = scratch.0.join("out");
-    let (status, stdout, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        Duration::from_secs(600),
-    );
+    let (status, stdout, stderr) = run_experiment(&file, &out, &[], Duration::from_secs(600));
     assert!(status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
     let m = metrics(&out);
     let v = if m.get("multibody").is_some() {
@@ -254,16 +228,10 @@ fn a_drawn_plant_out_of_the_arms_reach_fails_its_seed_not_the_experiment() {
     )
     .unwrap();
     let out = scratch.0.join("out");
-    let (_, stdout, stderr) = orchestrator(
-        &[
-            "experiment",
-            "--file",
-            file.to_str().unwrap(),
-            "--overlay",
-            "config/overlays/multibody-arms.toml",
-            "--out",
-            out.to_str().unwrap(),
-        ],
+    let (_, stdout, stderr) = run_experiment(
+        &file,
+        &out,
+        &["--overlay", "config/overlays/multibody-arms.toml"],
         Duration::from_secs(300),
     );
     assert!(
