@@ -9,6 +9,8 @@ use iceoryx2::prelude::*;
 /// Environment variable carrying the domain to child processes.
 pub const DOMAIN_ENV: &str = "BALLBOT_DOMAIN";
 pub const DEFAULT_DOMAIN: &str = "ballbot";
+/// iceoryx2's `subscriber_expired_connection_buffer` of every node of a domain (default 128).
+pub const EXPIRED_CONNECTIONS_PER_SUBSCRIBER: usize = 8;
 
 #[derive(Debug, Clone)]
 pub struct Domain {
@@ -36,6 +38,15 @@ impl Domain {
         let prefix = format!("bb_{name}_");
         config.global.prefix = FileName::new(prefix.as_bytes())
             .map_err(|e| Error::Setting(format!("domain '{name}' is not a valid prefix: {e:?}")))?;
+        // Every subscriber allocates its connection table for max_publishers plus this many
+        // expired connections (publishers gone with samples still queued), about 3.6 KB each:
+        // the default 128 made each subscriber 472 KB of heap, 8.5 MB of the orchestrator's
+        // 22 MB. A restart or a hot-swap leaves one or two at a time; 8 (at least the 4 borrowed
+        // samples a subscriber may hold, which iceoryx2 requires) keeps them with room to spare.
+        config
+            .defaults
+            .publish_subscribe
+            .subscriber_expired_connection_buffer = EXPIRED_CONNECTIONS_PER_SUBSCRIBER;
         Ok(Self {
             name: name.to_string(),
             config,
