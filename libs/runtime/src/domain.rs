@@ -43,6 +43,8 @@ impl Domain {
         // the default 128 made each subscriber 472 KB of heap, 8.5 MB of the orchestrator's
         // 22 MB. A restart or a hot-swap leaves one or two at a time; 8 (at least the 4 borrowed
         // samples a subscriber may hold, which iceoryx2 requires) keeps them with room to spare.
+        // Were it full, iceoryx2 drops a drained one first, else the stale samples of one that no
+        // sample is borrowed from (at most 4 can be), with a warning.
         config
             .defaults
             .publish_subscribe
