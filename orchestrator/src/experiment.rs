@@ -507,7 +507,15 @@ fn write_outputs(
     results: &BTreeMap<String, Vec<SeedRun>>,
     overlay: Option<&(PathBuf, Overlay)>,
 ) -> Result<()> {
-    let json = aggregate(results, metric, &exp.experiment.aggregate);
+    let mut json = aggregate(results, metric, &exp.experiment.aggregate);
+    if let (Some((path, o)), Some(m)) = (overlay, json.as_object_mut()) {
+        // Which plant and controllers the figures are of: a multibody run must not read as one
+        // on the force sources.
+        m.insert(
+            "overlay".into(),
+            json!({"file": path.display().to_string(), "description": o.description}),
+        );
+    }
     let metrics_json = out.join("metrics.json");
     std::fs::write(
         &metrics_json,

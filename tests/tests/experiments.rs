@@ -239,6 +239,12 @@ fn a_drawn_plant_out_of_the_arms_reach_fails_its_seed_not_the_experiment() {
         "the experiment stopped instead of failing its seeds\nstdout:\n{stdout}\nstderr:\n{stderr}"
     );
     let m = metrics(&out);
+    assert!(
+        m["overlay"]["file"]
+            .as_str()
+            .is_some_and(|f| f.ends_with("multibody-arms.toml")),
+        "metrics.json names the overlay: {m}"
+    );
     assert_eq!(m["n_seeds"], 2, "{m}");
     assert_eq!(m["n_failed"], 2, "{m}");
     for f in m["failures"].as_array().unwrap() {
