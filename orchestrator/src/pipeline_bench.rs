@@ -47,9 +47,11 @@ struct Options {
     lockstep: bool,
     realtime: bool,
     out: PathBuf,
+    /// `--overlay`: per-service overrides on both pipelines (as `orchestrator run --overlay`).
+    overlay: Option<PathBuf>,
 }
 
-const USAGE: &str = "usage: pipeline-bench [--lockstep-s S (60)] [--realtime-s S (30)] [--repeat N (3)] [--pairs N[,N..]] [--no-lockstep] [--no-realtime] [--out FILE (target/bench/pipeline.json)]
+const USAGE: &str = "usage: pipeline-bench [--lockstep-s S (60)] [--realtime-s S (30)] [--repeat N (3)] [--pairs N[,N..]] [--no-lockstep] [--no-realtime] [--overlay FILE] [--out FILE (target/bench/pipeline.json)]
 Run from the repository root after `cargo build --release`.";
 
 fn parse_args(args: &[String]) -> std::result::Result<Options, String> {
@@ -61,6 +63,7 @@ fn parse_args(args: &[String]) -> std::result::Result<Options, String> {
         lockstep: true,
         realtime: true,
         out: PathBuf::from("target/bench/pipeline.json"),
+        overlay: None,
     };
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -96,6 +99,7 @@ fn parse_args(args: &[String]) -> std::result::Result<Options, String> {
             "--no-lockstep" => o.lockstep = false,
             "--no-realtime" => o.realtime = false,
             "--out" => o.out = PathBuf::from(value(a)?),
+            "--overlay" => o.overlay = Some(PathBuf::from(value(a)?)),
             "-h" | "--help" => return Err(USAGE.into()),
             other => return Err(format!("unknown argument '{other}'\n{USAGE}")),
         }
@@ -199,6 +203,7 @@ impl Pipeline {
         tag: &str,
         out: &Path,
         env: &[(&str, &str)],
+        overlay: Option<&Path>,
     ) -> Result<Self> {
         let cfg = crate::config::PipelineConfig::load(Path::new(config)).map_err(Error::from)?;
         for s in &cfg.services {
@@ -221,22 +226,25 @@ impl Pipeline {
         }
         // The probe subscribes before anything starts, so it sees the first health messages.
         let probe = Probe::new(&domain, &services)?;
-        let child = crate::launch::spawn_orchestrator(
-            &[
-                "run",
-                config,
-                mode,
-                "--duration",
-                &duration_s.to_string(),
-                "--quiet",
-                "--domain",
-                &name,
-                "--out",
-                &out.to_string_lossy(),
-            ],
-            env,
-            &out.join("orchestrator.log"),
-        )?;
+        let duration = duration_s.to_string();
+        let out_arg = out.to_string_lossy();
+        let mut args = vec![
+            "run",
+            config,
+            mode,
+            "--duration",
+            &duration,
+            "--quiet",
+            "--domain",
+            &name,
+            "--out",
+            &out_arg,
+        ];
+        let overlay_arg = overlay.map(|p| p.to_string_lossy().to_string());
+        if let Some(o) = &overlay_arg {
+            args.extend(["--overlay", o.as_str()]);
+        }
+        let child = crate::launch::spawn_orchestrator(&args, env, &out.join("orchestrator.log"))?;
         Ok(Self {
             child,
             domain,
@@ -474,6 +482,7 @@ fn lockstep_runs(opts: &Options, n: usize, env: &[(&str, &str)]) -> Result<Vec<L
             &format!("l{n}{i}"),
             &out,
             env,
+            opts.overlay.as_deref(),
         );
         match p {
             Ok(p) => runs.push(p),
@@ -643,7 +652,15 @@ fn realtime_run(opts: &Options) -> Result<RealtimeResult> {
     let out = PathBuf::from("target/bench/pipeline-run/realtime");
     // Long enough for start-up, the warm-up and the window; stopped by the bench after it.
     let duration = opts.realtime_s + REALTIME_WARMUP_S + 30.0;
-    let mut p = Pipeline::start(REALTIME_PIPELINE, "--realtime", duration, "rt", &out, &[])?;
+    let mut p = Pipeline::start(
+        REALTIME_PIPELINE,
+        "--realtime",
+        duration,
+        "rt",
+        &out,
+        &[],
+        opts.overlay.as_deref(),
+    )?;
     let measured = measure_realtime(opts, &mut p);
     let status = p.stop()?;
     let r = measured?;
@@ -819,6 +836,14 @@ fn run(opts: &Options) -> Result<()> {
         )));
     }
     let mut json = serde_json::Map::new();
+    if let Some(o) = &opts.overlay {
+        // Refused here, with the file's name, rather than by each pipeline's orchestrator.
+        let overlay = crate::experiment::Overlay::load(o)?;
+        json.insert(
+            "overlay".into(),
+            serde_json::json!({"file": o.display().to_string(), "description": overlay.description}),
+        );
+    }
     let ls = if opts.lockstep {
         Some(lockstep_part(opts, &mut json)?)
     } else {
@@ -950,7 +975,14 @@ mod tests {
     fn parses_options_and_rejects_bad_ones() {
         let o = parse_args(&args(&["--pairs", "1,2,4", "--realtime-s", "10"])).unwrap();
         assert_eq!(o.pairs, vec![1, 2, 4]);
+        assert_eq!(o.overlay, None);
         assert_eq!(o.realtime_s, 10.0);
+        let with =
+            parse_args(&args(&["--overlay", "config/overlays/multibody-arms.toml"])).unwrap();
+        assert_eq!(
+            with.overlay.as_deref(),
+            Some(Path::new("config/overlays/multibody-arms.toml"))
+        );
         assert!(parse_args(&args(&["--pairs", "0"])).is_err());
         assert!(parse_args(&args(&["--lockstep-s", "x"])).is_err());
         assert!(parse_args(&args(&["--bogus"])).is_err());

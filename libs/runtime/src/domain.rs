@@ -11,6 +11,23 @@ pub const DOMAIN_ENV: &str = "BALLBOT_DOMAIN";
 pub const DEFAULT_DOMAIN: &str = "ballbot";
 /// iceoryx2's `subscriber_expired_connection_buffer` of every node of a domain (default 128).
 pub const EXPIRED_CONNECTIONS_PER_SUBSCRIBER: usize = 8;
+/// Overrides it (4-1024), for measuring against iceoryx2's default; children inherit it.
+pub const EXPIRED_CONNECTIONS_ENV: &str = "BALLBOT_EXPIRED_CONNECTIONS";
+
+fn expired_connections_per_subscriber() -> usize {
+    match std::env::var(EXPIRED_CONNECTIONS_ENV) {
+        Ok(v) => match v.parse::<usize>() {
+            Ok(n) if (4..=1024).contains(&n) => n,
+            _ => {
+                tracing::warn!(
+                    "{EXPIRED_CONNECTIONS_ENV}={v} is not a count from 4 to 1024: using {EXPIRED_CONNECTIONS_PER_SUBSCRIBER}"
+                );
+                EXPIRED_CONNECTIONS_PER_SUBSCRIBER
+            }
+        },
+        Err(_) => EXPIRED_CONNECTIONS_PER_SUBSCRIBER,
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct Domain {
@@ -48,7 +65,7 @@ impl Domain {
         config
             .defaults
             .publish_subscribe
-            .subscriber_expired_connection_buffer = EXPIRED_CONNECTIONS_PER_SUBSCRIBER;
+            .subscriber_expired_connection_buffer = expired_connections_per_subscriber();
         Ok(Self {
             name: name.to_string(),
             config,
