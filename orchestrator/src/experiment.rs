@@ -64,23 +64,32 @@ pub struct Overlay {
 
 impl Overlay {
     pub fn load(path: &Path) -> std::result::Result<Self, ConfigError> {
-        let err = |line: Option<usize>, message: String| ConfigError {
-            file: path.to_path_buf(),
-            line,
-            key: String::new(),
-            message,
-        };
-        let src =
-            std::fs::read_to_string(path).map_err(|e| err(None, format!("cannot read: {e}")))?;
-        let o: Overlay = toml::from_str(&src).map_err(|e| {
-            let line = e.span().map(|s| src[..s.start].lines().count().max(1));
-            err(line, e.message().to_string())
-        })?;
+        let o: Overlay = read_toml(path)?;
         if o.services.is_empty() {
-            return Err(err(None, "no [services.NAME] table".into()));
+            return Err(ConfigError {
+                file: path.to_path_buf(),
+                line: None,
+                key: String::new(),
+                message: "no [services.NAME] table".into(),
+            });
         }
         Ok(o)
     }
+}
+
+/// `path` read and parsed as `T`; a TOML error names the file and its line.
+fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> std::result::Result<T, ConfigError> {
+    let err = |line: Option<usize>, message: String| ConfigError {
+        file: path.to_path_buf(),
+        line,
+        key: String::new(),
+        message,
+    };
+    let src = std::fs::read_to_string(path).map_err(|e| err(None, format!("cannot read: {e}")))?;
+    toml::from_str(&src).map_err(|e| {
+        let line = e.span().map(|s| src[..s.start].lines().count().max(1));
+        err(line, e.message().to_string())
+    })
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -148,12 +157,7 @@ impl ExperimentFile {
             key: key.to_string(),
             message,
         };
-        let src = std::fs::read_to_string(path)
-            .map_err(|e| err(None, "", format!("cannot read: {e}")))?;
-        let f: ExperimentFile = toml::from_str(&src).map_err(|e| {
-            let line = e.span().map(|s| src[..s.start].lines().count().max(1));
-            err(line, "", e.message().to_string())
-        })?;
+        let f: ExperimentFile = read_toml(path)?;
         if !(f.experiment.duration_s.is_finite() && f.experiment.duration_s > 0.0) {
             return Err(err(
                 None,
@@ -1223,13 +1227,13 @@ mod tests {
         let mut balance =
             PipelineConfig::load(&root.join("config/pipelines/balance.toml")).unwrap();
         apply_overlay(&mut balance, &overlay, &overlay_path).unwrap();
-        let only_teleop = Overlay {
+        let unmatched = Overlay {
             description: "x".into(),
             services: [("no-such-service".to_string(), ServiceOverride::default())]
                 .into_iter()
                 .collect(),
         };
-        let e = apply_overlay(&mut balance, &only_teleop, &overlay_path).unwrap_err();
+        let e = apply_overlay(&mut balance, &unmatched, &overlay_path).unwrap_err();
         assert!(
             e.to_string().contains("none of the overlay's services"),
             "{e}"
