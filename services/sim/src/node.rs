@@ -616,6 +616,10 @@ impl nodekit::Node for SimNode {
             s.ball_torque_limit_nm,
             cfg.watchdog.hold_s
         );
+        tracing::info!(
+            "sensor errors drawn for this run: {}",
+            plant.sensors().drawn_errors_summary()
+        );
         let base_ns = ctx.base_period_ns();
         let realtime = ctx.mode() == ClockMode::Realtime;
         // In lockstep the clock master's restart restarts the clock: nothing to resume.
