@@ -865,6 +865,8 @@ struct WrenchStage {
     model_rate: [f64; 2],
     /// The velocity-error integral after the bumpless handover, before this tick's integration.
     integral: [f64; 2],
+    /// The inertia the feedback scaled by this tick (chair + robot's share).
+    inertia: Matrix2<f64>,
     /// What the chair itself should receive (improved mode), for the force loop.
     chair_demand: Option<Vector2<f64>>,
     /// The rate terms' filtered acceleration error [m/s^2, rad/s^2].
@@ -888,6 +890,9 @@ pub struct Pusher {
     /// The chair model of the last tick (improved mode), for the integrator's bumpless handover.
     #[serde(default)]
     last_model: Option<(Phi, ExtraFriction)>,
+    /// The inertia the feedback scaled by last tick (row-major), for the same handover.
+    #[serde(default)]
+    last_inertia: Option<[[f64; 2]; 2]>,
     /// The force loop's correction of the wrench [N, N m].
     #[serde(default)]
     force_correction: [f64; 2],
@@ -917,6 +922,7 @@ impl Pusher {
             model_reference: ChairVelocity::default(),
             model_reference_rate: [0.0; 2],
             last_model: None,
+            last_inertia: None,
             force_correction: [0.0; 2],
             chair_demand_history: std::collections::VecDeque::new(),
             expected_wrench: [[0.0; 2]; 2],
@@ -1050,6 +1056,8 @@ impl Pusher {
         self.rate_error = wrench.rate_error;
         if cfg.mode == PushMode::Improved {
             self.last_model = Some((phi, input.friction));
+            let m = wrench.inertia;
+            self.last_inertia = Some([[m[(0, 0)], m[(0, 1)]], [m[(1, 0)], m[(1, 1)]]]);
             if let Some(d) = wrench.chair_demand {
                 self.update_force_loop([d.x, d.y], input, lean.saturated);
             }
@@ -1184,6 +1192,7 @@ impl Pusher {
                 model_reference: reference.smooth,
                 model_rate: [0.0; 2],
                 integral: self.integral,
+                inertia: Matrix2::zeros(),
                 chair_demand: None,
                 rate_error: [0.0; 2],
             });
@@ -1268,6 +1277,7 @@ impl Pusher {
             model_reference,
             model_rate,
             integral,
+            inertia: m,
             chair_demand,
             rate_error,
         })
@@ -1313,7 +1323,10 @@ impl Pusher {
     /// The integrator holds the force the model lacks. When the model's estimate of the force at
     /// the reference changes (the EKF learns the friction), the integrator hands the same amount
     /// over (bumpless): otherwise both supply it until the integrator unwinds, and the chair
-    /// overshoots.
+    /// overshoots. The force it holds is M ki x integral, so a change of the estimated inertia M
+    /// must not rescale it either: when the EKF's first yaw inertia estimate replaced the prior's
+    /// (27 -> 2 kg m^2 within 0.2 s) the integral's torque, the scrub torque it had learned,
+    /// dropped six-fold and the chair's yaw rate fell from 0.18 to 0.09 rad/s mid-turn.
     fn handed_over_integral(
         &self,
         m: Matrix2<f64>,
@@ -1331,10 +1344,16 @@ impl Pusher {
         if let Some((p_old, f_old)) = &self.last_model
             && let Some(m_inv) = m.try_inverse()
         {
-            let handed = m_inv * (model_force(phi, friction) - model_force(p_old, f_old));
+            let ki = Vector2::new(fb.ki_per_s2[0], fb.ki_per_s2[1]);
+            let m_old = self
+                .last_inertia
+                .map_or(m, |r| Matrix2::new(r[0][0], r[0][1], r[1][0], r[1][1]));
+            let held = m_old * ki.component_mul(&Vector2::new(integral[0], integral[1]));
+            let handed = held - (model_force(phi, friction) - model_force(p_old, f_old));
+            let per_gain = m_inv * handed;
             for i in 0..2 {
                 if fb.ki_per_s2[i] > 0.0 {
-                    integral[i] = (integral[i] - handed[i] / fb.ki_per_s2[i])
+                    integral[i] = (per_gain[i] / fb.ki_per_s2[i])
                         .clamp(-fb.integral_limit[i], fb.integral_limit[i]);
                 }
             }
@@ -1748,6 +1767,56 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().to_string().contains("kd_v_s"));
+    }
+
+    /// The integral holds a force (M ki x integral): a new inertia estimate must not rescale it.
+    /// Before, the EKF's first yaw inertia estimate cut the learned scrub torque six-fold
+    /// mid-turn; here the chair's mass doubles and its yaw inertia grows five-fold at once.
+    #[test]
+    fn a_new_inertia_estimate_leaves_the_integral_force_unchanged() {
+        let cfg = PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                extra_forward_mass_kg: 90.0,
+                extra_yaw_inertia_kgm2: 4.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let cruising = ChairVelocity::new(0.2, 0.1);
+        let mut p = Pusher::new(cfg).unwrap();
+        p.start_at(cruising);
+        let phi = loaded_phi();
+        let tick = |p: &mut Pusher, measured: ChairVelocity, phi: Phi| {
+            p.step(&PusherInput {
+                command: Some(cruising),
+                measured: Some(measured),
+                phi,
+                ..Default::default()
+            })
+            .unwrap()
+            .demanded
+        };
+        // A chair lagging the command: the integral learns a force.
+        for _ in 0..100 {
+            tick(&mut p, ChairVelocity::new(0.15, 0.05), phi);
+        }
+        let before = tick(&mut p, cruising, phi);
+        let mut heavier = phi;
+        heavier.0[0] *= 2.0;
+        heavier.0[3] *= 5.0;
+        let after = tick(&mut p, cruising, heavier);
+        let learned = tick(&mut p, cruising, heavier);
+        assert!(
+            before.force_x_n > 5.0 && before.torque_z_nm > 0.5,
+            "{before:?}"
+        );
+        assert!(
+            (after.force_x_n - before.force_x_n).abs() < 1e-6
+                && (after.torque_z_nm - before.torque_z_nm).abs() < 1e-6,
+            "{before:?} -> {after:?}"
+        );
+        assert_eq!(after, learned, "no error, no change");
     }
 
     /// The omega rate term: the same law on the yaw acceleration through the yaw row of the
