@@ -1054,8 +1054,7 @@ fn figure_table(
         Some(n) => json.get(n),
         None => Some(json),
     };
-    // Figures a set adds when its run recorded their topics (the wrench estimate's).
-    for row in crate::metrics::arms::WRENCH_ROWS {
+    for &row in metric.optional_rows {
         let recorded = variants
             .iter()
             .any(|v| obj_of(v).and_then(|o| o.get(row.0)).is_some());
@@ -1254,6 +1253,10 @@ mod tests {
         assert!(table.contains("| `wrench_bias_n` | - | 0.500 |"), "{table}");
         let without = figure_table(&exp, metric, &json!({"t90_v_s": 1.1}), &[1]);
         assert!(!without.contains("wrench_"), "{without}");
+        // Only a set that declares them shows them.
+        let undeclared = metrics::lookup("balance_hold").unwrap();
+        let other = figure_table(&exp, undeclared, &with, &[1]);
+        assert!(!other.contains("wrench_"), "{other}");
         std::fs::remove_dir_all(p.parent().unwrap()).ok();
     }
 

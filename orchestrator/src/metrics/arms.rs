@@ -16,8 +16,8 @@ use crate::recording::Recording;
 const DISP: &str =
     "max norm of the hand's x-y displacement in {B} (robot/arm_state) from its start";
 
-/// The handle wrench estimate's rows: in `arm_mismatch`, and in every pushing report whose run
-/// recorded `chair/handle_wrench` ([`insert_wrench_figures`]).
+/// The handle wrench estimate's rows: in `arm_mismatch`, and the pushing sets' optional rows
+/// (shown where the run recorded `chair/handle_wrench`: [`insert_wrench_figures`]).
 pub const WRENCH_ROWS: [(&str, &str, &str); 2] = [
     (
         "wrench_rms_err_n",
@@ -50,6 +50,7 @@ pub const SETS: &[MetricSet] = &[MetricSet {
         WRENCH_ROWS[0],
         WRENCH_ROWS[1],
     ],
+    optional_rows: &[],
     notes: "Paper Fig. 6: the end-effector displacement of both arms during a 1-minute push, and their mismatch. Our arms are the sim's multibody 7-DoF chains under the Eq. 4 joint law; the displacements are the hand positions of robot/arm_state (the tool points with the sensors' noise).",
     senses: &[],
     why_nan: &[

@@ -70,6 +70,7 @@ pub const SETS: &[MetricSet] = &[
                 "the same for the reference (its tracking error; should be near 0)",
             ),
         ],
+        optional_rows: &[],
         notes: "Both the robot's and the reference's figures come from the same acceleration chain on the same samples (100 Hz, the truth topic's stamps). The reference follows the commanded path (integrated from the recorded cmd/velocity from the chair's start pose), not the robot's trace, so it does not inherit the robot's wobble; `path_dev_max_m` says how far the robot strayed from that path. Its speed levels and ramp intervals are the command's, so its path length and duration are the command's; a minimum-jerk speed change has sqrt(1.2) = 1.095 times the RMS acceleration of a constant-acceleration ramp of the same duration, so a chair that followed the linear ramps exactly would be about 9 % below the reference in x. The rest-to-rest profile is shown for comparison only: it drives the middle of the path at 1.875 times the mean speed, through the curves too.",
         senses: &[
             ("rms_accel_z_pct", Sense::Descriptive),
@@ -148,6 +149,7 @@ pub const SETS: &[MetricSet] = &[
                 "y push: peak chair velocity change, m/s",
             ),
         ],
+        optional_rows: &[],
         notes: "The pushes and ramps are found in the recording (truth/robot body_force_n: the force the simulator applied; sim/disturbance for its height), not in the profile. Velocities: robot = ball centre (truth), chair = handle midpoint, v x_W - omega d y_W with d the handle offset behind the axle (the chair's O cannot move sideways; its handles can, by yawing). F_min against the statics: the truth model's Coulomb terms are smoothed, C_rr m g tanh(v / eps_v) and tau_scrub tanh(omega / eps_omega), so there is no true stiction: a force below the Coulomb level lets the chair creep at eps atanh(F / F_c), and the 1 cm / 1 deg criterion of a 2 N/s ramp trips below the static figure (in y most: 1 deg of yaw is 0.9 s at half the scrub torque with eps_omega = 0.02 rad/s). Whatever the pusher's feedback adds at a zero command comes on top. A ramp that never moves the chair gives no figure (n/a).",
         // F_min is compared with the paper's and the statics, not ranked.
         senses: &[
@@ -198,6 +200,7 @@ pub const SETS: &[MetricSet] = &[
             ("omega_err_pct", "-", "100 |omega_mean - command| / command"),
             ("max_lean_deg", "<= 10 deg", LEAN),
         ],
+        optional_rows: &[],
         notes: "`steering` / `no-steering`: the paper's pusher (quasi-static, paper EKF) with its steering law / with `--steering off` (beta = 0: the body stays aligned with the chair and the optimizer turns the chair with the lateral lean phi_y alone). The quasi-static optimizer asks only for the viscous yaw torque of its model at the commanded rate; the chair's scrub torque (about 2 N m in the simulator) is not in that model and there is no feedback, so the paper mode hardly turns the chair and both of its leans stay small. `improved-*`: the same ablation on the improved mode, which turns the chair (`--steering on` raises its shipped steering limit of 0 to the paper's 35 deg). Fig. 7 of the paper plots the optimizer's lean; we plot both the commanded and the actual (truth) lateral lean.",
         senses: &[
             ("max_lateral_lean_cmd_deg", Sense::Descriptive),

@@ -42,6 +42,9 @@ pub struct MetricSet {
     pub name: &'static str,
     /// (key, paper's figure, our definition)
     pub rows: &'static [(&'static str, &'static str, &'static str)],
+    /// Rows shown only where a run produced the figure (the handle wrench estimate's, which
+    /// needs `chair/handle_wrench` in the recording).
+    pub optional_rows: &'static [(&'static str, &'static str, &'static str)],
     pub notes: &'static str,
     /// Figures that are not [`Sense::LowerBetter`].
     pub senses: &'static [(&'static str, Sense)],
@@ -65,6 +68,7 @@ const STUB_SETS: &[MetricSet] = &[MetricSet {
             "number of torque commands recorded (500 Hz expected)",
         ),
     ],
+    optional_rows: &[],
     notes: "Exercises the runner with the stub plant and controller; no paper figure.",
     senses: &[("torque_msgs", Sense::Descriptive)],
     why_nan: &[],

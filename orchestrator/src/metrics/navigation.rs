@@ -105,6 +105,7 @@ pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "navigation",
         rows: ROWS,
+        optional_rows: &[],
         notes: "Map: the lab (config/maps/lab.yaml = planner::lab_map()), start and goal of config/maps/lab.toml. Chair load 34.6 kg. The paper states no figure beyond reaching the goal without collision; the definitions are the model notes' (section 4). Per-run figures and failure reasons: `runs/*/navigation.json`; map with planned (blue) and driven (red) paths: `map_*.png`.",
         senses: NAV_SENSES,
         why_nan: NAV_WHY_NAN,
@@ -113,6 +114,7 @@ pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "navigation_random",
         rows: ROWS,
+        optional_rows: &[],
         notes: "Maps: planner::random_map(seed), one per seed (the lab's room with 4-7 random boxes, start near the left wall, goal near the right wall). Over the maps `success_rate` is the mean, `collisions` the sum, `min_clearance_m` the minimum and `max_accel_mps2` the maximum ([experiment.aggregate]); the rest are medians. Per-map figures and failure reasons: `runs/*/navigation.json`; maps with paths: `map_*.png`.",
         senses: NAV_SENSES,
         why_nan: NAV_WHY_NAN,
@@ -121,6 +123,7 @@ pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "navigation_map",
         rows: ROWS,
+        optional_rows: &[],
         notes: "Map: the user's map given with `--map` (map_server YAML + PGM), start and goal from `--start` / `--goal` or the scenario TOML beside the map; the planner ran on that map with its odometry origin on the start pose. Per-run figures and failure reasons: `runs/*/navigation.json`; the map with planned (blue) and driven (red) paths: `map_*.png`.",
         senses: NAV_SENSES,
         why_nan: NAV_WHY_NAN,

@@ -85,6 +85,7 @@ pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "push_step_empty",
         rows: STEP_ROWS_EMPTY,
+        optional_rows: &super::arms::WRENCH_ROWS,
         notes: STEP_NOTES,
         senses: STEP_SENSES,
         why_nan: STEP_WHY_NAN,
@@ -93,6 +94,7 @@ pub const SETS: &[MetricSet] = &[
     MetricSet {
         name: "push_step_loaded",
         rows: STEP_ROWS_LOADED,
+        optional_rows: &super::arms::WRENCH_ROWS,
         notes: STEP_NOTES,
         senses: STEP_SENSES,
         why_nan: STEP_WHY_NAN,
@@ -120,6 +122,7 @@ pub const SETS: &[MetricSet] = &[
                 "max abs(ball torque) applied by the motor driver (truth/robot)",
             ),
         ],
+        optional_rows: &super::arms::WRENCH_ROWS,
         notes: "34.6 kg load. Passes if both steady-state errors are <= 10 %, lean <= 10 deg, steering within 35 deg and torque <= 100 N m (model notes section 4).",
         senses: &[],
         why_nan: &[],
@@ -150,6 +153,7 @@ pub const SETS: &[MetricSet] = &[
             ),
             ("max_lean_deg", "<= 10 deg", LEAN),
         ],
+        optional_rows: &super::arms::WRENCH_ROWS,
         notes: "34.6 kg load, v = 0, omega = 0.3 rad/s for one commanded full turn (20.9 s). At v = 0 the steering angle is 0 (the ratio of erratum 5 is singular): the torque about O comes from the lateral lean alone. Paper mode: the quasi-static optimizer asks for the torque of the estimated viscous yaw friction at the commanded rate only (sigma_omega omega, well under 1 N m); the chair's scrub torque (about 2 N m in the simulator) is not in that model and there is no feedback, so the chair barely turns. With a soft balancer yaw loop it turned further, because the body's yaw lead forced a turning couple on the chair through the arms; the body now holds its yaw against the handle forces.",
         senses: &[
             ("turn_deg", Sense::HigherBetter),

@@ -37,6 +37,7 @@ pub const SETS: &[MetricSet] = &[
                 "distance the chair's rear-axle centre moved (truth, end of run)",
             ),
         ],
+        optional_rows: &[],
         notes: "Standing still with sensor noise (seeded), no lean command: the balancer's outer PD holds the ball, the arms hold the hands on the handles where they start. The paper reports no standing figure.",
         senses: &[],
         why_nan: &[],
@@ -82,6 +83,7 @@ pub const SETS: &[MetricSet] = &[
             ),
             ("hand_force_predicted_n", "-", "the statics force F above"),
         ],
+        optional_rows: &[],
         notes: "Stand 2 s holding the empty chair, then a 3 deg forward CoM lean command held to the end (config/profiles/lean-step.toml), on a high-resistance floor (config/floors/carpet.toml). At constant speed the CoM lean holds the handle force, F h_f = m_b g L' sin(phi); the chair rolls where its truth friction C_rr m g tanh(v / eps) + sigma_v v equals F. The approach to that speed has a time constant of about (m_chair + m_robot h_c / h_f) / sigma_v.",
         // Signed errors and the model's predictions describe the run; their size is judged in the
         // report, not ranked.
