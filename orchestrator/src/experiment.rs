@@ -60,11 +60,15 @@ pub struct Overlay {
     /// What the overlay is, for the report.
     pub description: String,
     pub services: IndexMap<String, ServiceOverride>,
+    /// The file it was read from (errors and provenance name it).
+    #[serde(skip)]
+    pub path: PathBuf,
 }
 
 impl Overlay {
     pub fn load(path: &Path) -> std::result::Result<Self, ConfigError> {
-        let o: Overlay = read_toml(path)?;
+        let mut o: Overlay = read_toml(path)?;
+        o.path = path.to_path_buf();
         if o.services.is_empty() {
             return Err(ConfigError {
                 file: path.to_path_buf(),
@@ -74,6 +78,12 @@ impl Overlay {
             });
         }
         Ok(o)
+    }
+
+    /// Which plant and controllers a result is of, for `metrics.json` and `pipeline.json`: a
+    /// multibody run must not read as one on the force sources.
+    pub fn provenance(&self) -> Value {
+        json!({"file": self.path.display().to_string(), "description": self.description})
     }
 }
 
@@ -235,8 +245,8 @@ pub struct ExperimentOptions {
     /// An experiment file of the user's (instead of config/experiments/NAME.toml).
     pub file: Option<PathBuf>,
     pub hook: Option<RunHook>,
-    /// `--overlay`: the file and its overrides, applied to every run.
-    pub overlay: Option<(PathBuf, Overlay)>,
+    /// `--overlay`: the overrides applied to every run.
+    pub overlay: Option<Overlay>,
 }
 
 impl ExperimentOptions {
@@ -325,7 +335,7 @@ fn override_service(svc: &mut crate::config::ServiceConfig, o: &ServiceOverride)
 }
 
 /// The overlay on one run's pipeline: the services it names that the pipeline has.
-pub fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay, file: &Path) -> Result<()> {
+pub fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay) -> Result<()> {
     let mut matched = 0;
     for (name, o) in &overlay.services {
         if let Some(svc) = cfg.services.iter_mut().find(|s| &s.name == name) {
@@ -335,7 +345,7 @@ pub fn apply_overlay(cfg: &mut PipelineConfig, overlay: &Overlay, file: &Path) -
     }
     if matched == 0 {
         return Err(Error::Config(ConfigError {
-            file: file.to_path_buf(),
+            file: overlay.path.clone(),
             line: None,
             key: "services".into(),
             message: format!(
@@ -509,16 +519,11 @@ fn write_outputs(
     metric: &MetricSet,
     seeds: &[u64],
     results: &BTreeMap<String, Vec<SeedRun>>,
-    overlay: Option<&(PathBuf, Overlay)>,
+    overlay: Option<&Overlay>,
 ) -> Result<()> {
     let mut json = aggregate(results, metric, &exp.experiment.aggregate);
-    if let (Some((path, o)), Some(m)) = (overlay, json.as_object_mut()) {
-        // Which plant and controllers the figures are of: a multibody run must not read as one
-        // on the force sources.
-        m.insert(
-            "overlay".into(),
-            json!({"file": path.display().to_string(), "description": o.description}),
-        );
+    if let (Some(o), Some(m)) = (overlay, json.as_object_mut()) {
+        m.insert("overlay".into(), o.provenance());
     }
     let metrics_json = out.join("metrics.json");
     std::fs::write(
@@ -578,8 +583,8 @@ fn run_config(
     }
     apply(&mut cfg, &exp.experiment.services, file)?;
     apply(&mut cfg, &v.services, file)?;
-    if let Some((path, o)) = place.overlay {
-        apply_overlay(&mut cfg, o, path)?;
+    if let Some(o) = place.overlay {
+        apply_overlay(&mut cfg, o)?;
     }
     if let Some(h) = place.hook {
         for svc in &mut cfg.services {
@@ -653,7 +658,7 @@ struct RunPlace<'a> {
     file: &'a Path,
     metric: &'static MetricSet,
     hook: Option<&'a RunHook>,
-    overlay: Option<&'a (PathBuf, Overlay)>,
+    overlay: Option<&'a Overlay>,
 }
 
 /// Runs one seed of one variant and evaluates it. Errors are the experiment's (it cannot go on);
@@ -981,13 +986,13 @@ fn report_md(
     json: &Value,
     seeds: &[u64],
     results: &BTreeMap<String, Vec<SeedRun>>,
-    overlay: Option<&(PathBuf, Overlay)>,
+    overlay: Option<&Overlay>,
 ) -> String {
     let mut s = report_intro(exp, seeds);
-    if let Some((path, o)) = overlay {
+    if let Some(o) = overlay {
         s.push_str(&format!(
             "With the overlay `{}` on every run: {} (services {}).\n\n",
-            path.display(),
+            o.path.display(),
             o.description,
             o.services.keys().cloned().collect::<Vec<_>>().join(", ")
         ));
@@ -1196,7 +1201,7 @@ mod tests {
             .unwrap()
             .args
             .extend(["--shoulder-behind-axle-m".to_string(), "0.5".to_string()]);
-        apply_overlay(&mut push, &overlay, &overlay_path).unwrap();
+        apply_overlay(&mut push, &overlay).unwrap();
         let sim = args_of(&push, "sim");
         assert_eq!(arg_value(&sim, "--arm-model").as_deref(), Some("multibody"));
         assert_eq!(
@@ -1225,17 +1230,23 @@ mod tests {
         // The balance pipeline has no pusher: skipped. A pipeline with none of them: an error.
         let mut balance =
             PipelineConfig::load(&root.join("config/pipelines/balance.toml")).unwrap();
-        apply_overlay(&mut balance, &overlay, &overlay_path).unwrap();
+        apply_overlay(&mut balance, &overlay).unwrap();
         let unmatched = Overlay {
             description: "x".into(),
             services: [("no-such-service".to_string(), ServiceOverride::default())]
                 .into_iter()
                 .collect(),
+            path: PathBuf::from("mine.toml"),
         };
-        let e = apply_overlay(&mut balance, &unmatched, &overlay_path).unwrap_err();
+        let e = apply_overlay(&mut balance, &unmatched).unwrap_err();
         assert!(
-            e.to_string().contains("none of the overlay's services"),
+            e.to_string().contains("none of the overlay's services")
+                && e.to_string().contains("mine.toml"),
             "{e}"
+        );
+        assert_eq!(
+            overlay.provenance()["file"],
+            json!(overlay_path.display().to_string())
         );
     }
 

@@ -839,10 +839,7 @@ fn run(opts: &Options) -> Result<()> {
     if let Some(o) = &opts.overlay {
         // Refused here, with the file's name, rather than by each pipeline's orchestrator.
         let overlay = crate::experiment::Overlay::load(o)?;
-        json.insert(
-            "overlay".into(),
-            serde_json::json!({"file": o.display().to_string(), "description": overlay.description}),
-        );
+        json.insert("overlay".into(), overlay.provenance());
     }
     let ls = if opts.lockstep {
         Some(lockstep_part(opts, &mut json)?)

@@ -143,7 +143,7 @@ pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
     };
     let overlay = match &args.overlay {
         Some(p) => match experiment::Overlay::load(p) {
-            Ok(o) => Some((p.clone(), o)),
+            Ok(o) => Some(o),
             Err(e) => return super::fail(e),
         },
         None => None,

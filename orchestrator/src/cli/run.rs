@@ -58,7 +58,7 @@ pub fn main(args: Args, cli_domain: Option<&str>, shutdown: &ShutdownFlag) -> Ex
     if let Some(p) = &args.overlay {
         let applied = crate::experiment::Overlay::load(p)
             .map_err(crate::error::Error::from)
-            .and_then(|o| crate::experiment::apply_overlay(&mut cfg, &o, p));
+            .and_then(|o| crate::experiment::apply_overlay(&mut cfg, &o));
         if let Err(e) = applied {
             return super::fail(e);
         }
