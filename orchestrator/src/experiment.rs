@@ -1063,7 +1063,7 @@ fn figure_table(
         let recorded = variants
             .iter()
             .any(|v| obj_of(v).and_then(|o| o.get(row.0)).is_some());
-        if recorded && !rows.iter().any(|r| r.0 == row.0) {
+        if recorded {
             rows.push(row);
         }
     }

@@ -890,9 +890,9 @@ pub struct Pusher {
     /// The chair model of the last tick (improved mode), for the integrator's bumpless handover.
     #[serde(default)]
     last_model: Option<(Phi, ExtraFriction)>,
-    /// The inertia the feedback scaled by last tick (row-major), for the same handover.
+    /// The inertia the feedback scaled by last tick, for the same handover.
     #[serde(default)]
-    last_inertia: Option<[[f64; 2]; 2]>,
+    last_inertia: Option<Matrix2<f64>>,
     /// The force loop's correction of the wrench [N, N m].
     #[serde(default)]
     force_correction: [f64; 2],
@@ -1056,8 +1056,7 @@ impl Pusher {
         self.rate_error = wrench.rate_error;
         if cfg.mode == PushMode::Improved {
             self.last_model = Some((phi, input.friction));
-            let m = wrench.inertia;
-            self.last_inertia = Some([[m[(0, 0)], m[(0, 1)]], [m[(1, 0)], m[(1, 1)]]]);
+            self.last_inertia = Some(wrench.inertia);
             if let Some(d) = wrench.chair_demand {
                 self.update_force_loop([d.x, d.y], input, lean.saturated);
             }
@@ -1345,9 +1344,7 @@ impl Pusher {
             && let Some(m_inv) = m.try_inverse()
         {
             let ki = Vector2::new(fb.ki_per_s2[0], fb.ki_per_s2[1]);
-            let m_old = self
-                .last_inertia
-                .map_or(m, |r| Matrix2::new(r[0][0], r[0][1], r[1][0], r[1][1]));
+            let m_old = self.last_inertia.unwrap_or(m);
             let held = m_old * ki.component_mul(&Vector2::new(integral[0], integral[1]));
             let handed = held - (model_force(phi, friction) - model_force(p_old, f_old));
             let per_gain = m_inv * handed;
