@@ -448,6 +448,85 @@ impl Default for ReferenceConfig {
     }
 }
 
+/// Improved mode: an observer of the forward force the chair model lacks (a rough floor's rolling
+/// force, a heavy load's), from the measured handle force: residual = F_measured - m a - model(v),
+/// taken as an amplitude of the model's own Coulomb shape tanh(v / eps) and fed forward at the
+/// reference. The integral alone learns such a force at ki x the velocity error it leaves: a
+/// 130 kg chair on carpet sat at 85-90 % of its step for 2-3 s. While the chair accelerates the
+/// residual holds (true - estimated mass) x a, so each tick's weight falls with the mass
+/// estimate's variance times a^2 (a Kalman gain): during a ramp with the mass still unknown the
+/// observer hardly moves, at a steady speed it converges in `time_constant_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RollingObserverConfig {
+    /// Convergence time at a steady speed, s (0: off).
+    pub time_constant_s: f64,
+    /// Standard deviation of one tick's residual from the sensing alone, N (handle force and
+    /// the camera's acceleration times the mass).
+    pub residual_noise_n: f64,
+    /// Below this speed the residual is not read: a chair at rest holds against its breakaway
+    /// force, which is not the rolling force it meets once moving, m/s.
+    pub min_speed_mps: f64,
+    /// eps of the tanh(v / eps) shape, m/s.
+    pub smoothing_mps: f64,
+    /// |amplitude| limit, N.
+    pub limit_n: f64,
+    /// Time constant with which the force the lean delivers beyond its demand is learned at a
+    /// steady speed, s (0: not learned). The residual is physical (measured force), but the
+    /// demand must make up for the lean's own errors too (its constant k, the balancer's CoM
+    /// model): 8-10 N more than demanded reached a 42 kg chair whose rolling force was 24 N, and
+    /// without this term the observer's demand overshot every step by that much.
+    pub bias_time_constant_s: f64,
+    /// ... and the |acceleration| below which the speed counts as steady, m/s^2.
+    pub bias_max_accel_mps2: f64,
+}
+
+impl Default for RollingObserverConfig {
+    fn default() -> Self {
+        Self {
+            time_constant_s: 0.0,
+            residual_noise_n: 3.0,
+            min_speed_mps: 0.05,
+            smoothing_mps: 0.02,
+            limit_n: 100.0,
+            bias_time_constant_s: 0.5,
+            bias_max_accel_mps2: 0.1,
+        }
+    }
+}
+
+impl RollingObserverConfig {
+    fn validate(&self) -> Result<(), PusherError> {
+        non_negative(
+            "feedback.rolling_observer.time_constant_s",
+            self.time_constant_s,
+        )?;
+        positive(
+            "feedback.rolling_observer.residual_noise_n",
+            self.residual_noise_n,
+        )?;
+        non_negative(
+            "feedback.rolling_observer.min_speed_mps",
+            self.min_speed_mps,
+        )?;
+        positive(
+            "feedback.rolling_observer.smoothing_mps",
+            self.smoothing_mps,
+        )?;
+        non_negative("feedback.rolling_observer.limit_n", self.limit_n)?;
+        Ok(())
+    }
+
+    fn enabled(&self) -> bool {
+        self.time_constant_s > 0.0
+    }
+
+    /// The shape the amplitude acts through at speed `v_mps`.
+    fn shape(&self, v_mps: f64) -> f64 {
+        (v_mps / self.smoothing_mps).tanh()
+    }
+}
+
 /// Improved mode: PI on the chair's velocity error, scaled by M(phi) so the gains are bandwidths.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -539,6 +618,9 @@ pub struct FeedbackConfig {
     /// integrates model error only, not the lag of every transient (0: compare with the demand).
     #[serde(default = "default_force_loop_lag")]
     pub force_loop_lag: [f64; 2],
+    /// The forward force observer (off by default).
+    #[serde(default)]
+    pub rolling_observer: RollingObserverConfig,
 }
 
 fn default_force_loop_lag() -> [f64; 2] {
@@ -574,6 +656,7 @@ impl Default for FeedbackConfig {
             integrate_when_settled: [0.0, 0.0],
             force_loop_limit: default_force_loop_limit(),
             force_loop_lag: default_force_loop_lag(),
+            rolling_observer: RollingObserverConfig::default(),
         }
     }
 }
@@ -715,6 +798,7 @@ impl FeedbackConfig {
         for tau in self.reference_model_time_constant_s {
             non_negative("feedback.reference_model_time_constant_s", tau)?;
         }
+        self.rolling_observer.validate()?;
         Ok(())
     }
 }
@@ -776,6 +860,9 @@ pub struct PusherInput {
     /// Improved mode: the chair's measured yaw acceleration (the camera's), rad/s^2; `None`: no
     /// omega rate term this tick.
     pub measured_yaw_accel_radps2: Option<f64>,
+    /// Improved mode: standard deviation of the chair mass estimate, kg, for the rolling force
+    /// observer's weighting (0: the estimate is taken as exact).
+    pub chair_mass_std_kg: f64,
 }
 
 impl Default for PusherInput {
@@ -792,6 +879,7 @@ impl Default for PusherInput {
             measured_wrench: None,
             measured_accel_mps2: None,
             measured_yaw_accel_radps2: None,
+            chair_mass_std_kg: 0.0,
         }
     }
 }
@@ -871,6 +959,8 @@ struct WrenchStage {
     chair_demand: Option<Vector2<f64>>,
     /// The rate terms' filtered acceleration error [m/s^2, rad/s^2].
     rate_error: [f64; 2],
+    /// The rolling force observer's amplitude after this tick's model handover, N.
+    rolling_force_n: f64,
 }
 
 /// The stateful 100 Hz pushing controller. Serde-serialisable for hot-swap handover.
@@ -909,6 +999,16 @@ pub struct Pusher {
     /// The rate terms' low-passed acceleration error [m/s^2, rad/s^2].
     #[serde(default)]
     rate_error: [f64; 2],
+    /// The rolling force observer's amplitude: the forward force the model lacks, N.
+    #[serde(default)]
+    rolling_force_n: f64,
+    /// The force the lean delivers beyond its demand, N (measured residual).
+    #[serde(default)]
+    lean_force_bias_n: f64,
+    /// The camera's [v, omega, forward acceleration] over the last ticks (newest last), to read
+    /// at the handle force filter's delay.
+    #[serde(default)]
+    measured_history: std::collections::VecDeque<[f64; 3]>,
 }
 
 impl Pusher {
@@ -928,6 +1028,9 @@ impl Pusher {
             expected_wrench: [[0.0; 2]; 2],
             smooth_reference: [[0.0; 2]; 2],
             rate_error: [0.0; 2],
+            rolling_force_n: 0.0,
+            lean_force_bias_n: 0.0,
+            measured_history: std::collections::VecDeque::new(),
         })
     }
 
@@ -1015,6 +1118,84 @@ impl Pusher {
         }
     }
 
+    /// The rolling force observer, committing the tick: the residual of the chair's forward
+    /// equation at the measurement's time, weighted against the mass estimate's error times the
+    /// acceleration. What it learns anew it takes over from a velocity integral that holds force
+    /// of the same sign, so that the two never supply the same force twice.
+    fn update_rolling_observer(
+        &mut self,
+        input: &PusherInput,
+        phi: &Phi,
+        wrench: &WrenchStage,
+        reference: ChairVelocity,
+    ) {
+        let cfg = self.cfg;
+        let observer = cfg.feedback.rolling_observer;
+        if !observer.enabled() {
+            return;
+        }
+        match (input.measured, input.measured_accel_mps2) {
+            (Some(v), Some(a)) if a.is_finite() => {
+                self.measured_history.push_back([v.v_mps, v.omega_radps, a]);
+                while self.measured_history.len() > 64 {
+                    self.measured_history.pop_front();
+                }
+            }
+            _ => return,
+        }
+        let Some((w, delay_s)) = input.measured_wrench else {
+            return;
+        };
+        let force_n = w.force_x_n;
+        if !(force_n.is_finite() && delay_s.is_finite()) {
+            return;
+        }
+        let back =
+            ((delay_s.max(0.0) / input.dt_s).round() as usize).min(self.measured_history.len() - 1);
+        let [v, omega, a] = self.measured_history[self.measured_history.len() - 1 - back];
+        if observer.bias_time_constant_s > 0.0
+            && a.abs() < observer.bias_max_accel_mps2
+            && v.abs() >= observer.min_speed_mps
+            && !self.chair_demand_history.is_empty()
+        {
+            let back = back.min(self.chair_demand_history.len() - 1);
+            let seen = self.chair_demand_history[self.chair_demand_history.len() - 1 - back][0];
+            let gain = (input.dt_s / observer.bias_time_constant_s).min(1.0);
+            self.lean_force_bias_n = (self.lean_force_bias_n
+                + gain * (force_n - seen - self.lean_force_bias_n))
+                .clamp(-observer.limit_n, observer.limit_n);
+        }
+        if v.abs() < observer.min_speed_mps {
+            return;
+        }
+        let at = ChairVelocity::new(v, omega);
+        let model = quasi_static_wrench(phi, &cfg.geometry, at).force_x_n
+            + input.friction.at(phi, &cfg.geometry, at).x;
+        let shape = observer.shape(v);
+        let residual = (force_n - phi.0[0] * a - model) / shape;
+        let noise = observer.residual_noise_n.powi(2);
+        let mass_std = if input.chair_mass_std_kg.is_finite() {
+            input.chair_mass_std_kg
+        } else {
+            0.0
+        };
+        let weight = noise / (noise + (mass_std * a).powi(2));
+        let gain = (input.dt_s / observer.time_constant_s).min(1.0) * weight;
+        let before = self.rolling_force_n;
+        self.rolling_force_n =
+            (before + gain * (residual - before)).clamp(-observer.limit_n, observer.limit_n);
+        // Hand the new force over from the integral where it holds the same.
+        let applied = (self.rolling_force_n - before) * observer.shape(reference.v_mps);
+        let per_integral = wrench.inertia[(0, 0)] * cfg.feedback.ki_per_s2[0];
+        if per_integral > 0.0 {
+            let held = per_integral * self.integral[0];
+            if applied * held > 0.0 {
+                let taken = applied.signum() * applied.abs().min(held.abs());
+                self.integral[0] -= taken / per_integral;
+            }
+        }
+    }
+
     /// The force loop's present correction of the wrench [N, N m].
     pub fn force_correction(&self) -> [f64; 2] {
         self.force_correction
@@ -1055,10 +1236,14 @@ impl Pusher {
         self.model_reference_rate = wrench.model_rate;
         self.rate_error = wrench.rate_error;
         if cfg.mode == PushMode::Improved {
+            self.rolling_force_n = wrench.rolling_force_n;
             self.last_model = Some((phi, input.friction));
             self.last_inertia = Some(wrench.inertia);
             if let Some(d) = wrench.chair_demand {
                 self.update_force_loop([d.x, d.y], input, lean.saturated);
+            }
+            if !lean.saturated {
+                self.update_rolling_observer(input, &phi, &wrench, reference.smooth);
             }
         }
         self.steering_angle_rad = steering;
@@ -1194,6 +1379,7 @@ impl Pusher {
                 inertia: Matrix2::zeros(),
                 chair_demand: None,
                 rate_error: [0.0; 2],
+                rolling_force_n: self.rolling_force_n,
             });
         }
         finite(
@@ -1236,7 +1422,13 @@ impl Pusher {
             ],
             None => [0.0; 2],
         };
-        let integral = self.handed_over_integral(m, phi, &input.friction, reference.smooth);
+        let (integral, rolling_force_n) =
+            self.handed_over_integral(m, phi, &input.friction, reference.smooth);
+        let observer = &fb.rolling_observer;
+        if observer.enabled() {
+            demanded.x +=
+                rolling_force_n * observer.shape(reference.smooth.v_mps) - self.lean_force_bias_n;
+        }
         // The rate terms: the model's acceleration this tick against the camera's.
         let rate_error =
             |model: f64, previous: f64, measured: Option<f64>| match (input.measured, measured) {
@@ -1279,6 +1471,7 @@ impl Pusher {
             inertia: m,
             chair_demand,
             rate_error,
+            rolling_force_n,
         })
     }
 
@@ -1326,16 +1519,20 @@ impl Pusher {
     /// must not rescale it either: when the EKF's first yaw inertia estimate replaced the prior's
     /// (27 -> 2 kg m^2 within 0.2 s) the integral's torque, the scrub torque it had learned,
     /// dropped six-fold and the chair's yaw rate fell from 0.18 to 0.09 rad/s mid-turn.
+    ///
+    /// With the rolling force observer on, the forward change goes to the observer instead: it
+    /// holds the force the model lacks, which is exactly what a change of the model changes.
     fn handed_over_integral(
         &self,
         m: Matrix2<f64>,
         phi: &Phi,
         friction: &ExtraFriction,
         reference: ChairVelocity,
-    ) -> [f64; 2] {
+    ) -> ([f64; 2], f64) {
         let cfg = &self.cfg;
         let fb = &cfg.feedback;
         let mut integral = self.integral;
+        let mut rolling_force_n = self.rolling_force_n;
         let model_force = |p: &Phi, f: &ExtraFriction| {
             quasi_static_wrench(p, &cfg.geometry, reference).to_vector()
                 + f.at(p, &cfg.geometry, reference)
@@ -1346,7 +1543,17 @@ impl Pusher {
             let ki = Vector2::new(fb.ki_per_s2[0], fb.ki_per_s2[1]);
             let m_old = self.last_inertia.unwrap_or(m);
             let held = m_old * ki.component_mul(&Vector2::new(integral[0], integral[1]));
-            let handed = held - (model_force(phi, friction) - model_force(p_old, f_old));
+            let mut change = model_force(phi, friction) - model_force(p_old, f_old);
+            let observer = &fb.rolling_observer;
+            let shape = observer.shape(reference.v_mps);
+            // Near rest the shape is too small to carry the change; the model's forward force
+            // is small there too, and the integral takes it.
+            if observer.enabled() && shape.abs() > 0.5 {
+                rolling_force_n =
+                    (rolling_force_n - change.x / shape).clamp(-observer.limit_n, observer.limit_n);
+                change.x = 0.0;
+            }
+            let handed = held - change;
             let per_gain = m_inv * handed;
             for i in 0..2 {
                 if fb.ki_per_s2[i] > 0.0 {
@@ -1355,7 +1562,7 @@ impl Pusher {
                 }
             }
         }
-        integral
+        (integral, rolling_force_n)
     }
 
     /// Steering from the quasi-static wrench at the (smooth) reference, rate limited; the improved
@@ -1769,6 +1976,105 @@ mod tests {
     /// The integral holds a force (M ki x integral): a new inertia estimate must not rescale it.
     /// Before, the EKF's first yaw inertia estimate cut the learned scrub torque six-fold
     /// mid-turn; here the chair's mass doubles and its yaw inertia grows five-fold at once.
+    /// A chair whose floor resists with 30 N the model lacks, pushed by a lean that delivers
+    /// `bias_n` beyond its demand: (t90 s, peak m/s, last m/s, the observer's amplitude and
+    /// lean-delivery estimate).
+    fn push_against_unmodelled_rolling(
+        observer: RollingObserverConfig,
+        bias_n: f64,
+    ) -> (Option<f64>, f64, f64, f64, f64) {
+        let cfg = PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                rolling_observer: observer,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let mut pusher = Pusher::new(cfg).unwrap();
+        let phi = loaded_phi();
+        let (mass_kg, viscous) = (phi.0[0], phi.0[4]);
+        let k = pusher.k_n_per_rad();
+        let (mut v, mut a, mut force_n) = (0.0f64, 0.0, 0.0);
+        let (mut t90, mut peak) = (None, 0.0f64);
+        for tick in 0..1500 {
+            let out = pusher
+                .step(&PusherInput {
+                    command: Some(ChairVelocity::new(0.2, 0.0)),
+                    measured: Some(ChairVelocity::new(v, 0.0)),
+                    phi,
+                    dt_s: 0.01,
+                    measured_wrench: Some((ChairWrench::new(force_n, 0.0), 0.0)),
+                    measured_accel_mps2: Some(a),
+                    ..Default::default()
+                })
+                .unwrap();
+            let f = Vector2::new(k * out.lean_x_rad, 0.0);
+            force_n = cfg.geometry.handle_forces_to_wrench(f, f).force_x_n + bias_n;
+            for _ in 0..10 {
+                a = (force_n - 30.0 * (v / 0.01).tanh() - viscous * v) / mass_kg;
+                v += a * 1e-3;
+            }
+            peak = peak.max(v);
+            if t90.is_none() && v >= 0.18 {
+                t90 = Some((tick + 1) as f64 * 0.01);
+            }
+        }
+        (
+            t90,
+            peak,
+            v,
+            pusher.rolling_force_n,
+            pusher.lean_force_bias_n,
+        )
+    }
+
+    #[test]
+    fn the_rolling_observer_supplies_a_force_the_model_lacks() {
+        let off = RollingObserverConfig::default();
+        let on = RollingObserverConfig {
+            time_constant_s: 0.3,
+            ..off
+        };
+        let (t90_off, _, last_off, ..) = push_against_unmodelled_rolling(off, 0.0);
+        let (t90_on, peak, last, rolling_n, _) = push_against_unmodelled_rolling(on, 0.0);
+        eprintln!("t90 without {t90_off:?}, with {t90_on:?}; peak {peak:.3}, last {last:.3}");
+        // The integral alone (limit 0.2 m x ki x M: about 16 N) cannot supply 30 N.
+        assert!(
+            t90_off.is_none() && last_off < 0.17,
+            "without: {t90_off:?} {last_off}"
+        );
+        assert!(t90_on.is_some_and(|t| t < 2.0), "with: {t90_on:?}");
+        assert!(peak < 0.22, "overshoot: peak {peak}");
+        assert!((last - 0.2).abs() < 0.004, "final {last}");
+        assert!(
+            (rolling_n - 30.0).abs() < 3.0,
+            "learned {rolling_n} N of 30"
+        );
+    }
+
+    #[test]
+    fn the_rolling_observer_learns_what_the_lean_delivers_beyond_its_demand() {
+        let on = RollingObserverConfig {
+            time_constant_s: 0.3,
+            ..Default::default()
+        };
+        let without = RollingObserverConfig {
+            bias_time_constant_s: 0.0,
+            ..on
+        };
+        let (_, peak_without, ..) = push_against_unmodelled_rolling(without, 8.0);
+        let (t90, peak, last, _, bias_n) = push_against_unmodelled_rolling(on, 8.0);
+        eprintln!("peak without the term {peak_without:.3}, with {peak:.3}; bias {bias_n:.2} N");
+        assert!(t90.is_some_and(|t| t < 2.0), "{t90:?}");
+        assert!((bias_n - 8.0).abs() < 1.0, "learned {bias_n} N of 8");
+        assert!((last - 0.2).abs() < 0.004, "final {last}");
+        assert!(
+            peak < peak_without,
+            "peak {peak} vs {peak_without} without the term"
+        );
+    }
+
     #[test]
     fn a_new_inertia_estimate_leaves_the_integral_force_unchanged() {
         let cfg = PusherConfig {

@@ -700,6 +700,7 @@ impl nodekit::Node for PusherNode {
             }),
             measured_accel_mps2: odom.map(|o| o.accel_w_mps2[0]),
             measured_yaw_accel_radps2: odom.map(|o| o.yaw_accel_radps2),
+            chair_mass_std_kg: live.phi_std[0],
         };
         let Some(out) = self.output(&mut input) else {
             return Ok(());
