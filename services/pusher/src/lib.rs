@@ -514,6 +514,14 @@ impl RollingObserverConfig {
             self.smoothing_mps,
         )?;
         non_negative("feedback.rolling_observer.limit_n", self.limit_n)?;
+        non_negative(
+            "feedback.rolling_observer.bias_time_constant_s",
+            self.bias_time_constant_s,
+        )?;
+        non_negative(
+            "feedback.rolling_observer.bias_max_accel_mps2",
+            self.bias_max_accel_mps2,
+        )?;
         Ok(())
     }
 
@@ -2027,6 +2035,20 @@ mod tests {
             pusher.rolling_force_n,
             pusher.lean_force_bias_n,
         )
+    }
+
+    #[test]
+    fn a_bad_rolling_observer_setting_is_refused_by_name() {
+        let mut cfg = PusherConfig::default();
+        cfg.feedback.rolling_observer.bias_time_constant_s = f64::NAN;
+        let e = Pusher::new(cfg).unwrap_err().to_string();
+        assert!(e.contains("rolling_observer.bias_time_constant_s"), "{e}");
+        cfg.feedback.rolling_observer = RollingObserverConfig {
+            residual_noise_n: 0.0,
+            ..Default::default()
+        };
+        let e = Pusher::new(cfg).unwrap_err().to_string();
+        assert!(e.contains("rolling_observer.residual_noise_n"), "{e}");
     }
 
     #[test]
