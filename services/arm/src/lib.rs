@@ -80,6 +80,13 @@ pub struct ImpedanceConfig {
     pub stiffness_n_per_m: [f64; 3],
     /// Damping ratio zeta (0.7-1).
     pub damping_ratio: f64,
+    /// Damping ratio of the lateral (y) axis of the task-space law, if not `damping_ratio`. The
+    /// robot (about 93 kg) hangs on the two arms' lateral springs, a 2.9 rad/s mode that zeta
+    /// designed on the hand's 4 kg damps at only about 0.2: a heavy chair's yaw-rate step rang
+    /// through it (40 tuning plants: overshoot_w p90 23 %, worst 42 %). The joint law designs
+    /// its damping on the arm's own inertia and keeps `damping_ratio`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lateral_damping_ratio: Option<f64>,
     /// Effective task-space mass Lambda = M_d per axis (*estimate*).
     pub effective_mass_kg: [f64; 3],
     /// Saturation of the commanded force per axis.
@@ -93,6 +100,7 @@ impl Default for ImpedanceConfig {
         Self {
             stiffness_n_per_m: [400.0, 400.0, 1000.0],
             damping_ratio: 0.8,
+            lateral_damping_ratio: Some(1.2),
             effective_mass_kg: [4.0, 4.0, 4.0],
             force_limit_n: [60.0, 60.0, 80.0],
             workspace_radius_m: 1.2,
@@ -118,12 +126,20 @@ impl ImpedanceConfig {
                 }
             }
         }
-        if !(self.damping_ratio.is_finite() && self.damping_ratio >= 0.0) {
-            return Err(ArmError::InvalidConfig {
-                name: "damping_ratio",
-                value: self.damping_ratio,
-                reason: "must be finite and >= 0",
-            });
+        for (name, value) in [
+            ("damping_ratio", self.damping_ratio),
+            (
+                "lateral_damping_ratio",
+                self.lateral_damping_ratio.unwrap_or(0.0),
+            ),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(ArmError::InvalidConfig {
+                    name,
+                    value,
+                    reason: "must be finite and >= 0",
+                });
+            }
         }
         if !(self.workspace_radius_m.is_finite() && self.workspace_radius_m > 0.0) {
             return Err(ArmError::InvalidConfig {
@@ -139,9 +155,11 @@ impl ImpedanceConfig {
     pub fn damping_ns_per_m(&self) -> [f64; 3] {
         let mut b = [0.0; 3];
         for (k, bk) in b.iter_mut().enumerate() {
-            *bk = 2.0
-                * self.damping_ratio
-                * (self.stiffness_n_per_m[k] * self.effective_mass_kg[k]).sqrt();
+            let zeta = match (k, self.lateral_damping_ratio) {
+                (1, Some(z)) => z,
+                _ => self.damping_ratio,
+            };
+            *bk = 2.0 * zeta * (self.stiffness_n_per_m[k] * self.effective_mass_kg[k]).sqrt();
         }
         b
     }
@@ -278,7 +296,11 @@ mod tests {
 
     #[test]
     fn damping_from_effective_mass_and_ratio() {
-        let c = ImpedanceController::new(ImpedanceConfig::default()).unwrap();
+        let c = ImpedanceController::new(ImpedanceConfig {
+            lateral_damping_ratio: None,
+            ..Default::default()
+        })
+        .unwrap();
         let b = c.damping_ns_per_m();
         // 2 * 0.8 * sqrt(400 * 4) = 64 N s/m; z: 2 * 0.8 * sqrt(1000 * 4).
         assert!((b[0] - 64.0).abs() < 1e-9);
@@ -297,6 +319,29 @@ mod tests {
             .unwrap();
         assert!((out.force_body_n[LEFT][0] + 6.4).abs() < 1e-9);
         assert!((out.force_body_n[RIGHT][1] + 3.2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_lateral_damping_ratio_sets_the_y_axis_only() {
+        let cfg = ImpedanceConfig {
+            lateral_damping_ratio: Some(1.2),
+            ..Default::default()
+        };
+        let b = cfg.damping_ns_per_m();
+        let plain = ImpedanceConfig {
+            lateral_damping_ratio: None,
+            ..Default::default()
+        }
+        .damping_ns_per_m();
+        // 2 * 1.2 * sqrt(400 * 4) = 96 N s/m on y; x and z as without it.
+        assert!((b[1] - 96.0).abs() < 1e-9, "{b:?}");
+        assert_eq!((b[0], b[2]), (plain[0], plain[2]));
+        let bad = ImpedanceConfig {
+            lateral_damping_ratio: Some(f64::NAN),
+            ..Default::default()
+        };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("lateral_damping_ratio"), "{e}");
     }
 
     #[test]
