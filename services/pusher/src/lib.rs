@@ -934,6 +934,13 @@ fn second_order_lag(x: f64, rate: f64, target: f64, w: f64, z: f64, dt: f64) -> 
     (x + dt * rate, rate)
 }
 
+/// The sample `delay_s` before the newest of a per-tick history (newest last), or the oldest
+/// one if the history is shorter; None when it is empty.
+fn delayed<T: Copy>(history: &std::collections::VecDeque<T>, delay_s: f64, dt_s: f64) -> Option<T> {
+    let back = ((delay_s.max(0.0) / dt_s).round() as usize).min(history.len().checked_sub(1)?);
+    history.get(history.len() - 1 - back).copied()
+}
+
 /// The reference stage of one tick.
 #[derive(Debug, Clone, Copy)]
 struct ReferenceStage {
@@ -1112,9 +1119,9 @@ impl Pusher {
         if saturated || !meas.iter().all(|x| x.is_finite()) || !delay_s.is_finite() {
             return;
         }
-        let back = ((delay_s.max(0.0) / input.dt_s).round() as usize)
-            .min(self.chair_demand_history.len() - 1);
-        let seen = self.chair_demand_history[self.chair_demand_history.len() - 1 - back];
+        let Some(seen) = delayed(&self.chair_demand_history, delay_s, input.dt_s) else {
+            return;
+        };
         for i in 0..2 {
             let tau = fb.force_loop_time_constant_s[i];
             if tau > 0.0 {
@@ -1158,16 +1165,14 @@ impl Pusher {
         if !(force_n.is_finite() && delay_s.is_finite()) {
             return;
         }
-        let back =
-            ((delay_s.max(0.0) / input.dt_s).round() as usize).min(self.measured_history.len() - 1);
-        let [v, omega, a] = self.measured_history[self.measured_history.len() - 1 - back];
+        let Some([v, omega, a]) = delayed(&self.measured_history, delay_s, input.dt_s) else {
+            return;
+        };
         if observer.bias_time_constant_s > 0.0
             && a.abs() < observer.bias_max_accel_mps2
             && v.abs() >= observer.min_speed_mps
-            && !self.chair_demand_history.is_empty()
+            && let Some([seen, _]) = delayed(&self.chair_demand_history, delay_s, input.dt_s)
         {
-            let back = back.min(self.chair_demand_history.len() - 1);
-            let seen = self.chair_demand_history[self.chair_demand_history.len() - 1 - back][0];
             let gain = (input.dt_s / observer.bias_time_constant_s).min(1.0);
             self.lean_force_bias_n = (self.lean_force_bias_n
                 + gain * (force_n - seen - self.lean_force_bias_n))
@@ -1981,9 +1986,6 @@ mod tests {
         assert!(bad.validate().unwrap_err().to_string().contains("kd_v_s"));
     }
 
-    /// The integral holds a force (M ki x integral): a new inertia estimate must not rescale it.
-    /// Before, the EKF's first yaw inertia estimate cut the learned scrub torque six-fold
-    /// mid-turn; here the chair's mass doubles and its yaw inertia grows five-fold at once.
     /// A chair whose floor resists with 30 N the model lacks, pushed by a lean that delivers
     /// `bias_n` beyond its demand: (t90 s, peak m/s, last m/s, the observer's amplitude and
     /// lean-delivery estimate).
@@ -2097,6 +2099,9 @@ mod tests {
         );
     }
 
+    /// The integral holds a force (M ki x integral): a new inertia estimate must not rescale it.
+    /// Before, the EKF's first yaw inertia estimate cut the learned scrub torque six-fold
+    /// mid-turn; here the chair's mass doubles and its yaw inertia grows five-fold at once.
     #[test]
     fn a_new_inertia_estimate_leaves_the_integral_force_unchanged() {
         let cfg = PusherConfig {
