@@ -125,10 +125,11 @@ fn run() -> Result<()> {
     let takeovers = with_pipeline("s", "true", measure_takeovers)?;
     let ms: Vec<f64> = restarts.iter().map(|d| d * 1e3).collect();
     let respawn_ms: Vec<f64> = respawns.iter().map(|d| d * 1e3).collect();
-    let take_ms: Vec<f64> = takeovers.iter().map(|t| t.0).collect();
-    let take_missed_max = takeovers.iter().map(|t| t.1).max().unwrap_or(0);
-    let take_missed_total: u64 = takeovers.iter().map(|t| t.1).sum();
-    let take_dup: u64 = takeovers.iter().map(|t| t.2).sum();
+    let take_ms: Vec<f64> = takeovers.iter().map(|t| t.ms).collect();
+    let take_missed_max = takeovers.iter().map(|t| t.missed).max().unwrap_or(0);
+    let take_missed_total: u64 = takeovers.iter().map(|t| t.missed).sum();
+    let take_dup: u64 = takeovers.iter().map(|t| t.duplicated).sum();
+    let excess_us: Vec<f64> = takeovers.iter().map(|t| t.first_output_excess_us).collect();
     let json = serde_json::json!({
         "restart_p50_ms": quantile(&ms, 0.5),
         "restart_p99_ms": quantile(&ms, 0.99),
@@ -150,6 +151,8 @@ fn run() -> Result<()> {
         "standby_missed_ticks": take_missed_max,
         "standby_missed_ticks_total": take_missed_total,
         "standby_duplicated_ticks": take_dup,
+        "standby_first_output_excess_p50_us": quantile(&excess_us, 0.5),
+        "standby_first_output_excess_max_us": excess_us.iter().cloned().fold(f64::MIN, f64::max),
     });
     println!(
         "cold restart by a new process after SIGKILL ({} kills): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
@@ -170,11 +173,17 @@ fn run() -> Result<()> {
         PERIOD_NS as f64 * 1e-6
     );
     println!(
-        "hot standby takeover after SIGKILL of the primary ({} kills): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (target p99 <= 2 ms); missed ticks per takeover at most {take_missed_max} (target <= 1), {take_missed_total} in all; ticks published by both {take_dup}",
+        "hot standby takeover after SIGKILL of the primary ({} kills): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (target p99 <= 2 ms); missed ticks per takeover at most {take_missed_max} (target <= 1), {take_missed_total} in all; ticks published by both {take_dup}; the standby's first output after its tick, beyond the primary's usual: p50 {:.0} us, max {:.0} us",
         take_ms.len(),
         json["standby_takeover_p50_ms"].as_f64().unwrap_or(0.0),
         json["standby_takeover_p99_ms"].as_f64().unwrap_or(0.0),
         json["standby_takeover_max_ms"].as_f64().unwrap_or(0.0),
+        json["standby_first_output_excess_p50_us"]
+            .as_f64()
+            .unwrap_or(0.0),
+        json["standby_first_output_excess_max_us"]
+            .as_f64()
+            .unwrap_or(0.0),
     );
     let out = PathBuf::from("target/bench/restart.json");
     std::fs::write(&out, serde_json::to_string_pretty(&json).expect("json"))
@@ -410,9 +419,8 @@ fn wait_for_standby(domain: &Domain) -> Result<(u64, u64)> {
 }
 
 /// SIGKILLs the controller's primary TAKEOVERS times, each once its (new) standby has run for a
-/// while: per takeover the time from the kill to the standby's first output [ms], the ticks
-/// missing between the primary's last output and the standby's first, and ticks both published.
-fn measure_takeovers(domain: &Domain) -> Result<Vec<(f64, u64, u64)>> {
+/// while.
+fn measure_takeovers(domain: &Domain) -> Result<Vec<Takeover>> {
     let args = RuntimeArgs {
         domain: Some(domain.name().into()),
         name: Some("probe".into()),
@@ -461,14 +469,22 @@ fn measure_takeovers(domain: &Domain) -> Result<Vec<(f64, u64, u64)>> {
     Ok(out)
 }
 
-/// One takeover from its outputs (stamp, wall time, generation): the time from the kill to the
-/// first output of a newer generation [ms], the ticks missing between the old generation's last
-/// output and that one, and the ticks published by both.
-fn takeover_ticks(
-    outputs: &[(i64, u64, u32)],
-    old: u32,
-    kill_wall: u64,
-) -> Result<(f64, u64, u64)> {
+/// One takeover, measured from the outputs around it.
+#[derive(Debug, Clone, Copy)]
+struct Takeover {
+    /// From the kill to the first output of a newer generation [ms].
+    ms: f64,
+    /// Ticks missing between the old generation's last output and the new one's first.
+    missed: u64,
+    /// Ticks published by both.
+    duplicated: u64,
+    /// How much later after its tick the standby's first output came than the primary's outputs
+    /// usually did (their median) [us]: the part of a takeover that is not the wait for the tick.
+    first_output_excess_us: f64,
+}
+
+/// One takeover from its outputs (stamp, wall time, generation).
+fn takeover_ticks(outputs: &[(i64, u64, u32)], old: u32, kill_wall: u64) -> Result<Takeover> {
     let last_old = outputs.iter().filter(|o| o.2 == old).map(|o| o.0).max();
     let first_new = outputs
         .iter()
@@ -493,8 +509,20 @@ fn takeover_ticks(
         .iter()
         .filter(|o| o.2 == old && new_stamps.contains(&o.0))
         .count() as u64;
-    let ms = first_new.1.saturating_sub(kill_wall) as f64 * 1e-6;
-    Ok((ms, missed, duplicated))
+    // Wall time minus stamp: the clocks' offset plus the output's latency after its tick.
+    let mut old_latency: Vec<i64> = outputs
+        .iter()
+        .filter(|o| o.2 == old)
+        .map(|o| o.1 as i64 - o.0)
+        .collect();
+    old_latency.sort_unstable();
+    let usual = old_latency[old_latency.len() / 2];
+    Ok(Takeover {
+        ms: first_new.1.saturating_sub(kill_wall) as f64 * 1e-6,
+        missed,
+        duplicated,
+        first_output_excess_us: (first_new.1 as i64 - first_new.0 - usual) as f64 * 1e-3,
+    })
 }
 
 #[cfg(test)]
@@ -507,14 +535,19 @@ mod tests {
         // Primary (generation 3) up to tick 10, standby (4) from tick 12: tick 11 missed.
         let mut o: Vec<(i64, u64, u32)> = (5..=10).map(|k| (k * p, (k * p) as u64, 3)).collect();
         o.extend((12..=14).map(|k| (k * p, (k * p + 50_000) as u64, 4)));
-        let (ms, missed, dup) = takeover_ticks(&o, 3, (10 * p + 500_000) as u64).unwrap();
-        assert_eq!((missed, dup), (1, 0));
-        assert!((ms - (2.0 * p as f64 * 1e-6 - 0.45)).abs() < 1e-9, "{ms}");
+        let t = takeover_ticks(&o, 3, (10 * p + 500_000) as u64).unwrap();
+        assert_eq!((t.missed, t.duplicated), (1, 0));
+        assert!(
+            (t.ms - (2.0 * p as f64 * 1e-6 - 0.45)).abs() < 1e-9,
+            "{t:?}"
+        );
+        // The primary's outputs came at their tick, the standby's 50 us after it.
+        assert!((t.first_output_excess_us - 50.0).abs() < 1e-9, "{t:?}");
         // The standby repeats the primary's last tick: no miss, one duplicate.
         let mut o: Vec<(i64, u64, u32)> = (5..=10).map(|k| (k * p, (k * p) as u64, 3)).collect();
         o.extend((10..=12).map(|k| (k * p, (k * p + 10) as u64, 4)));
-        let (_, missed, dup) = takeover_ticks(&o, 3, 0).unwrap();
-        assert_eq!((missed, dup), (0, 1));
+        let t = takeover_ticks(&o, 3, 0).unwrap();
+        assert_eq!((t.missed, t.duplicated), (0, 1));
         // Only the primary published: an error, not a figure.
         assert!(takeover_ticks(&o[..6], 3, 0).is_err());
     }

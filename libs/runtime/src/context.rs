@@ -17,6 +17,12 @@ use std::cell::RefCell;
 use std::rc::Rc;
 use std::time::Duration;
 
+/// A muted hot standby looks at its primary this long before each tick it expects (plus the
+/// trigger's spin lead): one found gone unmutes there and spins into that tick, so its first
+/// output comes when the primary's would have rather than one timer or event wake-up later
+/// (50-300 us on this 2-core VM). Costs the standby one extra wake-up per tick.
+const STANDBY_LOOK_AHEAD_NS: i64 = 300_000;
+
 /// Command-line settings every service binary accepts (flattened into its own clap parser).
 /// Each falls back to the environment the orchestrator sets, then to a default.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -584,6 +590,7 @@ impl Context {
             last_stepped_stamp: None,
             since_sync: 0,
             took_over: None,
+            primary_seen_gone: false,
         };
         cycler
             .health
@@ -707,6 +714,8 @@ impl Context {
         let mut last_index: Option<u64> = None;
         let mut cycle = 0u64;
         let mut last_trigger_stamp: Option<i64> = None;
+        // The tick (its expected time) a muted hot standby has looked at its primary for.
+        let mut looked_ahead_for: Option<i64> = None;
         // Periodic loops wake at absolute multiples of their period (an interval timer re-armed
         // after each wake drifts: 1 ms became about 1.2 ms under load).
         let mut next_deadline = (monotonic_ns() / period_ns + 1) * period_ns;
@@ -728,15 +737,42 @@ impl Context {
             let mut trigger_stamp: Option<i64> = None;
             let mut err = None;
             let now = monotonic_ns();
-            let timeout = if spec.trigger.is_some() {
-                idle_wait
-            } else {
-                Duration::from_nanos((next_deadline - now).clamp(0, 100_000_000) as u64)
-            };
             // Where this pass waits: the periodic deadline, the start of the trigger's spin
-            // window, or (None) only events.
+            // window, a hot standby's look ahead, or (None) only events.
             let mut wake_at = spec.trigger.is_none().then_some(next_deadline);
             let mut polled = false;
+            // A hot standby that found its primary gone ahead of a periodic tick spins to it.
+            let mut spin_to_deadline = false;
+            let expected_tick = match (&spec.trigger, spin_ns, last_seen_stamp) {
+                (None, _, _) => Some(next_deadline),
+                (Some(_), Some(_), Some(last)) => {
+                    Some(last + period_ns + arrival_offset_ns.unwrap_or(0))
+                }
+                _ => None,
+            };
+            if let (Some(hot), Some(expected)) = (&cyc.swap.hot, expected_tick)
+                && cyc.swap.mute.get()
+                && looked_ahead_for != Some(expected)
+            {
+                let at = expected - spin_ns.unwrap_or(0) - STANDBY_LOOK_AHEAD_NS;
+                if now < at {
+                    wake_at = Some(at);
+                } else {
+                    looked_ahead_for = Some(expected);
+                    // The takeover itself (state, health, log) stays at the tick boundary.
+                    if hot.watch.gone() {
+                        cyc.primary_seen_gone = true;
+                        cyc.swap.mute.set(false);
+                        spin_to_deadline = spec.trigger.is_none();
+                    }
+                }
+            }
+            let timeout = match (&spec.trigger, wake_at) {
+                (Some(_), _) => idle_wait,
+                (None, at) => Duration::from_nanos(
+                    (at.unwrap_or(next_deadline) - now).clamp(0, 100_000_000) as u64,
+                ),
+            };
             // Found by polling: its event is consumed after the step, off the critical path.
             let mut clear_trigger_event = false;
             // A muted instance (hot standby, swap standby) waits on the event: its output is not
@@ -767,7 +803,11 @@ impl Context {
                 t.arm_at(at)?;
                 armed_deadline = Some(at);
             }
-            if polled {
+            if spin_to_deadline {
+                while monotonic_ns() < next_deadline {
+                    std::hint::spin_loop();
+                }
+            } else if polled {
                 // Spinning: no wait this pass.
             } else if ws.is_empty() {
                 std::thread::sleep(timeout);
@@ -1019,6 +1059,8 @@ struct Cycler {
     since_sync: u64,
     /// A hot standby that took over at this tick boundary, to be logged after the tick.
     took_over: Option<(HotStandbyOf, i64)>,
+    /// A hot standby's look ahead found the primary gone (no second look at the tick).
+    primary_seen_gone: bool,
 }
 
 impl Cycler {
@@ -1051,7 +1093,7 @@ impl Cycler {
                 .map_err(|e| Error::step("restoring the primary's periodic snapshot", e))?;
         }
         if let Some(hot) = &self.swap.hot
-            && hot.watch.gone()
+            && (self.primary_seen_gone || hot.watch.gone())
         {
             let of = hot.of;
             self.swap.hot = None;

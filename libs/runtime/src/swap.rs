@@ -39,7 +39,8 @@ pub struct HotStandbyOf {
 /// zombie counts as gone, unlike `kill(pid, 0)`), and immune to the pid being reused. The pidfd
 /// only fires at the end of the process's teardown, 0.7-4.4 ms after a SIGKILL here (unmapping
 /// its shared memory): too late for a 2 ms tick. So the watch also reads the primary's
-/// `/proc/<pid>/stat`, whose flags carry PF_EXITING from the first instant of its exit.
+/// `/proc/<pid>/stat`: a pending SIGKILL from the instant of the kill, PF_EXITING from the first
+/// instant of any exit.
 pub(crate) struct PrimaryWatch {
     /// None: the primary was already gone when the standby started.
     fd: Option<std::os::fd::OwnedFd>,
@@ -50,8 +51,14 @@ pub(crate) struct PrimaryWatch {
 /// PF_EXITING of the kernel's task flags (include/linux/sched.h): set as the exit begins.
 const PF_EXITING: u64 = 0x4;
 
+/// SIGKILL in a pending-signal bitmap (bit signo - 1).
+const SIGKILL_PENDING: u64 = 1 << (libc::SIGKILL - 1);
+
 /// Whether a `/proc/<pid>/stat` line says the process is exiting (PF_EXITING in its flags, the
-/// 9th field, or state Z / X); None when it cannot be parsed.
+/// 9th field, or state Z / X) or will: a SIGKILL pending (the 31st field), which the kernel adds
+/// to every thread the instant kill(2) returns, before the victim has run again to begin its
+/// exit (on 2 busy cores that took long enough for a standby to miss a tick). None when it
+/// cannot be parsed.
 pub(crate) fn stat_says_exiting(stat: &[u8]) -> Option<bool> {
     // The command name (field 2) is in parentheses and may hold spaces: fields after the last ')'.
     let close = stat.iter().rposition(|&b| b == b')')?;
@@ -59,7 +66,11 @@ pub(crate) fn stat_says_exiting(stat: &[u8]) -> Option<bool> {
     let mut f = rest.split_ascii_whitespace();
     let state = f.next()?;
     let flags: u64 = f.nth(5)?.parse().ok()?;
-    Some(flags & PF_EXITING != 0 || state == "Z" || state == "X")
+    let killed = f
+        .nth(21)
+        .and_then(|p| p.parse::<u64>().ok())
+        .is_some_and(|p| p & SIGKILL_PENDING != 0);
+    Some(flags & PF_EXITING != 0 || state == "Z" || state == "X" || killed)
 }
 
 impl PrimaryWatch {
@@ -295,6 +306,20 @@ mod tests {
         assert_eq!(stat_says_exiting(exiting), Some(true));
         let zombie = b"4242 (stub) Z 1 4242 4242 0 -1 4194624 10 0 0 0 5 1 0 0 20 0 1 0";
         assert_eq!(stat_says_exiting(zombie), Some(true));
+        // A full line (52 fields) of a running process, then with SIGKILL (bit 8) pending.
+        let full = |pending: u64| {
+            let mut fields: Vec<String> = "4242 (stub) S 1 4242 4242 0 -1 4194624"
+                .split(' ')
+                .map(String::from)
+                .collect();
+            fields.resize(52, "0".into());
+            fields[30] = pending.to_string();
+            fields.join(" ").into_bytes()
+        };
+        assert_eq!(stat_says_exiting(&full(0)), Some(false));
+        // SIGTERM (bit 14) pending: the process may still handle it and live on.
+        assert_eq!(stat_says_exiting(&full(1 << 14)), Some(false));
+        assert_eq!(stat_says_exiting(&full(1 << 8)), Some(true));
         assert_eq!(stat_says_exiting(b"garbage"), None);
         assert_eq!(stat_says_exiting(b"1 (x) R 1 2"), None);
     }
