@@ -373,6 +373,8 @@ pub struct SeedRun {
     pub failures: Vec<String>,
     /// Why the run is not a result (service restarts, dropped participants), if so.
     pub invalid: Option<String>,
+    /// The sensor errors the sim drew for this run (randomized experiments).
+    pub sensor_errors: Option<Value>,
 }
 
 impl SeedRun {
@@ -606,6 +608,11 @@ fn run_config(
         if let Some(sim) = cfg.services.iter_mut().find(|s| s.bin == "sim") {
             sim.args.push("--plant".into());
             sim.args.push(plant.display().to_string());
+            // A file left by an earlier run in this folder is not this run's.
+            let errors = run_dir.join(SENSOR_ERRORS_FILE);
+            let _ = std::fs::remove_file(&errors);
+            sim.args.push("--sensor-errors-out".into());
+            sim.args.push(errors.display().to_string());
         }
     }
     if let Some(m) = &measured {
@@ -629,6 +636,27 @@ fn set_arg_value(args: &mut [String], flag: &str, value: &str) {
     {
         args[i + 1] = value.to_string();
     }
+}
+
+/// Where a randomized run's sim writes the sensor errors it drew, in the run's folder.
+const SENSOR_ERRORS_FILE: &str = "sensor_errors.json";
+
+/// The mass error that this run's drawn sensor errors alone imply, and the estimator's own error
+/// beyond it [% of the true mass]: the sensed handle force's x scale (mean of the hands) scales
+/// the estimate up, the camera's scale (its acceleration) down. A perfect estimator reads
+/// m (1 + s_force) / (1 + s_camera).
+fn mass_error_split(figures: &BTreeMap<String, f64>, sensors: &Value) -> Option<(f64, f64)> {
+    let m_true = *figures.get("mass_true_kg")?;
+    let m_est = *figures.get("mass_est_kg")?;
+    let sx = |hand: usize| sensors["hand_force_scale"][hand][0].as_f64();
+    let force = (sx(0)? + sx(1)?) / 2.0;
+    let camera = sensors["camera_scale"].as_f64()?;
+    let expected = m_true * (1.0 + force) / (1.0 + camera);
+    let split = (
+        100.0 * (expected - m_true).abs() / m_true,
+        100.0 * (m_est - expected).abs() / m_true,
+    );
+    (m_true > 0.0 && split.0.is_finite() && split.1.is_finite()).then_some(split)
 }
 
 /// Why a finished run is not a result, if it is not.
@@ -736,6 +764,10 @@ fn run_seed(
                 (metric.compute)(&rec, exp.experiment.duration_s)
             }
         });
+    // Missing when the experiment draws no plant (or the sim did not start): no split then.
+    r.sensor_errors = std::fs::read_to_string(run_dir.join(SENSOR_ERRORS_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
     match evaluated {
         Ok(ev) => {
             for (k, v) in &ev.metrics {
@@ -743,6 +775,14 @@ fn run_seed(
                     r.failures.push(metric.why_nan(k));
                 }
                 r.figures.insert(k.clone(), *v);
+            }
+            if let Some((sensor, own)) = r
+                .sensor_errors
+                .as_ref()
+                .and_then(|e| mass_error_split(&r.figures, e))
+            {
+                r.figures.insert("mass_err_sensor_pct".into(), sensor);
+                r.figures.insert("mass_err_own_pct".into(), own);
             }
             Ok((r, Some(ev)))
         }
@@ -879,6 +919,9 @@ fn per_seed_json(runs: &[SeedRun]) -> Vec<Value> {
             });
             if let Some(p) = &r.plant {
                 e["plant"] = json!(p);
+            }
+            if let Some(x) = &r.sensor_errors {
+                e["sensor_errors"] = x.clone();
             }
             e
         })
@@ -1178,6 +1221,26 @@ mod tests {
             figures: figures.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn the_mass_error_splits_into_the_sensors_share_and_the_estimators() {
+        let figures: BTreeMap<String, f64> = [("mass_true_kg", 100.0), ("mass_est_kg", 101.0)]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        // Hands read 2 % and 4 % high, the camera 1 % high: a perfect estimator says 101.98 kg.
+        let sensors = json!({
+            "hand_force_scale": [[0.02, 0.0, 0.0], [0.04, 0.0, 0.0]],
+            "camera_scale": 0.01,
+        });
+        let (sensor, own) = mass_error_split(&figures, &sensors).unwrap();
+        let expected = 100.0 * 1.03 / 1.01;
+        assert!((sensor - (expected - 100.0)).abs() < 1e-9, "{sensor}");
+        assert!((own - (expected - 101.0)).abs() < 1e-9, "{own}");
+        // Without the camera's scale (or any mass figure) there is no split.
+        assert!(mass_error_split(&figures, &json!({"hand_force_scale": [[0.0], [0.0]]})).is_none());
+        assert!(mass_error_split(&BTreeMap::new(), &sensors).is_none());
     }
 
     #[test]

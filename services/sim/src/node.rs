@@ -89,6 +89,10 @@ pub struct Args {
     /// else config/arms.toml]
     #[arg(long)]
     pub arms: Option<PathBuf>,
+    /// Write the sensor errors this run drew (scales, biases) to this JSON file at start-up (the
+    /// experiment runner's per-seed record of what the sensors got wrong)
+    #[arg(long)]
+    pub sensor_errors_out: Option<PathBuf>,
 }
 
 /// `--arm-model`.
@@ -512,6 +516,9 @@ pub struct SimRun {
     pub every_state: u64,
     pub every_odom: u64,
     pub every_truth: u64,
+    /// `--sensor-errors-out`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_errors_out: Option<PathBuf>,
 }
 
 impl nodekit::Node for SimNode {
@@ -562,6 +569,7 @@ impl nodekit::Node for SimNode {
             every_truth: ticks_per(launch, s.truth_rate_hz, "truth_rate_hz")?,
             rate_hz: rate,
             truth,
+            sensor_errors_out: args.sensor_errors_out,
         })
     }
 
@@ -620,6 +628,9 @@ impl nodekit::Node for SimNode {
             "sensor errors drawn for this run: {}",
             plant.sensors().drawn_errors_summary()
         );
+        if let Some(path) = &run.sensor_errors_out {
+            write_sensor_errors(path, &plant.sensors().drawn_errors_json())?;
+        }
         let base_ns = ctx.base_period_ns();
         let realtime = ctx.mode() == ClockMode::Realtime;
         // In lockstep the clock master's restart restarts the clock: nothing to resume.
@@ -721,4 +732,20 @@ impl nodekit::Node for SimNode {
             c.remove();
         }
     }
+}
+
+/// Writes the drawn sensor errors whole (a temporary file renamed into place: a reader never
+/// sees half a file).
+fn write_sensor_errors(path: &std::path::Path, errors: &serde_json::Value) -> runtime::Result<()> {
+    let text = serde_json::to_string_pretty(errors)
+        .map_err(|e| runtime::Error::Setting(format!("encoding the sensor errors: {e}")))?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            runtime::Error::Setting(format!(
+                "--sensor-errors-out {}: cannot write it: {e}",
+                path.display()
+            ))
+        })
 }

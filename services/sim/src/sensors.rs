@@ -418,6 +418,19 @@ impl Sensors {
         )
     }
 
+    /// The per-run errors this run drew, for the run's folder (`--sensor-errors-out`): scales
+    /// as fractions (+0.02: reads 2 % high), biases in their units.
+    pub fn drawn_errors_json(&self) -> serde_json::Value {
+        let scale = |hand: &[f64; 3]| hand.map(|k| k - 1.0);
+        serde_json::json!({
+            "hand_force_scale": [scale(&self.hand_force_scale[0]), scale(&self.hand_force_scale[1])],
+            "hand_force_bias_x_n": [self.hand_force_bias_n[0][0], self.hand_force_bias_n[1][0]],
+            "camera_scale": self.camera.scale - 1.0,
+            "lean_bias_rad": self.lean_bias_rad,
+            "yaw_rate_bias_radps": self.yaw_rate_bias_radps,
+        })
+    }
+
     /// Advances the sensors' own dynamics to `time_s` (bias drift, force lag, camera samples),
     /// given the true hand forces and chair motion at that time.
     pub fn advance(&mut self, time_s: f64, hand_force_n: &[[f64; 3]; 2], chair: &ChairOdometry) {
