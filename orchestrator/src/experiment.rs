@@ -646,7 +646,7 @@ const SENSOR_ERRORS_FILE: &str = "sensor_errors.json";
 /// the estimate up, the camera's scale (its acceleration) down. A perfect estimator reads
 /// m (1 + s_force) / (1 + s_camera).
 fn mass_error_split(figures: &BTreeMap<String, f64>, sensors: &Value) -> Option<(f64, f64)> {
-    let m_true = *figures.get("mass_true_kg")?;
+    let m_true = figures.get("mass_true_kg").copied().filter(|m| *m > 0.0)?;
     let m_est = *figures.get("mass_est_kg")?;
     let sx = |hand: usize| sensors["hand_force_scale"][hand][0].as_f64();
     let force = (sx(0)? + sx(1)?) / 2.0;
@@ -656,7 +656,7 @@ fn mass_error_split(figures: &BTreeMap<String, f64>, sensors: &Value) -> Option<
         100.0 * (expected - m_true).abs() / m_true,
         100.0 * (m_est - expected).abs() / m_true,
     );
-    (m_true > 0.0 && split.0.is_finite() && split.1.is_finite()).then_some(split)
+    (split.0.is_finite() && split.1.is_finite()).then_some(split)
 }
 
 /// Why a finished run is not a result, if it is not.

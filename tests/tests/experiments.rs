@@ -159,6 +159,12 @@ fn each_seed_draws_its_plant_and_the_robot_gets_only_the_measured_geometry() {
             seen != spacing && (seen - spacing).abs() < 0.03,
             "{seen} vs {spacing}"
         );
+        // The sensor errors the sim drew are in the run's folder and in metrics.json.
+        let drawn: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("sensor_errors.json")).unwrap())
+                .unwrap();
+        assert!(drawn["camera_scale"].as_f64().is_some(), "{drawn}");
+        assert_eq!(s["sensor_errors"], drawn);
         let wrench_log = std::fs::read_to_string(run.join("logs/wrench.log")).unwrap();
         let command = wrench_log.lines().next().unwrap_or("");
         assert!(

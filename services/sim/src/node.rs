@@ -624,12 +624,10 @@ impl nodekit::Node for SimNode {
             s.ball_torque_limit_nm,
             cfg.watchdog.hold_s
         );
-        tracing::info!(
-            "sensor errors drawn for this run: {}",
-            plant.sensors().drawn_errors_summary()
-        );
+        let drawn = plant.sensors().drawn_errors_json();
+        tracing::info!("sensor errors drawn for this run: {drawn}");
         if let Some(path) = &run.sensor_errors_out {
-            write_sensor_errors(path, &plant.sensors().drawn_errors_json())?;
+            write_sensor_errors(path, &drawn)?;
         }
         let base_ns = ctx.base_period_ns();
         let realtime = ctx.mode() == ClockMode::Realtime;

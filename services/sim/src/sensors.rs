@@ -393,33 +393,10 @@ impl Sensors {
         self.hand_force_scale
     }
 
-    /// The per-run errors this run drew, one line for the log: an experiment's figures (the
-    /// estimated mass above all, which the force and camera scale errors bias one to one) can only
-    /// be judged against what the sensors got wrong.
-    pub fn drawn_errors_summary(&self) -> String {
-        let f = &self.hand_force_scale;
-        let b = &self.hand_force_bias_n;
-        format!(
-            "hand force scale x/y/z left [{:+.4}, {:+.4}, {:+.4}] right [{:+.4}, {:+.4}, {:+.4}], \
-             hand force bias x left {:+.3} N right {:+.3} N, camera scale {:+.4}, \
-             lean bias [{:+.5}, {:+.5}] rad, yaw rate bias {:+.5} rad/s",
-            f[0][0] - 1.0,
-            f[0][1] - 1.0,
-            f[0][2] - 1.0,
-            f[1][0] - 1.0,
-            f[1][1] - 1.0,
-            f[1][2] - 1.0,
-            b[0][0],
-            b[1][0],
-            self.camera.scale - 1.0,
-            self.lean_bias_rad[0],
-            self.lean_bias_rad[1],
-            self.yaw_rate_bias_radps,
-        )
-    }
-
-    /// The per-run errors this run drew, for the run's folder (`--sensor-errors-out`): scales
-    /// as fractions (+0.02: reads 2 % high), biases in their units.
+    /// The per-run errors this run drew, for the log and the run's folder
+    /// (`--sensor-errors-out`): an experiment's figures (the estimated mass above all, which the
+    /// force and camera scale errors bias one to one) can only be judged against what the
+    /// sensors got wrong. Scales as fractions (+0.02: reads 2 % high), biases in their units.
     pub fn drawn_errors_json(&self) -> serde_json::Value {
         let scale = |hand: &[f64; 3]| hand.map(|k| k - 1.0);
         serde_json::json!({
@@ -593,20 +570,20 @@ mod tests {
         }
     }
 
-    /// The log line names the errors this seed drew (the mass estimate's error is judged
-    /// against them), and a noiseless run says so with zeros.
+    /// The record names the errors this seed drew (the mass estimate's error is judged against
+    /// them), and a noiseless run says so with zeros.
     #[test]
     fn the_drawn_errors_are_reported_as_drawn() {
         let s = Sensors::new(SensorNoiseConfig {
             seed: 7,
             ..Default::default()
         });
-        let line = s.drawn_errors_summary();
+        let e = s.drawn_errors_json();
         let left_x = s.hand_force_scale()[0][0] - 1.0;
         assert!(left_x != 0.0);
-        assert!(line.contains(&format!("left [{left_x:+.4}")), "{line}");
-        let quiet = Sensors::new(SensorNoiseConfig::noiseless(7)).drawn_errors_summary();
-        assert!(quiet.contains("camera scale +0.0000"), "{quiet}");
+        assert_eq!(e["hand_force_scale"][0][0].as_f64(), Some(left_x), "{e}");
+        let quiet = Sensors::new(SensorNoiseConfig::noiseless(7)).drawn_errors_json();
+        assert_eq!(quiet["camera_scale"].as_f64(), Some(0.0), "{quiet}");
     }
 
     #[test]
