@@ -143,6 +143,18 @@ pub struct NodeConfig {
     /// Long enough for a restarted orchestrator to adopt the services (about 0.3 s), short
     /// enough that the chair is not driven unsupervised for long.
     pub supervisor_grace_ms: u64,
+    /// The body's yaw setpoint is the chair's heading from its camera plus beta, and the balancer
+    /// tracks it with the body's IMU yaw: two frames that drift apart (gyro bias, the camera's
+    /// heading drift with distance). An offset of a few centi-radians between them holds the
+    /// body that far off the chair, and the arms' yaw couple (about 40 N m/rad) then turns a
+    /// chair at rest without end. This integral (1/s; 0: off) moves the setpoint until the
+    /// steering angle the hands measure (`chair/handle_wrench`) is the one asked for.
+    pub relative_yaw_integral_per_s: f64,
+    /// ... only while the chair's reference and measured yaw rates are both below this, rad/s
+    /// (in a turn the arms carry a couple on purpose, and the camera lags the hands).
+    pub relative_yaw_gate_radps: f64,
+    /// ... and never beyond this correction, rad (two sensors' drift, not a steering command).
+    pub relative_yaw_limit_rad: f64,
 }
 
 impl Default for NodeConfig {
@@ -158,6 +170,9 @@ impl Default for NodeConfig {
             coulomb_feedforward_sigmas: 0.0,
             scrub_torque_floor_nm: 0.0,
             supervisor_grace_ms: 1000,
+            relative_yaw_integral_per_s: 0.0,
+            relative_yaw_gate_radps: 0.05,
+            relative_yaw_limit_rad: 0.2,
         }
     }
 }
@@ -189,6 +204,19 @@ impl NodeConfig {
             && (0.0..=5.0).contains(&self.coulomb_feedforward_sigmas))
         {
             return Err("pusher_node.coulomb_feedforward_sigmas must be within [0, 5]".into());
+        }
+        for (name, v, max) in [
+            (
+                "relative_yaw_integral_per_s",
+                self.relative_yaw_integral_per_s,
+                10.0,
+            ),
+            ("relative_yaw_gate_radps", self.relative_yaw_gate_radps, 1.0),
+            ("relative_yaw_limit_rad", self.relative_yaw_limit_rad, 0.5),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(format!("pusher_node.{name} must be within [0, {max}]"));
+            }
         }
         Ok(())
     }
@@ -275,20 +303,48 @@ pub fn extra_friction(p: &shared_types::ChairParams) -> crate::ExtraFriction {
 
 /// Body yaw and yaw-rate setpoints for the balancer, (rad, rad/s).
 ///
-/// Body yaw = chair heading + beta (R_WB = R_z(beta)); before any odometry, heading 0 (the sim's
+/// Body yaw = chair heading + beta (R_WB = R_z(beta)), plus the offset between the camera's and
+/// the IMU's yaw frames ([`relative_yaw_offset`]); before any odometry, heading 0 (the sim's
 /// start). The rate is what the chair is expected to do, the reference model's omega, not the
 /// rate-limited reference that the chair lags: a rate setpoint ahead of the chair drives the body
 /// ahead of it, and through the arms' yaw couple the chair then gets more torque than the lean
 /// asked for. The paper mode's model reference is its reference.
 pub fn body_yaw_setpoint(
     heading_rad: Option<f64>,
+    yaw_offset_rad: f64,
     out: &PusherOutput,
     beta_rate: f64,
 ) -> (f64, f64) {
     (
-        heading_rad.unwrap_or(0.0) + out.steering_angle_rad,
+        heading_rad.unwrap_or(0.0) + yaw_offset_rad + out.steering_angle_rad,
         out.model_reference.omega_radps + beta_rate,
     )
+}
+
+/// One step of the yaw-frame offset (see `NodeConfig::relative_yaw_integral_per_s`): the error
+/// is the steering angle asked for less the one the hands measure (beta = -chair yaw in {B}).
+/// Held while the chair turns or the hands' measurement is missing.
+pub fn relative_yaw_offset(
+    offset_rad: f64,
+    cfg: &NodeConfig,
+    beta_rad: f64,
+    chair_yaw_in_body_rad: Option<f64>,
+    yaw_rates_radps: [f64; 2],
+    dt_s: f64,
+) -> f64 {
+    let Some(rel) = chair_yaw_in_body_rad.filter(|r| r.is_finite()) else {
+        return offset_rad;
+    };
+    if cfg.relative_yaw_integral_per_s <= 0.0
+        || yaw_rates_radps
+            .iter()
+            .any(|w| !w.is_finite() || w.abs() >= cfg.relative_yaw_gate_radps)
+    {
+        return offset_rad;
+    }
+    let error = beta_rad + rel;
+    (offset_rad + cfg.relative_yaw_integral_per_s * error * dt_s)
+        .clamp(-cfg.relative_yaw_limit_rad, cfg.relative_yaw_limit_rad)
 }
 
 /// The pusher's robot model from the nominal description.
@@ -345,6 +401,9 @@ pub struct PusherLive {
     #[serde(default)]
     pub friction: crate::ExtraFriction,
     pub heading_rad: Option<f64>,
+    /// Offset between the camera's and the IMU's yaw frames, rad ([`relative_yaw_offset`]).
+    #[serde(default)]
+    pub yaw_offset_rad: f64,
     pub last_out: Option<PusherOutput>,
     pub was_stale: bool,
 }
@@ -525,7 +584,8 @@ impl PusherNode {
             .unwrap_or(0.0);
         let mut lean = LeanCommand::default();
         lean.com_lean_body_rad = [out.lean_x_rad, out.lean_y_rad];
-        (lean.yaw_rad, lean.yaw_rate_radps) = body_yaw_setpoint(live.heading_rad, out, beta_rate);
+        (lean.yaw_rad, lean.yaw_rate_radps) =
+            body_yaw_setpoint(live.heading_rad, live.yaw_offset_rad, out, beta_rate);
         lean.hold_position = 0;
         self.lean_out.publish(tick, lean)?;
 
@@ -640,6 +700,7 @@ impl nodekit::Node for PusherNode {
                 phi_std: node_cfg.prior_phi_std,
                 friction: Default::default(),
                 heading_rad: None,
+                yaw_offset_rad: 0.0,
                 last_out: None,
                 was_stale: true,
             },
@@ -679,6 +740,7 @@ impl nodekit::Node for PusherNode {
                 m.omega_radps
             );
         }
+        let wrench = self.wrench_in.fresh(tick)?;
         let live = &self.live;
         let mut input = PusherInput {
             command: command.map(|c| ChairVelocity::new(c.v_mps, c.omega_radps)),
@@ -692,7 +754,7 @@ impl nodekit::Node for PusherNode {
                 &live.phi_std,
                 self.node_cfg.feedforward_inertia_sigmas,
             )),
-            measured_wrench: self.wrench_in.fresh(tick)?.map(|w| {
+            measured_wrench: wrench.map(|w| {
                 (
                     wheelchair::ChairWrench::new(w.chair_force_n[0], w.chair_torque_o_nm),
                     w.filter_delay_s,
@@ -720,6 +782,17 @@ impl nodekit::Node for PusherNode {
             }
             self.live.was_stale = out.command_stale;
         }
+        self.live.yaw_offset_rad = relative_yaw_offset(
+            self.live.yaw_offset_rad,
+            &self.node_cfg,
+            out.steering_angle_rad,
+            wrench.map(|w| w.chair_rel_yaw_rad),
+            [
+                out.model_reference.omega_radps,
+                measured.map_or(f64::NAN, |m| m.omega_radps),
+            ],
+            dt_s,
+        );
         self.publish(tick, &out, dt_s)?;
         self.live.last_out = Some(out);
         Ok(())
@@ -777,6 +850,7 @@ mod tests {
             phi_std: [1.0; 5],
             friction: Default::default(),
             heading_rad: Some(0.4),
+            yaw_offset_rad: 0.03,
             last_out: None,
             was_stale: false,
         };
@@ -802,6 +876,7 @@ mod tests {
             phi_std: [1.0; 5],
             friction: Default::default(),
             heading_rad: None,
+            yaw_offset_rad: 0.0,
             last_out: None,
             was_stale: true,
         };
@@ -815,6 +890,10 @@ mod tests {
         );
         assert_eq!(new.phi, phi);
         assert_eq!(new.heading_rad, Some(0.4));
+        assert_eq!(
+            new.yaw_offset_rad, 0.03,
+            "the yaw frames' offset is handed over"
+        );
         assert_eq!(new.last_out, old.last_out);
         assert!(!new.was_stale);
         assert!(new.restore(&[0xff; 4]).is_err());
@@ -846,10 +925,93 @@ mod tests {
         // 0.3 s into the turn the reference is at 0.12 rad/s, its model (what the chair can
         // follow) well behind.
         assert!(out.model_reference.omega_radps < 0.6 * out.reference.omega_radps);
-        let (yaw, rate) = body_yaw_setpoint(Some(0.4), &out, 0.01);
+        let (yaw, rate) = body_yaw_setpoint(Some(0.4), 0.0, &out, 0.01);
         assert_eq!(yaw, 0.4 + out.steering_angle_rad);
         assert_eq!(rate, out.model_reference.omega_radps + 0.01);
-        assert_eq!(body_yaw_setpoint(None, &out, 0.0).0, out.steering_angle_rad);
+        assert_eq!(
+            body_yaw_setpoint(None, 0.0, &out, 0.0).0,
+            out.steering_angle_rad
+        );
+        assert_eq!(
+            body_yaw_setpoint(Some(0.4), -0.02, &out, 0.0).0,
+            0.4 - 0.02 + out.steering_angle_rad
+        );
+    }
+
+    /// The chair at rest, held by a body whose IMU yaw and the chair camera's heading disagree by
+    /// `frame_offset`: the balancer puts the body at setpoint - offset in truth, the arms turn the
+    /// chair by the couple of the relative yaw unless its casters' scrub holds it. Without the
+    /// integral the pair turns for as long as it is held; with it the body comes back in line.
+    #[test]
+    fn the_yaw_frames_offset_is_learned_and_the_chair_at_rest_stops_turning() {
+        let run = |integral_per_s: f64| {
+            let cfg = NodeConfig {
+                relative_yaw_integral_per_s: integral_per_s,
+                ..NodeConfig::default()
+            };
+            let (frame_offset, couple_nm_per_rad, scrub_nm, inertia) = (0.04, 40.0, 1.0, 6.0);
+            let (mut chair_yaw, mut chair_rate, mut offset) = (0.0f64, 0.0f64, 0.0);
+            let dt = 0.01;
+            for _ in 0..6000 {
+                let setpoint = chair_yaw + offset; // heading + offset + beta (0), camera frame
+                let body_yaw = setpoint - frame_offset; // the balancer's stiff PD, IMU frame
+                let relative = body_yaw - chair_yaw;
+                let torque = couple_nm_per_rad * relative;
+                let net = if chair_rate.abs() < 1e-4 && torque.abs() <= scrub_nm {
+                    -chair_rate * inertia / dt
+                } else {
+                    torque - scrub_nm * chair_rate.signum()
+                };
+                chair_rate += net / inertia * dt;
+                chair_yaw += chair_rate * dt;
+                offset =
+                    relative_yaw_offset(offset, &cfg, 0.0, Some(-relative), [0.0, chair_rate], dt);
+            }
+            (chair_yaw, chair_rate, offset)
+        };
+        let (turned, rate, offset) = run(0.0);
+        assert!(
+            turned.abs() > 0.5 && rate.abs() > 0.01,
+            "without it: {turned} rad, {rate} rad/s"
+        );
+        assert_eq!(offset, 0.0);
+        // It turns until the offset is learned (a time constant of 2 s), then stops.
+        let (turned, rate, offset) = run(0.5);
+        assert!(
+            turned.abs() < 0.1 && rate == 0.0,
+            "with it: {turned} rad, {rate} rad/s"
+        );
+        assert!((offset - 0.04).abs() < 1e-3, "offset learned: {offset}");
+        // Held in a turn, with the hands' measurement missing, and bounded.
+        let cfg = NodeConfig {
+            relative_yaw_integral_per_s: 0.5,
+            ..NodeConfig::default()
+        };
+        assert_eq!(
+            relative_yaw_offset(0.01, &cfg, 0.0, Some(0.1), [0.18, 0.0], 0.01),
+            0.01
+        );
+        assert_eq!(
+            relative_yaw_offset(0.01, &cfg, 0.0, Some(0.1), [0.0, f64::NAN], 0.01),
+            0.01
+        );
+        assert_eq!(
+            relative_yaw_offset(0.01, &cfg, 0.0, None, [0.0; 2], 0.01),
+            0.01
+        );
+        assert_eq!(
+            relative_yaw_offset(0.199, &cfg, 0.0, Some(1.0), [0.0; 2], 0.1),
+            cfg.relative_yaw_limit_rad
+        );
+        assert!(
+            NodeConfig {
+                relative_yaw_limit_rad: f64::NAN,
+                ..NodeConfig::default()
+            }
+            .validate()
+            .unwrap_err()
+            .contains("relative_yaw_limit_rad")
+        );
     }
 
     #[test]
