@@ -137,6 +137,82 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
     assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
 }
 
+/// (generation, mass estimate [kg]) of every chair/params message of a recording, in order.
+fn mass_estimates(rec: &str) -> Vec<(u64, f64)> {
+    rec.lines()
+        .filter(|l| l.contains("\"topic\":\"chair/params\""))
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+            let m = &v["msg"];
+            Some((m["header"]["generation"].as_u64()?, m["mass_kg"].as_f64()?))
+        })
+        .collect()
+}
+
+/// The EKF killed mid-push (the empty chair, 11.8 kg, learned by then): its successor resumes
+/// the estimate from the checkpoint its predecessor wrote every tick (`Node::RESUMES`), rather
+/// than starting from the 60 kg prior while the chair rolls.
+#[test]
+fn a_killed_estimator_resumes_the_chair_it_had_learned() {
+    let name = "sysidkill";
+    let mut d = TestDomain::new(name);
+    let s = Scratch::new(name);
+    let orch = d.spawn_orchestrator(
+        &[
+            "run",
+            "config/pipelines/push.toml",
+            "--realtime",
+            "--duration",
+            "14",
+            "--quiet",
+            "--out",
+            &s.0.to_string_lossy(),
+        ],
+        &s.0.join("orch.log"),
+    );
+    let st = d.wait_status(Duration::from_secs(30), |st| {
+        st["services"]
+            .as_array()
+            .is_some_and(|a| a.len() >= 7 && a.iter().all(|s| s["state"] == "running"))
+    });
+    let pid = service(&st, "sysid")["pid"].as_u64().unwrap_or(0);
+    assert!(pid > 0, "{st}");
+    // The step-empty profile starts at 2 s; by 9 s the filter has the chair.
+    std::thread::sleep(Duration::from_secs(9));
+    unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+    d.wait_status(Duration::from_secs(10), |st| {
+        let c = service(st, "sysid");
+        c["restarts"] == 1 && c["state"] == "running"
+    });
+    let status = d.wait(orch, Duration::from_secs(60));
+    let log = std::fs::read_to_string(s.0.join("orch.log")).unwrap_or_default();
+    assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
+    let sysid_log = std::fs::read_to_string(s.0.join("logs/sysid.log")).unwrap_or_default();
+    assert!(
+        sysid_log.contains("resumed the predecessor's state from its checkpoint"),
+        "sysid log:\n{sysid_log}"
+    );
+    let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
+    let m = mass_estimates(&rec);
+    let before = m.iter().rfind(|e| e.0 == 0).copied();
+    let after = m.iter().find(|e| e.0 == 1).copied();
+    let (Some((_, before)), Some((_, after))) = (before, after) else {
+        panic!(
+            "no estimate on both sides of the kill: {} messages",
+            m.len()
+        );
+    };
+    assert!(
+        (before - 11.8).abs() < 3.0,
+        "the filter had not learned the chair before the kill: {before:.1} kg"
+    );
+    assert!(
+        (after - before).abs() < 1.0,
+        "the successor's first estimate {after:.1} kg, the predecessor's last {before:.1} kg"
+    );
+    assert!(d.leftovers().is_empty(), "{:?}", d.leftovers());
+}
+
 /// |v| of the chair in the truth/chair messages of a recording, in order.
 fn chair_speeds(rec: &str) -> Vec<f64> {
     rec.lines()

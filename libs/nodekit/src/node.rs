@@ -19,6 +19,7 @@
 //! A node that the orchestrator runs needs nothing else: one crate with a `Node` impl and a
 //! one-line binary, and an entry in a pipeline file (see ARCHITECTURE.md, "Adding a service").
 
+use runtime::checkpoint::Checkpoint;
 use runtime::context::RuntimeArgs;
 use runtime::{Context, Handover, Launch, LoopSpec, RunOutcome, Tick};
 use serde::{Deserialize, Serialize};
@@ -171,6 +172,19 @@ pub trait Node: Sized {
     /// nothing; the simulator resumes the world's checkpoint here).
     fn took_over(&mut self) {}
 
+    /// In real time, keep [`Node::snapshot`] outside the process after every published tick
+    /// (`runtime::checkpoint`, `/dev/shm/bb_<domain>_<instance>.checkpoint`), so that a restarted
+    /// instance, or a spare taking over, continues with [`Node::resume`] instead of starting
+    /// afresh (false: it starts afresh).
+    const RESUMES: bool = false;
+
+    /// Continues from the killed instance's newest checkpoint, which is as old as its last
+    /// published tick (a hung instance's: as old as the hang). Default: [`Node::restore`]. An
+    /// error leaves the node as it was: it then starts afresh.
+    fn resume(&mut self, state: &[u8]) -> Result<(), String> {
+        self.restore(state)
+    }
+
     /// After the loop ended (a last summary in the log).
     fn stopped(&mut self) {}
 }
@@ -224,7 +238,24 @@ pub fn run<N: Node>(args: N::Args) -> runtime::Result<RunOutcome> {
     let mut node = N::open(&ctx, settings)?;
     check_opened(&ctx, &ports)?;
     let spec = node.loop_spec()?;
-    let outcome = ctx.run_handover(spec, &mut Running(&mut node), |n, tick| n.0.step(tick));
+    let checkpoint = (N::RESUMES && ctx.mode() == runtime::ClockMode::Realtime)
+        .then(|| Checkpoint::open(ctx.domain(), ctx.service_name()))
+        .transpose()?;
+    let mut running = Running {
+        node: &mut node,
+        checkpoint,
+        was_publishing: false,
+        warn: crate::Throttle::default(),
+    };
+    // A spare resumes when it takes over: the checkpoint of now is stale by then.
+    if ctx.generation() > 0 && !ctx.is_spare() {
+        running.resume();
+    }
+    let outcome = ctx.run_handover(spec, &mut running, |r, tick| {
+        r.node.step(tick)?;
+        r.write_checkpoint(ctx.publishing());
+        Ok(())
+    });
     node.stopped();
     outcome
 }
@@ -282,18 +313,69 @@ fn check_opened(ctx: &Context, ports: &Ports) -> runtime::Result<()> {
     Ok(())
 }
 
-/// The node as the runtime's hot-swap sees it.
-struct Running<'a, N>(&'a mut N);
+/// The node as the runtime's hot-swap sees it, with its checkpoint ([`Node::RESUMES`]).
+struct Running<'a, N> {
+    node: &'a mut N,
+    checkpoint: Option<Checkpoint>,
+    /// Published at the last tick: an instance that starts publishing (a swap's new half, a
+    /// standby that took over) continues the writers' sequence first, or its writes would be
+    /// read as older than what its predecessor wrote meanwhile.
+    was_publishing: bool,
+    warn: crate::Throttle,
+}
+
+impl<N: Node> Running<'_, N> {
+    /// A restarted instance: the predecessor's newest checkpoint, if there is a valid one.
+    fn resume(&mut self) {
+        let Some(c) = self.checkpoint.as_mut() else {
+            return;
+        };
+        c.continue_sequence();
+        match c.newest() {
+            None => tracing::warn!("restarted without a checkpoint: starting afresh"),
+            Some((_, state)) => match self.node.resume(&state) {
+                Ok(()) => tracing::info!(
+                    "resumed the predecessor's state from its checkpoint ({} bytes)",
+                    state.len()
+                ),
+                Err(why) => tracing::warn!("checkpoint not used: {why}; starting afresh"),
+            },
+        }
+    }
+
+    /// After a tick: the state for a successor, if this instance publishes.
+    fn write_checkpoint(&mut self, publishing: bool) {
+        let Some(c) = self.checkpoint.as_mut() else {
+            return;
+        };
+        if !publishing {
+            self.was_publishing = false;
+            return;
+        }
+        if !self.was_publishing {
+            c.continue_sequence();
+            self.was_publishing = true;
+        }
+        let written = self
+            .node
+            .snapshot()
+            .and_then(|state| c.write(&state).map_err(|e| e.to_string()));
+        if let Err(e) = written {
+            self.warn.warn(|| format!("checkpoint not written: {e}"));
+        }
+    }
+}
 
 impl<N: Node> Handover for Running<'_, N> {
     fn snapshot(&self) -> Result<Vec<u8>, String> {
-        self.0.snapshot()
+        self.node.snapshot()
     }
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
-        self.0.restore(snapshot)
+        self.node.restore(snapshot)
     }
     fn took_over(&mut self) {
-        self.0.took_over()
+        self.node.took_over();
+        self.resume();
     }
 }
 

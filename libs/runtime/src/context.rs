@@ -356,6 +356,12 @@ impl Context {
         })
     }
 
+    /// Whether this instance's outputs are published now (false while it is a muted hot standby
+    /// or the new half of a hot-swap; true again once it took over).
+    pub fn publishing(&self) -> bool {
+        !self.mute.get()
+    }
+
     /// The topics this context opened so far.
     pub fn opened_ports(&self) -> Vec<OpenedPort> {
         self.opened.borrow().clone()

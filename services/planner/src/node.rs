@@ -550,6 +550,9 @@ impl nodekit::Node for PlannerNode {
         self.st = runtime::context::decode_snapshot(snapshot)?;
         Ok(())
     }
+
+    /// A restart keeps the goal and the last command, so the chair's motion continues from it.
+    const RESUMES: bool = true;
 }
 
 #[cfg(test)]

@@ -431,6 +431,14 @@ pub struct ReferenceConfig {
     /// The smooth reference has a continuous acceleration that the lean can follow.
     #[serde(default)]
     pub smoothing_natural_freq_radps: [f64; 2],
+    /// Improved mode, after [`Pusher::start_at`] (a restarted pusher) until the reference first
+    /// reaches the command: the reference leads the measured velocity by at most this [m/s,
+    /// rad/s] (0: no bound). The restart can find the robot braking the chair (the balancer
+    /// brought a stale lean upright): the reference ramping on from the chair's speed ran
+    /// 0.14 m/s ahead of it while the lean swung forward, and the full ramp's demand on top of
+    /// that feedback carried a 79 kg chair to 0.51 m/s on a 0.4 m/s command.
+    #[serde(default)]
+    pub restart_lead: [f64; 2],
 }
 
 impl Default for ReferenceConfig {
@@ -444,6 +452,7 @@ impl Default for ReferenceConfig {
             max_speed_mps: 0.6,
             max_yaw_rate_radps: 0.6,
             smoothing_natural_freq_radps: [0.0, 0.0],
+            restart_lead: [0.0, 0.0],
         }
     }
 }
@@ -756,6 +765,9 @@ impl ReferenceConfig {
         for w in self.smoothing_natural_freq_radps {
             non_negative("reference.smoothing_natural_freq_radps", w)?;
         }
+        for l in self.restart_lead {
+            non_negative("reference.restart_lead", l)?;
+        }
         Ok(())
     }
 }
@@ -954,6 +966,8 @@ struct ReferenceStage {
     jerk: [f64; 2],
     /// The smoothing filter's next state: [velocity, acceleration] per channel.
     filter: [[f64; 2]; 2],
+    /// The next tick's [`Pusher::catching_up`].
+    catching_up: [bool; 2],
 }
 
 /// The wrench stage of one tick; the improved mode's quantities are at rest in the paper mode.
@@ -1011,6 +1025,10 @@ pub struct Pusher {
     /// The smooth reference: [velocity, acceleration] per channel.
     #[serde(default)]
     smooth_reference: [[f64; 2]; 2],
+    /// Per channel: restarted ([`Pusher::start_at`]) and the reference has not yet reached the
+    /// command, so it is held within `reference.restart_lead` of the measured velocity.
+    #[serde(default)]
+    catching_up: [bool; 2],
     /// The rate terms' low-passed acceleration error [m/s^2, rad/s^2].
     #[serde(default)]
     rate_error: [f64; 2],
@@ -1042,6 +1060,7 @@ impl Pusher {
             chair_demand_history: std::collections::VecDeque::new(),
             expected_wrench: [[0.0; 2]; 2],
             smooth_reference: [[0.0; 2]; 2],
+            catching_up: [false; 2],
             rate_error: [0.0; 2],
             rolling_force_n: 0.0,
             lean_force_bias_n: 0.0,
@@ -1076,6 +1095,7 @@ impl Pusher {
             .clamp(-r.max_yaw_rate_radps, r.max_yaw_rate_radps);
         self.reference = ChairVelocity::new(v, w);
         self.smooth_reference = [[v, 0.0], [w, 0.0]];
+        self.catching_up = [true; 2];
         self.model_reference = self.reference;
         self.model_reference_rate = [0.0; 2];
         self.rate_error = [0.0; 2];
@@ -1221,7 +1241,7 @@ impl Pusher {
         let cfg = self.cfg;
         let (phi, fresh_command) = self.checked_input(input)?;
         let dt = input.dt_s;
-        let reference = self.reference_stage(fresh_command, dt);
+        let reference = self.reference_stage(fresh_command, input.measured, dt);
         let wrench = self.wrench_stage(input, &phi, &reference)?;
         let demanded = ChairWrench::from_vector(wrench.demanded);
         let steering = self.steering_stage(&phi, reference.smooth, dt);
@@ -1245,6 +1265,7 @@ impl Pusher {
         }
         self.reference = reference.raw;
         self.smooth_reference = reference.filter;
+        self.catching_up = reference.catching_up;
         self.model_reference = wrench.model_reference;
         self.model_reference_rate = wrench.model_rate;
         self.rate_error = wrench.rate_error;
@@ -1316,19 +1337,49 @@ impl Pusher {
     /// Reference: the paper mode follows a fresh command directly; everything else is rate limited,
     /// and a stale command always ramps to rest (never a jump). The improved mode then smooths it
     /// by a second-order lag, whose rate is the reference's acceleration.
-    fn reference_stage(&self, fresh_command: Option<ChairVelocity>, dt: f64) -> ReferenceStage {
+    fn reference_stage(
+        &self,
+        fresh_command: Option<ChairVelocity>,
+        measured: Option<ChairVelocity>,
+        dt: f64,
+    ) -> ReferenceStage {
         let cfg = &self.cfg;
         let previous = self.reference;
+        let mut catching_up = [false; 2];
         let raw = match (fresh_command, cfg.mode) {
             (Some(c), PushMode::Paper) => c,
-            (Some(c), PushMode::Improved) => ChairVelocity::new(
-                rate_limit(previous.v_mps, c.v_mps, cfg.reference.accel_limit_mps2 * dt),
-                rate_limit(
-                    previous.omega_radps,
-                    c.omega_radps,
-                    cfg.reference.yaw_accel_limit_radps2 * dt,
-                ),
-            ),
+            (Some(c), PushMode::Improved) => {
+                let mut next = [
+                    rate_limit(previous.v_mps, c.v_mps, cfg.reference.accel_limit_mps2 * dt),
+                    rate_limit(
+                        previous.omega_radps,
+                        c.omega_radps,
+                        cfg.reference.yaw_accel_limit_radps2 * dt,
+                    ),
+                ];
+                let (prev, cmd) = (
+                    [previous.v_mps, previous.omega_radps],
+                    [c.v_mps, c.omega_radps],
+                );
+                for i in 0..2 {
+                    let lead = cfg.reference.restart_lead[i];
+                    if !self.catching_up[i] || lead <= 0.0 {
+                        continue;
+                    }
+                    if let Some(m) = measured {
+                        let m = [m.v_mps, m.omega_radps][i];
+                        // With the chair, never beyond the command.
+                        let far = if cmd[i] >= prev[i] {
+                            next[i].clamp(m - lead, m + lead).min(cmd[i])
+                        } else {
+                            next[i].clamp(m - lead, m + lead).max(cmd[i])
+                        };
+                        next[i] = far;
+                    }
+                    catching_up[i] = next[i] != cmd[i];
+                }
+                ChairVelocity::new(next[0], next[1])
+            }
             (None, _) => ChairVelocity::new(
                 rate_limit(previous.v_mps, 0.0, cfg.reference.stop_decel_mps2 * dt),
                 rate_limit(
@@ -1369,6 +1420,7 @@ impl Pusher {
             accel,
             jerk,
             filter,
+            catching_up,
         }
     }
 
@@ -1936,6 +1988,55 @@ mod tests {
         // From rest the feedback pulls the rolling chair back; resumed, it pushes it on.
         assert!(a.demanded.force_x_n < 0.0, "{:?}", a.demanded);
         assert!(b.demanded.force_x_n > 0.0, "{:?}", b.demanded);
+    }
+
+    /// After a restart the reference stays within `restart_lead` of a chair that the robot is
+    /// still braking, and follows it back up to the command, after which the bound is gone; a
+    /// controller that never restarted is not bounded.
+    #[test]
+    fn a_restarted_reference_waits_for_the_chair_until_it_reaches_the_command() {
+        let mut cfg = PusherConfig {
+            mode: PushMode::Improved,
+            ..Default::default()
+        };
+        cfg.reference.accel_limit_mps2 = 0.5;
+        cfg.reference.restart_lead = [0.05, 0.1];
+        let command = ChairVelocity::new(0.4, 0.0);
+        let step = |p: &mut Pusher, v: f64| {
+            p.step(&PusherInput {
+                command: Some(command),
+                measured: Some(ChairVelocity::new(v, 0.0)),
+                phi: loaded_phi(),
+                dt_s: 0.01,
+                ..Default::default()
+            })
+            .unwrap()
+            .reference
+            .v_mps
+        };
+        let mut p = Pusher::new(cfg).unwrap();
+        p.start_at(ChairVelocity::new(0.25, 0.0));
+        let mut fresh = Pusher::new(cfg).unwrap();
+        // The robot brakes the chair from 0.25 to 0.15 m/s over 0.5 s, then it speeds up again.
+        let mut v: f64 = 0.25;
+        for k in 0..300 {
+            v = if k < 50 {
+                v - 0.002
+            } else {
+                (v + 0.004).min(0.4)
+            };
+            let r = step(&mut p, v);
+            assert!(r <= v + 0.05 + 1e-9, "tick {k}: reference {r}, chair {v}");
+            step(&mut fresh, 0.0);
+        }
+        assert_eq!(p.reference().v_mps, 0.4, "reached the command");
+        assert_eq!(p.catching_up, [false; 2]);
+        // Bound gone: the reference ramps on ahead of a chair that lags.
+        let mut q = p.clone();
+        q.reference = ChairVelocity::new(0.2, 0.0);
+        assert!(step(&mut q, 0.1) > 0.2 + 0.004, "unbounded once reached");
+        // Never restarted: ramps freely from rest ahead of a chair at rest.
+        assert!(fresh.reference().v_mps > 0.39, "{:?}", fresh.reference());
     }
 
     /// The rate term: a chair measured to accelerate faster than the reference model gets less

@@ -808,6 +808,19 @@ impl nodekit::Node for PusherNode {
         self.bumpless_start = false;
         Ok(())
     }
+
+    /// A restart keeps what the killed pusher had learned (its integrators, the rolling force,
+    /// the fused estimate, the yaw frames' offset): a fresh one pushed a rolling 79 kg chair
+    /// with the prior's force and none of the friction it had learned.
+    const RESUMES: bool = true;
+
+    /// ... but its reference is as old as its last tick (a hung pusher's: as old as the hang,
+    /// while the robot braked), so it starts again at the chair's measured velocity.
+    fn resume(&mut self, state: &[u8]) -> Result<(), String> {
+        self.live.restore(state)?;
+        self.bumpless_start = true;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -483,6 +483,12 @@ impl nodekit::Node for SysidNode {
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), String> {
         self.live.restore(snapshot)
     }
+
+    /// A restart keeps the chair the filter has learned: a fresh filter started from its prior
+    /// in the middle of a push and read the acceleration as a 196 kg chair (79.4 kg) for 0.6 s.
+    /// Its windows hold the predecessor's last samples, consistent pairs of input and output,
+    /// which the next 20 samples replace.
+    const RESUMES: bool = true;
 }
 
 #[cfg(test)]
