@@ -886,6 +886,9 @@ impl<'a> Supervisor<'a> {
             let mut saw_odom = false;
             let mut last_pub = Instant::now() - Duration::from_secs(1);
             while t0.elapsed() < Duration::from_secs(8) {
+                // Still supervising while the chair comes to rest: without the heartbeat the
+                // pusher took the stop for a lost supervisor (an error at every clean stop).
+                self.beat();
                 if last_pub.elapsed() > Duration::from_millis(50) {
                     last_pub = Instant::now();
                     let msg = SafetyCommand {
