@@ -441,6 +441,25 @@ mod tests {
         assert_eq!(c.parse_json(&v).unwrap(), b);
     }
 
+    /// A recording replayed and recorded again must carry the same floats: this lean, from a
+    /// CI run's recording, came back one unit in the last place off with serde_json's default
+    /// (fast, inexact) float parser.
+    #[test]
+    fn recorded_floats_come_back_bit_for_bit() {
+        let c = registered(BallbotState::TYPE_NAME).unwrap();
+        for text in [
+            "-2.1407956361037438e-7",
+            "0.01708128945118765",
+            "-0.00012733557795447926",
+        ] {
+            let line = format!("{{\"lean_rad\": [{text}, 0.0]}}");
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+            let b = c.parse_json(&v).unwrap();
+            let back = serde_json::to_string(&c.to_json(&b).unwrap()["lean_rad"][0]).unwrap();
+            assert_eq!(back, text);
+        }
+    }
+
     #[test]
     fn bad_json_names_the_problem_and_the_fields() {
         let c = registered(VelocityCommand::TYPE_NAME).unwrap();
