@@ -119,6 +119,26 @@ impl TestDomain {
         pid
     }
 
+    /// `orchestrator run PIPELINE --realtime --duration S --quiet --out OUT` on this domain, its
+    /// output in `OUT/orch.log` (stopped by pid on drop).
+    pub fn spawn_realtime_run(&mut self, pipeline: &str, duration_s: u32, out: &Path) -> u32 {
+        let duration = duration_s.to_string();
+        let out_dir = out.to_string_lossy();
+        self.spawn_orchestrator(
+            &[
+                "run",
+                pipeline,
+                "--realtime",
+                "--duration",
+                &duration,
+                "--quiet",
+                "--out",
+                &out_dir,
+            ],
+            &out.join("orch.log"),
+        )
+    }
+
     /// A control-channel request to this domain's orchestrator.
     pub fn control(&self, req: &ControlRequest) -> ControlReply {
         runtime::control::request(&self.domain(), req, Duration::from_secs(5))

@@ -50,19 +50,7 @@ fn a_killed_simulator_is_replaced_by_its_spare_where_the_world_was() {
 fn sim_kill(name: &str, pipeline: &str, spare: bool) {
     let mut d = TestDomain::new(name);
     let s = Scratch::new(name);
-    let orch = d.spawn_orchestrator(
-        &[
-            "run",
-            pipeline,
-            "--realtime",
-            "--duration",
-            "16",
-            "--quiet",
-            "--out",
-            &s.0.to_string_lossy(),
-        ],
-        &s.0.join("orch.log"),
-    );
+    let orch = d.spawn_realtime_run(pipeline, 16, &s.0);
     let st = d.wait_status(Duration::from_secs(30), |st| {
         st["services"].as_array().is_some_and(|a| {
             a.len() >= 7
@@ -157,19 +145,7 @@ fn a_killed_estimator_resumes_the_chair_it_had_learned() {
     let name = "sysidkill";
     let mut d = TestDomain::new(name);
     let s = Scratch::new(name);
-    let orch = d.spawn_orchestrator(
-        &[
-            "run",
-            "config/pipelines/push.toml",
-            "--realtime",
-            "--duration",
-            "14",
-            "--quiet",
-            "--out",
-            &s.0.to_string_lossy(),
-        ],
-        &s.0.join("orch.log"),
-    );
+    let orch = d.spawn_realtime_run("config/pipelines/push.toml", 14, &s.0);
     let st = d.wait_status(Duration::from_secs(30), |st| {
         st["services"]
             .as_array()

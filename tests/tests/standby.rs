@@ -47,19 +47,7 @@ fn max_lean(l: &[(i64, f64)], from: i64, to: i64) -> f64 {
 fn a_killed_balancer_is_replaced_by_its_hot_standby_within_a_tick() {
     let mut d = TestDomain::new("standby");
     let s = Scratch::new("standby");
-    let orch = d.spawn_orchestrator(
-        &[
-            "run",
-            "config/pipelines/balance.toml",
-            "--realtime",
-            "--duration",
-            "14",
-            "--quiet",
-            "--out",
-            &s.0.to_string_lossy(),
-        ],
-        &s.0.join("orch.log"),
-    );
+    let orch = d.spawn_realtime_run("config/pipelines/balance.toml", 14, &s.0);
     let st = d.wait_status(Duration::from_secs(30), |st| {
         let b = service(st, "balancer");
         b["state"] == "running" && b["standby_pid"].as_u64().is_some()
