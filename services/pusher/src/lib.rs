@@ -488,6 +488,12 @@ pub struct RollingObserverConfig {
     pub bias_time_constant_s: f64,
     /// ... and the |acceleration| below which the speed counts as steady, m/s^2.
     pub bias_max_accel_mps2: f64,
+    /// While the chair breaks away from rest (the reference has left rest, the chair is not yet
+    /// at `min_speed_mps`), the residual is read from this speed on, m/s.
+    pub breakaway_min_speed_mps: f64,
+    /// The residual's inertial term m a takes the mass estimate this many standard deviations
+    /// to the side that reads less force (0: the estimate itself).
+    pub inertia_sigmas: f64,
 }
 
 impl Default for RollingObserverConfig {
@@ -500,6 +506,8 @@ impl Default for RollingObserverConfig {
             limit_n: 100.0,
             bias_time_constant_s: 0.5,
             bias_max_accel_mps2: 0.1,
+            inertia_sigmas: 0.0,
+            breakaway_min_speed_mps: 0.05,
         }
     }
 }
@@ -530,6 +538,14 @@ impl RollingObserverConfig {
         non_negative(
             "feedback.rolling_observer.bias_max_accel_mps2",
             self.bias_max_accel_mps2,
+        )?;
+        non_negative(
+            "feedback.rolling_observer.breakaway_min_speed_mps",
+            self.breakaway_min_speed_mps,
+        )?;
+        non_negative(
+            "feedback.rolling_observer.inertia_sigmas",
+            self.inertia_sigmas,
         )?;
         Ok(())
     }
@@ -953,6 +969,24 @@ fn delayed<T: Copy>(history: &std::collections::VecDeque<T>, delay_s: f64, dt_s:
     history.get(history.len() - 1 - back).copied()
 }
 
+/// Mean of the samples of `history` (newest last, one per `dt_s`) in the window centred
+/// `delay_s` back that reaches the newest: what a moving average of `2 delay_s` reports now.
+fn windowed_mean<const N: usize>(
+    history: &std::collections::VecDeque<[f64; N]>,
+    delay_s: f64,
+    dt_s: f64,
+) -> Option<[f64; N]> {
+    let back = ((delay_s.max(0.0) / dt_s).round() as usize).min(history.len().checked_sub(1)?);
+    let n = (2 * back + 1).min(history.len());
+    let mut mean = [0.0; N];
+    for sample in history.iter().rev().take(n) {
+        for (m, x) in mean.iter_mut().zip(sample) {
+            *m += x / n as f64;
+        }
+    }
+    Some(mean)
+}
+
 /// The reference stage of one tick.
 #[derive(Debug, Clone, Copy)]
 struct ReferenceStage {
@@ -1038,6 +1072,8 @@ pub struct Pusher {
     /// The force the lean delivers beyond its demand, N (measured residual).
     #[serde(default)]
     lean_force_bias_n: f64,
+    /// The rolling observer reads from its breakaway speed (see the config).
+    breaking_away: bool,
     /// The camera's [v, omega, forward acceleration] over the last ticks (newest last), to read
     /// at the handle force filter's delay.
     #[serde(default)]
@@ -1064,6 +1100,7 @@ impl Pusher {
             rate_error: [0.0; 2],
             rolling_force_n: 0.0,
             lean_force_bias_n: 0.0,
+            breaking_away: true,
             measured_history: std::collections::VecDeque::new(),
         })
     }
@@ -1185,7 +1222,10 @@ impl Pusher {
         if !(force_n.is_finite() && delay_s.is_finite()) {
             return;
         }
-        let Some([v, omega, a]) = delayed(&self.measured_history, delay_s, input.dt_s) else {
+        // The wrench is a moving average whose window is twice its delay: the chair's velocity
+        // and acceleration are read through the same window, so that all three describe the
+        // same instant, and the camera's noise does not open the speed gate of a chair at rest.
+        let Some([v, omega, a]) = windowed_mean(&self.measured_history, delay_s, input.dt_s) else {
             return;
         };
         if observer.bias_time_constant_s > 0.0
@@ -1198,20 +1238,39 @@ impl Pusher {
                 + gain * (force_n - seen - self.lean_force_bias_n))
                 .clamp(-observer.limit_n, observer.limit_n);
         }
-        if v.abs() < observer.min_speed_mps {
+        // Breaking away from rest (the reference has left rest and the chair has not yet reached
+        // the gate's speed), the residual is read from a lower speed on: the force the chair
+        // took to start is learned as it starts, not 0.3-0.5 s later. Held at rest, never.
+        let at_rest = self.reference.v_mps == 0.0;
+        if at_rest {
+            self.breaking_away = true;
+        }
+        let gate = if self.breaking_away && !at_rest {
+            observer.breakaway_min_speed_mps.min(observer.min_speed_mps)
+        } else {
+            observer.min_speed_mps
+        };
+        if v.abs() >= observer.min_speed_mps {
+            self.breaking_away = false;
+        }
+        if v.abs() < gate {
             return;
         }
         let at = ChairVelocity::new(v, omega);
         let model = quasi_static_wrench(phi, &cfg.geometry, at).force_x_n
             + input.friction.at(phi, &cfg.geometry, at).x;
         let shape = observer.shape(v);
-        let residual = (force_n - phi.0[0] * a - model) / shape;
-        let noise = observer.residual_noise_n.powi(2);
         let mass_std = if input.chair_mass_std_kg.is_finite() {
             input.chair_mass_std_kg
         } else {
             0.0
         };
+        // The mass the residual takes off as m a errs to the side that reads less rolling force
+        // (heavier while speeding up, lighter while slowing down): a chair's mass still near the
+        // prior otherwise leaks into the observer as force, which the chair then overshoots by.
+        let inertial_mass = phi.0[0] + observer.inertia_sigmas * mass_std * (a * v).signum();
+        let residual = (force_n - inertial_mass * a - model) / shape;
+        let noise = observer.residual_noise_n.powi(2);
         let weight = noise / (noise + (mass_std * a).powi(2));
         let gain = (input.dt_s / observer.time_constant_s).min(1.0) * weight;
         let before = self.rolling_force_n;
@@ -2197,6 +2256,141 @@ mod tests {
         assert!(
             peak < peak_without,
             "peak {peak} vs {peak_without} without the term"
+        );
+    }
+
+    /// Ticks of a chair at `v_mps` and `accel_mps2` whose handles measure `force_n`, on a 0.2 m/s
+    /// command (after one tick at rest if `from_rest`): the observer's amplitude after them.
+    fn observe(
+        pusher: &mut Pusher,
+        from_rest: bool,
+        v_mps: f64,
+        accel_mps2: f64,
+        force_n: f64,
+        mass_std_kg: f64,
+    ) -> f64 {
+        let tick = |p: &mut Pusher, command: f64| {
+            p.step(&PusherInput {
+                command: Some(ChairVelocity::new(command, 0.0)),
+                measured: Some(ChairVelocity::new(v_mps, 0.0)),
+                phi: loaded_phi(),
+                dt_s: 0.01,
+                measured_wrench: Some((ChairWrench::new(force_n, 0.0), 0.0)),
+                measured_accel_mps2: Some(accel_mps2),
+                chair_mass_std_kg: mass_std_kg,
+                ..Default::default()
+            })
+            .unwrap();
+        };
+        if from_rest {
+            // Long enough for the reference to ramp down to rest.
+            for _ in 0..100 {
+                tick(pusher, 0.0);
+            }
+        }
+        for _ in 0..20 {
+            tick(pusher, 0.2);
+        }
+        pusher.rolling_force_n
+    }
+
+    fn observing_pusher(observer: RollingObserverConfig) -> Pusher {
+        Pusher::new(PusherConfig {
+            mode: PushMode::Improved,
+            feedback: FeedbackConfig {
+                rolling_observer: observer,
+                ..Default::default()
+            },
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn a_chair_breaking_away_is_read_below_the_observers_gate_and_only_then() {
+        let gate_only = RollingObserverConfig {
+            time_constant_s: 0.3,
+            bias_time_constant_s: 0.0,
+            min_speed_mps: 0.05,
+            ..Default::default()
+        };
+        let breakaway = RollingObserverConfig {
+            breakaway_min_speed_mps: 0.01,
+            ..gate_only
+        };
+        // Just broken away from rest at 0.02 m/s, 30 N at the handles.
+        let read = observe(&mut observing_pusher(breakaway), true, 0.02, 0.0, 30.0, 0.0);
+        let unread = observe(&mut observing_pusher(gate_only), true, 0.02, 0.0, 30.0, 0.0);
+        assert!(read > 5.0, "breaking away: learned {read} N");
+        assert_eq!(unread, 0.0, "below the gate without the breakaway speed");
+        // Once the chair has been at the gate's speed, a slow chair is not read any more
+        // (a push on the robot that slows a moving chair is no breakaway).
+        let mut p = observing_pusher(breakaway);
+        let moving = observe(&mut p, true, 0.1, 0.0, 30.0, 0.0);
+        let slowed = observe(&mut p, false, 0.02, 0.0, 60.0, 0.0);
+        assert_eq!(slowed, moving, "read a slowed chair as breaking away");
+        // At rest again, the next start is a breakaway.
+        let restarted = observe(&mut p, true, 0.02, 0.0, 60.0, 0.0);
+        assert!(restarted > moving + 1.0, "{restarted} after {moving}");
+    }
+
+    #[test]
+    fn an_uncertain_mass_errs_to_less_rolling_force_while_the_chair_speeds_up() {
+        let observer = RollingObserverConfig {
+            time_constant_s: 0.3,
+            bias_time_constant_s: 0.0,
+            ..Default::default()
+        };
+        let cautious = RollingObserverConfig {
+            inertia_sigmas: 2.0,
+            ..observer
+        };
+        // The chair is 20 kg heavier than estimated (std 30 kg) and speeds up at 0.3 m/s^2: the
+        // residual holds 6 N that are no rolling force.
+        let phi = loaded_phi();
+        let model = quasi_static_wrench(
+            &phi,
+            &PusherConfig::default().geometry,
+            ChairVelocity::new(0.1, 0.0),
+        )
+        .force_x_n;
+        let force = |extra_kg: f64| (phi.0[0] + extra_kg) * 0.3 + model;
+        let plain = observe(
+            &mut observing_pusher(observer),
+            true,
+            0.1,
+            0.3,
+            force(20.0),
+            30.0,
+        );
+        let careful = observe(
+            &mut observing_pusher(cautious),
+            true,
+            0.1,
+            0.3,
+            force(20.0),
+            30.0,
+        );
+        assert!(
+            plain > 0.1,
+            "the estimate itself reads the mass error as force: {plain}"
+        );
+        assert!(careful < 0.0, "2 sigma heavier reads less: {careful}");
+        let bad = RollingObserverConfig {
+            inertia_sigmas: -1.0,
+            ..observer
+        };
+        assert!(
+            Pusher::new(PusherConfig {
+                feedback: FeedbackConfig {
+                    rolling_observer: bad,
+                    ..Default::default()
+                },
+                ..Default::default()
+            })
+            .unwrap_err()
+            .to_string()
+            .contains("inertia_sigmas")
         );
     }
 
