@@ -1073,6 +1073,7 @@ pub struct Pusher {
     #[serde(default)]
     lean_force_bias_n: f64,
     /// The rolling observer reads from its breakaway speed (see the config).
+    #[serde(default)]
     breaking_away: bool,
     /// The camera's [v, omega, forward acceleration] over the last ticks (newest last), to read
     /// at the handle force filter's delay.
@@ -1428,12 +1429,12 @@ impl Pusher {
                     if let Some(m) = measured {
                         let m = [m.v_mps, m.omega_radps][i];
                         // With the chair, never beyond the command.
-                        let far = if cmd[i] >= prev[i] {
-                            next[i].clamp(m - lead, m + lead).min(cmd[i])
+                        let with_chair = next[i].clamp(m - lead, m + lead);
+                        next[i] = if cmd[i] >= prev[i] {
+                            with_chair.min(cmd[i])
                         } else {
-                            next[i].clamp(m - lead, m + lead).max(cmd[i])
+                            with_chair.max(cmd[i])
                         };
-                        next[i] = far;
                     }
                     catching_up[i] = next[i] != cmd[i];
                 }
@@ -2260,7 +2261,8 @@ mod tests {
     }
 
     /// Ticks of a chair at `v_mps` and `accel_mps2` whose handles measure `force_n`, on a 0.2 m/s
-    /// command (after one tick at rest if `from_rest`): the observer's amplitude after them.
+    /// command (after the reference has ramped to rest if `from_rest`): the observer's amplitude
+    /// after them.
     fn observe(
         pusher: &mut Pusher,
         from_rest: bool,
@@ -2354,13 +2356,13 @@ mod tests {
             ChairVelocity::new(0.1, 0.0),
         )
         .force_x_n;
-        let force = |extra_kg: f64| (phi.0[0] + extra_kg) * 0.3 + model;
+        let force_n = (phi.0[0] + 20.0) * 0.3 + model;
         let plain = observe(
             &mut observing_pusher(observer),
             true,
             0.1,
             0.3,
-            force(20.0),
+            force_n,
             30.0,
         );
         let careful = observe(
@@ -2368,7 +2370,7 @@ mod tests {
             true,
             0.1,
             0.3,
-            force(20.0),
+            force_n,
             30.0,
         );
         assert!(
@@ -2380,18 +2382,8 @@ mod tests {
             inertia_sigmas: -1.0,
             ..observer
         };
-        assert!(
-            Pusher::new(PusherConfig {
-                feedback: FeedbackConfig {
-                    rolling_observer: bad,
-                    ..Default::default()
-                },
-                ..Default::default()
-            })
-            .unwrap_err()
-            .to_string()
-            .contains("inertia_sigmas")
-        );
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("rolling_observer.inertia_sigmas"), "{e}");
     }
 
     /// The integral holds a force (M ki x integral): a new inertia estimate must not rescale it.
