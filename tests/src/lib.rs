@@ -139,6 +139,15 @@ impl TestDomain {
         )
     }
 
+    /// Waits for a run of [`TestDomain::spawn_realtime_run`] to end and asserts it exited
+    /// cleanly (its log in the message); returns that log.
+    pub fn expect_clean_exit(&mut self, orch: u32, out: &Path, timeout: Duration) -> String {
+        let status = self.wait(orch, timeout);
+        let log = std::fs::read_to_string(out.join("orch.log")).unwrap_or_default();
+        assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
+        log
+    }
+
     /// A control-channel request to this domain's orchestrator.
     pub fn control(&self, req: &ControlRequest) -> ControlReply {
         runtime::control::request(&self.domain(), req, Duration::from_secs(5))
@@ -281,6 +290,15 @@ impl Drop for Scratch {
 }
 
 /// The service entry of a status document.
+/// Every line of a recording (`record.jsonl`) on `topic`, parsed (`t`, `topic`, `msg`), in
+/// order; lines that do not parse are skipped.
+pub fn recorded<'a>(rec: &'a str, topic: &str) -> impl Iterator<Item = serde_json::Value> + 'a {
+    let tag = format!("\"topic\":\"{topic}\"");
+    rec.lines()
+        .filter(move |l| l.contains(&tag))
+        .filter_map(|l| serde_json::from_str(l).ok())
+}
+
 pub fn service<'a>(status: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     status["services"]
         .as_array()

@@ -1,14 +1,12 @@
 //! Faults as the robot lives them (issue 15): the world outlives the simulator's process.
 
-use e2e_tests::{Scratch, TestDomain, service};
+use e2e_tests::{Scratch, TestDomain, recorded, service};
 use std::time::{Duration, Instant};
 
 /// (stamp [s], generation, chair x [m], chair y [m]) of every truth/chair message.
 fn chair_track(rec: &str) -> Vec<(f64, u64, f64, f64)> {
-    rec.lines()
-        .filter(|l| l.contains("\"topic\":\"truth/chair\""))
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+    recorded(rec, "truth/chair")
+        .filter_map(|v| {
             let m = &v["msg"];
             Some((
                 v["t"].as_f64()?,
@@ -81,9 +79,7 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
             "the spare (pid {spare_pid}) did not take over: {after_kill}"
         );
     }
-    let status = d.wait(orch, Duration::from_secs(60));
-    let log = std::fs::read_to_string(s.0.join("orch.log")).unwrap_or_default();
-    assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
+    d.expect_clean_exit(orch, &s.0, Duration::from_secs(60));
     let sim_log = std::fs::read_to_string(s.0.join("logs/sim.log")).unwrap_or_default();
     assert!(
         sim_log.contains("resumed the world from the checkpoint"),
@@ -127,10 +123,8 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
 
 /// (generation, mass estimate [kg]) of every chair/params message of a recording, in order.
 fn mass_estimates(rec: &str) -> Vec<(u64, f64)> {
-    rec.lines()
-        .filter(|l| l.contains("\"topic\":\"chair/params\""))
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+    recorded(rec, "chair/params")
+        .filter_map(|v| {
             let m = &v["msg"];
             Some((m["header"]["generation"].as_u64()?, m["mass_kg"].as_f64()?))
         })
@@ -160,9 +154,7 @@ fn a_killed_estimator_resumes_the_chair_it_had_learned() {
         let c = service(st, "sysid");
         c["restarts"] == 1 && c["state"] == "running"
     });
-    let status = d.wait(orch, Duration::from_secs(60));
-    let log = std::fs::read_to_string(s.0.join("orch.log")).unwrap_or_default();
-    assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
+    d.expect_clean_exit(orch, &s.0, Duration::from_secs(60));
     let sysid_log = std::fs::read_to_string(s.0.join("logs/sysid.log")).unwrap_or_default();
     assert!(
         sysid_log.contains("resumed the predecessor's state from its checkpoint"),
@@ -191,12 +183,8 @@ fn a_killed_estimator_resumes_the_chair_it_had_learned() {
 
 /// |v| of the chair in the truth/chair messages of a recording, in order.
 fn chair_speeds(rec: &str) -> Vec<f64> {
-    rec.lines()
-        .filter(|l| l.contains("\"topic\":\"truth/chair\""))
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
-            v["msg"]["v_mps"].as_f64().map(f64::abs)
-        })
+    recorded(rec, "truth/chair")
+        .filter_map(|v| v["msg"]["v_mps"].as_f64().map(f64::abs))
         .collect()
 }
 

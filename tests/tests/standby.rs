@@ -3,16 +3,13 @@
 //! no more than 0.2 deg; the supervisor promotes it and starts a new standby; a standby that dies
 //! is restarted as standby without touching the primary.
 
-use e2e_tests::{Scratch, TestDomain, service};
+use e2e_tests::{Scratch, TestDomain, recorded, service};
 use std::time::{Duration, Instant};
 
 /// (stamp [ns], generation) of every robot/ball_torque message, by stamp.
 fn torques(rec: &str) -> Vec<(i64, u64)> {
-    let mut t: Vec<(i64, u64)> = rec
-        .lines()
-        .filter(|l| l.contains("\"topic\":\"robot/ball_torque\""))
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+    let mut t: Vec<(i64, u64)> = recorded(rec, "robot/ball_torque")
+        .filter_map(|v| {
             let h = &v["msg"]["header"];
             Some((h["stamp_ns"].as_i64()?, h["generation"].as_u64()?))
         })
@@ -23,10 +20,8 @@ fn torques(rec: &str) -> Vec<(i64, u64)> {
 
 /// (stamp [ns], body lean [deg], the two planes combined) of every truth/robot message.
 fn leans(rec: &str) -> Vec<(i64, f64)> {
-    rec.lines()
-        .filter(|l| l.contains("\"topic\":\"truth/robot\""))
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).ok()?;
+    recorded(rec, "truth/robot")
+        .filter_map(|v| {
             let m = &v["msg"];
             let x = m["lean_rad"][0].as_f64()?;
             let y = m["lean_rad"][1].as_f64()?;
@@ -86,9 +81,7 @@ fn a_killed_balancer_is_replaced_by_its_hot_standby_within_a_tick() {
     let promoted = service(&st, "balancer")["generation"].as_u64().unwrap();
     assert!(promoted > generation, "{st}");
 
-    let status = d.wait(orch, Duration::from_secs(60));
-    let log = std::fs::read_to_string(s.0.join("orch.log")).unwrap_or_default();
-    assert!(status.is_some_and(|s| s.success()), "orchestrator:\n{log}");
+    let log = d.expect_clean_exit(orch, &s.0, Duration::from_secs(60));
     assert!(log.contains("its hot standby"), "{log}");
     let blog = std::fs::read_to_string(s.0.join("logs/balancer.log")).unwrap_or_default();
     assert!(blog.contains("is gone, took over"), "balancer log:\n{blog}");
