@@ -304,7 +304,8 @@ impl Probe {
 /// harness, which also polls the supervisor, got round to reading it).
 type Running = Vec<Option<(u32, f64)>>;
 
-/// Runs both phases and writes metrics.json, report.md and timeline.png into `opts.out`.
+/// Runs both phases and writes metrics.json, report.md, timeline.png and timeline.csv into
+/// `opts.out`.
 pub fn run(opts: &ChaosOptions, shutdown: &ShutdownFlag) -> Result<Value> {
     opts.validate()?;
     let cfg = crate::config::PipelineConfig::load(&opts.pipeline)?;
@@ -349,6 +350,12 @@ pub fn run(opts: &ChaosOptions, shutdown: &ShutdownFlag) -> Result<Value> {
     let path = opts.out.join("report.md");
     std::fs::write(&path, report).map_err(Error::io("writing", &path))?;
     timeline_plot(&opts.out.join("timeline.png"), &base, &chaos)?;
+    let path = opts.out.join("timeline.csv");
+    std::fs::write(
+        &path,
+        timeline_csv(&[(base.name, &base.observed), (chaos.name, &chaos.observed)]),
+    )
+    .map_err(Error::io("writing", &path))?;
     Ok(metrics)
 }
 
@@ -929,8 +936,26 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
           the time its answer came, so an upper bound); back = the first health message of the new instance (sent on its first \
           loop), at the wall-clock time in its header (when it was published); recovery = until the service is back and, for the rest of the fault's window, the \
           lean is within the unperturbed run's maximum and the chair within 0.44 m/s; a world reset = \
-          a jump of the chair's truth pose over 0.1 m between 10 ms samples. Plot: `timeline.png`.\n";
+          a jump of the chair's truth pose over 0.1 m between 10 ms samples. Plot: `timeline.png`; its samples: `timeline.csv`.\n";
     s
+}
+
+/// The plot's series as numbers, every sample (long format: phase, series, t_s, value): the
+/// lean and the chair's speed around a fault, to read beside the per-fault table.
+fn timeline_csv(phases: &[(&str, &Observed)]) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::from("phase,series,t_s,value\n");
+    for (phase, o) in phases {
+        for (series, points) in [
+            ("lean_deg", &o.lean_deg),
+            ("chair_speed_mps", &o.chair_speed),
+        ] {
+            for (t, v) in points.iter() {
+                let _ = writeln!(out, "{phase},{series},{t:.4},{v:.5}");
+            }
+        }
+    }
+    out
 }
 
 fn timeline_plot(path: &Path, base: &Phase, chaos: &Phase) -> Result<()> {
@@ -1030,6 +1055,32 @@ mod tests {
         assert_eq!(plan, schedule(&s, 120.0, 2.0, 2, true, 7), "seeded");
         assert_ne!(plan, schedule(&s, 120.0, 2.0, 2, true, 8));
         assert!(plan.windows(2).all(|w| w[1].at_s - w[0].at_s == 2.0));
+    }
+
+    #[test]
+    fn the_timeline_csv_holds_every_sample_of_both_series_of_each_phase() {
+        let a = Observed {
+            lean_deg: vec![(0.5, 2.0), (1.0, 6.25)],
+            chair_speed: vec![(0.5, 0.3)],
+            ..Default::default()
+        };
+        let b = Observed {
+            lean_deg: vec![(0.7, 1.5)],
+            ..Default::default()
+        };
+        let csv = timeline_csv(&[("unperturbed", &a), ("faults", &b)]);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines[0], "phase,series,t_s,value");
+        assert_eq!(lines.len(), 5, "{csv}");
+        assert!(
+            lines.contains(&"unperturbed,lean_deg,1.0000,6.25000"),
+            "{csv}"
+        );
+        assert!(
+            lines.contains(&"unperturbed,chair_speed_mps,0.5000,0.30000"),
+            "{csv}"
+        );
+        assert!(lines.contains(&"faults,lean_deg,0.7000,1.50000"), "{csv}");
     }
 
     #[test]

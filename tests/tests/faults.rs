@@ -322,6 +322,11 @@ fn chaos_for_30_s_no_fall_no_reset_no_leftover_and_every_fault_recovered() {
         "{m}"
     );
     assert!(out.join("timeline.png").is_file());
+    let csv = std::fs::read_to_string(out.join("timeline.csv")).unwrap_or_default();
+    assert!(
+        csv.lines().any(|l| l.starts_with("faults,lean_deg,")),
+        "timeline.csv has the faults phase's lean"
+    );
 }
 
 /// The WARN and ERROR lines of every orchestrator log of a chaos run (both phases): what a failed
