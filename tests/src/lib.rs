@@ -290,15 +290,6 @@ impl Drop for Scratch {
 }
 
 /// The service entry of a status document.
-/// Every line of a recording (`record.jsonl`) on `topic`, parsed (`t`, `topic`, `msg`), in
-/// order; lines that do not parse are skipped.
-pub fn recorded<'a>(rec: &'a str, topic: &str) -> impl Iterator<Item = serde_json::Value> + 'a {
-    let tag = format!("\"topic\":\"{topic}\"");
-    rec.lines()
-        .filter(move |l| l.contains(&tag))
-        .filter_map(|l| serde_json::from_str(l).ok())
-}
-
 pub fn service<'a>(status: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     status["services"]
         .as_array()

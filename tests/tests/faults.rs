@@ -1,15 +1,16 @@
 //! Faults as the robot lives them (issue 15): the world outlives the simulator's process.
 
-use e2e_tests::{Scratch, TestDomain, recorded, service};
+use e2e_tests::{Scratch, TestDomain, service};
+use orchestrator::recording::Recording;
 use std::time::{Duration, Instant};
 
 /// (stamp [s], generation, chair x [m], chair y [m]) of every truth/chair message.
-fn chair_track(rec: &str) -> Vec<(f64, u64, f64, f64)> {
-    recorded(rec, "truth/chair")
-        .filter_map(|v| {
-            let m = &v["msg"];
+fn chair_track(rec: &Recording) -> Vec<(f64, u64, f64, f64)> {
+    rec.topic("truth/chair")
+        .iter()
+        .filter_map(|(t, m)| {
             Some((
-                v["t"].as_f64()?,
+                *t,
                 m["header"]["generation"].as_u64()?,
                 m["pose"][0].as_f64()?,
                 m["pose"][1].as_f64()?,
@@ -92,7 +93,7 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
         );
     }
 
-    let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
+    let (rec, _) = Recording::load(&s.0.join("record.jsonl")).expect("recording");
     let track = chair_track(&rec);
     let before: Vec<_> = track.iter().filter(|p| p.1 == 0).collect();
     let after: Vec<_> = track.iter().filter(|p| p.1 == 1).collect();
@@ -112,7 +113,7 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
     // moves at most 0.2 m/s for the outage, well under 0.1 m).
     let jump = (first.2 - last.2).hypot(first.3 - last.3);
     // The chair rolls on (at most ~0.25 m/s) while the sim is down: that much, and no teleport.
-    let outage_s = (first.0 - last.0) * 1e-9;
+    let outage_s = first.0 - last.0;
     assert!(
         jump < 0.05 + 0.25 * outage_s,
         "the chair jumped {jump:.3} m across a {outage_s:.3} s restart: {last:?} -> {first:?}"
@@ -122,12 +123,10 @@ fn sim_kill(name: &str, pipeline: &str, spare: bool) {
 }
 
 /// (generation, mass estimate [kg]) of every chair/params message of a recording, in order.
-fn mass_estimates(rec: &str) -> Vec<(u64, f64)> {
-    recorded(rec, "chair/params")
-        .filter_map(|v| {
-            let m = &v["msg"];
-            Some((m["header"]["generation"].as_u64()?, m["mass_kg"].as_f64()?))
-        })
+fn mass_estimates(rec: &Recording) -> Vec<(u64, f64)> {
+    rec.topic("chair/params")
+        .iter()
+        .filter_map(|(_, m)| Some((m["header"]["generation"].as_u64()?, m["mass_kg"].as_f64()?)))
         .collect()
 }
 
@@ -160,7 +159,7 @@ fn a_killed_estimator_resumes_the_chair_it_had_learned() {
         sysid_log.contains("resumed the predecessor's state from its checkpoint"),
         "sysid log:\n{sysid_log}"
     );
-    let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
+    let (rec, _) = Recording::load(&s.0.join("record.jsonl")).expect("recording");
     let m = mass_estimates(&rec);
     let before = m.iter().rfind(|e| e.0 == 0).copied();
     let after = m.iter().find(|e| e.0 == 1).copied();
@@ -182,9 +181,10 @@ fn a_killed_estimator_resumes_the_chair_it_had_learned() {
 }
 
 /// |v| of the chair in the truth/chair messages of a recording, in order.
-fn chair_speeds(rec: &str) -> Vec<f64> {
-    recorded(rec, "truth/chair")
-        .filter_map(|v| v["msg"]["v_mps"].as_f64().map(f64::abs))
+fn chair_speeds(rec: &Recording) -> Vec<f64> {
+    rec.series("truth/chair", "/v_mps")
+        .into_iter()
+        .map(|(_, v)| v.abs())
         .collect()
 }
 
@@ -247,12 +247,11 @@ fn a_killed_orchestrator_leaves_the_chair_at_rest_and_its_successor_adopts_the_s
     let log2 = std::fs::read_to_string(s.0.join("orch2.log")).unwrap_or_default();
     assert!(status.is_some_and(|s| s.success()), "successor:\n{log2}");
 
-    let first = std::fs::read_to_string(s.0.join("record.jsonl")).expect("first recording");
+    let (first, _) = Recording::load(&s.0.join("record.jsonl")).expect("first recording");
     let moving = chair_speeds(&first).into_iter().fold(0.0, f64::max);
     assert!(moving > 0.15, "the chair rolled before the kill: {moving}");
     // The successor recorded beside, not over, its predecessor's recording.
-    let second =
-        std::fs::read_to_string(s.0.join("record-1.jsonl")).expect("successor's recording");
+    let (second, _) = Recording::load(&s.0.join("record-1.jsonl")).expect("successor's recording");
     let v = chair_speeds(&second);
     assert!(v.len() > 10, "{} samples", v.len());
     // At rest when the successor took over (its recorder starts while it adopts, before its

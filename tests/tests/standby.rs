@@ -3,14 +3,17 @@
 //! no more than 0.2 deg; the supervisor promotes it and starts a new standby; a standby that dies
 //! is restarted as standby without touching the primary.
 
-use e2e_tests::{Scratch, TestDomain, recorded, service};
+use e2e_tests::{Scratch, TestDomain, service};
+use orchestrator::recording::Recording;
 use std::time::{Duration, Instant};
 
 /// (stamp [ns], generation) of every robot/ball_torque message, by stamp.
-fn torques(rec: &str) -> Vec<(i64, u64)> {
-    let mut t: Vec<(i64, u64)> = recorded(rec, "robot/ball_torque")
-        .filter_map(|v| {
-            let h = &v["msg"]["header"];
+fn torques(rec: &Recording) -> Vec<(i64, u64)> {
+    let mut t: Vec<(i64, u64)> = rec
+        .topic("robot/ball_torque")
+        .iter()
+        .filter_map(|(_, m)| {
+            let h = &m["header"];
             Some((h["stamp_ns"].as_i64()?, h["generation"].as_u64()?))
         })
         .collect();
@@ -19,10 +22,10 @@ fn torques(rec: &str) -> Vec<(i64, u64)> {
 }
 
 /// (stamp [ns], body lean [deg], the two planes combined) of every truth/robot message.
-fn leans(rec: &str) -> Vec<(i64, f64)> {
-    recorded(rec, "truth/robot")
-        .filter_map(|v| {
-            let m = &v["msg"];
+fn leans(rec: &Recording) -> Vec<(i64, f64)> {
+    rec.topic("truth/robot")
+        .iter()
+        .filter_map(|(_, m)| {
             let x = m["lean_rad"][0].as_f64()?;
             let y = m["lean_rad"][1].as_f64()?;
             Some((m["header"]["stamp_ns"].as_i64()?, x.hypot(y).to_degrees()))
@@ -86,7 +89,7 @@ fn a_killed_balancer_is_replaced_by_its_hot_standby_within_a_tick() {
     let blog = std::fs::read_to_string(s.0.join("logs/balancer.log")).unwrap_or_default();
     assert!(blog.contains("is gone, took over"), "balancer log:\n{blog}");
 
-    let rec = std::fs::read_to_string(s.0.join("record.jsonl")).expect("recording");
+    let (rec, _) = Recording::load(&s.0.join("record.jsonl")).expect("recording");
     let t = torques(&rec);
     let last_old = t
         .iter()
