@@ -10,6 +10,12 @@
 //!     runs N navigate pipelines side by side on distinct domains (the cost of N simulated robots).
 //!     Writes `target/bench/pipeline.json`.
 //!
+//! The real-time figures depend on the host as much as on the code: on this shared VM the same
+//! build measured 10-12 % and 29-43 % of a core on different days. So the window also runs a
+//! baseline beside the job ([`HostBaseline`]): a bare 1 kHz loop in the bench that does nothing
+//! but wake up on time. Its CPU per wake-up and its lateness are what a wake-up costs on the host
+//! right now, and the job's CPU is also given in those units.
+//!
 //! Everything is measured from outside the pipeline: a probe in the pipeline's domain reads the
 //! services' health topics (their pids, ticks run, compute and lockstep wait times) and the
 //! clock master's `lockstep/clock` (its sequence number counts the clock rounds), and the
@@ -635,6 +641,81 @@ fn lockstep_figures(
     })
 }
 
+/// A bare loop that wakes at every millisecond (absolute deadlines, as the services' loops do)
+/// and does nothing else, measured over the same window as the job: the host's price of a
+/// wake-up at that moment.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+struct HostBaseline {
+    wakeups: u64,
+    /// CPU time (user + system, this thread's) per wake-up.
+    cpu_us_per_wakeup: f64,
+    /// The loop's CPU, % of one core.
+    cpu_pct: f64,
+    /// How late it woke after its deadline.
+    late_p50_us: f64,
+    late_p99_us: f64,
+}
+
+/// This thread's CPU time (CLOCK_THREAD_CPUTIME_ID), ns.
+fn thread_cpu_ns() -> i64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given; the clock id is a constant.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
+}
+
+/// Runs the bare 1 kHz loop until `stop` is set (see [`HostBaseline`]).
+fn host_baseline(stop: &std::sync::atomic::AtomicBool) -> HostBaseline {
+    use std::sync::atomic::Ordering;
+    const PERIOD: Duration = Duration::from_millis(1);
+    // The services ask for 1 us of timer slack (runtime::context); so does the baseline.
+    // SAFETY: PR_SET_TIMERSLACK takes a plain integer; it affects this thread only.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+    let cpu0 = thread_cpu_ns();
+    let start = Instant::now();
+    let mut late_ns = Vec::with_capacity(64 * 1024);
+    let mut next = start + PERIOD;
+    while !stop.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        }
+        late_ns.push(Instant::now().saturating_duration_since(next).as_nanos() as u64);
+        next += PERIOD;
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let cpu_ns = (thread_cpu_ns() - cpu0).max(0) as f64;
+    let n = late_ns.len();
+    late_ns.sort_unstable();
+    let pct = |q: f64| -> f64 {
+        if n == 0 {
+            return f64::NAN;
+        }
+        late_ns[((n - 1) as f64 * q).round() as usize] as f64 * 1e-3
+    };
+    HostBaseline {
+        wakeups: n as u64,
+        cpu_us_per_wakeup: if n > 0 {
+            cpu_ns / n as f64 * 1e-3
+        } else {
+            f64::NAN
+        },
+        cpu_pct: if wall > 0.0 {
+            cpu_ns / wall * 1e-7
+        } else {
+            f64::NAN
+        },
+        late_p50_us: pct(0.5),
+        late_p99_us: pct(0.99),
+    }
+}
+
 #[derive(Debug, Clone, serde::Serialize)]
 struct RealtimeResult {
     window_s: f64,
@@ -646,6 +727,10 @@ struct RealtimeResult {
     overruns: BTreeMap<String, u64>,
     sensor_to_torque_p50_us: f64,
     sensor_to_torque_p99_us: f64,
+    /// The bare loop beside the job over the same window.
+    host_baseline: HostBaseline,
+    /// The job's CPU in units of the bare loop's (how many such 1 kHz loops it costs).
+    cpu_in_bare_1khz_loops: f64,
 }
 
 fn realtime_run(opts: &Options) -> Result<RealtimeResult> {
@@ -704,20 +789,46 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
             })
             .collect()
     };
+    let stop_baseline = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let baseline = {
+        let stop = stop_baseline.clone();
+        std::thread::Builder::new()
+            .name("host-baseline".into())
+            .spawn(move || host_baseline(&stop))
+            .map_err(|e| Error::invalid(format!("starting the host baseline thread: {e}")))?
+    };
     let a = read_all(&pids)?;
     let wa = Instant::now();
     let mut hwm: BTreeMap<String, u64> = BTreeMap::new();
+    let mut window_result = Ok(());
     while wa.elapsed() < Duration::from_secs_f64(opts.realtime_s) {
         std::thread::sleep(Duration::from_millis(500));
-        p.probe.poll(false)?;
-        if p.exited()?.is_some() {
-            return Err(Error::invalid(
-                "the real-time pipeline stopped during the window",
-            ));
+        if let Err(e) = p.probe.poll(false) {
+            window_result = Err(e);
+            break;
+        }
+        match p.exited() {
+            Ok(None) => {}
+            Ok(Some(_)) => {
+                window_result = Err(Error::invalid(
+                    "the real-time pipeline stopped during the window",
+                ));
+                break;
+            }
+            Err(e) => {
+                window_result = Err(e);
+                break;
+            }
         }
     }
-    let b = read_all(&pids)?;
+    let b = read_all(&pids);
     let window = wa.elapsed().as_secs_f64();
+    stop_baseline.store(true, std::sync::atomic::Ordering::Relaxed);
+    let host = baseline
+        .join()
+        .map_err(|_| Error::invalid("the host baseline thread panicked"))?;
+    window_result?;
+    let b = b?;
     p.probe.poll(false)?;
     let hz = clock_ticks_per_s();
     let mut cpu = BTreeMap::new();
@@ -750,6 +861,8 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
         overruns,
         sensor_to_torque_p50_us: sim.latency_p50_ns as f64 * 1e-3,
         sensor_to_torque_p99_us: sim.latency_p99_ns as f64 * 1e-3,
+        host_baseline: host,
+        cpu_in_bare_1khz_loops: total / host.cpu_pct,
     })
 }
 
@@ -827,6 +940,11 @@ fn print_realtime(r: &RealtimeResult) {
         "  sensor-to-torque latency (sim's health): p50 {:.1} us, p99 {:.1} us (target p99 <= 50 us on a quiet machine)",
         r.sensor_to_torque_p50_us, r.sensor_to_torque_p99_us
     );
+    let h = &r.host_baseline;
+    println!(
+        "  host baseline (a bare 1 kHz loop in the bench, same window): {:.2} % of a core, {:.1} us CPU per wake-up, woke late p50 {:.1} us, p99 {:.1} us; the job costs {:.1} such loops",
+        h.cpu_pct, h.cpu_us_per_wakeup, h.late_p50_us, h.late_p99_us, r.cpu_in_bare_1khz_loops
+    );
 }
 
 fn run(opts: &Options) -> Result<()> {
@@ -857,6 +975,10 @@ fn run(opts: &Options) -> Result<()> {
         json.insert("realtime_cpu_pct".into(), serde_json::json!(r.cpu_pct));
         json.insert("rss_mb".into(), serde_json::json!(r.rss_mb));
         json.insert("rss_mb_max".into(), serde_json::json!(max));
+        json.insert(
+            "realtime_cpu_in_bare_1khz_loops".into(),
+            serde_json::json!(r.cpu_in_bare_1khz_loops),
+        );
         json.insert("realtime".into(), serde_json::json!(r));
     }
     if let Some(r) = ls {
@@ -983,6 +1105,30 @@ mod tests {
         assert!(parse_args(&args(&["--pairs", "0"])).is_err());
         assert!(parse_args(&args(&["--lockstep-s", "x"])).is_err());
         assert!(parse_args(&args(&["--bogus"])).is_err());
+    }
+
+    #[test]
+    fn the_host_baseline_wakes_once_a_millisecond_and_measures_its_cost() {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let t = {
+            let stop = stop.clone();
+            std::thread::spawn(move || host_baseline(&stop))
+        };
+        std::thread::sleep(Duration::from_millis(300));
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let h = t.join().unwrap();
+        // About 300 wake-ups; a loop that did not sleep would count millions, one that slept
+        // a scheduler tick each time far fewer.
+        assert!((150..=400).contains(&h.wakeups), "{h:?}");
+        assert!(
+            h.cpu_us_per_wakeup > 0.0 && h.cpu_us_per_wakeup < 1000.0,
+            "{h:?}"
+        );
+        assert!(h.cpu_pct > 0.0 && h.cpu_pct < 100.0, "{h:?}");
+        assert!(
+            h.late_p99_us >= h.late_p50_us && h.late_p50_us >= 0.0,
+            "{h:?}"
+        );
     }
 
     #[test]
