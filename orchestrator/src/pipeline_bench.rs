@@ -721,6 +721,8 @@ struct RealtimeResult {
     window_s: f64,
     cpu_pct: BTreeMap<String, f64>,
     cpu_pct_total: f64,
+    /// Voluntary context switches per second (blocked, then woken: the wake-ups it paid for).
+    wakeups_per_s: BTreeMap<String, f64>,
     rss_mb: BTreeMap<String, f64>,
     hwm_mb: BTreeMap<String, f64>,
     rate_hz: BTreeMap<String, f64>,
@@ -798,6 +800,14 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
             .map_err(|e| Error::invalid(format!("starting the host baseline thread: {e}")))?
     };
     let a = read_all(&pids)?;
+    // Loop rates over the window from the loop counters (one health interval of 10 ms holds 5
+    // or 6 ticks of a 500 Hz loop: its own rate_hz reads 500 or 600).
+    let loops_at_start: BTreeMap<String, u64> = p
+        .probe
+        .latest
+        .iter()
+        .map(|(n, h)| (n.clone(), h.loop_count))
+        .collect();
     let wa = Instant::now();
     let mut hwm: BTreeMap<String, u64> = BTreeMap::new();
     let mut window_result = Ok(());
@@ -832,11 +842,16 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
     p.probe.poll(false)?;
     let hz = clock_ticks_per_s();
     let mut cpu = BTreeMap::new();
+    let mut wakeups = BTreeMap::new();
     let mut rss = BTreeMap::new();
     for (n, s1) in &b {
         let s0 = &a[n];
         let pct = s1.cpu_ticks.saturating_sub(s0.cpu_ticks) as f64 / hz / window * 100.0;
         cpu.insert(n.clone(), pct);
+        wakeups.insert(
+            n.clone(),
+            s1.voluntary.saturating_sub(s0.voluntary) as f64 / window,
+        );
         rss.insert(n.clone(), s1.rss_kb as f64 / 1024.0);
         hwm.insert(n.clone(), s1.hwm_kb);
     }
@@ -844,7 +859,11 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
     let mut rate = BTreeMap::new();
     let mut overruns = BTreeMap::new();
     for (n, h) in &p.probe.latest {
-        rate.insert(n.clone(), h.rate_hz);
+        let r = match loops_at_start.get(n) {
+            Some(l0) => h.loop_count.saturating_sub(*l0) as f64 / window,
+            None => h.rate_hz,
+        };
+        rate.insert(n.clone(), r);
         overruns.insert(n.clone(), h.overruns);
     }
     let sim = p.probe.latest.get(&p.master).copied().unwrap_or_default();
@@ -852,6 +871,7 @@ fn measure_realtime(opts: &Options, p: &mut Pipeline) -> Result<RealtimeResult> 
         window_s: window,
         cpu_pct: cpu,
         cpu_pct_total: total,
+        wakeups_per_s: wakeups,
         rss_mb: rss,
         hwm_mb: hwm
             .into_iter()
@@ -919,14 +939,15 @@ fn print_realtime(r: &RealtimeResult) {
         r.window_s, r.cpu_pct_total
     );
     println!(
-        "  {:<13} {:>7} {:>8} {:>8} {:>9} {:>9}",
-        "service", "cpu %", "RSS MB", "HWM MB", "rate Hz", "overruns"
+        "  {:<18} {:>7} {:>8} {:>8} {:>8} {:>9} {:>9}",
+        "service", "cpu %", "wake/s", "RSS MB", "HWM MB", "rate Hz", "overruns"
     );
     for (n, c) in &r.cpu_pct {
         println!(
-            "  {:<13} {:>7.2} {:>8.1} {:>8.1} {:>9.1} {:>9}",
+            "  {:<18} {:>7.2} {:>8.0} {:>8.1} {:>8.1} {:>9.1} {:>9}",
             n,
             c,
+            r.wakeups_per_s.get(n).copied().unwrap_or(f64::NAN),
             r.rss_mb.get(n).copied().unwrap_or(0.0),
             r.hwm_mb.get(n).copied().unwrap_or(0.0),
             r.rate_hz.get(n).copied().unwrap_or(f64::NAN),
