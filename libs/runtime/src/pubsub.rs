@@ -532,23 +532,6 @@ impl<T: Message> Input<T> {
     }
 
     /// Handle for the loop: drain function and listener (None without a listener).
-    /// Real time: polls for a new message for at most `max` (e.g. the reply to a message just
-    /// published) and returns whether one arrived. It is then received with an accurate
-    /// timestamp and read with [`Input::get`] as usual. Polling instead of sleeping saves the
-    /// event wake-up (tens of microseconds on a virtual machine) at the price of the CPU spent.
-    pub fn spin_until_received(&mut self, max: Duration) -> Result<bool> {
-        let t0 = std::time::Instant::now();
-        loop {
-            if self.core.borrow_mut().drain()? > 0 {
-                return Ok(true);
-            }
-            if t0.elapsed() >= max {
-                return Ok(false);
-            }
-            std::hint::spin_loop();
-        }
-    }
-
     pub(crate) fn wake_handle(&self) -> Option<WakeHandle> {
         let l = self.core.borrow().sub.listener()?;
         Some((self.core.clone() as Rc<dyn Drain>, l))

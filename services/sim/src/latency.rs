@@ -1,6 +1,10 @@
 //! Sensor-to-torque latency (real time only): the wall-clock time at which each `robot/state` was
 //! published is kept by sequence number; `robot/ball_torque` names the state it was computed from,
-//! so its receive time minus that state's publish time is the latency. p50/p99 over the last
+//! so its publication time (its header's `wall_ns`) minus that state's is the latency: the time
+//! until the torque is in shared memory, where a motor driver's servo loop would see it. The sim
+//! itself reads it at its next tick (one tick of actuation delay) and need not be awake when it
+//! arrives: it used to poll for it after each state to time its arrival, which cost it
+//! (sensor-to-torque latency x 500 Hz) of a core, 1-3 % on this VM, for the same figure. p50/p99 over the last
 //! `sim.latency_window` samples go on `health/sim`; the log has them every 10 s, with the whole
 //! run's p50/p99/p99.9/max from a histogram (again when the sim stops).
 
@@ -10,7 +14,7 @@ use std::collections::VecDeque;
 
 /// The sim's latency bookkeeping.
 pub struct SensorToTorque {
-    /// State published -> torque received.
+    /// State published -> torque published.
     total: LatencyStats,
     /// The first leg: state published -> the balancer received it.
     to_balancer: LatencyStats,
@@ -33,10 +37,10 @@ impl SensorToTorque {
         self.published.set(seq, wall_ns);
     }
 
-    /// A torque arrived at `recv_wall_ns`.
-    pub fn torque_received(&mut self, t: &BallTorque, recv_wall_ns: u64) {
+    /// A torque was read (whenever): its publication time is in its header.
+    pub fn torque_received(&mut self, t: &BallTorque) {
         if let Some(pub_wall) = self.published.get(t.state_seq) {
-            self.total.push(recv_wall_ns.saturating_sub(pub_wall));
+            self.total.push(t.header.wall_ns.saturating_sub(pub_wall));
             self.to_balancer
                 .push(t.state_recv_wall_ns.saturating_sub(pub_wall));
         }

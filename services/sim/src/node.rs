@@ -22,8 +22,8 @@
 //! lockstep pipeline has one base tick of actuation delay, like the real-time one (where the
 //! torque arrives some tens of microseconds after the state and waits for the next tick).
 //!
-//! Sensor-to-torque latency (real time only, [`crate::latency`]): `robot/ball_torque` is drained
-//! the moment it arrives (a watched input), so its receive time is accurate.
+//! Sensor-to-torque latency (real time only, [`crate::latency`]): from the state's publication to
+//! the torque's, read from the torque's header at the next tick.
 //!
 //! A tick is four named steps: [`SimNode::inputs`], [`SimNode::integrate`], the publishing of
 //! each output topic due at this tick, and the latency report. Its settings (the truth files
@@ -159,7 +159,6 @@ pub struct SimNode {
     torque_in: Input<BallTorque>,
     arm_cmd_in: Input<ArmCommand>,
     dist_in: Input<BodyDisturbance>,
-    torque_poll: Duration,
     realtime: bool,
     latency: SensorToTorque,
     rate_hz: f64,
@@ -277,9 +276,9 @@ impl SimNode {
     fn inputs(&mut self, tick: &Tick) -> runtime::Result<(PlantInputs, [f64; 3])> {
         let t0 = *self.t0_ns.get_or_insert(tick.stamp_ns);
         let mut inputs = PlantInputs::default();
-        for (t, recv_wall) in self.torque_in.take_all(tick)? {
+        for (t, _) in self.torque_in.take_all(tick)? {
             if self.realtime {
-                self.latency.torque_received(&t, recv_wall);
+                self.latency.torque_received(&t);
             }
             inputs.torque = Some(self.torque_command(&t, t0));
         }
@@ -482,7 +481,7 @@ impl SimNode {
         Ok(())
     }
 
-    /// `robot/state`: the IMU and the ball encoders; then (real time) poll for the torque.
+    /// `robot/state`: the IMU and the ball encoders.
     fn publish_robot_state(&mut self, tick: &Tick) -> runtime::Result<()> {
         let m = self.plant.measure_ballbot();
         let msg = BallbotState {
@@ -498,9 +497,6 @@ impl SimNode {
         self.out.state.publish(tick, msg)?;
         self.latency
             .state_published(self.out.state.last_seq(), wall);
-        if self.realtime && self.torque_poll > Duration::ZERO {
-            self.torque_in.spin_until_received(self.torque_poll)?;
-        }
         Ok(())
     }
 }
@@ -607,7 +603,7 @@ impl nodekit::Node for SimNode {
         };
         // The watchdog judges the torque's age itself (hold, then zero), so the input never drops
         // it.
-        let torque_in = ctx.trigger_input(&BALL_TORQUE, Duration::MAX)?;
+        let torque_in = ctx.input(&BALL_TORQUE, Duration::MAX)?;
         let arm_cmd_in = ctx.input(
             &ARM_COMMAND,
             Duration::from_secs_f64(s.arm_command_max_age_s),
@@ -638,7 +634,6 @@ impl nodekit::Node for SimNode {
         let fingerprint = crate::resume::fingerprint(&(&cfg, &s));
         let mut node = Self {
             latency: SensorToTorque::new(s.latency_window, ctx.latency_report()),
-            torque_poll: Duration::from_secs_f64(s.torque_poll_us * 1e-6),
             realtime,
             rate_hz: run.rate_hz,
             every_state: run.every_state,
@@ -671,7 +666,7 @@ impl nodekit::Node for SimNode {
     }
 
     fn loop_spec(&self) -> runtime::Result<LoopSpec> {
-        LoopSpec::periodic(self.rate_hz).watch(&self.torque_in)
+        Ok(LoopSpec::periodic(self.rate_hz))
     }
 
     fn step(&mut self, tick: &Tick) -> runtime::Result<()> {

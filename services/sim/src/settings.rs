@@ -45,10 +45,6 @@ pub struct SimSection {
     pub disturbance_max_age_s: f64,
     /// Sensor-to-torque latency samples behind the reported p50/p99.
     pub latency_window: usize,
-    /// Real time: after publishing `robot/state`, poll for the balancer's torque this long [us]
-    /// instead of waiting for its event (0: wait). Like a motor driver's servo loop, it sees the
-    /// torque within a microsecond of its publication.
-    pub torque_poll_us: f64,
     /// Where the robot and the chair start.
     pub initial: InitialPose,
 }
@@ -64,7 +60,6 @@ impl Default for SimSection {
             arm_force_limit_n: PlantConfig::default().arm_force_limit_n,
             arm_command_max_age_s: 0.05,
             disturbance_max_age_s: 0.02,
-            torque_poll_us: 300.0,
             latency_window: 4096,
             initial: InitialPose::default(),
         }
@@ -228,7 +223,6 @@ fn sim_section(r: Option<&ConfigFile>) -> Result<SimSection, ConfigError> {
             0.0,
             10.0,
         ),
-        ("torque_poll_us", sim.torque_poll_us, 0.0, 900.0),
     ] {
         check_range(r, "sim", k, v, lo, hi)?;
     }
