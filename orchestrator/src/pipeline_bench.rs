@@ -679,26 +679,19 @@ fn host_baseline(stop: &std::sync::atomic::AtomicBool) -> HostBaseline {
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
     let cpu0 = thread_cpu_ns();
     let start = Instant::now();
-    let mut late_ns = Vec::with_capacity(64 * 1024);
+    let mut late_us = Vec::with_capacity(64 * 1024);
     let mut next = start + PERIOD;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         if next > now {
             std::thread::sleep(next - now);
         }
-        late_ns.push(Instant::now().saturating_duration_since(next).as_nanos() as u64);
+        late_us.push(Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6);
         next += PERIOD;
     }
     let wall = start.elapsed().as_secs_f64();
     let cpu_ns = (thread_cpu_ns() - cpu0).max(0) as f64;
-    let n = late_ns.len();
-    late_ns.sort_unstable();
-    let pct = |q: f64| -> f64 {
-        if n == 0 {
-            return f64::NAN;
-        }
-        late_ns[((n - 1) as f64 * q).round() as usize] as f64 * 1e-3
-    };
+    let n = late_us.len();
     HostBaseline {
         wakeups: n as u64,
         cpu_us_per_wakeup: if n > 0 {
@@ -711,8 +704,8 @@ fn host_baseline(stop: &std::sync::atomic::AtomicBool) -> HostBaseline {
         } else {
             f64::NAN
         },
-        late_p50_us: pct(0.5),
-        late_p99_us: pct(0.99),
+        late_p50_us: stats::quantile(&late_us, 0.5),
+        late_p99_us: stats::quantile(&late_us, 0.99),
     }
 }
 

@@ -3,9 +3,8 @@
 //! so its publication time (its header's `wall_ns`) minus that state's is the latency: the time
 //! until the torque is in shared memory, where a motor driver's servo loop would see it. The sim
 //! itself reads it at its next tick (one tick of actuation delay) and need not be awake when it
-//! arrives: it used to poll for it after each state to time its arrival, which cost it
-//! (sensor-to-torque latency x 500 Hz) of a core, 1-3 % on this VM, for the same figure. p50/p99 over the last
-//! `sim.latency_window` samples go on `health/sim`; the log has them every 10 s, with the whole
+//! arrives: it used to poll for it after each state only to time its arrival (about 1 % of a core
+//! in `pipeline-bench`). p50/p99 over the last `sim.latency_window` samples go on `health/sim`; the log has them every 10 s, with the whole
 //! run's p50/p99/p99.9/max from a histogram (again when the sim stops).
 
 use runtime::health::LatencyReport;
@@ -38,7 +37,7 @@ impl SensorToTorque {
     }
 
     /// A torque was read (whenever): its publication time is in its header.
-    pub fn torque_received(&mut self, t: &BallTorque) {
+    pub fn torque_read(&mut self, t: &BallTorque) {
         if let Some(pub_wall) = self.published.get(t.state_seq) {
             self.total.push(t.header.wall_ns.saturating_sub(pub_wall));
             self.to_balancer

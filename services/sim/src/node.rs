@@ -278,7 +278,7 @@ impl SimNode {
         let mut inputs = PlantInputs::default();
         for (t, _) in self.torque_in.take_all(tick)? {
             if self.realtime {
-                self.latency.torque_received(&t);
+                self.latency.torque_read(&t);
             }
             inputs.torque = Some(self.torque_command(&t, t0));
         }
