@@ -135,7 +135,8 @@ fn naive_law(
     let kd = Matrix3::from_diagonal(&Vector3::from(cfg.stiffness_n_per_m));
     let sk = kd.map(f64::sqrt);
     let sl = sqrtm(&lambda_v);
-    let d = (sl * sk + sk * sl) * cfg.damping_ratio;
+    let sz = Matrix3::from_diagonal(&Vector3::from(cfg.damping_ratio).map(f64::sqrt));
+    let d = sz * (sl * sk + sk * sl) * sz;
     let f_imp = -kd * e - d * ed;
     let w = xd.fixed_rows::<3>(3).into_owned();
     let mut acc = nalgebra::Vector6::zeros();
@@ -205,8 +206,8 @@ fn main() {
 impl<'a> Rig<'a> {
     fn at_handles(models: [&'a ArmModel; 2]) -> Self {
         let targets = [
-            Vector3::new(0.30, 0.25, 0.95),
-            Vector3::new(0.30, -0.25, 0.95),
+            Vector3::new(0.30, 0.25, 0.845),
+            Vector3::new(0.30, -0.25, 0.845),
         ];
         let mut laws = Vec::new();
         let mut states = Vec::new();

@@ -69,8 +69,9 @@ use std::fmt;
 pub struct ImpedanceLawConfig {
     /// K per axis (config/robot.toml [arm.impedance]: Kx = Ky 300-500, Kz about 1000 N/m).
     pub stiffness_n_per_m: [f64; 3],
-    /// zeta of the closed loop.
-    pub damping_ratio: f64,
+    /// zeta of the closed loop per axis of the impedance frame (the project's: the lateral axis
+    /// damped harder than the others, config/robot.toml `lateral_damping_ratio`).
+    pub damping_ratio: [f64; 3],
     /// M_d per axis; None: M_d = Lambda (Eq. 4 as printed).
     pub desired_inertia_kg: Option<[f64; 3]>,
     /// Saturation of the spring-damper force per axis.
@@ -104,7 +105,7 @@ impl Default for ImpedanceLawConfig {
     fn default() -> Self {
         Self {
             stiffness_n_per_m: [400.0, 400.0, 1000.0],
-            damping_ratio: 0.8,
+            damping_ratio: [0.8; 3],
             desired_inertia_kg: None,
             force_limit_n: [60.0, 60.0, 80.0],
             rotational_stiffness_per_s2: 0.0,
@@ -270,8 +271,10 @@ impl ImpedanceLaw {
                 }
             }
         }
+        for v in config.damping_ratio {
+            check_nonneg("damping_ratio", v)?;
+        }
         for (field, v) in [
-            ("damping_ratio", config.damping_ratio),
             (
                 "rotational_stiffness_per_s2",
                 config.rotational_stiffness_per_s2,
@@ -441,13 +444,15 @@ impl ImpedanceLaw {
                     cfg.damping_inertia_floor_kg,
                 );
                 let sk = Matrix3::from_diagonal(&kdiag.map(f64::sqrt));
-                let d = (sl * sk + sk * sl) * cfg.damping_ratio;
+                // sqrt(zeta) on both sides: symmetric, and 2 zeta_i sqrt(k_i lambda_i) on a
+                // diagonal design inertia.
+                let sz = Matrix3::from_diagonal(&Vector3::from(cfg.damping_ratio).map(f64::sqrt));
+                let d = sz * (sl * sk + sk * sl) * sz;
                 -kdiag.component_mul(&e) - d * ed
             }
             Some(md) => {
-                let d = kdiag
-                    .component_mul(&Vector3::from(md))
-                    .map(|km| 2.0 * cfg.damping_ratio * km.sqrt());
+                let d =
+                    Vector3::from_fn(|i, _| 2.0 * cfg.damping_ratio[i] * (kdiag[i] * md[i]).sqrt());
                 -kdiag.component_mul(&e) - d.component_mul(&ed)
             }
         };

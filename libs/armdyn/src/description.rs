@@ -518,6 +518,32 @@ pub struct ArmPair {
     pub right: ArmModel,
 }
 
+impl ArmPair {
+    /// Height of the shoulders above the ball centre, the mean of both arms' first joints.
+    pub fn shoulder_height_m(&self) -> f64 {
+        0.5 * (self.left.shoulder_m().z + self.right.shoulder_m().z)
+    }
+
+    /// Checks that the arms sit where the robot description puts its shoulder centre (its
+    /// `shoulder_height_m`, the origin of {B}): a mismatch would put every hand target, wrench
+    /// and moment that crosses {A} <-> {B} off by the difference.
+    pub fn check_shoulder_height(&self, robot_shoulder_height_m: f64) -> Result<(), String> {
+        let arms = self.shoulder_height_m();
+        if (arms - robot_shoulder_height_m).abs() > SHOULDER_HEIGHT_TOLERANCE_M {
+            return Err(format!(
+                "the arm description puts the shoulders {arms:.4} m above the ball centre, the \
+                 robot description's shoulder_height_m is {robot_shoulder_height_m:.4} m (more \
+                 than {SHOULDER_HEIGHT_TOLERANCE_M} m apart: change one, or the mount's \
+                 base_link_above_ball_centre_m)"
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How far the arm file's shoulders may sit from the robot file's shoulder height.
+pub const SHOULDER_HEIGHT_TOLERANCE_M: f64 = 0.005;
+
 impl ArmsFile {
     /// Reads and checks a description file.
     pub fn load(path: &Path) -> Result<Self, DescriptionError> {

@@ -86,9 +86,9 @@ mod tests {
 
     #[test]
     fn frames_round_trip_and_upright_is_a_shift() {
-        let up = Frames::new(&BodyPose::default(), 1.329, 9.81);
+        let up = Frames::new(&BodyPose::default(), 1.224, 9.81);
         let p = up.pos_to_a(&[0.3, -0.2, -0.5]);
-        assert!((p - Vector3::new(0.3, -0.2, 0.829)).norm() < 1e-12);
+        assert!((p - Vector3::new(0.3, -0.2, 0.724)).norm() < 1e-12);
         assert!((up.base.gravity_mps2 - Vector3::new(0.0, 0.0, -9.81)).norm() < 1e-12);
         let pose = BodyPose {
             lean_rad: [0.05, -0.03],
@@ -96,7 +96,7 @@ mod tests {
             yaw_rad: 0.7,
             yaw_rate_radps: 0.2,
         };
-        let f = Frames::new(&pose, 1.329, 9.81);
+        let f = Frames::new(&pose, 1.224, 9.81);
         let b = [0.25, 0.2, -0.5];
         let back = f.pos_to_b(&f.pos_to_a(&b));
         for k in 0..3 {
@@ -109,7 +109,7 @@ mod tests {
                 lean_rad: [0.05, 0.0],
                 ..Default::default()
             },
-            1.329,
+            1.224,
             9.81,
         );
         assert!((fwd.base.gravity_mps2.x - 9.81 * 0.05f64.sin()).abs() < 1e-9);

@@ -258,6 +258,11 @@ impl ArmModel {
         &self.mounted
     }
 
+    /// The shoulder: the first joint's origin in {A} (it does not move with the joints).
+    pub fn shoulder_m(&self) -> Vector3<f64> {
+        self.bodies[0].origin_pos_m
+    }
+
     /// Mass of the moving bodies plus the mounted links.
     pub fn total_mass_kg(&self) -> f64 {
         self.mounted.mass_kg + self.bodies.iter().map(|b| b.inertia.mass_kg).sum::<f64>()

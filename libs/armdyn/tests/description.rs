@@ -68,16 +68,17 @@ fn the_shipped_description_carries_the_urdf_figures() {
         ["JRA1", "JRA2", "JRA3", "JRA4", "JRA5", "JRA6", "JRA7"]
     );
     assert_eq!(a.left.joint_names()[0], "JLA1");
-    // The shoulder (joint 1 on RArm0's origin) 1.329 m up and 0.123 m to each side.
+    // The shoulder (joint 1 on RArm0's origin) 1.329 m above base_link (the floor), so 1.224 m
+    // above the ball centre, and 0.123 m to each side.
     let q = a.right.mid_range();
     let r = a.right.kinematics(&q).pos_m[0];
     let l = a.left.kinematics(&q).pos_m[0];
     assert!(
-        (r - Vector3::new(-0.00635, -0.12314, 1.32915)).norm() < 1e-12,
+        (r - Vector3::new(-0.00635, -0.12314, 1.32915 - 0.105)).norm() < 1e-12,
         "{r}"
     );
     assert!(
-        (l - Vector3::new(-0.00635, 0.12314, 1.32915)).norm() < 1e-12,
+        (l - Vector3::new(-0.00635, 0.12314, 1.32915 - 0.105)).norm() < 1e-12,
         "{l}"
     );
 }
@@ -85,8 +86,8 @@ fn the_shipped_description_carries_the_urdf_figures() {
 #[test]
 fn the_mount_height_moves_the_whole_arm() {
     let src = shipped_src().replace(
-        "base_link_above_ball_centre_m = 0.0",
         "base_link_above_ball_centre_m = -0.105",
+        "base_link_above_ball_centre_m = -0.210",
     );
     let low = parse(&src).unwrap().arms().unwrap();
     let a = arms();
@@ -219,7 +220,7 @@ fn errors_name_file_line_and_key() {
     let e = parse(&format!("{src}\n[lefty]\nx = 1\n")).unwrap_err();
     assert!(e.message.contains("unknown field `lefty`"), "{e}");
     let bad = src.replace(
-        "base_link_above_ball_centre_m = 0.0",
+        "base_link_above_ball_centre_m = -0.105",
         "base_link_above_ball_centre_m = nan",
     );
     let e = parse(&bad).unwrap_err();

@@ -24,7 +24,7 @@ const G: f64 = 9.81;
 
 /// Where the tests hold the right hand ({A}): forward, out and down from the shoulder.
 fn hand_target() -> Vector3<f64> {
-    Vector3::new(0.30, -0.25, 0.95)
+    Vector3::new(0.30, -0.25, 0.845)
 }
 
 fn start_pose(arm: &ArmModel) -> JointVector {
@@ -130,7 +130,7 @@ fn law_with(
 ) -> ImpedanceLaw {
     let cfg = ImpedanceLawConfig {
         stiffness_n_per_m: k,
-        damping_ratio: zeta,
+        damping_ratio: [zeta; 3],
         desired_inertia_kg,
         posture_rad: Some(posture.into()),
         ..ImpedanceLawConfig::default()
@@ -454,7 +454,7 @@ fn joint_limits_hold_against_a_target_beyond_them() {
     let (k, zeta) = configured_impedance();
     let q0 = start_pose(truth);
     // A target across the body: the arm would have to adduct past JRA2's lower limit (0 rad).
-    let target = Vector3::new(0.30, 0.05, 0.95);
+    let target = Vector3::new(0.30, 0.05, 0.845);
     let worst = |law: &ImpedanceLaw| {
         let r = run(truth, law, None, q0, target, 4.0, |_| Vector3::zeros());
         let mut worst = 0.0f64;
@@ -545,7 +545,7 @@ fn bad_inputs_and_configs_are_refused_by_name() {
     inp.target_pos_m.y = f64::INFINITY;
     assert!(law.torque(&inp).unwrap_err().to_string().contains("target"));
     let cfg = ImpedanceLawConfig {
-        damping_ratio: -0.1,
+        damping_ratio: [0.8, -0.1, 0.8],
         ..ImpedanceLawConfig::default()
     };
     assert!(
@@ -580,7 +580,7 @@ fn the_damping_floor_raises_only_the_light_directions() {
     let law = |floor_kg: f64| {
         let cfg = ImpedanceLawConfig {
             stiffness_n_per_m: [k; 3],
-            damping_ratio: zeta,
+            damping_ratio: [zeta; 3],
             damping_inertia_floor_kg: floor_kg,
             ..ImpedanceLawConfig::default()
         };
@@ -629,4 +629,45 @@ fn the_damping_floor_raises_only_the_light_directions() {
         light >= 1 && heavy >= 1,
         "the pose has light {light} and heavy {heavy} directions"
     );
+}
+
+/// A per-axis damping ratio scales only its own axis's damping: D = Z^1/2 D_0 Z^1/2, so for a
+/// velocity error along y the y force scales by zeta_y / zeta_0 and the coupling into x by the
+/// square root of it (the design inertia is not diagonal in the impedance frame); with M_d given,
+/// each axis is 2 zeta_i sqrt(k_i m_i) exactly.
+#[test]
+fn a_lateral_damping_ratio_scales_the_lateral_damping_only() {
+    let a = arms();
+    let q0 = start_pose(&a.right);
+    let x = a.right.kinematics(&q0).tool_pos_m;
+    let mut inp = ImpedanceInput::hold(q0, JointVector::zeros(), x, 9.81);
+    inp.target_vel_mps = Vector3::new(0.0, 0.1, 0.0); // the hand lags its target along y
+    let force = |zeta: [f64; 3], md: Option<[f64; 3]>| {
+        let cfg = ImpedanceLawConfig {
+            damping_ratio: zeta,
+            desired_inertia_kg: md,
+            posture_rad: Some(q0.into()),
+            damping_inertia_floor_kg: 4.0,
+            ..ImpedanceLawConfig::default()
+        };
+        let law = ImpedanceLaw::new(a.right.clone(), cfg).unwrap();
+        law.torque(&inp).unwrap().impedance_force_n
+    };
+    let (uniform, lateral) = (force([0.8; 3], None), force([0.8, 1.2, 0.8], None));
+    assert!(uniform.y > 1.0, "{uniform}");
+    assert!(
+        (lateral.y / uniform.y - 1.5).abs() < 1e-9,
+        "{lateral} vs {uniform}"
+    );
+    assert!(
+        (lateral.x - uniform.x * 1.5f64.sqrt()).abs() < 1e-9,
+        "{lateral} vs {uniform}"
+    );
+    assert!((lateral.z - uniform.z * 1.5f64.sqrt()).abs() < 1e-9);
+    let f = force([0.8, 1.2, 0.8], Some([4.0; 3]));
+    assert!(
+        (f.y - 2.0 * 1.2 * (400.0f64 * 4.0).sqrt() * 0.1).abs() < 1e-9,
+        "{f}"
+    );
+    assert!(f.x.abs() < 1e-12 && f.z.abs() < 1e-12, "{f}");
 }

@@ -121,7 +121,7 @@ fn inverse_kinematics_reaches_a_pushing_hand_position() {
     let a = arms();
     let q0 = a.right.mid_range();
     // About where the hands hold the handles with the body close to the chair.
-    let target = Vector3::new(0.30, -0.25, 0.95);
+    let target = Vector3::new(0.30, -0.25, 0.845);
     let (q, err) = a.right.inverse_kinematics_position(&target, &q0, 200);
     assert!(err < 1e-6, "IK left {err} m");
     assert!(a.right.check_limits(&q).is_ok());

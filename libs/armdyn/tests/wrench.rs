@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Vector3};
 const G: f64 = 9.81;
 
 fn hand_target() -> Vector3<f64> {
-    Vector3::new(0.30, -0.25, 0.95)
+    Vector3::new(0.30, -0.25, 0.845)
 }
 
 /// The motor torque that holds `truth` still at q against gravity and `f_ext` ON the hand.
@@ -189,7 +189,7 @@ fn a_force_step_is_tracked_in_closed_loop() {
         nominal.clone(),
         ImpedanceLawConfig {
             stiffness_n_per_m: k,
-            damping_ratio: zeta,
+            damping_ratio: [zeta; 3],
             posture_rad: Some(q0.into()),
             ..ImpedanceLawConfig::default()
         },

@@ -49,7 +49,7 @@ impl Default for NominalRobot {
             body_mass_without_arms_kg: 64.86,
             arm_mass_kg: 12.9,
             body_com_height_m: 0.80,
-            shoulder_height_m: 1.329,
+            shoulder_height_m: 1.224,
             shoulder_lateral_m: 0.123,
             arm_com_fraction: 0.5,
             arm_nominal_com_below_shoulder_m: 0.30,

@@ -52,7 +52,7 @@ impl Default for SceneGeometry {
         // Nominal values of config/robot.toml [robot] and config/chair.toml [geometry].
         Self {
             ball_radius_m: 0.1058,
-            shoulder_height_m: 1.329,
+            shoulder_height_m: 1.224,
             shoulder_lateral_m: 0.123,
             footprint: FootprintConfig::default(),
             seat_height_m: 0.5,

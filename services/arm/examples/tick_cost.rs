@@ -61,7 +61,7 @@ fn main() {
             vel_body_mps: Some([[0.1, 0.0, 0.0]; 2]),
         };
         let t0 = Instant::now();
-        let frames = Frames::new(&pose, 1.329, 9.81);
+        let frames = Frames::new(&pose, 1.224, 9.81);
         let out = joint.step(&qk, &qd, &frames, &target).unwrap();
         black_box(out);
         t_joint.push(t0.elapsed().as_secs_f64() * 1e6);

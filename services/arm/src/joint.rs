@@ -50,7 +50,11 @@ pub struct JointOutput {
 pub fn law_config(imp: &ImpedanceConfig, orientation_stiffness_per_s2: f64) -> ImpedanceLawConfig {
     ImpedanceLawConfig {
         stiffness_n_per_m: imp.stiffness_n_per_m,
-        damping_ratio: imp.damping_ratio,
+        damping_ratio: [
+            imp.damping_ratio,
+            imp.lateral_damping_ratio.unwrap_or(imp.damping_ratio),
+            imp.damping_ratio,
+        ],
         force_limit_n: imp.force_limit_n,
         damping_inertia_floor_kg: imp
             .effective_mass_kg

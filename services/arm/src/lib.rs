@@ -80,11 +80,11 @@ pub struct ImpedanceConfig {
     pub stiffness_n_per_m: [f64; 3],
     /// Damping ratio zeta (0.7-1).
     pub damping_ratio: f64,
-    /// Damping ratio of the lateral (y) axis of the task-space law, if not `damping_ratio`. The
-    /// robot (about 93 kg) hangs on the two arms' lateral springs, a 2.9 rad/s mode that zeta
-    /// designed on the hand's 4 kg damps at only about 0.2: a heavy chair's yaw-rate step rang
-    /// through it (40 tuning plants: overshoot_w p90 23 %, worst 42 %). The joint law designs
-    /// its damping on the arm's own inertia and keeps `damping_ratio`.
+    /// Damping ratio of the lateral (y) axis, if not `damping_ratio`. The robot (about 93 kg)
+    /// hangs on the two arms' lateral springs, a 2.9 rad/s mode that zeta designed on the hand's
+    /// 4 kg damps at only about 0.2: a heavy chair's yaw-rate step rang through it (40 tuning
+    /// plants: overshoot_w p90 23 %, worst 42 %). Both laws use it: the joint law on its design
+    /// inertia (Lambda_v raised to `effective_mass_kg`), in the {B}-aligned impedance frame.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lateral_damping_ratio: Option<f64>,
     /// Effective task-space mass Lambda = M_d per axis (*estimate*).

@@ -352,7 +352,7 @@ pub fn steering_angle_rad(
 pub struct TargetConfig {
     /// D: shoulder centre to rear-axle centre along x_B (estimate 0.5 m).
     pub shoulder_to_axle_m: f64,
-    /// h_sh: shoulder height above the floor (1.329 m above the ball centre + r 0.1058 m = 1.435 m);
+    /// h_sh: shoulder height above the floor (1.224 m above the ball centre + r 0.1058 m = 1.3298 m);
     /// from the nominal robot description, not a key of `[pusher.targets]`.
     #[serde(skip)]
     pub shoulder_height_m: f64,
@@ -362,7 +362,7 @@ impl Default for TargetConfig {
     fn default() -> Self {
         Self {
             shoulder_to_axle_m: 0.5,
-            shoulder_height_m: 1.435,
+            shoulder_height_m: 1.3298,
         }
     }
 }
@@ -1933,7 +1933,7 @@ mod tests {
         assert_eq!(t.left_m[1], -t.right_m[1]);
         assert!((t.left_m[0] - (0.5 - 0.15)).abs() < 1e-12);
         assert!((t.left_m[1] - 0.225).abs() < 1e-12);
-        assert!((t.left_m[2] - (0.92 - 1.435)).abs() < 1e-12);
+        assert!((t.left_m[2] - (0.92 - 1.3298)).abs() < 1e-12);
         // beta > 0: body yawed left of the chair, so in {B} the handles appear rotated by -beta about O.
         let beta = 0.3;
         let t = hand_targets(&cfg.targets, &cfg.geometry, beta);

@@ -134,10 +134,13 @@ impl ArmPlantConfig {
         Ok(())
     }
 
-    /// The truth arms `[left, right]`: the file's, with the mass and friction scales.
-    pub fn truth_models(&self) -> Result<[ArmModel; 2], SimError> {
+    /// The truth arms `[left, right]`: the file's, with the mass and friction scales; their
+    /// shoulders must be where the robot's truth file puts them (`shoulder_height_m`).
+    pub fn truth_models(&self, shoulder_height_m: f64) -> Result<[ArmModel; 2], SimError> {
         let path = self.description_path();
         let pair: ArmPair = armdyn::load_arms(&path).map_err(|e| SimError::Arms(e.to_string()))?;
+        pair.check_shoulder_height(shoulder_height_m)
+            .map_err(|e| SimError::Arms(format!("{}: {e}", path.display())))?;
         Ok([pair.left, pair.right].map(|mut m| {
             m.scale_mass(self.link_mass_scale);
             m.friction.viscous_nms_per_rad *= self.friction_scale;
@@ -221,9 +224,13 @@ fn arr(v: &JointVector) -> [f64; DOF] {
 }
 
 impl Arms {
-    pub fn new(config: ArmPlantConfig, seed: u64) -> Result<Self, SimError> {
+    pub fn new(
+        config: ArmPlantConfig,
+        shoulder_height_m: f64,
+        seed: u64,
+    ) -> Result<Self, SimError> {
         config.validate()?;
-        let models = config.truth_models()?;
+        let models = config.truth_models(shoulder_height_m)?;
         // Its own stream: the arms' sensors do not shift the other sensors' draws.
         let mut rng = Rng::new(seed ^ 0xA125_0000_0000_0007);
         let mut bias = [JointVector::zeros(); 2];
@@ -281,7 +288,7 @@ impl Arms {
             // down from the shoulder), walked to the handle: IK from the middle straight to a low
             // handle ends on a joint limit.
             let side = if i == 0 { 1.0 } else { -1.0 };
-            let from = Vector3::new(0.30, 0.25 * side, 0.95);
+            let from = Vector3::new(0.30, 0.25 * side, 0.845);
             let (mut q, _) = m.inverse_kinematics_position(&from, &m.mid_range(), 300);
             let mut err = f64::INFINITY;
             for s in 1..=20 {

@@ -61,7 +61,7 @@ impl Default for BallbotParams {
             arm_mass_kg: 12.9,
             body_com_height_m: 0.80,
             body_inertia_kgm2: 14.0,
-            shoulder_height_m: 1.329,
+            shoulder_height_m: 1.224,
             shoulder_lateral_m: 0.123,
             arm_com_fraction: 0.5,
             arm_nominal_com_below_shoulder_m: 0.30,

@@ -251,7 +251,11 @@ impl Plant {
         let sensors = Sensors::new(config.noise.clone());
         let arms = match config.arms.model {
             ArmModelKind::ForceSource => None,
-            ArmModelKind::Multibody => Some(Arms::new(config.arms.clone(), config.noise.seed)?),
+            ArmModelKind::Multibody => Some(Arms::new(
+                config.arms.clone(),
+                config.robot.shoulder_height_m,
+                config.noise.seed,
+            )?),
         };
         let mut plant = Self {
             arms,

@@ -167,10 +167,15 @@ fn run_right_arm_with(
         torque_bias_std_nm: 0.0,
         ..Default::default()
     };
-    let mut arms = Arms::new(cfg, 1).unwrap();
+    let mut arms = Arms::new(
+        cfg,
+        sim::params::BallbotParams::default().shoulder_height_m,
+        1,
+    )
+    .unwrap();
     let start = [
-        Vector3::new(0.30, 0.25, 0.95),
-        Vector3::new(0.30, -0.25, 0.95),
+        Vector3::new(0.30, 0.25, 0.845),
+        Vector3::new(0.30, -0.25, 0.845),
     ];
     arms.place_on(&start).unwrap();
     let law_cfg = ImpedanceLawConfig::default();
@@ -327,7 +332,7 @@ fn dominant_mode_zeta(exact: bool) -> (f64, f64, f64, f64) {
 
 #[test]
 fn impedance_on_the_plant_arm_has_the_configured_damping_ratio() {
-    let zeta = ImpedanceLawConfig::default().damping_ratio;
+    let zeta = ImpedanceLawConfig::default().damping_ratio[0]; // the same on every axis
     // The law on the plant arm's own model (its friction compensated at 500 Hz): the dominant
     // mode as configured.
     let (z, w, wd, rms) = dominant_mode_zeta(true);

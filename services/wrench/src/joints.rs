@@ -88,20 +88,20 @@ mod tests {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/arms.toml");
         let pair = armdyn::load_arms(&path).unwrap();
         let models = [pair.left.clone(), pair.right.clone()];
-        let jw = JointWrench::new(models.clone(), 1.329, 9.81).unwrap();
+        let jw = JointWrench::new(models.clone(), 1.224, 9.81).unwrap();
         let pose = BodyPose {
             lean_rad: [0.04, -0.01],
             yaw_rad: 0.3,
             ..Default::default()
         };
-        let frames = Frames::new(&pose, 1.329, 9.81);
+        let frames = Frames::new(&pose, 1.224, 9.81);
         let f_b = [[12.0, -3.0, 2.0], [8.0, 4.0, -1.0]];
         let mut q = [[0.0; DOF]; 2];
         let mut tau = [[0.0; DOF]; 2];
         for i in 0..2 {
             let side = if i == 0 { 1.0 } else { -1.0 };
             let (qi, err) = models[i].inverse_kinematics_position(
-                &Vector3::new(0.30, 0.25 * side, 0.95),
+                &Vector3::new(0.30, 0.25 * side, 0.845),
                 &models[i].mid_range(),
                 300,
             );
