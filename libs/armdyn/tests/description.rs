@@ -255,3 +255,14 @@ fn a_chain_with_the_wrong_number_of_joints_is_refused() {
     let e = parse(&bad).unwrap_err();
     assert!(e.message.contains("6 revolute joints"), "{e}");
 }
+
+#[test]
+fn the_shoulder_height_must_match_the_robot_file() {
+    let a = arms();
+    assert!((a.shoulder_height_m() - (1.32915 - 0.105)).abs() < 1e-12);
+    a.check_shoulder_height(1.224).unwrap();
+    // The robot file's old figure (1.329 m above the ball centre): refused, with both numbers.
+    let e = a.check_shoulder_height(1.329).unwrap_err();
+    assert!(e.contains("1.2242") && e.contains("1.3290"), "{e}");
+    assert!(e.contains("base_link_above_ball_centre_m"), "{e}");
+}
