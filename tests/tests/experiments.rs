@@ -219,7 +219,8 @@ fn the_multibody_arms_turn_the_loaded_chair_without_ringing() {
 }
 
 /// A drawn plant the robot cannot hold is that seed's failure, with the simulator's reason, and
-/// the other seeds still run: the multibody arms do not reach handles 0.80 m above the floor.
+/// the other seeds still run: the multibody arms do not reach handles 0.65 m above the floor (their
+/// reach ends at 0.72-0.80 m, `cargo run --release -p armdyn --example reach`).
 #[test]
 fn a_drawn_plant_out_of_the_arms_reach_fails_its_seed_not_the_experiment() {
     std::env::set_current_dir(workspace_root()).expect("cd to the workspace root");
@@ -230,7 +231,7 @@ fn a_drawn_plant_out_of_the_arms_reach_fails_its_seed_not_the_experiment() {
         "[experiment]\nname = \"unreachable\"\ndescription = \"handles out of reach\"\n\
          pipeline = \"config/pipelines/balance.toml\"\nduration_s = 1.0\nmetrics = \"balance_hold\"\n\
          seeds = 2\n\n[randomize]\n[randomize.draw]\n\
-         \"geometry.handle_height_m\" = { uniform = [0.78, 0.80] }\n",
+         \"geometry.handle_height_m\" = { uniform = [0.60, 0.65] }\n",
     )
     .unwrap();
     let out = scratch.0.join("out");

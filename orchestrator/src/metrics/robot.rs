@@ -412,14 +412,15 @@ mod tests {
 
     #[test]
     fn prediction_matches_hand_computation() {
-        // Empty chair on tile: F = 90.66 * 9.81 * L' * sin(3 deg) / 0.92 with L' about 0.814 m;
+        // Empty chair on tile: F = 90.66 * 9.81 * L' * sin(3 deg) / 0.92 with L' about 0.828 m (the
+        // arms reaching from shoulders 1.224 m above the ball centre to the handles);
         // friction 5.79 v + 1.158 tanh(v / 0.01) = F.
         let cfg = PlantConfig {
             chair: sim::TruthParams::empty_chair(),
             ..Default::default()
         };
         let (f, v) = predicted_chair_speed(&cfg, 3f64.to_radians());
-        assert!((f - 41.2).abs() < 0.3, "{f}");
+        assert!((f - 41.9).abs() < 0.3, "{f}");
         let c = &cfg.chair;
         let expected =
             (f - c.rolling_resistance_coeff * c.mass_kg * c.gravity_mps2) / c.viscous_nspm;
