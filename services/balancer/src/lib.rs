@@ -4,7 +4,11 @@
 //! - CoM lean estimate phi_CoM = phi + atan2(x_c, z_c), with (x_c, z_c) the lumped body+arms CoM computed
 //!   from the measured hand positions ("CoM compensation"; can be switched off).
 //! - Inner PID on the horizontal CoM offset error e = x_CoM - x_CoM_des = L_c (sin phi_CoM - sin phi_des):
-//!   tau = Kp e + Ki ∫e + Kd de/dt + K_ff sin(phi_des), derivative on the measurement (no kick on steps).
+//!   tau = Kp e + Ki ∫e + Kd de/dt + K_ff sin(phi_des), derivative on the measurement (no kick on steps)
+//!   plus, per body axis, `com_setpoint_rate_weight` c times the commanded lean's (low-passed) rate: a
+//!   2-DOF PID. With c = 0 the lean lags a moving command by about 0.3 s (poles -3.4 +- 2.7j, no zero),
+//!   which the pusher's velocity loop must then lead; the weight acts on the setpoint only, so the
+//!   loop's poles and its disturbance response are unchanged.
 //! - Desired lean phi_des: the commanded CoM lean when a fresh lean command is given (rate limited), or,
 //!   standing still, an outer PD on ball position/velocity around a latched hold point, limited to
 //!   `standing_lean_limit_rad`. When the command goes stale the desired lean returns smoothly (rate
@@ -128,6 +132,16 @@ pub struct BalancerConfig {
     pub com_ki_nm_per_ms: f64,
     /// Inner PID derivative gain (on the measured CoM offset rate).
     pub com_kd_nms_per_m: f64,
+    /// Weight c [forward, lateral] (body axes) of the desired lean's rate in the derivative term
+    /// (2-DOF PID): the derivative acts on c x setpoint rate - measured rate. 0 is derivative on
+    /// the measurement alone (no kick, but the lean lags a moving command: poles -3.4 +- 2.7j and
+    /// no zero); with c > 0 a commanded lean trajectory is followed sooner. Only a commanded lean's
+    /// rate enters (the standing PD's lean moves with the ball, and its loop was designed without
+    /// it).
+    pub com_setpoint_rate_weight: [f64; 2],
+    /// Time constant of the low-pass on that rate: the command arrives at the pusher's 100 Hz and
+    /// is rate limited here, so its raw rate comes in bursts.
+    pub com_setpoint_rate_filter_s: f64,
     /// Limit of the integral term's torque.
     pub com_integral_limit_nm: f64,
 
@@ -201,6 +215,8 @@ impl Default for BalancerConfig {
             com_kp_nm_per_m: 250.0,
             com_ki_nm_per_ms: 60.0,
             com_kd_nms_per_m: 45.0,
+            com_setpoint_rate_weight: [0.0, 0.0],
+            com_setpoint_rate_filter_s: 0.05,
             com_integral_limit_nm: 20.0,
             lean_feedforward_nm_per_rad: 86.0,
             ball_radius_m: 0.1058,
@@ -250,6 +266,15 @@ impl BalancerConfig {
                 });
             }
         }
+        for c in self.com_setpoint_rate_weight {
+            if !(0.0..=1.0).contains(&c) {
+                return Err(BalancerError::InvalidConfig {
+                    name: "com_setpoint_rate_weight",
+                    value: c,
+                    reason: "must be in [0, 1]",
+                });
+            }
+        }
         if self.command_lean_limit_rad > 20.0_f64.to_radians() {
             return Err(BalancerError::InvalidConfig {
                 name: "command_lean_limit_rad",
@@ -268,9 +293,13 @@ impl BalancerConfig {
     }
 
     /// The values that must be finite and >= 0, with their names.
-    fn non_negative_values(&self) -> [(&'static str, f64); 17] {
+    fn non_negative_values(&self) -> [(&'static str, f64); 18] {
         [
             ("com_kp_nm_per_m", self.com_kp_nm_per_m),
+            (
+                "com_setpoint_rate_filter_s",
+                self.com_setpoint_rate_filter_s,
+            ),
             ("com_ki_nm_per_ms", self.com_ki_nm_per_ms),
             ("com_kd_nms_per_m", self.com_kd_nms_per_m),
             ("com_integral_limit_nm", self.com_integral_limit_nm),
@@ -420,6 +449,9 @@ pub struct BalancerState {
     /// The start-up calibration has been done (or found the robot moving and skipped).
     #[serde(default)]
     pub com_bias_calibrated: bool,
+    /// Low-passed rate of a commanded desired lean (zero without a command).
+    #[serde(default)]
+    pub com_lean_des_rate_world_radps: [f64; 2],
 }
 
 /// Ball speed below which an offset from the hold point teaches the CoM lean bias, m/s. The
@@ -642,7 +674,7 @@ impl BalancerState {
         self.ball_vel_filtered_world_mps = m.ball_vel;
         self.com_lean_des_world_rad = [0.0; 2];
         self.upright_blend_world_rad = [0.0; 2];
-        self.integral_world_ms = [0.0; 2];
+        self.com_lean_des_rate_world_radps = [0.0; 2];
     }
 
     /// Ball velocity low-pass (exact discretisation of a first-order lag).
@@ -677,8 +709,11 @@ impl BalancerState {
                 self.upright_blend_world_rad = [0.0; 2];
                 let max_step = cfg.lean_command_rate_limit_radps * dt_s;
                 for (k, t) in target.iter().enumerate() {
+                    let previous = self.com_lean_des_world_rad[k];
                     self.com_lean_des_world_rad[k] =
-                        step_towards(self.com_lean_des_world_rad[k], t.clamp(-lim, lim), max_step);
+                        step_towards(previous, t.clamp(-lim, lim), max_step);
+                    let raw_rate = (self.com_lean_des_world_rad[k] - previous) / dt_s;
+                    self.filter_setpoint_rate(cfg, k, raw_rate, dt_s);
                 }
             }
             None => {
@@ -693,6 +728,7 @@ impl BalancerState {
                 }
                 let max_step = cfg.upright_return_rate_radps * dt_s;
                 for k in 0..2 {
+                    self.filter_setpoint_rate(cfg, k, 0.0, dt_s);
                     self.upright_blend_world_rad[k] =
                         step_towards(self.upright_blend_world_rad[k], 0.0, max_step);
                     self.com_lean_des_world_rad[k] =
@@ -700,6 +736,17 @@ impl BalancerState {
                 }
             }
         }
+    }
+
+    /// The desired lean's rate through its low-pass (exact first-order step).
+    fn filter_setpoint_rate(&mut self, cfg: &BalancerConfig, k: usize, raw: f64, dt_s: f64) {
+        let tau = cfg.com_setpoint_rate_filter_s;
+        let r = &mut self.com_lean_des_rate_world_radps[k];
+        *r = if tau > 0.0 {
+            *r + (raw - *r) * (1.0 - (-dt_s / tau).exp())
+        } else {
+            raw
+        };
     }
 
     /// CoM lean bias: learnt while standing at the hold point's PD (not while a command or the
@@ -761,10 +808,14 @@ impl BalancerState {
     ) -> ([f64; 2], bool) {
         let mut torque = [0.0; 2];
         let mut saturated = false;
+        let rate_body = rotate_z(-m.yaw_rad, self.com_lean_des_rate_world_radps);
+        let c = cfg.com_setpoint_rate_weight;
+        let setpoint_rate_world = rotate_z(m.yaw_rad, [c[0] * rate_body[0], c[1] * rate_body[1]]);
         for k in 0..2 {
             let des = self.com_lean_des_world_rad[k] + bias_world[k];
             let e = com.len_m[k] * (com.lean_rad[k].sin() - des.sin());
-            let e_rate = com.len_m[k] * com.lean_rad[k].cos() * m.lean_rate[k];
+            let e_rate = com.len_m[k]
+                * (com.lean_rad[k].cos() * m.lean_rate[k] - des.cos() * setpoint_rate_world[k]);
             // Drive friction acts on the motor angle; cancel the modelled part so that it does not act
             // as negative ball-velocity feedback (which destabilises the slow position mode).
             let motor_rate = m.ball_vel[k] / cfg.ball_radius_m - m.lean_rate[k];

@@ -552,6 +552,15 @@ fn bad_input_and_config_rejected_and_torque_limited() {
         })
         .is_err()
     );
+    for weight in [[1.5, 0.0], [0.0, -0.1], [f64::NAN, 0.0]] {
+        let err = Balancer::new(BalancerConfig {
+            com_setpoint_rate_weight: weight,
+            ..Default::default()
+        })
+        .err()
+        .unwrap_or_else(|| panic!("weight {weight:?} accepted"));
+        assert!(err.to_string().contains("com_setpoint_rate_weight"), "{err}");
+    }
     // A 35 deg lean error saturates at the limit.
     input.lean_x_rad = 35.0_f64.to_radians();
     input.lean_y_rad = -35.0_f64.to_radians();
@@ -625,4 +634,85 @@ fn com_bias_learning_and_start_calibration_hold_a_mismatched_robot() {
     assert!(off.1 > 0.05, "the mismatch must matter: {off:?}");
     assert!(on.0 < 0.03 && on.1 < 0.025, "learnt: {on:?}");
     assert!(on.2 < 0.3, "learnt: {on:?}");
+}
+
+/// RMS error (deg) of the CoM lean against a pusher-like lean trajectory in body x, sent at
+/// 100 Hz: up to 5 deg in 0.4 s, back to 1 deg by 0.8 s, held. `plane` 0 reads world x (yaw 0),
+/// 1 world y (yaw 90 deg: body x is world y).
+fn trajectory_error_deg(weight: [f64; 2], yaw: f64, body_axis: usize) -> f64 {
+    let cfg = BalancerConfig {
+        com_setpoint_rate_weight: weight,
+        ..BalancerConfig::default()
+    };
+    let mut bot = Ballbot::new(BallbotParams::default()).unwrap();
+    bot.state.yaw_rad = yaw;
+    let mut bal = Balancer::new(cfg).unwrap();
+    let mut sensors = Sensors::new(white_noise(3));
+    let lean_at = |t: f64| -> f64 {
+        let s = t - 1.0;
+        let deg = if s < 0.0 {
+            0.0
+        } else if s < 0.4 {
+            5.0 * s / 0.4
+        } else if s < 0.8 {
+            5.0 - 4.0 * (s - 0.4) / 0.4
+        } else {
+            1.0
+        };
+        deg.to_radians()
+    };
+    let sample = |t: f64| (t * 100.0).floor() / 100.0;
+    let tr = run(&mut bot, &mut bal, &mut sensors, 3.0, |t| {
+        let l = lean_at(sample(t));
+        BalancerCommand {
+            lean: Some(LeanCommand {
+                com_lean_x_rad: if body_axis == 0 { l } else { 0.0 },
+                com_lean_y_rad: if body_axis == 1 { l } else { 0.0 },
+            }),
+            yaw_setpoint_rad: Some(yaw),
+            ..Default::default()
+        }
+    });
+    // Body axis `body_axis` in world axes at this yaw.
+    let world = if (yaw == 0.0) == (body_axis == 0) {
+        &tr.com_lean_x
+    } else {
+        &tr.com_lean_y
+    };
+    let sign = if yaw != 0.0 && body_axis == 1 {
+        -1.0
+    } else {
+        1.0
+    };
+    let (mut sum, mut n) = (0.0, 0);
+    for (t, y) in tr.t.iter().zip(world) {
+        if (1.0..2.5).contains(t) {
+            sum += (sign * y - lean_at(*t)).powi(2);
+            n += 1;
+        }
+    }
+    (sum / n as f64).sqrt().to_degrees()
+}
+
+/// The desired lean's rate in the derivative term (2-DOF) follows a moving lean command sooner,
+/// per body axis. It enters through the setpoint only, so the loop's poles are those of
+/// `closed_loop_linearisation_is_stable`.
+#[test]
+fn a_setpoint_rate_weight_follows_a_lean_trajectory_sooner_on_its_axis() {
+    let off = trajectory_error_deg([0.0, 0.0], 0.0, 0);
+    let half = trajectory_error_deg([0.5, 0.0], 0.0, 0);
+    let full = trajectory_error_deg([1.0, 0.0], 0.0, 0);
+    println!("lean trajectory RMS error, forward: c 0 {off:.3} deg, 0.5 {half:.3}, 1 {full:.3}");
+    assert!(half < 0.8 * off, "c 0.5: {half} vs {off} deg");
+    assert!(full < half, "c 1: {full} vs {half} deg");
+    // At yaw 90 deg body x is world y: the weight follows the body axis, not the world plane.
+    let turned = trajectory_error_deg([0.5, 0.0], std::f64::consts::FRAC_PI_2, 0);
+    assert!(turned < 0.8 * off, "yaw 90 deg: {turned} vs {off} deg");
+    // A forward weight leaves the lateral lean as it was.
+    let lateral_off = trajectory_error_deg([0.0, 0.0], 0.0, 1);
+    let lateral_fwd_only = trajectory_error_deg([0.5, 0.0], 0.0, 1);
+    assert!(
+        (lateral_fwd_only - lateral_off).abs() < 0.02 * lateral_off,
+        "lateral: {lateral_fwd_only} vs {lateral_off} deg"
+    );
 }
