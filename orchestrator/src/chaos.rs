@@ -43,6 +43,9 @@ const GOAL_B: [f64; 3] = [1.2, 4.0, std::f64::consts::PI];
 #[derive(Debug, Clone)]
 pub struct ChaosOptions {
     pub pipeline: PathBuf,
+    /// Per-service overrides on the pipeline (`run --overlay`), given to every orchestrator the
+    /// run starts, the one that adopts the services after the orchestrator's kill included.
+    pub overlay: Option<PathBuf>,
     /// Faults are injected over this long (one every `fault_period_s`, the first after one period).
     pub duration_s: f64,
     pub fault_period_s: f64,
@@ -61,6 +64,7 @@ impl ChaosOptions {
     pub fn new(out: PathBuf) -> Self {
         Self {
             pipeline: PathBuf::from(crate::cli::DEFAULT_PIPELINE),
+            overlay: None,
             duration_s: 120.0,
             fault_period_s: 2.0,
             hangs: 2,
@@ -238,8 +242,13 @@ fn secs(t0: Instant) -> f64 {
     t0.elapsed().as_secs_f64()
 }
 
-fn orchestrator_args(pipeline: &Path, domain: &str, out: &Path) -> Vec<String> {
-    vec![
+fn orchestrator_args(
+    pipeline: &Path,
+    overlay: Option<&Path>,
+    domain: &str,
+    out: &Path,
+) -> Vec<String> {
+    let mut args: Vec<String> = vec![
         "--domain".into(),
         domain.into(),
         "run".into(),
@@ -248,12 +257,16 @@ fn orchestrator_args(pipeline: &Path, domain: &str, out: &Path) -> Vec<String> {
         "--quiet".into(),
         "--out".into(),
         out.display().to_string(),
-    ]
+    ];
+    if let Some(o) = overlay {
+        args.extend(["--overlay".into(), o.display().to_string()]);
+    }
+    args
 }
 
 fn start_orchestrator(opts: &ChaosOptions, domain: &str, out: &Path, log: &str) -> Result<Child> {
     std::fs::create_dir_all(out).map_err(Error::io("creating", out))?;
-    let args = orchestrator_args(&opts.pipeline, domain, out);
+    let args = orchestrator_args(&opts.pipeline, opts.overlay.as_deref(), domain, out);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     launch::spawn_orchestrator(&args, &[], &out.join(log))
 }
@@ -308,7 +321,12 @@ type Running = Vec<Option<(u32, f64)>>;
 /// `opts.out`.
 pub fn run(opts: &ChaosOptions, shutdown: &ShutdownFlag) -> Result<Value> {
     opts.validate()?;
-    let cfg = crate::config::PipelineConfig::load(&opts.pipeline)?;
+    let mut cfg = crate::config::PipelineConfig::load(&opts.pipeline)?;
+    // A bad overlay fails here, before any process starts, with its own error.
+    if let Some(o) = &opts.overlay {
+        let overlay = crate::experiment::Overlay::load(o)?;
+        crate::experiment::apply_overlay(&mut cfg, &overlay)?;
+    }
     let services: Vec<String> = cfg.services.iter().map(|s| s.name.clone()).collect();
     std::fs::create_dir_all(&opts.out).map_err(Error::io("creating", &opts.out))?;
     let plan = schedule(
@@ -827,6 +845,8 @@ fn evaluate(opts: &ChaosOptions, world: &str, base: &Phase, chaos: &Phase) -> Re
     let detection_ms: Vec<f64> = chaos.faults.iter().filter_map(|f| f.detection_ms).collect();
     let q = stats::quantile;
     Ok(json!({
+        "pipeline": opts.pipeline.display().to_string(),
+        "overlay": opts.overlay.as_ref().map(|o| o.display().to_string()),
         "faults": chaos.faults.iter().filter(|f| f.injected).count(),
         "faults_planned": chaos.faults.len(),
         "services_not_hit": not_hit,
@@ -880,7 +900,14 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
         "# Chaos: the main job under faults\n\nReal time, `{}`, goals back and forth across the lab; \
          a fault every {} s for {} s (seed {}), {} of them SIGSTOP hangs{}; then {} s to recover. \
          The same scenario ran once without faults for the envelope.\n\n",
-        opts.pipeline.display(),
+        match &opts.overlay {
+            Some(o) => format!(
+                "{}` with the overlay `{}",
+                opts.pipeline.display(),
+                o.display()
+            ),
+            None => opts.pipeline.display().to_string(),
+        },
         opts.fault_period_s,
         opts.duration_s,
         opts.seed,
@@ -1030,6 +1057,35 @@ mod tests {
 
     fn names(n: usize) -> Vec<String> {
         (0..n).map(|i| format!("s{i}")).collect()
+    }
+
+    #[test]
+    fn every_orchestrator_the_run_starts_gets_the_overlay() {
+        let out = Path::new("/tmp/o");
+        let plain = orchestrator_args(Path::new("p.toml"), None, "d", out);
+        assert!(!plain.iter().any(|a| a == "--overlay"));
+        let with = orchestrator_args(Path::new("p.toml"), Some(Path::new("mb.toml")), "d", out);
+        let i = with
+            .iter()
+            .position(|a| a == "--overlay")
+            .expect("--overlay");
+        assert_eq!(with[i + 1], "mb.toml");
+        assert_eq!(
+            with[..plain.len()],
+            plain[..],
+            "the rest of the command line"
+        );
+    }
+
+    #[test]
+    fn a_bad_overlay_fails_before_any_process_starts() {
+        let dir = std::env::temp_dir().join(format!("chaos-overlay-{}", std::process::id()));
+        let mut opts = ChaosOptions::new(dir.join("out"));
+        opts.pipeline = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/pipeline.toml");
+        opts.overlay = Some(dir.join("missing-overlay.toml"));
+        let e = run(&opts, &ShutdownFlag::manual()).unwrap_err().to_string();
+        assert!(e.contains("missing-overlay.toml"), "{e}");
+        assert!(!opts.out.exists(), "the run started: {e}");
     }
 
     #[test]

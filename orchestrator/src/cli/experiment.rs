@@ -30,7 +30,8 @@ pub struct Args {
     #[arg(long)]
     pub file: Option<PathBuf>,
     /// Per-service overrides applied to every run after the experiment's (e.g.
-    /// config/overlays/multibody-arms.toml: the 7-DoF multibody arms instead of the force sources)
+    /// config/overlays/multibody-arms.toml: the 7-DoF multibody arms instead of the force sources);
+    /// chaos: on its pipeline, for every orchestrator it starts
     #[arg(long)]
     pub overlay: Option<PathBuf>,
     /// Output directory [default: target/experiments/NAME]
@@ -80,6 +81,7 @@ fn chaos(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
     if let Some(p) = args.pipeline {
         o.pipeline = p;
     }
+    o.overlay = args.overlay;
     o.kill_orchestrator = !args.keep_orchestrator;
     o.seed = args.seed.unwrap_or(if args.tuning { 1 } else { 1001 });
     match crate::chaos::run(&o, shutdown) {
@@ -110,11 +112,6 @@ pub fn main(args: Args, shutdown: &ShutdownFlag) -> ExitCode {
             }
             Err(e) => super::fail(e),
         };
-    }
-    if args.overlay.is_some() && args.name.as_deref() == Some("chaos") {
-        return super::fail(
-            "--overlay is not an option of `experiment chaos` (it runs config/pipeline.toml)",
-        );
     }
     if args.name.as_deref() == Some("chaos") {
         return chaos(args, shutdown);

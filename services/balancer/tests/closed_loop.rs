@@ -559,7 +559,10 @@ fn bad_input_and_config_rejected_and_torque_limited() {
         })
         .err()
         .unwrap_or_else(|| panic!("weight {weight:?} accepted"));
-        assert!(err.to_string().contains("com_setpoint_rate_weight"), "{err}");
+        assert!(
+            err.to_string().contains("com_setpoint_rate_weight"),
+            "{err}"
+        );
     }
     // A 35 deg lean error saturates at the limit.
     input.lean_x_rad = 35.0_f64.to_radians();
