@@ -814,8 +814,10 @@ impl BalancerState {
         for k in 0..2 {
             let des = self.com_lean_des_world_rad[k] + bias_world[k];
             let e = com.len_m[k] * (com.lean_rad[k].sin() - des.sin());
-            let e_rate = com.len_m[k]
-                * (com.lean_rad[k].cos() * m.lean_rate[k] - des.cos() * setpoint_rate_world[k]);
+            // Measured part first, in the order it always had: with c = 0 the step is
+            // bit-identical to the derivative on the measurement alone.
+            let e_rate = com.len_m[k] * com.lean_rad[k].cos() * m.lean_rate[k]
+                - com.len_m[k] * des.cos() * setpoint_rate_world[k];
             // Drive friction acts on the motor angle; cancel the modelled part so that it does not act
             // as negative ball-velocity feedback (which destabilises the slow position mode).
             let motor_rate = m.ball_vel[k] / cfg.ball_radius_m - m.lean_rate[k];
