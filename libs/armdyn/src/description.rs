@@ -622,6 +622,16 @@ pub fn load_arms(path: &Path) -> Result<ArmPair, DescriptionError> {
     })
 }
 
+/// [`load_arms`], then [`ArmPair::check_shoulder_height`] against the robot file's
+/// `shoulder_height_m`: what every process that builds the arms from the file needs. The error
+/// names the file.
+pub fn load_arms_at(path: &Path, robot_shoulder_height_m: f64) -> Result<ArmPair, String> {
+    let pair = load_arms(path).map_err(|e| format!("arm description: {e}"))?;
+    pair.check_shoulder_height(robot_shoulder_height_m)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(pair)
+}
+
 /// Line (1-based) of a byte offset.
 fn line_of(src: &str, offset: usize) -> usize {
     src[..offset.min(src.len())]

@@ -51,6 +51,7 @@ pub use control::{
 };
 pub use description::{
     ArmDescription, ArmPair, ArmsFile, DescriptionError, Invalid, Location, Mount, load_arms,
+    load_arms_at,
 };
 pub use dynamics::{BaseMotion, DynamicsError, ForwardDynamics, InverseDynamics, Wrench};
 pub use model::{ArmModel, JointFriction, JointLimits, Kinematics, LimitViolation, RigidBody};

@@ -256,11 +256,29 @@ fn a_chain_with_the_wrong_number_of_joints_is_refused() {
     assert!(e.message.contains("6 revolute joints"), "{e}");
 }
 
+/// `shoulder_height_m` of the `table` in a shipped robot file.
+fn robot_file_shoulder_height_m(rel: &str, table: &str) -> f64 {
+    let src = std::fs::read_to_string(workspace_file(rel)).unwrap();
+    let doc: toml::Table = src.parse().unwrap();
+    doc[table]["shoulder_height_m"].as_float().unwrap()
+}
+
 #[test]
 fn the_shoulder_height_must_match_the_robot_file() {
     let a = arms();
     assert!((a.shoulder_height_m() - (1.32915 - 0.105)).abs() < 1e-12);
-    a.check_shoulder_height(1.224).unwrap();
+    // Both shipped robot files, the robot's (nominal) and the sim's (truth), and the loader
+    // every process uses.
+    let nominal = robot_file_shoulder_height_m("config/robot.toml", "robot");
+    let truth = robot_file_shoulder_height_m("config/truth/robot.toml", "ballbot");
+    a.check_shoulder_height(nominal).unwrap();
+    a.check_shoulder_height(truth).unwrap();
+    armdyn::load_arms_at(&workspace_file("config/arms.toml"), nominal).unwrap();
+    let e = armdyn::load_arms_at(&workspace_file("config/arms.toml"), nominal + 0.1).unwrap_err();
+    assert!(
+        e.contains("config/arms.toml") && e.contains("shoulder_height_m"),
+        "{e}"
+    );
     // The robot file's old figure (1.329 m above the ball centre): refused, with both numbers.
     let e = a.check_shoulder_height(1.329).unwrap_err();
     assert!(e.contains("1.2242") && e.contains("1.3290"), "{e}");

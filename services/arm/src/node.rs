@@ -263,12 +263,8 @@ impl nodekit::Node for ArmNode {
         let (_, robot) = nodekit::nominal::load_robot(args.config.as_deref())?;
         let arms_description = args.arms.unwrap_or_else(default_arms_description);
         if section.law == Law::Joint {
-            armdyn::load_arms(&arms_description)
-                .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?
-                .check_shoulder_height(robot.shoulder_height_m)
-                .map_err(|e| {
-                    runtime::Error::Setting(format!("{}: {e}", arms_description.display()))
-                })?;
+            armdyn::load_arms_at(&arms_description, robot.shoulder_height_m)
+                .map_err(runtime::Error::Setting)?;
         }
         Ok(ArmSettings {
             rate_hz: launch.rate_hz(500.0),

@@ -639,9 +639,9 @@ fn com_bias_learning_and_start_calibration_hold_a_mismatched_robot() {
     assert!(on.2 < 0.3, "learnt: {on:?}");
 }
 
-/// RMS error (deg) of the CoM lean against a pusher-like lean trajectory in body x, sent at
-/// 100 Hz: up to 5 deg in 0.4 s, back to 1 deg by 0.8 s, held. `plane` 0 reads world x (yaw 0),
-/// 1 world y (yaw 90 deg: body x is world y).
+/// RMS error (deg) of the CoM lean against a pusher-like lean trajectory on body axis `body_axis`
+/// (0 forward, 1 lateral) at the given yaw, sent at 100 Hz: up to 5 deg in 0.4 s, back to 1 deg by
+/// 0.8 s, held.
 fn trajectory_error_deg(weight: [f64; 2], yaw: f64, body_axis: usize) -> f64 {
     let cfg = BalancerConfig {
         com_setpoint_rate_weight: weight,
@@ -676,21 +676,12 @@ fn trajectory_error_deg(weight: [f64; 2], yaw: f64, body_axis: usize) -> f64 {
             ..Default::default()
         }
     });
-    // Body axis `body_axis` in world axes at this yaw.
-    let world = if (yaw == 0.0) == (body_axis == 0) {
-        &tr.com_lean_x
-    } else {
-        &tr.com_lean_y
-    };
-    let sign = if yaw != 0.0 && body_axis == 1 {
-        -1.0
-    } else {
-        1.0
-    };
     let (mut sum, mut n) = (0.0, 0);
-    for (t, y) in tr.t.iter().zip(world) {
+    for (i, t) in tr.t.iter().enumerate() {
         if (1.0..2.5).contains(t) {
-            sum += (sign * y - lean_at(*t)).powi(2);
+            // The lean in body axes: the world lean rotated back by the (held) yaw.
+            let body = rotate_z(-yaw, [tr.com_lean_x[i], tr.com_lean_y[i]]);
+            sum += (body[body_axis] - lean_at(*t)).powi(2);
             n += 1;
         }
     }

@@ -138,9 +138,8 @@ impl ArmPlantConfig {
     /// shoulders must be where the robot's truth file puts them (`shoulder_height_m`).
     pub fn truth_models(&self, shoulder_height_m: f64) -> Result<[ArmModel; 2], SimError> {
         let path = self.description_path();
-        let pair: ArmPair = armdyn::load_arms(&path).map_err(|e| SimError::Arms(e.to_string()))?;
-        pair.check_shoulder_height(shoulder_height_m)
-            .map_err(|e| SimError::Arms(format!("{}: {e}", path.display())))?;
+        let pair: ArmPair =
+            armdyn::load_arms_at(&path, shoulder_height_m).map_err(SimError::Arms)?;
         Ok([pair.left, pair.right].map(|mut m| {
             m.scale_mass(self.link_mass_scale);
             m.friction.viscous_nms_per_rad *= self.friction_scale;

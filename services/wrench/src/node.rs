@@ -125,12 +125,8 @@ impl nodekit::Node for WrenchNode {
             ))
         });
         if args.source == Source::Joints {
-            armdyn::load_arms(&arms_description)
-                .map_err(|e| runtime::Error::Setting(format!("arm description: {e}")))?
-                .check_shoulder_height(robot.shoulder_height_m)
-                .map_err(|e| {
-                    runtime::Error::Setting(format!("{}: {e}", arms_description.display()))
-                })?;
+            armdyn::load_arms_at(&arms_description, robot.shoulder_height_m)
+                .map_err(runtime::Error::Setting)?;
         }
         Ok(WrenchSettings {
             section,
