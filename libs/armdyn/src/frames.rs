@@ -8,13 +8,21 @@
 use crate::dynamics::BaseMotion;
 use nalgebra::{Matrix3, Vector3};
 
-/// The body's orientation and rates as the IMU measures them (world planes, as `robot/state`).
+/// The body's orientation and rates as the IMU measures them (world planes, as `robot/state`),
+/// and the accelerations estimated from those rates and the ball's speed (zero: not estimated,
+/// the base taken as moving at constant rates).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct BodyPose {
     pub lean_rad: [f64; 2],
     pub lean_rate_radps: [f64; 2],
     pub yaw_rad: f64,
     pub yaw_rate_radps: f64,
+    /// d/dt of `lean_rate_radps`.
+    pub lean_accel_radps2: [f64; 2],
+    /// d/dt of `yaw_rate_radps`.
+    pub yaw_accel_radps2: f64,
+    /// The ball centre's acceleration in the world's horizontal plane (the origin of {A}).
+    pub ball_accel_mps2: [f64; 2],
 }
 
 /// {A} and {B} at one instant.
@@ -50,16 +58,21 @@ impl Frames {
             pose.lean_rate_radps[0],
             pose.yaw_rate_radps,
         );
+        // The same world-plane convention for the rates' derivatives (to first order in the lean).
+        let alpha_w = Vector3::new(
+            -pose.lean_accel_radps2[1],
+            pose.lean_accel_radps2[0],
+            pose.yaw_accel_radps2,
+        );
+        let a_w = Vector3::new(pose.ball_accel_mps2[0], pose.ball_accel_mps2[1], 0.0);
         Self {
             a_from_b,
             b_from_a,
             shoulder_a_m: Vector3::new(0.0, 0.0, shoulder_height_m),
             base: BaseMotion {
                 angular_velocity_radps: r_inv * omega_w,
-                // Not measured: the IMU's rates are not differentiated (noise); the pushing
-                // motion is slow.
-                angular_acceleration_radps2: Vector3::zeros(),
-                linear_acceleration_mps2: Vector3::zeros(),
+                angular_acceleration_radps2: r_inv * alpha_w,
+                linear_acceleration_mps2: r_inv * a_w,
                 gravity_mps2: r_inv * Vector3::new(0.0, 0.0, -g_mps2),
             },
         }
@@ -95,6 +108,7 @@ mod tests {
             lean_rate_radps: [0.1, 0.0],
             yaw_rad: 0.7,
             yaw_rate_radps: 0.2,
+            ..Default::default()
         };
         let f = Frames::new(&pose, 1.224, 9.81);
         let b = [0.25, 0.2, -0.5];
@@ -115,5 +129,41 @@ mod tests {
         assert!((fwd.base.gravity_mps2.x - 9.81 * 0.05f64.sin()).abs() < 1e-9);
         let ahead = fwd.pos_to_a(&[0.3, 0.0, 0.0]) - fwd.shoulder_a_m;
         assert!((ahead.z - 0.3 * 0.05f64.sin()).abs() < 1e-9, "{ahead}");
+    }
+
+    #[test]
+    fn the_estimated_accelerations_enter_the_base_motion_in_a_axes() {
+        let up = Frames::new(
+            &BodyPose {
+                lean_accel_radps2: [0.4, -0.2],
+                yaw_accel_radps2: 0.1,
+                ball_accel_mps2: [0.3, -0.5],
+                ..Default::default()
+            },
+            1.224,
+            9.81,
+        );
+        // Upright: {A} is the world; a forward lean (x plane) turns about +y.
+        assert!((up.base.linear_acceleration_mps2 - Vector3::new(0.3, -0.5, 0.0)).norm() < 1e-12);
+        assert!((up.base.angular_acceleration_radps2 - Vector3::new(0.2, 0.4, 0.1)).norm() < 1e-12);
+        // Yawed by 90 deg: the world's x acceleration is along -y of {A}.
+        let yawed = Frames::new(
+            &BodyPose {
+                yaw_rad: std::f64::consts::FRAC_PI_2,
+                ball_accel_mps2: [1.0, 0.0],
+                ..Default::default()
+            },
+            1.224,
+            9.81,
+        );
+        assert!(
+            (yawed.base.linear_acceleration_mps2 - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12
+        );
+        assert_eq!(
+            Frames::new(&BodyPose::default(), 1.224, 9.81)
+                .base
+                .linear_acceleration_mps2,
+            Vector3::zeros()
+        );
     }
 }

@@ -41,6 +41,7 @@
 
 pub mod control;
 pub mod description;
+pub mod differentiate;
 pub mod dynamics;
 pub mod frames;
 pub mod model;
@@ -53,6 +54,7 @@ pub use description::{
     ArmDescription, ArmPair, ArmsFile, DescriptionError, Invalid, Location, Mount, load_arms,
     load_arms_at,
 };
+pub use differentiate::{MeasuredAccelerations, SlopeWindow};
 pub use dynamics::{BaseMotion, DynamicsError, ForwardDynamics, InverseDynamics, Wrench};
 pub use model::{ArmModel, JointFriction, JointLimits, Kinematics, LimitViolation, RigidBody};
 pub use wrench::{WrenchEstimate, WrenchEstimator, WrenchEstimatorConfig};

@@ -671,3 +671,56 @@ fn a_lateral_damping_ratio_scales_the_lateral_damping_only() {
     );
     assert!(f.x.abs() < 1e-12 && f.z.abs() < 1e-12, "{f}");
 }
+
+/// A body that accelerates (the base of {A} at 1.5 m/s^2 forward and turning at 1 rad/s^2 about
+/// its y axis, as at the start of a push): the law told the base's accelerations holds the hand
+/// on its target; told only its rates (a base at constant rates), the arm's own inertia pulls the
+/// hand off by about Lambda a / K.
+#[test]
+fn the_base_acceleration_in_the_model_keeps_the_hand_on_target() {
+    let a = arms();
+    let (k, zeta) = configured_impedance();
+    let truth = &a.right;
+    let q0 = start_pose(truth);
+    let mut base = BaseMotion::upright(G);
+    base.linear_acceleration_mps2 = Vector3::new(1.5, 0.0, 0.0);
+    base.angular_acceleration_radps2 = Vector3::new(0.0, 1.0, 0.0);
+    let offset = |told: &BaseMotion, nominal: ArmModel| {
+        let law = law_for(nominal, k, zeta, q0);
+        let mut s = State {
+            q: q0,
+            qd: JointVector::zeros(),
+        };
+        let mut tau = JointVector::zeros();
+        let steps = (2.0 / DT).round() as usize;
+        let mut sum = Vector3::zeros();
+        let mut n = 0;
+        for step in 0..steps {
+            if step % CTRL_EVERY == 0 {
+                let mut inp = ImpedanceInput::hold(s.q, s.qd, hand_target(), G);
+                inp.base = *told;
+                tau = law.torque(&inp).expect("the law runs").torque_nm;
+                if step as f64 * DT >= 1.5 {
+                    sum += truth.kinematics(&s.q).tool_pos_m - hand_target();
+                    n += 1;
+                }
+            }
+            s = rk4_step(truth, &s, &tau, &base, &Wrench::ZERO, DT);
+        }
+        (sum / n as f64).norm()
+    };
+    for (name, nominal) in nominals(truth) {
+        let told = offset(&base, nominal.clone());
+        let untold = offset(&BaseMotion::upright(G), nominal);
+        eprintln!(
+            "{name}: steady hand offset {:.2} mm told the base's accelerations, {:.2} mm not",
+            told * 1e3,
+            untold * 1e3
+        );
+        assert!(untold > 3e-3, "{name}: untold {untold}");
+        assert!(
+            told < 0.3 * untold,
+            "{name}: told {told} vs untold {untold}"
+        );
+    }
+}

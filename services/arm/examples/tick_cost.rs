@@ -51,6 +51,7 @@ fn main() {
             lean_rate_radps: [0.01, 0.0],
             yaw_rad: 0.2,
             yaw_rate_radps: 0.05,
+            ..Default::default()
         };
         let mut qk = q;
         qk[0][0] += e;

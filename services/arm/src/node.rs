@@ -70,6 +70,11 @@ pub struct ArmSection {
     /// Joint law: the hand's orientation is held at its start with this angular acceleration per
     /// rad (`joint::law_config`: why, where the model notes have none).
     pub hand_orientation_stiffness_per_s2: f64,
+    /// Joint law: the base's and the joints' accelerations in the model's h and M terms, as the
+    /// least-squares slope of this many samples of the measured rates (the IMU's, the ball's,
+    /// the encoders'); 0: the base taken as moving at constant rates, the joints as not
+    /// accelerating.
+    pub accel_window_samples: usize,
 }
 
 impl Default for ArmSection {
@@ -82,6 +87,7 @@ impl Default for ArmSection {
             nominal_friction_scale: 0.7,
             robot_state_max_age_s: 0.01,
             hand_orientation_stiffness_per_s2: 100.0,
+            accel_window_samples: 25,
         }
     }
 }
@@ -105,6 +111,25 @@ pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
         0.0,
         10_000.0,
     )?;
+    check_range(
+        file.as_ref(),
+        "arm",
+        "accel_window_samples",
+        s.accel_window_samples as f64,
+        0.0,
+        1000.0,
+    )?;
+    if (1..3).contains(&s.accel_window_samples) {
+        return Err(nodekit::invalid_in(
+            file.as_ref(),
+            "arm",
+            "accel_window_samples",
+            format!(
+                "{} cannot give a slope: 0 (constant rates) or at least 3 samples",
+                s.accel_window_samples
+            ),
+        ));
+    }
     check_range(
         file.as_ref(),
         "arm",
@@ -187,6 +212,8 @@ struct JointMode {
     state_in: Input<BallbotState>,
     shoulder_height_m: f64,
     gravity_mps2: f64,
+    /// Slopes of the measured rates (None: constant rates).
+    rates: Option<Box<armdyn::MeasuredAccelerations>>,
 }
 
 /// The arm service.
@@ -312,6 +339,11 @@ impl nodekit::Node for ArmNode {
                     )?,
                     shoulder_height_m: s.shoulder_height_m,
                     gravity_mps2: s.gravity_mps2,
+                    rates: (s.section.accel_window_samples > 0).then(|| {
+                        Box::new(armdyn::MeasuredAccelerations::new(
+                            s.section.accel_window_samples,
+                        ))
+                    }),
                 };
                 (None, Some(joint))
             }
@@ -401,16 +433,18 @@ impl ArmNode {
                 .warn(|| "no fresh robot/state (body lean): no arm torque".to_string());
             return Ok(());
         };
-        let frames = Frames::new(
-            &BodyPose {
-                lean_rad: state.lean_rad,
-                lean_rate_radps: state.lean_rate_radps,
-                yaw_rad: state.yaw_rad,
-                yaw_rate_radps: state.yaw_rate_radps,
-            },
-            j.shoulder_height_m,
-            j.gravity_mps2,
-        );
+        let mut pose = BodyPose {
+            lean_rad: state.lean_rad,
+            lean_rate_radps: state.lean_rate_radps,
+            yaw_rad: state.yaw_rad,
+            yaw_rate_radps: state.yaw_rate_radps,
+            ..Default::default()
+        };
+        let stamp_s = |h: &shared_types::Header| h.stamp_ns as f64 * 1e-9;
+        if let Some(r) = j.rates.as_mut() {
+            r.update_body(&mut pose, stamp_s(&state.header), state.ball_vel_mps);
+        }
+        let frames = Frames::new(&pose, j.shoulder_height_m, j.gravity_mps2);
         let hands = j.ctl.hands_body_m(&joints.q_rad, &frames);
         let fresh = self.targets_in.fresh(tick)?;
         let before = self.mode;

@@ -24,6 +24,11 @@ pub struct WrenchSection {
     /// True if the arm sensors report the chair's reaction on the robot instead of the force
     /// the hands apply.
     pub sensed_force_on_robot: bool,
+    /// `--source joints`: the accelerations the sensed torques include (the body's lean and
+    /// yaw, the ball's, the joints') as the least-squares slope of this many samples of the
+    /// measured rates; 0: quasi-static (the arms' links carried along by the body read as hand
+    /// force).
+    pub accel_window_samples: usize,
 }
 
 impl Default for WrenchSection {
@@ -34,6 +39,7 @@ impl Default for WrenchSection {
             window_samples: d.window,
             hand_spacing_tolerance_m: d.hand_spacing_tolerance_m,
             sensed_force_on_robot: d.sensed_force_on_robot,
+            accel_window_samples: 25,
         }
     }
 }
@@ -51,6 +57,12 @@ pub fn load(
         ("arm_state_max_age_s", s.arm_state_max_age_s, 0.0, 10.0),
         ("window_samples", s.window_samples as f64, 1.0, 10_000.0),
         (
+            "accel_window_samples",
+            s.accel_window_samples as f64,
+            0.0,
+            1000.0,
+        ),
+        (
             "hand_spacing_tolerance_m",
             s.hand_spacing_tolerance_m,
             1e-6,
@@ -58,6 +70,17 @@ pub fn load(
         ),
     ] {
         check_range(rf.as_ref(), "wrench", k, v, lo, hi)?;
+    }
+    if (1..3).contains(&s.accel_window_samples) {
+        return Err(nodekit::invalid_in(
+            rf.as_ref(),
+            "wrench",
+            "accel_window_samples",
+            format!(
+                "{} cannot give a slope: 0 (quasi-static) or at least 3 samples",
+                s.accel_window_samples
+            ),
+        ));
     }
     // The chair as measured (the nominal chair file), the same geometry the EKF and pusher use.
     let geometry = nodekit::nominal::load_chair_geometry(chair)?;
@@ -97,6 +120,12 @@ mod tests {
         std::fs::write(&p, "[wrench]\nwindow_samples = 0\n").unwrap();
         let e = load(Some(&p), None, 500.0).unwrap_err().to_string();
         assert!(e.contains("robot.toml:2: wrench.window_samples"), "{e}");
+        std::fs::write(&p, "[wrench]\naccel_window_samples = 2\n").unwrap();
+        let e = load(Some(&p), None, 500.0).unwrap_err().to_string();
+        assert!(
+            e.contains("wrench.accel_window_samples") && e.contains("at least 3"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

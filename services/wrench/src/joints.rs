@@ -1,7 +1,7 @@
 //! The hand forces from the joint torque sensors (multibody arms, `--source joints`): per arm,
-//! external torque = sensed - modelled (nominal RNEA, quasi-static: the arms move slowly while
-//! pushing, and a joint acceleration from differenced encoder velocities adds more noise than the
-//! inertial term it models), mapped through the damped pseudo-inverse of J^T
+//! external torque = sensed - modelled (nominal RNEA with the base's and the joints'
+//! accelerations as the node estimates them from the measured rates, or quasi-static without),
+//! mapped through the damped pseudo-inverse of J^T
 //! ([`armdyn::WrenchEstimator`]); then into {B} with the measured body lean and yaw, as a
 //! [`HandSample`] for the moving average. The sensors sit on the link side of the joint friction
 //! (the sim's model), so no friction model is subtracted.
@@ -40,11 +40,13 @@ impl JointWrench {
         })
     }
 
-    /// The force each hand applies on its handle and the hand positions, in {B}.
+    /// The force each hand applies on its handle and the hand positions, in {B}. `qdd`: the
+    /// joints' accelerations (None: quasi-static); the base's are `pose`'s.
     pub fn sample(
         &self,
         q: &[[f64; DOF]; 2],
         qd: &[[f64; DOF]; 2],
+        qdd: Option<&[[f64; DOF]; 2]>,
         tau_sensed: &[[f64; DOF]; 2],
         pose: &BodyPose,
     ) -> Result<HandSample, String> {
@@ -53,11 +55,12 @@ impl JointWrench {
         let mut pos = [[0.0; 3]; 2];
         for i in 0..2 {
             let qi = JointVector::from(q[i]);
+            let qddi = qdd.map(|a| JointVector::from(a[i]));
             let e = self.est[i]
                 .estimate(
                     &qi,
                     &JointVector::from(qd[i]),
-                    None,
+                    qddi.as_ref(),
                     &JointVector::from(tau_sensed[i]),
                     &frames.base,
                 )
@@ -120,12 +123,82 @@ mod tests {
                 .torque_nm;
             tau[i].copy_from_slice(t.as_slice());
         }
-        let s = jw.sample(&q, &[[0.0; DOF]; 2], &tau, &pose).unwrap();
+        let s = jw.sample(&q, &[[0.0; DOF]; 2], None, &tau, &pose).unwrap();
         for (got, want) in [(s.left_force_n, f_b[0]), (s.right_force_n, f_b[1])] {
             for k in 0..3 {
                 assert!((got[k] - want[k]).abs() < 0.05, "{got:?} vs {want:?}");
             }
         }
         assert!(s.left_position_m[1] > 0.0 && s.right_position_m[1] < 0.0);
+    }
+
+    /// The arms' links carried along by a leaning, rolling body and moved by their joints: with
+    /// the accelerations given (the node's slopes of the measured rates) the torques that move
+    /// the links are not read as hand force; quasi-static, they are (several N).
+    #[test]
+    fn the_links_accelerating_with_the_body_do_not_read_as_hand_force() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/arms.toml");
+        let pair = armdyn::load_arms(&path).unwrap();
+        let models = [pair.left.clone(), pair.right.clone()];
+        let jw = JointWrench::new(models.clone(), 1.224, 9.81).unwrap();
+        let moving = BodyPose {
+            lean_rad: [0.05, -0.01],
+            lean_rate_radps: [0.1, 0.02],
+            yaw_rad: 0.3,
+            yaw_rate_radps: 0.05,
+            // A forward lean braked as the ball speeds up: the start of a push (step-empty).
+            lean_accel_radps2: [-1.9, 0.3],
+            yaw_accel_radps2: 0.2,
+            ball_accel_mps2: [2.4, -0.2],
+        };
+        let frames = Frames::new(&moving, 1.224, 9.81);
+        let f_b = [[9.0, -1.0, 4.0], [7.0, 1.5, 3.0]];
+        let mut q = [[0.0; DOF]; 2];
+        let mut qd = [[0.0; DOF]; 2];
+        let mut qdd = [[0.0; DOF]; 2];
+        let mut tau = [[0.0; DOF]; 2];
+        for i in 0..2 {
+            let side = if i == 0 { 1.0 } else { -1.0 };
+            let (qi, err) = models[i].inverse_kinematics_position(
+                &Vector3::new(0.30, 0.25 * side, 0.845),
+                &models[i].mid_range(),
+                300,
+            );
+            assert!(err < 1e-9);
+            q[i].copy_from_slice(qi.as_slice());
+            for k in 0..DOF {
+                qd[i][k] = 0.05 * (k as f64 - 3.0);
+                qdd[i][k] = 0.4 * ((k as f64) * 1.3).sin();
+            }
+            let f_a = frames.a_from_b * Vector3::from(f_b[i]);
+            let t = models[i]
+                .inverse_dynamics(
+                    &models[i].kinematics(&qi),
+                    &JointVector::from(qd[i]),
+                    &JointVector::from(qdd[i]),
+                    &frames.base,
+                    &Wrench::force(-f_a),
+                )
+                .torque_nm;
+            tau[i].copy_from_slice(t.as_slice());
+        }
+        let err = |s: &HandSample| {
+            let mut worst = 0.0f64;
+            for (got, want) in [(s.left_force_n, f_b[0]), (s.right_force_n, f_b[1])] {
+                let d: f64 = (0..3).map(|k| (got[k] - want[k]).powi(2)).sum();
+                worst = worst.max(d.sqrt());
+            }
+            worst
+        };
+        let with = jw.sample(&q, &qd, Some(&qdd), &tau, &moving).unwrap();
+        assert!(err(&with) < 0.05, "with the accelerations: {with:?}");
+        let still = BodyPose {
+            lean_accel_radps2: [0.0; 2],
+            yaw_accel_radps2: 0.0,
+            ball_accel_mps2: [0.0; 2],
+            ..moving
+        };
+        let without = jw.sample(&q, &qd, None, &tau, &still).unwrap();
+        assert!(err(&without) > 2.0, "quasi-static: {without:?}");
     }
 }

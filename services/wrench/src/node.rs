@@ -58,6 +58,10 @@ pub enum Source {
     Joints,
 }
 
+fn stamp_s(h: &shared_types::Header) -> f64 {
+    h.stamp_ns as f64 * 1e-9
+}
+
 /// What the wrench service runs with.
 #[derive(Debug, Clone, Serialize)]
 pub struct WrenchSettings {
@@ -77,6 +81,8 @@ enum Sensing {
         joints_in: Input<ArmJoints>,
         state_in: Input<BallbotState>,
         model: Box<JointWrench>,
+        /// Slopes of the measured rates (None: quasi-static).
+        rates: Option<Box<armdyn::MeasuredAccelerations>>,
     },
 }
 
@@ -163,6 +169,11 @@ impl nodekit::Node for WrenchNode {
                     joints_in: ctx.trigger_input(&ARM_JOINTS, max_age)?,
                     state_in: ctx.input(&ROBOT_STATE, max_age)?,
                     model: Box::new(model),
+                    rates: (s.section.accel_window_samples > 0).then(|| {
+                        Box::new(armdyn::MeasuredAccelerations::new(
+                            s.section.accel_window_samples,
+                        ))
+                    }),
                 }
             }
         };
@@ -235,6 +246,7 @@ impl WrenchNode {
                 joints_in,
                 state_in,
                 model,
+                rates,
             } => {
                 let Some(j) = joints_in.fresh(tick)? else {
                     return Ok(None);
@@ -244,13 +256,23 @@ impl WrenchNode {
                         .warn(|| "no fresh robot/state (body lean): no wrench".to_string());
                     return Ok(None);
                 };
-                let pose = BodyPose {
+                let mut pose = BodyPose {
                     lean_rad: st.lean_rad,
                     lean_rate_radps: st.lean_rate_radps,
                     yaw_rad: st.yaw_rad,
                     yaw_rate_radps: st.yaw_rate_radps,
+                    ..Default::default()
                 };
-                match model.sample(&j.q_rad, &j.qd_radps, &j.tau_sensed_nm, &pose) {
+                let qdd = rates.as_mut().and_then(|r| {
+                    r.update(
+                        &mut pose,
+                        stamp_s(&st.header),
+                        st.ball_vel_mps,
+                        stamp_s(&j.header),
+                        &j.qd_radps,
+                    )
+                });
+                match model.sample(&j.q_rad, &j.qd_radps, qdd.as_ref(), &j.tau_sensed_nm, &pose) {
                     Ok(s) => Ok(Some((j.header, s))),
                     Err(e) => {
                         self.warn.warn(|| format!("joint sample not used: {e}"));
