@@ -84,6 +84,18 @@ mod tests {
     use armdyn::{BaseMotion, Wrench};
     use nalgebra::Vector3;
 
+    /// Arm `i` (0 left) with its hand forward, out and down from the shoulder, as when pushing.
+    fn pushing_pose(model: &ArmModel, i: usize) -> JointVector {
+        let side = if i == 0 { 1.0 } else { -1.0 };
+        let (q, err) = model.inverse_kinematics_position(
+            &Vector3::new(0.30, 0.25 * side, 0.845),
+            &model.mid_range(),
+            300,
+        );
+        assert!(err < 1e-9);
+        q
+    }
+
     /// Sensed torques of an arm at rest holding `force_on_handle` (link side: rigid-body torque
     /// with the handle's reaction on the hand), with the lean's gravity.
     #[test]
@@ -102,13 +114,7 @@ mod tests {
         let mut q = [[0.0; DOF]; 2];
         let mut tau = [[0.0; DOF]; 2];
         for i in 0..2 {
-            let side = if i == 0 { 1.0 } else { -1.0 };
-            let (qi, err) = models[i].inverse_kinematics_position(
-                &Vector3::new(0.30, 0.25 * side, 0.845),
-                &models[i].mid_range(),
-                300,
-            );
-            assert!(err < 1e-9);
+            let qi = pushing_pose(&models[i], i);
             q[i].copy_from_slice(qi.as_slice());
             // The handle pushes back on the hand: F_ext = -F_on_handle.
             let f_a = frames.a_from_b * Vector3::from(f_b[i]);
@@ -158,13 +164,7 @@ mod tests {
         let mut qdd = [[0.0; DOF]; 2];
         let mut tau = [[0.0; DOF]; 2];
         for i in 0..2 {
-            let side = if i == 0 { 1.0 } else { -1.0 };
-            let (qi, err) = models[i].inverse_kinematics_position(
-                &Vector3::new(0.30, 0.25 * side, 0.845),
-                &models[i].mid_range(),
-                300,
-            );
-            assert!(err < 1e-9);
+            let qi = pushing_pose(&models[i], i);
             q[i].copy_from_slice(qi.as_slice());
             for k in 0..DOF {
                 qd[i][k] = 0.05 * (k as f64 - 3.0);
