@@ -33,8 +33,21 @@ pub const FALL_LEAN_DEG: f64 = 15.0;
 pub const CHAIR_SPEED_LIMIT_MPS: f64 = 0.44;
 /// How often the supervisor's status is asked for while a fault is open, s.
 const STATUS_POLL_S: f64 = 0.01;
-/// A jump of the chair's truth pose larger than this between two 10 ms samples is a world reset.
+/// A jump of the chair's truth pose larger than this, beyond the distance it could roll between
+/// the two samples' stamps, is a world reset.
 const WORLD_RESET_JUMP_M: f64 = 0.1;
+
+/// Whether the chair's truth pose went from `last` to `next` ((x, y) [m], |v| [m/s], stamp [ns])
+/// by anything but rolling. A restarted sim lets its outage elapse physically in its first tick
+/// (the world goes on while no process integrates it), so after a long outage the chair is
+/// legitimately further on: 0.8 s at 0.4 m/s is 0.32 m in one sample. A world that starts
+/// afresh puts it back at its start pose.
+fn is_world_reset(last: ([f64; 2], f64, i64), next: ([f64; 2], f64, i64)) -> bool {
+    let ((p0, v0, t0), (p1, v1, t1)) = (last, next);
+    let gap_s = ((t1 - t0).max(0)) as f64 * 1e-9;
+    let rolled_m = v0.max(v1) * gap_s;
+    (p1[0] - p0[0]).hypot(p1[1] - p0[1]) > WORLD_RESET_JUMP_M + rolled_m
+}
 /// The lab scenario's two ends (config/maps/lab.toml), map frame: the chair drives between them.
 const GOAL_A: [f64; 3] = [8.6, 4.0, 0.0];
 const GOAL_B: [f64; 3] = [1.2, 4.0, std::f64::consts::PI];
@@ -505,8 +518,15 @@ fn drain_observed(p: &Probe, o: &mut Observed, now: f64) {
         let m = *s.payload();
         if let Some((_, last)) = o.truth_chair.last() {
             let (x, y) = (last["pose"][0].as_f64(), last["pose"][1].as_f64());
+            let v = last["v_mps"].as_f64().unwrap_or(0.0).abs();
+            let stamp = last["header"]["stamp_ns"]
+                .as_i64()
+                .unwrap_or(m.header.stamp_ns);
             if let (Some(x), Some(y)) = (x, y)
-                && (m.pose[0] - x).hypot(m.pose[1] - y) > WORLD_RESET_JUMP_M
+                && is_world_reset(
+                    ([x, y], v, stamp),
+                    ([m.pose[0], m.pose[1]], m.v_mps.abs(), m.header.stamp_ns),
+                )
             {
                 o.world_resets += 1;
             }
@@ -963,7 +983,7 @@ fn report_md(opts: &ChaosOptions, m: &Value) -> String {
           the time its answer came, so an upper bound); back = the first health message of the new instance (sent on its first \
           loop), at the wall-clock time in its header (when it was published); recovery = until the service is back and, for the rest of the fault's window, the \
           lean is within the unperturbed run's maximum and the chair within 0.44 m/s; a world reset = \
-          a jump of the chair's truth pose over 0.1 m between 10 ms samples. Plot: `timeline.png`; its samples: `timeline.csv`.\n";
+          a jump of the chair's truth pose over 0.1 m between two samples beyond what it could roll between their stamps (a restarted sim lets its outage elapse in its first tick). Plot: `timeline.png`; its samples: `timeline.csv`.\n";
     s
 }
 
@@ -1054,6 +1074,35 @@ fn timeline_plot(path: &Path, base: &Phase, chaos: &Phase) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_world_reset_is_a_jump_beyond_rolling_not_an_outage_that_elapsed() {
+        let ms = 1_000_000i64;
+        // 10 ms apart at 0.4 m/s: 4 mm on, no reset; 0.15 m on, a reset.
+        assert!(!is_world_reset(
+            ([5.0, 4.0], 0.4, 0),
+            ([5.004, 4.0], 0.4, 10 * ms)
+        ));
+        assert!(is_world_reset(
+            ([5.0, 4.0], 0.4, 0),
+            ([5.15, 4.0], 0.4, 10 * ms)
+        ));
+        // A sim restarted after 0.8 s: its first tick lets the outage elapse, 0.32 m on.
+        assert!(!is_world_reset(
+            ([5.0, 4.0], 0.4, 0),
+            ([5.32, 4.0], 0.38, 814 * ms)
+        ));
+        // A world started afresh: back at the start pose of the lab, however long the gap.
+        assert!(is_world_reset(
+            ([5.0, 4.0], 0.4, 0),
+            ([1.2, 4.0], 0.0, 814 * ms)
+        ));
+        // Stamps out of order count as no time.
+        assert!(is_world_reset(
+            ([5.0, 4.0], 0.4, 10 * ms),
+            ([5.2, 4.0], 0.4, 0)
+        ));
+    }
 
     fn names(n: usize) -> Vec<String> {
         (0..n).map(|i| format!("s{i}")).collect()
