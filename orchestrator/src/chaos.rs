@@ -211,6 +211,8 @@ struct Observed {
     lean_deg: Vec<(f64, f64)>,
     chair_speed: Vec<(f64, f64)>,
     truth_chair: Vec<(f64, Value)>,
+    /// The newest truth/chair sample as the reset check reads it: (x, y), |v|, stamp.
+    last_chair: Option<([f64; 2], f64, i64)>,
     truth_robot: Vec<(f64, Value)>,
     nav_status: Vec<(f64, Value)>,
     world_resets: usize,
@@ -516,21 +518,13 @@ fn drain_observed(p: &Probe, o: &mut Observed, now: f64) {
     }
     while let Ok(Some(s)) = p.chair.receive() {
         let m = *s.payload();
-        if let Some((_, last)) = o.truth_chair.last() {
-            let (x, y) = (last["pose"][0].as_f64(), last["pose"][1].as_f64());
-            let v = last["v_mps"].as_f64().unwrap_or(0.0).abs();
-            let stamp = last["header"]["stamp_ns"]
-                .as_i64()
-                .unwrap_or(m.header.stamp_ns);
-            if let (Some(x), Some(y)) = (x, y)
-                && is_world_reset(
-                    ([x, y], v, stamp),
-                    ([m.pose[0], m.pose[1]], m.v_mps.abs(), m.header.stamp_ns),
-                )
-            {
-                o.world_resets += 1;
-            }
+        let sample = ([m.pose[0], m.pose[1]], m.v_mps.abs(), m.header.stamp_ns);
+        if o.last_chair
+            .is_some_and(|last| is_world_reset(last, sample))
+        {
+            o.world_resets += 1;
         }
+        o.last_chair = Some(sample);
         o.chair_speed.push((now, m.v_mps.abs()));
         o.truth_chair
             .push((now, serde_json::to_value(m).unwrap_or(Value::Null)));

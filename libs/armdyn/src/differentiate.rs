@@ -11,6 +11,23 @@
 use crate::DOF;
 use crate::frames::BodyPose;
 
+/// Largest `accel_window_samples` a config may give (2 s at 500 Hz).
+pub const MAX_WINDOW_SAMPLES: usize = 1000;
+
+/// Why `samples` is no window for [`MeasuredAccelerations`] (0 means "not estimated" to its
+/// callers; a slope needs 3 samples at least), or None.
+pub fn window_samples_error(samples: usize) -> Option<String> {
+    match samples {
+        1 | 2 => Some(format!(
+            "{samples} cannot give a slope: 0 (not estimated) or at least 3 samples"
+        )),
+        n if n > MAX_WINDOW_SAMPLES => {
+            Some(format!("{n} is out of range [0, {MAX_WINDOW_SAMPLES}]"))
+        }
+        _ => None,
+    }
+}
+
 /// The slope of each of `C` channels over the last `capacity` samples, by their own timestamps
 /// (real-time samples are not evenly spaced). Allocates only at construction.
 #[derive(Debug, Clone)]
@@ -146,23 +163,8 @@ impl MeasuredAccelerations {
         }
     }
 
-    /// Takes a body sample (its stamp, the ball's velocity; the rates are `pose`'s) and a joint
-    /// sample, and writes the body's accelerations into `pose` (left zero until the window holds
-    /// enough samples). Returns the joints' accelerations [left, right] (None until then).
-    pub fn update(
-        &mut self,
-        pose: &mut BodyPose,
-        body_stamp_s: f64,
-        ball_vel_mps: [f64; 2],
-        joints_stamp_s: f64,
-        qd_radps: &[[f64; DOF]; 2],
-    ) -> Option<[[f64; DOF]; 2]> {
-        self.update_body(pose, body_stamp_s, ball_vel_mps);
-        self.update_joints(joints_stamp_s, qd_radps)
-    }
-
-    /// The body's part of [`MeasuredAccelerations::update`] alone (the Eq. 4 law decides the
-    /// joints' accelerations itself).
+    /// Takes a body sample (its stamp, the ball's velocity; the rates are `pose`'s) and writes
+    /// the body's accelerations into `pose` (left zero until the window holds enough samples).
     pub fn update_body(&mut self, pose: &mut BodyPose, stamp_s: f64, ball_vel_mps: [f64; 2]) {
         self.body.push(
             stamp_s,
@@ -181,7 +183,8 @@ impl MeasuredAccelerations {
         }
     }
 
-    /// The joints' part of [`MeasuredAccelerations::update`] alone.
+    /// Takes a joint sample; the joints' accelerations [left, right] (None until the window
+    /// holds enough samples). The Eq. 4 law decides them itself and does not need this.
     pub fn update_joints(
         &mut self,
         stamp_s: f64,
@@ -282,7 +285,8 @@ mod tests {
             };
             let mut qd = [[0.0; DOF]; 2];
             qd[1][3] = -0.7 * t;
-            let qdd = m.update(&mut pose, t, [1.5 * t, 0.0], t, &qd);
+            m.update_body(&mut pose, t, [1.5 * t, 0.0]);
+            let qdd = m.update_joints(t, &qd);
             if k < 4 {
                 assert!(qdd.is_none() && pose.ball_accel_mps2 == [0.0, 0.0], "{k}");
             }
@@ -294,6 +298,13 @@ mod tests {
         assert!((pose.lean_accel_radps2[1] + 0.1).abs() < 1e-9);
         assert!((pose.yaw_accel_radps2 - 0.2).abs() < 1e-9);
         assert!((qdd.unwrap()[1][3] + 0.7).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_window_of_one_or_two_samples_or_beyond_the_limit_is_refused() {
+        assert!(window_samples_error(0).is_none() && window_samples_error(3).is_none());
+        assert!(window_samples_error(2).unwrap().contains("at least 3"));
+        assert!(window_samples_error(MAX_WINDOW_SAMPLES + 1).is_some());
     }
 
     #[test]

@@ -111,23 +111,12 @@ pub fn load_section(path: Option<&Path>) -> Result<ArmSection, ConfigError> {
         0.0,
         10_000.0,
     )?;
-    check_range(
-        file.as_ref(),
-        "arm",
-        "accel_window_samples",
-        s.accel_window_samples as f64,
-        0.0,
-        1000.0,
-    )?;
-    if (1..3).contains(&s.accel_window_samples) {
+    if let Some(why) = armdyn::differentiate::window_samples_error(s.accel_window_samples) {
         return Err(nodekit::invalid_in(
             file.as_ref(),
             "arm",
             "accel_window_samples",
-            format!(
-                "{} cannot give a slope: 0 (constant rates) or at least 3 samples",
-                s.accel_window_samples
-            ),
+            why,
         ));
     }
     check_range(
@@ -440,9 +429,8 @@ impl ArmNode {
             yaw_rate_radps: state.yaw_rate_radps,
             ..Default::default()
         };
-        let stamp_s = |h: &shared_types::Header| h.stamp_ns as f64 * 1e-9;
         if let Some(r) = j.rates.as_mut() {
-            r.update_body(&mut pose, stamp_s(&state.header), state.ball_vel_mps);
+            r.update_body(&mut pose, state.header.stamp_s(), state.ball_vel_mps);
         }
         let frames = Frames::new(&pose, j.shoulder_height_m, j.gravity_mps2);
         let hands = j.ctl.hands_body_m(&joints.q_rad, &frames);

@@ -674,6 +674,7 @@ impl BalancerState {
         self.ball_vel_filtered_world_mps = m.ball_vel;
         self.com_lean_des_world_rad = [0.0; 2];
         self.upright_blend_world_rad = [0.0; 2];
+        self.integral_world_ms = [0.0; 2];
         self.com_lean_des_rate_world_radps = [0.0; 2];
     }
 

@@ -57,12 +57,6 @@ pub fn load(
         ("arm_state_max_age_s", s.arm_state_max_age_s, 0.0, 10.0),
         ("window_samples", s.window_samples as f64, 1.0, 10_000.0),
         (
-            "accel_window_samples",
-            s.accel_window_samples as f64,
-            0.0,
-            1000.0,
-        ),
-        (
             "hand_spacing_tolerance_m",
             s.hand_spacing_tolerance_m,
             1e-6,
@@ -71,15 +65,12 @@ pub fn load(
     ] {
         check_range(rf.as_ref(), "wrench", k, v, lo, hi)?;
     }
-    if (1..3).contains(&s.accel_window_samples) {
+    if let Some(why) = armdyn::differentiate::window_samples_error(s.accel_window_samples) {
         return Err(nodekit::invalid_in(
             rf.as_ref(),
             "wrench",
             "accel_window_samples",
-            format!(
-                "{} cannot give a slope: 0 (quasi-static) or at least 3 samples",
-                s.accel_window_samples
-            ),
+            why,
         ));
     }
     // The chair as measured (the nominal chair file), the same geometry the EKF and pusher use.

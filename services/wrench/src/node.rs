@@ -58,10 +58,6 @@ pub enum Source {
     Joints,
 }
 
-fn stamp_s(h: &shared_types::Header) -> f64 {
-    h.stamp_ns as f64 * 1e-9
-}
-
 /// What the wrench service runs with.
 #[derive(Debug, Clone, Serialize)]
 pub struct WrenchSettings {
@@ -264,13 +260,8 @@ impl WrenchNode {
                     ..Default::default()
                 };
                 let qdd = rates.as_mut().and_then(|r| {
-                    r.update(
-                        &mut pose,
-                        stamp_s(&st.header),
-                        st.ball_vel_mps,
-                        stamp_s(&j.header),
-                        &j.qd_radps,
-                    )
+                    r.update_body(&mut pose, st.header.stamp_s(), st.ball_vel_mps);
+                    r.update_joints(j.header.stamp_s(), &j.qd_radps)
                 });
                 match model.sample(&j.q_rad, &j.qd_radps, qdd.as_ref(), &j.tau_sensed_nm, &pose) {
                     Ok(s) => Ok(Some((j.header, s))),
